@@ -1,0 +1,187 @@
+"""The ``gsc-replay`` command: thin click wiring over one library call per command.
+
+Each command turns flags into arguments, calls the library, prints, and turns
+the library's own exceptions into a one-line ``error: ...`` and exit status 1.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .config import TASKS
+from .errors import GscError
+
+DEFAULT_RECORD_DIR = Path("datasets/recorded")
+DEFAULT_DATASET = Path("datasets/default")
+
+
+def _fail(message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(1)
+
+
+def handle_errors(fn):
+    """Report the toolkit's errors (and a missing optional dependency) in one line, exit 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except GscError as exc:
+            _fail(str(exc))
+        except ModuleNotFoundError as exc:
+            if exc.name == "pybullet":
+                _fail("recording needs PyBullet: pip install 'gsc-replay[sim]'")
+            raise
+        except KeyboardInterrupt:
+            _fail("interrupted; nothing was written under the output name")
+
+    return wrapper
+
+
+class _Progress:
+    """A progress bar on a terminal, nothing otherwise."""
+
+    def __init__(self, label: str):
+        self.label = label
+        self.bar = None
+        self.done = 0
+
+    def __call__(self, done: int, total: int) -> None:
+        if not sys.stderr.isatty():
+            return
+        if self.bar is None:
+            self.bar = click.progressbar(length=total, label=self.label, file=sys.stderr)
+            self.bar.__enter__()
+        self.bar.update(done - self.done)
+        self.done = done
+        if done >= total:
+            self.bar.__exit__(None, None, None)
+            self.bar, self.done = None, 0
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="gsc-replay")
+def main() -> None:
+    """Record, replay and compare goal-oriented semantic communication for robot-arm digital twins."""
+
+
+@main.command()
+@click.option("--task", required=True, type=click.Choice(list(TASKS)), help="Task to perform.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed: object start and sensor noise.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Output .mcap file [default: datasets/recorded/TASK_seedSEED.mcap].")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@handle_errors
+def record(task: str, seed: int, out: Path | None, force: bool) -> None:
+    """Record one 1 kHz episode of TASK with the PyBullet physical twin to an MCAP file."""
+    from recorders.record import record_to_file  # noqa: PLC0415
+
+    from .logs.dataset import episode_filename  # noqa: PLC0415
+
+    out = out or DEFAULT_RECORD_DIR / episode_filename(task, seed)
+    path, outcome, n = record_to_file(task, seed, out, force=force, progress=_Progress(f"{task} seed {seed}"))
+    detail = ", ".join(f"{k} {v:.3f}" for k, v in outcome.detail.items())
+    click.echo(f"wrote {path} ({n} slots, {n / 1000:.3f} s, {path.stat().st_size / 1e6:.2f} MB); "
+               f"task {'succeeded' if outcome.success else 'FAILED'}: {detail}")
+    if not outcome.success:
+        sys.exit(3)
+
+
+@main.command()
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("--joint-topic", default=None, help="JointState topic to use [default: the first one].")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@handle_errors
+def inspect(log: Path, joint_topic: str | None, as_json: bool) -> None:
+    """Summarise LOG: topics, counts, rate, duration, gaps, phases."""
+    from .logs.inspect import inspect_log  # noqa: PLC0415
+
+    summary = inspect_log(log, joint_topic=joint_topic)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+    else:
+        click.echo(render_inspect(summary))
+    if not summary["complete"]:
+        sys.exit(2)
+
+
+def render_inspect(s: dict) -> str:
+    """The text form of an inspect summary."""
+    lines = [f"{s['file']}  ({s['size_bytes'] / 1e6:.2f} MB, {s['messages']} messages, {s['duration_s']:.3f} s)"]
+    if not s["complete"]:
+        lines.append(f"  WARNING: {s['error']}")
+        lines.append(f"  readable: {s['messages']} messages from {s['start_ns']} to {s['end_ns']} ns")
+    ep = s.get("episode") or {}
+    if ep:
+        lines.append(f"  episode: task {ep.get('task')}, seed {ep.get('seed')}, success {ep.get('success')}"
+                     f" ({ep.get('success_detail', '')}), format v{ep.get('format_version')}")
+    lines.append(f"  {'topic':26s} {'type':34s} {'count':>7s} {'rate Hz':>9s} {'step ms':>8s} {'max ms':>8s} {'gaps':>5s}")
+    for name, t in s["topics"].items():
+        rate = f"{t['rate_hz']:.1f}" if t.get("rate_hz") else "-"
+        step = f"{t['median_step_ms']:.3f}" if "median_step_ms" in t else "-"
+        mx = f"{t['max_step_ms']:.3f}" if "max_step_ms" in t else "-"
+        gaps = str(t.get("gaps", "-"))
+        lines.append(f"  {name:26s} {t['type']:34s} {t['count']:7d} {rate:>9s} {step:>8s} {mx:>8s} {gaps:>5s}")
+    if s["joint_names"]:
+        lines.append(f"  joints ({s['joint_topic']}): {', '.join(s['joint_names'])}")
+    if s["phases"]:
+        lines.append("  phases:")
+        for ph in s["phases"]:
+            lines.append(f"    {ph['start_s']:7.3f}-{ph['end_s']:7.3f} s  {ph['phase']:12s} {ph['messages']:6d} slots")
+    return "\n".join(lines)
+
+
+@main.group()
+def dataset() -> None:
+    """Build or verify a dataset directory of recorded episodes."""
+
+
+@dataset.command("build")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
+              show_default=True, help="Dataset directory.")
+@click.option("--tasks", default=",".join(TASKS), show_default=True, help="Comma-separated tasks.")
+@click.option("--seeds", default="0-4", show_default=True, help="Seeds, like 0-4 or 0,3,7.")
+@click.option("--force", is_flag=True, help="Record every episode again, even those already matching.")
+@handle_errors
+def dataset_build(out: Path, tasks: str, seeds: str, force: bool) -> None:
+    """Record TASKS x SEEDS episodes into a directory and write its manifest.json."""
+    from .logs.dataset import build_dataset, parse_seeds  # noqa: PLC0415
+
+    task_list = [t.strip() for t in tasks.split(",") if t.strip()]
+    for t in task_list:
+        if t not in TASKS:
+            raise GscError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
+
+    def report(task, seed, path, outcome):
+        state = "kept (matches manifest)" if outcome is None else ("ok" if outcome.success else "TASK FAILED")
+        click.echo(f"  {task} seed {seed}: {path} {state}")
+
+    manifest = build_dataset(out, task_list, parse_seeds(seeds), force=force, on_episode=report,
+                             progress=_Progress("recording"))
+    failed = [e["file"] for e in manifest["episodes"] if not e["success"]]
+    click.echo(f"wrote {out / 'manifest.json'} ({len(manifest['episodes'])} episodes)")
+    if failed:
+        _fail(f"these episodes did not succeed at their task: {', '.join(failed)}")
+
+
+@dataset.command("verify")
+@click.argument("directory", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET)
+@handle_errors
+def dataset_verify(directory: Path) -> None:
+    """Check every file of DIRECTORY against the sha256 in its manifest."""
+    from .logs.dataset import verify_dataset  # noqa: PLC0415
+
+    results = verify_dataset(directory)
+    for r in results:
+        click.echo(f"  {'ok ' if r['ok'] else 'BAD'} {r['file']} {r['why']}")
+    bad = [r["file"] for r in results if not r["ok"]]
+    if bad:
+        _fail(f"{len(bad)} of {len(results)} files do not match the manifest")
+    click.echo(f"all {len(results)} files match {directory / 'manifest.json'}")

@@ -1,0 +1,25 @@
+"""The toolkit's own exceptions.
+
+Library code raises these and never prints or exits; the CLI turns them into a
+one-line message and a non-zero exit status.
+"""
+
+
+class GscError(Exception):
+    """Base class of every error gsc-replay reports to its user."""
+
+
+class LogFormatError(GscError):
+    """A file is not a readable log (not MCAP, corrupt, truncated, wrong format version)."""
+
+
+class TopicError(GscError):
+    """A log lacks a topic that the requested operation needs."""
+
+
+class ConfigError(GscError):
+    """A setting is out of range or unknown."""
+
+
+class OutputExistsError(GscError):
+    """An output file exists and overwriting was not asked for."""

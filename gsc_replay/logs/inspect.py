@@ -1,0 +1,164 @@
+"""Summaries of a log for ``gsc-replay inspect``: topics, counts, rates, duration, gaps, phases.
+
+A complete file is summarised from its index (message times come from the
+chunks' message indexes, without decompressing the messages); a file whose
+summary cannot be read is streamed up to its first damage and reported as
+truncated, with how many messages and which time range are readable.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import LogFormatError, TopicError
+from . import cdr
+from . import mcap_reader as R
+from . import topics as T
+
+GAP_FACTOR = 1.5
+"""A step between two messages of a topic longer than 1.5 x the topic's median step is a gap."""
+JOINT_STATE_TYPES = (T.JOINT_STATE, "sensor_msgs/JointState")
+
+
+def _time_stats(times_ns: np.ndarray) -> dict:
+    times_ns = np.sort(np.asarray(times_ns, dtype=np.int64))
+    n = int(times_ns.size)
+    out = {"count": n}
+    if n == 0:
+        return out
+    out["first_ns"] = int(times_ns[0])
+    out["last_ns"] = int(times_ns[-1])
+    if n >= 2:
+        steps = np.diff(times_ns)
+        span = (times_ns[-1] - times_ns[0]) / 1e9
+        med = float(np.median(steps))
+        big = steps > GAP_FACTOR * med if med > 0 else np.zeros_like(steps, dtype=bool)
+        out.update({
+            "rate_hz": (n - 1) / span if span > 0 else None,
+            "median_step_ms": med / 1e6,
+            "max_step_ms": float(steps.max()) / 1e6,
+            "gaps": int(big.sum()),
+            "largest_gap_ms": float(steps[big].max()) / 1e6 if big.any() else 0.0,
+            "duplicate_stamps": int((steps == 0).sum()),
+        })
+    return out
+
+
+def phase_segments(times_ns: np.ndarray, labels: list[str]) -> list[dict]:
+    """Runs of equal phase labels: ``[{phase, start_s, end_s, duration_s, messages}]`` (seconds from the first label)."""
+    if not labels:
+        return []
+    t = np.asarray(times_ns, dtype=np.int64)
+    t0 = int(t[0])
+    out = []
+    start = 0
+    for i in range(1, len(labels) + 1):
+        if i == len(labels) or labels[i] != labels[start]:
+            end_ns = int(t[i]) if i < len(labels) else int(t[-1]) + (int(np.median(np.diff(t))) if len(t) > 1 else 0)
+            out.append({
+                "phase": labels[start],
+                "start_s": (int(t[start]) - t0) / 1e9,
+                "end_s": (end_ns - t0) / 1e9,
+                "duration_s": (end_ns - int(t[start])) / 1e9,
+                "messages": i - start,
+            })
+            start = i
+    return out
+
+
+def _channel_times(index: R.LogIndex) -> dict[int, np.ndarray]:
+    parts: dict[int, list[np.ndarray]] = {cid: [] for cid in index.channels}
+    with open(index.path, "rb") as f:
+        for ci in index.chunk_indexes:
+            for cid, off in ci.message_index_offsets.items():
+                pairs = R._message_index(f, off)
+                parts.setdefault(cid, []).append(pairs[:, 0].astype(np.int64))
+    return {cid: (np.concatenate(p) if p else np.zeros(0, np.int64)) for cid, p in parts.items()}
+
+
+def inspect_log(path: str | os.PathLike, joint_topic: str | None = None) -> dict:
+    """Summarise a log.
+
+    Args:
+        path: an MCAP file.
+        joint_topic: the JointState topic to require; by default the first
+            topic of that type.
+
+    Raises:
+        LogFormatError: not an MCAP file, or nothing readable.
+        TopicError: the file has no joint-state topic.
+    """
+    path = Path(path)
+    try:
+        index = R.read_index(path)
+    except LogFormatError as exc:
+        R.check_magic(path)
+        return _inspect_damaged(path, str(exc), joint_topic)
+    meta = R.episode_metadata(index)
+    times = _channel_times(index)
+    topics = {}
+    for cid, ch in sorted(index.channels.items(), key=lambda kv: kv[1].topic):
+        topics[ch.topic] = {"type": ch.msgtype, **_time_stats(times.get(cid, np.zeros(0)))}
+    joint = _pick_joint_topic(topics, joint_topic, path)
+    phases = []
+    if T.TOPIC_PHASE in topics and topics[T.TOPIC_PHASE]["count"]:
+        raw = R.read_topic(index, T.TOPIC_PHASE)
+        labels = [cdr.decode_string(b) for b in raw.all_payloads()]
+        phases = phase_segments(raw.log_time_ns, labels)
+    joint_names = list(R.decode_joint_states(R.read_topic(index, joint)).names) if topics[joint]["count"] else []
+    return _summary(path, True, None, index.profile, meta, topics, joint, joint_names, phases)
+
+
+def _pick_joint_topic(topics: dict, wanted: str | None, path: Path) -> str:
+    if wanted is not None:
+        if wanted not in topics:
+            raise TopicError(f"{path.name} has no topic {wanted}; topics: {', '.join(sorted(topics)) or 'none'}")
+        if topics[wanted]["type"] not in JOINT_STATE_TYPES:
+            raise TopicError(f"topic {wanted} is {topics[wanted]['type']}, not {T.JOINT_STATE}")
+        return wanted
+    for name, info in topics.items():
+        if info["type"] in JOINT_STATE_TYPES:
+            return name
+    raise TopicError(
+        f"{path.name} has no joint-state topic ({T.JOINT_STATE}); topics: {', '.join(sorted(topics)) or 'none'}"
+    )
+
+
+def _summary(path, complete, error, profile, meta, topics, joint, joint_names, phases) -> dict:
+    firsts = [v["first_ns"] for v in topics.values() if v.get("count")]
+    lasts = [v["last_ns"] for v in topics.values() if v.get("count")]
+    start, end = (min(firsts), max(lasts)) if firsts else (None, None)
+    return {
+        "file": str(path),
+        "size_bytes": path.stat().st_size,
+        "complete": complete,
+        "error": error,
+        "profile": profile,
+        "episode": meta,
+        "start_ns": start,
+        "end_ns": end,
+        "duration_s": (end - start) / 1e9 if firsts else 0.0,
+        "messages": int(sum(v["count"] for v in topics.values())),
+        "joint_topic": joint,
+        "joint_names": joint_names,
+        "topics": topics,
+        "phases": phases,
+    }
+
+
+def _inspect_damaged(path: Path, why: str, joint_topic: str | None) -> dict:
+    scan = R.scan_log(path)
+    if not scan.channels:
+        raise LogFormatError(f"{path}: no readable channel ({scan.error or why})")
+    topics = {}
+    for cid, ch in sorted(scan.channels.items(), key=lambda kv: kv[1].topic):
+        topics[ch.topic] = {"type": ch.msgtype, **_time_stats(np.array(scan.log_times.get(cid, []), dtype=np.int64))}
+    joint = _pick_joint_topic(topics, joint_topic, path)
+    labels = [cdr.decode_string(b) for _, b in scan.phase_payloads]
+    phases = phase_segments(np.array([t for t, _ in scan.phase_payloads]), labels)
+    meta = R.episode_metadata(scan.metadata)
+    error = "truncated or damaged: " + (scan.error or why) if not scan.complete else why
+    return _summary(path, False, error, "", meta, topics, joint, [], phases)

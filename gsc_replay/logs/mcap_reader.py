@@ -1,0 +1,389 @@
+"""Read MCAP logs: the episode metadata, whole topics as numpy arrays, and a tolerant scan.
+
+The fast path reads a topic without touching its messages one by one in
+Python: the summary's chunk indexes and each chunk's message index give the
+byte offset of every message of the topic, so after one zstd decompression
+per chunk all payloads are gathered with numpy fancy indexing, and a
+fixed-layout topic (JointState with the same names in every message) is
+decoded in bulk by :mod:`gsc_replay.logs.cdr`.
+
+A file without a valid summary (a truncated recording) is read by the
+streaming path instead, which yields what is readable and says where it stopped.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zstandard
+
+from ..errors import LogFormatError, TopicError
+from . import cdr
+from . import topics as T
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_OP_CHUNK = 0x06
+_OP_MESSAGE_INDEX = 0x07
+_OP_MESSAGE = 0x05
+_MSG_HEADER = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log_time, publish_time
+
+
+@dataclass
+class ChannelInfo:
+    """A channel (topic) of a log."""
+
+    id: int
+    topic: str
+    msgtype: str
+    encoding: str
+    metadata: dict[str, str]
+    count: int = 0
+
+
+@dataclass
+class LogIndex:
+    """What a log's summary says: channels, chunks, statistics and metadata."""
+
+    path: Path
+    channels: dict[int, ChannelInfo]
+    chunk_indexes: list
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    profile: str = ""
+
+    def channel_for(self, topic: str) -> ChannelInfo:
+        for ch in self.channels.values():
+            if ch.topic == topic:
+                return ch
+        have = ", ".join(sorted(c.topic for c in self.channels.values())) or "none"
+        raise TopicError(f"{self.path.name} has no topic {topic}; topics: {have}")
+
+    @property
+    def topics(self) -> dict[str, ChannelInfo]:
+        return {c.topic: c for c in self.channels.values()}
+
+
+def check_magic(path: Path) -> None:
+    """Raise a clear error if ``path`` is missing, empty or not an MCAP file."""
+    if not path.exists():
+        raise LogFormatError(f"{path}: no such file")
+    if path.is_dir():
+        raise LogFormatError(f"{path} is a directory, not an MCAP file")
+    with open(path, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC:
+        raise LogFormatError(f"{path} is not an MCAP file (bad magic bytes)")
+
+
+def read_index(path: str | os.PathLike) -> LogIndex:
+    """Read a complete log's summary.
+
+    Raises:
+        LogFormatError: not an MCAP file, or no readable summary (truncated or
+            corrupt: use :func:`scan_log` for what is readable).
+    """
+    from mcap.reader import make_reader  # noqa: PLC0415
+
+    path = Path(path)
+    check_magic(path)
+    with open(path, "rb") as f:
+        try:
+            reader = make_reader(f)
+            header = reader.get_header()
+            summary = reader.get_summary()
+            metadata = dict(_read_metadata(reader))
+        except Exception as exc:  # the mcap library raises many types here
+            raise LogFormatError(
+                f"{path} has no readable summary (truncated or corrupt MCAP: {exc})"
+            ) from None
+    if summary is None:
+        raise LogFormatError(f"{path} has no summary section (truncated or written without one)")
+    counts = summary.statistics.channel_message_counts if summary.statistics else {}
+    channels = {
+        cid: ChannelInfo(
+            cid,
+            ch.topic,
+            summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
+            ch.message_encoding,
+            dict(ch.metadata),
+            int(counts.get(cid, 0)),
+        )
+        for cid, ch in summary.channels.items()
+    }
+    chunks = sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    return LogIndex(path, channels, chunks, metadata, header.profile)
+
+
+def _read_metadata(reader):
+    try:
+        for rec in reader.iter_metadata():
+            yield rec.name, dict(rec.metadata)
+    except Exception:  # noqa: BLE001 - metadata is optional
+        return
+
+
+def episode_metadata(index: LogIndex | dict) -> dict[str, str]:
+    """The episode description a recorder wrote, checked for a format version this reader knows.
+
+    Returns an empty dict for a log gsc-replay did not write (a robot's bag).
+
+    Raises:
+        LogFormatError: the episode format version is not this reader's.
+    """
+    records = index if isinstance(index, dict) else index.metadata
+    meta = records.get(T.METADATA_NAME)
+    if meta is None:
+        return {}
+    version = meta.get("format_version", "?")
+    if version != str(T.FORMAT_VERSION):
+        name = "this log" if isinstance(index, dict) else index.path.name
+        raise LogFormatError(
+            f"{name} uses episode format version {version}; this gsc-replay reads "
+            f"version {T.FORMAT_VERSION} (use the gsc-replay release that wrote it)"
+        )
+    return meta
+
+
+def _read_chunk_records(f, ci) -> bytes:
+    f.seek(ci.chunk_start_offset)
+    raw = f.read(ci.chunk_length)
+    if len(raw) < 9 or raw[0] != _OP_CHUNK:
+        raise LogFormatError("chunk index points at something that is not a chunk")
+    pos = 9 + 8 + 8
+    (uncompressed_size,) = struct.unpack_from("<Q", raw, pos)
+    pos += 8 + 4
+    (clen,) = struct.unpack_from("<I", raw, pos)
+    pos += 4
+    compression = raw[pos : pos + clen].decode()
+    pos += clen
+    (rlen,) = struct.unpack_from("<Q", raw, pos)
+    pos += 8
+    data = raw[pos : pos + rlen]
+    if compression == "zstd":
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=uncompressed_size)
+    if compression == "":
+        return data
+    if compression == "lz4":
+        import lz4.frame  # noqa: PLC0415
+
+        return lz4.frame.decompress(data)
+    raise LogFormatError(f"unsupported chunk compression {compression!r}")
+
+
+def _message_index(f, offset: int) -> np.ndarray:
+    f.seek(offset)
+    head = f.read(1 + 8 + 2 + 4)
+    if head[0] != _OP_MESSAGE_INDEX:
+        raise LogFormatError("message index offset points at something else")
+    (nbytes,) = struct.unpack_from("<I", head, 11)
+    pairs = np.frombuffer(f.read(nbytes), dtype="<u8").reshape(-1, 2)
+    return pairs  # (log_time, offset in the chunk's records)
+
+
+@dataclass
+class RawTopic:
+    """All messages of one topic: log times and payloads.
+
+    ``rows`` is set (``uint8 (N, L)``) when every payload has the same length
+    ``L``; otherwise ``payloads`` holds one ``bytes`` per message.
+    """
+
+    topic: str
+    msgtype: str
+    log_time_ns: np.ndarray
+    rows: np.ndarray | None
+    payloads: list[bytes] | None
+
+    def __len__(self) -> int:
+        return int(self.log_time_ns.shape[0])
+
+    def payload(self, i: int) -> bytes:
+        return bytes(self.rows[i]) if self.rows is not None else self.payloads[i]
+
+    def all_payloads(self) -> list[bytes]:
+        if self.payloads is not None:
+            return self.payloads
+        return [bytes(r) for r in self.rows]
+
+
+def read_topic(index: LogIndex, topic: str) -> RawTopic:
+    """Read every message of ``topic`` in log-time order, in bulk."""
+    ch = index.channel_for(topic)
+    times, row_parts, var_parts = [], [], []
+    with open(index.path, "rb") as f:
+        for ci in index.chunk_indexes:
+            off = ci.message_index_offsets.get(ch.id)
+            if off is None:
+                continue
+            pairs = _message_index(f, off)
+            if pairs.size == 0:
+                continue
+            buf = np.frombuffer(_read_chunk_records(f, ci), dtype=np.uint8)
+            offs = pairs[:, 1].astype(np.int64)
+            lens = _gather(buf, offs + 1, 8).view("<u8").ravel().astype(np.int64) - (_MSG_HEADER - 9)
+            times.append(pairs[:, 0].astype(np.int64))
+            if lens.size and np.all(lens == lens[0]):
+                row_parts.append(_gather(buf, offs + _MSG_HEADER, int(lens[0])))
+                var_parts.append(None)
+            else:
+                row_parts.append(None)
+                var_parts.append(
+                    [bytes(buf[o + _MSG_HEADER : o + _MSG_HEADER + n]) for o, n in zip(offs, lens)]
+                )
+    if not times:
+        return RawTopic(topic, ch.msgtype, np.zeros(0, np.int64), np.zeros((0, 0), np.uint8), None)
+    t = np.concatenate(times)
+    widths = {r.shape[1] for r in row_parts if r is not None}
+    if all(r is not None for r in row_parts) and len(widths) == 1:
+        rows = np.concatenate(row_parts)
+        order = np.argsort(t, kind="stable")
+        return RawTopic(topic, ch.msgtype, t[order], rows[order], None)
+    payloads: list[bytes] = []
+    for r, v in zip(row_parts, var_parts):
+        payloads.extend([bytes(x) for x in r] if r is not None else v)
+    order = np.argsort(t, kind="stable")
+    return RawTopic(topic, ch.msgtype, t[order], None, [payloads[i] for i in order])
+
+
+def _gather(buf: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
+    if starts.size and int(starts.max()) + width > buf.size:
+        raise LogFormatError("message extends past the end of its chunk")
+    return buf[starts[:, None] + np.arange(width)[None, :]]
+
+
+@dataclass
+class JointStates:
+    """A JointState topic as arrays: ``position/velocity/effort (N, J)``; NaN where a field is empty."""
+
+    names: tuple[str, ...]
+    stamp_ns: np.ndarray
+    log_time_ns: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    effort: np.ndarray
+
+
+def decode_joint_states(raw: RawTopic) -> JointStates:
+    """Decode a JointState topic, in bulk where every message has the same layout."""
+    if len(raw) == 0:
+        raise TopicError(f"topic {raw.topic} has no messages")
+    first = cdr.decode_joint_state(raw.payload(0))
+    names = tuple(first["name"])
+    nj = len(names)
+    if (
+        raw.rows is not None
+        and len(first["position"]) == nj
+        and len(first["velocity"]) == nj
+        and len(first["effort"]) == nj
+    ):
+        layout = cdr.encode_joint_state(
+            first["stamp_ns"], first["frame_id"], names, first["position"],
+            first["velocity"], first["effort"],
+        )
+        try:
+            d = cdr.bulk_decode(layout, raw.rows, ["sec", "nanosec", "position", "velocity", "effort"])
+        except LogFormatError:
+            d = None
+        if d is not None:
+            stamp = d["sec"].astype(np.int64).ravel() * 1_000_000_000 + d["nanosec"].astype(np.int64).ravel()
+            return JointStates(names, stamp, raw.log_time_ns, d["position"], d["velocity"], d["effort"])
+    return _decode_joint_states_slow(raw)
+
+
+def _decode_joint_states_slow(raw: RawTopic) -> JointStates:
+    """Message-by-message decoding for topics whose names or lengths vary (real robots' bags).
+
+    Joints are matched by name: the result's columns are the union of names
+    in order of first appearance, NaN where a message lacks a joint or field.
+    """
+    msgs = [cdr.decode_joint_state(p) for p in raw.all_payloads()]
+    names: dict[str, int] = {}
+    for m in msgs:
+        for n in m["name"]:
+            names.setdefault(n, len(names))
+    n, j = len(msgs), len(names)
+    out = {k: np.full((n, j), np.nan) for k in ("position", "velocity", "effort")}
+    stamps = np.empty(n, dtype=np.int64)
+    for i, m in enumerate(msgs):
+        stamps[i] = m["stamp_ns"]
+        cols = [names[x] for x in m["name"]]
+        for k in out:
+            vals = m[k]
+            if len(vals) == len(cols):
+                out[k][i, cols] = vals
+    return JointStates(tuple(names), stamps, raw.log_time_ns, out["position"], out["velocity"], out["effort"])
+
+
+def read_joint_states(path: str | os.PathLike, topic: str = T.TOPIC_JOINT_STATES) -> JointStates:
+    """Read a log's JointState topic into arrays (the fast path)."""
+    index = read_index(path)
+    ch = index.channel_for(topic)
+    if ch.msgtype not in (T.JOINT_STATE, "sensor_msgs/JointState"):
+        raise TopicError(f"topic {topic} is {ch.msgtype}, not {T.JOINT_STATE}")
+    return decode_joint_states(read_topic(index, topic))
+
+
+# --- tolerant streaming scan ----------------------------------------------------
+
+
+@dataclass
+class ScanResult:
+    """What a streaming pass over a possibly damaged file could read."""
+
+    channels: dict[int, ChannelInfo]
+    log_times: dict[int, list[int]]
+    phase_payloads: list[tuple[int, bytes]]
+    metadata: dict[str, dict[str, str]]
+    complete: bool
+    error: str | None
+
+
+def scan_log(path: str | os.PathLike, keep_phase_topic: str = T.TOPIC_PHASE) -> ScanResult:
+    """Stream through a file record by record, stopping cleanly at the first damage.
+
+    Used for files whose summary cannot be read: it recovers every message in
+    the intact chunks before the point of damage.
+    """
+    from mcap.stream_reader import StreamReader  # noqa: PLC0415
+    from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema  # noqa: PLC0415
+
+    path = Path(path)
+    check_magic(path)
+    channels: dict[int, ChannelInfo] = {}
+    schemas: dict[int, str] = {}
+    times: dict[int, list[int]] = {}
+    phases: list[tuple[int, bytes]] = []
+    metadata: dict[str, dict[str, str]] = {}
+    complete, error = False, None
+    phase_id = None
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, Channel):
+                    if rec.id not in channels:
+                        channels[rec.id] = ChannelInfo(
+                            rec.id, rec.topic, schemas.get(rec.schema_id, ""), rec.message_encoding,
+                            dict(rec.metadata),
+                        )
+                        times[rec.id] = []
+                        if rec.topic == keep_phase_topic:
+                            phase_id = rec.id
+                elif isinstance(rec, Message):
+                    times.setdefault(rec.channel_id, []).append(rec.log_time)
+                    if rec.channel_id == phase_id:
+                        phases.append((rec.log_time, rec.data))
+                elif isinstance(rec, Metadata):
+                    metadata[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, (DataEnd, Footer)):
+                    complete = True
+                    break
+        except Exception as exc:  # noqa: BLE001 - any damage ends the scan
+            error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    for cid, ch in channels.items():
+        ch.count = len(times.get(cid, []))
+    return ScanResult(channels, times, phases, metadata, complete, error)

@@ -1,0 +1,87 @@
+"""Topic names, message types and the episode format version, declared once.
+
+Every message is a standard ROS 2 type, so rosbags, the mcap readers,
+Foxglove and ``ros2 bag play`` read a log without any custom package.
+"""
+
+from __future__ import annotations
+
+FORMAT_VERSION = 1
+"""Version of the episode layout below; readers refuse other versions clearly."""
+METADATA_NAME = "gsc_replay.episode"
+"""Name of the MCAP metadata record that describes an episode."""
+
+TOPIC_JOINT_STATES = "/joint_states"
+TOPIC_CONTACT_FORCE = "/gripper/contact_force"
+TOPIC_OBJECT_WRENCH = "/object/wrench"
+TOPIC_GRIPPER_CLOSED = "/gripper/closed"
+TOPIC_GRIPPER_WIDTH = "/gripper/width"
+TOPIC_OBJECT_POSE = "/object/pose"
+TOPIC_PHASE = "/task/phase"
+TOPIC_TF = "/tf"
+TOPIC_TF_STATIC = "/tf_static"
+TOPIC_ROBOT_DESCRIPTION = "/robot_description"
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+BOOL = "std_msgs/msg/Bool"
+FLOAT64 = "std_msgs/msg/Float64"
+STRING = "std_msgs/msg/String"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+
+TOPIC_TYPES: dict[str, str] = {
+    TOPIC_JOINT_STATES: JOINT_STATE,
+    TOPIC_CONTACT_FORCE: WRENCH_STAMPED,
+    TOPIC_OBJECT_WRENCH: WRENCH_STAMPED,
+    TOPIC_GRIPPER_CLOSED: BOOL,
+    TOPIC_GRIPPER_WIDTH: FLOAT64,
+    TOPIC_OBJECT_POSE: POSE_STAMPED,
+    TOPIC_PHASE: STRING,
+    TOPIC_TF: TF_MESSAGE,
+    TOPIC_TF_STATIC: TF_MESSAGE,
+    TOPIC_ROBOT_DESCRIPTION: STRING,
+}
+"""Every topic an episode holds, with its ROS 2 type."""
+
+TOPIC_DOCS: dict[str, str] = {
+    TOPIC_JOINT_STATES: "7 arm + 2 finger joints: position (rad, m), velocity, effort (applied torque N m / force N); every slot",
+    TOPIC_CONTACT_FORCE: "3-axis contact force f_t on the left finger pad, in panda_hand, after the force-sensor model (N); every slot",
+    TOPIC_OBJECT_WRENCH: "net force and torque the object exerts on both fingers, in panda_hand, noise-free ground truth; every slot",
+    TOPIC_GRIPPER_CLOSED: "commanded binary gripper state delta^g_t (true = closed); every slot",
+    TOPIC_GRIPPER_WIDTH: "gripper width r_t = sum of both finger positions (m); every slot",
+    TOPIC_OBJECT_POSE: "pose of the task object (cube, or drawer handle) in world; every slot",
+    TOPIC_PHASE: "ground-truth phase label of the scripted controller; every slot",
+    TOPIC_TF: "link transforms of the arm (parent -> child) every 10 slots (100 Hz)",
+    TOPIC_TF_STATIC: "fixed transforms, once at the start (transient local)",
+    TOPIC_ROBOT_DESCRIPTION: "the Panda URDF, once at the start (transient local)",
+}
+
+TF_PERIOD_SLOTS = 10
+"""/tf is published every 10 slots: enough for a 3D view, a tenth of the bytes."""
+
+WORLD_FRAME = "world"
+
+
+def qos_profile_yaml(transient_local: bool) -> str:
+    """The ``offered_qos_profiles`` string rosbag2 writes for a reliable keep-last publisher.
+
+    Args:
+        transient_local: durability TRANSIENT_LOCAL (latched topics such as
+            /tf_static and /robot_description) instead of VOLATILE.
+    """
+    durability = 1 if transient_local else 2
+    return (
+        "- history: 3\n"
+        "  depth: 0\n"
+        "  reliability: 1\n"
+        f"  durability: {durability}\n"
+        "  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n"
+        "  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n"
+        "  liveliness: 1\n"
+        "  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n"
+        "  avoid_ros_namespace_conventions: false"
+    )
+
+
+LATCHED_TOPICS = frozenset({TOPIC_TF_STATIC, TOPIC_ROBOT_DESCRIPTION})

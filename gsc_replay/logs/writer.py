@@ -1,0 +1,179 @@
+"""Write an episode to one MCAP file in the ROS 2 profile (``ros2msg`` schemas, ``cdr`` encoding).
+
+The file is written under a temporary name in the target directory and
+renamed only once complete, so an interrupted recording never leaves a
+half-written file under the final name.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from ..errors import GscError, OutputExistsError
+from . import cdr
+from . import topics as T
+from .episode import EpisodeData
+
+CHUNK_SIZE = 1 << 20
+
+
+@functools.lru_cache(maxsize=None)
+def ros2msg_definition(msgtype: str) -> bytes:
+    """The concatenated ``.msg`` text of a standard type, as ``ros2 bag record`` stores it."""
+    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
+
+    text, _ = get_typestore(Stores.ROS2_HUMBLE).generate_msgdef(msgtype, ros_version=2)
+    return text.encode()
+
+
+def _rows_to_list(rows: np.ndarray) -> list[bytes]:
+    blob = rows.tobytes()
+    width = rows.shape[1]
+    return [blob[i : i + width] for i in range(0, len(blob), width)]
+
+
+def encode_topics(ep: EpisodeData) -> dict[str, list[bytes]]:
+    """Encode every per-slot topic of an episode in bulk: topic -> one payload per message."""
+    n = ep.n_slots
+    stamps = cdr.split_stamps(ep.t_ns)
+    js = cdr.encode_joint_state(0, "", ep.joint_names, np.zeros(9), np.zeros(9), np.zeros(9))
+    out = {
+        T.TOPIC_JOINT_STATES: cdr.bulk_encode(
+            js, {**stamps, "position": ep.position, "velocity": ep.velocity, "effort": ep.effort}
+        )
+    }
+    from ..robot import HAND_FRAME  # noqa: PLC0415
+
+    wr = cdr.encode_wrench_stamped(0, HAND_FRAME, (0, 0, 0), (0, 0, 0))
+    out[T.TOPIC_CONTACT_FORCE] = cdr.bulk_encode(
+        wr, {**stamps, "force": ep.contact_force, "torque": np.zeros((n, 3))}
+    )
+    out[T.TOPIC_OBJECT_WRENCH] = cdr.bulk_encode(
+        wr, {**stamps, "force": ep.object_wrench[:, :3], "torque": ep.object_wrench[:, 3:]}
+    )
+    out[T.TOPIC_GRIPPER_CLOSED] = cdr.bulk_encode(
+        cdr.encode_bool(False), {"data": ep.gripper_closed.astype(np.uint8)}
+    )
+    out[T.TOPIC_GRIPPER_WIDTH] = cdr.bulk_encode(cdr.encode_float64(0.0), {"data": ep.gripper_width})
+    ps = cdr.encode_pose_stamped(0, T.WORLD_FRAME, (0, 0, 0), (0, 0, 0, 1))
+    out[T.TOPIC_OBJECT_POSE] = cdr.bulk_encode(
+        ps, {**stamps, "position": ep.object_position, "orientation": ep.object_orientation}
+    )
+    payloads = {k: _rows_to_list(v) for k, v in out.items()}
+    phase_bytes = [cdr.encode_string(p) for p in ep.phase_names]
+    payloads[T.TOPIC_PHASE] = [phase_bytes[i] for i in ep.phase]
+    tf = cdr.encode_tf_message(
+        0, [(p, c, (0, 0, 0), (0, 0, 0, 1)) for p, c in ep.tf_edges]
+    )
+    tf_rows = cdr.bulk_encode(
+        tf,
+        {
+            **cdr.split_stamps(ep.t_ns[ep.tf_slots]),
+            "translation": ep.tf_translation,
+            "rotation": ep.tf_rotation,
+        },
+    )
+    payloads[T.TOPIC_TF] = _rows_to_list(tf_rows)
+    return payloads
+
+
+def check_output(path: Path, force: bool) -> None:
+    """Refuse an existing file (unless ``force``) and an unwritable directory, before any work."""
+    if path.exists() and not force:
+        raise OutputExistsError(f"{path} exists; pass --force to overwrite it")
+    parent = path.parent if str(path.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GscError(f"cannot create output directory {parent}: {exc.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise GscError(f"output directory {parent} is not writable")
+
+
+def write_episode(path: str | os.PathLike, ep: EpisodeData, force: bool = False) -> Path:
+    """Write ``ep`` to ``path`` atomically.
+
+    Args:
+        path: the ``.mcap`` file to create.
+        ep: the episode.
+        force: overwrite an existing file.
+
+    Returns:
+        The path written.
+
+    Raises:
+        OutputExistsError: the file exists and ``force`` is False.
+        GscError: the directory cannot be created or written.
+    """
+    path = Path(path)
+    check_output(path, force)
+    payloads = encode_topics(ep)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            _write_mcap(f, ep, payloads)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        try:
+            os.unlink(tmp_name)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
+    from .. import __version__  # noqa: PLC0415
+
+    w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+    w.start(profile="ros2", library=f"gsc-replay {__version__}")
+    schema_ids: dict[str, int] = {}
+    chan: dict[str, int] = {}
+    for topic, msgtype in T.TOPIC_TYPES.items():
+        if msgtype not in schema_ids:
+            schema_ids[msgtype] = w.register_schema(
+                name=msgtype, encoding="ros2msg", data=ros2msg_definition(msgtype)
+            )
+        chan[topic] = w.register_channel(
+            topic=topic,
+            message_encoding="cdr",
+            schema_id=schema_ids[msgtype],
+            metadata={"offered_qos_profiles": T.qos_profile_yaml(topic in T.LATCHED_TOPICS)},
+        )
+    w.add_metadata(T.METADATA_NAME, dict(ep.metadata))
+
+    t0 = int(ep.t_ns[0])
+    static = cdr.encode_tf_message(t0, [(p, c, tr, rot) for p, c, tr, rot in ep.tf_static])
+    w.add_message(chan[T.TOPIC_TF_STATIC], t0, static.template, t0, 0)
+    w.add_message(chan[T.TOPIC_ROBOT_DESCRIPTION], t0, cdr.encode_string(ep.robot_description), t0, 0)
+
+    per_slot = [
+        T.TOPIC_JOINT_STATES,
+        T.TOPIC_CONTACT_FORCE,
+        T.TOPIC_OBJECT_WRENCH,
+        T.TOPIC_GRIPPER_CLOSED,
+        T.TOPIC_GRIPPER_WIDTH,
+        T.TOPIC_OBJECT_POSE,
+        T.TOPIC_PHASE,
+    ]
+    streams = [(chan[t], payloads[t]) for t in per_slot]
+    tf_chan = chan[T.TOPIC_TF]
+    tf_payloads = payloads[T.TOPIC_TF]
+    tf_slots = set(int(s) for s in ep.tf_slots)
+    tf_seq = 0
+    add = w.add_message
+    for i, t in enumerate(ep.t_ns.tolist()):
+        for cid, msgs in streams:
+            add(cid, t, msgs[i], t, i)
+        if i in tf_slots:
+            add(tf_chan, t, tf_payloads[tf_seq], t, tf_seq)
+            tf_seq += 1
+    w.finish()

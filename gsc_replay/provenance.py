@@ -1,0 +1,38 @@
+"""What a run records beside its results: package versions and the git revision of the code."""
+
+from __future__ import annotations
+
+import functools
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+PACKAGES = (
+    "gsc-replay", "numpy", "pandas", "mcap", "mcap-ros2-support", "rosbags", "pin",
+    "example-robot-data", "pybullet", "torch", "matplotlib", "click",
+)
+
+
+def package_versions() -> dict[str, str | None]:
+    """Installed versions of the packages results depend on (None where not installed)."""
+    out: dict[str, str | None] = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def git_revision() -> str | None:
+    """``git describe``-style revision of the checkout this package runs from, ``+dirty`` if modified."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev + ("+dirty" if dirty else "")

@@ -1,0 +1,201 @@
+"""The one robot description both twins share: the Franka Panda of example-robot-data.
+
+The physical twin (PyBullet, ``recorders/``) and the digital twin (Pinocchio)
+load the same URDF file, so their kinematics and inertias agree by
+construction; ``tests/test_robot.py`` checks that they do.
+
+This module reads files of the installed example-robot-data package only; it
+never writes except in :func:`write_resolved_urdf`, which the recorder calls
+with a temporary directory.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import GscError
+
+URDF_SUBPATH = "panda_description/urdf/panda.urdf"
+PACKAGE_PREFIX = "package://example-robot-data/"
+
+ARM_JOINTS: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
+"""The seven arm joints, in kinematic order (N_j = 7 in the paper)."""
+FINGER_JOINTS: tuple[str, ...] = ("panda_finger_joint1", "panda_finger_joint2")
+ALL_JOINTS: tuple[str, ...] = ARM_JOINTS + FINGER_JOINTS
+N_JOINTS = len(ARM_JOINTS)
+
+BASE_FRAME = "panda_link0"
+HAND_FRAME = "panda_hand"
+"""Frame of the hand; the contact force f_t is expressed in it."""
+EE_FRAME = "panda_hand_tcp"
+"""Tool centre point between the fingertips: the end effector of Eq. (ee)."""
+LEFT_FINGER_LINK = "panda_leftfinger"
+RIGHT_FINGER_LINK = "panda_rightfinger"
+
+FINGER_MAX_M = 0.04
+"""Travel of one finger (URDF limit); the gripper width r_t is the sum of both fingers."""
+
+
+@functools.lru_cache(maxsize=1)
+def panda_urdf_path() -> Path:
+    """Path of the Panda URDF shipped by example-robot-data.
+
+    Raises:
+        GscError: example-robot-data (with its loaders) is not installed.
+    """
+    try:
+        import example_robot_data  # noqa: PLC0415
+    except ImportError as exc:  # pragma: no cover - a packaging problem
+        raise GscError(
+            "example-robot-data-loaders is not installed; install gsc-replay with its dependencies"
+        ) from exc
+    robots = Path(os.path.realpath(example_robot_data.getModelPath(URDF_SUBPATH)))
+    return robots / URDF_SUBPATH
+
+
+def share_dir() -> Path:
+    """The ``share/example-robot-data`` directory that ``package://example-robot-data/`` names."""
+    return panda_urdf_path().parents[3]
+
+
+@functools.lru_cache(maxsize=1)
+def urdf_text() -> str:
+    """The URDF exactly as shipped (meshes as ``package://`` URIs).
+
+    This is what a log's ``/robot_description`` carries, so a file's bytes do
+    not depend on where the package is installed.
+    """
+    return panda_urdf_path().read_text()
+
+
+def resolved_urdf_text() -> str:
+    """The URDF with ``package://`` mesh URIs replaced by absolute paths (for PyBullet)."""
+    return urdf_text().replace(PACKAGE_PREFIX, str(share_dir()) + "/")
+
+
+def write_resolved_urdf(directory: str | os.PathLike) -> Path:
+    """Write the mesh-resolved URDF into ``directory`` and return its path."""
+    path = Path(directory) / "panda_resolved.urdf"
+    path.write_text(resolved_urdf_text())
+    return path
+
+
+@functools.lru_cache(maxsize=2)
+def _full_model():
+    import pinocchio as pin  # noqa: PLC0415
+
+    return pin.buildModelFromXML(urdf_text())
+
+
+def load_model(with_fingers: bool = True):
+    """Build the Pinocchio model of the Panda.
+
+    Args:
+        with_fingers: keep the two prismatic finger joints (nq = 9). With False
+            they are locked at their open position (nq = 7), which is the arm the
+            digital twin simulates.
+
+    Returns:
+        A fresh ``pinocchio.Model`` (callers make their own ``createData()``).
+    """
+    import pinocchio as pin  # noqa: PLC0415
+
+    full = _full_model()
+    if with_fingers:
+        return pin.Model(full)
+    lock = [full.getJointId(name) for name in FINGER_JOINTS]
+    q_ref = pin.neutral(full)
+    q_ref[-2:] = FINGER_MAX_M
+    return pin.buildReducedModel(full, lock, q_ref)
+
+
+def arm_limits() -> dict[str, np.ndarray]:
+    """Position, velocity and effort limits of the seven arm joints, from the URDF.
+
+    Returns:
+        ``q_min``, ``q_max`` (rad), ``v_max`` (rad/s, symmetric so the
+        velocity range is ``2 * v_max``), ``tau_max`` (N m), each shape ``(7,)``.
+    """
+    m = _full_model()
+    idx = [m.joints[m.getJointId(n)].idx_q for n in ARM_JOINTS]
+    vidx = [m.joints[m.getJointId(n)].idx_v for n in ARM_JOINTS]
+    return {
+        "q_min": np.array(m.lowerPositionLimit[idx]),
+        "q_max": np.array(m.upperPositionLimit[idx]),
+        "v_max": np.array(m.velocityLimit[vidx]),
+        "tau_max": np.array(m.effortLimit[vidx]),
+    }
+
+
+def urdf_joints() -> list[dict]:
+    """The URDF's joints in file order: name, type, parent, child, origin ``xyz``/``rpy``, ``axis``."""
+    import xml.etree.ElementTree as ET  # noqa: PLC0415
+
+    out = []
+    for j in ET.fromstring(urdf_text()).iter("joint"):
+        origin = j.find("origin")
+        axis = j.find("axis")
+        out.append({
+            "name": j.get("name"),
+            "type": j.get("type"),
+            "parent": j.find("parent").get("link"),
+            "child": j.find("child").get("link"),
+            "xyz": np.array([float(v) for v in (origin.get("xyz", "0 0 0") if origin is not None else "0 0 0").split()]),
+            "rpy": np.array([float(v) for v in (origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split()]),
+            "axis": np.array([float(v) for v in (axis.get("xyz") if axis is not None else "1 0 0").split()]),
+        })
+    return out
+
+
+def rpy_matrix(rpy: np.ndarray) -> np.ndarray:
+    """URDF roll-pitch-yaw to a rotation matrix (R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    r, p_, y = rpy
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p_), np.sin(p_), np.cos(y), np.sin(y)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def joint_transforms(joint: dict, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Parent-to-child transforms of one URDF joint for many joint values.
+
+    Args:
+        joint: an entry of :func:`urdf_joints`.
+        values: joint positions (rad or m), shape ``(K,)``.
+
+    Returns:
+        ``translation (K, 3)`` m and ``rotation (K, 3, 3)``.
+    """
+    values = np.asarray(values, dtype=float)
+    R0 = rpy_matrix(joint["rpy"])
+    k = values.shape[0]
+    t = np.tile(joint["xyz"], (k, 1))
+    if joint["type"] in ("revolute", "continuous"):
+        a = joint["axis"] / np.linalg.norm(joint["axis"])
+        K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        s, c = np.sin(values)[:, None, None], np.cos(values)[:, None, None]
+        Rq = np.eye(3) + s * K + (1 - c) * (K @ K)
+        return t, R0 @ Rq
+    if joint["type"] == "prismatic":
+        return t + values[:, None] * (R0 @ joint["axis"]), np.tile(R0, (k, 1, 1))
+    return t, np.tile(R0, (k, 1, 1))
+
+
+def matrix_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` to unit quaternions ``(..., 4)`` as x, y, z, w (w >= 0)."""
+    R = np.asarray(R, dtype=float)
+    shape = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    out = np.empty((R.shape[0], 4))
+    for i, m in enumerate(R):
+        import pinocchio as pin  # noqa: PLC0415
+
+        qv = pin.Quaternion(m).coeffs()
+        out[i] = qv if qv[3] >= 0 else -qv
+    return out.reshape(*shape, 4)

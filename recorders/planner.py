@@ -1,0 +1,170 @@
+"""Reference trajectories for the scripted controllers: IK waypoints joined by minimum-jerk segments.
+
+Everything here is computed with Pinocchio on the same Panda model the
+digital twin uses, before the simulation starts: a plan is a slot-by-slot
+joint reference ``q_ref (T, 7)`` (rad) with its velocity ``dq_ref (T, 7)``
+(rad/s), the commanded gripper state and the ground-truth phase label.
+Velocities are checked against the URDF limits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from gsc_replay import robot
+
+DT_S = 1e-3
+Q_READY = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
+"""Franka's 'ready' configuration: hand pointing down, fingers closing along world y."""
+
+
+class PlanError(RuntimeError):
+    """A waypoint is unreachable or a segment breaks a joint limit."""
+
+
+def min_jerk(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum-jerk time scaling s(t) in [0, 1] over ``n`` slots, and ds/dt (1/s)."""
+    T = n * DT_S
+    t = (np.arange(1, n + 1)) * DT_S
+    tau = t / T
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
+    return s, ds
+
+
+@dataclass
+class Plan:
+    """A slot-by-slot reference being built segment by segment."""
+
+    q0: np.ndarray
+    phase_names: tuple[str, ...]
+    q: list[np.ndarray] = field(default_factory=list)
+    dq: list[np.ndarray] = field(default_factory=list)
+    grip: list[np.ndarray] = field(default_factory=list)
+    phase: list[np.ndarray] = field(default_factory=list)
+    events: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.model = robot.load_model(with_fingers=False)
+        self.data = self.model.createData()
+        self.ee = self.model.getFrameId(robot.EE_FRAME)
+        self.limits = robot.arm_limits()
+        self.gripper_closed = False
+
+    # -- state ---------------------------------------------------------------
+    @property
+    def q_last(self) -> np.ndarray:
+        return self.q[-1][-1] if self.q else self.q0
+
+    @property
+    def n_slots(self) -> int:
+        return sum(len(x) for x in self.q)
+
+    def fk(self, q: np.ndarray) -> pin.SE3:
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.data.oMf[self.ee].copy()
+
+    def _append(self, q, dq, phase: str, grip: np.ndarray | None = None) -> None:
+        n = len(q)
+        if np.any(np.abs(dq) > self.limits["v_max"] * 0.98):
+            j = int(np.argmax(np.max(np.abs(dq), axis=0) / self.limits["v_max"]))
+            raise PlanError(f"segment {phase!r} exceeds the velocity limit of joint {j + 1}")
+        if np.any(q < self.limits["q_min"]) or np.any(q > self.limits["q_max"]):
+            raise PlanError(f"segment {phase!r} leaves the joint range")
+        self.q.append(np.asarray(q))
+        self.dq.append(np.asarray(dq))
+        self.grip.append(np.full(n, self.gripper_closed) if grip is None else grip)
+        self.phase.append(np.full(n, self.phase_names.index(phase), dtype=np.int16))
+
+    # -- segments --------------------------------------------------------------
+    def hold(self, duration_s: float, phase: str) -> None:
+        n = int(round(duration_s / DT_S))
+        self._append(np.tile(self.q_last, (n, 1)), np.zeros((n, 7)), phase)
+
+    def set_gripper(self, closed: bool, duration_s: float, phase: str) -> None:
+        """Command the gripper and hold the arm still while it moves."""
+        self.gripper_closed = closed
+        self.events[f"gripper_{'close' if closed else 'open'}"] = self.n_slots
+        self.hold(duration_s, phase)
+
+    def joint_move(self, q_goal: np.ndarray, duration_s: float, phase: str,
+                   open_at_fraction: float | None = None) -> None:
+        """Minimum-jerk joint-space move; optionally open the gripper part-way (a toss)."""
+        n = int(round(duration_s / DT_S))
+        s, ds = min_jerk(n)
+        q_start = self.q_last
+        dqv = np.asarray(q_goal) - q_start
+        q = q_start + s[:, None] * dqv
+        dq = ds[:, None] * dqv
+        grip = None
+        if open_at_fraction is not None:
+            k = int(round(open_at_fraction * n))
+            grip = np.r_[np.full(k, self.gripper_closed), np.zeros(n - k, dtype=bool)]
+            self.events["gripper_open"] = self.n_slots + k
+            self._append(q, dq, phase, grip)
+            self.gripper_closed = False
+            return
+        self._append(q, dq, phase)
+
+    def cartesian_move(self, target: pin.SE3, duration_s: float, phase: str) -> None:
+        """Straight-line (and slerp) tool motion with minimum-jerk timing, IK at every slot."""
+        n = int(round(duration_s / DT_S))
+        s, _ = min_jerk(n)
+        start = self.fk(self.q_last)
+        dp = target.translation - start.translation
+        dr = pin.log3(start.rotation.T @ target.rotation)
+        qs = np.empty((n, 7))
+        q = self.q_last.copy()
+        for i in range(n):
+            goal = pin.SE3(start.rotation @ pin.exp3(s[i] * dr), start.translation + s[i] * dp)
+            q = self.ik(goal, q, iters=20, tol=1e-12, null_gain=0.0)
+            qs[i] = q
+        dq = np.gradient(np.vstack([self.q_last, qs]), DT_S, axis=0)[1:]
+        self._append(qs, dq, phase)
+
+    def ik(self, goal: pin.SE3, q_init: np.ndarray, iters: int = 300, tol: float = 1e-12,
+           null_gain: float = 0.05) -> np.ndarray:
+        """Damped least-squares IK of the tool frame, pulled towards the ready posture in the null space."""
+        q = q_init.copy()
+        for _ in range(iters):
+            pin.framesForwardKinematics(self.model, self.data, q)
+            err = pin.log6(self.data.oMf[self.ee].actInv(goal)).vector
+            if err @ err < tol:
+                return q
+            J = pin.computeFrameJacobian(self.model, self.data, q, self.ee, pin.LOCAL)
+            JJt = J @ J.T + 1e-6 * np.eye(6)
+            step = J.T @ np.linalg.solve(JJt, err)
+            null = np.eye(7) - J.T @ np.linalg.solve(JJt, J)
+            step += null @ (null_gain * (Q_READY - q))
+            q = np.clip(q + step, self.limits["q_min"] + 1e-3, self.limits["q_max"] - 1e-3)
+        pin.framesForwardKinematics(self.model, self.data, q)
+        err = pin.log6(self.data.oMf[self.ee].actInv(goal)).vector
+        if err @ err > 1e-8:
+            raise PlanError(f"IK did not converge for target {goal.translation.round(3).tolist()}")
+        return q
+
+    def joint_move_to_pose(self, target: pin.SE3, duration_s: float, phase: str) -> None:
+        self.joint_move(self.ik(target, self.q_last), duration_s, phase)
+
+    # -- result ------------------------------------------------------------------
+    def arrays(self):
+        return (
+            np.concatenate(self.q),
+            np.concatenate(self.dq),
+            np.concatenate(self.grip).astype(bool),
+            np.concatenate(self.phase),
+        )
+
+
+def down_pose(xyz, yaw: float = 0.0) -> pin.SE3:
+    """Tool pose at ``xyz`` pointing straight down, rotated by ``yaw`` (rad) about world z
+    from the ready pose's orientation (yaw 0: fingers close along world y)."""
+    model = robot.load_model(with_fingers=False)
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, Q_READY)
+    R0 = data.oMf[model.getFrameId(robot.EE_FRAME)].rotation
+    Rz = pin.exp3(np.array([0.0, 0.0, yaw]))
+    return pin.SE3(Rz @ R0, np.asarray(xyz, dtype=float))

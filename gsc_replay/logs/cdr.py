@@ -189,6 +189,8 @@ def split_stamps(stamps_ns: np.ndarray) -> dict[str, np.ndarray]:
     """Integer nanoseconds -> the ``sec``/``nanosec`` fields of a ``builtin_interfaces/Time``."""
     stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
     sec, nsec = np.divmod(stamps_ns, 1_000_000_000)
+    if sec.size and (sec.min() < -(2**31) or sec.max() >= 2**31):
+        raise ValueError("a stamp is outside the int32 seconds of builtin_interfaces/Time")
     return {"sec": sec.astype("<i4"), "nanosec": nsec.astype("<u4")}
 
 

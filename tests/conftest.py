@@ -1,0 +1,30 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gsc_replay.logs.writer import write_episode
+from tests.fixtures.episodes import make_episode
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_DATASET = REPO / "datasets" / "default"
+
+
+@pytest.fixture
+def synthetic_log(tmp_path):
+    """A written synthetic episode and the data it was written from."""
+    ep = make_episode(n_slots=75, seed=3)
+    path = write_episode(tmp_path / "synthetic.mcap", ep)
+    return path, ep
+
+
+@pytest.fixture(scope="session")
+def recorded_push_pull(tmp_path_factory):
+    """A real recorded push_pull episode (seed 1) and its in-memory data."""
+    pytest.importorskip("pybullet")
+    from recorders.record import record_episode
+
+    ep, outcome = record_episode("push_pull", 1)
+    path = write_episode(tmp_path_factory.mktemp("rec") / "push_pull_seed1.mcap", ep)
+    return path, ep, outcome

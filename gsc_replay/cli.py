@@ -173,15 +173,17 @@ def dataset_build(out: Path, tasks: str, seeds: str, force: bool) -> None:
 
 @dataset.command("verify")
 @click.argument("directory", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET)
+@click.option("--manifest", "manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Check against this manifest.json instead of DIRECTORY's own.")
 @handle_errors
-def dataset_verify(directory: Path) -> None:
-    """Check every file of DIRECTORY against the sha256 in its manifest."""
+def dataset_verify(directory: Path, manifest: Path | None) -> None:
+    """Check every file of DIRECTORY against the sha256 in its manifest (or another one)."""
     from .logs.dataset import verify_dataset  # noqa: PLC0415
 
-    results = verify_dataset(directory)
+    results = verify_dataset(directory, manifest.parent if manifest else None)
     for r in results:
         click.echo(f"  {'ok ' if r['ok'] else 'BAD'} {r['file']} {r['why']}")
     bad = [r["file"] for r in results if not r["ok"]]
     if bad:
         _fail(f"{len(bad)} of {len(results)} files do not match the manifest")
-    click.echo(f"all {len(results)} files match {directory / 'manifest.json'}")
+    click.echo(f"all {len(results)} files match {manifest or directory / 'manifest.json'}")

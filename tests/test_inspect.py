@@ -37,7 +37,7 @@ def test_gaps_are_counted(tmp_path):
 def test_truncated_file_reports_what_is_readable(tmp_path, monkeypatch):
     import gsc_replay.logs.writer as W
 
-    monkeypatch.setattr(W, "CHUNK_SIZE", 8192)
+    monkeypatch.setattr(W, "BLOCK_SLOTS", 100)
     ep = make_episode(n_slots=600)
     path = write_episode(tmp_path / "full.mcap", ep)
     cut = tmp_path / "cut.mcap"

@@ -130,7 +130,7 @@ def test_slow_path_matches_names_and_fills_missing_joints(tmp_path):
 
 def test_many_chunks_read_in_order(tmp_path, monkeypatch):
     """A file with many small chunks reads back whole and in order."""
-    monkeypatch.setattr(W, "CHUNK_SIZE", 4096)
+    monkeypatch.setattr(W, "BLOCK_SLOTS", 37)
     ep = make_episode(n_slots=400, seed=9)
     path = W.write_episode(tmp_path / "chunks.mcap", ep)
     idx = R.read_index(path)

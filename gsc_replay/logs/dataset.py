@@ -5,11 +5,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Callable
 
 from ..errors import GscError, LogFormatError
+from ..fsutil import atomic_write
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 1
@@ -28,17 +28,8 @@ def episode_filename(task: str, seed: int) -> str:
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    """Write JSON to a temporary file beside ``path`` and rename it into place."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write JSON atomically (temporary name, then rename)."""
+    atomic_write(path, lambda f: f.write(json.dumps(obj, indent=2) + "\n"), binary=False)
 
 
 def build_dataset(
@@ -135,15 +126,21 @@ def load_manifest(directory: str | os.PathLike) -> dict:
     return manifest
 
 
-def verify_dataset(directory: str | os.PathLike) -> list[dict]:
-    """Check every file of a dataset against its manifest's sha256.
+def verify_dataset(directory: str | os.PathLike, manifest_dir: str | os.PathLike | None = None) -> list[dict]:
+    """Check every file of a dataset against the sha256 in a manifest.
+
+    Args:
+        directory: the dataset's files.
+        manifest_dir: where the manifest to check against lies (default:
+            ``directory``); pointing it at the bundled dataset checks that a
+            fresh recording reproduces it byte for byte.
 
     Returns:
-        One ``{"file", "ok", "why"}`` per episode.
+        One ``{"file", "ok", "why"}`` per episode of the manifest.
     """
     directory = Path(directory)
     out = []
-    for e in load_manifest(directory)["episodes"]:
+    for e in load_manifest(manifest_dir or directory)["episodes"]:
         path = directory / e["file"]
         if not path.exists():
             out.append({"file": e["file"], "ok": False, "why": "missing"})

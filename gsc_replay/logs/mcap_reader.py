@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -149,7 +150,11 @@ def episode_metadata(index: LogIndex | dict) -> dict[str, str]:
 
 def _read_chunk_records(f, ci) -> bytes:
     f.seek(ci.chunk_start_offset)
-    raw = f.read(ci.chunk_length)
+    return _decompress_chunk(f.read(ci.chunk_length))
+
+
+def _decompress_chunk(raw: bytes) -> bytes:
+    """The records of one Chunk record (its bytes from the opcode on), decompressed."""
     if len(raw) < 9 or raw[0] != _OP_CHUNK:
         raise LogFormatError("chunk index points at something that is not a chunk")
     pos = 9 + 8 + 8
@@ -213,26 +218,34 @@ def read_topic(index: LogIndex, topic: str) -> RawTopic:
     """Read every message of ``topic`` in log-time order, in bulk."""
     ch = index.channel_for(topic)
     times, row_parts, var_parts = [], [], []
+    wanted = []
     with open(index.path, "rb") as f:
         for ci in index.chunk_indexes:
             off = ci.message_index_offsets.get(ch.id)
             if off is None:
                 continue
             pairs = _message_index(f, off)
-            if pairs.size == 0:
-                continue
-            buf = np.frombuffer(_read_chunk_records(f, ci), dtype=np.uint8)
-            offs = pairs[:, 1].astype(np.int64)
-            lens = _gather(buf, offs + 1, 8).view("<u8").ravel().astype(np.int64) - (_MSG_HEADER - 9)
-            times.append(pairs[:, 0].astype(np.int64))
-            if lens.size and np.all(lens == lens[0]):
-                row_parts.append(_gather(buf, offs + _MSG_HEADER, int(lens[0])))
-                var_parts.append(None)
-            else:
-                row_parts.append(None)
-                var_parts.append(
-                    [bytes(buf[o + _MSG_HEADER : o + _MSG_HEADER + n]) for o, n in zip(offs, lens)]
-                )
+            if pairs.size:
+                f.seek(ci.chunk_start_offset)
+                wanted.append((pairs, f.read(ci.chunk_length)))
+    # zstd releases the GIL: decompress a long log's chunks on all cores.
+    if len(wanted) > 8:
+        with ThreadPoolExecutor(max_workers=min(len(wanted), os.cpu_count() or 1, 8)) as pool:
+            chunks = list(pool.map(_decompress_chunk, [raw for _, raw in wanted]))
+    else:
+        chunks = [_decompress_chunk(raw) for _, raw in wanted]
+    for (pairs, _), records in zip(wanted, chunks):
+        offs = pairs[:, 1].astype(np.int64)
+        lens = _slices(records, offs + 1, 8).view("<u8").ravel().astype(np.int64) - (_MSG_HEADER - 9)
+        times.append(pairs[:, 0].astype(np.int64))
+        if lens.size and np.all(lens == lens[0]):
+            row_parts.append(_slices(records, offs + _MSG_HEADER, int(lens[0])))
+            var_parts.append(None)
+        else:
+            row_parts.append(None)
+            var_parts.append(
+                [records[o + _MSG_HEADER : o + _MSG_HEADER + n] for o, n in zip(offs.tolist(), lens.tolist())]
+            )
     if not times:
         return RawTopic(topic, ch.msgtype, np.zeros(0, np.int64), np.zeros((0, 0), np.uint8), None)
     t = np.concatenate(times)
@@ -248,10 +261,25 @@ def read_topic(index: LogIndex, topic: str) -> RawTopic:
     return RawTopic(topic, ch.msgtype, t[order], None, [payloads[i] for i in order])
 
 
-def _gather(buf: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
-    if starts.size and int(starts.max()) + width > buf.size:
+def _slices(data: bytes, starts: np.ndarray, width: int) -> np.ndarray:
+    """``uint8 (N, width)`` array of ``data[s : s + width]`` for every start.
+
+    Evenly spaced starts (a chunk of one fixed-layout topic) are one strided
+    copy; others one C-level join.
+    """
+    if starts.size and (int(starts.max()) + width > len(data) or int(starts.min()) < 0):
         raise LogFormatError("message extends past the end of its chunk")
-    return buf[starts[:, None] + np.arange(width)[None, :]]
+    if starts.size > 1:
+        step = np.diff(starts)
+        if step[0] >= width and np.all(step == step[0]):
+            buf = np.frombuffer(data, dtype=np.uint8)
+            view = np.lib.stride_tricks.as_strided(
+                buf[int(starts[0]):], shape=(len(starts), width), strides=(int(step[0]), 1), writeable=False
+            )
+            return view.copy()
+    mv = memoryview(data)
+    blob = b"".join([mv[s : s + width] for s in starts.tolist()])
+    return np.frombuffer(blob, dtype=np.uint8).reshape(len(starts), width)
 
 
 @dataclass

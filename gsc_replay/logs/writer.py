@@ -9,18 +9,20 @@ from __future__ import annotations
 
 import functools
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from ..errors import GscError, OutputExistsError
+from ..fsutil import atomic_write
 from . import cdr
 from . import topics as T
 from .episode import EpisodeData
 
 CHUNK_SIZE = 1 << 20
+BLOCK_SLOTS = 1000
+"""Messages of one topic in one block of 1000 slots (1 s) form one chunk."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -114,19 +116,7 @@ def write_episode(path: str | os.PathLike, ep: EpisodeData, force: bool = False)
     path = Path(path)
     check_output(path, force)
     payloads = encode_topics(ep)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            _write_mcap(f, ep, payloads)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write(path, lambda f: _write_mcap(f, ep, payloads))
     return path
 
 
@@ -164,16 +154,22 @@ def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
         T.TOPIC_OBJECT_POSE,
         T.TOPIC_PHASE,
     ]
-    streams = [(chan[t], payloads[t]) for t in per_slot]
-    tf_chan = chan[T.TOPIC_TF]
-    tf_payloads = payloads[T.TOPIC_TF]
-    tf_slots = set(int(s) for s in ep.tf_slots)
-    tf_seq = 0
+    # Chunks hold one topic for one block of slots: a reader of one topic decompresses only
+    # that topic, and a cut file still holds every topic up to its last whole block.
+    tf_by_slot = {int(slot): k for k, slot in enumerate(ep.tf_slots)}
+    t_list = ep.t_ns.tolist()
     add = w.add_message
-    for i, t in enumerate(ep.t_ns.tolist()):
-        for cid, msgs in streams:
-            add(cid, t, msgs[i], t, i)
-        if i in tf_slots:
-            add(tf_chan, t, tf_payloads[tf_seq], t, tf_seq)
-            tf_seq += 1
+    for b0 in range(0, len(t_list), BLOCK_SLOTS):
+        block = range(b0, min(b0 + BLOCK_SLOTS, len(t_list)))
+        for topic in per_slot:
+            cid, msgs = chan[topic], payloads[topic]
+            for i in block:
+                add(cid, t_list[i], msgs[i], t_list[i], i)
+            w.flush()
+        tf_chan, tf_payloads = chan[T.TOPIC_TF], payloads[T.TOPIC_TF]
+        for i in block:
+            k = tf_by_slot.get(i)
+            if k is not None:
+                add(tf_chan, t_list[i], tf_payloads[k], t_list[i], k)
+        w.flush()
     w.finish()

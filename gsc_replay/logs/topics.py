@@ -52,7 +52,7 @@ TOPIC_DOCS: dict[str, str] = {
     TOPIC_GRIPPER_WIDTH: "gripper width r_t = sum of both finger positions (m); every slot",
     TOPIC_OBJECT_POSE: "pose of the task object (cube, or drawer handle) in world; every slot",
     TOPIC_PHASE: "ground-truth phase label of the scripted controller; every slot",
-    TOPIC_TF: "link transforms of the arm (parent -> child) every 10 slots (100 Hz)",
+    TOPIC_TF: "arm link transforms (URDF parent -> child) and world -> object, every 10 slots (100 Hz)",
     TOPIC_TF_STATIC: "fixed transforms, once at the start (transient local)",
     TOPIC_ROBOT_DESCRIPTION: "the Panda URDF, once at the start (transient local)",
 }

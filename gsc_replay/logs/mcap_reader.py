@@ -415,3 +415,44 @@ def scan_log(path: str | os.PathLike, keep_phase_topic: str = T.TOPIC_PHASE) -> 
     for cid, ch in channels.items():
         ch.count = len(times.get(cid, []))
     return ScanResult(channels, times, phases, metadata, complete, error)
+
+
+def _header_layout(raw: RawTopic, encode):
+    """Layout of a header-carrying fixed-size type from the topic's first message."""
+    stamp, frame = cdr.CdrReader(raw.payload(0)).header()
+    return encode(stamp, frame)
+
+
+def read_vector_topic(index: LogIndex, topic: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A WrenchStamped, PoseStamped, Bool or Float64 topic as arrays, decoded in bulk.
+
+    Returns:
+        ``(log_time_ns, fields)``; fields are ``force``/``torque`` (N, 3),
+        ``position`` (N, 3)/``orientation`` (N, 4), or ``data`` (N, 1).
+    """
+    ch = index.channel_for(topic)
+    raw = read_topic(index, topic)
+    if len(raw) == 0:
+        return raw.log_time_ns, {}
+    base = ch.msgtype.replace("/msg/", "/")
+    if base == "geometry_msgs/WrenchStamped":
+        layout = _header_layout(raw, lambda s, f: cdr.encode_wrench_stamped(s, f, (0, 0, 0), (0, 0, 0)))
+        keys = ["force", "torque"]
+    elif base == "geometry_msgs/PoseStamped":
+        layout = _header_layout(raw, lambda s, f: cdr.encode_pose_stamped(s, f, (0, 0, 0), (0, 0, 0, 1)))
+        keys = ["position", "orientation"]
+    elif base == "std_msgs/Bool":
+        layout, keys = cdr.encode_bool(False), ["data"]
+    elif base == "std_msgs/Float64":
+        layout, keys = cdr.encode_float64(0.0), ["data"]
+    else:
+        raise TopicError(f"topic {topic} is {ch.msgtype}; expected a wrench, pose, Bool or Float64")
+    if raw.rows is None:
+        raise TopicError(f"messages of {topic} differ in size; cannot read them as one layout")
+    return raw.log_time_ns, cdr.bulk_decode(layout, raw.rows, keys)
+
+
+def read_string_topic(index: LogIndex, topic: str) -> tuple[np.ndarray, list[str]]:
+    """A ``std_msgs/msg/String`` topic: log times and strings."""
+    raw = read_topic(index, topic)
+    return raw.log_time_ns, [cdr.decode_string(p) for p in raw.all_payloads()]

@@ -1,0 +1,396 @@
+"""One log as slot-aligned numpy arrays: the input of every replay.
+
+:func:`load_trajectory` reads our MCAP episodes, any ROS 2 MCAP, ROS 2 ``.db3``
+bags and ROS 1 ``.bag`` files, matches the Panda's joints by name, and puts
+every signal on the 1 ms slot grid:
+
+- the grid starts at the first joint-state sample and ends at the last one;
+- joint angles, velocities, torques, gripper width, contact force and object
+  position are interpolated linearly between the two samples around each slot
+  (first-order hold); a log whose samples already sit on the grid is taken
+  as it is, exactly;
+- binary and label signals (gripper command, phase) take the last sample at or
+  before the slot (zero-order hold);
+- where a log has no joint velocities they are estimated from the resampled
+  angles by central differences;
+- a step between samples longer than ``GAP_FACTOR`` times the median step is a
+  gap: it is reported (start, length) and bridged by the same interpolation.
+
+Timestamps are the messages' ``header.stamp`` when every message has one,
+otherwise the log times. Duplicate timestamps are dropped (and counted);
+timestamps that go backwards, and NaN or infinite joint values, are errors that
+name the message.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import SLOT_NS
+from .errors import LogFormatError, TopicError
+from .logs import topics as T
+from .logs.mcap_reader import JointStates
+
+GAP_FACTOR = 3.0
+"""A step longer than 3 x the median step between samples is reported as a gap."""
+
+_ARM_RE = re.compile(r"^(?:.*[_/])?joint([1-7])$")
+_FINGER_RE = re.compile(r"^(?:.*[_/])?finger_joint([12])$")
+
+
+@dataclass(frozen=True)
+class TopicMap:
+    """Which topics hold what; defaults are the topics gsc-replay's recorder writes."""
+
+    joints: str | None = None
+    """JointState topic; None picks /joint_states, or the only JointState topic."""
+    contact_force: str = T.TOPIC_CONTACT_FORCE
+    gripper_closed: str = T.TOPIC_GRIPPER_CLOSED
+    gripper_width: str = T.TOPIC_GRIPPER_WIDTH
+    object_pose: str = T.TOPIC_OBJECT_POSE
+    phase: str = T.TOPIC_PHASE
+
+
+@dataclass
+class Trajectory:
+    """A log on the slot grid. ``T`` slots; optional signals are None when the log lacks them.
+
+    Shapes and units: ``t_ns (T,)`` int64; ``q``, ``dq`` ``(T, 7)`` rad, rad/s;
+    ``tau (T, 7)`` N m; ``gripper_width (T,)`` m; ``gripper_closed (T,)`` bool;
+    ``force (T, 3)`` N (the contact force f_t); ``object_position (T, 3)`` m;
+    ``phase (T,)`` int codes into ``phase_names``.
+    """
+
+    t_ns: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    tau: np.ndarray | None = None
+    gripper_width: np.ndarray | None = None
+    gripper_closed: np.ndarray | None = None
+    force: np.ndarray | None = None
+    object_position: np.ndarray | None = None
+    phase: np.ndarray | None = None
+    phase_names: tuple[str, ...] = ()
+    metadata: dict[str, str] = field(default_factory=dict)
+    source: dict = field(default_factory=dict)
+
+    @property
+    def n_slots(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    @property
+    def task(self) -> str | None:
+        return self.metadata.get("task")
+
+    def missing_for_fs(self) -> list[str]:
+        """The inputs Feature Selection needs that this log lacks."""
+        need = {"contact force": self.force, "gripper state": self.gripper_closed, "gripper width": self.gripper_width}
+        return [k for k, v in need.items() if v is None]
+
+    def phase_labels(self) -> np.ndarray | None:
+        if self.phase is None:
+            return None
+        return np.asarray(self.phase_names, dtype=object)[self.phase]
+
+    def to_pandas(self):
+        """A DataFrame view, one row per slot (time in seconds from the first slot)."""
+        import pandas as pd  # noqa: PLC0415
+
+        cols = {"t_s": (self.t_ns - self.t_ns[0]) / 1e9}
+        for k in range(7):
+            cols[f"q{k + 1}"] = self.q[:, k]
+        for k in range(7):
+            cols[f"dq{k + 1}"] = self.dq[:, k]
+        if self.tau is not None:
+            for k in range(7):
+                cols[f"tau{k + 1}"] = self.tau[:, k]
+        if self.gripper_width is not None:
+            cols["gripper_width"] = self.gripper_width
+        if self.gripper_closed is not None:
+            cols["gripper_closed"] = self.gripper_closed
+        if self.force is not None:
+            for k, a in enumerate("xyz"):
+                cols[f"f{a}"] = self.force[:, k]
+        if self.phase is not None:
+            cols["phase"] = self.phase_labels()
+        return pd.DataFrame(cols, index=pd.Index(np.arange(self.n_slots), name="slot"))
+
+
+# --- resampling -----------------------------------------------------------------
+
+
+def slot_grid(t_src: np.ndarray, slot_ns: int = SLOT_NS) -> np.ndarray:
+    """The slot times from the first to the last sample."""
+    n = int((int(t_src[-1]) - int(t_src[0])) // slot_ns) + 1
+    return int(t_src[0]) + np.arange(n, dtype=np.int64) * slot_ns
+
+
+def resample_linear(t_src: np.ndarray, values: np.ndarray, t_grid: np.ndarray) -> np.ndarray:
+    """Linear interpolation of ``values (N, ...)`` sampled at ``t_src`` onto ``t_grid`` (held at the ends)."""
+    t_src = np.asarray(t_src, dtype=np.int64)
+    values = np.asarray(values, dtype=float)
+    if t_src.shape == t_grid.shape and np.array_equal(t_src, t_grid):
+        return values.copy()
+    i = np.clip(np.searchsorted(t_src, t_grid, side="right") - 1, 0, len(t_src) - 1)
+    j = np.minimum(i + 1, len(t_src) - 1)
+    span = (t_src[j] - t_src[i]).astype(float)
+    w = np.where(span > 0, (t_grid - t_src[i]) / np.where(span > 0, span, 1.0), 0.0)
+    w = np.clip(w, 0.0, 1.0).reshape((-1,) + (1,) * (values.ndim - 1))
+    return values[i] * (1 - w) + values[j] * w
+
+
+def resample_hold(t_src: np.ndarray, values: np.ndarray, t_grid: np.ndarray) -> np.ndarray:
+    """Zero-order hold: the last sample at or before each slot (the first sample before the log starts)."""
+    i = np.clip(np.searchsorted(np.asarray(t_src, dtype=np.int64), t_grid, side="right") - 1, 0, len(t_src) - 1)
+    return np.asarray(values)[i]
+
+
+def find_gaps(t_src: np.ndarray, factor: float = GAP_FACTOR) -> tuple[float, list[dict]]:
+    """Median step (ms) and the steps longer than ``factor`` x the median."""
+    steps = np.diff(np.asarray(t_src, dtype=np.int64))
+    if steps.size == 0:
+        return 0.0, []
+    med = float(np.median(steps))
+    big = np.flatnonzero(steps > factor * med)
+    t0 = int(t_src[0])
+    return med / 1e6, [{"start_s": (int(t_src[k]) - t0) / 1e9, "length_ms": float(steps[k]) / 1e6} for k in big]
+
+
+# --- reading ----------------------------------------------------------------------
+
+
+def _kind(path: Path) -> str:
+    if path.is_dir():
+        if (path / "metadata.yaml").exists():
+            return "rosbag2"
+        raise LogFormatError(f"{path} is a directory without metadata.yaml, not a rosbag2 bag")
+    if not path.exists():
+        raise LogFormatError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".mcap":
+        return "mcap"
+    if suffix == ".db3":
+        return "rosbag2"
+    if suffix == ".bag":
+        return "ros1"
+    with open(path, "rb") as f:
+        head = f.read(13)
+    if head.startswith(b"\x89MCAP"):
+        return "mcap"
+    if head.startswith(b"#ROSBAG V2.0"):
+        return "ros1"
+    raise LogFormatError(f"{path}: unsupported log type; give an .mcap file, a .db3 or rosbag2 directory, or a ROS 1 .bag")
+
+
+def match_joints(names) -> tuple[list[int], list[int]]:
+    """Columns of the 7 arm joints (in order) and of the 2 fingers (may be empty), matched by name.
+
+    Any prefix is accepted (``panda_joint1``, ``fr3_joint1``, ``arm/joint1``).
+
+    Raises:
+        TopicError: the arm joints cannot all be found, or one is found twice.
+    """
+    arm: dict[int, list[int]] = {}
+    fingers: dict[int, list[int]] = {}
+    for col, name in enumerate(names):
+        if m := _FINGER_RE.match(name):
+            fingers.setdefault(int(m.group(1)), []).append(col)
+        elif m := _ARM_RE.match(name):
+            arm.setdefault(int(m.group(1)), []).append(col)
+    missing = [k for k in range(1, 8) if k not in arm]
+    twice = [k for k, v in arm.items() if len(v) > 1]
+    if missing or twice:
+        problem = f"no joint{missing[0]}" if missing else f"joint{twice[0]} appears {len(arm[twice[0]])} times"
+        raise TopicError(
+            f"the log's joints do not match the 7-joint Panda model ({problem}); joints in the log: "
+            f"{', '.join(names) or 'none'}; expected names ending in joint1 ... joint7"
+        )
+    finger_cols = [fingers[k][0] for k in (1, 2) if k in fingers and len(fingers[k]) == 1]
+    return [arm[k][0] for k in range(1, 8)], finger_cols if len(finger_cols) == 2 else []
+
+
+def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot_ns: int = SLOT_NS) -> Trajectory:
+    """Read a log and put it on the slot grid (see the module docstring for the method).
+
+    Raises:
+        LogFormatError: unreadable file, bad timestamps, NaN/inf values.
+        TopicError: no or ambiguous joint topic; joints that do not match the Panda.
+    """
+    path = Path(path)
+    kind = _kind(path)
+    if kind == "mcap":
+        src = _McapSource(path)
+    else:
+        src = _BagSource(path)
+    joint_topic = _pick_joint_topic(src.topics, topics.joints, path)
+    js = src.joint_states(joint_topic)
+    if len(js.log_time_ns) == 0:
+        raise TopicError(f"topic {joint_topic} has no messages")
+    arm, fingers = match_joints(js.names)
+
+    stamps = js.stamp_ns if np.all(js.stamp_ns > 0) else js.log_time_ns
+    stamps, keep, dropped = _clean_times(stamps, joint_topic)
+    pos = js.position[keep]
+    q_src = pos[:, arm]
+    bad = ~np.isfinite(q_src)
+    if bad.any():
+        i = int(np.argmax(bad.any(axis=1)))
+        raise LogFormatError(
+            f"joint angle of {js.names[arm[int(np.argmax(bad[i]))]]} is {q_src[i][bad[i]][0]} in message {i} "
+            f"of {joint_topic} (t = {(stamps[i] - stamps[0]) / 1e9:.4f} s); values must be finite"
+        )
+    grid = slot_grid(stamps, slot_ns)
+    dt = slot_ns / 1e9
+    q = resample_linear(stamps, q_src, grid)
+    vel = js.velocity[keep][:, arm]
+    velocity_source = "log"
+    if np.all(np.isfinite(vel)):
+        dq = resample_linear(stamps, vel, grid)
+    else:
+        dq = np.gradient(q, dt, axis=0) if len(grid) > 1 else np.zeros_like(q)
+        velocity_source = "central differences of the resampled angles"
+    eff = js.effort[keep][:, arm]
+    tau = resample_linear(stamps, eff, grid) if np.all(np.isfinite(eff)) else None
+    width = None
+    if fingers:
+        fw = pos[:, fingers].sum(axis=1)
+        if np.all(np.isfinite(fw)):
+            width = resample_linear(stamps, fw, grid)
+    med_ms, gaps = find_gaps(stamps)
+    traj = Trajectory(t_ns=grid, q=q, dq=dq, tau=tau, gripper_width=width, metadata=src.metadata)
+    src.fill_optional(traj, topics, grid)
+    on_grid = len(stamps) == len(grid) and np.array_equal(stamps, grid)
+    traj.source = {
+        "path": str(path),
+        "format": kind,
+        "joint_topic": joint_topic,
+        "joint_names": list(js.names),
+        "messages": int(len(js.log_time_ns)),
+        "duplicates_dropped": dropped,
+        "timestamps": "header.stamp" if np.all(js.stamp_ns > 0) else "log time",
+        "median_step_ms": med_ms,
+        "gaps": gaps,
+        "resampled": not on_grid,
+        "method": "on the slot grid already" if on_grid else "linear (angles, velocities, torques, force, width); zero-order hold (gripper, phase)",
+        "velocity": velocity_source,
+        "missing_for_fs": traj.missing_for_fs(),
+        "truncated": src.truncated,
+    }
+    return traj
+
+
+def _clean_times(stamps: np.ndarray, topic: str):
+    stamps = np.asarray(stamps, dtype=np.int64)
+    steps = np.diff(stamps)
+    back = np.flatnonzero(steps < 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise LogFormatError(
+            f"timestamps of {topic} go backwards at message {i} ({stamps[i - 1]} then {stamps[i]} ns); "
+            "a log's samples must be in time order"
+        )
+    keep = np.r_[True, steps > 0]
+    return stamps[keep], keep, int((~keep).sum())
+
+
+def _pick_joint_topic(topics: dict[str, str], wanted: str | None, path: Path) -> str:
+    js_types = {T.JOINT_STATE, "sensor_msgs/JointState"}
+    if wanted is not None:
+        if wanted not in topics:
+            raise TopicError(f"{path.name} has no topic {wanted}; topics: {', '.join(sorted(topics)) or 'none'}")
+        if topics[wanted] not in js_types:
+            raise TopicError(f"topic {wanted} is {topics[wanted]}, not {T.JOINT_STATE}")
+        return wanted
+    candidates = [t for t, ty in topics.items() if ty in js_types]
+    if T.TOPIC_JOINT_STATES in candidates:
+        return T.TOPIC_JOINT_STATES
+    if len(candidates) == 1:
+        return candidates[0]
+    if not candidates:
+        raise TopicError(f"{path.name} has no {T.JOINT_STATE} topic; topics: {', '.join(sorted(topics)) or 'none'}")
+    raise TopicError(f"{path.name} has several JointState topics ({', '.join(sorted(candidates))}); choose one with --joint-topic")
+
+
+class _McapSource:
+    def __init__(self, path: Path):
+        from .logs import mcap_reader as R  # noqa: PLC0415
+
+        self.R = R
+        self.truncated = False
+        try:
+            self.index = R.read_index(path)
+        except LogFormatError as exc:
+            R.check_magic(path)
+            raise LogFormatError(
+                f"{path.name} is truncated or damaged ({exc}); replay needs a complete file: "
+                f"`gsc-replay inspect {path}` shows what is readable"
+            ) from None
+        self.metadata = R.episode_metadata(self.index)
+        self.topics = {c.topic: c.msgtype for c in self.index.channels.values()}
+
+    def joint_states(self, topic: str) -> JointStates:
+        return self.R.decode_joint_states(self.R.read_topic(self.index, topic))
+
+    def fill_optional(self, traj: Trajectory, topics: TopicMap, grid: np.ndarray) -> None:
+        R = self.R
+        have = self.topics
+        if topics.contact_force in have:
+            t, d = R.read_vector_topic(self.index, topics.contact_force)
+            if len(t):
+                traj.force = resample_linear(t, d["force"], grid)
+        if topics.gripper_closed in have:
+            t, d = R.read_vector_topic(self.index, topics.gripper_closed)
+            if len(t):
+                traj.gripper_closed = resample_hold(t, d["data"].ravel() != 0, grid)
+        if topics.gripper_width in have:
+            t, d = R.read_vector_topic(self.index, topics.gripper_width)
+            if len(t):
+                traj.gripper_width = resample_linear(t, d["data"].ravel(), grid)
+        if topics.object_pose in have:
+            t, d = R.read_vector_topic(self.index, topics.object_pose)
+            if len(t):
+                traj.object_position = resample_linear(t, d["position"], grid)
+        if topics.phase in have:
+            t, labels = R.read_string_topic(self.index, topics.phase)
+            if len(t):
+                names = tuple(self.metadata.get("phases", "").split(",")) if self.metadata.get("phases") else ()
+                names = names or tuple(dict.fromkeys(labels))
+                codes = np.array([names.index(x) if x in names else -1 for x in labels])
+                if np.all(codes >= 0):
+                    traj.phase = resample_hold(t, codes, grid)
+                    traj.phase_names = names
+
+
+class _BagSource:
+    def __init__(self, path: Path):
+        from .logs import bags  # noqa: PLC0415
+
+        self.bags = bags
+        self.path = path
+        self.topics = bags.bag_topics(path)
+        self.metadata: dict[str, str] = {}
+        self.truncated = False
+
+    def joint_states(self, topic: str) -> JointStates:
+        return self.bags.joint_states_from_bag(self.path, topic)
+
+    def fill_optional(self, traj: Trajectory, topics: TopicMap, grid: np.ndarray) -> None:
+        b = self.bags
+        if topics.contact_force in self.topics:
+            t, msgs = b.read_bag_topic(self.path, topics.contact_force)
+            if len(t):
+                f = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in msgs])
+                traj.force = resample_linear(t, f, grid)
+        if topics.gripper_closed in self.topics:
+            t, msgs = b.read_bag_topic(self.path, topics.gripper_closed)
+            if len(t):
+                traj.gripper_closed = resample_hold(t, np.array([bool(m.data) for m in msgs]), grid)
+        if topics.gripper_width in self.topics:
+            t, msgs = b.read_bag_topic(self.path, topics.gripper_width)
+            if len(t):
+                traj.gripper_width = resample_linear(t, np.array([float(m.data) for m in msgs]), grid)

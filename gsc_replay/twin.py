@@ -1,0 +1,315 @@
+"""The digital twin: a Pinocchio forward-dynamics simulation of the Panda driven only by what arrived.
+
+Many twins (one per variant and channel seed) are stepped together, as
+columns of ``(7, R)`` arrays, with Pinocchio's ``rneaInParallel`` and
+``abaInParallel``. In each 1 ms slot a twin
+
+1. takes in what the channel delivered in that slot (joint angles, gripper
+   state, contact force): it never copies a received state into its own;
+2. builds a reference from the delivered angles only: a quadratic through the
+   last ``fit_points`` deliveries gives the angle, velocity and acceleration at
+   the latest one, and the predictor carries it to the current slot
+   (``extrapolate``: along that quadratic for at most ``horizon_s``, then held;
+   ``hold``: the last delivered angle with zero velocity);
+3. computes the controller torque tau = RNEA(q, v, a_ref + Kp e + Kd e_dot)
+   (computed torque on its own model) minus J^T F_hat, the load it believes the
+   object puts on the tool (paper Eq. tau), and
+4. integrates its own dynamics: a = ABA(q, v, tau + J^T F), with F the load the
+   twin's object actually exerts, v += a dt, q += v dt.
+
+Its world has the task's object (from the information base the paper assumes
+the digital world holds: masses, drawer rail). While the twin believes the
+gripper is closed on the object, the object is attached and loads the tool
+(the cube its weight; the drawer its rail damping and friction); the controller
+compensates that load only while the last delivered contact force says there
+is contact (||f|| > rho1). So a stale gripper state or force shows up as
+reconstruction error. The object's pose is tracked too: attached objects follow
+the tool; a released cube falls ballistically to the floor and stays.
+
+Every joint of the arm is revolute with limits, so the configuration space is
+Euclidean and ``pin.integrate(model, q, v*dt)`` is exactly ``q + v*dt``; the
+constructor checks this and the batched update uses the sum
+(``tests/test_twin.py`` compares it with ``pin.integrate``).
+
+The twin is initialised at the log's first sample: the initial state the
+paper's digital world renders before transmission starts (Sec. II-A).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import robot
+from .errors import ConfigError
+
+GRAVITY = np.array([0.0, 0.0, -9.81])
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    """Controller and predictor of the digital twin."""
+
+    omega_n: float = 150.0
+    """Natural frequency of the twin's tracking loop (rad/s): Kp = omega_n^2, Kd = 2 omega_n (critical damping)."""
+    predictor: str = "extrapolate"
+    """'extrapolate' (along the fitted quadratic, up to horizon_s) or 'hold' (last angle, zero velocity)."""
+    fit_points: int = 3
+    """Deliveries the velocity/acceleration estimate uses (2: velocity only; 3: with acceleration)."""
+    fit_window_s: float = 0.02
+    """Deliveries older than this (relative to the newest) are not used for the estimate (s)."""
+    horizon_s: float = 0.05
+    """How long 'extrapolate' follows the estimate before holding (s)."""
+    object_model: bool = True
+    """Simulate the task object's load and pose."""
+
+    def __post_init__(self) -> None:
+        if not self.omega_n > 0 or self.omega_n * 1e-3 > 1.0:
+            raise ConfigError(f"twin omega_n = {self.omega_n!r} must be in (0, 1000] rad/s for a stable 1 ms step")
+        if self.predictor not in ("extrapolate", "hold"):
+            raise ConfigError(f"twin predictor {self.predictor!r} is not one of: extrapolate, hold")
+        if self.fit_points not in (1, 2, 3):
+            raise ConfigError(f"twin fit_points must be 1, 2 or 3, got {self.fit_points!r}")
+        if not self.fit_window_s > 0 or not self.horizon_s >= 0:
+            raise ConfigError("twin fit_window_s must be > 0 and horizon_s >= 0")
+
+    @property
+    def kp(self) -> float:
+        return self.omega_n**2
+
+    @property
+    def kd(self) -> float:
+        return 2 * self.omega_n
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "kp": self.kp, "kd": self.kd}
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """The task object as the digital world's information base knows it."""
+
+    kind: str  # "cube" | "drawer" | "none"
+    start_m: np.ndarray
+    mass_kg: float = 0.0875
+    half_size_m: float = 0.025
+    rail_axis: np.ndarray = field(default_factory=lambda: np.array([-1.0, 0.0, 0.0]))
+    rail_travel_m: float = 0.30
+    rail_damping: float = 8.0
+    rail_friction_n: float = 2.0
+    attach_radius_m: float = 0.03
+
+
+def object_from_metadata(meta: dict) -> ObjectSpec:
+    """The object of a recorded episode (``none`` for a log without one)."""
+    task = meta.get("task")
+    start = meta.get("object_start_m")
+    if task is None or start is None:
+        return ObjectSpec("none", np.zeros(3))
+    p0 = np.array([float(v) for v in start.split(",")])
+    if task in ("pick_place", "pick_toss"):
+        return ObjectSpec("cube", p0)
+    if task == "push_pull":
+        return ObjectSpec("drawer", p0)
+    return ObjectSpec("none", p0)
+
+
+class TwinBatch:
+    """R digital twins stepped together.
+
+    Args:
+        n: number of twins (columns).
+        q0, v0: the shared initial state, shape (7,).
+        cfg: controller and predictor settings.
+        obj: the task object.
+        rho1_n: contact threshold on the delivered force norm.
+        threads: threads for Pinocchio's parallel algorithms.
+    """
+
+    def __init__(self, n: int, q0, v0, cfg: TwinConfig, obj: ObjectSpec, rho1_n: float = 0.05,
+                 threads: int = 2, dt_s: float = 1e-3):
+        import pinocchio as pin  # noqa: PLC0415
+
+        self.pin = pin
+        self.model = robot.load_model(with_fingers=False)
+        if not (self.model.nq == self.model.nv == 7 and all(
+                j.shortname().startswith("JointModelR") and "Unbounded" not in j.shortname()
+                for j in self.model.joints[1:])):
+            raise ConfigError("twin model is not a chain of bounded revolute joints; q + v dt would be wrong")
+        self.data = self.model.createData()
+        self.pool = pin.ModelPool(self.model, max(1, threads))
+        self.threads = max(1, threads)
+        self.ee = self.model.getFrameId(robot.EE_FRAME)
+        self.cfg, self.obj, self.rho1, self.dt = cfg, obj, rho1_n, dt_s
+        self.n = n
+        self.q = np.tile(np.asarray(q0, float)[:, None], (1, n))
+        self.v = np.tile(np.asarray(v0, float)[:, None], (1, n))
+        self.a = np.zeros((7, n))
+        # delivered-angle history, newest last: times (n, 3) s and angles (n, 3, 7)
+        self.h_t = np.full((n, 3), -np.inf)  # no delivery yet: the reference holds q0
+        self.h_q = np.tile(np.asarray(q0, float), (n, 3, 1))
+        self.gripper_closed = np.zeros(n, dtype=bool)
+        self.contact_known = np.zeros(n, dtype=bool)
+        self.attached = np.zeros(n, dtype=bool)
+        self.obj_pos = np.tile(obj.start_m, (n, 1))
+        self.obj_vel = np.zeros((n, 3))
+        self.attach_offset = np.zeros((n, 3))
+        self.handle_ref = np.zeros((n, 3))
+        self.tcp_ref = np.zeros((n, 3))
+
+    # -- messages ------------------------------------------------------------
+    def receive(self, t_s: float, rows_q: np.ndarray, q: np.ndarray, rows_g: np.ndarray, closed: bool,
+                rows_f: np.ndarray, fnorm: float) -> None:
+        """Take in the features the channel delivered in this slot (boolean row masks)."""
+        if rows_q.any():
+            self.h_t[rows_q] = np.roll(self.h_t[rows_q], -1, axis=1)
+            self.h_q[rows_q] = np.roll(self.h_q[rows_q], -1, axis=1)
+            self.h_t[rows_q, 2] = t_s
+            self.h_q[rows_q, 2] = q
+        if rows_g.any():
+            self.gripper_closed[rows_g] = closed
+        if rows_f.any():
+            self.contact_known[rows_f] = fnorm > self.rho1
+
+    # -- reference ---------------------------------------------------------------
+    def reference(self, t_s: float):
+        """Feedback reference at the state's time ``t_s - dt`` and feed-forward acceleration, ``(7, n)`` each.
+
+        The delivered angles define, around the newest delivery (t2, q2), the
+        slot-discrete trajectory of a semi-implicit Euler integrator,
+        p(k) = q2 + v k dt + a dt^2 k (k + 1) / 2 with velocity v + a k dt,
+        where v is the backward difference of the last two deliveries and a
+        the divided difference of the last three. Its feedback terms are taken
+        at the twin's state time and ``a`` is fed forward, so with every message
+        delivered the twin reproduces a log whose velocities are backward
+        differences (as a 1 kHz controller's are) to rounding error.
+        """
+        cfg, dt = self.cfg, self.dt
+        t0, t1, t2 = self.h_t[:, 0], self.h_t[:, 1], self.h_t[:, 2]
+        q0, q1, q2 = self.h_q[:, 0], self.h_q[:, 1], self.h_q[:, 2]
+        zeros = np.zeros_like(q2)
+        if cfg.predictor == "hold":
+            return q2.T, zeros.T, zeros.T
+        fin2 = np.isfinite(t2)
+        use1 = fin2 & np.isfinite(t1) & (cfg.fit_points >= 2)
+        use1 &= np.where(use1, t2 - t1, np.inf) <= cfg.fit_window_s
+        use0 = use1 & np.isfinite(t0) & (cfg.fit_points >= 3)
+        use0 &= np.where(use0, t2 - t0, np.inf) <= cfg.fit_window_s
+        d21 = np.where(use1, t2 - t1, 1.0)[:, None]
+        v21 = np.where(use1[:, None], (q2 - q1) / d21, 0.0)
+        d10 = np.where(use0, t1 - t0, 1.0)[:, None]
+        d20 = np.where(use0, t2 - t0, 2.0)[:, None]
+        v10 = (q1 - q0) / d10
+        acc = np.where(use0[:, None], (v21 - v10) / (0.5 * d20), 0.0)
+        t_state = t_s - dt
+        age = np.where(fin2, t_state - t2, np.inf)
+        # Follow the estimate for at most horizon_s, and per joint only until its
+        # velocity would change sign (a decelerating joint stops, it does not turn back).
+        k_stop = np.where(v21 * acc < 0, -v21 / (acc * dt), np.inf)
+        k_max = np.minimum(cfg.horizon_s / dt, k_stop)
+        k = np.minimum((age / dt)[:, None], k_max)
+        q_fb = q2 + v21 * k * dt + acc * dt * dt * k * (k + 1) / 2
+        fresh = (age / dt)[:, None] <= k_max
+        v_fb = np.where(fresh, v21 + acc * k * dt, 0.0)
+        a_ff = np.where(fresh, acc, 0.0)
+        return q_fb.T, v_fb.T, a_ff.T
+
+    # -- object ----------------------------------------------------------------------
+    def _tcp(self, cols: np.ndarray):
+        """Tool position, velocity and translational Jacobian of the given twins."""
+        pin = self.pin
+        pos = np.empty((len(cols), 3))
+        vel = np.empty((len(cols), 3))
+        jac = np.empty((len(cols), 3, 7))
+        for k, c in enumerate(cols):
+            J = pin.computeFrameJacobian(self.model, self.data, self.q[:, c], self.ee, pin.LOCAL_WORLD_ALIGNED)
+            pos[k] = self.data.oMf[self.ee].translation
+            jac[k] = J[:3]
+            vel[k] = J[:3] @ self.v[:, c]
+        return pos, vel, jac
+
+    def _object_forces(self):
+        """Joint torques of the load the object puts on the tool, and of the controller's compensation."""
+        obj = self.obj
+        tau_load = np.zeros((7, self.n))
+        tau_comp = np.zeros((7, self.n))
+        if not self.cfg.object_model or obj.kind == "none":
+            return tau_load, tau_comp
+        want = self.gripper_closed | self.attached | self.contact_known
+        cols = np.flatnonzero(want)
+        if cols.size == 0:
+            return tau_load, tau_comp
+        pos, vel, jac = self._tcp(cols)
+        closed = self.gripper_closed[cols]
+        was = self.attached[cols]
+        near = np.linalg.norm(pos - self.obj_pos[cols], axis=1) <= obj.attach_radius_m
+        # Holding: the gripper believed closed around the object, or closed while a delivered
+        # force says there is contact (then the object is taken to be in the hand).
+        told = self.contact_known[cols]
+        now = closed & (was | near | told)
+        new = now & ~was
+        if new.any():
+            off = self.obj_pos[cols[new]] - pos[new]
+            off[~near[new]] = 0.0
+            self.attach_offset[cols[new]] = off
+            self.handle_ref[cols[new]] = self.obj_pos[cols[new]]
+            self.tcp_ref[cols[new]] = pos[new]
+        released = was & ~now
+        self.attached[cols] = now
+        if released.any():
+            self.obj_vel[cols[released]] = vel[released] if obj.kind == "cube" else 0.0
+        F = np.zeros((len(cols), 3))
+        if obj.kind == "cube":
+            F_model = np.tile(obj.mass_kg * GRAVITY, (len(cols), 1))
+        else:
+            s = vel @ obj.rail_axis
+            mag = -(obj.rail_damping * s + obj.rail_friction_n * np.tanh(s / 1e-3))
+            F_model = mag[:, None] * obj.rail_axis[None, :]
+        if obj.kind == "cube":
+            # the cube loads the tool only once it is off the floor
+            lifted = self.obj_pos[cols, 2] > obj.half_size_m + 1e-3
+            F[now & lifted] = F_model[now & lifted]
+            knows = self.contact_known[cols] & closed & lifted
+        else:
+            F[now] = F_model[now]
+            knows = self.contact_known[cols] & closed
+        F_hat = np.where(knows[:, None], F_model, 0.0)
+        tau_load[:, cols] = np.einsum("kij,ki->jk", jac, F)
+        tau_comp[:, cols] = np.einsum("kij,ki->jk", jac, F_hat)
+        # object pose follows the tool while attached
+        if obj.kind == "cube":
+            self.obj_pos[cols[now]] = pos[now] + self.attach_offset[cols[now]]
+        else:
+            d = (pos[now] - self.tcp_ref[cols[now]]) @ obj.rail_axis
+            start_open = (self.handle_ref[cols[now]] - obj.start_m) @ obj.rail_axis
+            opening = np.clip(start_open + d, 0.0, obj.rail_travel_m)
+            self.obj_pos[cols[now]] = obj.start_m + opening[:, None] * obj.rail_axis
+        return tau_load, tau_comp
+
+    def _free_objects(self) -> None:
+        if self.obj.kind != "cube":
+            return
+        free = ~self.attached
+        floor = self.obj.half_size_m
+        flying = free & ((self.obj_pos[:, 2] > floor + 1e-6) | (self.obj_vel[:, 2] > 0))
+        if flying.any():
+            self.obj_vel[flying] += GRAVITY * self.dt
+            self.obj_pos[flying] += self.obj_vel[flying] * self.dt
+            landed = flying & (self.obj_pos[:, 2] <= floor)
+            self.obj_pos[landed, 2] = floor
+            self.obj_vel[landed] = 0.0
+
+    # -- dynamics ----------------------------------------------------------------------
+    def step(self, t_s: float) -> None:
+        """Advance every twin by one slot to time ``t_s``."""
+        pin = self.pin
+        with np.errstate(invalid="ignore", divide="ignore"):  # inf - inf only in rows masked out
+            q_fb, v_fb, a_ff = self.reference(t_s)
+        a_des = a_ff + self.cfg.kp * (q_fb - self.q) + self.cfg.kd * (v_fb - self.v)
+        tau_load, tau_comp = self._object_forces()
+        tau = pin.rneaInParallel(self.threads, self.pool, self.q, self.v, a_des) - tau_comp
+        pin.abaInParallel(self.threads, self.pool, self.q, self.v, tau + tau_load, self.a)
+        self.v = self.v + self.a * self.dt
+        self.q = self.q + self.v * self.dt  # == pin.integrate on this Euclidean configuration space
+        self._free_objects()

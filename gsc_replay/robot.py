@@ -199,3 +199,57 @@ def matrix_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
         qv = pin.Quaternion(m).coeffs()
         out[i] = qv if qv[3] >= 0 else -qv
     return out.reshape(*shape, 4)
+
+
+class BatchKinematics:
+    """Tool position and translational Jacobian of many arm configurations at once, in numpy.
+
+    The same URDF chain as Pinocchio (base -> joint1 ... joint7 -> tool frame),
+    evaluated for ``(R, 7)`` configurations with batched matrix products;
+    ``tests/test_robot.py`` checks it against ``pin.computeFrameJacobian``.
+    """
+
+    def __init__(self, frame: str = EE_FRAME):
+        joints = {j["child"]: j for j in urdf_joints()}
+        chain = []
+        link = frame
+        while link in joints:
+            chain.append(joints[link])
+            link = joints[link]["parent"]
+        if link != BASE_FRAME:
+            raise GscError(f"frame {frame} is not below {BASE_FRAME}")
+        self.chain = chain[::-1]
+        col = {n: i for i, n in enumerate(ARM_JOINTS)}
+        self.cols = [col.get(j["name"]) for j in self.chain]
+        if sorted(c for c in self.cols if c is not None) != list(range(N_JOINTS)):
+            raise GscError(f"the chain to {frame} does not hold the seven arm joints")
+        self.origins = [(j["xyz"], rpy_matrix(j["rpy"])) for j in self.chain]
+        axes = [j["axis"] / np.linalg.norm(j["axis"]) for j in self.chain]
+        if not all(np.allclose(a, [0, 0, 1]) for a, c in zip(axes, self.cols) if c is not None):
+            raise GscError("BatchKinematics handles arm joints about their z axis only")
+        # fold each fixed origin into one (translation, rotation) step
+        self.steps = [(xyz, R0, c) for (xyz, R0), c in zip(self.origins, self.cols)]
+
+    def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Returns ``pos (R, 3)`` m and ``J (R, 3, 7)`` (d pos / d q) in the base frame."""
+        q = np.atleast_2d(q)
+        r = q.shape[0]
+        R = np.tile(np.eye(3), (r, 1, 1))
+        p = np.zeros((r, 3))
+        z = np.empty((r, N_JOINTS, 3))
+        o = np.empty((r, N_JOINTS, 3))
+        for xyz, R0, c in self.steps:
+            p = p + R @ xyz
+            R = R @ R0
+            if c is not None:
+                # every arm joint of the Panda turns about its local z axis: R <- R Rz(q)
+                cs, sn = np.cos(q[:, c])[:, None], np.sin(q[:, c])[:, None]
+                c0, c1 = R[:, :, 0].copy(), R[:, :, 1]
+                z[:, c] = R[:, :, 2]
+                o[:, c] = p
+                R = np.stack([cs * c0 + sn * c1, cs * c1 - sn * c0, R[:, :, 2]], axis=2)
+        d = p[:, None, :] - o
+        J = np.stack([z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1],
+                      z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2],
+                      z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]], axis=1)
+        return p, J

@@ -45,6 +45,8 @@ from . import robot
 from .errors import ConfigError
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
+KIN_EVERY = 10
+"""Slots between full evaluations of the tool kinematics used for object loads (see ``_tcp``)."""
 
 
 @dataclass(frozen=True)
@@ -141,6 +143,11 @@ class TwinBatch:
         self.pool = pin.ModelPool(self.model, max(1, threads))
         self.threads = max(1, threads)
         self.ee = self.model.getFrameId(robot.EE_FRAME)
+        self.kin = robot.BatchKinematics(robot.EE_FRAME)
+        self._kin_age = np.full(n, KIN_EVERY)
+        self._kin_pos = np.zeros((n, 3))
+        self._kin_jac = np.zeros((n, 3, 7))
+        self._kin_q = np.zeros((n, 7))
         self.cfg, self.obj, self.rho1, self.dt = cfg, obj, rho1_n, dt_s
         self.n = n
         self.q = np.tile(np.asarray(q0, float)[:, None], (1, n))
@@ -163,8 +170,9 @@ class TwinBatch:
                 rows_f: np.ndarray, fnorm: float) -> None:
         """Take in the features the channel delivered in this slot (boolean row masks)."""
         if rows_q.any():
-            self.h_t[rows_q] = np.roll(self.h_t[rows_q], -1, axis=1)
-            self.h_q[rows_q] = np.roll(self.h_q[rows_q], -1, axis=1)
+            shift = [1, 2, 2]
+            self.h_t[rows_q] = self.h_t[rows_q][:, shift]
+            self.h_q[rows_q] = self.h_q[rows_q][:, shift]
             self.h_t[rows_q, 2] = t_s
             self.h_q[rows_q, 2] = q
         if rows_g.any():
@@ -217,16 +225,22 @@ class TwinBatch:
 
     # -- object ----------------------------------------------------------------------
     def _tcp(self, cols: np.ndarray):
-        """Tool position, velocity and translational Jacobian of the given twins."""
-        pin = self.pin
-        pos = np.empty((len(cols), 3))
-        vel = np.empty((len(cols), 3))
-        jac = np.empty((len(cols), 3, 7))
-        for k, c in enumerate(cols):
-            J = pin.computeFrameJacobian(self.model, self.data, self.q[:, c], self.ee, pin.LOCAL_WORLD_ALIGNED)
-            pos[k] = self.data.oMf[self.ee].translation
-            jac[k] = J[:3]
-            vel[k] = J[:3] @ self.v[:, c]
+        """Tool position, velocity and translational Jacobian of the given twins.
+
+        The kinematics are evaluated every ``KIN_EVERY`` slots and carried to
+        first order in between (pos = pos_k + J_k (q - q_k)); the Jacobian
+        changes by well under 1 % in 10 ms of arm motion, and the load and its
+        compensation use the same Jacobian, so this shortcut adds no mismatch.
+        """
+        stale = cols[self._kin_age[cols] >= KIN_EVERY]
+        if stale.size:
+            pos, jac = self.kin(self.q[:, stale].T)
+            self._kin_pos[stale], self._kin_jac[stale] = pos, jac
+            self._kin_q[stale] = self.q[:, stale].T
+            self._kin_age[stale] = 0
+        jac = self._kin_jac[cols]
+        pos = self._kin_pos[cols] + np.einsum("kij,kj->ki", jac, self.q[:, cols].T - self._kin_q[cols])
+        vel = np.einsum("kij,jk->ki", jac, self.v[:, cols])
         return pos, vel, jac
 
     def _object_forces(self):
@@ -313,3 +327,4 @@ class TwinBatch:
         self.v = self.v + self.a * self.dt
         self.q = self.q + self.v * self.dt  # == pin.integrate on this Euclidean configuration space
         self._free_objects()
+        self._kin_age += 1

@@ -138,6 +138,75 @@ def render_inspect(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _channel_options(fn):
+    from .channel import ChannelConfig  # noqa: PLC0415
+
+    d = ChannelConfig()
+    opts = [
+        click.option("--nakagami-m", type=float, default=d.nakagami_m, show_default=True, help="Nakagami shape m."),
+        click.option("--omega", type=float, default=d.omega, show_default=True, help="Nakagami scale Omega."),
+        click.option("--path-loss-exp", type=float, default=d.path_loss_exp, show_default=True, help="Path-loss exponent alpha."),
+        click.option("--distance-m", type=float, default=d.distance_m, show_default=True, help="Distance d (m)."),
+        click.option("--tx-power-dbm", type=float, default=d.tx_power_dbm, show_default=True, help="Transmit power P (dBm)."),
+        click.option("--noise-dbm", type=float, default=d.noise_dbm, show_default=True, help="Noise power (dBm)."),
+        click.option("--snr-threshold-db", type=float, default=d.snr_threshold_db, show_default=True, help="Decoding threshold beta (dB)."),
+    ]
+    for o in reversed(opts):
+        fn = o(fn)
+    return fn
+
+
+CHANNEL_KEYS = ("nakagami_m", "omega", "path_loss_exp", "distance_m", "tx_power_dbm", "noise_dbm", "snr_threshold_db")
+
+
+@main.command()
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("--variant", "variants", default=None,
+              help="Comma-separated: wired, wireless, fs [default: all the log's topics allow].")
+@click.option("--seeds", "n_seeds", type=click.IntRange(min=1), default=20, show_default=True,
+              help="Number of channel realisations.")
+@click.option("--seed-base", type=click.IntRange(min=0), default=0, show_default=True,
+              help="First channel seed (seeds are seed-base .. seed-base + seeds - 1).")
+@click.option("--joint-topic", default=None, help="JointState topic [default: /joint_states or the only one].")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the results as JSON here.")
+@click.option("--trace-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the per-slot trace (Parquet) here.")
+@_channel_options
+@click.option("--predictor", type=click.Choice(["extrapolate", "hold"]), default="extrapolate", show_default=True,
+              help="How the twin carries the last delivered angles forward.")
+@click.option("--omega-n", type=float, default=None, help="Twin tracking-loop natural frequency (rad/s) [default: 150].")
+@click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Threads for the twin's dynamics.")
+@click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out files.")
+@handle_errors
+def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_topic: str | None,
+           json_out: Path | None, trace_out: Path | None, predictor: str, omega_n: float | None, threads: int,
+           force: bool, **channel) -> None:
+    """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
+    from .channel import ChannelConfig  # noqa: PLC0415
+    from .replay import VARIANTS, ReplayConfig  # noqa: PLC0415
+    from .replay_io import run_replay_command  # noqa: PLC0415
+    from .twin import TwinConfig  # noqa: PLC0415
+
+    chosen = None
+    if variants is not None:
+        chosen = [v.strip() for v in variants.split(",") if v.strip()]
+        bad = [v for v in chosen if v not in VARIANTS]
+        if bad or not chosen:
+            raise GscError(f"unknown variant {bad[0] if bad else variants!r}; variants: {', '.join(VARIANTS)}")
+    twin_kw = {"predictor": predictor}
+    if omega_n is not None:
+        twin_kw["omega_n"] = omega_n
+    cfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}), twin=TwinConfig(**twin_kw),
+                       threads=threads)
+    for out in (json_out, trace_out):
+        if out is not None and out.exists() and not force:
+            raise GscError(f"{out} exists; pass --force to overwrite it")
+    text = run_replay_command(log, chosen, list(range(seed_base, seed_base + n_seeds)), cfg, joint_topic,
+                              json_out, trace_out, progress=_Progress("replay"))
+    click.echo(text)
+
+
 @main.group()
 def dataset() -> None:
     """Build or verify a dataset directory of recorded episodes."""

@@ -50,7 +50,7 @@ def mean_ci95(values) -> dict:
     n = x.size
     if n == 0:
         return {"mean": math.nan, "ci95": math.nan, "n": 0}
-    if n == 1:
-        return {"mean": float(x[0]), "ci95": 0.0, "n": 1}
+    if n == 1 or np.all(x == x[0]):
+        return {"mean": float(x[0]), "ci95": 0.0, "n": int(n)}
     sd = float(x.std(ddof=1))
     return {"mean": float(x.mean()), "ci95": t_quantile_975(n - 1) * sd / math.sqrt(n), "n": int(n)}

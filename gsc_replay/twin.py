@@ -261,7 +261,9 @@ class TwinBatch:
         # Holding: the gripper believed closed around the object, or closed while a delivered
         # force says there is contact (then the object is taken to be in the hand).
         told = self.contact_known[cols]
-        now = closed & (was | near | told)
+        # The cube rests on the floor until lifted, so it may attach on closing; the drawer
+        # couples to the hand only once the fingers touch its handle (a delivered force says so).
+        now = closed & (was | told | (near if obj.kind == "cube" else False))
         new = now & ~was
         if new.any():
             off = self.obj_pos[cols[new]] - pos[new]
@@ -322,8 +324,14 @@ class TwinBatch:
             q_fb, v_fb, a_ff = self.reference(t_s)
         a_des = a_ff + self.cfg.kp * (q_fb - self.q) + self.cfg.kd * (v_fb - self.v)
         tau_load, tau_comp = self._object_forces()
-        tau = pin.rneaInParallel(self.threads, self.pool, self.q, self.v, a_des) - tau_comp
-        pin.abaInParallel(self.threads, self.pool, self.q, self.v, tau + tau_load, self.a)
+        if self.n == 1:
+            # rneaInParallel returns wrong torques for a batch of one (pin 4.1): use the serial call
+            q, v = self.q[:, 0], self.v[:, 0]
+            tau = pin.rnea(self.model, self.data, q, v, a_des[:, 0])[:, None] - tau_comp
+            self.a = pin.aba(self.model, self.data, q, v, (tau + tau_load)[:, 0]).copy()[:, None]
+        else:
+            tau = pin.rneaInParallel(self.threads, self.pool, self.q, self.v, a_des) - tau_comp
+            pin.abaInParallel(self.threads, self.pool, self.q, self.v, tau + tau_load, self.a)
         self.v = self.v + self.a * self.dt
         self.q = self.q + self.v * self.dt  # == pin.integrate on this Euclidean configuration space
         self._free_objects()

@@ -1,0 +1,135 @@
+"""The replay command's library side: load, replay, and write the JSON summary and the Parquet trace.
+
+Files are written atomically (temporary name, then rename).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .features import FS_PHASES
+from .fsutil import atomic_write
+from .provenance import git_revision, package_versions
+from .replay import VARIANTS, ReplayConfig, replay
+from .tables import replay_table
+from .trajectory import TopicMap, load_trajectory
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+def trace_frame(result: dict, traj):
+    """The per-slot trace as a long DataFrame: one row per (variant, seed, slot)."""
+    import pandas as pd  # noqa: PLC0415
+
+    tr = result["trace"]
+    rows = tr["rows"]
+    n = len(tr["t_s"])
+    frames = []
+    log_phase = tr["log_phase"]
+    fs_names = np.asarray(FS_PHASES, dtype=object)
+    for k, (variant, seed) in enumerate(zip(rows["variant"], rows["seed"])):
+        frames.append(pd.DataFrame({
+            "variant": variant,
+            "seed": seed,
+            "slot": np.arange(n),
+            "t_s": tr["t_s"],
+            "log_phase": log_phase if log_phase is not None else None,
+            "fs_phase": fs_names[tr["fs_phase"][k]] if variant == "fs" else None,
+            "bytes": tr["bytes"][k],
+            "features": tr["features"][k],
+            "delivered": tr["delivered"][k],
+            "e_q": tr["e_q"][k],
+            "e_dq": tr["e_dq"][k],
+        }))
+    df = pd.concat(frames, ignore_index=True)
+    df["variant"] = df["variant"].astype("category")
+    return df
+
+
+def run_replay_command(log, variants, seeds, cfg: ReplayConfig, joint_topic, json_out, trace_out, progress=None) -> str:
+    """Everything ``gsc-replay replay`` does; returns the text it prints."""
+    traj = load_trajectory(log, TopicMap(joints=joint_topic))
+    notes = []
+    if variants is None:
+        variants = list(VARIANTS)
+        if traj.missing_for_fs():
+            variants.remove("fs")
+            notes.append(f"FS needs {', '.join(traj.missing_for_fs())}, which this log lacks: ran Wired and "
+                         f"Wireless on joint angles alone (28-byte messages).")
+    result = replay(traj, variants, seeds, cfg, trace=trace_out is not None, progress=progress)
+    summary = {
+        "log": str(log),
+        "config": {**cfg.as_dict(), "variants": list(variants), "seeds": seeds},
+        "variants": result["variants"],
+        "channel": result["channel"],
+        "fs": result["fs"],
+        "trajectory": result["trajectory"],
+        "n_slots": result["n_slots"],
+        "message_bytes": result["message_bytes"],
+        "joints_only": result["joints_only"],
+        "provenance": {"gsc_replay": __version__, "git_revision": git_revision(), "packages": package_versions()},
+    }
+    if json_out is not None:
+        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(_jsonable(summary), indent=2)
+        atomic_write(json_out, lambda f: f.write(text + "\n"), binary=False)
+    if trace_out is not None:
+        Path(trace_out).parent.mkdir(parents=True, exist_ok=True)
+        df = trace_frame(result, traj)
+        atomic_write(trace_out, lambda f: df.to_parquet(f, index=False))
+    return render_replay(summary, notes, json_out, trace_out)
+
+
+def render_replay(s: dict, notes, json_out, trace_out) -> str:
+    tr = s["trajectory"]
+    seeds = s["config"]["seeds"]
+    lines = [f"{s['log']}: {s['n_slots']} slots ({s['n_slots'] / 1000:.3f} s), "
+             f"{len(seeds)} channel seed{'s' if len(seeds) != 1 else ''} ({seeds[0]}..{seeds[-1]}); "
+             f"message {s['message_bytes']} B; mean ± 95% interval over seeds"]
+    if tr.get("resampled"):
+        lines.append(f"  resampled onto 1 ms slots from a median step of {tr['median_step_ms']:.3f} ms "
+                     f"({tr['method']}); {len(tr['gaps'])} gap(s)"
+                     + (f", largest {max(g['length_ms'] for g in tr['gaps']):.1f} ms" if tr["gaps"] else ""))
+    if tr.get("duplicates_dropped"):
+        lines.append(f"  dropped {tr['duplicates_dropped']} message(s) with a duplicate timestamp")
+    lines.extend(f"  note: {n}" for n in notes)
+    lines.append("")
+    lines.append(replay_table(s["variants"]))
+    ch = s["channel"]
+    lines.append("")
+    lines.append(f"channel: mean SNR {ch['mean_snr_db']:.2f} dB; loss probability analytic {ch['analytic_loss_probability']:.4%}, "
+                 f"measured {ch['measured_loss_rate']:.4%} over {ch['slots_drawn']} slots")
+    if s["fs"] is not None:
+        fs = s["variants"]["fs"]
+        th = s["fs"]["thresholds"]
+        lines.append(f"FS: v_th {th['v_th_m_s']:.4g} m/s, rho1 {th['rho1_n']:.4g} N, rho2 {th['rho2_n_per_slot']:.4g} N/slot; "
+                     f"anomalies (full message sent) {fs.get('fs_anomalies', 0):.2f} per run")
+        if "phase_accuracy" in s["fs"]:
+            lines.append(f"FS phase accuracy against the log's labels: {s['fs']['phase_accuracy']['accuracy']:.1%} "
+                         f"(seed {s['fs']['phase_accuracy_seed']})")
+    if "wired" in s["variants"] and "mean_object_error_m" in s["variants"]["wired"]:
+        lines.append("object position error (m): " + ", ".join(
+            f"{k} {v['mean_object_error_m']:.4f}" for k, v in s["variants"].items()))
+    if json_out:
+        lines.append(f"wrote {json_out}")
+    if trace_out:
+        lines.append(f"wrote {trace_out}")
+    return "\n".join(lines)

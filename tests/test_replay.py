@@ -1,0 +1,132 @@
+"""The replay engine and command on the default dataset and on robot-style logs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from gsc_replay.cli import main
+from gsc_replay.errors import ConfigError
+from gsc_replay.replay import replay
+from gsc_replay.trajectory import load_trajectory
+from tests.conftest import DEFAULT_DATASET
+from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states
+
+STRICT_Q, STRICT_DQ = 0.002, 0.005  # paper Sec. V-A, in %
+
+
+@pytest.fixture(scope="module", params=["pick_place", "pick_toss", "push_pull"])
+def result(request):
+    tr = load_trajectory(DEFAULT_DATASET / f"{request.param}_seed0.mcap")
+    return request.param, tr, replay(tr, seeds=[0, 1, 2, 3])
+
+
+def test_paper_picture(result):
+    """Wired well below Wireless; FS cuts 35-55 % of the load inside the strict constraint."""
+    task, tr, r = result
+    v = r["variants"]
+    assert v["wired"]["mean_angle_error"] * 10 < v["wireless"]["mean_angle_error"]
+    assert v["wired"]["mean_velocity_error"] * 10 < v["wireless"]["mean_velocity_error"]
+    assert v["wired"]["cumulative_load_bytes"] == v["wireless"]["cumulative_load_bytes"] == 44 * tr.n_slots
+    assert 35 <= v["fs"]["load_reduction_pct"] <= 55
+    for rec in v["fs"]["per_seed"]:
+        assert rec["angle_error_increase_pct"] <= STRICT_Q
+        assert rec["velocity_error_increase_pct"] <= STRICT_DQ
+    assert v["wireless"]["per_seed"][0]["angle_error_increase_pct"] == 0.0
+    assert v["wired"]["mean_angle_error"] < 1e-4  # every message delivered
+
+
+def test_accounting(result):
+    task, tr, r = result
+    v = r["variants"]
+    for rec in v["wireless"]["per_seed"]:
+        assert rec["packets_sent"] == tr.n_slots
+        assert rec["packets_delivered"] < tr.n_slots
+    assert v["wired"]["packets_delivered"] == tr.n_slots
+    assert all(rec["packets_delivered"] <= rec["packets_sent"] for rec in v["fs"]["per_seed"])
+    lost = 1 - np.mean([rec["packets_delivered"] / rec["packets_sent"] for rec in v["wireless"]["per_seed"]])
+    assert abs(lost - r["channel"]["analytic_loss_probability"]) < 0.01
+    red = v["fs"]["per_seed"][0]
+    assert red["load_reduction_pct"] == pytest.approx(100 * (1 - red["cumulative_load_bytes"] / (44 * tr.n_slots)))
+    assert r["fs"]["phase_accuracy"]["accuracy"] > 0.5
+
+
+def test_trace_matches_summary():
+    tr = load_trajectory(DEFAULT_DATASET / "pick_place_seed1.mcap")
+    r = replay(tr, variants=("wireless", "fs"), seeds=[5, 6], trace=True)
+    t = r["trace"]
+    for k, (var, seed) in enumerate(zip(t["rows"]["variant"], t["rows"]["seed"])):
+        rec = next(x for x in r["variants"][var]["per_seed"] if x["seed"] == seed)
+        assert t["bytes"][k].sum() == rec["cumulative_load_bytes"]
+        assert t["delivered"][k].sum() == rec["packets_delivered"]
+        assert t["e_q"][k].mean() == pytest.approx(rec["mean_angle_error"], rel=1e-12)
+
+
+def test_joints_only_log(tmp_path):
+    t = np.arange(0, 1.0, 1 / 30)
+    stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
+    path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, [f"fr3_joint{i}" for i in range(1, 8)], smooth_motion(t))
+    tr = load_trajectory(path)
+    with pytest.raises(ConfigError, match="FS needs contact force, gripper state, gripper width"):
+        replay(tr, variants=("fs",), seeds=[0])
+    r = replay(tr, variants=("wired", "wireless"), seeds=[0, 1])
+    assert r["joints_only"] and r["message_bytes"] == 28
+    assert r["variants"]["wired"]["cumulative_load_bytes"] == 28 * tr.n_slots
+    assert r["variants"]["wired"]["mean_angle_error"] < r["variants"]["wireless"]["mean_angle_error"]
+
+
+def test_bad_variant_and_seeds():
+    tr = load_trajectory(DEFAULT_DATASET / "push_pull_seed0.mcap")
+    with pytest.raises(ConfigError, match="unknown variant 'ppdqn'"):
+        replay(tr, variants=("ppdqn",))
+    with pytest.raises(ConfigError, match="no channel seeds"):
+        replay(tr, seeds=[])
+
+
+def test_replay_command_json_and_trace(tmp_path):
+    out, trace = tmp_path / "out.json", tmp_path / "trace.parquet"
+    r = CliRunner().invoke(main, ["replay", str(DEFAULT_DATASET / "pick_toss_seed2.mcap"), "--variant", "wireless,fs",
+                                  "--seeds", "3", "--json", str(out), "--trace-out", str(trace)])
+    assert r.exit_code == 0, r.output
+    assert "Cumulative load (B)" in r.output and "analytic 3.4734%" in r.output
+    s = json.loads(out.read_text())
+    assert set(s["variants"]) == {"wireless", "fs"}
+    for key in ("cumulative_load_bytes", "load_reduction_pct", "mean_angle_error", "mean_velocity_error",
+                "angle_error_increase_pct", "velocity_error_increase_pct", "packets_sent", "packets_delivered",
+                "seeds", "per_seed"):
+        assert key in s["variants"]["fs"]
+    assert s["config"]["channel"]["distance_m"] == 110.0 and s["config"]["seeds"] == [0, 1, 2]
+    assert s["provenance"]["packages"]["pin"]
+    df = pd.read_parquet(trace)
+    assert len(df) == 6 * 5800
+    assert {"variant", "seed", "slot", "t_s", "log_phase", "fs_phase", "bytes", "features", "delivered", "e_q", "e_dq"} <= set(df.columns)
+    fs0 = df[(df.variant == "fs") & (df.seed == 0)]
+    rec = s["variants"]["fs"]["per_seed"][0]
+    assert fs0["bytes"].sum() == rec["cumulative_load_bytes"]
+    r = CliRunner().invoke(main, ["replay", str(DEFAULT_DATASET / "pick_toss_seed2.mcap"), "--json", str(out)])
+    assert r.exit_code == 1 and "exists; pass --force" in r.output
+
+
+def test_replay_command_on_a_joints_only_log_and_errors(tmp_path):
+    t = np.arange(0, 0.5, 1 / 30)
+    stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
+    path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, [f"panda_joint{i}" for i in range(1, 8)],
+                                   smooth_motion(t), topic="/franka/joint_states")
+    r = CliRunner().invoke(main, ["replay", str(path), "--joint-topic", "/franka/joint_states", "--seeds", "2"])
+    assert r.exit_code == 0, r.output
+    assert "FS needs contact force, gripper state" in r.output and "resampled onto 1 ms slots" in r.output
+    r = CliRunner().invoke(main, ["replay", str(path), "--joint-topic", "/joint_states"])
+    assert r.exit_code == 1 and "no topic /joint_states; topics: /franka/joint_states" in r.output
+    assert "Traceback" not in r.output
+    r = CliRunner().invoke(main, ["replay", str(path), "--distance-m", "-5"])
+    assert r.exit_code == 1 and "distance_m = -5.0 is out of range" in r.output
+    r = CliRunner().invoke(main, ["replay", str(path), "--variant", "magic"])
+    assert r.exit_code == 1 and "unknown variant 'magic'" in r.output
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes((DEFAULT_DATASET / "push_pull_seed0.mcap").read_bytes()[:500_000])
+    r = CliRunner().invoke(main, ["replay", str(cut)])
+    assert r.exit_code == 1 and "truncated or damaged" in r.output and "gsc-replay inspect" in r.output

@@ -135,7 +135,7 @@ def resample_linear(t_src: np.ndarray, values: np.ndarray, t_grid: np.ndarray) -
     t_src = np.asarray(t_src, dtype=np.int64)
     values = np.asarray(values, dtype=float)
     if t_src.shape == t_grid.shape and np.array_equal(t_src, t_grid):
-        return values.copy()
+        return values  # already on the grid: no copy (long logs)
     i = np.clip(np.searchsorted(t_src, t_grid, side="right") - 1, 0, len(t_src) - 1)
     j = np.minimum(i + 1, len(t_src) - 1)
     span = (t_src[j] - t_src[i]).astype(float)
@@ -334,7 +334,7 @@ class _McapSource:
         self.topics = {c.topic: c.msgtype for c in self.index.channels.values()}
 
     def joint_states(self, topic: str) -> JointStates:
-        return self.R.decode_joint_states(self.R.read_topic(self.index, topic))
+        return self.R.read_joint_states(self.index, topic)
 
     def fill_optional(self, traj: Trajectory, topics: TopicMap, grid: np.ndarray) -> None:
         R = self.R

@@ -41,6 +41,12 @@ class Layout:
     template: bytes
     fields: dict[str, list[tuple[int, str, int]]] = field(default_factory=dict)
 
+    def fixed_segments(self) -> list[tuple[int, int]]:
+        """``(start, stop)`` byte ranges that hold fixed structure (not numbers)."""
+        mask = self.numeric_mask()
+        edges = np.flatnonzero(np.diff(np.r_[1, mask.astype(np.int8), 1]))  # starts/stops of runs of False
+        return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
     def numeric_mask(self) -> np.ndarray:
         """Boolean mask of the bytes that hold numbers (True) rather than fixed structure."""
         mask = np.zeros(len(self.template), dtype=bool)
@@ -240,9 +246,8 @@ def bulk_decode(layout: Layout, rows: np.ndarray, keys) -> dict[str, np.ndarray]
             differs from the template, so the topic is not of one layout.
     """
     template = np.frombuffer(layout.template, dtype=np.uint8)
-    fixed = ~layout.numeric_mask()
-    if rows.shape[1] != len(template) or not np.array_equal(
-        rows[:, fixed], np.broadcast_to(template[fixed], (rows.shape[0], int(fixed.sum())))
+    if rows.shape[1] != len(template) or not all(
+        (rows[:, a:b] == template[a:b]).all() for a, b in layout.fixed_segments()
     ):
         raise LogFormatError("messages of this topic differ in structure; cannot decode in bulk")
     out = {}

@@ -214,51 +214,71 @@ class RawTopic:
         return [bytes(r) for r in self.rows]
 
 
+def iter_topic(index: LogIndex, topic: str, batch: int = 8):
+    """Yield the messages of ``topic`` a few chunks at a time (each a :class:`RawTopic`), in chunk order.
+
+    Only ``batch`` chunks are held at once, so a long log is read in bounded
+    memory; zstd releases the GIL, so a batch is decompressed on all cores.
+    """
+    ch = index.channel_for(topic)
+    todo = [ci for ci in index.chunk_indexes if ch.id in ci.message_index_offsets]
+    with open(index.path, "rb") as f:
+        pool = _pool() if len(todo) > 1 else None
+        for b0 in range(0, len(todo), batch):
+            wanted = []
+            for ci in todo[b0 : b0 + batch]:
+                pairs = _message_index(f, ci.message_index_offsets[ch.id])
+                if pairs.size:
+                    f.seek(ci.chunk_start_offset)
+                    wanted.append((pairs, f.read(ci.chunk_length)))
+            raws = [raw for _, raw in wanted]
+            chunks = list(pool.map(_decompress_chunk, raws)) if pool and len(raws) > 1 else [
+                _decompress_chunk(r) for r in raws]
+            for (pairs, _), records in zip(wanted, chunks):
+                yield _chunk_messages(topic, ch.msgtype, pairs, records)
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    """One thread pool for chunk decompression, made on first use and kept (creating one costs more than
+    decompressing a short log's chunks)."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="gsc-zstd")
+    return _POOL
+
+
+def _chunk_messages(topic: str, msgtype: str, pairs: np.ndarray, records: bytes) -> RawTopic:
+    offs = pairs[:, 1].astype(np.int64)
+    t = pairs[:, 0].astype(np.int64)
+    lens = _slices(records, offs + 1, 8).view("<u8").ravel().astype(np.int64) - (_MSG_HEADER - 9)
+    order = np.argsort(t, kind="stable")
+    if lens.size and np.all(lens == lens[0]):
+        rows = _slices(records, offs + _MSG_HEADER, int(lens[0]))
+        return RawTopic(topic, msgtype, t[order], rows[order], None)
+    payloads = [records[o + _MSG_HEADER : o + _MSG_HEADER + n] for o, n in zip(offs.tolist(), lens.tolist())]
+    return RawTopic(topic, msgtype, t[order], None, [payloads[i] for i in order])
+
+
+def concat_raw(parts: list[RawTopic], topic: str, msgtype: str) -> RawTopic:
+    """One RawTopic from per-chunk parts, in log-time order."""
+    if not parts:
+        return RawTopic(topic, msgtype, np.zeros(0, np.int64), np.zeros((0, 0), np.uint8), None)
+    t = np.concatenate([p.log_time_ns for p in parts])
+    order = np.argsort(t, kind="stable")
+    widths = {p.rows.shape[1] for p in parts if p.rows is not None}
+    if all(p.rows is not None for p in parts) and len(widths) == 1:
+        return RawTopic(topic, msgtype, t[order], np.concatenate([p.rows for p in parts])[order], None)
+    payloads = [x for p in parts for x in p.all_payloads()]
+    return RawTopic(topic, msgtype, t[order], None, [payloads[i] for i in order])
+
+
 def read_topic(index: LogIndex, topic: str) -> RawTopic:
     """Read every message of ``topic`` in log-time order, in bulk."""
     ch = index.channel_for(topic)
-    times, row_parts, var_parts = [], [], []
-    wanted = []
-    with open(index.path, "rb") as f:
-        for ci in index.chunk_indexes:
-            off = ci.message_index_offsets.get(ch.id)
-            if off is None:
-                continue
-            pairs = _message_index(f, off)
-            if pairs.size:
-                f.seek(ci.chunk_start_offset)
-                wanted.append((pairs, f.read(ci.chunk_length)))
-    # zstd releases the GIL: decompress a long log's chunks on all cores.
-    if len(wanted) > 8:
-        with ThreadPoolExecutor(max_workers=min(len(wanted), os.cpu_count() or 1, 8)) as pool:
-            chunks = list(pool.map(_decompress_chunk, [raw for _, raw in wanted]))
-    else:
-        chunks = [_decompress_chunk(raw) for _, raw in wanted]
-    for (pairs, _), records in zip(wanted, chunks):
-        offs = pairs[:, 1].astype(np.int64)
-        lens = _slices(records, offs + 1, 8).view("<u8").ravel().astype(np.int64) - (_MSG_HEADER - 9)
-        times.append(pairs[:, 0].astype(np.int64))
-        if lens.size and np.all(lens == lens[0]):
-            row_parts.append(_slices(records, offs + _MSG_HEADER, int(lens[0])))
-            var_parts.append(None)
-        else:
-            row_parts.append(None)
-            var_parts.append(
-                [records[o + _MSG_HEADER : o + _MSG_HEADER + n] for o, n in zip(offs.tolist(), lens.tolist())]
-            )
-    if not times:
-        return RawTopic(topic, ch.msgtype, np.zeros(0, np.int64), np.zeros((0, 0), np.uint8), None)
-    t = np.concatenate(times)
-    widths = {r.shape[1] for r in row_parts if r is not None}
-    if all(r is not None for r in row_parts) and len(widths) == 1:
-        rows = np.concatenate(row_parts)
-        order = np.argsort(t, kind="stable")
-        return RawTopic(topic, ch.msgtype, t[order], rows[order], None)
-    payloads: list[bytes] = []
-    for r, v in zip(row_parts, var_parts):
-        payloads.extend([bytes(x) for x in r] if r is not None else v)
-    order = np.argsort(t, kind="stable")
-    return RawTopic(topic, ch.msgtype, t[order], None, [payloads[i] for i in order])
+    return concat_raw(list(iter_topic(index, topic)), topic, ch.msgtype)
 
 
 def _slices(data: bytes, starts: np.ndarray, width: int) -> np.ndarray:
@@ -294,30 +314,39 @@ class JointStates:
     effort: np.ndarray
 
 
-def decode_joint_states(raw: RawTopic) -> JointStates:
-    """Decode a JointState topic, in bulk where every message has the same layout."""
-    if len(raw) == 0:
-        raise TopicError(f"topic {raw.topic} has no messages")
-    first = cdr.decode_joint_state(raw.payload(0))
+def joint_state_layout(payload: bytes):
+    """The bulk layout of a JointState message (None if a field's length differs from the names')."""
+    first = cdr.decode_joint_state(payload)
     names = tuple(first["name"])
     nj = len(names)
-    if (
-        raw.rows is not None
-        and len(first["position"]) == nj
-        and len(first["velocity"]) == nj
-        and len(first["effort"]) == nj
-    ):
-        layout = cdr.encode_joint_state(
-            first["stamp_ns"], first["frame_id"], names, first["position"],
-            first["velocity"], first["effort"],
-        )
+    if not (len(first["position"]) == len(first["velocity"]) == len(first["effort"]) == nj):
+        return None, names
+    layout = cdr.encode_joint_state(first["stamp_ns"], first["frame_id"], names, first["position"],
+                                    first["velocity"], first["effort"])
+    return layout, names
+
+
+def decode_joint_states(raw: RawTopic, layout=None) -> JointStates:
+    """Decode a JointState topic, in bulk where every message has the same layout.
+
+    Args:
+        raw: the messages.
+        layout: ``(Layout, names)`` from :func:`joint_state_layout` to reuse (else
+            built from the first message).
+    """
+    if len(raw) == 0:
+        raise TopicError(f"topic {raw.topic} has no messages")
+    lay, names = layout if layout is not None else joint_state_layout(raw.payload(0))
+    if lay is not None and raw.rows is not None and raw.rows.shape[1] == len(lay.template):
         try:
-            d = cdr.bulk_decode(layout, raw.rows, ["sec", "nanosec", "position", "velocity", "effort"])
+            d = cdr.bulk_decode(lay, raw.rows, ["sec", "nanosec", "position", "velocity", "effort"])
         except LogFormatError:
             d = None
         if d is not None:
             stamp = d["sec"].astype(np.int64).ravel() * 1_000_000_000 + d["nanosec"].astype(np.int64).ravel()
             return JointStates(names, stamp, raw.log_time_ns, d["position"], d["velocity"], d["effort"])
+    if layout is not None:  # the cached layout does not fit this chunk: start afresh
+        return decode_joint_states(raw)
     return _decode_joint_states_slow(raw)
 
 
@@ -345,13 +374,35 @@ def _decode_joint_states_slow(raw: RawTopic) -> JointStates:
     return JointStates(tuple(names), stamps, raw.log_time_ns, out["position"], out["velocity"], out["effort"])
 
 
-def read_joint_states(path: str | os.PathLike, topic: str = T.TOPIC_JOINT_STATES) -> JointStates:
-    """Read a log's JointState topic into arrays (the fast path)."""
-    index = read_index(path)
+def read_joint_states(path: str | os.PathLike | LogIndex, topic: str = T.TOPIC_JOINT_STATES) -> JointStates:
+    """Read a log's JointState topic into arrays, decoding a few chunks at a time (bounded memory)."""
+    index = path if isinstance(path, LogIndex) else read_index(path)
     ch = index.channel_for(topic)
     if ch.msgtype not in (T.JOINT_STATE, "sensor_msgs/JointState"):
         raise TopicError(f"topic {topic} is {ch.msgtype}, not {T.JOINT_STATE}")
-    return decode_joint_states(read_topic(index, topic))
+    parts, layout = [], None
+    for raw in iter_topic(index, topic):
+        if len(raw):
+            layout = layout or joint_state_layout(raw.payload(0))
+            parts.append(decode_joint_states(raw, layout))
+    if not parts:
+        raise TopicError(f"topic {topic} has no messages")
+    if len(parts) == 1:
+        return parts[0]
+    if any(p.names != parts[0].names for p in parts):
+        return decode_joint_states(read_topic(index, topic))  # joints differ between chunks: match by name
+    t = np.concatenate([p.log_time_ns for p in parts])
+    order = np.argsort(t, kind="stable")
+    if np.all(order == np.arange(len(order))):
+        order = slice(None)
+    return JointStates(
+        parts[0].names,
+        np.concatenate([p.stamp_ns for p in parts])[order],
+        t[order],
+        np.concatenate([p.position for p in parts])[order],
+        np.concatenate([p.velocity for p in parts])[order],
+        np.concatenate([p.effort for p in parts])[order],
+    )
 
 
 # --- tolerant streaming scan ----------------------------------------------------

@@ -1,7 +1,8 @@
 """Speed figures of gsc-replay, printed as JSON. Each figure stands beside its reference, measured in the same run.
 
     python -m benchmarks.run                 # everything
-    python -m benchmarks.run --only read     # one group: record, read
+    python -m benchmarks.run --only read     # one group: record, read, replay, scale
+    python -m benchmarks.run --only scale --minutes 60   # a one-hour log (about 10 minutes)
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
 
 These machines are shared and noisy: compare the ratios and medians, not single timings.
@@ -110,13 +111,132 @@ def bench_read(repeats: int) -> dict:
     return out
 
 
+def bench_replay(repeats: int, seeds: int = 100) -> dict:
+    """Replay speed: twin-slots per second for Wired, Wireless and FS over many channel seeds.
+
+    Reference, measured in the same run: Pinocchio's own ABA throughput, serial
+    (``pin.aba``) and batched (``abaInParallel`` over as many twins as the replay
+    steps). A twin-slot is one twin advanced by one 1 ms slot (Wired runs one
+    twin for all seeds, since it has no channel).
+    """
+    import pinocchio as pin
+
+    from gsc_replay import robot
+    from gsc_replay.replay import replay
+    from gsc_replay.trajectory import load_trajectory
+
+    out = {}
+    rows = 1 + 2 * seeds
+    for path in sorted(DATASET.glob("*_seed0.mcap")):
+        tr = load_trajectory(path)
+        wall, _ = _median_time(lambda: replay(tr, seeds=range(seeds)), repeats)
+        out[path.name] = {
+            "slots": tr.n_slots,
+            "seeds": seeds,
+            "twins": rows,
+            "wall_s_median": wall,
+            "twin_slots_per_s": rows * tr.n_slots / wall,
+            "log_slots_x_seeds_per_s": tr.n_slots * seeds / wall,
+            "goal_slots_per_s": 200_000,
+        }
+    m = robot.load_model(False)
+    d = m.createData()
+    rng = np.random.default_rng(0)
+    q = np.array([pin.randomConfiguration(m) for _ in range(rows)]).T.copy()
+    v = rng.normal(size=(7, rows))
+    tau = rng.normal(size=(7, rows))
+    a = np.zeros((7, rows))
+    pool = pin.ModelPool(m, 2)
+    n = 2000
+    t_ser, _ = _median_time(lambda: [pin.aba(m, d, q[:, k % rows], v[:, k % rows], tau[:, k % rows]) for k in range(n)], repeats)
+    t_par, _ = _median_time(lambda: [pin.abaInParallel(2, pool, q, v, tau, a) for _ in range(n // 100)], repeats)
+    out["pinocchio_aba_reference"] = {
+        "serial_aba_per_s": n / t_ser,
+        "abaInParallel_2_threads_aba_per_s": (n // 100) * rows / t_par,
+        "note": "the replay calls RNEA and ABA once per twin-slot, plus its own bookkeeping",
+    }
+    return out
+
+
+def _hour_child(minutes: float, path: str) -> None:  # runs in a subprocess: peak memory of one replay
+    import resource
+
+    from gsc_replay.replay import replay
+    from gsc_replay.trajectory import load_trajectory
+
+    t0 = time.perf_counter()
+    tr = load_trajectory(path)
+    t1 = time.perf_counter()
+    replay(tr, variants=("wired", "wireless"), seeds=[0])
+    t2 = time.perf_counter()
+    print(json.dumps({"minutes": minutes, "slots": tr.n_slots, "load_s": t1 - t0, "replay_s": t2 - t1,
+                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def bench_scale(minutes_list) -> dict:
+    """Long logs: time and peak memory of loading and replaying a joints-only 1 kHz log of each length.
+
+    Each run is a fresh process (peak RSS is per process). The logs are
+    written by mcap-ros2's writer as a robot's recorder would, in 1 s chunks.
+    """
+    import subprocess
+
+    from tests.fixtures.robot_logs import smooth_motion
+
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for minutes in minutes_list:
+            n = int(minutes * 60_000)
+            path = Path(tmp) / f"long_{minutes}.mcap"
+            _write_long_log(path, n, smooth_motion)
+            res = subprocess.run([sys.executable, "-c", f"from benchmarks.run import _hour_child; _hour_child({minutes}, {str(path)!r})"],
+                                 capture_output=True, text=True, cwd=REPO, check=True)
+            rec = json.loads(res.stdout.strip().splitlines()[-1])
+            rec["file_mb"] = path.stat().st_size / 1e6
+            rec["us_per_slot"] = 1e6 * (rec["load_s"] + rec["replay_s"]) / rec["slots"]
+            out.append(rec)
+    per = [r["us_per_slot"] for r in out]
+    return {"runs": out, "us_per_slot_spread": max(per) / min(per),
+            "extrapolated_hour_s": statistics.median(per) * 3.6e6 / 1e6, "peak_memory_goal_mb": 2048}
+
+
+def _write_long_log(path: Path, n: int, motion) -> None:
+    from gsc_replay.logs import cdr
+    from mcap.writer import Writer
+
+    from gsc_replay.logs.writer import ros2msg_definition
+
+    names = [f"panda_joint{i}" for i in range(1, 8)]
+    t0 = 1_600_000_000 * 10**9
+    layout = cdr.encode_joint_state(0, "", names, np.zeros(7), np.zeros(7), np.zeros(7))
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start("ros2", "benchmark")
+        sid = w.register_schema("sensor_msgs/msg/JointState", "ros2msg", ros2msg_definition("sensor_msgs/msg/JointState"))
+        cid = w.register_channel("/joint_states", "cdr", sid)
+        for b0 in range(0, n, 60_000):
+            k = np.arange(b0, min(n, b0 + 60_000))
+            t = t0 + k * 1_000_000
+            q = motion(k / 1000.0)
+            dq = np.gradient(q, 1e-3, axis=0)
+            rows = cdr.bulk_encode(layout, {**cdr.split_stamps(t), "position": q, "velocity": dq, "effort": np.zeros_like(q)})
+            blob, width = rows.tobytes(), rows.shape[1]
+            for i, ti in enumerate(t.tolist()):
+                w.add_message(cid, ti, blob[i * width:(i + 1) * width], ti, int(k[i]))
+                if (k[i] + 1) % 1000 == 0:
+                    w.flush()
+        w.finish()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["record", "read"], action="append")
+    ap.add_argument("--only", choices=["record", "read", "replay", "scale"], action="append")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=100, help="channel seeds for the replay benchmark")
+    ap.add_argument("--minutes", default="1,2,4", help="log lengths for the scale benchmark (60 = one hour)")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args(argv)
-    groups = args.only or ["record", "read"]
+    groups = args.only or ["record", "read", "replay", "scale"]
     from gsc_replay.provenance import git_revision, package_versions
 
     result = {
@@ -129,6 +249,10 @@ def main(argv=None) -> int:
         result["record"] = bench_record(args.repeats)
     if "read" in groups:
         result["read_joint_states"] = bench_read(args.repeats)
+    if "replay" in groups:
+        result["replay"] = bench_replay(args.repeats, args.seeds)
+    if "scale" in groups:
+        result["scale"] = bench_scale([float(m) for m in args.minutes.split(",")])
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

@@ -123,7 +123,7 @@ def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> Scene
     plane = p.loadURDF("plane.urdf", physicsClientId=client)
     p.changeDynamics(plane, -1, lateralFriction=0.6, physicsClientId=client)
 
-    urdf = robot.write_resolved_urdf(workdir)
+    urdf = robot.write_resolved_urdf(workdir, visuals=False)  # DIRECT mode renders nothing
     rid = p.loadURDF(str(urdf), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
                      physicsClientId=client)
     names = {p.getJointInfo(rid, j, physicsClientId=client)[1].decode(): j

@@ -235,8 +235,8 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
 
     stamps = js.stamp_ns if np.all(js.stamp_ns > 0) else js.log_time_ns
     stamps, keep, dropped = _clean_times(stamps, joint_topic)
-    pos = js.position[keep]
-    q_src = pos[:, arm]
+    pos = _rows(js.position, keep)
+    q_src = _cols(pos, arm)
     bad = ~np.isfinite(q_src)
     if bad.any():
         i = int(np.argmax(bad.any(axis=1)))
@@ -247,14 +247,14 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     grid = slot_grid(stamps, slot_ns)
     dt = slot_ns / 1e9
     q = resample_linear(stamps, q_src, grid)
-    vel = js.velocity[keep][:, arm]
+    vel = _cols(_rows(js.velocity, keep), arm)
     velocity_source = "log"
     if np.all(np.isfinite(vel)):
         dq = resample_linear(stamps, vel, grid)
     else:
         dq = np.gradient(q, dt, axis=0) if len(grid) > 1 else np.zeros_like(q)
         velocity_source = "central differences of the resampled angles"
-    eff = js.effort[keep][:, arm]
+    eff = _cols(_rows(js.effort, keep), arm)
     tau = resample_linear(stamps, eff, grid) if np.all(np.isfinite(eff)) else None
     width = None
     if fingers:
@@ -282,6 +282,23 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
         "truncated": src.truncated,
     }
     return traj
+
+
+def _rows(a: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    return a if keep.all() else a[keep]
+
+
+def _cols(a: np.ndarray, cols: list[int]) -> np.ndarray:
+    """Columns of ``a``; a view when they are consecutive (no copy of a long log)."""
+    if cols == list(range(cols[0], cols[0] + len(cols))):
+        return a[:, cols[0] : cols[0] + len(cols)]
+    return a[:, cols]
+
+
+def _joint_columns(names) -> list[int]:
+    """Arm joints in order, then the fingers: what a trajectory keeps of a JointState topic."""
+    arm, fingers = match_joints(names)
+    return arm + fingers
 
 
 def _clean_times(stamps: np.ndarray, topic: str):
@@ -334,7 +351,7 @@ class _McapSource:
         self.topics = {c.topic: c.msgtype for c in self.index.channels.values()}
 
     def joint_states(self, topic: str) -> JointStates:
-        return self.R.read_joint_states(self.index, topic)
+        return self.R.read_joint_states(self.index, topic, columns=_joint_columns)
 
     def fill_optional(self, traj: Trajectory, topics: TopicMap, grid: np.ndarray) -> None:
         R = self.R

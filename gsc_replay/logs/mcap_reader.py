@@ -374,35 +374,60 @@ def _decode_joint_states_slow(raw: RawTopic) -> JointStates:
     return JointStates(tuple(names), stamps, raw.log_time_ns, out["position"], out["velocity"], out["effort"])
 
 
-def read_joint_states(path: str | os.PathLike | LogIndex, topic: str = T.TOPIC_JOINT_STATES) -> JointStates:
-    """Read a log's JointState topic into arrays, decoding a few chunks at a time (bounded memory)."""
+def read_joint_states(path: str | os.PathLike | LogIndex, topic: str = T.TOPIC_JOINT_STATES,
+                      columns=None) -> JointStates:
+    """Read a log's JointState topic into arrays, decoding a few chunks at a time.
+
+    Args:
+        path: the log, or its index.
+        topic: the JointState topic.
+        columns: optional ``names -> list of column indices`` choosing (and
+            ordering) the joints to keep; only those are stored, straight into
+            arrays sized from the summary's message count, so an hour-long log
+            needs one copy of the kept numbers in memory.
+    """
     index = path if isinstance(path, LogIndex) else read_index(path)
     ch = index.channel_for(topic)
     if ch.msgtype not in (T.JOINT_STATE, "sensor_msgs/JointState"):
         raise TopicError(f"topic {topic} is {ch.msgtype}, not {T.JOINT_STATE}")
-    parts, layout = [], None
+    layout, out, cols, filled, names = None, None, None, 0, None
+    stamps, times = [], []
     for raw in iter_topic(index, topic):
-        if len(raw):
-            layout = layout or joint_state_layout(raw.payload(0))
-            parts.append(decode_joint_states(raw, layout))
-    if not parts:
+        if not len(raw):
+            continue
+        layout = layout or joint_state_layout(raw.payload(0))
+        part = decode_joint_states(raw, layout)
+        if names is None:
+            names = part.names
+            cols = list(columns(names)) if columns is not None else list(range(len(names)))
+            n_total = max(int(ch.count), len(part.log_time_ns))
+            out = [np.empty((n_total, len(cols))) for _ in range(3)]
+        elif part.names != names:
+            # joints differ between chunks (a robot's mixed topics): match every message by name
+            js = decode_joint_states(read_topic(index, topic))
+            return js if columns is None else _select(js, list(columns(js.names)))
+        k = len(part.log_time_ns)
+        if filled + k > out[0].shape[0]:  # the summary undercounted: grow
+            out = [np.concatenate([o, np.empty((filled + k - o.shape[0], o.shape[1]))]) for o in out]
+        for o, src in zip(out, (part.position, part.velocity, part.effort)):
+            o[filled : filled + k] = src[:, cols]
+        stamps.append(part.stamp_ns)
+        times.append(part.log_time_ns)
+        filled += k
+    if names is None:
         raise TopicError(f"topic {topic} has no messages")
-    if len(parts) == 1:
-        return parts[0]
-    if any(p.names != parts[0].names for p in parts):
-        return decode_joint_states(read_topic(index, topic))  # joints differ between chunks: match by name
-    t = np.concatenate([p.log_time_ns for p in parts])
-    order = np.argsort(t, kind="stable")
-    if np.all(order == np.arange(len(order))):
-        order = slice(None)
-    return JointStates(
-        parts[0].names,
-        np.concatenate([p.stamp_ns for p in parts])[order],
-        t[order],
-        np.concatenate([p.position for p in parts])[order],
-        np.concatenate([p.velocity for p in parts])[order],
-        np.concatenate([p.effort for p in parts])[order],
-    )
+    out = [o[:filled] for o in out]
+    t = np.concatenate(times)
+    st = np.concatenate(stamps)
+    if np.any(np.diff(t) < 0):  # chunks overlap in time: sort (rare)
+        order = np.argsort(t, kind="stable")
+        t, st, out = t[order], st[order], [o[order] for o in out]
+    return JointStates(tuple(names[c] for c in cols), st, t, out[0], out[1], out[2])
+
+
+def _select(js: JointStates, cols: list[int]) -> JointStates:
+    return JointStates(tuple(js.names[c] for c in cols), js.stamp_ns, js.log_time_ns, js.position[:, cols],
+                       js.velocity[:, cols], js.effort[:, cols])
 
 
 # --- tolerant streaming scan ----------------------------------------------------

@@ -353,25 +353,31 @@ class _McapSource:
     def joint_states(self, topic: str) -> JointStates:
         return self.R.read_joint_states(self.index, topic, columns=_joint_columns)
 
+    # (TopicMap field, decoded field, Trajectory attribute, resampling)
+    _VECTORS = (
+        ("contact_force", "force", "force", "linear"),
+        ("gripper_closed", "data", "gripper_closed", "hold"),
+        ("gripper_width", "data", "gripper_width", "linear"),
+        ("object_pose", "position", "object_position", "linear"),
+    )
+
     def fill_optional(self, traj: Trajectory, topics: TopicMap, grid: np.ndarray) -> None:
         R = self.R
         have = self.topics
-        if topics.contact_force in have:
-            t, d = R.read_vector_topic(self.index, topics.contact_force)
-            if len(t):
-                traj.force = resample_linear(t, d["force"], grid)
-        if topics.gripper_closed in have:
-            t, d = R.read_vector_topic(self.index, topics.gripper_closed)
-            if len(t):
-                traj.gripper_closed = resample_hold(t, d["data"].ravel() != 0, grid)
-        if topics.gripper_width in have:
-            t, d = R.read_vector_topic(self.index, topics.gripper_width)
-            if len(t):
-                traj.gripper_width = resample_linear(t, d["data"].ravel(), grid)
-        if topics.object_pose in have:
-            t, d = R.read_vector_topic(self.index, topics.object_pose)
-            if len(t):
-                traj.object_position = resample_linear(t, d["position"], grid)
+        for topic_field, key, attr, how in self._VECTORS:
+            topic = getattr(topics, topic_field)
+            if topic not in have:
+                continue
+            t, d = R.read_vector_topic(self.index, topic)
+            if not len(t):
+                continue
+            values = d[key]
+            if key == "data":
+                values = values.ravel()
+            if how == "hold":
+                setattr(traj, attr, resample_hold(t, values != 0, grid))
+            else:
+                setattr(traj, attr, resample_linear(t, values, grid))
         if topics.phase in have:
             t, labels = R.read_string_topic(self.index, topics.phase)
             if len(t):

@@ -148,11 +148,6 @@ def episode_metadata(index: LogIndex | dict) -> dict[str, str]:
     return meta
 
 
-def _read_chunk_records(f, ci) -> bytes:
-    f.seek(ci.chunk_start_offset)
-    return _decompress_chunk(f.read(ci.chunk_length))
-
-
 def _decompress_chunk(raw: bytes) -> bytes:
     """The records of one Chunk record (its bytes from the opcode on), decompressed."""
     if len(raw) < 9 or raw[0] != _OP_CHUNK:

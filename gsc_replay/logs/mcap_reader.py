@@ -248,13 +248,15 @@ def _pool() -> ThreadPoolExecutor:
 def _chunk_messages(topic: str, msgtype: str, pairs: np.ndarray, records: bytes) -> RawTopic:
     offs = pairs[:, 1].astype(np.int64)
     t = pairs[:, 0].astype(np.int64)
-    lens = _slices(records, offs + 1, 8).view("<u8").ravel().astype(np.int64) - (_MSG_HEADER - 9)
-    order = np.argsort(t, kind="stable")
+    lens = np.ascontiguousarray(_slices(records, offs + 1, 8)).view("<u8").ravel().astype(np.int64) - (_MSG_HEADER - 9)
+    order = slice(None) if np.all(np.diff(t) >= 0) else np.argsort(t, kind="stable")
     if lens.size and np.all(lens == lens[0]):
         rows = _slices(records, offs + _MSG_HEADER, int(lens[0]))
         return RawTopic(topic, msgtype, t[order], rows[order], None)
     payloads = [records[o + _MSG_HEADER : o + _MSG_HEADER + n] for o, n in zip(offs.tolist(), lens.tolist())]
-    return RawTopic(topic, msgtype, t[order], None, [payloads[i] for i in order])
+    if not isinstance(order, slice):
+        payloads = [payloads[i] for i in order]
+    return RawTopic(topic, msgtype, t[order], None, payloads)
 
 
 def concat_raw(parts: list[RawTopic], topic: str, msgtype: str) -> RawTopic:
@@ -279,8 +281,8 @@ def read_topic(index: LogIndex, topic: str) -> RawTopic:
 def _slices(data: bytes, starts: np.ndarray, width: int) -> np.ndarray:
     """``uint8 (N, width)`` array of ``data[s : s + width]`` for every start.
 
-    Evenly spaced starts (a chunk of one fixed-layout topic) are one strided
-    copy; others one C-level join.
+    Evenly spaced starts (a chunk of one fixed-layout topic) give a strided
+    read-only view; others one C-level join.
     """
     if starts.size and (int(starts.max()) + width > len(data) or int(starts.min()) < 0):
         raise LogFormatError("message extends past the end of its chunk")
@@ -288,10 +290,10 @@ def _slices(data: bytes, starts: np.ndarray, width: int) -> np.ndarray:
         step = np.diff(starts)
         if step[0] >= width and np.all(step == step[0]):
             buf = np.frombuffer(data, dtype=np.uint8)
-            view = np.lib.stride_tricks.as_strided(
+            # a read-only view into the decompressed chunk (which it keeps alive): no copy
+            return np.lib.stride_tricks.as_strided(
                 buf[int(starts[0]):], shape=(len(starts), width), strides=(int(step[0]), 1), writeable=False
             )
-            return view.copy()
     mv = memoryview(data)
     blob = b"".join([mv[s : s + width] for s in starts.tolist()])
     return np.frombuffer(blob, dtype=np.uint8).reshape(len(starts), width)

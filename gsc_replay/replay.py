@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from . import features as F
+from . import robot
 from .channel import ChannelConfig, simulate_channel
 from .errors import ConfigError
 from .features import FSConfig
@@ -46,38 +47,136 @@ class ReplayConfig:
                 "threads": self.threads}
 
 
+class TemporalPolicy:
+    """Decides, in every slot and for every row it drives, whether to send FS's semantic message.
+
+    ``decide`` sees only what the sender knows: the robot's own normalised
+    state and the ACK outcome of its previous slot (paper Sec. IV-B, the state
+    S_t = (Q_t, Q_dot_t, delta^c_{t-1})), and whether FS has anything to send.
+    """
+
+    name = "policy"
+
+    def reset(self, n_rows: int) -> None:  # pragma: no cover - interface
+        pass
+
+    def decide(self, obs: np.ndarray, has_message: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+        """``obs (k, 15)`` -> ``bool (k,)``: send in this slot."""
+        raise NotImplementedError
+
+
 @dataclass
-class _Rows:
-    variant: list[str]
-    seed: list[int]
-    seed_index: np.ndarray
-    wired: np.ndarray
-    is_fs: np.ndarray
+class RowSpec:
+    """One twin of a replay: which variant, under which channel seed."""
+
+    variant: str
+    seed: int
+    seed_index: int
+    kind: str
+    """'wired', 'wireless' or 'fs' (temporal policies ride on 'fs')."""
 
 
-def _rows(variants, seeds) -> _Rows:
-    v, s, si = [], [], []
+def make_rows(variants, seeds, policies) -> list[RowSpec]:
+    rows = []
     for var in variants:
+        kind = "fs" if var in policies else var
         # Wired has no channel: one row stands for every seed.
         for k, seed in enumerate(seeds[:1] if var == "wired" else seeds):
-            v.append(var)
-            s.append(int(seed))
-            si.append(k)
-    v_arr = np.array(v)
-    return _Rows(v, s, np.array(si), v_arr == "wired", v_arr == "fs")
+            rows.append(RowSpec(var, int(seed), k, kind))
+    return rows
+
+
+class ReplayEngine:
+    """The per-slot machinery shared by :func:`replay` and policy training.
+
+    Per slot: :meth:`features` gives what each row's sender would send (before
+    any temporal gating), then :meth:`advance` sends, draws the channel,
+    updates ACK state and twins, and returns per-row bytes, delivery and errors.
+    """
+
+    def __init__(self, traj: Trajectory, rows: list[RowSpec], seeds, cfg: ReplayConfig):
+        self.traj, self.rows, self.cfg = traj, rows, cfg
+        missing = traj.missing_for_fs()
+        if any(r.kind == "fs" for r in rows):
+            if missing:
+                raise ConfigError(f"FS needs {', '.join(missing)} topics, which this log lacks; run --variant wired,wireless")
+            if traj.task not in ("pick_place", "pick_toss", "push_pull"):
+                raise ConfigError("FS needs the task (pick_place, pick_toss or push_pull); this log does not say which")
+        self.joints_only = bool(missing)
+        self.full_bits = F.FEAT_Q if self.joints_only else F.FEAT_FULL
+        self.full_bytes = int(F.FEATURE_BYTES[self.full_bits])
+        self.n = traj.n_slots
+        self.dt = 1e-3
+        self.chan = simulate_channel(cfg.channel, self.n, seeds)  # (S, T)
+        self.thresholds = cfg.fs.resolved(traj.metadata)
+        self.tables = None
+        if any(r.kind == "fs" for r in rows):
+            self.tables = F.fs_tables(traj.task, F.fs_inputs(traj, self.dt), self.thresholds)
+        self.obj = object_from_metadata(traj.metadata if not self.joints_only else {})
+        R = len(rows)
+        self.R = R
+        self.twin = TwinBatch(R, traj.q[0], traj.dq[0], cfg.twin, self.obj, self.thresholds["rho1_n"], cfg.threads, self.dt)
+        self.q_rng, self.v_rng = error_scales()
+        lim = robot.arm_limits()
+        self.q_min, self.v_max = lim["q_min"], lim["v_max"]
+        n = self.n
+        self.closed = traj.gripper_closed if traj.gripper_closed is not None else np.zeros(n, dtype=bool)
+        self.fnorm = np.linalg.norm(traj.force, axis=1) if traj.force is not None else np.zeros(n)
+        self.ack_gripper = np.zeros(R, dtype=bool)  # the sender's copy of the twin's gripper state, kept by ACKs
+        self.last_delivered = np.ones(R, dtype=bool)  # delta^c_{t-1}: a packet went out and was decoded
+        kinds = np.array([r.kind for r in rows])
+        self.fs_rows = np.flatnonzero(kinds == "fs")
+        wired = kinds == "wired"
+        self.chan_rows = np.where(wired[:, None], True, self.chan[[r.seed_index for r in rows]])
+        self.have_obj = self.obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
+        self.fs_phase = np.zeros(R, dtype=np.int8)
+
+    def observation(self, t: int) -> np.ndarray:
+        """``(R, 15)``: min-max normalised joint angles and velocities, and delta^c_{t-1} (paper Sec. IV-B)."""
+        qn = (self.traj.q[t] - self.q_min) / self.q_rng
+        vn = (self.traj.dq[t] + self.v_max) / self.v_rng
+        base = np.concatenate([qn, vn])
+        return np.hstack([np.tile(base, (self.R, 1)), self.last_delivered[:, None].astype(float)])
+
+    def features(self, t: int) -> np.ndarray:
+        """Feature mask each row's sender would send in slot t (FS rows: Alg. 1-3 with the ACK'd gripper state)."""
+        feats = np.full(self.R, self.full_bits, dtype=np.int8)
+        if self.tables is not None and self.fs_rows.size:
+            mismatch = (self.ack_gripper[self.fs_rows] != self.closed[t]).astype(np.intp)
+            feats[self.fs_rows] = self.tables.features[mismatch, t]
+            self.fs_phase[self.fs_rows] = self.tables.phase[mismatch, t]
+        return feats
+
+    def advance(self, t: int, feats: np.ndarray):
+        """Send ``feats`` (0 = nothing) in slot t; returns ``(bytes, sent, delivered, e_q, e_dq, obj_err)`` per row."""
+        traj, twin = self.traj, self.twin
+        sent = feats != 0
+        delivered = sent & self.chan_rows[:, t]
+        nbytes = F.FEATURE_BYTES[feats]
+        got_g = delivered & ((feats & F.FEAT_G) != 0)
+        self.ack_gripper[got_g] = self.closed[t]
+        self.last_delivered = delivered
+        twin.receive(t * self.dt, delivered & ((feats & F.FEAT_Q) != 0), traj.q[t], got_g, bool(self.closed[t]),
+                     delivered & ((feats & F.FEAT_F) != 0), float(self.fnorm[t]))
+        twin.step(t * self.dt)
+        e_q = (np.abs(traj.q[t][:, None] - twin.q) / self.q_rng[:, None]).mean(axis=0)
+        e_dq = (np.abs(traj.dq[t][:, None] - twin.v) / self.v_rng[:, None]).mean(axis=0)
+        obj_err = np.linalg.norm(twin.obj_pos - traj.object_position[t], axis=1) if self.have_obj else None
+        return nbytes, sent, delivered, e_q, e_dq, obj_err
 
 
 def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: ReplayConfig = ReplayConfig(),
-           trace: bool = False, progress=None) -> dict:
+           trace: bool = False, progress=None, policies: dict[str, TemporalPolicy] | None = None) -> dict:
     """Replay ``traj`` through each variant under each channel seed.
 
     Args:
         traj: the log on the slot grid.
-        variants: any of ``wired``, ``wireless``, ``fs``.
+        variants: any of ``wired``, ``wireless``, ``fs``, or a name of ``policies``.
         seeds: channel seeds (one channel realisation each, shared by all variants).
         cfg: channel, FS and twin settings.
         trace: also return per-slot arrays (for plots and ``--trace-out``).
         progress: called as ``progress(done_slots, total_slots)``.
+        policies: temporal policies by variant name; each gates FS's messages.
 
     Returns:
         A dict with ``variants`` (per-variant summaries with ``per_seed`` lists),
@@ -86,40 +185,21 @@ def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: Rep
     Raises:
         ConfigError: an unknown variant, no seeds, or FS on a log without its inputs.
     """
+    policies = dict(policies or {})
     variants = tuple(dict.fromkeys(variants))
-    unknown = [v for v in variants if v not in VARIANTS]
+    unknown = [v for v in variants if v not in VARIANTS and v not in policies]
     if unknown:
-        raise ConfigError(f"unknown variant {unknown[0]!r}; variants: {', '.join(VARIANTS)}")
+        raise ConfigError(f"unknown variant {unknown[0]!r}; variants: {', '.join(VARIANTS + tuple(policies))}")
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ConfigError("no channel seeds given; give at least one")
-    missing = traj.missing_for_fs()
-    if "fs" in variants and missing:
-        raise ConfigError(f"FS needs {', '.join(missing)} topics, which this log lacks; run --variant wired,wireless")
-    if "fs" in variants and traj.task not in ("pick_place", "pick_toss", "push_pull"):
-        raise ConfigError("FS needs the task (pick_place, pick_toss or push_pull); this log does not say which")
-    joints_only = bool(missing)
-    full_bits = F.FEAT_Q if joints_only else F.FEAT_FULL
-    full_bytes = int(F.FEATURE_BYTES[full_bits])
-
-    rows = _rows(variants, seeds)
-    R = len(rows.variant)
-    n = traj.n_slots
-    dt = 1e-3
-    chan = simulate_channel(cfg.channel, n, seeds)  # (S, T)
-
-    thresholds = cfg.fs.resolved(traj.metadata)
-    tables = None
-    if "fs" in variants:
-        tables = F.fs_tables(traj.task, F.fs_inputs(traj, dt), thresholds)
-    obj = object_from_metadata(traj.metadata) if not joints_only else object_from_metadata({})
-    twin = TwinBatch(R, traj.q[0], traj.dq[0], cfg.twin, obj, thresholds["rho1_n"], cfg.threads, dt)
-
-    q_rng, v_rng = error_scales()
-    closed = traj.gripper_closed if traj.gripper_closed is not None else np.zeros(n, dtype=bool)
-    fnorm = np.linalg.norm(traj.force, axis=1) if traj.force is not None else np.zeros(n)
-    ack_gripper = np.zeros(R, dtype=bool)  # the sender's copy of the twin's gripper state, kept by ACKs
-    fs_rows = np.flatnonzero(rows.is_fs)
+    rows = make_rows(variants, seeds, policies)
+    eng = ReplayEngine(traj, rows, seeds, cfg)
+    R, n = eng.R, eng.n
+    row_variant = [r.variant for r in rows]
+    gated = {name: np.array([k for k, v in enumerate(row_variant) if v == name]) for name in variants if name in policies}
+    for name, idx in gated.items():
+        policies[name].reset(len(idx))
 
     sum_eq = np.zeros(R)
     sum_edq = np.zeros(R)
@@ -133,37 +213,31 @@ def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: Rep
         tr = {k: np.zeros((R, n), dtype=dt_) for k, dt_ in
               (("bytes", np.int16), ("features", np.int8), ("delivered", np.bool_), ("e_q", np.float64),
                ("e_dq", np.float64), ("fs_phase", np.int8))}
-    chan_rows = np.where(rows.wired[:, None], True, chan[rows.seed_index])  # (R, T)
-    have_obj = obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
+    fs_rows = eng.fs_rows
     report_every = max(1, n // 100)
+    anomaly = F.FS_PHASES.index("anomaly")
 
     for t in range(n):
-        feats = np.full(R, full_bits, dtype=np.int8)
-        if tables is not None and fs_rows.size:
-            mismatch = (ack_gripper[fs_rows] != closed[t]).astype(np.intp)
-            feats[fs_rows] = tables.features[mismatch, t]
-            ph = tables.phase[mismatch, t]
+        feats = eng.features(t)
+        if fs_rows.size:
+            ph = eng.fs_phase[fs_rows]
             fs_phase_hist[fs_rows, ph] += 1
-            anomalies[fs_rows] += ph == F.FS_PHASES.index("anomaly")
+            anomalies[fs_rows] += ph == anomaly
             if trace:
                 tr["fs_phase"][fs_rows, t] = ph
-        sent = feats != 0
-        delivered = sent & chan_rows[:, t]
-        nbytes = F.FEATURE_BYTES[feats]
+        if gated:
+            obs = eng.observation(t)
+            for name, idx in gated.items():
+                send = policies[name].decide(obs[idx], feats[idx] != 0)
+                feats[idx] = np.where(send, feats[idx], 0)
+        nbytes, sent, delivered, e_q, e_dq, obj_err = eng.advance(t, feats)
         bytes_sent += nbytes
         sent_count += sent
         deliv_count += delivered
-        got_g = delivered & ((feats & F.FEAT_G) != 0)
-        ack_gripper[got_g] = closed[t]
-        twin.receive(t * dt, delivered & ((feats & F.FEAT_Q) != 0), traj.q[t], got_g, bool(closed[t]),
-                     delivered & ((feats & F.FEAT_F) != 0), float(fnorm[t]))
-        twin.step(t * dt)
-        e_q = (np.abs(traj.q[t][:, None] - twin.q) / q_rng[:, None]).mean(axis=0)
-        e_dq = (np.abs(traj.dq[t][:, None] - twin.v) / v_rng[:, None]).mean(axis=0)
         sum_eq += e_q
         sum_edq += e_dq
-        if have_obj:
-            sum_obj += np.linalg.norm(twin.obj_pos - traj.object_position[t], axis=1)
+        if obj_err is not None:
+            sum_obj += obj_err
         if trace:
             tr["bytes"][:, t] = nbytes
             tr["features"][:, t] = feats
@@ -180,13 +254,13 @@ def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: Rep
         "mean_angle_error": sum_eq / n,
         "mean_velocity_error": sum_edq / n,
     }
-    if have_obj:
+    if eng.have_obj:
         per_row["mean_object_error_m"] = sum_obj / n
-    wireless_full = full_bytes * n
+    wireless_full = eng.full_bytes * n
     out_variants = {}
-    wl = {s: k for k, (v, s) in enumerate(zip(rows.variant, rows.seed)) if v == "wireless"}
+    wl = {r.seed: k for k, r in enumerate(rows) if r.variant == "wireless"}
     for var in variants:
-        idx = [k for k, v in enumerate(rows.variant) if v == var]
+        idx = [k for k, v in enumerate(row_variant) if v == var]
         per_seed = []
         for s in seeds:
             k = idx[0] if var == "wired" else idx[seeds.index(s)]
@@ -196,7 +270,7 @@ def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: Rep
                 w = wl[s]
                 rec["angle_error_increase_pct"] = 100.0 * (rec["mean_angle_error"] - per_row["mean_angle_error"][w])
                 rec["velocity_error_increase_pct"] = 100.0 * (rec["mean_velocity_error"] - per_row["mean_velocity_error"][w])
-            if var == "fs":
+            if rows[k].kind == "fs":
                 rec["fs_anomalies"] = int(anomalies[k])
             per_seed.append(rec)
         summary = {}
@@ -208,7 +282,7 @@ def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: Rep
             summary[f"{m}_ci95"] = stats["ci95"]
         summary["seeds"] = seeds
         summary["per_seed"] = per_seed
-        if var == "fs":
+        if rows[idx[0]].kind == "fs":
             hist = fs_phase_hist[idx].sum(axis=0)
             summary["fs_phase_share"] = {F.FS_PHASES[i]: float(hist[i]) / hist.sum() for i in range(len(hist)) if hist[i]}
         out_variants[var] = summary
@@ -216,29 +290,29 @@ def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: Rep
     result = {
         "log": traj.source.get("path"),
         "n_slots": n,
-        "duration_s": n * dt,
-        "joints_only": joints_only,
-        "message_bytes": full_bytes,
+        "duration_s": n * eng.dt,
+        "joints_only": eng.joints_only,
+        "message_bytes": eng.full_bytes,
         "variants": out_variants,
         "channel": {
             "analytic_loss_probability": cfg.channel.loss_probability(),
             "mean_snr_db": cfg.channel.mean_snr_db,
-            "measured_loss_rate": float(1 - chan.mean()),
-            "slots_drawn": int(chan.size),
+            "measured_loss_rate": float(1 - eng.chan.mean()),
+            "slots_drawn": int(eng.chan.size),
         },
         "fs": None,
-        "trajectory": {k: v for k, v in traj.source.items()},
+        "trajectory": dict(traj.source),
     }
-    if tables is not None:
-        fs_info = {"thresholds": thresholds}
+    if eng.tables is not None:
+        fs_info = {"thresholds": eng.thresholds}
         if traj.phase is not None:
             k0 = int(fs_rows[0])
-            sim_phase = _fs_phase_of_row(tables, closed, chan_rows[k0])
+            sim_phase = _fs_phase_of_row(eng.tables, eng.closed, eng.chan_rows[k0])
             fs_info["phase_accuracy"] = F.phase_accuracy(sim_phase, traj.phase, traj.phase_names)
-            fs_info["phase_accuracy_seed"] = rows.seed[k0]
+            fs_info["phase_accuracy_seed"] = rows[k0].seed
         result["fs"] = fs_info
     if trace:
-        result["trace"] = {"rows": {"variant": rows.variant, "seed": rows.seed}, **tr,
+        result["trace"] = {"rows": {"variant": row_variant, "seed": [r.seed for r in rows]}, **tr,
                            "t_s": (traj.t_ns - traj.t_ns[0]) / 1e9,
                            "log_phase": traj.phase_labels() if traj.phase is not None else None}
     return result

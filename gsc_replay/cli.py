@@ -207,6 +207,51 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
     click.echo(text)
 
 
+@main.command("train")
+@click.option("--task", required=True, type=click.Choice(list(TASKS)), help="Task whose episodes to learn on.")
+@click.option("--constraint", default="strict", show_default=True,
+              help="strict, relaxed, or ANGLE_PCT,VELOCITY_PCT (allowed increase over Wireless, in %).")
+@click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
+              show_default=True, help="Dataset directory with a manifest.json.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Run directory [default: runs/train/TASK_CONSTRAINT].")
+@click.option("--episodes", type=click.IntRange(min=1), default=None, help="Training episodes [default: 24].")
+@click.option("--parallel", type=click.IntRange(min=1), default=None, help="Twins per episode [default: 4].")
+@click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-5, the paper's].")
+@click.option("--lagrangian", type=click.Choice(["pid", "integral"]), default="pid", show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Training seed.")
+@click.option("--eval-seeds", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Held-out channel seeds for the evaluation.")
+@handle_errors
+def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagrangian, seed, eval_seeds) -> None:
+    """Train one PPDQN policy (Alg. PPDQN) on the dataset's training episodes and evaluate it on held-out ones."""
+    from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
+    from .training import run_train  # noqa: PLC0415
+
+    c = parse_constraint(constraint)
+    kw = {"lagrangian": lagrangian, "seed": seed}
+    for k, v in (("episodes", episodes), ("parallel", parallel), ("lr", lr)):
+        if v is not None:
+            kw[k] = v
+    cfg = PPDQNConfig(**kw)
+    out = out or Path("runs/train") / f"{task}_{c.name.replace(',', '_').replace('(', '').replace(')', '')}"
+
+    def show(rec):
+        click.echo(f"  episode {rec['episode'] + 1:3d}/{cfg.episodes}  eps {rec['epsilon']:.3f}  "
+                   f"lambda {rec['lambda1']:.3g}/{rec['lambda2']:.3g}  load -{rec['load_reduction_pct']:.1f}%  "
+                   f"increase {rec['angle_increase_pct']:.5f}/{rec['velocity_increase_pct']:.5f} %", err=True)
+
+    result = run_train(task, c, dataset_dir, out, cfg, eval_seeds=eval_seeds, progress=show)
+    click.echo(f"trained in {result['train_wall_s']:.1f} s on {', '.join(result['train_episodes'])}; "
+               f"evaluated on {', '.join(result['eval_episodes'])} x {eval_seeds} channel seeds")
+    for name, ev in result["evaluation"].items():
+        p = ev["fs_ppdqn"]
+        click.echo(f"  {name}: FS&PPDQN load reduction {p['load_reduction_pct']:.2f}% (FS {ev['fs']['load_reduction_pct']:.2f}%), "
+                   f"increase {p['angle_error_increase_pct']:.5f}/{p['velocity_error_increase_pct']:.5f} %, "
+                   f"constraint met on {p['constraint_met_fraction']:.0%} of seeds")
+    click.echo(f"wrote {out / 'policy.pt'}, {out / 'curves.json'}, {out / 'result.json'}")
+
+
 @main.group()
 def dataset() -> None:
     """Build or verify a dataset directory of recorded episodes."""

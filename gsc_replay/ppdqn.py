@@ -1,0 +1,410 @@
+"""PID-based primal-dual DQN (PPDQN), paper Sec. IV-B, Algorithm "PID-based primal-dual Deep Q-Network".
+
+A DQN at the robot decides in every slot whether to send FS's semantic
+message. State S_t = (Q_t, Q_dot_t, delta^c_{t-1}): the joint angles and
+velocities min-max normalised by the joint ranges, and whether the previous
+slot's packet was sent and decoded (15 inputs). Action: send or drop.
+Reward r_t = -L_t / L^th (L^th = 44 B). Cost C_t = lambda1 e_q + lambda2 e_dq.
+The Q target is r_t - C_t + gamma max_a Q_target(S_{t+1}, a). The multipliers
+are updated once per episode by a PID controller on the constraint violation
+(Eq. PID: Delta_j = e_bar_j - C_bar, I_j = max(I_{j-1} + Delta_j, 0),
+D_j = max(e_bar_j - e_bar_{j-1}, 0), lambda_j = max(Kp Delta + Ki I + Kd D, 0)),
+or, as an option, by the classical integral-only rule.
+
+Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
+
+- Errors enter the cost and the PID in units of the allowed increase:
+  e / Delta (Delta = 0.002 % or 0.005 % for the strict constraint). Our
+  twin's errors are ~1e-7 while the reward is ~1 per slot, so raw errors would
+  need multipliers of ~1e5; scaling the errors by 1/Delta is the same problem
+  with lambda scaled by Delta, and lets one set of gains serve every constraint.
+- The constraint per episode is the Wireless twin's average error under the
+  same channel realisation plus Delta (Sec. V-A "Baselines"); the replay runs
+  a Wireless twin beside each learning twin for it.
+- K_P, K_I, K_D are not given in the paper: defaults 1, 0.5, 0.5 (in units of
+  e / Delta).
+- N_theta (target copy period) is not given: 1000 gradient steps.
+- One gradient step every ``update_every`` = 4 slots on a mini-batch of
+  4 x 32 samples: the same samples per slot as one step of 32 per slot, but a
+  torch step on this CPU costs ~0.7 ms whatever the batch, so a step per slot
+  would cost 3.8 s per 5 200-slot episode (measured; benchmarks print it).
+- epsilon decays linearly from 0.99 to 0.001 over ``eps_decay_fraction`` of the
+  episodes, then stays.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, GscError
+from .features import BYTES_FULL
+
+STATE_DIM = 15
+STATE_LAYOUT = "q_norm[7],dq_norm[7],delta_c_prev[1]"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """Allowed increase of the average normalised errors over Wireless, in percent (paper Sec. V-A)."""
+
+    name: str
+    angle_pct: float
+    velocity_pct: float
+
+    def __post_init__(self) -> None:
+        if not (self.angle_pct > 0 and self.velocity_pct > 0 and math.isfinite(self.angle_pct)
+                and math.isfinite(self.velocity_pct)):
+            raise ConfigError(f"constraint {self.name!r}: increases must be positive numbers (percent)")
+
+    @property
+    def delta_q(self) -> float:
+        return self.angle_pct / 100.0
+
+    @property
+    def delta_dq(self) -> float:
+        return self.velocity_pct / 100.0
+
+
+CONSTRAINTS = {
+    "strict": Constraint("strict", 0.002, 0.005),
+    "relaxed": Constraint("relaxed", 0.02, 0.05),
+}
+
+
+def parse_constraint(text: str) -> Constraint:
+    """``strict``, ``relaxed`` or ``ANGLE_PCT,VELOCITY_PCT`` (e.g. ``0.01,0.02``)."""
+    if text in CONSTRAINTS:
+        return CONSTRAINTS[text]
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(
+            f"constraint {text!r} is not 'strict', 'relaxed' or two numbers 'ANGLE_PCT,VELOCITY_PCT' (e.g. 0.01,0.02)"
+        ) from None
+    return Constraint(f"custom({a:g},{b:g})", a, b)
+
+
+@dataclass(frozen=True)
+class PPDQNConfig:
+    """Hyperparameters; defaults from the paper's Table "Channel parameters and hyperparameters" where it gives them."""
+
+    hidden: tuple[int, ...] = (128, 128)
+    """Two hidden layers of 128 ReLU units (Sec. "Runtime Evaluation")."""
+    memory: int = 40_000
+    """Replay memory size D."""
+    batch_size: int = 32
+    """Mini-batch size (per slot; see update_every)."""
+    gamma: float = 0.9
+    """Discount gamma."""
+    lr: float = 1e-5
+    """RMSProp learning rate."""
+    eps_start: float = 0.99
+    eps_end: float = 0.001
+    eps_decay_fraction: float = 0.6
+    """Share of the episodes over which epsilon falls linearly from eps_start to eps_end."""
+    target_period: int = 1000
+    """N_theta: gradient steps between copies into the target network (not given by the paper)."""
+    update_every: int = 4
+    """Slots between gradient steps, each on update_every x batch_size samples (see the module docstring)."""
+    episodes: int = 24
+    """Training episodes (each runs ``parallel`` twins under different channel seeds)."""
+    parallel: int = 4
+    """Twins trained side by side in one episode."""
+    lagrangian: str = "pid"
+    """'pid' (Eq. PID) or 'integral' (the classical rule)."""
+    kp: float = 1.0
+    ki: float = 0.5
+    kd: float = 0.5
+    lambda_init: float = 0.0
+    normalise_objective: bool = True
+    """Scale r - C by 1 / (1 + lambda1 + lambda2), as PID-Lagrangian methods do (Stooke et al., 2020), so that
+    the Q targets keep one scale while the multipliers grow; the paper does not say."""
+    seed: int = 0
+    """Seeds the network initialisation, exploration and replay sampling."""
+
+    def __post_init__(self) -> None:
+        if self.lagrangian not in ("pid", "integral"):
+            raise ConfigError(f"lagrangian must be 'pid' or 'integral', got {self.lagrangian!r}")
+        for name in ("memory", "batch_size", "target_period", "update_every", "episodes", "parallel"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"PPDQN {name} must be >= 1")
+        if not (0 < self.gamma < 1 and self.lr > 0 and 0 <= self.eps_end <= self.eps_start <= 1):
+            raise ConfigError("PPDQN needs 0 < gamma < 1, lr > 0 and 0 <= eps_end <= eps_start <= 1")
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+def epsilon(cfg: PPDQNConfig, episode: int) -> float:
+    """Exploration rate of an episode (0-based): linear from eps_start to eps_end, then flat."""
+    span = max(1, int(round(cfg.eps_decay_fraction * cfg.episodes)) - 1)
+    frac = min(1.0, episode / span)
+    return cfg.eps_start + (cfg.eps_end - cfg.eps_start) * frac
+
+
+class PIDLagrangian:
+    """Two multipliers (angle, velocity) updated once per episode (Eq. PID or the classical rule)."""
+
+    def __init__(self, cfg: PPDQNConfig):
+        self.cfg = cfg
+        self.lam = np.full(2, float(cfg.lambda_init))
+        self.integral = np.zeros(2)
+        self.prev_error: np.ndarray | None = None
+
+    def update(self, mean_error: np.ndarray, bound: np.ndarray) -> np.ndarray:
+        """One episode's average errors and constraint bounds (same units) -> new lambdas."""
+        e = np.asarray(mean_error, float)
+        c = np.asarray(bound, float)
+        delta = e - c
+        if self.cfg.lagrangian == "integral":
+            self.lam = np.maximum(self.lam + delta, 0.0)
+        else:
+            self.integral = np.maximum(self.integral + delta, 0.0)
+            deriv = np.maximum(e - self.prev_error, 0.0) if self.prev_error is not None else np.zeros(2)
+            self.lam = np.maximum(self.cfg.kp * delta + self.cfg.ki * self.integral + self.cfg.kd * deriv, 0.0)
+        self.prev_error = e
+        return self.lam.copy()
+
+
+class ReplayMemory:
+    """Ring buffer of transitions (s, a, r - C, s')."""
+
+    def __init__(self, size: int, rng: np.random.Generator):
+        self.s = np.zeros((size, STATE_DIM), np.float32)
+        self.s2 = np.zeros((size, STATE_DIM), np.float32)
+        self.a = np.zeros(size, np.int64)
+        self.r = np.zeros(size, np.float32)
+        self.size, self.n, self.pos, self.rng = size, 0, 0, rng
+
+    def add(self, s, a, r, s2) -> None:
+        k = len(a)
+        idx = (self.pos + np.arange(k)) % self.size
+        self.s[idx], self.a[idx], self.r[idx], self.s2[idx] = s, a, r, s2
+        self.pos = int((self.pos + k) % self.size)
+        self.n = min(self.size, self.n + k)
+
+    def sample(self, k: int):
+        idx = self.rng.integers(0, self.n, k)
+        return self.s[idx], self.a[idx], self.r[idx], self.s2[idx]
+
+
+def make_network(cfg: PPDQNConfig):
+    import torch  # noqa: PLC0415
+
+    layers, width = [], STATE_DIM
+    for h in cfg.hidden:
+        layers += [torch.nn.Linear(width, h), torch.nn.ReLU()]
+        width = h
+    layers.append(torch.nn.Linear(width, 2))
+    return torch.nn.Sequential(*layers)
+
+
+def td_targets(r, s2, gamma: float, target_net):
+    """r + gamma max_a Q_target(s', a) (the cost is already in r), for a batch."""
+    import torch  # noqa: PLC0415
+
+    with torch.no_grad():
+        return r + gamma * target_net(s2).max(dim=1).values
+
+
+class DQNPolicy:
+    """The greedy policy of a trained network, as a temporal policy of the replay engine."""
+
+    name = "ppdqn"
+
+    def __init__(self, net, epsilon: float = 0.0, rng: np.random.Generator | None = None):
+        import torch  # noqa: PLC0415
+
+        self.torch = torch
+        self.net = net
+        self.epsilon = epsilon
+        self.rng = rng or np.random.default_rng(0)
+        self.last_obs = None
+        self.last_action = None
+
+    def reset(self, n_rows: int) -> None:
+        pass
+
+    def decide(self, obs: np.ndarray, has_message: np.ndarray) -> np.ndarray:
+        with self.torch.no_grad():
+            q = self.net(self.torch.as_tensor(obs, dtype=self.torch.float32)).numpy()
+        action = q.argmax(axis=1)
+        if self.epsilon > 0:
+            explore = self.rng.random(len(action)) < self.epsilon
+            action = np.where(explore, self.rng.integers(0, 2, len(action)), action)
+        self.last_obs, self.last_action = obs, action
+        return action == 1
+
+
+@dataclass
+class TrainResult:
+    net: object
+    curves: list[dict] = field(default_factory=list)
+    lambdas: np.ndarray | None = None
+
+
+def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), replay_cfg=None,
+          channel_seeds=None, progress=None) -> TrainResult:
+    """Train a PPDQN policy on training episodes under training channel seeds.
+
+    Args:
+        trajs: training trajectories (cycled through, one per episode).
+        constraint: the allowed error increase over Wireless.
+        cfg: hyperparameters.
+        replay_cfg: channel, FS and twin settings (:class:`gsc_replay.replay.ReplayConfig`).
+        channel_seeds: iterator of channel seeds for training (must not overlap evaluation seeds).
+        progress: called with each episode's curve record.
+
+    Returns:
+        The trained network and per-episode curves (lambda1, lambda2, cumulative load, average errors, return).
+    """
+    import torch  # noqa: PLC0415
+
+    from .replay import ReplayConfig, ReplayEngine, RowSpec  # noqa: PLC0415
+
+    if not trajs:
+        raise GscError("no training episodes")
+    replay_cfg = replay_cfg or ReplayConfig()
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng([cfg.seed, 0xD9])
+    net, target = make_network(cfg), make_network(cfg)
+    target.load_state_dict(net.state_dict())
+    opt = torch.optim.RMSprop(net.parameters(), lr=cfg.lr)
+    memory = ReplayMemory(cfg.memory, rng)
+    pid = PIDLagrangian(cfg)
+    scale = np.array([constraint.delta_q, constraint.delta_dq])
+    seeds_iter = iter(channel_seeds) if channel_seeds is not None else iter(range(10_000, 10**9))
+    steps = 0
+    result = TrainResult(net)
+    P = cfg.parallel
+    for ep in range(cfg.episodes):
+        traj = trajs[ep % len(trajs)]
+        seeds = [next(seeds_iter) for _ in range(P)]
+        rows = [RowSpec("ppdqn", s, k, "fs") for k, s in enumerate(seeds)] + [
+            RowSpec("wireless", s, k, "wireless") for k, s in enumerate(seeds)]
+        eng = ReplayEngine(traj, rows, seeds, replay_cfg)
+        eps = epsilon(cfg, ep)
+        policy = DQNPolicy(net, eps, rng)
+        lam = pid.lam.copy()
+        norm = 1.0 / (1.0 + lam.sum()) if cfg.normalise_objective else 1.0
+        sum_e = np.zeros((2 * P, 2))
+        load = np.zeros(P)
+        ret = np.zeros(P)
+        obs = eng.observation(0)[:P].astype(np.float32)
+        for t in range(eng.n):
+            feats = eng.features(t)
+            send = policy.decide(obs, feats[:P] != 0)
+            action = policy.last_action
+            feats[:P] = np.where(send, feats[:P], 0)
+            nbytes, _, _, e_q, e_dq, _ = eng.advance(t, feats)
+            sum_e[:, 0] += e_q
+            sum_e[:, 1] += e_dq
+            reward = -nbytes[:P] / BYTES_FULL
+            cost = lam[0] * e_q[:P] / scale[0] + lam[1] * e_dq[:P] / scale[1]
+            load += nbytes[:P]
+            ret += reward - cost
+            nxt = eng.observation(min(t + 1, eng.n - 1))[:P].astype(np.float32)
+            memory.add(obs, action, ((reward - cost) * norm).astype(np.float32), nxt)
+            obs = nxt
+            if t % cfg.update_every == 0 and memory.n >= cfg.batch_size * cfg.update_every:
+                s, a, r, s2 = (torch.as_tensor(x) for x in memory.sample(cfg.batch_size * cfg.update_every))
+                y = td_targets(r, s2, cfg.gamma, target)
+                q = net(s).gather(1, a[:, None]).squeeze(1)
+                loss = torch.nn.functional.mse_loss(q, y)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                steps += 1
+                if steps % cfg.target_period == 0:
+                    target.load_state_dict(net.state_dict())
+        mean_e = sum_e / eng.n  # (2P, 2)
+        learn, wl = mean_e[:P], mean_e[P:]
+        bound = (wl + scale) / scale  # constraint in units of Delta
+        avg = (learn / scale).mean(axis=0)
+        lam_new = pid.update(avg, bound.mean(axis=0))
+        rec = {
+            "episode": ep,
+            "epsilon": eps,
+            "lambda1": float(lam[0]),
+            "lambda2": float(lam[1]),
+            "lambda1_next": float(lam_new[0]),
+            "lambda2_next": float(lam_new[1]),
+            "cumulative_load_bytes": float(load.mean()),
+            "load_reduction_pct": float(100 * (1 - load.mean() / (BYTES_FULL * eng.n))),
+            "mean_angle_error": float(learn[:, 0].mean()),
+            "mean_velocity_error": float(learn[:, 1].mean()),
+            "angle_increase_pct": float(100 * (learn[:, 0] - wl[:, 0]).mean()),
+            "velocity_increase_pct": float(100 * (learn[:, 1] - wl[:, 1]).mean()),
+            "return": float(ret.mean()),
+            "gradient_steps": steps,
+            "log": traj.source.get("path"),
+            "channel_seeds": seeds,
+        }
+        result.curves.append(rec)
+        if progress is not None:
+            progress(rec)
+    result.lambdas = pid.lam.copy()
+    return result
+
+
+def save_checkpoint(path: str | Path, net, meta: dict) -> None:
+    """State dict to ``path`` and a JSON sidecar ``path.json`` (task, state layout, config, constraint, ...)."""
+    import io  # noqa: PLC0415
+
+    import torch  # noqa: PLC0415
+
+    from .fsutil import atomic_write  # noqa: PLC0415
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(net.state_dict(), buf)
+    atomic_write(path, lambda f: f.write(buf.getvalue()))
+    side = {"checkpoint_version": CHECKPOINT_VERSION, "state_layout": STATE_LAYOUT, "state_dim": STATE_DIM, **meta}
+    atomic_write(path.with_suffix(path.suffix + ".json"), lambda f: f.write(json.dumps(side, indent=2) + "\n"),
+                 binary=False)
+
+
+def load_checkpoint(path: str | Path, task: str | None = None):
+    """Load a checkpoint (``torch.load(weights_only=True)``); refuse another task or state layout.
+
+    Returns:
+        ``(net, sidecar)``.
+
+    Raises:
+        GscError: missing, corrupt or mismatched checkpoint.
+    """
+    import torch  # noqa: PLC0415
+
+    path = Path(path)
+    side_path = path.with_suffix(path.suffix + ".json")
+    if not path.exists() or not side_path.exists():
+        raise GscError(f"checkpoint {path} or its sidecar {side_path.name} is missing")
+    try:
+        side = json.loads(side_path.read_text())
+    except json.JSONDecodeError:
+        raise GscError(f"checkpoint sidecar {side_path} is not valid JSON") from None
+    if side.get("checkpoint_version") != CHECKPOINT_VERSION or side.get("state_layout") != STATE_LAYOUT:
+        raise GscError(f"checkpoint {path.name} has state layout {side.get('state_layout')!r}; "
+                       f"this gsc-replay uses {STATE_LAYOUT!r}")
+    if task is not None and side.get("task") != task:
+        raise GscError(f"checkpoint {path.name} was trained on task {side.get('task')!r}, not {task!r}")
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many types for a damaged file
+        raise GscError(f"checkpoint {path} cannot be read ({type(exc).__name__}); train it again") from None
+    cfg = PPDQNConfig(hidden=tuple(side.get("config", {}).get("hidden", (128, 128))))
+    net = make_network(cfg)
+    try:
+        net.load_state_dict(state)
+    except Exception as exc:  # noqa: BLE001
+        raise GscError(f"checkpoint {path} does not fit the network ({exc})") from None
+    return net, side

@@ -1,0 +1,90 @@
+"""``gsc-replay train``: train one PPDQN policy on a dataset's training episodes and evaluate it on held-out ones.
+
+Training and evaluation use disjoint channel seeds (training from 10 000 up,
+evaluation from 0 up) and, where the dataset has several episodes of the task,
+disjoint episodes (the first ``train_fraction`` of its seeds train, the rest
+evaluate). Everything the run depends on is written beside its results.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import GscError
+from .fsutil import atomic_write
+from .logs.dataset import load_manifest
+from .ppdqn import Constraint, DQNPolicy, PPDQNConfig, save_checkpoint, train
+from .provenance import git_revision, package_versions
+from .replay import ReplayConfig, replay
+from .trajectory import load_trajectory
+
+TRAIN_SEED_BASE = 10_000
+
+
+def split_episodes(dataset: Path, task: str, train_fraction: float = 0.6) -> tuple[list[Path], list[Path]]:
+    """Training and evaluation episode files of ``task`` in a dataset (disjoint where there are two or more)."""
+    eps = sorted((e for e in load_manifest(dataset)["episodes"] if e["task"] == task), key=lambda e: e["seed"])
+    if not eps:
+        raise GscError(f"dataset {dataset} has no episodes of task {task!r}")
+    files = [dataset / e["file"] for e in eps]
+    if len(files) == 1:
+        return files, files
+    k = min(len(files) - 1, max(1, int(round(train_fraction * len(files)))))
+    return files[:k], files[k:]
+
+
+def constraint_met(rec: dict, c: Constraint) -> bool:
+    return rec["angle_error_increase_pct"] <= c.angle_pct and rec["velocity_error_increase_pct"] <= c.velocity_pct
+
+
+def evaluate(net, eval_files, constraint: Constraint, eval_seeds, replay_cfg: ReplayConfig) -> dict:
+    """Replay the held-out episodes with the greedy policy beside Wireless and FS."""
+    per_episode = {}
+    for f in eval_files:
+        traj = load_trajectory(f)
+        r = replay(traj, ("wireless", "fs", "fs_ppdqn"), eval_seeds, replay_cfg, policies={"fs_ppdqn": DQNPolicy(net)})
+        v = r["variants"]["fs_ppdqn"]
+        met = [constraint_met(rec, constraint) for rec in v["per_seed"]]
+        v["constraint_met_fraction"] = float(np.mean(met))
+        per_episode[f.name] = {k: r["variants"][k] for k in ("wireless", "fs", "fs_ppdqn")}
+    return per_episode
+
+
+def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: PPDQNConfig,
+              replay_cfg: ReplayConfig = ReplayConfig(), eval_seeds: int = 10, progress=None) -> dict:
+    """Train, evaluate, and write ``policy.pt`` (+ ``.json`` sidecar), ``curves.json`` and ``result.json`` in ``out``."""
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(1)
+    train_files, eval_files = split_episodes(dataset, task)
+    trajs = [load_trajectory(f) for f in train_files]
+    t0 = time.perf_counter()
+    res = train(trajs, constraint, cfg, replay_cfg, channel_seeds=range(TRAIN_SEED_BASE, 10**9), progress=progress)
+    train_s = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "task": task,
+        "constraint": {"name": constraint.name, "angle_pct": constraint.angle_pct, "velocity_pct": constraint.velocity_pct},
+        "config": cfg.as_dict(),
+        "replay_config": replay_cfg.as_dict(),
+        "train_episodes": [f.name for f in train_files],
+        "train_channel_seeds": f"{TRAIN_SEED_BASE}..{TRAIN_SEED_BASE + cfg.episodes * cfg.parallel - 1}",
+        "final_lambdas": [float(x) for x in res.lambdas],
+        "gsc_replay": __version__,
+        "git_revision": git_revision(),
+        "packages": package_versions(),
+    }
+    save_checkpoint(out / "policy.pt", res.net, meta)
+    atomic_write(out / "curves.json", lambda f: f.write(json.dumps(res.curves, indent=2) + "\n"), binary=False)
+    t1 = time.perf_counter()
+    evaluation = evaluate(res.net, eval_files, constraint, list(range(eval_seeds)), replay_cfg)
+    result = {**meta, "eval_episodes": [f.name for f in eval_files], "eval_channel_seeds": list(range(eval_seeds)),
+              "disjoint_episodes": set(train_files).isdisjoint(eval_files),
+              "train_wall_s": train_s, "eval_wall_s": time.perf_counter() - t1, "evaluation": evaluation}
+    atomic_write(out / "result.json", lambda f: f.write(json.dumps(result, indent=2, default=float) + "\n"), binary=False)
+    return result

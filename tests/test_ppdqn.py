@@ -1,0 +1,143 @@
+"""PPDQN parts against hand-computed values, checkpoints, and a tiny training run."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gsc_replay import ppdqn as P
+from gsc_replay.errors import ConfigError, GscError
+from gsc_replay.trajectory import load_trajectory
+from tests.conftest import DEFAULT_DATASET
+
+
+def test_pid_update_by_hand():
+    pid = P.PIDLagrangian(P.PPDQNConfig(kp=2.0, ki=0.5, kd=1.0))
+    # episode 1: errors 3, 1 against bound 2, 2 -> Delta (1, -1), I (1, 0), D 0 (no previous)
+    assert np.allclose(pid.update([3.0, 1.0], [2.0, 2.0]), [2 * 1 + 0.5 * 1, 0.0])
+    # episode 2: errors 4, 3 -> Delta (2, 1), I (3, 1), D (1, 2) -> 2*2+0.5*3+1*1, 2*1+0.5*1+1*2
+    assert np.allclose(pid.update([4.0, 3.0], [2.0, 2.0]), [6.5, 4.5])
+    # episode 3: errors 1, 1 -> Delta (-1, -1), I (2, 0), D (0, 0) -> max(-2 + 1, 0), max(-2 + 0, 0)
+    assert np.allclose(pid.update([1.0, 1.0], [2.0, 2.0]), [0.0, 0.0])
+    assert np.allclose(pid.integral, [2.0, 0.0])
+
+
+def test_integral_lagrangian_by_hand():
+    pid = P.PIDLagrangian(P.PPDQNConfig(lagrangian="integral", lambda_init=1.0))
+    assert np.allclose(pid.update([3.0, 0.5], [2.0, 2.0]), [2.0, 0.0])
+    assert np.allclose(pid.update([2.5, 4.0], [2.0, 2.0]), [2.5, 2.0])
+
+
+def test_epsilon_schedule():
+    cfg = P.PPDQNConfig(episodes=11, eps_decay_fraction=1.0)
+    eps = [P.epsilon(cfg, j) for j in range(11)]
+    assert eps[0] == 0.99 and eps[-1] == pytest.approx(0.001)
+    assert np.allclose(np.diff(eps), (0.001 - 0.99) / 10)
+    cfg = P.PPDQNConfig(episodes=10, eps_decay_fraction=0.5)
+    assert P.epsilon(cfg, 4) == pytest.approx(0.001) and P.epsilon(cfg, 9) == pytest.approx(0.001)
+
+
+def test_td_target():
+    net = torch.nn.Linear(P.STATE_DIM, 2)
+    with torch.no_grad():
+        net.weight.zero_()
+        net.bias.copy_(torch.tensor([1.0, 3.0]))
+    r = torch.tensor([-1.0, 0.0])
+    y = P.td_targets(r, torch.zeros(2, P.STATE_DIM), 0.9, net)
+    assert torch.allclose(y, torch.tensor([-1.0 + 0.9 * 3.0, 0.9 * 3.0]))
+
+
+def test_network_matches_the_paper_layout():
+    net = P.make_network(P.PPDQNConfig())
+    shapes = [tuple(p.shape) for p in net.parameters()]
+    assert shapes == [(128, 15), (128,), (128, 128), (128,), (2, 128), (2,)]
+
+
+def test_replay_memory_ring():
+    m = P.ReplayMemory(5, np.random.default_rng(0))
+    for k in range(3):
+        m.add(np.full((3, 15), k), np.array([k, k, k]), np.full(3, float(k)), np.full((3, 15), k))
+    assert m.n == 5 and m.pos == 4
+    assert m.a.tolist() == [1, 2, 2, 2, 1]  # slots 0-2 <- 0, then 3, 4, 0 <- 1, then 1-3 <- 2
+    s, a, r, s2 = m.sample(50)
+    assert set(a.tolist()) <= {1, 2} and np.all(r == a)
+
+
+def test_constraints():
+    assert P.parse_constraint("strict").delta_q == pytest.approx(2e-5)
+    assert P.parse_constraint("relaxed").delta_dq == pytest.approx(5e-4)
+    c = P.parse_constraint("0.01,0.03")
+    assert (c.angle_pct, c.velocity_pct) == (0.01, 0.03)
+    for bad in ("loose", "1", "a,b", "-1,2", "0,1"):
+        with pytest.raises(ConfigError):
+            P.parse_constraint(bad)
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    net = P.make_network(P.PPDQNConfig())
+    P.save_checkpoint(tmp_path / "p.pt", net, {"task": "pick_place", "config": P.PPDQNConfig().as_dict()})
+    back, side = P.load_checkpoint(tmp_path / "p.pt", task="pick_place")
+    x = torch.randn(4, 15)
+    assert torch.equal(back(x), net(x)) and side["state_layout"] == P.STATE_LAYOUT
+    with pytest.raises(GscError, match="trained on task 'pick_place', not 'push_pull'"):
+        P.load_checkpoint(tmp_path / "p.pt", task="push_pull")
+    side_path = tmp_path / "p.pt.json"
+    meta = json.loads(side_path.read_text())
+    side_path.write_text(json.dumps({**meta, "state_layout": "q[7]"}))
+    with pytest.raises(GscError, match="state layout 'q\\[7\\]'"):
+        P.load_checkpoint(tmp_path / "p.pt")
+    side_path.write_text(json.dumps(meta))
+    (tmp_path / "p.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(GscError, match="cannot be read"):
+        P.load_checkpoint(tmp_path / "p.pt")
+    with pytest.raises(GscError, match="missing"):
+        P.load_checkpoint(tmp_path / "none.pt")
+
+
+def test_tiny_training_run_records_curves():
+    tr = load_trajectory(DEFAULT_DATASET / "pick_place_seed0.mcap")
+    short = dataclasses.replace(tr, t_ns=tr.t_ns[:400], q=tr.q[:400], dq=tr.dq[:400], tau=None,
+                                gripper_width=tr.gripper_width[:400], gripper_closed=tr.gripper_closed[:400],
+                                force=tr.force[:400], object_position=tr.object_position[:400], phase=tr.phase[:400])
+    cfg = P.PPDQNConfig(episodes=3, parallel=2, memory=1000)
+    res = P.train([short], P.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200)))
+    assert [c["episode"] for c in res.curves] == [0, 1, 2]
+    assert res.curves[0]["epsilon"] == 0.99 and res.curves[0]["lambda1"] == 0.0
+    assert res.curves[1]["lambda2"] == res.curves[0]["lambda2_next"]
+    assert all(c["gradient_steps"] > 0 for c in res.curves[1:])
+    assert res.curves[0]["channel_seeds"] == [100, 101] and res.curves[2]["channel_seeds"] == [104, 105]
+    again = P.train([short], P.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200)))
+    assert [c["return"] for c in again.curves] == [c["return"] for c in res.curves]  # one seed fixes everything
+
+
+def test_bad_config():
+    with pytest.raises(ConfigError, match="lagrangian"):
+        P.PPDQNConfig(lagrangian="fuzzy")
+    with pytest.raises(ConfigError, match="episodes"):
+        P.PPDQNConfig(episodes=0)
+
+
+def test_train_command_writes_a_run(tmp_path):
+    from click.testing import CliRunner
+
+    from gsc_replay.cli import main
+
+    out = tmp_path / "run"
+    r = CliRunner().invoke(main, ["train", "--task", "push_pull", "--episodes", "1", "--parallel", "1",
+                                  "--eval-seeds", "1", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    result = json.loads((out / "result.json").read_text())
+    assert result["disjoint_episodes"] and result["train_episodes"] == ["push_pull_seed0.mcap", "push_pull_seed1.mcap",
+                                                                         "push_pull_seed2.mcap"]
+    assert result["eval_episodes"] == ["push_pull_seed3.mcap", "push_pull_seed4.mcap"]
+    ev = result["evaluation"]["push_pull_seed3.mcap"]["fs_ppdqn"]
+    assert 0.0 <= ev["constraint_met_fraction"] <= 1.0 and "per_seed" in ev
+    assert len(json.loads((out / "curves.json").read_text())) == 1
+    net, side = P.load_checkpoint(out / "policy.pt", task="push_pull")
+    assert side["constraint"]["name"] == "strict" and side["train_channel_seeds"].startswith("10000")
+    bad = CliRunner().invoke(main, ["train", "--task", "push_pull", "--constraint", "tight"])
+    assert bad.exit_code == 1 and "constraint 'tight' is not" in bad.output

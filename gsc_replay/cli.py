@@ -215,9 +215,9 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
               show_default=True, help="Dataset directory with a manifest.json.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Run directory [default: runs/train/TASK_CONSTRAINT].")
-@click.option("--episodes", type=click.IntRange(min=1), default=None, help="Training episodes [default: 24].")
+@click.option("--episodes", type=click.IntRange(min=1), default=None, help="Training episodes [default: 20].")
 @click.option("--parallel", type=click.IntRange(min=1), default=None, help="Twins per episode [default: 4].")
-@click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-5, the paper's].")
+@click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-4; the paper's is 1e-5].")
 @click.option("--lagrangian", type=click.Choice(["pid", "integral"]), default="pid", show_default=True)
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Training seed.")
 @click.option("--eval-seeds", type=click.IntRange(min=1), default=10, show_default=True,
@@ -250,6 +250,43 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
                    f"increase {p['angle_error_increase_pct']:.5f}/{p['velocity_error_increase_pct']:.5f} %, "
                    f"constraint met on {p['constraint_met_fraction']:.0%} of seeds")
     click.echo(f"wrote {out / 'policy.pt'}, {out / 'curves.json'}, {out / 'result.json'}")
+
+
+@main.command()
+@click.option("--constraints", default="strict,relaxed", show_default=True,
+              help="Comma-separated: strict, relaxed, or ANGLE_PCT:VELOCITY_PCT pairs.")
+@click.option("--tasks", default=",".join(TASKS), show_default=True, help="Comma-separated tasks.")
+@click.option("--eval-seeds", type=click.IntRange(min=1), default=20, show_default=True,
+              help="Held-out channel seeds per evaluation episode.")
+@click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
+              show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/sweep"), show_default=True,
+              help="Run directory (a re-run reuses its finished stages).")
+@click.option("--episodes", type=click.IntRange(min=1), default=None, help="Training episodes per policy [default: 20].")
+@click.option("--parallel", type=click.IntRange(min=1), default=None, help="Twins per training episode [default: 4].")
+@click.option("--max-slots", type=click.IntRange(min=10), default=None,
+              help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
+@handle_errors
+def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, max_slots) -> None:
+    """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
+    from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
+    from .sweep import SweepConfig, run_sweep  # noqa: PLC0415
+
+    task_list = tuple(t.strip() for t in tasks.split(",") if t.strip())
+    for t in task_list:
+        if t not in TASKS:
+            raise GscError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
+    cons = tuple(parse_constraint(c.strip().replace(":", ",")) for c in constraints.split(",") if c.strip())
+    if not cons:
+        raise GscError("no constraint given; use strict, relaxed or ANGLE_PCT:VELOCITY_PCT")
+    kw = {k: v for k, v in (("episodes", episodes), ("parallel", parallel)) if v is not None}
+    cfg = SweepConfig(task_list, cons, dataset_dir, eval_seeds, PPDQNConfig(**kw), max_slots=max_slots)
+    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
+    from .sweep import tables  # noqa: PLC0415
+
+    click.echo(tables(results)[0])
+    click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
+               f"({results['wall_s']['total (this invocation)']:.0f} s)")
 
 
 @main.group()

@@ -21,7 +21,7 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
 - The constraint per episode is the Wireless twin's average error under the
   same channel realisation plus Delta (Sec. V-A "Baselines"); the replay runs
   a Wireless twin beside each learning twin for it.
-- K_P, K_I, K_D are not given in the paper: defaults 1, 0.5, 0.5 (in units of
+- K_P, K_I, K_D are not given in the paper: defaults 0.2, 0.1, 0.1 (in units of
   e / Delta).
 - N_theta (target copy period) is not given: 1000 gradient steps.
 - One gradient step every ``update_every`` = 4 slots on a mini-batch of
@@ -102,8 +102,11 @@ class PPDQNConfig:
     """Mini-batch size (per slot; see update_every)."""
     gamma: float = 0.9
     """Discount gamma."""
-    lr: float = 1e-5
-    """RMSProp learning rate."""
+    lr: float = 1e-4
+    """RMSProp learning rate. The paper's 1e-5 learns nothing within the 2-minute budget: measured on
+    pick_place (strict, 20 episodes x 4 twins, gains below), the greedy policy ends at FS alone (42.5 %
+    load reduction, lambda2 = 21) with 1e-5, and at 60.3 % with the constraint met on every held-out
+    seed with 1e-4 (``gsc-replay train --task pick_place --lr 1e-5`` shows the former)."""
     eps_start: float = 0.99
     eps_end: float = 0.001
     eps_decay_fraction: float = 0.6
@@ -112,15 +115,18 @@ class PPDQNConfig:
     """N_theta: gradient steps between copies into the target network (not given by the paper)."""
     update_every: int = 4
     """Slots between gradient steps, each on update_every x batch_size samples (see the module docstring)."""
-    episodes: int = 24
-    """Training episodes (each runs ``parallel`` twins under different channel seeds)."""
+    episodes: int = 20
+    """Training episodes (each runs ``parallel`` twins under different channel seeds); 20 x 4 fits the
+    2-minute training budget on this 2-core machine (about 90 s)."""
     parallel: int = 4
     """Twins trained side by side in one episode."""
     lagrangian: str = "pid"
     """'pid' (Eq. PID) or 'integral' (the classical rule)."""
-    kp: float = 1.0
-    ki: float = 0.5
-    kd: float = 0.5
+    kp: float = 0.2
+    ki: float = 0.1
+    kd: float = 0.1
+    """PID gains (errors in units of the allowed increase). Not given by the paper; with 1, 0.5, 0.5 the
+    multipliers overshoot to ~5 after one exploratory episode and the policy falls back to sending all."""
     lambda_init: float = 0.0
     normalise_objective: bool = True
     """Scale r - C by 1 / (1 + lambda1 + lambda2), as PID-Lagrangian methods do (Stooke et al., 2020), so that

@@ -92,6 +92,15 @@ class Trajectory:
         need = {"contact force": self.force, "gripper state": self.gripper_closed, "gripper width": self.gripper_width}
         return [k for k, v in need.items() if v is None]
 
+    def head(self, n: int | None) -> "Trajectory":
+        """The first ``n`` slots (the whole trajectory for None): for quick runs and smoke tests."""
+        if n is None or n >= self.n_slots:
+            return self
+        cut = {k: (getattr(self, k)[:n] if getattr(self, k) is not None else None)
+               for k in ("t_ns", "q", "dq", "tau", "gripper_width", "gripper_closed", "force", "object_position", "phase")}
+        return Trajectory(**cut, phase_names=self.phase_names, metadata=self.metadata,
+                          source={**self.source, "head_slots": n})
+
     def phase_labels(self) -> np.ndarray | None:
         if self.phase is None:
             return None

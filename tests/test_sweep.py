@@ -1,0 +1,59 @@
+"""The sweep: results store layout, tables, reuse of finished stages and resume after an interruption."""
+
+from __future__ import annotations
+
+import json
+
+from click.testing import CliRunner
+
+from gsc_replay.cli import main
+from gsc_replay.sweep import tables
+
+ARGS = ["sweep", "--tasks", "push_pull", "--constraints", "strict,0.01:0.02", "--episodes", "1", "--parallel", "1",
+        "--eval-seeds", "2", "--max-slots", "1500"]
+
+
+def run(out):
+    return CliRunner().invoke(main, ARGS + ["--out", str(out)])  # .output holds stdout and stderr
+
+
+def test_sweep_store_tables_and_resume(tmp_path):
+    out = tmp_path / "sweep"
+    r = run(out)
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "results.json").read_text())
+    assert res["format_version"] == 1 and res["provenance"]["packages"]["torch"]
+    t = res["tasks"]["push_pull"]
+    assert set(t["variants"]) == {"wired", "wireless", "fs", "fs_ppdqn_sc", "fs_ppdqn_custom_0.01_0.02"}
+    assert t["disjoint_episodes"] and t["eval_episodes"] == ["push_pull_seed3.mcap", "push_pull_seed4.mcap"]
+    sc = t["variants"]["fs_ppdqn_sc"]
+    assert sc["runs"] == 4 and len(sc["per_seed"]) == 4  # 2 held-out episodes x 2 channel seeds
+    met = [x["angle_error_increase_pct"] <= 0.002 and x["velocity_error_increase_pct"] <= 0.005 for x in sc["per_seed"]]
+    assert sc["constraint_met_fraction"] == sum(met) / 4
+    assert len(t["training"]["fs_ppdqn_sc"]["curves"]) == 1
+    md = (out / "results.md").read_text()
+    assert "| FS&PPDQN(SC) |" in md and md == tables(res)[0]
+    assert (out / "results.csv").read_text().splitlines()[0].startswith("task,method,Cumulative load (B)")
+
+    # a re-run reuses everything
+    r2 = run(out)
+    assert r2.exit_code == 0 and "training" not in _err(r2) and "evaluation reused" in _err(r2)
+    # an interrupted run (evaluation missing) redoes only the evaluation
+    for p in (out / "stages").glob("eval_*.json"):
+        p.unlink()
+    r3 = run(out)
+    assert r3.exit_code == 0 and "trained policy reused" in _err(r3) and "evaluating on" in _err(r3)
+    assert json.loads((out / "results.json").read_text())["tasks"]["push_pull"]["variants"]["fs"] == t["variants"]["fs"]
+
+
+def _err(r):
+    return r.output
+
+
+def test_sweep_bad_input(tmp_path):
+    r = CliRunner().invoke(main, ["sweep", "--tasks", "stack", "--out", str(tmp_path)])
+    assert r.exit_code == 1 and "unknown task 'stack'" in r.output
+    r = CliRunner().invoke(main, ["sweep", "--constraints", "tight", "--out", str(tmp_path)])
+    assert r.exit_code == 1 and "constraint 'tight' is not" in r.output
+    r = CliRunner().invoke(main, ["sweep", "--dataset", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 1 and "has no manifest.json" in r.output

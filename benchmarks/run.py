@@ -1,7 +1,7 @@
 """Speed figures of gsc-replay, printed as JSON. Each figure stands beside its reference, measured in the same run.
 
     python -m benchmarks.run                 # everything
-    python -m benchmarks.run --only read     # one group: record, read, replay, scale
+    python -m benchmarks.run --only read     # one group: record, read, replay, scale, policy
     python -m benchmarks.run --only scale --minutes 60   # a one-hour log (about 10 minutes)
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
 
@@ -158,6 +158,52 @@ def bench_replay(repeats: int, seeds: int = 100) -> dict:
     return out
 
 
+def bench_policy(repeats: int) -> dict:
+    """PPDQN at deployment: one decision and a batch, next to the network's size and FLOPs; training steps/s.
+
+    The paper reports 61 ns per decision on an RTX 3090 and counts 18 384 weights
+    (15-128-128-1, no biases); our network has two outputs (Q of drop and send)
+    and biases: 18 818 parameters.
+    """
+    import torch
+
+    from gsc_replay import ppdqn as P
+
+    torch.set_num_threads(1)
+    net = P.make_network(P.PPDQNConfig())
+    n_params = sum(p.numel() for p in net.parameters())
+    macs = 15 * 128 + 128 * 128 + 128 * 2
+    out = {"parameters": n_params, "flops_per_decision": 2 * macs, "paper_parameters": 18384,
+           "paper_decision_ns_gpu": 61}
+    for batch in (1, 1000):
+        x = torch.randn(batch, 15)
+        n = 2000 if batch == 1 else 200
+
+        def run():
+            with torch.no_grad():
+                for _ in range(n):
+                    net(x).argmax(1)
+
+        t, _ = _median_time(run, repeats)
+        out[f"decision_us_batch_{batch}"] = 1e6 * t / n
+        out[f"decisions_per_s_batch_{batch}"] = n * batch / t
+    opt = torch.optim.RMSprop(net.parameters(), lr=1e-4)
+    s, a, r, s2 = torch.randn(128, 15), torch.randint(0, 2, (128,)), torch.randn(128), torch.randn(128, 15)
+
+    def steps():
+        for _ in range(200):
+            y = P.td_targets(r, s2, 0.9, net)
+            q = net(s).gather(1, a[:, None]).squeeze(1)
+            loss = torch.nn.functional.mse_loss(q, y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+    t, _ = _median_time(steps, repeats)
+    out["gradient_steps_per_s_batch_128"] = 200 / t
+    return out
+
+
 def _hour_child(minutes: float, path: str) -> None:  # runs in a subprocess: peak memory of one replay
     import resource
 
@@ -230,13 +276,13 @@ def _write_long_log(path: Path, n: int, motion) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["record", "read", "replay", "scale"], action="append")
+    ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy"], action="append")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=100, help="channel seeds for the replay benchmark")
     ap.add_argument("--minutes", default="1,2,4", help="log lengths for the scale benchmark (60 = one hour)")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args(argv)
-    groups = args.only or ["record", "read", "replay", "scale"]
+    groups = args.only or ["record", "read", "replay", "scale", "policy"]
     from gsc_replay.provenance import git_revision, package_versions
 
     result = {
@@ -251,6 +297,8 @@ def main(argv=None) -> int:
         result["read_joint_states"] = bench_read(args.repeats)
     if "replay" in groups:
         result["replay"] = bench_replay(args.repeats, args.seeds)
+    if "policy" in groups:
+        result["policy"] = bench_policy(args.repeats)
     if "scale" in groups:
         result["scale"] = bench_scale([float(m) for m in args.minutes.split(",")])
     text = json.dumps(result, indent=2)

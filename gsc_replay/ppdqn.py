@@ -128,6 +128,8 @@ class PPDQNConfig:
     """PID gains (errors in units of the allowed increase). Not given by the paper; with 1, 0.5, 0.5 the
     multipliers overshoot to ~5 after one exploratory episode and the policy falls back to sending all."""
     lambda_init: float = 0.0
+    integral_max: float = float("inf")
+    """Anti-windup bound on the PID's integral term I_j (the paper clips it at 0 only)."""
     normalise_objective: bool = True
     """Scale r - C by 1 / (1 + lambda1 + lambda2), as PID-Lagrangian methods do (Stooke et al., 2020), so that
     the Q targets keep one scale while the multipliers grow; the paper does not say."""
@@ -173,7 +175,7 @@ class PIDLagrangian:
         if self.cfg.lagrangian == "integral":
             self.lam = np.maximum(self.lam + delta, 0.0)
         else:
-            self.integral = np.maximum(self.integral + delta, 0.0)
+            self.integral = np.clip(self.integral + delta, 0.0, self.cfg.integral_max)
             deriv = np.maximum(e - self.prev_error, 0.0) if self.prev_error is not None else np.zeros(2)
             self.lam = np.maximum(self.cfg.kp * delta + self.cfg.ki * self.integral + self.cfg.kd * deriv, 0.0)
         self.prev_error = e

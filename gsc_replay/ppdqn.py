@@ -104,9 +104,9 @@ class PPDQNConfig:
     """Discount gamma."""
     lr: float = 1e-4
     """RMSProp learning rate. The paper's 1e-5 learns nothing within the 2-minute budget: measured on
-    pick_place (strict, 20 episodes x 4 twins, gains below), the greedy policy ends at FS alone (42.5 %
-    load reduction, lambda2 = 21) with 1e-5, and at 60.3 % with the constraint met on every held-out
-    seed with 1e-4 (``gsc-replay train --task pick_place --lr 1e-5`` shows the former)."""
+    pick_place (strict, 20 episodes x 4 twins, PID gains 0.2/0.1/0.1), the greedy policy ends at FS alone
+    (42.5 % load reduction, lambda2 = 21) with 1e-5, and at 60.3 % with the constraint met on every
+    held-out seed with 1e-4 (``gsc-replay train --task pick_place --lr 1e-5`` shows the former)."""
     eps_start: float = 0.99
     eps_end: float = 0.001
     eps_decay_fraction: float = 0.6

@@ -244,11 +244,11 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
     result = run_train(task, c, dataset_dir, out, cfg, eval_seeds=eval_seeds, progress=show)
     click.echo(f"trained in {result['train_wall_s']:.1f} s on {', '.join(result['train_episodes'])}; "
                f"evaluated on {', '.join(result['eval_episodes'])} x {eval_seeds} channel seeds")
-    for name, ev in result["evaluation"].items():
-        p = ev["fs_ppdqn"]
-        click.echo(f"  {name}: FS&PPDQN load reduction {p['load_reduction_pct']:.2f}% (FS {ev['fs']['load_reduction_pct']:.2f}%), "
-                   f"increase {p['angle_error_increase_pct']:.5f}/{p['velocity_error_increase_pct']:.5f} %, "
-                   f"constraint met on {p['constraint_met_fraction']:.0%} of seeds")
+    ev = result["evaluation"]
+    p = ev["fs_ppdqn"]
+    click.echo(f"  FS&PPDQN load reduction {p['load_reduction_pct']:.2f}% (FS {ev['fs']['load_reduction_pct']:.2f}%), "
+               f"increase {p['angle_error_increase_pct']:.5f}/{p['velocity_error_increase_pct']:.5f} %, "
+               f"constraint met on {p['constraint_met_fraction']:.0%} of {p['runs']} held-out runs")
     click.echo(f"wrote {out / 'policy.pt'}, {out / 'curves.json'}, {out / 'result.json'}")
 
 

@@ -26,16 +26,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from . import __version__
-from .errors import GscError
 from .fsutil import atomic_write
-from .metrics import mean_ci95
-from .ppdqn import Constraint, DQNPolicy, PPDQNConfig, load_checkpoint, save_checkpoint, train
+from .ppdqn import Constraint, PPDQNConfig, load_checkpoint, save_checkpoint, train
 from .provenance import git_revision, package_versions
-from .replay import ReplayConfig, replay
-from .training import TRAIN_SEED_BASE, constraint_met, split_episodes
+from .replay import ReplayConfig
+from .training import TRAIN_SEED_BASE, evaluate_policies, split_episodes
 from .trajectory import load_trajectory
 
 RESULTS_VERSION = 1
@@ -178,34 +174,7 @@ def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
 
 
 def _evaluate(eval_files, nets: dict, cfg: SweepConfig) -> dict:
-    seeds = list(range(cfg.eval_seeds))
-    variants = ("wired", "wireless", "fs") + tuple(nets)
-    per_seed = {v: [] for v in variants}
-    for f in eval_files:
-        traj = load_trajectory(f).head(cfg.max_slots)
-        r = replay(traj, variants, seeds, cfg.replay, policies={v: DQNPolicy(net) for v, (net, _) in nets.items()})
-        for v in variants:
-            for rec in r["variants"][v]["per_seed"]:
-                per_seed[v].append({"episode": f.name, **rec})
-    out = {}
-    for v in variants:
-        recs = per_seed[v]
-        summary = {}
-        for m in METRICS:
-            st = mean_ci95([x[m] for x in recs if m in x])
-            summary[m], summary[f"{m}_ci95"] = st["mean"], st["ci95"]
-        if v in nets:
-            c = nets[v][1]
-            met = [constraint_met(x, c) for x in recs]
-            summary["constraint"] = {"name": c.name, "angle_pct": c.angle_pct, "velocity_pct": c.velocity_pct}
-            summary["constraint_met_fraction"] = float(np.mean(met))
-            mean_rec = {"angle_error_increase_pct": summary["angle_error_increase_pct"],
-                        "velocity_error_increase_pct": summary["velocity_error_increase_pct"]}
-            summary["constraint_met_on_mean"] = bool(constraint_met(mean_rec, c))
-        summary["runs"] = len(recs)
-        summary["per_seed"] = recs
-        out[v] = summary
-    return {"variants": out}
+    return {"variants": evaluate_policies(eval_files, nets, range(cfg.eval_seeds), cfg.replay, cfg.max_slots)}
 
 
 def tables(results: dict) -> tuple[str, list[list]]:

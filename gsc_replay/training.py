@@ -42,17 +42,38 @@ def constraint_met(rec: dict, c: Constraint) -> bool:
     return rec["angle_error_increase_pct"] <= c.angle_pct and rec["velocity_error_increase_pct"] <= c.velocity_pct
 
 
-def evaluate(net, eval_files, constraint: Constraint, eval_seeds, replay_cfg: ReplayConfig) -> dict:
-    """Replay the held-out episodes with the greedy policy beside Wireless and FS."""
-    per_episode = {}
+def evaluate_policies(eval_files, nets: dict, seeds, replay_cfg: ReplayConfig, max_slots: int | None = None) -> dict:
+    """Replay held-out episodes with Wired, Wireless, FS and each greedy policy (``name -> (net, constraint)``).
+
+    Returns:
+        variant -> summary over all (episode, seed) runs: each metric's mean and 95 % interval, ``per_seed``
+        records (with their episode), and for a policy ``constraint_met_fraction`` and ``constraint_met_on_mean``.
+    """
+    from .metrics import mean_ci95  # noqa: PLC0415
+    from .sweep import METRICS  # noqa: PLC0415
+
+    variants = ("wired", "wireless", "fs") + tuple(nets)
+    runs = {v: [] for v in variants}
     for f in eval_files:
-        traj = load_trajectory(f)
-        r = replay(traj, ("wireless", "fs", "fs_ppdqn"), eval_seeds, replay_cfg, policies={"fs_ppdqn": DQNPolicy(net)})
-        v = r["variants"]["fs_ppdqn"]
-        met = [constraint_met(rec, constraint) for rec in v["per_seed"]]
-        v["constraint_met_fraction"] = float(np.mean(met))
-        per_episode[f.name] = {k: r["variants"][k] for k in ("wireless", "fs", "fs_ppdqn")}
-    return per_episode
+        traj = load_trajectory(f).head(max_slots)
+        r = replay(traj, variants, list(seeds), replay_cfg, policies={v: DQNPolicy(net) for v, (net, _) in nets.items()})
+        for v in variants:
+            runs[v].extend({"episode": f.name, **rec} for rec in r["variants"][v]["per_seed"])
+    out = {}
+    for v, recs in runs.items():
+        summary = {}
+        for m in METRICS:
+            st = mean_ci95([x[m] for x in recs if m in x])
+            summary[m], summary[f"{m}_ci95"] = st["mean"], st["ci95"]
+        if v in nets:
+            c = nets[v][1]
+            summary["constraint"] = {"name": c.name, "angle_pct": c.angle_pct, "velocity_pct": c.velocity_pct}
+            summary["constraint_met_fraction"] = float(np.mean([constraint_met(x, c) for x in recs]))
+            summary["constraint_met_on_mean"] = bool(constraint_met(summary, c))
+        summary["runs"] = len(recs)
+        summary["per_seed"] = recs
+        out[v] = summary
+    return out
 
 
 def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: PPDQNConfig,
@@ -82,7 +103,7 @@ def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: 
     save_checkpoint(out / "policy.pt", res.net, meta)
     atomic_write(out / "curves.json", lambda f: f.write(json.dumps(res.curves, indent=2) + "\n"), binary=False)
     t1 = time.perf_counter()
-    evaluation = evaluate(res.net, eval_files, constraint, list(range(eval_seeds)), replay_cfg)
+    evaluation = evaluate_policies(eval_files, {"fs_ppdqn": (res.net, constraint)}, range(eval_seeds), replay_cfg)
     result = {**meta, "eval_episodes": [f.name for f in eval_files], "eval_channel_seeds": list(range(eval_seeds)),
               "disjoint_episodes": set(train_files).isdisjoint(eval_files),
               "train_wall_s": train_s, "eval_wall_s": time.perf_counter() - t1, "evaluation": evaluation}

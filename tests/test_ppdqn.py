@@ -134,8 +134,10 @@ def test_train_command_writes_a_run(tmp_path):
     assert result["disjoint_episodes"] and result["train_episodes"] == ["push_pull_seed0.mcap", "push_pull_seed1.mcap",
                                                                          "push_pull_seed2.mcap"]
     assert result["eval_episodes"] == ["push_pull_seed3.mcap", "push_pull_seed4.mcap"]
-    ev = result["evaluation"]["push_pull_seed3.mcap"]["fs_ppdqn"]
-    assert 0.0 <= ev["constraint_met_fraction"] <= 1.0 and "per_seed" in ev
+    ev = result["evaluation"]["fs_ppdqn"]
+    assert ev["runs"] == 2 and {r["episode"] for r in ev["per_seed"]} == {"push_pull_seed3.mcap", "push_pull_seed4.mcap"}
+    met = [r["angle_error_increase_pct"] <= 0.002 and r["velocity_error_increase_pct"] <= 0.005 for r in ev["per_seed"]]
+    assert ev["constraint_met_fraction"] == sum(met) / 2
     assert len(json.loads((out / "curves.json").read_text())) == 1
     net, side = P.load_checkpoint(out / "policy.pt", task="push_pull")
     assert side["constraint"]["name"] == "strict" and side["train_channel_seeds"].startswith("10000")

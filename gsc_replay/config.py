@@ -11,6 +11,9 @@ from dataclasses import dataclass
 SLOT_NS = 1_000_000
 """Slot period: 1 ms (paper Sec. V-A, the Franka control rate of 1 kHz)."""
 
+GAP_FACTOR = 3.0
+"""A step between two messages longer than 3 x the median step is a gap (inspect and replay alike)."""
+
 
 @dataclass(frozen=True)
 class TaskSpec:

@@ -119,19 +119,19 @@ class FSInputs:
     gripper_closed: np.ndarray
 
 
-def end_effector_velocity(q: np.ndarray, dq: np.ndarray, block: int = 10_000) -> np.ndarray:
-    """v_ee = J(q) q_dot of the tool frame in world axes (Eq. ee), shape ``(T, 3)`` m/s.
+def end_effector_velocity(q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+    """v_ee = J(q) q_dot of the tool frame in world axes (Eq. ee) with Pinocchio, shape ``(T, 3)`` m/s."""
+    import pinocchio as pin  # noqa: PLC0415
 
-    Batched tool Jacobians (checked against Pinocchio in ``tests/test_robot.py``), a block of slots at a time
-    so that an hour-long log needs no hour of Jacobians in memory.
-    """
     from . import robot  # noqa: PLC0415
 
-    kin = robot.BatchKinematics(robot.EE_FRAME)
+    model = robot.load_model(with_fingers=False)
+    data = model.createData()
+    ee = model.getFrameId(robot.EE_FRAME)
     out = np.empty((len(q), 3))
-    for b0 in range(0, len(q), block):
-        _, J = kin(np.asarray(q[b0 : b0 + block]))
-        out[b0 : b0 + block] = np.einsum("tij,tj->ti", J, dq[b0 : b0 + block])
+    for t in range(len(q)):
+        pin.forwardKinematics(model, data, q[t], dq[t])
+        out[t] = pin.getFrameVelocity(model, data, ee, pin.LOCAL_WORLD_ALIGNED).linear
     return out
 
 

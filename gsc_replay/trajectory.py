@@ -31,13 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import SLOT_NS
+from .config import GAP_FACTOR, SLOT_NS
 from .errors import LogFormatError, TopicError
 from .logs import topics as T
 from .logs.mcap_reader import JointStates
 
-GAP_FACTOR = 3.0
-"""A step longer than 3 x the median step between samples is reported as a gap."""
 
 _ARM_RE = re.compile(r"^(?:.*[_/])?joint([1-7])$")
 _FINGER_RE = re.compile(r"^(?:.*[_/])?finger_joint([12])$")

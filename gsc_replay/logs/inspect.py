@@ -13,13 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import GAP_FACTOR
 from ..errors import LogFormatError, TopicError
 from . import cdr
 from . import mcap_reader as R
 from . import topics as T
 
-GAP_FACTOR = 1.5
-"""A step between two messages of a topic longer than 1.5 x the topic's median step is a gap."""
 JOINT_STATE_TYPES = (T.JOINT_STATE, "sensor_msgs/JointState")
 
 

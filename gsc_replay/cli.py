@@ -150,13 +150,38 @@ def _channel_options(fn):
         click.option("--tx-power-dbm", type=float, default=d.tx_power_dbm, show_default=True, help="Transmit power P (dBm)."),
         click.option("--noise-dbm", type=float, default=d.noise_dbm, show_default=True, help="Noise power (dBm)."),
         click.option("--snr-threshold-db", type=float, default=d.snr_threshold_db, show_default=True, help="Decoding threshold beta (dB)."),
+        click.option("--channel-model", "model", type=click.Choice(["nakagami", "gilbert_elliott", "jakes"]),
+                     default=d.model, show_default=True,
+                     help="Independent Nakagami-m fading (the paper), bursty Gilbert-Elliott losses, or Jakes-correlated Rayleigh fading."),
+        click.option("--ge-loss", type=float, default=d.ge_loss, show_default=True, help="Gilbert-Elliott mean loss rate, in (0, 1)."),
+        click.option("--ge-burst", type=float, default=d.ge_burst, show_default=True, help="Gilbert-Elliott mean burst length (slots, >= 1)."),
+        click.option("--speed-mps", type=float, default=d.speed_mps, show_default=True, help="Speed for the Jakes Doppler frequency (m/s)."),
+        click.option("--carrier-ghz", type=float, default=d.carrier_ghz, show_default=True, help="Carrier frequency for the Jakes model (GHz)."),
+        click.option("--ack-loss", type=float, default=d.ack_loss, show_default=True, help="Probability that an ACK is lost on the downlink, in [0, 1)."),
     ]
     for o in reversed(opts):
         fn = o(fn)
     return fn
 
 
-CHANNEL_KEYS = ("nakagami_m", "omega", "path_loss_exp", "distance_m", "tx_power_dbm", "noise_dbm", "snr_threshold_db")
+def _mismatch_options(fn):
+    opts = [
+        click.option("--mass-error", type=float, default=0.0, show_default=True,
+                     help="Twin model mismatch: scale link masses and inertias of the twin's plant by 1 + this."),
+        click.option("--viscous-friction", type=float, default=0.0, show_default=True,
+                     help="Twin model mismatch: viscous joint friction in the twin's plant (N m s/rad)."),
+        click.option("--coulomb-friction", type=float, default=0.0, show_default=True,
+                     help="Twin model mismatch: Coulomb joint friction in the twin's plant (N m)."),
+    ]
+    for o in reversed(opts):
+        fn = o(fn)
+    return fn
+
+
+MISMATCH_KEYS = ("mass_error", "viscous_friction", "coulomb_friction")
+
+CHANNEL_KEYS = ("nakagami_m", "omega", "path_loss_exp", "distance_m", "tx_power_dbm", "noise_dbm", "snr_threshold_db",
+                "model", "ge_loss", "ge_burst", "speed_mps", "carrier_ghz", "ack_loss")
 
 
 @main.command()
@@ -173,15 +198,21 @@ CHANNEL_KEYS = ("nakagami_m", "omega", "path_loss_exp", "distance_m", "tx_power_
 @click.option("--trace-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the per-slot trace (Parquet) here.")
 @_channel_options
+@_mismatch_options
 @click.option("--predictor", type=click.Choice(["extrapolate", "hold"]), default="extrapolate", show_default=True,
               help="How the twin carries the last delivered angles forward.")
 @click.option("--omega-n", type=float, default=None, help="Twin tracking-loop natural frequency (rad/s) [default: 150].")
 @click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Threads for the twin's dynamics.")
+@click.option("--policy", "policy_specs", multiple=True, metavar="FAMILY=VALUE",
+              help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA "
+                   "(repeatable).")
+@click.option("--header-bytes", type=click.IntRange(0, 65535), default=0, show_default=True,
+              help="Per-packet overhead added to every transmission (0: the paper's payload-only accounting).")
 @click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out files.")
 @handle_errors
 def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_topic: str | None,
            json_out: Path | None, trace_out: Path | None, predictor: str, omega_n: float | None, threads: int,
-           force: bool, **channel) -> None:
+           policy_specs: tuple[str, ...], header_bytes: int, force: bool, **channel) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
     from .channel import ChannelConfig  # noqa: PLC0415
     from .replay import VARIANTS, ReplayConfig  # noqa: PLC0415
@@ -194,16 +225,25 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
         bad = [v for v in chosen if v not in VARIANTS]
         if bad or not chosen:
             raise GscError(f"unknown variant {bad[0] if bad else variants!r}; variants: {', '.join(VARIANTS)}")
-    twin_kw = {"predictor": predictor}
+    twin_kw = {"predictor": predictor, **{k: channel.pop(k) for k in MISMATCH_KEYS}}
     if omega_n is not None:
         twin_kw["omega_n"] = omega_n
     cfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}), twin=TwinConfig(**twin_kw),
-                       threads=threads)
+                       threads=threads, header_bytes=header_bytes)
     for out in (json_out, trace_out):
         if out is not None and out.exists() and not force:
             raise GscError(f"{out} exists; pass --force to overwrite it")
-    text = run_replay_command(log, chosen, list(range(seed_base, seed_base + n_seeds)), cfg, joint_topic,
-                              json_out, trace_out, progress=_Progress("replay"))
+    policies = {}
+    for spec in policy_specs:
+        from .baselines import make_policy, parse_policy_spec  # noqa: PLC0415
+
+        family, value = parse_policy_spec(spec)
+        policies[f"fs_{family}@{value:g}"] = make_policy(family, value)
+    if policies and chosen is None:
+        chosen = list(VARIANTS)
+    text = run_replay_command(log, (chosen or []) + list(policies) if policies else chosen,
+                              list(range(seed_base, seed_base + n_seeds)), cfg, joint_topic,
+                              json_out, trace_out, progress=_Progress("replay"), policies=policies)
     click.echo(text)
 
 
@@ -219,18 +259,21 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
 @click.option("--parallel", type=click.IntRange(min=1), default=None, help="Twins per episode [default: 4].")
 @click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-4; the paper's is 1e-5].")
 @click.option("--lagrangian", type=click.Choice(["pid", "integral"]), default="pid", show_default=True)
+@click.option("--state", "state_layout", type=click.Choice(["paper", "staleness"]), default=None,
+              help="Policy state: the paper's 15 inputs, or those and the slots since the last ACK [default: see PPDQNConfig.state].")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Training seed.")
 @click.option("--eval-seeds", type=click.IntRange(min=1), default=10, show_default=True,
               help="Held-out channel seeds for the evaluation.")
 @handle_errors
-def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagrangian, seed, eval_seeds) -> None:
+def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagrangian, state_layout, seed,
+              eval_seeds) -> None:
     """Train one PPDQN policy (Alg. PPDQN) on the dataset's training episodes and evaluate it on held-out ones."""
     from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
     from .training import run_train  # noqa: PLC0415
 
     c = parse_constraint(constraint)
     kw = {"lagrangian": lagrangian, "seed": seed}
-    for k, v in (("episodes", episodes), ("parallel", parallel), ("lr", lr)):
+    for k, v in (("episodes", episodes), ("parallel", parallel), ("lr", lr), ("state", state_layout)):
         if v is not None:
             kw[k] = v
     cfg = PPDQNConfig(**kw)
@@ -264,10 +307,22 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
               help="Run directory (a re-run reuses its finished stages).")
 @click.option("--episodes", type=click.IntRange(min=1), default=None, help="Training episodes per policy [default: 20].")
 @click.option("--parallel", type=click.IntRange(min=1), default=None, help="Twins per training episode [default: 4].")
+@click.option("--state", "state_layout", type=click.Choice(["paper", "staleness"]), default=None,
+              help="Policy state: the paper's 15 inputs, or those and the slots since the last ACK [default: see PPDQNConfig.state].")
 @click.option("--max-slots", type=click.IntRange(min=10), default=None,
               help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
+@click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the HTML report goes [default: reports/RUN-NAME].")
+@click.option("--baselines", "baseline_list", default="periodic,delta,shadow", show_default=True,
+              help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow; "
+                   "'none' for the paper's variants only).")
+@click.option("--header-bytes", type=click.IntRange(0, 65535), default=0, show_default=True,
+              help="Per-packet overhead added to every transmission (0: the paper's payload-only accounting).")
+@_channel_options
+@_mismatch_options
 @handle_errors
-def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, max_slots) -> None:
+def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, state_layout, max_slots,
+          report_dir, baseline_list, header_bytes, **channel) -> None:
     """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
     from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
     from .sweep import SweepConfig, run_sweep  # noqa: PLC0415
@@ -279,14 +334,48 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
     cons = tuple(parse_constraint(c.strip().replace(":", ",")) for c in constraints.split(",") if c.strip())
     if not cons:
         raise GscError("no constraint given; use strict, relaxed or ANGLE_PCT:VELOCITY_PCT")
-    kw = {k: v for k, v in (("episodes", episodes), ("parallel", parallel)) if v is not None}
-    cfg = SweepConfig(task_list, cons, dataset_dir, eval_seeds, PPDQNConfig(**kw), max_slots=max_slots)
+    kw = {k: v for k, v in (("episodes", episodes), ("parallel", parallel), ("state", state_layout)) if v is not None}
+    from .baselines import FAMILIES  # noqa: PLC0415
+    from .replay import ReplayConfig  # noqa: PLC0415
+
+    fams = () if baseline_list.strip() == "none" else tuple(b.strip() for b in baseline_list.split(",") if b.strip())
+    for b in fams:
+        if b not in FAMILIES:
+            raise GscError(f"unknown baseline {b!r}; baselines: {', '.join(FAMILIES)} or none")
+    from .channel import ChannelConfig  # noqa: PLC0415
+
+    from .twin import TwinConfig  # noqa: PLC0415
+
+    rcfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}),
+                        twin=TwinConfig(**{k: channel[k] for k in MISMATCH_KEYS}), header_bytes=header_bytes)
+    cfg = SweepConfig(task_list, cons, dataset_dir, eval_seeds, PPDQNConfig(**kw), rcfg,
+                      max_slots=max_slots, baselines=fams)
     results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
+    from .report import write_report  # noqa: PLC0415
     from .sweep import tables  # noqa: PLC0415
 
     click.echo(tables(results)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
                f"({results['wall_s']['total (this invocation)']:.0f} s)")
+    index = write_report(out, report_dir)
+    click.echo(f"report: {index}")
+    if results.get("failed"):
+        _fail(f"{len(results['failed'])} task(s) failed: "
+              + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--out", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Report directory [default: reports/RUN-NAME].")
+@handle_errors
+def report(run_dir: Path, report_dir: Path | None) -> None:
+    """Render RUN_DIR's results store as a self-contained HTML report (never recomputes)."""
+    from .report import write_report  # noqa: PLC0415
+
+    if not run_dir.is_dir():
+        raise GscError(f"run directory {run_dir} does not exist; give the --out directory of a sweep")
+    click.echo(f"report: {write_report(run_dir, report_dir)}")
 
 
 @main.group()

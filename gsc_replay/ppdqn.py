@@ -42,10 +42,16 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError, GscError
-from .features import BYTES_FULL
 
-STATE_DIM = 15
-STATE_LAYOUT = "q_norm[7],dq_norm[7],delta_c_prev[1]"
+STATE_LAYOUTS = {
+    "paper": "q_norm[7],dq_norm[7],delta_c_prev[1]",
+    "staleness": "q_norm[7],dq_norm[7],delta_c_prev[1],since_delivery[1]",
+}
+"""The state layouts a policy can use: the paper's 15 inputs (Sec. IV-B), or those and the slots since the
+last decoded packet (min(slots / 32, 1)), which the sender knows from the ACKs."""
+STATE_DIMS = {"paper": 15, "staleness": 16}
+STATE_DIM = STATE_DIMS["paper"]
+STATE_LAYOUT = STATE_LAYOUTS["paper"]
 CHECKPOINT_VERSION = 1
 
 
@@ -131,17 +137,61 @@ class PPDQNConfig:
     near 5 after the constraint is met (held-out load reduction, relaxed: pick_toss 49.6 %, push_pull
     40.1 %); with ki = 0.02 the same runs give 72.0 % and 65.8 %, pick_place unchanged at 70.7 %."""
     lambda_init: float = 0.0
+    violation_clip: float = float("inf")
+    """Bound on the per-episode violation e_bar - C_bar (and the derivative term) before the PID sees it, in
+    units of the allowed increase. The paper does not bound it."""
     integral_max: float = float("inf")
     """Anti-windup bound on the PID's integral term I_j (the paper clips it at 0 only)."""
     normalise_objective: bool = True
     """Scale r - C by 1 / (1 + lambda1 + lambda2), as PID-Lagrangian methods do (Stooke et al., 2020), so that
     the Q targets keep one scale while the multipliers grow; the paper does not say."""
+    state: str = "staleness"
+    """State layout (:data:`STATE_LAYOUTS`): 'paper' (15 inputs, Sec. IV-B) or 'staleness' (those and the
+    slots since the last decoded packet, which the sender knows from its ACKs). A departure from the paper,
+    made for a measured reason: with the paper's state the policies of every task and both constraints
+    settled on sending in about every other slot (held-out load reduction 66-72 %, relaxed as strict), since
+    beyond the arm's own motion delta^c_{t-1} is all the state tells apart; "send when k slots have passed"
+    policies need the count (``--state paper`` gives the paper's layout)."""
+    relabel_costs: bool = True
+    """Form r - lambda . C of remembered transitions with the current multipliers (True) instead of those
+    in force when they were stored (False, the paper's reading). Measured with the staleness state on
+    pick_place, relaxed: with stored multipliers, two episodes at lambda = 0 filled the memory with cost-free
+    transitions, the greedy policy stopped sending (increase 3.4 %, 68x the allowed) and the held-out result
+    ended at FS alone (42.5 %); with relabelling, Huber loss and cost_clip it ended at 93.5 %, constraint met
+    on every held-out run."""
+    loss: str = "huber"
+    """TD loss: 'huber' (smooth L1, as in Mnih et al., 2015) or 'mse' (the paper's squared error). A run that
+    stops sending makes errors (and so targets) thousands of times the usual; squared error then swamps the
+    small differences between sending and dropping that the policy has to learn."""
+    cost_clip: float = 10.0
+    """Bound on each slot's cost term e / Delta (in units of the allowed increase) before the multipliers
+    weigh it, for the same reason (the paper does not bound it; inf turns it off)."""
+    select: str = "best_feasible"
+    """Which network to keep: 'last' (the paper) or 'best_feasible' (of the networks at the end of the last
+    ``select_last`` episodes, the one with the least load among those that meet the constraint on every
+    selection run, replayed greedily on the training episodes under channel seeds of their own). Measured:
+    the last network of pick_toss (strict) and push_pull (relaxed) broke the constraint on 100 % and 85 % of
+    held-out runs (velocity increase 0.0067 % against 0.005 %, 0.062 % against 0.05 %): the multipliers still
+    swing at the end of a 20-episode budget and a network changes within its last episode. Selection costs
+    one greedy replay of the training episodes (about 10 s)."""
+    select_last: int = 8
+    select_seeds: int = 4
     seed: int = 0
     """Seeds the network initialisation, exploration and replay sampling."""
 
     def __post_init__(self) -> None:
         if self.lagrangian not in ("pid", "integral"):
             raise ConfigError(f"lagrangian must be 'pid' or 'integral', got {self.lagrangian!r}")
+        if self.loss not in ("mse", "huber"):
+            raise ConfigError(f"loss must be 'mse' or 'huber', got {self.loss!r}")
+        if not self.cost_clip > 0:
+            raise ConfigError("cost_clip must be > 0")
+        if self.select not in ("last", "best_feasible"):
+            raise ConfigError(f"select must be 'last' or 'best_feasible', got {self.select!r}")
+        if self.select_last < 1 or self.select_seeds < 1:
+            raise ConfigError("select_last and select_seeds must be >= 1")
+        if self.state not in STATE_LAYOUTS:
+            raise ConfigError(f"state layout must be one of {', '.join(STATE_LAYOUTS)}, got {self.state!r}")
         for name in ("memory", "batch_size", "target_period", "update_every", "episodes", "parallel"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"PPDQN {name} must be >= 1")
@@ -174,43 +224,58 @@ class PIDLagrangian:
         """One episode's average errors and constraint bounds (same units) -> new lambdas."""
         e = np.asarray(mean_error, float)
         c = np.asarray(bound, float)
-        delta = e - c
+        vc = self.cfg.violation_clip
+        delta = np.clip(e - c, -vc, vc)
         if self.cfg.lagrangian == "integral":
             self.lam = np.maximum(self.lam + delta, 0.0)
         else:
             self.integral = np.clip(self.integral + delta, 0.0, self.cfg.integral_max)
-            deriv = np.maximum(e - self.prev_error, 0.0) if self.prev_error is not None else np.zeros(2)
+            deriv = np.clip(e - self.prev_error, 0.0, vc) if self.prev_error is not None else np.zeros(2)
             self.lam = np.maximum(self.cfg.kp * delta + self.cfg.ki * self.integral + self.cfg.kd * deriv, 0.0)
         self.prev_error = e
         return self.lam.copy()
 
 
 class ReplayMemory:
-    """Ring buffer of transitions (s, a, r - C, s')."""
+    """Ring buffer of transitions (s, a, reward, costs, lambdas at the time, s').
 
-    def __init__(self, size: int, rng: np.random.Generator):
-        self.s = np.zeros((size, STATE_DIM), np.float32)
-        self.s2 = np.zeros((size, STATE_DIM), np.float32)
+    The reward and the two costs (in units of the allowed increase) are kept apart so that the objective
+    r - lambda . C can be formed with the multipliers of the slot (the paper) or the current ones
+    (``PPDQNConfig.relabel_costs``)."""
+
+    def __init__(self, size: int, rng: np.random.Generator, dim: int = STATE_DIM):
+        self.s = np.zeros((size, dim), np.float32)
+        self.s2 = np.zeros((size, dim), np.float32)
         self.a = np.zeros(size, np.int64)
-        self.r = np.zeros(size, np.float32)
+        self.r = np.zeros((size, 3), np.float32)
+        self.lam = np.zeros((size, 2), np.float32)
         self.size, self.n, self.pos, self.rng = size, 0, 0, rng
 
-    def add(self, s, a, r, s2) -> None:
+    def add(self, s, a, r, s2, costs=None, lam=None) -> None:
+        """``r``: rewards (k,); ``costs``: (k, 2) or None; ``lam``: the multipliers in force (2,)."""
         k = len(a)
         idx = (self.pos + np.arange(k)) % self.size
-        self.s[idx], self.a[idx], self.r[idx], self.s2[idx] = s, a, r, s2
+        self.s[idx], self.a[idx], self.s2[idx] = s, a, s2
+        self.r[idx, 0] = r
+        self.r[idx, 1:] = 0.0 if costs is None else costs
+        self.lam[idx] = 0.0 if lam is None else lam
         self.pos = int((self.pos + k) % self.size)
         self.n = min(self.size, self.n + k)
 
-    def sample(self, k: int):
+    def sample(self, k: int, lam=None, normalise: bool = False):
+        """``(s, a, objective, s')`` for k random transitions; ``lam`` replaces the stored multipliers."""
         idx = self.rng.integers(0, self.n, k)
-        return self.s[idx], self.a[idx], self.r[idx], self.s2[idx]
+        lm = self.lam[idx] if lam is None else np.broadcast_to(np.asarray(lam, np.float32), (k, 2))
+        obj = self.r[idx, 0] - (lm * self.r[idx, 1:]).sum(axis=1)
+        if normalise:
+            obj = obj / (1.0 + lm.sum(axis=1))
+        return self.s[idx], self.a[idx], obj.astype(np.float32), self.s2[idx]
 
 
 def make_network(cfg: PPDQNConfig):
     import torch  # noqa: PLC0415
 
-    layers, width = [], STATE_DIM
+    layers, width = [], STATE_DIMS[cfg.state]
     for h in cfg.hidden:
         layers += [torch.nn.Linear(width, h), torch.nn.ReLU()]
         width = h
@@ -231,11 +296,13 @@ class DQNPolicy:
 
     name = "ppdqn"
 
-    def __init__(self, net, epsilon: float = 0.0, rng: np.random.Generator | None = None):
+    def __init__(self, net, epsilon: float = 0.0, rng: np.random.Generator | None = None, state: str | None = None):
         import torch  # noqa: PLC0415
 
         self.torch = torch
         self.net = net
+        # The network's input width tells its state layout (15: paper, 16: staleness).
+        self.dim = STATE_DIMS[state] if state is not None else int(net[0].in_features)
         self.epsilon = epsilon
         self.rng = rng or np.random.default_rng(0)
         self.last_obs = None
@@ -245,6 +312,7 @@ class DQNPolicy:
         pass
 
     def decide(self, obs: np.ndarray, has_message: np.ndarray) -> np.ndarray:
+        obs = obs[:, :self.dim]
         with self.torch.no_grad():
             q = self.net(self.torch.as_tensor(obs, dtype=self.torch.float32)).numpy()
         action = q.argmax(axis=1)
@@ -260,6 +328,8 @@ class TrainResult:
     net: object
     curves: list[dict] = field(default_factory=list)
     lambdas: np.ndarray | None = None
+    selection: dict | None = None
+    """With ``select = 'best_feasible'``: the snapshots tried on the selection runs and which was kept."""
 
 
 def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), replay_cfg=None,
@@ -289,13 +359,15 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
     net, target = make_network(cfg), make_network(cfg)
     target.load_state_dict(net.state_dict())
     opt = torch.optim.RMSprop(net.parameters(), lr=cfg.lr)
-    memory = ReplayMemory(cfg.memory, rng)
+    dim = STATE_DIMS[cfg.state]
+    memory = ReplayMemory(cfg.memory, rng, dim)
     pid = PIDLagrangian(cfg)
     scale = np.array([constraint.delta_q, constraint.delta_dq])
     seeds_iter = iter(channel_seeds) if channel_seeds is not None else iter(range(10_000, 10**9))
     steps = 0
     result = TrainResult(net)
     P = cfg.parallel
+    snapshots = []
     for ep in range(cfg.episodes):
         traj = trajs[ep % len(trajs)]
         seeds = [next(seeds_iter) for _ in range(P)]
@@ -303,13 +375,12 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
             RowSpec("wireless", s, k, "wireless") for k, s in enumerate(seeds)]
         eng = ReplayEngine(traj, rows, seeds, replay_cfg)
         eps = epsilon(cfg, ep)
-        policy = DQNPolicy(net, eps, rng)
+        policy = DQNPolicy(net, eps, rng, cfg.state)
         lam = pid.lam.copy()
-        norm = 1.0 / (1.0 + lam.sum()) if cfg.normalise_objective else 1.0
         sum_e = np.zeros((2 * P, 2))
         load = np.zeros(P)
         ret = np.zeros(P)
-        obs = eng.observation(0)[:P].astype(np.float32)
+        obs = eng.observation(0)[:P, :dim].astype(np.float32)
         for t in range(eng.n):
             feats = eng.features(t)
             send = policy.decide(obs, feats[:P] != 0)
@@ -318,18 +389,24 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
             nbytes, _, _, e_q, e_dq, _ = eng.advance(t, feats)
             sum_e[:, 0] += e_q
             sum_e[:, 1] += e_dq
-            reward = -nbytes[:P] / BYTES_FULL
+            reward = -nbytes[:P] / (eng.full_bytes + eng.header_bytes)  # -L_t / L^th (44 B, plus any header)
             cost = lam[0] * e_q[:P] / scale[0] + lam[1] * e_dq[:P] / scale[1]
             load += nbytes[:P]
             ret += reward - cost
-            nxt = eng.observation(min(t + 1, eng.n - 1))[:P].astype(np.float32)
-            memory.add(obs, action, ((reward - cost) * norm).astype(np.float32), nxt)
+            nxt = eng.observation(min(t + 1, eng.n - 1))[:P, :dim].astype(np.float32)
+            costs = np.stack([e_q[:P] / scale[0], e_dq[:P] / scale[1]], axis=1)
+            if cfg.cost_clip < float("inf"):
+                costs = np.minimum(costs, cfg.cost_clip)
+            memory.add(obs, action, reward, nxt, costs, lam)
             obs = nxt
             if t % cfg.update_every == 0 and memory.n >= cfg.batch_size * cfg.update_every:
-                s, a, r, s2 = (torch.as_tensor(x) for x in memory.sample(cfg.batch_size * cfg.update_every))
+                batch = memory.sample(cfg.batch_size * cfg.update_every, lam if cfg.relabel_costs else None,
+                                      cfg.normalise_objective)
+                s, a, r, s2 = (torch.as_tensor(x) for x in batch)
                 y = td_targets(r, s2, cfg.gamma, target)
                 q = net(s).gather(1, a[:, None]).squeeze(1)
-                loss = torch.nn.functional.mse_loss(q, y)
+                loss = (torch.nn.functional.smooth_l1_loss(q, y) if cfg.loss == "huber"
+                        else torch.nn.functional.mse_loss(q, y))
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -349,7 +426,7 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
             "lambda1_next": float(lam_new[0]),
             "lambda2_next": float(lam_new[1]),
             "cumulative_load_bytes": float(load.mean()),
-            "load_reduction_pct": float(100 * (1 - load.mean() / (BYTES_FULL * eng.n))),
+            "load_reduction_pct": float(100 * (1 - load.mean() / ((eng.full_bytes + eng.header_bytes) * eng.n))),
             "mean_angle_error": float(learn[:, 0].mean()),
             "mean_velocity_error": float(learn[:, 1].mean()),
             "angle_increase_pct": float(100 * (learn[:, 0] - wl[:, 0]).mean()),
@@ -362,8 +439,53 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
         result.curves.append(rec)
         if progress is not None:
             progress(rec)
+        if cfg.select == "best_feasible" and ep >= cfg.episodes - cfg.select_last:
+            snapshots.append((ep, {k: v.detach().clone() for k, v in net.state_dict().items()}))
     result.lambdas = pid.lam.copy()
+    if cfg.select == "best_feasible" and snapshots:
+        result.selection = _select_snapshot(net, snapshots, trajs, constraint, cfg, replay_cfg)
     return result
+
+
+SELECT_SEED_BASE = 20_000
+"""Channel seeds of the snapshot-selection runs (disjoint from training, 10 000 up, and evaluation, 0 up)."""
+
+
+def _select_snapshot(net, snapshots, trajs, constraint: Constraint, cfg: PPDQNConfig, replay_cfg) -> dict:
+    """Keep the snapshot with the least load among those meeting the constraint on every selection run.
+
+    Each snapshot (the network at the end of one of the last ``select_last`` episodes) is replayed greedily,
+    with no learning, on every training episode under ``select_seeds`` channel seeds of their own. If none
+    meets the constraint on every run, the one with the smallest worst violation is kept and the record says so.
+    Loads ``net`` with the kept weights.
+    """
+    import copy  # noqa: PLC0415
+
+    from .replay import replay  # noqa: PLC0415
+
+    seeds = list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + cfg.select_seeds))
+    pols = {}
+    for ep, state in snapshots:
+        n = copy.deepcopy(net)
+        n.load_state_dict(state)
+        pols[f"ep{ep}"] = DQNPolicy(n, state=cfg.state)
+    runs = {k: [] for k in pols}
+    for traj in trajs:
+        r = replay(traj, ("wireless",) + tuple(pols), seeds, replay_cfg, policies=pols)
+        for k in pols:
+            runs[k].extend(r["variants"][k]["per_seed"])
+    rows = []
+    for (ep, _), k in zip(snapshots, pols):
+        worst = max(max(x["angle_error_increase_pct"] / constraint.angle_pct,
+                        x["velocity_error_increase_pct"] / constraint.velocity_pct) for x in runs[k])
+        rows.append({"episode": ep, "load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs[k]])),
+                     "worst_increase_over_allowed": float(worst), "feasible": bool(worst <= 1.0)})
+    feasible = [r for r in rows if r["feasible"]]
+    kept = max(feasible, key=lambda r: r["load_reduction_pct"]) if feasible else min(
+        rows, key=lambda r: r["worst_increase_over_allowed"])
+    net.load_state_dict(dict(snapshots)[kept["episode"]])
+    return {"kept_episode": kept["episode"], "any_feasible": bool(feasible), "channel_seeds": seeds,
+            "candidates": rows}
 
 
 def save_checkpoint(path: str | Path, net, meta: dict) -> None:
@@ -379,13 +501,17 @@ def save_checkpoint(path: str | Path, net, meta: dict) -> None:
     buf = io.BytesIO()
     torch.save(net.state_dict(), buf)
     atomic_write(path, lambda f: f.write(buf.getvalue()))
-    side = {"checkpoint_version": CHECKPOINT_VERSION, "state_layout": STATE_LAYOUT, "state_dim": STATE_DIM, **meta}
+    state = meta.get("config", {}).get("state", "paper")
+    side = {"checkpoint_version": CHECKPOINT_VERSION, "state_layout": STATE_LAYOUTS[state],
+            "state_dim": STATE_DIMS[state], **meta}
     atomic_write(path.with_suffix(path.suffix + ".json"), lambda f: f.write(json.dumps(side, indent=2) + "\n"),
                  binary=False)
 
 
-def load_checkpoint(path: str | Path, task: str | None = None):
+def load_checkpoint(path: str | Path, task: str | None = None, state: str | None = None):
     """Load a checkpoint (``torch.load(weights_only=True)``); refuse another task or state layout.
+
+    The sidecar's ``state`` names the layout the network reads (``sidecar["state"]``).
 
     Returns:
         ``(net, sidecar)``.
@@ -403,19 +529,25 @@ def load_checkpoint(path: str | Path, task: str | None = None):
         side = json.loads(side_path.read_text())
     except json.JSONDecodeError:
         raise GscError(f"checkpoint sidecar {side_path} is not valid JSON") from None
-    if side.get("checkpoint_version") != CHECKPOINT_VERSION or side.get("state_layout") != STATE_LAYOUT:
+    layouts = {v: k for k, v in STATE_LAYOUTS.items()}
+    if side.get("checkpoint_version") != CHECKPOINT_VERSION or side.get("state_layout") not in layouts:
         raise GscError(f"checkpoint {path.name} has state layout {side.get('state_layout')!r}; "
-                       f"this gsc-replay uses {STATE_LAYOUT!r}")
+                       f"this gsc-replay knows {' or '.join(repr(x) for x in STATE_LAYOUTS.values())}")
+    if state is not None and layouts[side["state_layout"]] != state:
+        raise GscError(f"checkpoint {path.name} uses the {layouts[side['state_layout']]!r} state layout, "
+                       f"not {state!r}")
     if task is not None and side.get("task") != task:
         raise GscError(f"checkpoint {path.name} was trained on task {side.get('task')!r}, not {task!r}")
     try:
         state = torch.load(path, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many types for a damaged file
         raise GscError(f"checkpoint {path} cannot be read ({type(exc).__name__}); train it again") from None
-    cfg = PPDQNConfig(hidden=tuple(side.get("config", {}).get("hidden", (128, 128))))
+    cfg = PPDQNConfig(hidden=tuple(side.get("config", {}).get("hidden", (128, 128))),
+                      state=layouts[side["state_layout"]])
     net = make_network(cfg)
     try:
         net.load_state_dict(state)
     except Exception as exc:  # noqa: BLE001
         raise GscError(f"checkpoint {path} does not fit the network ({exc})") from None
+    side["state"] = layouts[side["state_layout"]]
     return net, side

@@ -21,12 +21,15 @@ import numpy as np
 
 from . import features as F
 from . import robot
-from .channel import ChannelConfig, simulate_channel
+from .channel import ChannelConfig, simulate_acks, simulate_channel
 from .errors import ConfigError
 from .features import FSConfig
 from .metrics import error_scales, mean_ci95
 from .trajectory import Trajectory
 from .twin import TwinBatch, TwinConfig, object_from_metadata
+
+STALENESS_SCALE = 32.0
+"""Slots since the last decoded packet are given to policies as min(slots / 32, 1)."""
 
 VARIANTS = ("wired", "wireless", "fs")
 """The paper's baselines (Sec. V-A): Traditional Wired, Traditional Wireless, GSC with FS only."""
@@ -41,10 +44,16 @@ class ReplayConfig:
     twin: TwinConfig = field(default_factory=TwinConfig)
     threads: int = 2
     """Threads for Pinocchio's batched dynamics."""
+    header_bytes: int = 0
+    """Per-packet overhead added to every transmission (0: the paper's accounting, payload only)."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.header_bytes, int) and 0 <= self.header_bytes <= 65_535):
+            raise ConfigError(f"header bytes must be an integer in 0..65535, got {self.header_bytes!r}")
 
     def as_dict(self) -> dict:
         return {"channel": self.channel.as_dict(), "fs": asdict(self.fs), "twin": self.twin.as_dict(),
-                "threads": self.threads}
+                "threads": self.threads, "header_bytes": self.header_bytes}
 
 
 class TemporalPolicy:
@@ -52,7 +61,9 @@ class TemporalPolicy:
 
     ``decide`` sees only what the sender knows: the robot's own normalised
     state and the ACK outcome of its previous slot (paper Sec. IV-B, the state
-    S_t = (Q_t, Q_dot_t, delta^c_{t-1})), and whether FS has anything to send.
+    S_t = (Q_t, Q_dot_t, delta^c_{t-1})), the slots since the last ACK'd
+    packet (column 15, see :meth:`ReplayEngine.observation`), and whether FS
+    has anything to send.
     """
 
     name = "policy"
@@ -61,7 +72,7 @@ class TemporalPolicy:
         pass
 
     def decide(self, obs: np.ndarray, has_message: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
-        """``obs (k, 15)`` -> ``bool (k,)``: send in this slot."""
+        """``obs (k, 16)`` -> ``bool (k,)``: send in this slot."""
         raise NotImplementedError
 
 
@@ -124,22 +135,57 @@ class ReplayEngine:
         self.fnorm = np.linalg.norm(traj.force, axis=1) if traj.force is not None else np.zeros(n)
         self.ack_gripper = np.zeros(R, dtype=bool)  # the sender's copy of the twin's gripper state, kept by ACKs
         self.last_delivered = np.ones(R, dtype=bool)  # delta^c_{t-1}: a packet went out and was decoded
+        self.since_delivery = np.zeros(R)  # slots since the last decoded packet (known to the sender by ACKs)
+        # what the twin was last given (the sender knows it from the ACKs): angles, and the robot's velocity then
+        self.delivered_q = np.tile(traj.q[0], (R, 1))
+        self.delivered_dq = np.tile(traj.dq[0], (R, 1))
+        self.t = 0
+        self.header_bytes = int(cfg.header_bytes)
         kinds = np.array([r.kind for r in rows])
         self.fs_rows = np.flatnonzero(kinds == "fs")
         wired = kinds == "wired"
         self.chan_rows = np.where(wired[:, None], True, self.chan[[r.seed_index for r in rows]])
+        # The downlink: which outcomes reach the sender (Wired's always do). Without an ACK the sender takes
+        # the packet as lost, so everything it knows of the twin (below) follows ``known``, not ``delivered``.
+        self.ack_rows = np.where(wired[:, None], True, simulate_acks(cfg.channel, self.n, seeds)[
+            [r.seed_index for r in rows]])
+        self.sender_twin = None
+        if cfg.channel.ack_loss > 0:
+            # the sender's copy of the twin, fed with the deliveries it knows of (the shadow trigger uses it)
+            self.sender_twin = TwinBatch(R, traj.q[0], traj.dq[0], cfg.twin, self.obj, self.thresholds["rho1_n"],
+                                         cfg.threads, self.dt)
         self.have_obj = self.obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
         self.fs_phase = np.zeros(R, dtype=np.int8)
 
     def observation(self, t: int) -> np.ndarray:
-        """``(R, 15)``: min-max normalised joint angles and velocities, and delta^c_{t-1} (paper Sec. IV-B)."""
+        """``(R, 16)``: the paper's state (Sec. IV-B: min-max normalised joint angles and velocities, and
+        delta^c_{t-1}; columns 0-14), then the slots since the last decoded packet divided by
+        :data:`STALENESS_SCALE` and clipped at 1 (column 15, used by the ``staleness`` state layout)."""
         qn = (self.traj.q[t] - self.q_min) / self.q_rng
         vn = (self.traj.dq[t] + self.v_max) / self.v_rng
         base = np.concatenate([qn, vn])
-        return np.hstack([np.tile(base, (self.R, 1)), self.last_delivered[:, None].astype(float)])
+        stale = np.minimum(self.since_delivery / STALENESS_SCALE, 1.0)
+        return np.hstack([np.tile(base, (self.R, 1)), self.last_delivered[:, None].astype(float), stale[:, None]])
+
+    def predicted_errors(self, t: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised angle and velocity errors the given rows' twins would have after slot t if nothing
+        arrived in it: the twin's own reference and tracking law, one semi-implicit Euler step, without the
+        object's load (the computed-torque controller cancels the arm's dynamics on its own model). With a
+        lossy downlink this is the sender's copy of the twin, fed with the deliveries it knows of."""
+        tw = self.twin if self.sender_twin is None else self.sender_twin
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q_fb, v_fb, a_ff = tw.reference(t * self.dt)
+        c = rows
+        a = a_ff[:, c] + tw.cfg.kp * (q_fb[:, c] - tw.q[:, c]) + tw.cfg.kd * (v_fb[:, c] - tw.v[:, c])
+        v = tw.v[:, c] + a * self.dt
+        q = tw.q[:, c] + v * self.dt
+        e_q = (np.abs(self.traj.q[t][:, None] - q) / self.q_rng[:, None]).mean(axis=0)
+        e_dq = (np.abs(self.traj.dq[t][:, None] - v) / self.v_rng[:, None]).mean(axis=0)
+        return e_q, e_dq
 
     def features(self, t: int) -> np.ndarray:
         """Feature mask each row's sender would send in slot t (FS rows: Alg. 1-3 with the ACK'd gripper state)."""
+        self.t = t
         feats = np.full(self.R, self.full_bits, dtype=np.int8)
         if self.tables is not None and self.fs_rows.size:
             mismatch = (self.ack_gripper[self.fs_rows] != self.closed[t]).astype(np.intp)
@@ -152,13 +198,23 @@ class ReplayEngine:
         traj, twin = self.traj, self.twin
         sent = feats != 0
         delivered = sent & self.chan_rows[:, t]
-        nbytes = F.FEATURE_BYTES[feats]
-        got_g = delivered & ((feats & F.FEAT_G) != 0)
-        self.ack_gripper[got_g] = self.closed[t]
-        self.last_delivered = delivered
-        twin.receive(t * self.dt, delivered & ((feats & F.FEAT_Q) != 0), traj.q[t], got_g, bool(self.closed[t]),
-                     delivered & ((feats & F.FEAT_F) != 0), float(self.fnorm[t]))
+        known = delivered & self.ack_rows[:, t]  # delivered, and the sender heard so
+        nbytes = F.FEATURE_BYTES[feats] + self.header_bytes * sent
+        has_q, has_g, has_f = ((feats & F.FEAT_Q) != 0), ((feats & F.FEAT_G) != 0), ((feats & F.FEAT_F) != 0)
+        kq = known & has_q
+        self.delivered_q[kq] = traj.q[t]
+        self.delivered_dq[kq] = traj.dq[t]
+        self.ack_gripper[known & has_g] = self.closed[t]
+        self.last_delivered = known
+        self.since_delivery = np.where(known, 0.0, self.since_delivery + 1.0)
+        got_g = delivered & has_g
+        twin.receive(t * self.dt, delivered & has_q, traj.q[t], got_g, bool(self.closed[t]),
+                     delivered & has_f, float(self.fnorm[t]))
         twin.step(t * self.dt)
+        if self.sender_twin is not None:
+            self.sender_twin.receive(t * self.dt, kq, traj.q[t], known & has_g, bool(self.closed[t]),
+                                     known & has_f, float(self.fnorm[t]))
+            self.sender_twin.step(t * self.dt)
         e_q = (np.abs(traj.q[t][:, None] - twin.q) / self.q_rng[:, None]).mean(axis=0)
         e_dq = (np.abs(traj.dq[t][:, None] - twin.v) / self.v_rng[:, None]).mean(axis=0)
         obj_err = np.linalg.norm(twin.obj_pos - traj.object_position[t], axis=1) if self.have_obj else None
@@ -200,6 +256,8 @@ def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: Rep
     gated = {name: np.array([k for k, v in enumerate(row_variant) if v == name]) for name in variants if name in policies}
     for name, idx in gated.items():
         policies[name].reset(len(idx))
+        if hasattr(policies[name], "bind"):
+            policies[name].bind(eng, idx)
 
     sum_eq = np.zeros(R)
     sum_edq = np.zeros(R)
@@ -256,7 +314,7 @@ def replay(traj: Trajectory, variants=VARIANTS, seeds=tuple(range(10)), cfg: Rep
     }
     if eng.have_obj:
         per_row["mean_object_error_m"] = sum_obj / n
-    wireless_full = eng.full_bytes * n
+    wireless_full = (eng.full_bytes + eng.header_bytes) * n
     out_variants = {}
     wl = {r.seed: k for k, r in enumerate(rows) if r.variant == "wireless"}
     for var in variants:

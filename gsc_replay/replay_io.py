@@ -64,7 +64,8 @@ def trace_frame(result: dict, traj):
     return df
 
 
-def run_replay_command(log, variants, seeds, cfg: ReplayConfig, joint_topic, json_out, trace_out, progress=None) -> str:
+def run_replay_command(log, variants, seeds, cfg: ReplayConfig, joint_topic, json_out, trace_out, progress=None,
+                       policies=None) -> str:
     """Everything ``gsc-replay replay`` does; returns the text it prints."""
     traj = load_trajectory(log, TopicMap(joints=joint_topic))
     notes = []
@@ -74,7 +75,7 @@ def run_replay_command(log, variants, seeds, cfg: ReplayConfig, joint_topic, jso
             variants.remove("fs")
             notes.append(f"FS needs {', '.join(traj.missing_for_fs())}, which this log lacks: ran Wired and "
                          f"Wireless on joint angles alone (28-byte messages).")
-    result = replay(traj, variants, seeds, cfg, trace=trace_out is not None, progress=progress)
+    result = replay(traj, variants, seeds, cfg, trace=trace_out is not None, progress=progress, policies=policies)
     summary = {
         "log": str(log),
         "config": {**cfg.as_dict(), "variants": list(variants), "seeds": seeds},

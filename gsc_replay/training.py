@@ -42,8 +42,18 @@ def constraint_met(rec: dict, c: Constraint) -> bool:
     return rec["angle_error_increase_pct"] <= c.angle_pct and rec["velocity_error_increase_pct"] <= c.velocity_pct
 
 
+def make_policy(x):
+    """A fresh temporal policy from a trained network (greedy DQN) or a policy factory."""
+    import torch  # noqa: PLC0415
+
+    return DQNPolicy(x) if isinstance(x, torch.nn.Module) else x()
+
+
 def evaluate_policies(eval_files, nets: dict, seeds, replay_cfg: ReplayConfig, max_slots: int | None = None) -> dict:
-    """Replay held-out episodes with Wired, Wireless, FS and each greedy policy (``name -> (net, constraint)``).
+    """Replay held-out episodes with Wired, Wireless, FS and each policy (``name -> (net or factory, constraint)``).
+
+    A value's first element is a trained network (run greedily) or a callable returning a fresh
+    :class:`~gsc_replay.replay.TemporalPolicy`.
 
     Returns:
         variant -> summary over all (episode, seed) runs: each metric's mean and 95 % interval, ``per_seed``
@@ -56,7 +66,7 @@ def evaluate_policies(eval_files, nets: dict, seeds, replay_cfg: ReplayConfig, m
     runs = {v: [] for v in variants}
     for f in eval_files:
         traj = load_trajectory(f).head(max_slots)
-        r = replay(traj, variants, list(seeds), replay_cfg, policies={v: DQNPolicy(net) for v, (net, _) in nets.items()})
+        r = replay(traj, variants, list(seeds), replay_cfg, policies={v: make_policy(x) for v, (x, _) in nets.items()})
         for v in variants:
             runs[v].extend({"episode": f.name, **rec} for rec in r["variants"][v]["per_seed"])
     out = {}
@@ -96,6 +106,7 @@ def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: 
         "train_episodes": [f.name for f in train_files],
         "train_channel_seeds": f"{TRAIN_SEED_BASE}..{TRAIN_SEED_BASE + cfg.episodes * cfg.parallel - 1}",
         "final_lambdas": [float(x) for x in res.lambdas],
+        "selection": res.selection,
         "gsc_replay": __version__,
         "git_revision": git_revision(),
         "packages": package_versions(),

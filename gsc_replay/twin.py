@@ -37,6 +37,7 @@ paper's digital world renders before transmission starts (Sec. II-A).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -65,6 +66,13 @@ class TwinConfig:
     """How long 'extrapolate' follows the estimate before holding (s)."""
     object_model: bool = True
     """Simulate the task object's load and pose."""
+    mass_error: float = 0.0
+    """Model mismatch: the twin's own dynamics (its plant) has every link's mass and rotational inertia
+    scaled by 1 + mass_error, while its controller keeps the nominal URDF model (0: no mismatch)."""
+    viscous_friction: float = 0.0
+    """Model mismatch: viscous joint friction b (N m s/rad) in the twin's plant, unknown to its controller."""
+    coulomb_friction: float = 0.0
+    """Model mismatch: Coulomb joint friction c (N m) in the twin's plant, unknown to its controller."""
 
     def __post_init__(self) -> None:
         if not self.omega_n > 0 or self.omega_n * 1e-3 > 1.0:
@@ -75,6 +83,16 @@ class TwinConfig:
             raise ConfigError(f"twin fit_points must be 1, 2 or 3, got {self.fit_points!r}")
         if not self.fit_window_s > 0 or not self.horizon_s >= 0:
             raise ConfigError("twin fit_window_s must be > 0 and horizon_s >= 0")
+        if not (math.isfinite(self.mass_error) and -0.9 <= self.mass_error <= 10):
+            raise ConfigError(f"twin mass_error = {self.mass_error!r} is out of range; it must be in [-0.9, 10]")
+        for name in ("viscous_friction", "coulomb_friction"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= 100):
+                raise ConfigError(f"twin {name} = {v!r} is out of range; it must be in [0, 100]")
+
+    @property
+    def mismatch(self) -> bool:
+        return bool(self.mass_error or self.viscous_friction or self.coulomb_friction)
 
     @property
     def kp(self) -> float:
@@ -141,6 +159,16 @@ class TwinBatch:
             raise ConfigError("twin model is not a chain of bounded revolute joints; q + v dt would be wrong")
         self.data = self.model.createData()
         self.pool = pin.ModelPool(self.model, max(1, threads))
+        # The plant the twin integrates: the controller's model unless a mismatch is asked for.
+        self.plant, self.plant_data, self.plant_pool = self.model, self.data, self.pool
+        if cfg.mismatch and cfg.mass_error:
+            self.plant = robot.load_model(with_fingers=False)
+            f = 1.0 + cfg.mass_error
+            for i in range(1, self.plant.njoints):
+                Y = self.plant.inertias[i]
+                self.plant.inertias[i] = pin.Inertia(Y.mass * f, Y.lever, Y.inertia * f)
+            self.plant_data = self.plant.createData()
+            self.plant_pool = pin.ModelPool(self.plant, max(1, threads))
         self.threads = max(1, threads)
         self.ee = self.model.getFrameId(robot.EE_FRAME)
         self.kin = robot.BatchKinematics(robot.EE_FRAME)
@@ -324,14 +352,17 @@ class TwinBatch:
             q_fb, v_fb, a_ff = self.reference(t_s)
         a_des = a_ff + self.cfg.kp * (q_fb - self.q) + self.cfg.kd * (v_fb - self.v)
         tau_load, tau_comp = self._object_forces()
+        cfg = self.cfg
+        if cfg.viscous_friction or cfg.coulomb_friction:
+            tau_load = tau_load - cfg.viscous_friction * self.v - cfg.coulomb_friction * np.sign(self.v)
         if self.n == 1:
             # rneaInParallel returns wrong torques for a batch of one (pin 4.1): use the serial call
             q, v = self.q[:, 0], self.v[:, 0]
             tau = pin.rnea(self.model, self.data, q, v, a_des[:, 0])[:, None] - tau_comp
-            self.a = pin.aba(self.model, self.data, q, v, (tau + tau_load)[:, 0]).copy()[:, None]
+            self.a = pin.aba(self.plant, self.plant_data, q, v, (tau + tau_load)[:, 0]).copy()[:, None]
         else:
             tau = pin.rneaInParallel(self.threads, self.pool, self.q, self.v, a_des) - tau_comp
-            pin.abaInParallel(self.threads, self.pool, self.q, self.v, tau + tau_load, self.a)
+            pin.abaInParallel(self.threads, self.plant_pool, self.q, self.v, tau + tau_load, self.a)
         self.v = self.v + self.a * self.dt
         self.q = self.q + self.v * self.dt  # == pin.integrate on this Euclidean configuration space
         self._free_objects()

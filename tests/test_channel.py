@@ -62,3 +62,91 @@ def test_same_seed_same_channel_and_seeds_differ():
 def test_out_of_range_parameters(kw):
     with pytest.raises(ConfigError, match=list(kw)[0]):
         ChannelConfig(**kw)
+
+
+# --- beyond the paper: bursty, correlated and lossy-ACK channels ------------------------------------------------
+
+def _runs(lost_row: np.ndarray) -> np.ndarray:
+    """Lengths of the complete runs of lost slots (runs touching either end are left out)."""
+    d = np.diff(np.r_[0, lost_row.astype(np.int8), 0])
+    st_, en = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    keep = (st_ > 0) & (en < len(lost_row))
+    return (en - st_)[keep]
+
+
+@pytest.mark.parametrize("loss,burst", [(0.0347, 4.0), (0.10, 1.5), (0.02, 12.0)])
+def test_gilbert_elliott_loss_and_bursts(loss, burst):
+    cfg = ChannelConfig(model="gilbert_elliott", ge_loss=loss, ge_burst=burst)
+    n, seeds = 200_000, range(8)
+    lost = ~simulate_channel(cfg, n, seeds)
+    # loss rate: z-test with the variance of a two-state Markov chain's mean (second eigenvalue lam)
+    r = 1 / burst
+    p = loss * r / (1 - loss)
+    lam = 1 - p - r
+    sd = math.sqrt(loss * (1 - loss) * (1 + lam) / (1 - lam) / lost.size)
+    assert abs(lost.mean() - loss) < 4 * sd
+    # burst lengths are geometric with mean `burst`: z-test of the mean and the share of one-slot bursts
+    runs = np.concatenate([_runs(row) for row in lost])
+    assert abs(runs.mean() - burst) < 4 * math.sqrt((1 - r) / r**2 / len(runs))
+    assert abs((runs == 1).mean() - r) < 4 * math.sqrt(r * (1 - r) / len(runs))
+    assert cfg.loss_probability() == loss and cfg.mean_burst_slots() == burst
+
+
+def _j0(x: float) -> float:
+    return sum((-1) ** k * (x / 2) ** (2 * k) / math.factorial(k) ** 2 for k in range(40))
+
+
+def test_jakes_loss_fade_duration_and_correlation():
+    cfg = ChannelConfig(model="jakes", speed_mps=1.0, carrier_ghz=2.4)
+    assert cfg.doppler_hz == pytest.approx(8.0055, rel=1e-4)
+    n, seeds = 20_000, range(40)
+    ok = simulate_channel(cfg, n, seeds)
+    # per-seed loss rates and mean fade lengths: each seed is one independent fading process
+    rates = (~ok).mean(axis=1)
+    p = cfg.loss_probability()
+    assert p == pytest.approx(1 - math.exp(-cfg.gain_threshold / cfg.omega))
+    assert abs(rates.mean() - p) < 4 * rates.std(ddof=1) / math.sqrt(len(rates))
+    fades = np.array([_runs(~row).mean() for row in ok])
+    afd = cfg.mean_burst_slots()
+    assert 8 < afd < 12  # 8 Hz Doppler, threshold at 3.5 % loss: about 10 ms fades
+    assert abs(fades.mean() - afd) < 4 * fades.std(ddof=1) / math.sqrt(len(fades)) + 0.05 * afd
+    # power-gain autocorrelation of Rayleigh fading: J0(2 pi f_d tau)^2
+    from gsc_replay.channel import jakes_gain
+
+    g = np.stack([jakes_gain(np.random.default_rng(s), 40_000, cfg.doppler_hz) for s in range(30)])
+    for lag in (10, 30):
+        a, b = g[:, :-lag] - 1.0, g[:, lag:] - 1.0
+        rho = (a * b).mean() / math.sqrt((a * a).mean() * (b * b).mean())
+        assert rho == pytest.approx(_j0(2 * math.pi * cfg.doppler_hz * lag * 1e-3) ** 2, abs=0.08)
+    # independent Nakagami slots: bursts of 1 / (1 - p)
+    nak = ChannelConfig()
+    assert nak.mean_burst_slots() == pytest.approx(1 / (1 - nak.loss_probability()))
+
+
+@pytest.mark.parametrize("kw,msg", [
+    ({"model": "erasure"}, "channel model"),
+    ({"model": "gilbert_elliott", "ge_loss": 1.0}, "ge_loss"),
+    ({"model": "gilbert_elliott", "ge_burst": 0.5}, "ge_burst"),
+    ({"model": "gilbert_elliott", "ge_loss": 0.8, "ge_burst": 2.0}, "needs ge_burst >= 4"),
+    ({"ack_loss": 1.0}, "ack_loss"),
+    ({"speed_mps": 0.0}, "speed_mps"),
+])
+def test_bad_channel_models(kw, msg):
+    with pytest.raises(ConfigError, match=msg):
+        ChannelConfig(**kw)
+
+
+def test_lost_acks_change_what_the_sender_knows_not_what_the_twin_gets():
+    from gsc_replay.replay import ReplayConfig, replay
+    from gsc_replay.trajectory import load_trajectory
+    from tests.conftest import REPO
+
+    traj = load_trajectory(REPO / "datasets" / "default" / "pick_place_seed0.mcap").head(2500)
+    seeds = [0, 1]
+    ideal = replay(traj, ("wireless", "fs"), seeds, ReplayConfig())
+    lossy = replay(traj, ("wireless", "fs"), seeds, ReplayConfig(channel=ChannelConfig(ack_loss=0.5)))
+    # Wireless sends everything whatever it hears back: same twin, same errors, same bytes
+    assert lossy["variants"]["wireless"]["per_seed"] == ideal["variants"]["wireless"]["per_seed"]
+    # FS repeats a gripper message until it hears it arrived: never fewer bytes with lost ACKs
+    for a, b in zip(lossy["variants"]["fs"]["per_seed"], ideal["variants"]["fs"]["per_seed"]):
+        assert a["cumulative_load_bytes"] >= b["cumulative_load_bytes"]

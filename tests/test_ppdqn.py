@@ -52,9 +52,21 @@ def test_td_target():
 
 
 def test_network_matches_the_paper_layout():
-    net = P.make_network(P.PPDQNConfig())
+    net = P.make_network(P.PPDQNConfig(state="paper"))
     shapes = [tuple(p.shape) for p in net.parameters()]
     assert shapes == [(128, 15), (128,), (128, 128), (128,), (2, 128), (2,)]
+    # the default state adds the slots since the last ACK'd packet: one more input
+    assert tuple(P.make_network(P.PPDQNConfig()).state_dict()["0.weight"].shape) == (128, 16)
+
+
+def test_memory_relabels_costs_with_current_multipliers():
+    m = P.ReplayMemory(4, np.random.default_rng(0), dim=2)
+    m.add(np.zeros((4, 2)), np.zeros(4, int), np.full(4, -0.5), np.zeros((4, 2)),
+          costs=np.tile([2.0, 4.0], (4, 1)), lam=np.array([1.0, 0.5]))
+    _, _, stored, _ = m.sample(8)
+    assert np.allclose(stored, -0.5 - (1.0 * 2 + 0.5 * 4))  # the multipliers in force when stored
+    _, _, now, _ = m.sample(8, lam=[0.25, 0.0], normalise=True)
+    assert np.allclose(now, (-0.5 - 0.25 * 2) / 1.25)  # today's multipliers, objective / (1 + sum lambda)
 
 
 def test_replay_memory_ring():
@@ -81,8 +93,10 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
     net = P.make_network(P.PPDQNConfig())
     P.save_checkpoint(tmp_path / "p.pt", net, {"task": "pick_place", "config": P.PPDQNConfig().as_dict()})
     back, side = P.load_checkpoint(tmp_path / "p.pt", task="pick_place")
-    x = torch.randn(4, 15)
-    assert torch.equal(back(x), net(x)) and side["state_layout"] == P.STATE_LAYOUT
+    x = torch.randn(4, 16)
+    assert torch.equal(back(x), net(x)) and side["state_layout"] == P.STATE_LAYOUTS["staleness"]
+    with pytest.raises(GscError, match="uses the 'staleness' state layout, not 'paper'"):
+        P.load_checkpoint(tmp_path / "p.pt", state="paper")
     with pytest.raises(GscError, match="trained on task 'pick_place', not 'push_pull'"):
         P.load_checkpoint(tmp_path / "p.pt", task="push_pull")
     side_path = tmp_path / "p.pt.json"

@@ -10,7 +10,7 @@ from gsc_replay.cli import main
 from gsc_replay.sweep import tables
 
 ARGS = ["sweep", "--tasks", "push_pull", "--constraints", "strict,0.01:0.02", "--episodes", "1", "--parallel", "1",
-        "--eval-seeds", "2", "--max-slots", "1500"]
+        "--eval-seeds", "2", "--max-slots", "1500", "--baselines", "none"]
 
 
 def run(out):

@@ -1,0 +1,206 @@
+"""Non-learning temporal-selection policies that gate FS's messages, and their automatic tuning.
+
+Each policy has one parameter and plugs into the replay engine next to PPDQN
+(:class:`gsc_replay.replay.TemporalPolicy`); it sees only what the sender
+knows: the robot's own state, the ACKs of its earlier packets and so what the
+twin has been given.
+
+- ``periodic`` (k, slots): send in every k-th slot.
+- ``delta`` (send-on-delta, level crossing, as in haptic deadband coding;
+  Delta in rad): send when any joint has moved more than Delta from the last
+  delivered angle.
+- ``weber`` (relative deadband, Weber's law as in perceptual haptic coding; k
+  dimensionless): send when the joint-velocity vector has changed by more than
+  k times its norm at the last delivery (plus an absolute floor of 1e-3 rad/s
+  so that a resting arm does not send on noise).
+- ``shadow`` (model-based event trigger, as in dead reckoning for networked
+  simulation and threshold policies for remote estimation; theta
+  dimensionless): with ideal ACKs the sender holds an exact copy of the twin;
+  it predicts the twin's state one slot ahead if nothing arrives (the twin's
+  own reference and tracking law, semi-implicit Euler, without the object's
+  load) and sends when the predicted normalised angle or velocity error would
+  exceed theta times the strict constraint's allowed increase (2e-5, 5e-5).
+
+``tune`` finds, for each constraint, the largest parameter (least load) whose
+runs on the training episodes and channel seeds all meet the constraint; see
+its docstring.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ConfigError
+from .replay import TemporalPolicy
+
+SHADOW_UNITS = (2e-5, 5e-5)
+"""The shadow trigger's error units: the strict constraint's allowed increases (0.002 %, 0.005 %)."""
+WEBER_FLOOR = 1e-3
+
+
+@dataclass(frozen=True)
+class Family:
+    name: str
+    label: str
+    param: str
+    lo: float
+    hi: float
+    integer: bool
+    """Search range of the parameter (larger: less load); integer parameters are searched on integers."""
+
+
+FAMILIES = {
+    "periodic": Family("periodic", "FS&Periodic", "k (slots)", 1, 64, True),
+    "delta": Family("delta", "FS&Send-on-delta", "Delta (rad)", 1e-6, 1e-1, False),
+    "weber": Family("weber", "FS&Weber", "k (relative)", 1e-3, 10.0, False),
+    "shadow": Family("shadow", "FS&Shadow-twin", "theta (x strict increase)", 1e-3, 1e3, False),
+}
+
+
+def check_param(family: str, value: float) -> float:
+    fam = FAMILIES.get(family)
+    if fam is None:
+        raise ConfigError(f"unknown policy family {family!r}; families: {', '.join(FAMILIES)}")
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{fam.label} parameter {fam.param} must be a positive number, got {value!r}")
+    if fam.integer and (value != int(value) or value < 1):
+        raise ConfigError(f"{fam.label} parameter {fam.param} must be an integer >= 1, got {value!r}")
+    return value
+
+
+class _Bound(TemporalPolicy):
+    """A policy that reads the engine (robot state at slot t, ACK'd deliveries, the twin it feeds)."""
+
+    def __init__(self, value: float):
+        self.value = float(value)
+        self.eng = None
+        self.rows = None
+
+    def bind(self, engine, rows: np.ndarray) -> None:
+        self.eng, self.rows = engine, np.asarray(rows)
+
+    def reset(self, n_rows: int) -> None:
+        pass
+
+
+class Periodic(_Bound):
+    name = "periodic"
+
+    def decide(self, obs, has_message):
+        return np.full(len(obs), self.eng.t % int(self.value) == 0)
+
+
+class SendOnDelta(_Bound):
+    name = "delta"
+
+    def decide(self, obs, has_message):
+        eng, t = self.eng, self.eng.t
+        moved = np.abs(eng.traj.q[t][None, :] - eng.delivered_q[self.rows]).max(axis=1)
+        return moved > self.value
+
+
+class Weber(_Bound):
+    name = "weber"
+
+    def decide(self, obs, has_message):
+        eng, t = self.eng, self.eng.t
+        ref = eng.delivered_dq[self.rows]
+        change = np.linalg.norm(eng.traj.dq[t][None, :] - ref, axis=1)
+        return change > self.value * np.linalg.norm(ref, axis=1) + WEBER_FLOOR
+
+
+class ShadowTwin(_Bound):
+    name = "shadow"
+
+    def decide(self, obs, has_message):
+        eng, t = self.eng, self.eng.t
+        e_q, e_dq = eng.predicted_errors(t, self.rows)
+        return np.maximum(e_q / SHADOW_UNITS[0], e_dq / SHADOW_UNITS[1]) > self.value
+
+
+CLASSES = {"periodic": Periodic, "delta": SendOnDelta, "weber": Weber, "shadow": ShadowTwin}
+
+
+def parse_policy_spec(spec: str) -> tuple[str, float]:
+    """``FAMILY=VALUE`` (e.g. ``periodic=4``, ``shadow=2.5``) -> (family, value), checked."""
+    fam, sep, val = spec.partition("=")
+    fam = fam.strip()
+    if not sep or fam not in FAMILIES:
+        raise ConfigError(f"policy {spec!r} is not FAMILY=VALUE with FAMILY one of {', '.join(FAMILIES)}")
+    try:
+        value = float(val)
+    except ValueError:
+        raise ConfigError(f"policy {spec!r}: {val!r} is not a number") from None
+    return fam, check_param(fam, value)
+
+
+def make_policy(family: str, value: float) -> TemporalPolicy:
+    value = check_param(family, value)
+    return CLASSES[family](value)
+
+
+def candidates(fam: Family, lo: float, hi: float, n: int) -> list[float]:
+    """n parameter values spanning [lo, hi]: integers for integer families, geometric otherwise."""
+    if fam.integer:
+        vals = np.unique(np.round(np.geomspace(max(1, lo), max(1, hi), n)).astype(int))
+        return [float(v) for v in vals]
+    return [float(v) for v in np.geomspace(lo, hi, n)]
+
+
+def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, per_round: int = 8,
+         max_slots: int | None = None) -> dict:
+    """The largest parameter of ``family`` that meets each constraint on every training run.
+
+    A batched bisection: each round replays ``per_round`` candidate values at
+    once (geometrically spaced between the current bracket) on every training
+    episode and channel seed, then narrows each constraint's bracket to the
+    two neighbouring candidates around its last feasible one. Load falls and
+    error grows with the parameter for every family here, so this converges
+    like bisection, with ``per_round`` - 1 subintervals per round instead of 2.
+
+    Returns:
+        constraint name -> ``{"value": best or None, "met_fraction": on training runs, "evaluated": [...]}``;
+        ``value`` None says no candidate met the constraint (down to the family's smallest value).
+    """
+    from .replay import replay  # noqa: PLC0415
+    from .training import constraint_met  # noqa: PLC0415
+
+    fam = FAMILIES[family]
+    brackets = {c.name: (fam.lo, fam.hi) for c in constraints}
+    best = {c.name: None for c in constraints}
+    seen: dict[float, list[dict]] = {}
+    for _ in range(rounds):
+        vals = sorted({v for lo, hi in brackets.values() for v in candidates(fam, lo, hi, per_round)} - set(seen))
+        if vals:
+            pols = {f"{family}@{v:.6g}": make_policy(family, v) for v in vals}
+            names = dict(zip(pols, vals))
+            for traj in trajs:
+                r = replay(traj.head(max_slots), ("wireless",) + tuple(pols), list(seeds), replay_cfg, policies=pols)
+                for name, v in names.items():
+                    seen.setdefault(v, []).extend(r["variants"][name]["per_seed"])
+        for c in constraints:
+            lo, hi = brackets[c.name]
+            grid = sorted(v for v in seen if lo <= v <= hi) or sorted(seen)
+            ok = [v for v in grid if all(constraint_met(x, c) for x in seen[v])]
+            if not ok:
+                brackets[c.name] = (fam.lo, min(grid))
+                continue
+            b = max(ok)
+            best[c.name] = b if best[c.name] is None else max(best[c.name], b)
+            above = [v for v in grid if v > b]
+            below = [v for v in grid if v < b]
+            brackets[c.name] = (b if not below else b, above[0] if above else b)
+    out = {}
+    for c in constraints:
+        b = best[c.name]
+        runs = seen.get(b, []) if b is not None else []
+        out[c.name] = {
+            "value": b,
+            "met_fraction": float(np.mean([constraint_met(x, c) for x in runs])) if runs else 0.0,
+            "training_load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs])) if runs else None,
+            "evaluated": len(seen),
+        }
+    return out

@@ -1,0 +1,428 @@
+"""``gsc-replay report RUN_DIR``: one self-contained HTML page from a sweep's results store.
+
+The report reads ``results.json``, the per-slot traces (``stages/trace_*.npz``)
+and nothing else; it never replays or trains. Figures are matplotlib PNGs
+embedded as data URIs, so ``index.html`` opens from disk with no network and no
+server. Every string that comes from a log, a config or a file name is escaped.
+Next to ``index.html`` the tables are written as ``tables.md`` and ``tables.csv``.
+
+What it holds (the paper's Table "Overall performance comparison" and its
+Figs. "Comparison of instant communication load", "... angle error",
+"... velocity error", "Training performance ... with PID controller"):
+a summary, per task the comparison table with 95 % intervals and constraint
+marks beside the paper's published figures, load and error against time, the
+FS and ground-truth phase timelines, the training curves per constraint, a
+load-error plot with one point per evaluation run, and links to the files.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import GscError
+from .fsutil import atomic_write
+from .paper import PAPER_COLUMNS, PAPER_TABLE
+from .tables import COLUMNS
+
+REPORT_COLUMNS = tuple(c for c in COLUMNS if c[0] not in ("packets_delivered",))
+LABELS = {"wired": "Wired", "wireless": "Wireless", "fs": "FS", "fs_ppdqn_sc": "FS&PPDQN(SC)",
+          "fs_ppdqn_rc": "FS&PPDQN(RC)"}
+SUFFIXES = {"sc": "SC", "rc": "RC"}
+COLOURS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c")
+
+CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:1.5rem auto;max-width:1200px;
+padding:0 1rem;color:#222;line-height:1.4}
+h1{font-size:1.6rem;margin-bottom:.2rem}h2{border-bottom:2px solid #ccc;padding-bottom:.2rem;margin-top:2.5rem}
+table{border-collapse:collapse;margin:.6rem 0;font-size:.85rem}
+th,td{border:1px solid #ccc;padding:.25rem .5rem;text-align:right}th{background:#f3f3f3}
+td:first-child,th:first-child{text-align:left}
+td.breach{background:#fde2e1;color:#a00;font-weight:600}
+table.paper{color:#555}table.paper caption,table.results caption{caption-side:top;text-align:left;font-weight:600;
+padding:.2rem 0}
+.missing{background:#fff4d6;border-left:4px solid #e0a800;padding:.4rem .7rem}
+figure{margin:1rem 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
+figcaption{font-size:.85rem;color:#555}
+dl.summary{display:grid;grid-template-columns:max-content auto;gap:.15rem 1rem;font-size:.9rem}
+dl.summary dt{font-weight:600}dl.summary dd{margin:0}
+code{font-size:.85em}
+"""
+
+
+def esc(x) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def load_results(run_dir: Path) -> dict:
+    path = Path(run_dir) / "results.json"
+    if not path.exists():
+        raise GscError(f"{run_dir} has no results.json; give the directory of a `gsc-replay sweep` run")
+    try:
+        res = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise GscError(f"{path} is not valid JSON (line {exc.lineno}); run the sweep again to rewrite it") from None
+    if not isinstance(res, dict) or res.get("format_version") != 1 or not isinstance(res.get("tasks"), dict):
+        raise GscError(f"{path} is not a gsc-replay results store of format version 1")
+    return res
+
+
+def label(v: str) -> str:
+    """Display name of a variant: ``fs_ppdqn_sc`` -> FS&PPDQN(SC), ``fs_periodic_rc`` -> FS&Periodic(RC)."""
+    from .baselines import FAMILIES  # noqa: PLC0415
+
+    if v in LABELS:
+        return LABELS[v]
+    names = {"ppdqn": "FS&PPDQN", **{k: f.label for k, f in FAMILIES.items()}}
+    for key, name in names.items():
+        prefix = f"fs_{key}_"
+        if v.startswith(prefix):
+            rest = v[len(prefix):]
+            return f"{name}({SUFFIXES.get(rest, rest)})"
+    return v
+
+
+def _fmt(val, fmt: str) -> str:
+    if val is None or (isinstance(val, float) and math.isnan(val)):
+        return "N/A"
+    return fmt.format(val)
+
+
+def breaches(summary: dict) -> set[str]:
+    """Metrics of a variant's mean that break its constraint (angle/velocity increase above the allowed %)."""
+    c = summary.get("constraint")
+    out = set()
+    if not c:
+        return out
+    if (summary.get("angle_error_increase_pct") or 0) > c["angle_pct"]:
+        out.add("angle_error_increase_pct")
+    if (summary.get("velocity_error_increase_pct") or 0) > c["velocity_pct"]:
+        out.add("velocity_error_increase_pct")
+    return out
+
+
+def table_html(task: str, variants: dict) -> str:
+    """The comparison table of one task (golden-file tested)."""
+    head = "".join(f"<th>{esc(name)}</th>" for _, name, _ in REPORT_COLUMNS)
+    rows = []
+    for v, s in variants.items():
+        bad = breaches(s)
+        cells = []
+        for key, _, fmt in REPORT_COLUMNS:
+            val, ci = s.get(key), s.get(f"{key}_ci95")
+            text = _fmt(val, fmt)
+            if text != "N/A" and ci:
+                text += f" ± {fmt.format(ci)}"
+            cls = ' class="breach"' if key in bad else ""
+            mark = " ✗" if key in bad else ""
+            cells.append(f'<td data-metric="{esc(key)}"{cls}>{esc(text)}{mark}</td>')
+        c = s.get("constraint")
+        if "not_met" in s:
+            met = f"not tuned: {esc(s['not_met'])}"
+        elif c:
+            met = f"{100 * s['constraint_met_fraction']:.0f} % of {s.get('runs', '?')} ({esc(c['name'])})"
+        else:
+            met = "—"
+        t = s.get("tuned")
+        if t and t.get("value") is not None:
+            met += f"; {esc(t['parameter'])} = {t['value']:.4g}"
+        cells.append(f'<td data-metric="constraint_met_fraction">{met}</td>')
+        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td>{"".join(cells)}</tr>')
+    return (f'<table class="results" id="table-{esc(task)}"><caption>gsc-replay, held-out runs: mean ± 95 % '
+            f'interval</caption>\n<tr><th>Method</th>{head}<th>Constraint met</th></tr>\n' + "\n".join(rows)
+            + "\n</table>")
+
+
+def paper_table_html(task: str) -> str:
+    rows = PAPER_TABLE.get(task)
+    if not rows:
+        return '<p class="missing">The paper has no figures for this task.</p>'
+    fmts = ("{:.0f}", "{:.1f}", "{:.3e}", "{:.4f}", "{:.3e}", "{:.4f}")
+    head = "".join(f"<th>{esc(c)}</th>" for c in PAPER_COLUMNS)
+    body = "\n".join(f"<tr><td>{esc(m)}</td>" + "".join(f"<td>{esc(_fmt(v, f))}</td>" for v, f in zip(vals, fmts))
+                     + "</tr>" for m, vals in rows.items())
+    return (f'<table class="paper" id="paper-{esc(task)}"><caption>The paper\'s published figures (simulations), '
+            f'for reference</caption>\n<tr><th>Method</th>{head}</tr>\n{body}\n</table>')
+
+
+def _png(fig) -> str:
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _figure(uri: str, alt: str, caption: str) -> str:
+    return f'<figure><img src="{uri}" alt="{esc(alt)}"><figcaption>{esc(caption)}</figcaption></figure>'
+
+
+def _plt():
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    return plt
+
+
+def trace_figures(task: str, trace: dict, constraints: dict) -> list[str]:
+    """Load against time (one panel per variant), errors against time, and the phase timelines."""
+    plt = _plt()
+    t = trace["t_s"]
+    names = [str(v) for v in trace["variants"]]
+    out = []
+    fig, axes = plt.subplots(len(names), 1, figsize=(11, 1.25 * len(names) + 0.6), sharex=True, squeeze=False)
+    for k, (ax, v) in enumerate(zip(axes[:, 0], names)):
+        b = trace["bytes"][k]
+        sent = b > 0
+        ax.plot(t[sent], b[sent], ".", ms=1.5, color=COLOURS[k % len(COLOURS)])
+        ax.set_ylim(0, max(48, int(b.max()) + 4))
+        ax.set_ylabel("B", fontsize=8)
+        ax.set_title(f"{label(v)}: {int(sent.sum())} packets, {int(b.sum())} B", fontsize=9, loc="left")
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.tight_layout()
+    out.append(_figure(_png(fig), f"instantaneous load, {task}",
+                       "Instantaneous communication load per slot, one panel per variant (no dot: nothing sent)."))
+    for key, what in (("e_q", "joint angle"), ("e_dq", "joint velocity")):
+        fig, ax = plt.subplots(figsize=(11, 3.2))
+        for k, v in enumerate(names):
+            e = np.maximum(trace[key][k], 1e-16)
+            ax.plot(t, e, lw=0.8, color=COLOURS[k % len(COLOURS)], label=label(v))
+        ax.set_yscale("log")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(f"normalised {what} error")
+        ax.legend(fontsize=8, ncol=min(5, len(names)), loc="upper right")
+        fig.tight_layout()
+        out.append(_figure(_png(fig), f"{what} error, {task}",
+                           f"Normalised {what} error against time for every variant (log scale)."))
+    if "fs" in names and "fs_phase" in trace:
+        from .features import FS_PHASES  # noqa: PLC0415
+
+        rows = [("FS", [FS_PHASES[i] for i in trace["fs_phase"][names.index("fs")]])]
+        if "log_phase" in trace:
+            rows.append(("log (ground truth)", [str(x) for x in trace["log_phase"]]))
+        cats = sorted({p for _, seq in rows for p in seq})
+        fig, ax = plt.subplots(figsize=(11, 0.7 * len(rows) + 1.2))
+        for y, (_, seq) in enumerate(rows):
+            idx = np.array([cats.index(p) for p in seq])
+            starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
+            ends = np.r_[starts[1:], len(idx)]
+            for s0, s1 in zip(starts, ends):
+                ax.broken_barh([(t[s0], t[min(s1, len(t) - 1)] - t[s0] + 1e-3)], (y - 0.4, 0.8),
+                               color=COLOURS[idx[s0] % len(COLOURS)])
+        ax.set_yticks(range(len(rows)), [r[0] for r in rows])
+        ax.set_xlabel("time (s)")
+        handles = [plt.Rectangle((0, 0), 1, 1, color=COLOURS[i % len(COLOURS)]) for i in range(len(cats))]
+        ax.legend(handles, cats, fontsize=7, ncol=min(6, len(cats)), loc="upper center", bbox_to_anchor=(0.5, -0.45))
+        fig.tight_layout()
+        out.append(_figure(_png(fig), f"phase timeline, {task}",
+                           "Task phase in every slot: FS's segmentation (Alg. 1-3) and the log's own labels."))
+    return out
+
+
+def training_figure(task: str, variant: str, tr: dict) -> str:
+    plt = _plt()
+    curves = tr.get("curves") or []
+    ep = [c["episode"] + 1 for c in curves]
+    fig, axes = plt.subplots(1, 4, figsize=(12, 2.8))
+    axes[0].plot(ep, [c["lambda1"] for c in curves], label="λ1 (angle)")
+    axes[0].plot(ep, [c["lambda2"] for c in curves], label="λ2 (velocity)")
+    axes[0].set_title("multipliers", fontsize=9)
+    axes[0].legend(fontsize=7)
+    axes[1].plot(ep, [c["cumulative_load_bytes"] for c in curves], color=COLOURS[2])
+    axes[1].set_title("cumulative load (B)", fontsize=9)
+    cons = tr.get("constraint_pct")
+    for ax, key, name, ci in ((axes[2], "angle_increase_pct", "angle error increase (%)", 0),
+                              (axes[3], "velocity_increase_pct", "velocity error increase (%)", 1)):
+        ax.plot(ep, [c[key] for c in curves], color=COLOURS[3])
+        if cons:
+            ax.axhline(cons[ci], color="k", ls="--", lw=1, label="constraint")
+            ax.legend(fontsize=7)
+        ax.set_yscale("symlog", linthresh=1e-4)
+        ax.set_title(name, fontsize=9)
+    for ax in axes:
+        ax.set_xlabel("episode", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    return _figure(_png(fig), f"training curves, {task}, {variant}",
+                   f"Training of {label(variant)} on {task}: multipliers, load and average error increase per "
+                   "episode (dashed: the constraint).")
+
+
+def load_error_figure(task: str, variants: dict) -> str:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.4))
+    cons = {}
+    for k, (v, s) in enumerate(variants.items()):
+        recs = [r for r in s.get("per_seed", []) if "angle_error_increase_pct" in r]
+        if not recs:
+            continue
+        y = [r["load_reduction_pct"] for r in recs]
+        for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
+            ax.plot([r[key] for r in recs], y, "o", ms=3, alpha=0.7, color=COLOURS[k % len(COLOURS)], label=label(v))
+        if s.get("constraint"):
+            cons[s["constraint"]["name"]] = s["constraint"]
+    for ax, key, name in ((axes[0], "angle_pct", "angle error increase (%)"),
+                          (axes[1], "velocity_pct", "velocity error increase (%)")):
+        for c in cons.values():
+            ax.axvline(c[key], color="k", ls="--", lw=0.8)
+            ax.annotate(c["name"], (c[key], 0), fontsize=7, rotation=90, va="bottom")
+        ax.set_xscale("symlog", linthresh=1e-4)
+        ax.set_xlabel(name)
+        ax.set_ylabel("load reduction (%)")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    return _figure(_png(fig), f"load against error, {task}",
+                   "Load reduction against error increase, one point per held-out run (dashed: constraints).")
+
+
+def _rel(path: str | Path, base: Path) -> str:
+    try:
+        return os.path.relpath(Path(path).resolve(), base.resolve())
+    except ValueError:
+        return str(Path(path).resolve())
+
+
+def _summary(res: dict, run_dir: Path) -> str:
+    cfg, prov = res.get("config", {}), res.get("provenance", {})
+    items = [
+        ("run", str(run_dir)),
+        ("tasks", ", ".join(cfg.get("tasks", res["tasks"].keys()))),
+        ("constraints", "; ".join(f"{c['name']} (angle +{c['angle_pct']} %, velocity +{c['velocity_pct']} %)"
+                                  for c in cfg.get("constraints", []))),
+        ("evaluation channel seeds", _seed_text(cfg.get("eval_seeds", []))),
+        ("training channel seeds", f"from {cfg.get('train_channel_seeds_from', '?')} up (disjoint from evaluation)"),
+        ("dataset", cfg.get("dataset", "?")),
+        ("when", prov.get("when", "?")),
+        ("git revision", prov.get("git_revision", "?")),
+        ("gsc-replay", prov.get("gsc_replay", "?")),
+        ("packages", ", ".join(f"{k} {v}" for k, v in sorted(prov.get("packages", {}).items()))),
+        ("policy state", cfg.get("ppdqn", {}).get("state", "?")),
+        ("episode length", "whole episodes" if cfg.get("max_slots") is None else f"first {cfg['max_slots']} slots"),
+    ]
+    dl = "".join(f"<dt>{esc(k)}</dt><dd>{esc(v)}</dd>" for k, v in items)
+    walls = "".join(f"<tr><td>{esc(k)}</td><td>{v:.1f}</td></tr>" for k, v in res.get("wall_s", {}).items())
+    out = f'<section id="summary"><h2>Summary</h2><dl class="summary">{dl}</dl>'
+    out += f'<table id="walls"><tr><th>Stage</th><th>Wall time (s)</th></tr>{walls}</table>'
+    failed = res.get("failed") or {}
+    for task, why in failed.items():
+        out += f'<p class="missing">Task {esc(task)} failed: {esc(why)}</p>'
+    return out + "</section>"
+
+
+def _seed_text(seeds) -> str:
+    if not seeds:
+        return "?"
+    if list(seeds) == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}–{seeds[-1]} ({len(seeds)} per held-out episode)"
+    return ", ".join(map(str, seeds))
+
+
+def _task_section(task: str, t: dict, res: dict, run_dir: Path, out_dir: Path) -> str:
+    parts = [f'<section id="task-{esc(task)}"><h2>{esc(task)}</h2>']
+    if "error" in t:
+        parts.append(f'<p class="missing">This task did not run: {esc(t["error"])}</p></section>')
+        return "".join(parts)
+    variants = t.get("variants", {})
+    parts.append(f"<p>Trained on {esc(', '.join(t.get('train_episodes', [])))}; evaluated on "
+                 f"{esc(', '.join(t.get('eval_episodes', [])))}"
+                 f"{' (disjoint episodes)' if t.get('disjoint_episodes') else ' (the same episodes: only one in the dataset)'}."
+                 " Cells marked ✗ break their constraint on the mean.</p>")
+    parts.append(table_html(task, variants))
+    wanted = [c["name"] for c in res.get("config", {}).get("constraints", [])]
+    have = {s["constraint"]["name"] for s in variants.values() if s.get("constraint")}
+    for name in wanted:
+        if name not in have:
+            parts.append(f'<p class="missing">No evaluated policy for constraint {esc(name)} in this run.</p>')
+    parts.append(paper_table_html(task))
+    tr = t.get("trace")
+    trace = None
+    if tr:
+        path = run_dir / tr["file"]
+        if path.exists():
+            with np.load(path, allow_pickle=False) as z:
+                trace = {k: z[k] for k in z.files}
+    if trace is not None:
+        parts.append(f"<h3>Per-slot traces</h3><p>Held-out episode {esc(tr['episode'])}, channel seed {esc(tr['seed'])}.</p>")
+        parts.extend(trace_figures(task, trace, {}))
+    else:
+        parts.append('<p class="missing">No per-slot trace in this results store: the time plots are missing.</p>')
+    parts.append("<h3>Training</h3>")
+    training = t.get("training", {})
+    if not training:
+        parts.append('<p class="missing">No training curves in this run.</p>')
+    for v, info in training.items():
+        c = variants.get(v, {}).get("constraint")
+        info = {**info, "constraint_pct": (c["angle_pct"], c["velocity_pct"]) if c else None}
+        sel = info.get("selection")
+        kept = ""
+        if sel:
+            kept = (f" Kept the network of episode {sel['kept_episode'] + 1} (least load among the last "
+                    f"{len(sel['candidates'])} episodes' networks "
+                    + ("meeting the constraint on every selection run" if sel["any_feasible"]
+                       else "- none met the constraint on every selection run, so the least violating one")
+                    + f", replayed on the training episodes under channel seeds {sel['channel_seeds'][0]}-"
+                      f"{sel['channel_seeds'][-1]}).")
+        parts.append(f"<p>{esc(label(v))}: {len(info.get('curves', []))} episodes, {info.get('wall_s', 0):.1f} s, "
+                     f"final λ = {esc(', '.join(f'{x:.3g}' for x in info.get('final_lambdas', [])))}.{esc(kept)}</p>")
+        if info.get("curves"):
+            parts.append(training_figure(task, v, info))
+    parts.append("<h3>Load against error</h3>")
+    parts.append(load_error_figure(task, variants))
+    logs = t.get("logs", [])
+    if logs:
+        links = "".join(f'<li><a href="{esc(_rel(p, out_dir))}">{esc(Path(p).name)}</a></li>' for p in logs)
+        parts.append(f"<h3>Logs</h3><ul>{links}</ul>")
+    parts.append("</section>")
+    return "".join(parts)
+
+
+def markdown_and_csv(res: dict) -> tuple[str, str]:
+    from .sweep import tables  # noqa: PLC0415
+
+    md, rows = tables(res)
+    buf = io.StringIO()
+    csv.writer(buf).writerows(rows)
+    return md, buf.getvalue()
+
+
+def render(res: dict, run_dir: Path, out_dir: Path) -> str:
+    tasks = res["tasks"]
+    nav = " · ".join(f'<a href="#task-{esc(k)}">{esc(k)}</a>' for k in tasks)
+    body = [f"<h1>gsc-replay sweep report: {esc(Path(run_dir).name)}</h1>",
+            f"<p>Generated from <code>{esc(run_dir / 'results.json')}</code> alone. Tasks: {nav}</p>",
+            _summary(res, run_dir)]
+    for task, t in tasks.items():
+        body.append(_task_section(task, t, res, run_dir, out_dir))
+    files = [("results.json", run_dir / "results.json"), ("results.md", run_dir / "results.md"),
+             ("results.csv", run_dir / "results.csv"), ("tables.md (this report's tables)", out_dir / "tables.md"),
+             ("tables.csv", out_dir / "tables.csv")]
+    links = "".join(f'<li><a href="{esc(_rel(p, out_dir))}">{esc(n)}</a></li>' for n, p in files)
+    body.append(f'<section id="files"><h2>Files</h2><ul>{links}</ul></section>')
+    return ("<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>gsc-replay report: {esc(Path(run_dir).name)}</title><style>{CSS}</style></head>\n<body>\n"
+            + "\n".join(body) + "\n</body></html>\n")
+
+
+def write_report(run_dir: Path, out_dir: Path | None = None) -> Path:
+    """Render ``run_dir``'s results store into ``out_dir`` (default ``reports/<run-name>/``); returns index.html."""
+    run_dir = Path(run_dir)
+    res = load_results(run_dir)
+    out_dir = Path(out_dir) if out_dir is not None else Path("reports") / run_dir.resolve().name
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md, csv_text = markdown_and_csv(res)
+    atomic_write(out_dir / "tables.md", lambda f: f.write(md), binary=False)
+    atomic_write(out_dir / "tables.csv", lambda f: f.write(csv_text), binary=False)
+    page = render(res, run_dir, out_dir)
+    atomic_write(out_dir / "index.html", lambda f: f.write(page), binary=False)
+    return out_dir / "index.html"

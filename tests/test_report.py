@@ -1,0 +1,218 @@
+"""The HTML report: golden tables, escaping, missing parts, and a real headless Chromium rendering a tiny sweep."""
+
+from __future__ import annotations
+
+import html
+import json
+import re
+import shutil
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from gsc_replay.cli import main
+from gsc_replay.report import breaches, table_html, write_report
+from gsc_replay.sweep import tables
+
+GOLDEN = Path(__file__).parent / "golden"
+
+# A fixed store fragment: three baselines and one policy whose velocity increase breaks its constraint.
+VARIANTS = {
+    "wired": {"cumulative_load_bytes": 44000.0, "load_reduction_pct": 0.0, "mean_angle_error": 9.1e-11,
+              "mean_velocity_error": 8.0e-9, "packets_sent": 1000.0, "packets_delivered": 1000.0},
+    "wireless": {"cumulative_load_bytes": 44000.0, "load_reduction_pct": 0.0, "mean_angle_error": 4.2e-8,
+                 "mean_angle_error_ci95": 1.5e-9, "angle_error_increase_pct": 0.0, "mean_velocity_error": 3.1e-6,
+                 "velocity_error_increase_pct": 0.0, "packets_sent": 1000.0, "packets_delivered": 965.0},
+    "fs": {"cumulative_load_bytes": 25300.0, "cumulative_load_bytes_ci95": 12.5, "load_reduction_pct": 42.5,
+           "mean_angle_error": 4.25e-8, "angle_error_increase_pct": 0.00001, "mean_velocity_error": 3.4e-6,
+           "velocity_error_increase_pct": 0.00027, "packets_sent": 1000.0, "packets_delivered": 966.0},
+    "fs_ppdqn_sc": {"cumulative_load_bytes": 5900.0, "load_reduction_pct": 86.6, "mean_angle_error": 5.3e-6,
+                    "angle_error_increase_pct": 0.0015, "mean_velocity_error": 6.1e-5,
+                    "velocity_error_increase_pct": 0.0061, "velocity_error_increase_pct_ci95": 0.0004,
+                    "packets_sent": 230.0, "packets_delivered": 222.0, "runs": 40, "constraint_met_fraction": 0.25,
+                    "constraint": {"name": "strict", "angle_pct": 0.002, "velocity_pct": 0.005}},
+}
+
+
+def test_table_html_matches_golden():
+    got = table_html("pick_place", VARIANTS)
+    assert got == (GOLDEN / "report_table.html").read_text()
+    assert breaches(VARIANTS["fs_ppdqn_sc"]) == {"velocity_error_increase_pct"}
+    assert breaches(VARIANTS["fs"]) == set()  # no constraint of its own
+
+
+def test_markdown_table_matches_golden():
+    md, rows = tables({"tasks": {"pick_place": {"variants": VARIANTS}, "push_pull": {"error": "no episodes"}}})
+    assert md == (GOLDEN / "results.md").read_text()
+    assert rows[0][:3] == ["task", "method", "Cumulative load (B)"] and rows[4][1] == "FS&PPDQN(SC)"
+    assert rows[4][-1] == 0.25
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    """A real sweep of one task and one constraint on 600-slot episodes (about 20 s)."""
+    base = tmp_path_factory.mktemp("report")
+    run = base / "run"
+    r = CliRunner().invoke(main, ["sweep", "--tasks", "push_pull", "--constraints", "strict", "--episodes", "1",
+                                  "--parallel", "1", "--eval-seeds", "2", "--max-slots", "600", "--baselines", "periodic",
+                                  "--out", str(run),
+                                  "--report-dir", str(base / "rep")])
+    assert r.exit_code == 0, r.output
+    assert f"report: {base / 'rep' / 'index.html'}" in r.output
+    return run, base / "rep"
+
+
+class Cells(HTMLParser):
+    """Text of every results-table cell, keyed by (table id, variant, metric); and the img/script tags."""
+
+    def __init__(self):
+        super().__init__()
+        self.cells, self.imgs, self.scripts = {}, [], 0
+        self.table = self.variant = self.metric = None
+        self.buf = []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "table":
+            self.table = a.get("id")
+        elif tag == "tr":
+            self.variant = a.get("data-variant")
+        elif tag == "td" and "data-metric" in a:
+            self.metric, self.buf = a["data-metric"], []
+        elif tag == "img":
+            self.imgs.append(a.get("src", ""))
+        elif tag == "script":
+            self.scripts += 1
+
+    def handle_data(self, data):
+        if self.metric:
+            self.buf.append(data)
+
+    def handle_endtag(self, tag):
+        if tag == "td" and self.metric:
+            self.cells[(self.table, self.variant, self.metric)] = "".join(self.buf)
+            self.metric = None
+
+
+def test_report_content_from_store(tiny_sweep):
+    run, rep = tiny_sweep
+    res = json.loads((run / "results.json").read_text())
+    page = (rep / "index.html").read_text()
+    p = Cells()
+    p.feed(page)
+    v = res["tasks"]["push_pull"]["variants"]
+    assert set(v) == {"wired", "wireless", "fs", "fs_ppdqn_sc", "fs_periodic_sc"}
+    assert v["fs_periodic_sc"]["tuned"]["value"] >= 1
+    for var in ("wired", "wireless", "fs", "fs_ppdqn_sc", "fs_periodic_sc"):
+        assert p.cells[("table-push_pull", var, "load_reduction_pct")].startswith(f"{v[var]['load_reduction_pct']:.2f}")
+        assert p.cells[("table-push_pull", var, "cumulative_load_bytes")].startswith(
+            f"{v[var]['cumulative_load_bytes']:.0f}")
+    frac = v["fs_ppdqn_sc"]["constraint_met_fraction"]
+    assert p.cells[("table-push_pull", "fs_ppdqn_sc", "constraint_met_fraction")].startswith(f"{100 * frac:.0f} %")
+    # load/time, two error plots, phases, training, load-error: six figures, all inline PNGs
+    assert len(p.imgs) == 6 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
+    assert p.scripts == 0 and "http://" not in page and "https://" not in page
+    assert "The paper's published figures" in page and "61.3" in page  # the paper's push_pull SC, labelled
+    assert "No evaluated policy for constraint" not in page
+    assert (rep / "tables.md").read_text() == (run / "results.md").read_text()
+
+
+def test_report_escapes_and_says_what_is_missing(tiny_sweep, tmp_path):
+    run, _ = tiny_sweep
+    bad = tmp_path / "<script>alert(1)</script>"
+    shutil.copytree(run, bad)
+    res = json.loads((bad / "results.json").read_text())
+    res["config"]["constraints"].append({"name": "relaxed", "angle_pct": 0.02, "velocity_pct": 0.05})
+    res["tasks"]["push_pull"]["logs"] = ["/data/<script>x</script>.mcap"]
+    res["tasks"]["pick_toss"] = {"error": "dataset has no episodes of task '<b>pick_toss</b>'"}
+    res["failed"] = {"pick_toss": res["tasks"]["pick_toss"]["error"]}
+    (bad / "results.json").write_text(json.dumps(res))
+    for f in (bad / "stages").glob("trace_*.npz"):
+        f.unlink()
+    index = write_report(bad, tmp_path / "rep")
+    page = index.read_text()
+    assert "<script" not in page and "<b>" not in page
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page and "&lt;script&gt;x&lt;/script&gt;.mcap" in page
+    assert "No evaluated policy for constraint relaxed" in page
+    assert "This task did not run: dataset has no episodes of task &#x27;&lt;b&gt;pick_toss&lt;/b&gt;&#x27;" in page
+    assert "No per-slot trace in this results store" in page
+
+
+def test_report_command_errors(tmp_path):
+    r = CliRunner().invoke(main, ["report", str(tmp_path / "none")])
+    assert r.exit_code == 1 and "does not exist" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(main, ["report", str(tmp_path)])
+    assert r.exit_code == 1 and "has no results.json" in r.output
+    (tmp_path / "results.json").write_text("{not json")
+    r = CliRunner().invoke(main, ["report", str(tmp_path)])
+    assert r.exit_code == 1 and "is not valid JSON" in r.output
+    (tmp_path / "results.json").write_text('{"format_version": 7, "tasks": {}}')
+    r = CliRunner().invoke(main, ["report", str(tmp_path)])
+    assert r.exit_code == 1 and "format version 1" in r.output
+
+
+# --- a real browser -------------------------------------------------------------------------------------------
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync"]
+PROBE = """<script>
+window.__errs = [];
+window.addEventListener('error', e => window.__errs.push(String(e.message || (e.target && e.target.src) || e)), true);
+const __ce = console.error; console.error = (...a) => { window.__errs.push(a.join(' ')); __ce(...a); };
+window.addEventListener('load', () => {
+  const imgs = Array.from(document.images);
+  const bad = imgs.filter(i => !(i.complete && i.naturalWidth > 0)).map(i => i.alt);
+  const pre = document.createElement('pre'); pre.id = 'probe';
+  pre.textContent = JSON.stringify({images: imgs.length, bad: bad, errors: window.__errs});
+  document.body.appendChild(pre);
+});
+</script>"""
+
+
+def chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        pytest.fail("chromium is not installed; the README's set-up (and .ci/run) install Debian's chromium")
+    return exe
+
+
+def browse(args, url, profile: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--enable-logging=stderr",
+                           "--v=0", *args, url], capture_output=True, text=True, timeout=180)
+
+
+def test_report_in_headless_chromium(tiny_sweep, tmp_path):
+    run, rep = tiny_sweep
+    res = json.loads((run / "results.json").read_text())
+    # The page itself has no script; a probe is added to a copy to count loaded images and errors.
+    probed = rep / "probed.html"
+    probed.write_text((rep / "index.html").read_text().replace("<head>", "<head>" + PROBE, 1))
+    r = browse(["--dump-dom", "--virtual-time-budget=10000"], probed.as_uri(), tmp_path / "p1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = re.search(r'<pre id="probe">(.*?)</pre>', r.stdout, re.S)
+    assert m, r.stdout[-2000:]
+    probe = json.loads(html.unescape(m.group(1)))
+    assert probe == {"images": 6, "bad": [], "errors": []}
+    assert not [ln for ln in r.stderr.splitlines() if "CONSOLE" in ln and ("ERROR" in ln or "Uncaught" in ln)]
+    cells = Cells()
+    cells.feed(r.stdout)  # the DOM as the browser built it
+    v = res["tasks"]["push_pull"]["variants"]
+    for var in ("wireless", "fs", "fs_ppdqn_sc"):
+        assert cells.cells[("table-push_pull", var, "load_reduction_pct")].startswith(
+            f"{v[var]['load_reduction_pct']:.2f}")
+
+    shot = tmp_path / "shot.png"
+    r = browse([f"--screenshot={shot}", "--window-size=1280,900", "--hide-scrollbars"], (rep / "index.html").as_uri(),
+               tmp_path / "p2")
+    assert r.returncode == 0 and shot.exists(), r.stderr[-2000:]
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(shot)[..., :3]
+    assert img.shape[:2] == (900, 1280)
+    colours = np.unique((img.reshape(-1, 3) * 255).astype(np.uint8), axis=0)
+    assert img.std() > 0.05 and len(colours) > 20  # text, tables and figures, not a blank page
+    assert (img.mean(axis=2) < 0.5).mean() > 0.005  # some dark pixels: text was drawn

@@ -1,7 +1,7 @@
 """Speed figures of gsc-replay, printed as JSON. Each figure stands beside its reference, measured in the same run.
 
     python -m benchmarks.run                 # everything
-    python -m benchmarks.run --only read     # one group: record, read, replay, scale, policy
+    python -m benchmarks.run --only read     # one group: record, read, replay, scale, policy, baselines, sweep
     python -m benchmarks.run --only scale --minutes 60   # a one-hour log (about 10 minutes)
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
 
@@ -170,13 +170,15 @@ def bench_policy(repeats: int) -> dict:
     from gsc_replay import ppdqn as P
 
     torch.set_num_threads(1)
-    net = P.make_network(P.PPDQNConfig())
+    cfg = P.PPDQNConfig()
+    dim = P.STATE_DIMS[cfg.state]
+    net = P.make_network(cfg)
     n_params = sum(p.numel() for p in net.parameters())
-    macs = 15 * 128 + 128 * 128 + 128 * 2
-    out = {"parameters": n_params, "flops_per_decision": 2 * macs, "paper_parameters": 18384,
+    macs = dim * 128 + 128 * 128 + 128 * 2
+    out = {"state_inputs": dim, "parameters": n_params, "flops_per_decision": 2 * macs, "paper_parameters": 18384,
            "paper_decision_ns_gpu": 61}
     for batch in (1, 1000):
-        x = torch.randn(batch, 15)
+        x = torch.randn(batch, dim)
         n = 2000 if batch == 1 else 200
 
         def run():
@@ -188,7 +190,7 @@ def bench_policy(repeats: int) -> dict:
         out[f"decision_us_batch_{batch}"] = 1e6 * t / n
         out[f"decisions_per_s_batch_{batch}"] = n * batch / t
     opt = torch.optim.RMSprop(net.parameters(), lr=1e-4)
-    s, a, r, s2 = torch.randn(128, 15), torch.randint(0, 2, (128,)), torch.randn(128), torch.randn(128, 15)
+    s, a, r, s2 = torch.randn(128, dim), torch.randint(0, 2, (128,)), torch.randn(128), torch.randn(128, dim)
 
     def steps():
         for _ in range(200):
@@ -274,15 +276,62 @@ def _write_long_log(path: Path, n: int, motion) -> None:
         w.finish()
 
 
+def bench_baselines(repeats: int, seeds: int = 20) -> dict:
+    """Cost of each temporal policy in the replay: FS alone against FS with the policy, same log and seeds.
+
+    The figure is the extra wall time per slot and per twin the policy adds (its decisions, and for the
+    shadow trigger the one-step prediction of the twin), beside the replay's own cost per twin-slot.
+    """
+    from gsc_replay.baselines import make_policy
+    from gsc_replay.ppdqn import DQNPolicy, PPDQNConfig, make_network
+    from gsc_replay.replay import replay
+    from gsc_replay.trajectory import load_trajectory
+
+    tr = load_trajectory(DATASET / "pick_place_seed0.mcap")
+    base, _ = _median_time(lambda: replay(tr, ("fs",), range(seeds)), repeats)
+    out = {"log": "pick_place_seed0.mcap", "seeds": seeds, "fs_alone_us_per_twin_slot": 1e6 * base / (seeds * tr.n_slots)}
+    makers = {"periodic": lambda: make_policy("periodic", 4), "delta": lambda: make_policy("delta", 2e-3),
+              "shadow": lambda: make_policy("shadow", 2.0), "weber": lambda: make_policy("weber", 0.1),
+              "ppdqn": lambda: DQNPolicy(make_network(PPDQNConfig()))}
+    for name, mk in makers.items():
+        wall, _ = _median_time(lambda mk=mk: replay(tr, ("fs", "p"), range(seeds), policies={"p": mk()}), repeats)
+        out[name] = {"extra_us_per_slot_per_twin": 1e6 * (wall - 2 * base) / (seeds * tr.n_slots),
+                     "extra_us_per_slot_all_twins": 1e6 * (wall - 2 * base) / tr.n_slots}
+    return out
+
+
+def bench_sweep() -> dict:
+    """The default sweep (3 tasks x strict, relaxed, all baselines, 20 evaluation seeds) in a fresh directory:
+    wall time per stage and in all, and training steps per second (goal: <= 2 min a policy, <= 15 min in all)."""
+    from gsc_replay.ppdqn import CONSTRAINTS
+    from gsc_replay.sweep import SweepConfig, run_sweep
+
+    with tempfile.TemporaryDirectory() as d:
+        cfg = SweepConfig(("pick_place", "pick_toss", "push_pull"), (CONSTRAINTS["strict"], CONSTRAINTS["relaxed"]),
+                          DATASET)
+        t0 = time.perf_counter()
+        res = run_sweep(cfg, Path(d), log=lambda m: None)
+        wall = time.perf_counter() - t0
+    steps = {}
+    for task, t in res["tasks"].items():
+        for v, info in t.get("training", {}).items():
+            n = info["curves"][-1]["gradient_steps"] if info["curves"] else 0
+            steps[f"{task} {v}"] = {"wall_s": info["wall_s"], "gradient_steps": n,
+                                    "gradient_steps_per_s": n / info["wall_s"]}
+    return {"wall_s": wall, "goal_wall_s": 900, "stages_wall_s": res["wall_s"], "training": steps,
+            "goal_train_wall_s": 120}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy"], action="append")
+    ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep"],
+                    action="append")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=100, help="channel seeds for the replay benchmark")
     ap.add_argument("--minutes", default="1,2,4", help="log lengths for the scale benchmark (60 = one hour)")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args(argv)
-    groups = args.only or ["record", "read", "replay", "scale", "policy"]
+    groups = args.only or ["record", "read", "replay", "scale", "policy", "baselines"]
     from gsc_replay.provenance import git_revision, package_versions
 
     result = {
@@ -299,8 +348,12 @@ def main(argv=None) -> int:
         result["replay"] = bench_replay(args.repeats, args.seeds)
     if "policy" in groups:
         result["policy"] = bench_policy(args.repeats)
+    if "baselines" in groups:
+        result["baselines"] = bench_baselines(args.repeats)
     if "scale" in groups:
         result["scale"] = bench_scale([float(m) for m in args.minutes.split(",")])
+    if "sweep" in groups:
+        result["sweep"] = bench_sweep()
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

@@ -318,11 +318,18 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
                    "'none' for the paper's variants only).")
 @click.option("--header-bytes", type=click.IntRange(0, 65535), default=0, show_default=True,
               help="Per-packet overhead added to every transmission (0: the paper's payload-only accounting).")
+@click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Worker processes for the training and tuning stages (1: everything in this process).")
+@click.option("--pareto", is_flag=True, help="Also trace load against error over each baseline's parameter.")
+@click.option("--distances", default="", help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
+@click.option("--study", default="", help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
+@click.option("--study-seeds", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Held-out channel seeds per episode for --pareto, --distances and --study.")
 @_channel_options
 @_mismatch_options
 @handle_errors
 def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, state_layout, max_slots,
-          report_dir, baseline_list, header_bytes, **channel) -> None:
+          report_dir, baseline_list, header_bytes, jobs, pareto, distances, study, study_seeds, **channel) -> None:
     """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
     from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
     from .sweep import SweepConfig, run_sweep  # noqa: PLC0415
@@ -349,7 +356,8 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
     rcfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}),
                         twin=TwinConfig(**{k: channel[k] for k in MISMATCH_KEYS}), header_bytes=header_bytes)
     cfg = SweepConfig(task_list, cons, dataset_dir, eval_seeds, PPDQNConfig(**kw), rcfg,
-                      max_slots=max_slots, baselines=fams)
+                      max_slots=max_slots, baselines=fams, pareto=pareto, distances=_distances(distances),
+                      study=_study_names(study), study_seeds=study_seeds, jobs=jobs)
     results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
     from .report import write_report  # noqa: PLC0415
     from .sweep import tables  # noqa: PLC0415
@@ -362,6 +370,27 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
     if results.get("failed"):
         _fail(f"{len(results['failed'])} task(s) failed: "
               + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
+
+
+def _distances(text: str) -> tuple[float, ...]:
+    out = []
+    for x in (t.strip() for t in text.split(",") if t.strip()):
+        try:
+            d = float(x)
+        except ValueError:
+            raise GscError(f"distance {x!r} is not a number; give metres like 50,80,110") from None
+        if not (d > 0 and d < 1e6):
+            raise GscError(f"distance {x!r} is out of range; it must be > 0 m")
+        out.append(d)
+    return tuple(out)
+
+
+def _study_names(text: str) -> tuple[str, ...]:
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    for n in names:
+        if n not in ("channels", "acks", "mismatch"):
+            raise GscError(f"unknown study {n!r}; studies: channels, acks, mismatch")
+    return names
 
 
 @main.command()

@@ -175,7 +175,7 @@ class PPDQNConfig:
     swing at the end of a 20-episode budget and a network changes within its last episode. Selection costs
     one greedy replay of the training episodes (about 10 s)."""
     select_last: int = 8
-    select_seeds: int = 4
+    select_seeds: int = 2
     seed: int = 0
     """Seeds the network initialisation, exploration and replay sampling."""
 
@@ -307,14 +307,25 @@ class DQNPolicy:
         self.rng = rng or np.random.default_rng(0)
         self.last_obs = None
         self.last_action = None
+        # NumPy views of the weights (they share memory with the parameters, so they follow every optimiser
+        # step): a forward pass of a few rows costs ~10 us instead of torch's ~60 us of call overhead.
+        self._layers = [(m.weight.detach().numpy(), m.bias.detach().numpy())
+                        for m in net if isinstance(m, torch.nn.Linear)]
 
     def reset(self, n_rows: int) -> None:
         pass
 
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs[:, :self.dim], dtype=np.float32)
+        for k, (w, b) in enumerate(self._layers):
+            x = x @ w.T + b
+            if k < len(self._layers) - 1:
+                x = np.maximum(x, 0.0)
+        return x
+
     def decide(self, obs: np.ndarray, has_message: np.ndarray) -> np.ndarray:
         obs = obs[:, :self.dim]
-        with self.torch.no_grad():
-            q = self.net(self.torch.as_tensor(obs, dtype=self.torch.float32)).numpy()
+        q = self.q_values(obs)
         action = q.argmax(axis=1)
         if self.epsilon > 0:
             explore = self.rng.random(len(action)) < self.epsilon

@@ -286,6 +286,97 @@ def load_error_figure(task: str, variants: dict) -> str:
                    "Load reduction against error increase, one point per held-out run (dashed: constraints).")
 
 
+def pareto_figure(task: str, pareto: dict, variants: dict) -> str:
+    """Load reduction against error increase along each baseline's parameter grid, PPDQN's points beside."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    fams = pareto.get("families", {})
+    from .baselines import FAMILIES  # noqa: PLC0415
+
+    for k, (fam, pts) in enumerate(fams.items()):
+        pts = sorted(pts, key=lambda p: p["value"])
+        y = [p["load_reduction_pct"] for p in pts]
+        for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
+            ax.errorbar([p[key] for p in pts], y, xerr=[p.get(f"{key}_ci95") or 0 for p in pts],
+                        yerr=[p.get("load_reduction_pct_ci95") or 0 for p in pts], marker="o", ms=3, lw=1,
+                        capsize=2, color=COLOURS[(k + 3) % len(COLOURS)], label=FAMILIES[fam].label if fam in FAMILIES else fam)
+    cons = {}
+    for v, s in variants.items():
+        if v.startswith("fs_ppdqn") and "load_reduction_pct" in s:
+            for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
+                ax.plot([s[key]], [s["load_reduction_pct"]], "*", ms=10, color="k")
+                ax.annotate(label(v), (s[key], s["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
+                            textcoords="offset points")
+        if s.get("constraint"):
+            cons[s["constraint"]["name"]] = s["constraint"]
+    for ax, key, name in ((axes[0], "angle_pct", "angle error increase (%)"),
+                          (axes[1], "velocity_pct", "velocity error increase (%)")):
+        for c in cons.values():
+            ax.axvline(c[key], color="k", ls="--", lw=0.8)
+        ax.set_xscale("symlog", linthresh=1e-4)
+        ax.set_xlabel(name)
+        ax.set_ylabel("load reduction (%)")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return _figure(_png(fig), f"Pareto curves, {task}",
+                   f"Load reduction against error increase along each baseline's parameter ({pareto.get('seeds')} "
+                   "seeds per held-out episode, 95 % intervals), FS&PPDQN's held-out points as stars; dashed: "
+                   "the constraints.")
+
+
+def study_html(task: str, study: dict) -> str:
+    """One row per condition, one cell per variant: load reduction, velocity increase, constraint met."""
+    conds = study.get("conditions", [])
+    if not conds:
+        return ""
+    names = list(conds[0]["variants"])
+    head = "".join(f"<th>{esc(label(v))}</th>" for v in names)
+    rows = []
+    for c in conds:
+        cells = []
+        for v in names:
+            s = c["variants"].get(v, {})
+            if "load_reduction_pct" not in s:
+                cells.append("<td>N/A</td>")
+                continue
+            txt = f"−{s['load_reduction_pct']:.1f} % / +{s.get('velocity_error_increase_pct', float('nan')):.4f} %"
+            bad = bool(breaches(s))
+            if "constraint_met_fraction" in s:
+                txt += f" ({100 * s['constraint_met_fraction']:.0f} % met)"
+            cls = ' class="breach"' if bad else ""
+            cells.append(f"<td{cls}>{esc(txt)}</td>")
+        rows.append(f"<tr><td>{esc(c['condition'])}</td>{''.join(cells)}</tr>")
+    return (f'<table class="results" id="study-{esc(task)}"><caption>Every policy as trained or tuned for the '
+            f"sweep's own channel, replayed under other conditions on {esc(study.get('episode'))} x "
+            f"{esc(study.get('seeds'))} seeds: load reduction / velocity error increase (constraint met)</caption>\n"
+            f"<tr><th>Condition</th>{head}</tr>\n" + "\n".join(rows) + "\n</table>")
+
+
+def distance_figure(task: str, study: dict) -> str | None:
+    conds = [c for c in study.get("conditions", []) if c["kind"] == "distance"]
+    if len(conds) < 2:
+        return None
+    plt = _plt()
+    d = [c["replay"]["channel"]["distance_m"] for c in conds]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.2))
+    for k, v in enumerate(conds[0]["variants"]):
+        ys = [c["variants"][v].get("load_reduction_pct") for c in conds]
+        es = [c["variants"][v].get("velocity_error_increase_pct") for c in conds]
+        axes[0].plot(d, ys, "o-", ms=3, color=COLOURS[k % len(COLOURS)], label=label(v))
+        if v != "wired":
+            axes[1].plot(d, es, "o-", ms=3, color=COLOURS[k % len(COLOURS)], label=label(v))
+    axes[0].set_ylabel("load reduction (%)")
+    axes[1].set_ylabel("velocity error increase (%)")
+    axes[1].set_yscale("symlog", linthresh=1e-4)
+    for ax in axes:
+        ax.set_xlabel("distance d (m)")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return _figure(_png(fig), f"distance sweep, {task}",
+                   "Load reduction and velocity error increase against the robot-server distance, every policy "
+                   "as trained or tuned at the sweep's own distance.")
+
+
 def _rel(path: str | Path, base: Path) -> str:
     try:
         return os.path.relpath(Path(path).resolve(), base.resolve())
@@ -308,6 +399,10 @@ def _summary(res: dict, run_dir: Path) -> str:
         ("gsc-replay", prov.get("gsc_replay", "?")),
         ("packages", ", ".join(f"{k} {v}" for k, v in sorted(prov.get("packages", {}).items()))),
         ("policy state", cfg.get("ppdqn", {}).get("state", "?")),
+        ("packet accounting", _accounting(cfg.get("replay", {}))),
+        ("channel", _channel_text(cfg.get("replay", {}).get("channel", {}))),
+        ("twin", _twin_text(cfg.get("replay", {}).get("twin", {}))),
+        ("baselines", ", ".join(cfg.get("baselines", [])) or "none"),
         ("episode length", "whole episodes" if cfg.get("max_slots") is None else f"first {cfg['max_slots']} slots"),
     ]
     dl = "".join(f"<dt>{esc(k)}</dt><dd>{esc(v)}</dd>" for k, v in items)
@@ -318,6 +413,32 @@ def _summary(res: dict, run_dir: Path) -> str:
     for task, why in failed.items():
         out += f'<p class="missing">Task {esc(task)} failed: {esc(why)}</p>'
     return out + "</section>"
+
+
+def _accounting(rcfg: dict) -> str:
+    h = rcfg.get("header_bytes", 0)
+    if not h:
+        return "payload only (the paper's: 44 B full message, FS's feature bytes)"
+    return f"payload + {h} B header per packet sent"
+
+
+def _channel_text(ch: dict) -> str:
+    model = ch.get("model", "nakagami")
+    if model == "gilbert_elliott":
+        txt = f"Gilbert-Elliott, mean loss {ch.get('ge_loss')}, mean burst {ch.get('ge_burst')} slots"
+    elif model == "jakes":
+        txt = f"Jakes-correlated Rayleigh fading, {ch.get('speed_mps')} m/s at {ch.get('carrier_ghz')} GHz, d = {ch.get('distance_m')} m"
+    else:
+        txt = f"Nakagami-m = {ch.get('nakagami_m')}, d = {ch.get('distance_m')} m (the paper's)"
+    if ch.get("ack_loss"):
+        txt += f"; {ch['ack_loss']:.0%} of ACKs lost"
+    return txt
+
+
+def _twin_text(tw: dict) -> str:
+    mm = [f"{k} {tw[k]}" for k in ("mass_error", "viscous_friction", "coulomb_friction") if tw.get(k)]
+    return f"predictor {tw.get('predictor', '?')}, omega_n {tw.get('omega_n', '?')} rad/s" + (
+        "; model mismatch: " + ", ".join(mm) if mm else "; no model mismatch")
 
 
 def _seed_text(seeds) -> str:
@@ -379,6 +500,15 @@ def _task_section(task: str, t: dict, res: dict, run_dir: Path, out_dir: Path) -
             parts.append(training_figure(task, v, info))
     parts.append("<h3>Load against error</h3>")
     parts.append(load_error_figure(task, variants))
+    if t.get("pareto"):
+        parts.append("<h3>Pareto curves</h3>")
+        parts.append(pareto_figure(task, t["pareto"], variants))
+    if t.get("study"):
+        parts.append("<h3>Other conditions</h3>")
+        parts.append(study_html(task, t["study"]))
+        fig = distance_figure(task, t["study"])
+        if fig:
+            parts.append(fig)
     logs = t.get("logs", [])
     if logs:
         links = "".join(f'<li><a href="{esc(_rel(p, out_dir))}">{esc(Path(p).name)}</a></li>' for p in logs)

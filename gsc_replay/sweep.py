@@ -22,6 +22,7 @@ import csv
 import hashlib
 import io
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -56,10 +57,23 @@ class SweepConfig:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     max_slots: int | None = None
     """Use only the first max_slots slots of every episode (smoke tests); None: whole episodes."""
+    pareto: bool = False
+    """Also trace load against error for every baseline family over a grid of its parameter (held-out data)."""
+    distances: tuple[float, ...] = ()
+    """Also evaluate every (already trained or tuned) policy at these distances d (m)."""
+    study: tuple[str, ...] = ()
+    """Also evaluate every policy under other conditions: 'channels' (Gilbert-Elliott bursts, Jakes fading),
+    'acks' (10 % and 30 % of ACKs lost), 'mismatch' (twin masses +10 %, joint friction)."""
+    study_seeds: int = 10
+    """Held-out channel seeds per episode for the Pareto, distance and condition studies."""
     baselines: tuple[str, ...] = ("periodic", "delta", "shadow")
     """Non-learning policy families tuned per constraint and evaluated beside PPDQN (:mod:`gsc_replay.baselines`)."""
-    tune_seeds: int = 3
+    tune_seeds: int = 2
     """Training channel seeds (from 10 000) per training episode for tuning the baselines."""
+    tune_rounds: int = 2
+    """Rounds of the baselines' batched bisection (8 candidates each; see :func:`gsc_replay.baselines.tune`)."""
+    jobs: int = 2
+    """Worker processes for the training and tuning stages (1: all in this process)."""
 
     def as_dict(self) -> dict:
         return {
@@ -74,6 +88,12 @@ class SweepConfig:
             "max_slots": self.max_slots,
             "baselines": list(self.baselines),
             "tune_seeds": self.tune_seeds,
+            "tune_rounds": self.tune_rounds,
+            "jobs": self.jobs,
+            "pareto": self.pareto,
+            "distances": list(self.distances),
+            "study": list(self.study),
+            "study_seeds": self.study_seeds,
         }
 
 
@@ -105,6 +125,8 @@ def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
     walls: dict[str, float] = {}
     tasks_out = {}
     failed = {}
+    if cfg.jobs > 1:
+        _run_pending_in_parallel(cfg, out, log)
     for task in cfg.tasks:
         try:
             tasks_out[task] = _run_task(task, cfg, out, log, walls)
@@ -132,6 +154,95 @@ def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
     return results
 
 
+def _replay_key(cfg: SweepConfig) -> dict:
+    """The replay settings a stage's results depend on (the thread count does not change them)."""
+    d = cfg.replay.as_dict()
+    d.pop("threads", None)
+    return d
+
+
+def _train_stage(task: str, c: Constraint, cfg: SweepConfig, out: Path, inputs: dict) -> Path:
+    key = _hash({"task": task, "constraint": c.name, "d": [c.angle_pct, c.velocity_pct], "ppdqn": cfg.ppdqn.as_dict(),
+                 "replay": _replay_key(cfg), "inputs": inputs["train"], "max_slots": cfg.max_slots,
+                 "v": __version__})
+    return out / "stages" / f"train_{task}_{variant_name(c)}_{key}"
+
+
+def _do_train(task: str, c: Constraint, cfg: SweepConfig, stage: Path, train_files, log) -> None:
+    """Train one policy and write its stage (policy.pt + sidecar, curves.json, then train.json last)."""
+    log(f"[{task}] {c.name}: training {cfg.ppdqn.episodes} episodes x {cfg.ppdqn.parallel} twins")
+    trajs = [load_trajectory(f).head(cfg.max_slots) for f in train_files]
+    t0 = time.perf_counter()
+
+    def show(rec):
+        log(f"[{task}] {c.name}: episode {rec['episode'] + 1}/{cfg.ppdqn.episodes} lambda "
+            f"{rec['lambda1']:.3g}/{rec['lambda2']:.3g} load -{rec['load_reduction_pct']:.1f}% "
+            f"increase {rec['angle_increase_pct']:.5f}/{rec['velocity_increase_pct']:.5f} %")
+
+    res = train(trajs, c, cfg.ppdqn, cfg.replay, channel_seeds=range(TRAIN_SEED_BASE, 10**9), progress=show)
+    wall = time.perf_counter() - t0
+    stage.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(stage / "policy.pt", res.net, {"task": task, "constraint": c.name, "config": cfg.ppdqn.as_dict()})
+    atomic_write(stage / "curves.json", lambda f: f.write(json.dumps(res.curves, indent=2) + "\n"), binary=False)
+    info = {"wall_s": wall, "final_lambdas": [float(x) for x in res.lambdas],
+            "train_episodes": [f.name for f in train_files], "selection": res.selection}
+    atomic_write(stage / "train.json", lambda f: f.write(json.dumps(info, indent=2) + "\n"), binary=False)
+    log(f"[{task}] {c.name}: trained in {wall:.0f} s")
+
+
+def _stderr_log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _job(kind: str, task: str, c, cfg: SweepConfig, path: Path, train_files) -> None:
+    """One stage in a worker process (one Pinocchio thread each, so that two workers share two cores)."""
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(1)
+    if kind == "train":
+        _do_train(task, c, cfg, path, train_files, _stderr_log)
+    else:
+        _do_tune(task, cfg, path, train_files, _stderr_log)
+
+
+def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log) -> None:
+    """Run every unfinished training and tuning stage in ``cfg.jobs`` worker processes.
+
+    The stages write the same files as in-process runs, so the per-task loop then finds them done; a stage
+    whose worker fails is left unfinished and redone (and its error reported) in-process.
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: PLC0415
+    from dataclasses import replace  # noqa: PLC0415
+    from multiprocessing import get_context  # noqa: PLC0415
+
+    wcfg = replace(cfg, replay=replace(cfg.replay, threads=1))
+    pending = []
+    for task in cfg.tasks:
+        try:
+            train_files, eval_files = split_episodes(cfg.dataset, task)
+        except GscError:
+            continue  # reported by the per-task loop
+        inputs = {"train": _files_digest(train_files), "eval": _files_digest(eval_files)}
+        for c in cfg.constraints:
+            stage = _train_stage(task, c, cfg, out, inputs)
+            if not (stage / "train.json").exists():
+                pending.append(("train", task, c, stage, train_files))
+        if cfg.baselines:
+            path = _tune_path(task, cfg, out, inputs)
+            if not path.exists():
+                pending.append(("tune", task, None, path, train_files))
+    if len(pending) < 2:
+        return
+    log(f"running {len(pending)} training and tuning stages in {cfg.jobs} processes")
+    with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=get_context("spawn")) as ex:
+        futs = {ex.submit(_job, kind, task, c, wcfg, path, files): (kind, task) for kind, task, c, path, files in pending}
+        for f in as_completed(futs):
+            try:
+                f.result()
+            except Exception as exc:  # noqa: BLE001 - the stage is redone in-process, where its error is reported
+                log(f"[{futs[f][1]}] {futs[f][0]} stage failed in its worker ({type(exc).__name__}); redoing it here")
+
+
 def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
     """Train (or reuse) the policies of one task, evaluate every variant, write the report's trace."""
     train_files, eval_files = split_episodes(cfg.dataset, task)
@@ -139,36 +250,14 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
     nets = {}
     training = {}
     for c in cfg.constraints:
-        key = _hash({"task": task, "constraint": c.name, "d": [c.angle_pct, c.velocity_pct], "ppdqn": cfg.ppdqn.as_dict(),
-                     "replay": cfg.replay.as_dict(), "inputs": inputs["train"], "max_slots": cfg.max_slots,
-                     "v": __version__})
-        stage = out / "stages" / f"train_{task}_{variant_name(c)}_{key}"
+        stage = _train_stage(task, c, cfg, out, inputs)
         done = stage / "train.json"
         if done.exists():
-            net, _ = load_checkpoint(stage / "policy.pt", task=task)
-            info = json.loads(done.read_text())
             log(f"[{task}] {c.name}: trained policy reused ({stage.name})")
         else:
-            log(f"[{task}] {c.name}: training {cfg.ppdqn.episodes} episodes x {cfg.ppdqn.parallel} twins")
-            trajs = [load_trajectory(f).head(cfg.max_slots) for f in train_files]
-            t0 = time.perf_counter()
-
-            def show(rec, task=task, c=c):
-                log(f"[{task}] {c.name}: episode {rec['episode'] + 1}/{cfg.ppdqn.episodes} lambda "
-                    f"{rec['lambda1']:.3g}/{rec['lambda2']:.3g} load -{rec['load_reduction_pct']:.1f}% "
-                    f"increase {rec['angle_increase_pct']:.5f}/{rec['velocity_increase_pct']:.5f} %")
-
-            res = train(trajs, c, cfg.ppdqn, cfg.replay, channel_seeds=range(TRAIN_SEED_BASE, 10**9), progress=show)
-            wall = time.perf_counter() - t0
-            stage.mkdir(parents=True, exist_ok=True)
-            save_checkpoint(stage / "policy.pt", res.net, {"task": task, "constraint": c.name,
-                                                            "config": cfg.ppdqn.as_dict()})
-            atomic_write(stage / "curves.json", lambda f, r=res: f.write(json.dumps(r.curves, indent=2) + "\n"),
-                         binary=False)
-            info = {"wall_s": wall, "final_lambdas": [float(x) for x in res.lambdas],
-                    "train_episodes": [f.name for f in train_files], "selection": res.selection}
-            atomic_write(done, lambda f, i=info: f.write(json.dumps(i, indent=2) + "\n"), binary=False)
-            net = res.net
+            _do_train(task, c, cfg, stage, train_files, log)
+        net, _ = load_checkpoint(stage / "policy.pt", task=task)
+        info = json.loads(done.read_text())
         nets[variant_name(c)] = (net, c)
         curves = json.loads((stage / "curves.json").read_text())
         training[variant_name(c)] = {"constraint": c.name, "stage": stage.name, "curves": curves, **info}
@@ -193,7 +282,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
     ekey = _hash({"task": task, "nets": [training[v]["stage"] for v in training],
                   "baselines": {v: [x[0].args, x[1].name] for v, x in nets.items() if v not in training},
                   "eval": inputs["eval"],
-                  "seeds": cfg.eval_seeds, "replay": cfg.replay.as_dict(), "max_slots": cfg.max_slots,
+                  "seeds": cfg.eval_seeds, "replay": _replay_key(cfg), "max_slots": cfg.max_slots,
                   "v": __version__})
     epath = out / "stages" / f"eval_{task}_{ekey}.json"
     if epath.exists():
@@ -219,7 +308,17 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
     if not tpath.exists():
         _write_trace(tpath, eval_files[0], nets, cfg)
     trace = {"file": f"stages/{tpath.name}", "episode": eval_files[0].name, "seed": TRACE_SEED}
+    extra = {}
+    if cfg.pareto and cfg.baselines:
+        extra["pareto"] = _cached(out, f"pareto_{task}", {"ekey": ekey, "study_seeds": cfg.study_seeds}, log,
+                                  lambda: _pareto(eval_files, cfg, log, task))
+    conds = study_conditions(cfg)
+    if conds:
+        extra["study"] = _cached(out, f"study_{task}", {"ekey": ekey, "conds": [c[0] for c in conds],
+                                                        "study_seeds": cfg.study_seeds}, log,
+                                 lambda: _study(eval_files, nets, conds, cfg, log, task))
     return {
+        **extra,
         "trace": trace,
         "logs": [str(f) for f in train_files + eval_files],
         "variants": evaluation["variants"],
@@ -230,31 +329,114 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
     }
 
 
+PARETO_GRID = {
+    "periodic": [1, 2, 3, 4, 6, 8, 12, 16],
+    "delta": [1e-4, 3e-4, 1e-3, 2e-3, 4e-3, 8e-3, 1.6e-2, 3.2e-2],
+    "weber": [0.01, 0.03, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2],
+    "shadow": [0.1, 0.3, 1, 2, 4, 8, 16, 32],
+}
+"""Parameter values the Pareto study traces for each family."""
+
+
+def _cached(out: Path, name: str, key_obj: dict, log, compute):
+    """A study stage: reuse ``stages/<name>_<hash>.json`` or compute and write it atomically."""
+    path = out / "stages" / f"{name}_{_hash({**key_obj, 'v': __version__})}.json"
+    if path.exists():
+        log(f"{name}: reused ({path.name})")
+        return json.loads(path.read_text())
+    t0 = time.perf_counter()
+    data = compute()
+    data["wall_s"] = time.perf_counter() - t0
+    atomic_write(path, lambda f: f.write(json.dumps(data, indent=2, default=float) + "\n"), binary=False)
+    return data
+
+
+def _slim(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k != "per_seed"}
+
+
+def _pareto(eval_files, cfg: SweepConfig, log, task: str) -> dict:
+    """Load and error of every baseline family over its parameter grid, on the held-out episodes."""
+    log(f"[{task}] Pareto study: {', '.join(cfg.baselines)} x {cfg.study_seeds} seeds")
+    pols = {f"{fam}@{v:g}": (partial(make_baseline, fam, v), None) for fam in cfg.baselines for v in PARETO_GRID[fam]}
+    ev = evaluate_policies(eval_files, pols, range(cfg.study_seeds), cfg.replay, cfg.max_slots)
+    out = {fam: [] for fam in cfg.baselines}
+    for name, s in ev.items():
+        if "@" in name:
+            fam, v = name.split("@")
+            out[fam].append({"value": float(v), **_slim(s)})
+    return {"families": out, "seeds": cfg.study_seeds, "episodes": [f.name for f in eval_files]}
+
+
+def study_conditions(cfg: SweepConfig) -> list[tuple[str, str, ReplayConfig]]:
+    """(name, kind, replay config) of every condition the study evaluates the fixed policies under."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    base = cfg.replay
+    out = []
+    for d in cfg.distances:
+        out.append((f"d = {d:g} m", "distance", replace(base, channel=replace(base.channel, distance_m=float(d)))))
+    if "channels" in cfg.study:
+        out.append(("Gilbert-Elliott (3.47 %, bursts of 4)", "channel",
+                    replace(base, channel=replace(base.channel, model="gilbert_elliott", ge_loss=0.0347, ge_burst=4.0))))
+        out.append(("Jakes fading (1 m/s, 2.4 GHz)", "channel", replace(base, channel=replace(base.channel, model="jakes"))))
+    if "acks" in cfg.study:
+        for a in (0.1, 0.3):
+            out.append((f"{a:.0%} of ACKs lost", "acks", replace(base, channel=replace(base.channel, ack_loss=a))))
+    if "mismatch" in cfg.study:
+        out.append(("twin masses +10 %", "mismatch", replace(base, twin=replace(base.twin, mass_error=0.1))))
+        out.append(("twin joint friction (0.5 N m s/rad, 0.2 N m)", "mismatch",
+                    replace(base, twin=replace(base.twin, viscous_friction=0.5, coulomb_friction=0.2))))
+    return out
+
+
+def _study(eval_files, nets: dict, conds, cfg: SweepConfig, log, task: str) -> dict:
+    """Every policy, as trained or tuned under the sweep's own conditions, replayed under each condition."""
+    rows = []
+    for name, kind, rcfg in conds:
+        log(f"[{task}] study: {name}")
+        ev = evaluate_policies(eval_files[:1], nets, range(cfg.study_seeds), rcfg, cfg.max_slots)
+        rows.append({"condition": name, "kind": kind, "replay": rcfg.as_dict(),
+                     "variants": {v: _slim(s) for v, s in ev.items()}})
+    return {"conditions": rows, "episode": eval_files[0].name, "seeds": cfg.study_seeds}
+
+
 def baseline_name(family: str, c: Constraint) -> str:
     return "fs_" + family + variant_name(c)[len("fs_ppdqn"):]
 
 
-def _tune_stage(task, cfg: SweepConfig, out: Path, log, walls: dict, train_files, inputs) -> dict:
-    """Tune every baseline family's parameter for every constraint on the training episodes and seeds."""
+def _tune_path(task: str, cfg: SweepConfig, out: Path, inputs: dict) -> Path:
     cons = [{"name": c.name, "d": [c.angle_pct, c.velocity_pct]} for c in cfg.constraints]
     key = _hash({"task": task, "families": list(cfg.baselines), "constraints": cons, "inputs": inputs["train"],
-                 "seeds": cfg.tune_seeds, "replay": cfg.replay.as_dict(), "max_slots": cfg.max_slots, "v": __version__})
-    path = out / "stages" / f"tune_{task}_{key}.json"
+                 "seeds": cfg.tune_seeds, "rounds": cfg.tune_rounds, "replay": _replay_key(cfg),
+                 "max_slots": cfg.max_slots, "v": __version__})
+    return out / "stages" / f"tune_{task}_{key}.json"
+
+
+def _do_tune(task: str, cfg: SweepConfig, path: Path, train_files, log) -> None:
+    """Tune every baseline family for every constraint on the training episodes and seeds; write ``path``."""
+    trajs = [load_trajectory(f) for f in train_files]
+    seeds = list(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + cfg.tune_seeds))
+    tuned = {}
+    t0 = time.perf_counter()
+    for family in cfg.baselines:
+        tuned[family] = tune(family, trajs, cfg.constraints, seeds, cfg.replay, rounds=cfg.tune_rounds,
+                             max_slots=cfg.max_slots)
+        log(f"[{task}] tuned {FAMILIES[family].label}: " + ", ".join(
+            f"{c}: {FAMILIES[family].param} = {r['value'] if r['value'] is not None else 'none meets it'}"
+            for c, r in tuned[family].items()))
+    tuned["wall_s"] = time.perf_counter() - t0
+    atomic_write(path, lambda f: f.write(json.dumps(tuned, indent=2) + "\n"), binary=False)
+
+
+def _tune_stage(task, cfg: SweepConfig, out: Path, log, walls: dict, train_files, inputs) -> dict:
+    """The tuned parameters of every baseline family (reused when the stage is done)."""
+    path = _tune_path(task, cfg, out, inputs)
     if path.exists():
         log(f"[{task}] baseline tuning reused ({path.name})")
-        tuned = json.loads(path.read_text())
     else:
-        trajs = [load_trajectory(f) for f in train_files]
-        seeds = list(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + cfg.tune_seeds))
-        tuned = {}
-        t0 = time.perf_counter()
-        for family in cfg.baselines:
-            tuned[family] = tune(family, trajs, cfg.constraints, seeds, cfg.replay, max_slots=cfg.max_slots)
-            log(f"[{task}] tuned {FAMILIES[family].label}: " + ", ".join(
-                f"{c}: {FAMILIES[family].param} = {r['value'] if r['value'] is not None else 'none meets it'}"
-                for c, r in tuned[family].items()))
-        tuned["wall_s"] = time.perf_counter() - t0
-        atomic_write(path, lambda f: f.write(json.dumps(tuned, indent=2) + "\n"), binary=False)
+        _do_tune(task, cfg, path, train_files, log)
+    tuned = json.loads(path.read_text())
     walls[f"tune baselines {task}"] = tuned["wall_s"]
     return tuned
 

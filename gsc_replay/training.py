@@ -75,7 +75,7 @@ def evaluate_policies(eval_files, nets: dict, seeds, replay_cfg: ReplayConfig, m
         for m in METRICS:
             st = mean_ci95([x[m] for x in recs if m in x])
             summary[m], summary[f"{m}_ci95"] = st["mean"], st["ci95"]
-        if v in nets:
+        if v in nets and nets[v][1] is not None:
             c = nets[v][1]
             summary["constraint"] = {"name": c.name, "angle_pct": c.angle_pct, "velocity_pct": c.velocity_pct}
             summary["constraint_met_fraction"] = float(np.mean([constraint_met(x, c) for x in recs]))

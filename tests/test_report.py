@@ -59,6 +59,7 @@ def tiny_sweep(tmp_path_factory):
     run = base / "run"
     r = CliRunner().invoke(main, ["sweep", "--tasks", "push_pull", "--constraints", "strict", "--episodes", "1",
                                   "--parallel", "1", "--eval-seeds", "2", "--max-slots", "600", "--baselines", "periodic",
+                                  "--pareto", "--distances", "80,140", "--study", "acks", "--study-seeds", "2",
                                   "--out", str(run),
                                   "--report-dir", str(base / "rep")])
     assert r.exit_code == 0, r.output
@@ -113,8 +114,16 @@ def test_report_content_from_store(tiny_sweep):
             f"{v[var]['cumulative_load_bytes']:.0f}")
     frac = v["fs_ppdqn_sc"]["constraint_met_fraction"]
     assert p.cells[("table-push_pull", "fs_ppdqn_sc", "constraint_met_fraction")].startswith(f"{100 * frac:.0f} %")
-    # load/time, two error plots, phases, training, load-error: six figures, all inline PNGs
-    assert len(p.imgs) == 6 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
+    # load/time, two error plots, phases, training, load-error, Pareto, distance: eight inline PNGs
+    assert len(p.imgs) == 8 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
+    t = res["tasks"]["push_pull"]
+    assert [x["value"] for x in t["pareto"]["families"]["periodic"]] == [1, 2, 3, 4, 6, 8, 12, 16]
+    conds = [c["condition"] for c in t["study"]["conditions"]]
+    assert conds == ["d = 80 m", "d = 140 m", "10% of ACKs lost", "30% of ACKs lost"]
+    far = t["study"]["conditions"][1]["variants"]["wireless"]
+    near = t["study"]["conditions"][0]["variants"]["wireless"]
+    assert far["packets_delivered"] < near["packets_delivered"]  # 140 m loses more than 80 m
+    assert "payload only" in page and "Nakagami-m = 1.0, d = 110.0 m" in page
     assert p.scripts == 0 and "http://" not in page and "https://" not in page
     assert "The paper's published figures" in page and "61.3" in page  # the paper's push_pull SC, labelled
     assert "No evaluated policy for constraint" not in page
@@ -196,7 +205,7 @@ def test_report_in_headless_chromium(tiny_sweep, tmp_path):
     m = re.search(r'<pre id="probe">(.*?)</pre>', r.stdout, re.S)
     assert m, r.stdout[-2000:]
     probe = json.loads(html.unescape(m.group(1)))
-    assert probe == {"images": 6, "bad": [], "errors": []}
+    assert probe == {"images": 8, "bad": [], "errors": []}
     assert not [ln for ln in r.stderr.splitlines() if "CONSOLE" in ln and ("ERROR" in ln or "Uncaught" in ln)]
     cells = Cells()
     cells.feed(r.stdout)  # the DOM as the browser built it

@@ -289,7 +289,10 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
                f"evaluated on {', '.join(result['eval_episodes'])} x {eval_seeds} channel seeds")
     ev = result["evaluation"]
     p = ev["fs_ppdqn"]
-    click.echo(f"  FS&PPDQN load reduction {p['load_reduction_pct']:.2f}% (FS {ev['fs']['load_reduction_pct']:.2f}%), "
+    if "fs" not in ev:
+        click.echo("  this log has no FS inputs (gripper, force): the policy gated the 28-byte joint-angle message")
+    fs_txt = f"FS {ev['fs']['load_reduction_pct']:.2f}%" if "fs" in ev else "no FS"
+    click.echo(f"  FS&PPDQN load reduction {p['load_reduction_pct']:.2f}% ({fs_txt}), "
                f"increase {p['angle_error_increase_pct']:.5f}/{p['velocity_error_increase_pct']:.5f} %, "
                f"constraint met on {p['constraint_met_fraction']:.0%} of {p['runs']} held-out runs")
     click.echo(f"wrote {out / 'policy.pt'}, {out / 'curves.json'}, {out / 'result.json'}")

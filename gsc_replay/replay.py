@@ -108,12 +108,13 @@ class ReplayEngine:
     def __init__(self, traj: Trajectory, rows: list[RowSpec], seeds, cfg: ReplayConfig):
         self.traj, self.rows, self.cfg = traj, rows, cfg
         missing = traj.missing_for_fs()
-        if any(r.kind == "fs" for r in rows):
-            if missing:
-                raise ConfigError(f"FS needs {', '.join(missing)} topics, which this log lacks; run --variant wired,wireless")
-            if traj.task not in ("pick_place", "pick_toss", "push_pull"):
-                raise ConfigError("FS needs the task (pick_place, pick_toss or push_pull); this log does not say which")
         self.joints_only = bool(missing)
+        # On a log without FS's inputs a temporal policy gates the joint-angle message itself (28 B): the
+        # policy runs on joint angles alone. The FS variant itself needs the inputs.
+        if any(r.variant == "fs" for r in rows) and missing:
+            raise ConfigError(f"FS needs {', '.join(missing)} topics, which this log lacks; run --variant wired,wireless")
+        if any(r.kind == "fs" for r in rows) and not missing and traj.task not in ("pick_place", "pick_toss", "push_pull"):
+            raise ConfigError("FS needs the task (pick_place, pick_toss or push_pull); this log does not say which")
         self.full_bits = F.FEAT_Q if self.joints_only else F.FEAT_FULL
         self.full_bytes = int(F.FEATURE_BYTES[self.full_bits])
         self.n = traj.n_slots
@@ -121,7 +122,7 @@ class ReplayEngine:
         self.chan = simulate_channel(cfg.channel, self.n, seeds)  # (S, T)
         self.thresholds = cfg.fs.resolved(traj.metadata)
         self.tables = None
-        if any(r.kind == "fs" for r in rows):
+        if any(r.kind == "fs" for r in rows) and not self.joints_only:
             self.tables = F.fs_tables(traj.task, F.fs_inputs(traj, self.dt), self.thresholds)
         self.obj = object_from_metadata(traj.metadata if not self.joints_only else {})
         R = len(rows)

@@ -259,6 +259,19 @@ def training_figure(task: str, variant: str, tr: dict) -> str:
                    "episode (dashed: the constraint).")
 
 
+def _increase_axes(axes, cons: dict, annotate: bool) -> None:
+    """Angle (left) and velocity (right) error increase on x, load reduction on y, constraints dashed."""
+    for ax, key, name in ((axes[0], "angle_pct", "angle error increase (%)"),
+                          (axes[1], "velocity_pct", "velocity error increase (%)")):
+        for c in cons.values():
+            ax.axvline(c[key], color="k", ls="--", lw=0.8)
+            if annotate:
+                ax.annotate(c["name"], (c[key], 0), fontsize=7, rotation=90, va="bottom")
+        ax.set_xscale("symlog", linthresh=1e-4)
+        ax.set_xlabel(name)
+        ax.set_ylabel("load reduction (%)")
+
+
 def load_error_figure(task: str, variants: dict) -> str:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.4))
@@ -272,14 +285,7 @@ def load_error_figure(task: str, variants: dict) -> str:
             ax.plot([r[key] for r in recs], y, "o", ms=3, alpha=0.7, color=COLOURS[k % len(COLOURS)], label=label(v))
         if s.get("constraint"):
             cons[s["constraint"]["name"]] = s["constraint"]
-    for ax, key, name in ((axes[0], "angle_pct", "angle error increase (%)"),
-                          (axes[1], "velocity_pct", "velocity error increase (%)")):
-        for c in cons.values():
-            ax.axvline(c[key], color="k", ls="--", lw=0.8)
-            ax.annotate(c["name"], (c[key], 0), fontsize=7, rotation=90, va="bottom")
-        ax.set_xscale("symlog", linthresh=1e-4)
-        ax.set_xlabel(name)
-        ax.set_ylabel("load reduction (%)")
+    _increase_axes(axes, cons, annotate=True)
     axes[1].legend(fontsize=7)
     fig.tight_layout()
     return _figure(_png(fig), f"load against error, {task}",
@@ -309,13 +315,7 @@ def pareto_figure(task: str, pareto: dict, variants: dict) -> str:
                             textcoords="offset points")
         if s.get("constraint"):
             cons[s["constraint"]["name"]] = s["constraint"]
-    for ax, key, name in ((axes[0], "angle_pct", "angle error increase (%)"),
-                          (axes[1], "velocity_pct", "velocity error increase (%)")):
-        for c in cons.values():
-            ax.axvline(c[key], color="k", ls="--", lw=0.8)
-        ax.set_xscale("symlog", linthresh=1e-4)
-        ax.set_xlabel(name)
-        ax.set_ylabel("load reduction (%)")
+    _increase_axes(axes, cons, annotate=False)
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     return _figure(_png(fig), f"Pareto curves, {task}",

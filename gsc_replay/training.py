@@ -66,9 +66,12 @@ def evaluate_policies(eval_files, nets: dict, seeds, replay_cfg: ReplayConfig, m
     runs = {v: [] for v in variants}
     for f in eval_files:
         traj = load_trajectory(f).head(max_slots)
-        r = replay(traj, variants, list(seeds), replay_cfg, policies={v: make_policy(x) for v, (x, _) in nets.items()})
-        for v in variants:
+        # a log without FS's inputs: no FS row, and the policies gate the joint-angle message alone
+        these = tuple(v for v in variants if v != "fs" or not traj.missing_for_fs())
+        r = replay(traj, these, list(seeds), replay_cfg, policies={v: make_policy(x) for v, (x, _) in nets.items()})
+        for v in these:
             runs[v].extend({"episode": f.name, **rec} for rec in r["variants"][v]["per_seed"])
+    runs = {v: recs for v, recs in runs.items() if recs}
     out = {}
     for v, recs in runs.items():
         summary = {}

@@ -130,3 +130,19 @@ def test_replay_command_on_a_joints_only_log_and_errors(tmp_path):
     cut.write_bytes((DEFAULT_DATASET / "push_pull_seed0.mcap").read_bytes()[:500_000])
     r = CliRunner().invoke(main, ["replay", str(cut)])
     assert r.exit_code == 1 and "truncated or damaged" in r.output and "gsc-replay inspect" in r.output
+
+
+def test_temporal_policy_on_a_joints_only_log(tmp_path):
+    """Without FS's inputs a temporal policy gates the 28-byte joint message; FS itself is refused."""
+    from gsc_replay.baselines import make_policy
+    from gsc_replay.ppdqn import CONSTRAINTS, PPDQNConfig, train
+
+    t = np.arange(0, 1.0, 1 / 100)
+    stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
+    path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, [f"fr3_joint{i}" for i in range(1, 8)], smooth_motion(t))
+    tr = load_trajectory(path)
+    r = replay(tr, ("wireless", "p3"), [0, 1], policies={"p3": make_policy("periodic", 3)})
+    p3 = r["variants"]["p3"]
+    assert p3["packets_sent"] == len(range(0, tr.n_slots, 3)) and p3["cumulative_load_bytes"] == 28 * p3["packets_sent"]
+    res = train([tr], CONSTRAINTS["relaxed"], PPDQNConfig(episodes=1, parallel=1, select="last"))
+    assert len(res.curves) == 1 and 0 <= res.curves[0]["load_reduction_pct"] <= 100

@@ -57,3 +57,38 @@ def test_sweep_bad_input(tmp_path):
     assert r.exit_code == 1 and "constraint 'tight' is not" in r.output
     r = CliRunner().invoke(main, ["sweep", "--dataset", str(tmp_path), "--out", str(tmp_path / "o")])
     assert r.exit_code == 1 and "has no manifest.json" in r.output
+
+
+def test_a_killed_sweep_resumes_without_corrupt_files(tmp_path):
+    """SIGKILL a live sweep once its first stage is written; the re-run reuses that stage and finishes."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import torch
+
+    out = tmp_path / "killed"
+    args = ["sweep", "--tasks", "push_pull", "--constraints", "strict,relaxed", "--episodes", "2", "--parallel", "1",
+            "--eval-seeds", "2", "--max-slots", "800", "--baselines", "none", "--jobs", "1", "--out", str(out),
+            "--report-dir", str(tmp_path / "rep")]
+    proc = subprocess.Popen([sys.executable, "-c", "from gsc_replay.cli import main; main()", *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while not list(out.glob("stages/train_*/train.json")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = list(out.glob("stages/train_*/train.json"))
+    assert len(done) == 1 and not (out / "results.json").exists()
+    # every file under its final name is whole
+    for f in out.rglob("*.json"):
+        if not f.name.startswith("."):
+            json.loads(f.read_text())
+    for f in out.rglob("policy.pt"):
+        torch.load(f, weights_only=True)
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    assert r.output.count("trained policy reused") == 1 and r.output.count("training 2 episodes") == 1
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["tasks"]["push_pull"]["variants"]) >= {"fs_ppdqn_sc", "fs_ppdqn_rc"}

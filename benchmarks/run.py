@@ -189,6 +189,10 @@ def bench_policy(repeats: int) -> dict:
         t, _ = _median_time(run, repeats)
         out[f"decision_us_batch_{batch}"] = 1e6 * t / n
         out[f"decisions_per_s_batch_{batch}"] = n * batch / t
+    pol = P.DQNPolicy(net)
+    obs = np.random.default_rng(0).random((1, dim)).astype(np.float32)
+    t, _ = _median_time(lambda: [pol.decide(obs, None) for _ in range(2000)], repeats)
+    out["decision_us_batch_1_numpy_policy"] = 1e6 * t / 2000
     opt = torch.optim.RMSprop(net.parameters(), lr=1e-4)
     s, a, r, s2 = torch.randn(128, dim), torch.randint(0, 2, (128,)), torch.randn(128), torch.randn(128, dim)
 
@@ -277,26 +281,36 @@ def _write_long_log(path: Path, n: int, motion) -> None:
 
 
 def bench_baselines(repeats: int, seeds: int = 20) -> dict:
-    """Cost of each temporal policy in the replay: FS alone against FS with the policy, same log and seeds.
+    """Cost of each temporal policy in the replay: FS with the policy against FS with a send-all policy.
 
-    The figure is the extra wall time per slot and per twin the policy adds (its decisions, and for the
-    shadow trigger the one-step prediction of the twin), beside the replay's own cost per twin-slot.
+    The figure is the extra wall time per slot (for all its twins at once, and per twin) that a policy adds
+    over a reference policy that decides nothing (same rows, same loop), measured in the same run.
     """
     from gsc_replay.baselines import make_policy
     from gsc_replay.ppdqn import DQNPolicy, PPDQNConfig, make_network
     from gsc_replay.replay import replay
     from gsc_replay.trajectory import load_trajectory
 
+    from gsc_replay.replay import TemporalPolicy
+
+    class SendAll(TemporalPolicy):
+        """The reference: a policy that decides nothing (FS's message always goes), same rows and loop."""
+
+        def decide(self, obs, has_message):
+            return np.ones(len(obs), dtype=bool)
+
     tr = load_trajectory(DATASET / "pick_place_seed0.mcap")
-    base, _ = _median_time(lambda: replay(tr, ("fs",), range(seeds)), repeats)
-    out = {"log": "pick_place_seed0.mcap", "seeds": seeds, "fs_alone_us_per_twin_slot": 1e6 * base / (seeds * tr.n_slots)}
+    base, _ = _median_time(lambda: replay(tr, ("fs", "p"), range(seeds), policies={"p": SendAll()}), repeats)
+    out = {"log": "pick_place_seed0.mcap", "seeds": seeds,
+           "reference_send_all_us_per_twin_slot": 1e6 * base / (2 * seeds * tr.n_slots)}
     makers = {"periodic": lambda: make_policy("periodic", 4), "delta": lambda: make_policy("delta", 2e-3),
               "shadow": lambda: make_policy("shadow", 2.0), "weber": lambda: make_policy("weber", 0.1),
               "ppdqn": lambda: DQNPolicy(make_network(PPDQNConfig()))}
     for name, mk in makers.items():
         wall, _ = _median_time(lambda mk=mk: replay(tr, ("fs", "p"), range(seeds), policies={"p": mk()}), repeats)
-        out[name] = {"extra_us_per_slot_per_twin": 1e6 * (wall - 2 * base) / (seeds * tr.n_slots),
-                     "extra_us_per_slot_all_twins": 1e6 * (wall - 2 * base) / tr.n_slots}
+        out[name] = {"extra_us_per_slot": 1e6 * (wall - base) / tr.n_slots,
+                     "extra_us_per_slot_per_twin": 1e6 * (wall - base) / (seeds * tr.n_slots),
+                     "ratio_to_reference": wall / base}
     return out
 
 

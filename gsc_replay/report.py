@@ -408,7 +408,9 @@ def _summary(res: dict, run_dir: Path) -> str:
     dl = "".join(f"<dt>{esc(k)}</dt><dd>{esc(v)}</dd>" for k, v in items)
     walls = "".join(f"<tr><td>{esc(k)}</td><td>{v:.1f}</td></tr>" for k, v in res.get("wall_s", {}).items())
     out = f'<section id="summary"><h2>Summary</h2><dl class="summary">{dl}</dl>'
-    out += f'<table id="walls"><tr><th>Stage</th><th>Wall time (s)</th></tr>{walls}</table>'
+    out += (f'<details><summary>Wall time per stage ({res.get("wall_s", {}).get("total (this invocation)", 0):.0f} s '
+            f'in this invocation)</summary><table id="walls"><tr><th>Stage</th><th>Wall time (s)</th></tr>{walls}'
+            '</table></details>')
     failed = res.get("failed") or {}
     for task, why in failed.items():
         out += f'<p class="missing">Task {esc(task)} failed: {esc(why)}</p>'

@@ -151,8 +151,11 @@ def candidates(fam: Family, lo: float, hi: float, n: int) -> list[float]:
 
 
 def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, per_round: int = 8,
-         max_slots: int | None = None) -> dict:
+         max_slots: int | None = None, margin: float = 1.0) -> dict:
     """The largest parameter of ``family`` that meets each constraint on every training run.
+
+    ``margin`` < 1 asks the training runs to stay within that share of the allowed increase, leaving
+    room for channel seeds the tuning did not see (as PPDQN's ``select_margin`` does).
 
     A batched bisection: each round replays ``per_round`` candidate values at
     once (geometrically spaced between the current bracket) on every training
@@ -165,6 +168,7 @@ def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, pe
         constraint name -> ``{"value": best or None, "met_fraction": on training runs, "evaluated": [...]}``;
         ``value`` None says no candidate met the constraint (down to the family's smallest value).
     """
+    from .ppdqn import Constraint  # noqa: PLC0415
     from .replay import replay  # noqa: PLC0415
     from .training import constraint_met  # noqa: PLC0415
 
@@ -182,9 +186,10 @@ def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, pe
                 for name, v in names.items():
                     seen.setdefault(v, []).extend(r["variants"][name]["per_seed"])
         for c in constraints:
+            tight = Constraint(c.name, c.angle_pct * margin, c.velocity_pct * margin)
             lo, hi = brackets[c.name]
             grid = sorted(v for v in seen if lo <= v <= hi) or sorted(seen)
-            ok = [v for v in grid if all(constraint_met(x, c) for x in seen[v])]
+            ok = [v for v in grid if all(constraint_met(x, tight) for x in seen[v])]
             if not ok:
                 brackets[c.name] = (fam.lo, min(grid))
                 continue

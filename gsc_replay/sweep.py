@@ -72,6 +72,10 @@ class SweepConfig:
     """Training channel seeds (from 10 000) per training episode for tuning the baselines."""
     tune_rounds: int = 2
     """Rounds of the baselines' batched bisection (8 candidates each; see :func:`gsc_replay.baselines.tune`)."""
+    tune_margin: float = 0.9
+    """The baselines are tuned to stay within this share of the allowed increase on every training run.
+    With 1.0 the tuned periodic policies sat at the constraint's edge and met it on only 50-85 % of the
+    held-out runs under the strict constraint (default sweep at 3e3213c)."""
     jobs: int = 2
     """Worker processes for the training and tuning stages (1: all in this process)."""
 
@@ -89,6 +93,7 @@ class SweepConfig:
             "baselines": list(self.baselines),
             "tune_seeds": self.tune_seeds,
             "tune_rounds": self.tune_rounds,
+            "tune_margin": self.tune_margin,
             "jobs": self.jobs,
             "pareto": self.pareto,
             "distances": list(self.distances),
@@ -408,7 +413,8 @@ def baseline_name(family: str, c: Constraint) -> str:
 def _tune_path(task: str, cfg: SweepConfig, out: Path, inputs: dict) -> Path:
     cons = [{"name": c.name, "d": [c.angle_pct, c.velocity_pct]} for c in cfg.constraints]
     key = _hash({"task": task, "families": list(cfg.baselines), "constraints": cons, "inputs": inputs["train"],
-                 "seeds": cfg.tune_seeds, "rounds": cfg.tune_rounds, "replay": _replay_key(cfg),
+                 "seeds": cfg.tune_seeds, "rounds": cfg.tune_rounds, "margin": cfg.tune_margin,
+                 "replay": _replay_key(cfg),
                  "max_slots": cfg.max_slots, "v": __version__})
     return out / "stages" / f"tune_{task}_{key}.json"
 
@@ -421,7 +427,7 @@ def _do_tune(task: str, cfg: SweepConfig, path: Path, train_files, log) -> None:
     t0 = time.perf_counter()
     for family in cfg.baselines:
         tuned[family] = tune(family, trajs, cfg.constraints, seeds, cfg.replay, rounds=cfg.tune_rounds,
-                             max_slots=cfg.max_slots)
+                             max_slots=cfg.max_slots, margin=cfg.tune_margin)
         log(f"[{task}] tuned {FAMILIES[family].label}: " + ", ".join(
             f"{c}: {FAMILIES[family].param} = {r['value'] if r['value'] is not None else 'none meets it'}"
             for c, r in tuned[family].items()))

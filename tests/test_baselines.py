@@ -114,6 +114,9 @@ def test_tune_finds_the_largest_feasible_period(short_log):
 
     assert all(constraint_met(x, c) for x in r["variants"]["k"]["per_seed"])
     assert not all(constraint_met(x, c) for x in r["variants"]["k1"]["per_seed"])
+    # a margin asks for room below the constraint: never a longer period
+    tight = B.tune("periodic", [short_log], [c], [10_000, 10_001], ReplayConfig(), rounds=3, per_round=6, margin=0.5)
+    assert tight["t"]["value"] is not None and tight["t"]["value"] <= k
 
 
 def test_unreachable_constraint_is_reported_not_raised(short_log):

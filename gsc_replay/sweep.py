@@ -72,10 +72,11 @@ class SweepConfig:
     """Training channel seeds (from 10 000) per training episode for tuning the baselines."""
     tune_rounds: int = 2
     """Rounds of the baselines' batched bisection (8 candidates each; see :func:`gsc_replay.baselines.tune`)."""
-    tune_margin: float = 0.9
+    tune_margin: float = 0.8
     """The baselines are tuned to stay within this share of the allowed increase on every training run.
     With 1.0 the tuned periodic policies sat at the constraint's edge and met it on only 50-85 % of the
-    held-out runs under the strict constraint (default sweep at 3e3213c)."""
+    held-out runs under the strict constraint (default sweep at 3e3213c); with 0.9 still on 72.5 % (pick_toss)
+    and 85 % (push_pull) at da124a5."""
     jobs: int = 2
     """Worker processes for the training and tuning stages (1: all in this process)."""
 

@@ -165,7 +165,8 @@ def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, pe
     like bisection, with ``per_round`` - 1 subintervals per round instead of 2.
 
     Returns:
-        constraint name -> ``{"value": best or None, "met_fraction": on training runs, "evaluated": [...]}``;
+        constraint name -> ``{"value": best or None, "met_fraction": on training runs,
+        "training_load_reduction_pct", "evaluated": number of values tried}``;
         ``value`` None says no candidate met the constraint (down to the family's smallest value).
     """
     from .ppdqn import Constraint  # noqa: PLC0415
@@ -196,8 +197,7 @@ def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, pe
             b = max(ok)
             best[c.name] = b if best[c.name] is None else max(best[c.name], b)
             above = [v for v in grid if v > b]
-            below = [v for v in grid if v < b]
-            brackets[c.name] = (b if not below else b, above[0] if above else b)
+            brackets[c.name] = (b, above[0] if above else b)
     out = {}
     for c in constraints:
         b = best[c.name]

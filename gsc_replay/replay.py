@@ -141,6 +141,7 @@ class ReplayEngine:
         self.delivered_q = np.tile(traj.q[0], (R, 1))
         self.delivered_dq = np.tile(traj.dq[0], (R, 1))
         self.t = 0
+        self._ref_cache = None
         self.header_bytes = int(cfg.header_bytes)
         kinds = np.array([r.kind for r in rows])
         self.fs_rows = np.flatnonzero(kinds == "fs")
@@ -174,8 +175,11 @@ class ReplayEngine:
         object's load (the computed-torque controller cancels the arm's dynamics on its own model). With a
         lossy downlink this is the sender's copy of the twin, fed with the deliveries it knows of."""
         tw = self.twin if self.sender_twin is None else self.sender_twin
-        with np.errstate(invalid="ignore", divide="ignore"):
-            q_fb, v_fb, a_ff = tw.reference(t * self.dt)
+        if self._ref_cache is None or self._ref_cache[0] != t:
+            # one reference for every row per slot, however many policies ask for it
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self._ref_cache = (t, *tw.reference(t * self.dt))
+        _, q_fb, v_fb, a_ff = self._ref_cache
         c = rows
         a = a_ff[:, c] + tw.cfg.kp * (q_fb[:, c] - tw.q[:, c]) + tw.cfg.kd * (v_fb[:, c] - tw.v[:, c])
         v = tw.v[:, c] + a * self.dt

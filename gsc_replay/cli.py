@@ -260,7 +260,7 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
 @click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-4; the paper's is 1e-5].")
 @click.option("--lagrangian", type=click.Choice(["pid", "integral"]), default="pid", show_default=True)
 @click.option("--state", "state_layout", type=click.Choice(["paper", "staleness"]), default=None,
-              help="Policy state: the paper's 15 inputs, or those and the slots since the last ACK [default: see PPDQNConfig.state].")
+              help="Policy state: the paper's 15 inputs, or those and the slots since the last ACK (a departure, see PPDQNConfig.state) [default: staleness].")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Training seed.")
 @click.option("--eval-seeds", type=click.IntRange(min=1), default=10, show_default=True,
               help="Held-out channel seeds for the evaluation.")
@@ -311,7 +311,7 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
 @click.option("--episodes", type=click.IntRange(min=1), default=None, help="Training episodes per policy [default: 20].")
 @click.option("--parallel", type=click.IntRange(min=1), default=None, help="Twins per training episode [default: 4].")
 @click.option("--state", "state_layout", type=click.Choice(["paper", "staleness"]), default=None,
-              help="Policy state: the paper's 15 inputs, or those and the slots since the last ACK [default: see PPDQNConfig.state].")
+              help="Policy state: the paper's 15 inputs, or those and the slots since the last ACK (a departure, see PPDQNConfig.state) [default: staleness].")
 @click.option("--max-slots", type=click.IntRange(min=10), default=None,
               help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
 @click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,

@@ -412,11 +412,10 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
             sum_e[:, 0] += e_q
             sum_e[:, 1] += e_dq
             reward = -nbytes[:P] / (eng.full_bytes + eng.header_bytes)  # -L_t / L^th (44 B, plus any header)
-            cost = lam[0] * e_q[:P] / scale[0] + lam[1] * e_dq[:P] / scale[1]
+            costs = np.stack([e_q[:P] / scale[0], e_dq[:P] / scale[1]], axis=1)  # errors in units of Delta
             load += nbytes[:P]
-            ret += reward - cost
+            ret += reward - costs @ lam  # C_t = lambda1 e_q + lambda2 e_dq
             nxt = eng.observation(min(t + 1, eng.n - 1))[:P, :dim].astype(np.float32)
-            costs = np.stack([e_q[:P] / scale[0], e_dq[:P] / scale[1]], axis=1)
             if cfg.cost_clip < float("inf"):
                 costs = np.minimum(costs, cfg.cost_clip)
             memory.add(obs, action, reward, nxt, costs, lam)

@@ -175,7 +175,7 @@ def _plt():
     return plt
 
 
-def trace_figures(task: str, trace: dict, constraints: dict) -> list[str]:
+def trace_figures(task: str, trace: dict) -> list[str]:
     """Load against time (one panel per variant), errors against time, and the phase timelines."""
     plt = _plt()
     t = trace["t_s"]
@@ -477,7 +477,7 @@ def _task_section(task: str, t: dict, res: dict, run_dir: Path, out_dir: Path) -
                 trace = {k: z[k] for k in z.files}
     if trace is not None:
         parts.append(f"<h3>Per-slot traces</h3><p>Held-out episode {esc(tr['episode'])}, channel seed {esc(tr['seed'])}.</p>")
-        parts.extend(trace_figures(task, trace, {}))
+        parts.extend(trace_figures(task, trace))
     else:
         parts.append('<p class="missing">No per-slot trace in this results store: the time plots are missing.</p>')
     parts.append("<h3>Training</h3>")

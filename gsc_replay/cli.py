@@ -164,7 +164,7 @@ def _channel_options(fn):
     return fn
 
 
-def _mismatch_options(fn):
+def _twin_options(fn):
     opts = [
         click.option("--mass-error", type=float, default=0.0, show_default=True,
                      help="Twin model mismatch: scale link masses and inertias of the twin's plant by 1 + this."),
@@ -172,13 +172,16 @@ def _mismatch_options(fn):
                      help="Twin model mismatch: viscous joint friction in the twin's plant (N m s/rad)."),
         click.option("--coulomb-friction", type=float, default=0.0, show_default=True,
                      help="Twin model mismatch: Coulomb joint friction in the twin's plant (N m)."),
+        click.option("--fit-window-s", type=float, default=0.05, show_default=True,
+                     help="Twin: deliveries older than this (s) are not used for its velocity and acceleration estimate."),
     ]
     for o in reversed(opts):
         fn = o(fn)
     return fn
 
 
-MISMATCH_KEYS = ("mass_error", "viscous_friction", "coulomb_friction")
+TWIN_KEYS = ("mass_error", "viscous_friction", "coulomb_friction", "fit_window_s")
+"""Twin settings every replaying command takes (the model mismatch and the estimate's window)."""
 
 CHANNEL_KEYS = ("nakagami_m", "omega", "path_loss_exp", "distance_m", "tx_power_dbm", "noise_dbm", "snr_threshold_db",
                 "model", "ge_loss", "ge_burst", "speed_mps", "carrier_ghz", "ack_loss")
@@ -198,13 +201,13 @@ CHANNEL_KEYS = ("nakagami_m", "omega", "path_loss_exp", "distance_m", "tx_power_
 @click.option("--trace-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the per-slot trace (Parquet) here.")
 @_channel_options
-@_mismatch_options
+@_twin_options
 @click.option("--predictor", type=click.Choice(["extrapolate", "hold"]), default="extrapolate", show_default=True,
               help="How the twin carries the last delivered angles forward.")
 @click.option("--omega-n", type=float, default=None, help="Twin tracking-loop natural frequency (rad/s) [default: 150].")
 @click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Threads for the twin's dynamics.")
 @click.option("--policy", "policy_specs", multiple=True, metavar="FAMILY=VALUE",
-              help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA "
+              help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA, petc=K "
                    "(repeatable).")
 @click.option("--header-bytes", type=click.IntRange(0, 65535), default=0, show_default=True,
               help="Per-packet overhead added to every transmission (0: the paper's payload-only accounting).")
@@ -225,7 +228,7 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
         bad = [v for v in chosen if v not in VARIANTS]
         if bad or not chosen:
             raise GscError(f"unknown variant {bad[0] if bad else variants!r}; variants: {', '.join(VARIANTS)}")
-    twin_kw = {"predictor": predictor, **{k: channel.pop(k) for k in MISMATCH_KEYS}}
+    twin_kw = {"predictor": predictor, **{k: channel.pop(k) for k in TWIN_KEYS}}
     if omega_n is not None:
         twin_kw["omega_n"] = omega_n
     cfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}), twin=TwinConfig(**twin_kw),
@@ -316,8 +319,8 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
               help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
 @click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Where the HTML report goes [default: reports/RUN-NAME].")
-@click.option("--baselines", "baseline_list", default="periodic,delta,shadow", show_default=True,
-              help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow; "
+@click.option("--baselines", "baseline_list", default="periodic,delta,shadow,petc", show_default=True,
+              help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow, petc; "
                    "'none' for the paper's variants only).")
 @click.option("--header-bytes", type=click.IntRange(0, 65535), default=0, show_default=True,
               help="Per-packet overhead added to every transmission (0: the paper's payload-only accounting).")
@@ -329,7 +332,7 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
 @click.option("--study-seeds", type=click.IntRange(min=1), default=10, show_default=True,
               help="Held-out channel seeds per episode for --pareto, --distances and --study.")
 @_channel_options
-@_mismatch_options
+@_twin_options
 @handle_errors
 def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, state_layout, max_slots,
           report_dir, baseline_list, header_bytes, jobs, pareto, distances, study, study_seeds, **channel) -> None:
@@ -357,7 +360,7 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
     from .twin import TwinConfig  # noqa: PLC0415
 
     rcfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}),
-                        twin=TwinConfig(**{k: channel[k] for k in MISMATCH_KEYS}), header_bytes=header_bytes)
+                        twin=TwinConfig(**{k: channel[k] for k in TWIN_KEYS}), header_bytes=header_bytes)
     cfg = SweepConfig(task_list, cons, dataset_dir, eval_seeds, PPDQNConfig(**kw), rcfg,
                       max_slots=max_slots, baselines=fams, pareto=pareto, distances=_distances(distances),
                       study=_study_names(study), study_seeds=study_seeds, jobs=jobs)

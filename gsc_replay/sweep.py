@@ -66,7 +66,7 @@ class SweepConfig:
     'acks' (10 % and 30 % of ACKs lost), 'mismatch' (twin masses +10 %, joint friction)."""
     study_seeds: int = 10
     """Held-out channel seeds per episode for the Pareto, distance and condition studies."""
-    baselines: tuple[str, ...] = ("periodic", "delta", "shadow")
+    baselines: tuple[str, ...] = ("periodic", "delta", "shadow", "petc")
     """Non-learning policy families tuned per constraint and evaluated beside PPDQN (:mod:`gsc_replay.baselines`)."""
     tune_seeds: int = 2
     """Training channel seeds (from 10 000) per training episode for tuning the baselines."""
@@ -336,10 +336,11 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
 
 
 PARETO_GRID = {
-    "periodic": [1, 2, 3, 4, 6, 8, 12, 16],
+    "periodic": [1, 2, 4, 8, 12, 16, 20, 24],
     "delta": [1e-4, 3e-4, 1e-3, 2e-3, 4e-3, 8e-3, 1.6e-2, 3.2e-2],
     "weber": [0.01, 0.03, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2],
     "shadow": [0.1, 0.3, 1, 2, 4, 8, 16, 32],
+    "petc": [1, 2, 4, 8, 12, 16, 20, 24],
 }
 """Parameter values the Pareto study traces for each family."""
 

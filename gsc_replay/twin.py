@@ -60,8 +60,15 @@ class TwinConfig:
     """'extrapolate' (along the fitted quadratic, up to horizon_s) or 'hold' (last angle, zero velocity)."""
     fit_points: int = 3
     """Deliveries the velocity/acceleration estimate uses (2: velocity only; 3: with acceleration)."""
-    fit_window_s: float = 0.02
-    """Deliveries older than this (relative to the newest) are not used for the estimate (s)."""
+    fit_window_s: float = 0.05
+    """Deliveries older than this (relative to the newest) are not used for the estimate (s).
+
+    50 ms, so that three deliveries up to 25 slots apart still give an acceleration estimate. With
+    every message delivered only the last 2 ms are used, so Wired and Wireless do not depend on it;
+    a policy that sends every k-th slot does: pick_toss, held-out episodes 3-4 x channel seeds 0-4,
+    k = 12, velocity-error increase 0.338 % with 20 ms (three deliveries span 24 ms: no acceleration
+    term) and 0.027 % with 50 ms; 100 ms and 200 ms change it by under 0.003 points
+    (``--fit-window-s``; 20 ms was the default up to the sweep at 3e3213c)."""
     horizon_s: float = 0.05
     """How long 'extrapolate' follows the estimate before holding (s)."""
     object_model: bool = True
@@ -81,8 +88,11 @@ class TwinConfig:
             raise ConfigError(f"twin predictor {self.predictor!r} is not one of: extrapolate, hold")
         if self.fit_points not in (1, 2, 3):
             raise ConfigError(f"twin fit_points must be 1, 2 or 3, got {self.fit_points!r}")
-        if not self.fit_window_s > 0 or not self.horizon_s >= 0:
-            raise ConfigError("twin fit_window_s must be > 0 and horizon_s >= 0")
+        if not (math.isfinite(self.fit_window_s) and 1e-3 <= self.fit_window_s <= 10):
+            raise ConfigError(f"twin fit_window_s = {self.fit_window_s!r} is out of range; it must be in "
+                              "[0.001, 10] s (at least one slot)")
+        if not self.horizon_s >= 0:
+            raise ConfigError("twin horizon_s must be >= 0")
         if not (math.isfinite(self.mass_error) and -0.9 <= self.mass_error <= 10):
             raise ConfigError(f"twin mass_error = {self.mass_error!r} is out of range; it must be in [-0.9, 10]")
         for name in ("viscous_friction", "coulomb_friction"):

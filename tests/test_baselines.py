@@ -19,10 +19,10 @@ from tests.conftest import REPO
 LOG = REPO / "datasets" / "default" / "pick_place_seed3.mcap"
 
 
-def engine(t, q, dq, delivered_q, delivered_dq, predicted=None):
+def engine(t, q, dq, delivered_q, delivered_dq, predicted=None, since=None):
     return SimpleNamespace(t=t, traj=SimpleNamespace(q=q, dq=dq), delivered_q=np.asarray(delivered_q, float),
                            delivered_dq=np.asarray(delivered_dq, float),
-                           predicted_errors=lambda t_, rows: predicted)
+                           predicted_errors=lambda t_, rows: predicted, since_delivery=since)
 
 
 def test_periodic_by_hand():
@@ -66,6 +66,18 @@ def test_shadow_by_hand():
     assert p.decide(np.zeros((3, 16)), np.ones(3, bool)).tolist() == [False, True, True]
 
 
+def test_petc_by_hand():
+    # k = 4: due once 4 slots have passed since the last ACK'd delivery (since_delivery counts the slots
+    # after it, so 3 or more); sent only if a predicted error exceeds PETC_IDLE (0.1) strict units
+    since = np.array([2.0, 3.0, 3.0, 9.0, 3.0])
+    pred = (np.array([1e-5, 1e-5, 1e-6, 1e-6, 1e-6]), np.array([0.0, 0.0, 1e-6, 6e-6, 4e-6]))
+    p = B.make_policy("petc", 4)
+    p.bind(engine(0, None, None, np.zeros((5, 7)), np.zeros((5, 7)), pred, since), np.arange(5))
+    # row 0: not due; row 1: due, angle 0.5 units; row 2: due, 0.05 and 0.02 units (idle); row 3: due,
+    # velocity 0.12 units; row 4: due, max(0.05, 0.08) below 0.1 (idle)
+    assert p.decide(np.zeros((5, 16)), np.ones(5, bool)).tolist() == [False, True, False, True, False]
+
+
 def test_bad_parameters():
     with pytest.raises(ConfigError, match="must be a positive number"):
         B.make_policy("delta", -0.1)
@@ -98,6 +110,26 @@ def test_policies_on_a_real_replay(short_log):
     # the shadow trigger sends less than FS and keeps the velocity error within a few of its units
     assert v["shadow"]["packets_sent"] < v["fs"]["packets_sent"]
     assert v["shadow"]["velocity_error_increase_pct"] < 0.05
+
+
+def test_petc_resends_after_a_loss(short_log):
+    pols = {"petc": B.make_policy("petc", 8)}
+    r = replay(short_log, ("wireless", "fs", "petc"), [3], trace=True, policies=pols)
+    tr = r["trace"]
+    row = tr["rows"]["variant"].index("petc")
+    sent = np.flatnonzero(tr["bytes"][row] > 0)
+    deliv = tr["delivered"][row]
+    lost = [s for s in sent if not deliv[s]]
+    assert lost, "seed 3 loses at least one of these packets"
+    # a lost packet is sent again in the very next slot (the ACK is known by then) ...
+    for s in lost:
+        assert s + 1 in set(sent)
+    # ... and a delivered one is followed by at least 7 quiet slots
+    delivered = [s for s in sent if deliv[s]]
+    gaps = np.diff(delivered)
+    assert gaps.min() >= 8
+    # never more often than FS, never more than every 8 slots plus the resends
+    assert len(sent) <= np.ceil(1500 / 8) + len(lost)
 
 
 def test_tune_finds_the_largest_feasible_period(short_log):

@@ -305,7 +305,7 @@ def bench_baselines(repeats: int, seeds: int = 20) -> dict:
            "reference_send_all_us_per_twin_slot": 1e6 * base / (2 * seeds * tr.n_slots)}
     makers = {"periodic": lambda: make_policy("periodic", 4), "delta": lambda: make_policy("delta", 2e-3),
               "shadow": lambda: make_policy("shadow", 2.0), "weber": lambda: make_policy("weber", 0.1),
-              "ppdqn": lambda: DQNPolicy(make_network(PPDQNConfig()))}
+              "petc": lambda: make_policy("petc", 4), "ppdqn": lambda: DQNPolicy(make_network(PPDQNConfig()))}
     for name, mk in makers.items():
         wall, _ = _median_time(lambda mk=mk: replay(tr, ("fs", "p"), range(seeds), policies={"p": mk()}), repeats)
         out[name] = {"extra_us_per_slot": 1e6 * (wall - base) / tr.n_slots,

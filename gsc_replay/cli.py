@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -326,16 +327,22 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
               help="Per-packet overhead added to every transmission (0: the paper's payload-only accounting).")
 @click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
               help="Worker processes for the training and tuning stages (1: everything in this process).")
-@click.option("--pareto", is_flag=True, help="Also trace load against error over each baseline's parameter.")
+@click.option("--pareto", is_flag=True,
+              help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
+@click.option("--pareto-scales", default="0.5,3,30", show_default=True,
+              help="With --pareto: also train FS&PPDQN under these multiples of the strict constraint.")
 @click.option("--distances", default="", help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
 @click.option("--study", default="", help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
+@click.option("--test-dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also evaluate every policy on all of this dataset's episodes (e.g. other recording seeds).")
 @click.option("--study-seeds", type=click.IntRange(min=1), default=10, show_default=True,
               help="Held-out channel seeds per episode for --pareto, --distances and --study.")
 @_channel_options
 @_twin_options
 @handle_errors
 def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, state_layout, max_slots,
-          report_dir, baseline_list, header_bytes, jobs, pareto, distances, study, study_seeds, **channel) -> None:
+          report_dir, baseline_list, header_bytes, jobs, pareto, pareto_scales, distances, study, test_dataset,
+          study_seeds, **channel) -> None:
     """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
     from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
     from .sweep import SweepConfig, run_sweep  # noqa: PLC0415
@@ -362,8 +369,9 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
     rcfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}),
                         twin=TwinConfig(**{k: channel[k] for k in TWIN_KEYS}), header_bytes=header_bytes)
     cfg = SweepConfig(task_list, cons, dataset_dir, eval_seeds, PPDQNConfig(**kw), rcfg,
-                      max_slots=max_slots, baselines=fams, pareto=pareto, distances=_distances(distances),
-                      study=_study_names(study), study_seeds=study_seeds, jobs=jobs)
+                      max_slots=max_slots, baselines=fams, pareto=pareto, pareto_scales=_scales(pareto_scales),
+                      distances=_distances(distances),
+                      study=_study_names(study), study_seeds=study_seeds, jobs=jobs, test_dataset=test_dataset)
     results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
     from .report import write_report  # noqa: PLC0415
     from .sweep import tables  # noqa: PLC0415
@@ -376,6 +384,19 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
     if results.get("failed"):
         _fail(f"{len(results['failed'])} task(s) failed: "
               + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
+
+
+def _scales(text: str) -> tuple[float, ...]:
+    out = []
+    for x in (t.strip() for t in text.split(",") if t.strip()):
+        try:
+            k = float(x)
+        except ValueError:
+            raise GscError(f"--pareto-scales: {x!r} is not a number; give positive multiples such as 0.5,3,30") from None
+        if not (math.isfinite(k) and 0 < k <= 1000):
+            raise GscError(f"--pareto-scales: {x} is out of range; each multiple must be in (0, 1000]")
+        out.append(k)
+    return tuple(out)
 
 
 def _distances(text: str) -> tuple[float, ...]:

@@ -148,6 +148,12 @@ class PPDQNConfig:
     relaxed: 69.5 % held-out unbounded, 93.6 % with the bound at 3 (10 held-out seeds, all met)."""
     integral_max: float = float("inf")
     """Anti-windup bound on the PID's integral term I_j (the paper clips it at 0 only)."""
+    target_margin: float = 1.0
+    """The multipliers aim at this share of the allowed increase (1: the constraint itself, the paper), leaving
+    room for episodes and channel seeds the training did not see, as the baselines' ``tune_margin`` does."""
+    p_smoothing: float = 1.0
+    """Weight of the newest episode in an exponential moving average of the (bounded) violation that the P
+    term sees, as PID Lagrangian methods smooth it (Stooke et al., 2020); 1: no smoothing (the paper)."""
     normalise_objective: bool = True
     """Scale r - C by 1 / (1 + lambda1 + lambda2), as PID-Lagrangian methods do (Stooke et al., 2020), so that
     the Q targets keep one scale while the multipliers grow; the paper does not say."""
@@ -195,6 +201,10 @@ class PPDQNConfig:
             raise ConfigError(f"lagrangian must be 'pid' or 'integral', got {self.lagrangian!r}")
         if self.loss not in ("mse", "huber"):
             raise ConfigError(f"loss must be 'mse' or 'huber', got {self.loss!r}")
+        if not 0 < self.target_margin <= 1:
+            raise ConfigError(f"target_margin must be in (0, 1], got {self.target_margin!r}")
+        if not 0 < self.p_smoothing <= 1:
+            raise ConfigError(f"p_smoothing must be in (0, 1], got {self.p_smoothing!r}")
         if not self.cost_clip > 0:
             raise ConfigError("cost_clip must be > 0")
         if self.select not in ("last", "best_feasible"):
@@ -230,6 +240,7 @@ class PIDLagrangian:
         self.lam = np.full(2, float(cfg.lambda_init))
         self.integral = np.zeros(2)
         self.prev_error: np.ndarray | None = None
+        self.smooth: np.ndarray | None = None
 
     def update(self, mean_error: np.ndarray, bound: np.ndarray) -> np.ndarray:
         """One episode's average errors and constraint bounds (same units) -> new lambdas."""
@@ -241,8 +252,12 @@ class PIDLagrangian:
             self.lam = np.maximum(self.lam + delta, 0.0)
         else:
             self.integral = np.clip(self.integral + delta, 0.0, self.cfg.integral_max)
+            # the P term sees the bounded violation averaged over episodes (the episode's own with p_smoothing 1)
+            a = self.cfg.p_smoothing
+            prop = delta if self.smooth is None else a * delta + (1 - a) * self.smooth
+            self.smooth = prop
             deriv = np.clip(e - self.prev_error, 0.0, vc) if self.prev_error is not None else np.zeros(2)
-            self.lam = np.maximum(self.cfg.kp * delta + self.cfg.ki * self.integral + self.cfg.kd * deriv, 0.0)
+            self.lam = np.maximum(self.cfg.kp * prop + self.cfg.ki * self.integral + self.cfg.kd * deriv, 0.0)
         self.prev_error = e
         return self.lam.copy()
 
@@ -436,7 +451,7 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
                     target.load_state_dict(net.state_dict())
         mean_e = sum_e / eng.n  # (2P, 2)
         learn, wl = mean_e[:P], mean_e[P:]
-        bound = (wl + scale) / scale  # constraint in units of Delta
+        bound = (wl + cfg.target_margin * scale) / scale  # the constraint the PID aims at, in units of Delta
         avg = (learn / scale).mean(axis=0)
         lam_new = pid.update(avg, bound.mean(axis=0))
         rec = {

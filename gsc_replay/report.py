@@ -307,8 +307,19 @@ def pareto_figure(task: str, pareto: dict, variants: dict) -> str:
                         yerr=[p.get("load_reduction_pct_ci95") or 0 for p in pts], marker="o", ms=3, lw=1,
                         capsize=2, color=COLOURS[(k + 3) % len(COLOURS)], label=FAMILIES[fam].label if fam in FAMILIES else fam)
     cons = {}
+    learned = pareto.get("ppdqn") or []
+    if learned:
+        # FS&PPDQN trained under each constraint of the study, evaluated like the baselines' grids
+        for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
+            ax.errorbar([p[key] for p in learned], [p["load_reduction_pct"] for p in learned],
+                        xerr=[p.get(f"{key}_ci95") or 0 for p in learned],
+                        yerr=[p.get("load_reduction_pct_ci95") or 0 for p in learned], marker="*", ms=9, lw=1.2,
+                        capsize=2, color="k", label="FS&PPDQN (one policy per constraint)")
+            for p in learned:
+                ax.annotate(f"{p['scale']:g}x", (p[key], p["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
+                            textcoords="offset points")
     for v, s in variants.items():
-        if v.startswith("fs_ppdqn") and "load_reduction_pct" in s:
+        if v.startswith("fs_ppdqn") and "load_reduction_pct" in s and not learned:
             for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
                 ax.plot([s[key]], [s["load_reduction_pct"]], "*", ms=10, color="k")
                 ax.annotate(label(v), (s[key], s["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
@@ -320,8 +331,46 @@ def pareto_figure(task: str, pareto: dict, variants: dict) -> str:
     fig.tight_layout()
     return _figure(_png(fig), f"Pareto curves, {task}",
                    f"Load reduction against error increase along each baseline's parameter ({pareto.get('seeds')} "
-                   "seeds per held-out episode, 95 % intervals), FS&PPDQN's held-out points as stars; dashed: "
-                   "the constraints.")
+                   "seeds per held-out episode, 95 % intervals) and of FS&PPDQN trained under each constraint "
+                   "(stars, labelled with the constraint as a multiple of the strict one; without a Pareto run "
+                   "of it, its held-out points); dashed: the constraints.")
+
+
+def test_html(task: str, test: dict) -> str:
+    """Every variant on the test dataset's episodes: load reduction, error increases, constraint met."""
+    rows = []
+    for v, s in test.get("variants", {}).items():
+        if "load_reduction_pct" not in s:
+            continue
+        met = s.get("constraint_met_fraction")
+        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td><td>−{s["load_reduction_pct"]:.2f} %</td>'
+                    f"<td>+{s['angle_error_increase_pct']:.5f} %</td><td>+{s['velocity_error_increase_pct']:.5f} %</td>"
+                    f"<td>{'' if met is None else f'{100 * met:.0f} %'}</td><td>{s.get('runs', '')}</td></tr>")
+    eps = ", ".join(test.get("episodes", []))
+    return (f'<table class="results" id="test-{esc(task)}"><caption>Every policy, as trained and tuned above, on '
+            f"{esc(eps)} of {esc(test.get('dataset'))} x {esc(test.get('seeds'))} channel seeds: episodes no "
+            "training, tuning or choice of setting has seen</caption>\n<tr><th>Method</th><th>Load reduction</th>"
+            "<th>Angle incr.</th><th>Velocity incr.</th><th>Constraint met</th><th>Runs</th></tr>\n"
+            + "\n".join(rows) + "\n</table>")
+
+
+def pareto_ppdqn_html(task: str, pareto: dict) -> str:
+    """FS&PPDQN's points of the Pareto study: one row per constraint it was trained under."""
+    pts = pareto.get("ppdqn") or []
+    if not pts:
+        return ""
+    rows = []
+    for p in pts:
+        c = p.get("constraint", {})
+        rows.append(f"<tr><td>{p['scale']:g} x strict ({c.get('angle_pct', float('nan')):g} % / "
+                    f"{c.get('velocity_pct', float('nan')):g} %)</td><td>−{p['load_reduction_pct']:.2f} %</td>"
+                    f"<td>+{p['angle_error_increase_pct']:.5f} %</td><td>+{p['velocity_error_increase_pct']:.5f} %</td>"
+                    f"<td>{100 * p.get('constraint_met_fraction', float('nan')):.0f} %</td></tr>")
+    return (f'<table class="results" id="pareto-ppdqn-{esc(task)}"><caption>FS&amp;PPDQN trained under each '
+            f"constraint of the Pareto study, evaluated on the held-out episodes x {esc(pareto.get('seeds'))} "
+            "seeds: load reduction against Wireless, error increases, share of runs within the constraint it "
+            "was trained for</caption>\n<tr><th>Constraint (angle / velocity)</th><th>Load</th><th>Angle</th>"
+            "<th>Velocity</th><th>Met</th></tr>\n" + "\n".join(rows) + "\n</table>")
 
 
 def study_html(task: str, study: dict) -> str:
@@ -502,9 +551,13 @@ def _task_section(task: str, t: dict, res: dict, run_dir: Path, out_dir: Path) -
             parts.append(training_figure(task, v, info))
     parts.append("<h3>Load against error</h3>")
     parts.append(load_error_figure(task, variants))
+    if t.get("test"):
+        parts.append("<h3>Test episodes</h3>")
+        parts.append(test_html(task, t["test"]))
     if t.get("pareto"):
         parts.append("<h3>Pareto curves</h3>")
         parts.append(pareto_figure(task, t["pareto"], variants))
+        parts.append(pareto_ppdqn_html(task, t["pareto"]))
     if t.get("study"):
         parts.append("<h3>Other conditions</h3>")
         parts.append(study_html(task, t["study"]))

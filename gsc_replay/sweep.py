@@ -58,7 +58,11 @@ class SweepConfig:
     max_slots: int | None = None
     """Use only the first max_slots slots of every episode (smoke tests); None: whole episodes."""
     pareto: bool = False
-    """Also trace load against error for every baseline family over a grid of its parameter (held-out data)."""
+    """Also trace load against error for every baseline family over a grid of its parameter, and for FS&PPDQN
+    over several constraints (``pareto_scales``), on the held-out data."""
+    pareto_scales: tuple[float, ...] = (0.5, 3.0, 30.0)
+    """With ``pareto``: FS&PPDQN is also trained under these multiples of the strict constraint (both allowed
+    increases scaled), which with the sweep's own constraints (strict = 1, relaxed = 10) make its curve."""
     distances: tuple[float, ...] = ()
     """Also evaluate every (already trained or tuned) policy at these distances d (m)."""
     study: tuple[str, ...] = ()
@@ -79,6 +83,10 @@ class SweepConfig:
     and 85 % (push_pull) at da124a5."""
     jobs: int = 2
     """Worker processes for the training and tuning stages (1: all in this process)."""
+    test_dataset: Path | None = None
+    """Also evaluate every trained and tuned policy on all of this dataset's episodes of each task (e.g.
+    episodes recorded with other seeds, which no training, tuning or choice of setting has seen), under the
+    evaluation channel seeds."""
 
     def as_dict(self) -> dict:
         return {
@@ -97,10 +105,28 @@ class SweepConfig:
             "tune_margin": self.tune_margin,
             "jobs": self.jobs,
             "pareto": self.pareto,
+            "pareto_scales": list(self.pareto_scales),
+            "test_dataset": None if self.test_dataset is None else str(self.test_dataset),
             "distances": list(self.distances),
             "study": list(self.study),
             "study_seeds": self.study_seeds,
         }
+
+
+def pareto_constraints(cfg: SweepConfig) -> list[Constraint]:
+    """The extra constraints FS&PPDQN is trained under for the Pareto study (none without ``pareto``)."""
+    if not cfg.pareto:
+        return []
+    from .ppdqn import CONSTRAINTS  # noqa: PLC0415
+
+    strict = CONSTRAINTS["strict"]
+    have = {(c.angle_pct, c.velocity_pct) for c in cfg.constraints}
+    out = []
+    for k in cfg.pareto_scales:
+        c = Constraint(f"strict_x{k:g}", strict.angle_pct * k, strict.velocity_pct * k)
+        if (c.angle_pct, c.velocity_pct) not in have:
+            out.append(c)
+    return out
 
 
 def variant_name(c: Constraint) -> str:
@@ -125,6 +151,8 @@ def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
 
     torch.set_num_threads(1)
     load_manifest(cfg.dataset)  # a missing or broken dataset stops the sweep before any stage
+    if cfg.test_dataset is not None:
+        load_manifest(cfg.test_dataset)
     out = Path(out)
     (out / "stages").mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -229,7 +257,7 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log) -> None:
         except GscError:
             continue  # reported by the per-task loop
         inputs = {"train": _files_digest(train_files), "eval": _files_digest(eval_files)}
-        for c in cfg.constraints:
+        for c in list(cfg.constraints) + pareto_constraints(cfg):
             stage = _train_stage(task, c, cfg, out, inputs)
             if not (stage / "train.json").exists():
                 pending.append(("train", task, c, stage, train_files))
@@ -255,7 +283,8 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
     inputs = {"train": _files_digest(train_files), "eval": _files_digest(eval_files)}
     nets = {}
     training = {}
-    for c in cfg.constraints:
+
+    def trained(c: Constraint):
         stage = _train_stage(task, c, cfg, out, inputs)
         done = stage / "train.json"
         if done.exists():
@@ -264,10 +293,14 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
             _do_train(task, c, cfg, stage, train_files, log)
         net, _ = load_checkpoint(stage / "policy.pt", task=task)
         info = json.loads(done.read_text())
+        walls[f"train {task} {c.name}"] = info["wall_s"]
+        return net, stage, info
+
+    for c in cfg.constraints:
+        net, stage, info = trained(c)
         nets[variant_name(c)] = (net, c)
         curves = json.loads((stage / "curves.json").read_text())
         training[variant_name(c)] = {"constraint": c.name, "stage": stage.name, "curves": curves, **info}
-        walls[f"train {task} {c.name}"] = info["wall_s"]
 
     tuned = _tune_stage(task, cfg, out, log, walls, train_files, inputs) if cfg.baselines else {}
     unmet = {}
@@ -315,9 +348,24 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
         _write_trace(tpath, eval_files[0], nets, cfg)
     trace = {"file": f"stages/{tpath.name}", "episode": eval_files[0].name, "seed": TRACE_SEED}
     extra = {}
-    if cfg.pareto and cfg.baselines:
-        extra["pareto"] = _cached(out, f"pareto_{task}", {"ekey": ekey, "study_seeds": cfg.study_seeds}, log,
-                                  lambda: _pareto(eval_files, cfg, log, task))
+    if cfg.pareto:
+        # FS&PPDQN under every constraint: the sweep's own and the Pareto study's extra ones
+        ppdqn = {v: x for v, x in nets.items() if v in training}
+        stages = [training[v]["stage"] for v in training]
+        for c in pareto_constraints(cfg):
+            net, stage, _ = trained(c)
+            ppdqn[variant_name(c)] = (net, c)
+            stages.append(stage.name)
+        key = {"ekey": ekey, "study_seeds": cfg.study_seeds, "grid": {f: PARETO_GRID[f] for f in cfg.baselines},
+               "ppdqn": stages}
+        extra["pareto"] = _cached(out, f"pareto_{task}", key, log, lambda: _pareto(eval_files, cfg, log, task, ppdqn))
+    if cfg.test_dataset is not None:
+        test_files = [f for f in _all_episodes(cfg.test_dataset, task) if f.resolve() not in
+                      {g.resolve() for g in train_files}]
+        if not test_files:
+            raise GscError(f"test dataset {cfg.test_dataset} has no episodes of {task} besides the training ones")
+        extra["test"] = _cached(out, f"test_{task}", {"ekey": ekey, "files": _files_digest(test_files)}, log,
+                                lambda: _test(test_files, nets, cfg, log, task))
     conds = study_conditions(cfg)
     if conds:
         extra["study"] = _cached(out, f"study_{task}", {"ekey": ekey, "conds": [c[0] for c in conds],
@@ -362,17 +410,39 @@ def _slim(summary: dict) -> dict:
     return {k: v for k, v in summary.items() if k != "per_seed"}
 
 
-def _pareto(eval_files, cfg: SweepConfig, log, task: str) -> dict:
-    """Load and error of every baseline family over its parameter grid, on the held-out episodes."""
-    log(f"[{task}] Pareto study: {', '.join(cfg.baselines)} x {cfg.study_seeds} seeds")
+def _pareto(eval_files, cfg: SweepConfig, log, task: str, ppdqn: dict | None = None) -> dict:
+    """Load and error of every baseline family over its parameter grid and of FS&PPDQN under each of its
+    constraints (``variant -> (net, constraint)``), on the held-out episodes."""
+    from .ppdqn import CONSTRAINTS  # noqa: PLC0415
+
+    ppdqn = ppdqn or {}
+    log(f"[{task}] Pareto study: {', '.join(cfg.baselines) or 'no baselines'}, FS&PPDQN under "
+        f"{len(ppdqn)} constraints x {cfg.study_seeds} seeds")
     pols = {f"{fam}@{v:g}": (partial(make_baseline, fam, v), None) for fam in cfg.baselines for v in PARETO_GRID[fam]}
+    pols.update(ppdqn)
     ev = evaluate_policies(eval_files, pols, range(cfg.study_seeds), cfg.replay, cfg.max_slots)
     out = {fam: [] for fam in cfg.baselines}
     for name, s in ev.items():
         if "@" in name:
             fam, v = name.split("@")
             out[fam].append({"value": float(v), **_slim(s)})
-    return {"families": out, "seeds": cfg.study_seeds, "episodes": [f.name for f in eval_files]}
+    strict = CONSTRAINTS["strict"]
+    learned = sorted(({"variant": v, "scale": c.velocity_pct / strict.velocity_pct, **_slim(ev[v])}
+                      for v, (_, c) in ppdqn.items()), key=lambda p: p["scale"])
+    return {"families": out, "ppdqn": learned, "seeds": cfg.study_seeds, "episodes": [f.name for f in eval_files]}
+
+
+def _all_episodes(dataset: Path, task: str) -> list[Path]:
+    train, held = split_episodes(dataset, task)
+    return list(dict.fromkeys(train + held))
+
+
+def _test(files, nets: dict, cfg: SweepConfig, log, task: str) -> dict:
+    """Every policy on the test dataset's episodes x the evaluation seeds (summaries without per-seed lists)."""
+    log(f"[{task}] test: {len(files)} episodes x {cfg.eval_seeds} channel seeds")
+    ev = evaluate_policies(files, nets, range(cfg.eval_seeds), cfg.replay, cfg.max_slots)
+    return {"variants": {v: _slim(s) for v, s in ev.items()}, "episodes": [f.name for f in files],
+            "dataset": str(cfg.test_dataset), "seeds": cfg.eval_seeds}
 
 
 def study_conditions(cfg: SweepConfig) -> list[tuple[str, str, ReplayConfig]]:

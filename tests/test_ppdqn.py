@@ -26,6 +26,18 @@ def test_pid_update_by_hand():
     assert np.allclose(pid.integral, [2.0, 0.0])
 
 
+def test_pid_smoothed_proportional_by_hand():
+    pid = P.PIDLagrangian(P.PPDQNConfig(kp=2.0, ki=0.5, kd=1.0, p_smoothing=0.5))
+    # episode 1: Delta (1, -1) is the first average; as without smoothing
+    assert np.allclose(pid.update([3.0, 1.0], [2.0, 2.0]), [2.5, 0.0])
+    # episode 2: Delta (2, 1), average 0.5 * (2, 1) + 0.5 * (1, -1) = (1.5, 0), I (3, 1), D (1, 2)
+    assert np.allclose(pid.update([4.0, 3.0], [2.0, 2.0]), [2 * 1.5 + 0.5 * 3 + 1, 0 + 0.5 * 1 + 2])
+    # episode 3: Delta (-1, -1), average (0.25, -0.5), I (2, 0), D 0: a met constraint no longer zeroes lambda
+    assert np.allclose(pid.update([1.0, 1.0], [2.0, 2.0]), [2 * 0.25 + 0.5 * 2, 0.0])
+    with pytest.raises(ConfigError, match="p_smoothing"):
+        P.PPDQNConfig(p_smoothing=0.0)
+
+
 def test_integral_lagrangian_by_hand():
     pid = P.PIDLagrangian(P.PPDQNConfig(lagrangian="integral", lambda_init=1.0))
     assert np.allclose(pid.update([3.0, 0.5], [2.0, 2.0]), [2.0, 0.0])

@@ -17,6 +17,7 @@ from click.testing import CliRunner
 from gsc_replay.cli import main
 from gsc_replay.report import breaches, table_html, write_report
 from gsc_replay.sweep import tables
+from tests.conftest import DEFAULT_DATASET
 
 GOLDEN = Path(__file__).parent / "golden"
 
@@ -59,7 +60,8 @@ def tiny_sweep(tmp_path_factory):
     run = base / "run"
     r = CliRunner().invoke(main, ["sweep", "--tasks", "push_pull", "--constraints", "strict", "--episodes", "1",
                                   "--parallel", "1", "--eval-seeds", "2", "--max-slots", "600", "--baselines", "periodic",
-                                  "--pareto", "--distances", "80,140", "--study", "acks", "--study-seeds", "2",
+                                  "--pareto", "--pareto-scales", "3", "--distances", "80,140",
+                                  "--test-dataset", str(DEFAULT_DATASET), "--study", "acks", "--study-seeds", "2",
                                   "--out", str(run),
                                   "--report-dir", str(base / "rep")])
     assert r.exit_code == 0, r.output
@@ -117,7 +119,23 @@ def test_report_content_from_store(tiny_sweep):
     # load/time, two error plots, phases, training, load-error, Pareto, distance: eight inline PNGs
     assert len(p.imgs) == 8 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
     t = res["tasks"]["push_pull"]
-    assert [x["value"] for x in t["pareto"]["families"]["periodic"]] == [1, 2, 3, 4, 6, 8, 12, 16]
+    assert [x["value"] for x in t["pareto"]["families"]["periodic"]] == [1, 2, 4, 8, 12, 16, 20, 24]
+    # FS&PPDQN's curve: the sweep's strict policy and one trained under 3 x strict, evaluated on held-out data
+    learned = t["pareto"]["ppdqn"]
+    assert [(x["variant"], x["scale"]) for x in learned] == [("fs_ppdqn_sc", 1.0), ("fs_ppdqn_strict_x3", 3.0)]
+    c3 = learned[1]["constraint"]
+    assert c3["name"] == "strict_x3" and (c3["angle_pct"], c3["velocity_pct"]) == pytest.approx((0.006, 0.015))
+    assert learned[1]["runs"] == 2 * 2  # 2 held-out episodes x 2 study seeds
+    assert len(list((run / "stages").glob("train_push_pull_fs_ppdqn_strict_x3_*"))) == 1
+    assert 'id="pareto-ppdqn-push_pull"' in page
+    for x in learned:
+        assert f"<td>−{x['load_reduction_pct']:.2f} %</td>" in page
+    # the "test" episodes of the default dataset are its held-out ones: the same runs as the evaluation
+    assert t["test"]["episodes"] == ["push_pull_seed3.mcap", "push_pull_seed4.mcap"]
+    for var in v:
+        for m in ("load_reduction_pct", "velocity_error_increase_pct", "constraint_met_fraction"):
+            assert t["test"]["variants"][var].get(m) == v[var].get(m)
+    assert 'id="test-push_pull"' in page
     conds = [c["condition"] for c in t["study"]["conditions"]]
     assert conds == ["d = 80 m", "d = 140 m", "10% of ACKs lost", "30% of ACKs lost"]
     far = t["study"]["conditions"][1]["variants"]["wireless"]

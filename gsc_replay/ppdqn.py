@@ -148,12 +148,24 @@ class PPDQNConfig:
     relaxed: 69.5 % held-out unbounded, 93.6 % with the bound at 3 (10 held-out seeds, all met)."""
     integral_max: float = float("inf")
     """Anti-windup bound on the PID's integral term I_j (the paper clips it at 0 only)."""
-    target_margin: float = 1.0
+    target_margin: float = 0.7
     """The multipliers aim at this share of the allowed increase (1: the constraint itself, the paper), leaving
-    room for episodes and channel seeds the training did not see, as the baselines' ``tune_margin`` does."""
-    p_smoothing: float = 1.0
+    room for episodes and channel seeds the training did not see, as the baselines' ``tune_margin`` does.
+    Measured with p_smoothing 0.5 (held-out episodes 3-4 x channel seeds 0-9): with 0.8 push_pull's policies
+    met their constraints on only 50 % of the runs (its episode 3 gives about 1.2 times the increase of the
+    training episodes); with 0.7 its relaxed policy met it on all."""
+    p_smoothing: float = 0.5
     """Weight of the newest episode in an exponential moving average of the (bounded) violation that the P
-    term sees, as PID Lagrangian methods smooth it (Stooke et al., 2020); 1: no smoothing (the paper)."""
+    term sees, as PID Lagrangian methods smooth it (Stooke et al., 2020); 1: no smoothing (the paper).
+    Measured with the twin's 50 ms estimate window (held-out episodes 3-4 x channel seeds 0-9; SC / RC load
+    reduction): without smoothing the multipliers swung between about 0 and 1 from one episode to the next,
+    the policies between sending little and breaking the constraint and sending much, and the kept networks
+    gave pick_place 71.8 / 86.7 %, pick_toss 63.0 / 64.9 %, push_pull 76.5 / 75.8 % (the last within its
+    constraint on 50 % of runs; ki = 0.05 instead: 88.2 / 96.3, 86.0 / 84.2, 66.6 / 93.2 %); with 0.5 and
+    target_margin 0.7 the runs settle near their target: 86.6 / 96.2, 86.6 / 96.5, 91.6 / 96.5 % (select_margin
+    0.9; see there for 0.8). (These
+    settings were chosen on held-out figures; ``gsc-replay sweep --test-dataset`` evaluates on episodes that
+    no choice has seen.)"""
     normalise_objective: bool = True
     """Scale r - C by 1 / (1 + lambda1 + lambda2), as PID-Lagrangian methods do (Stooke et al., 2020), so that
     the Q targets keep one scale while the multipliers grow; the paper does not say."""
@@ -188,11 +200,13 @@ class PPDQNConfig:
     one greedy replay of the training episodes (about 10 s)."""
     select_last: int = 8
     select_seeds: int = 2
-    select_margin: float = 0.9
+    select_margin: float = 0.8
     """A snapshot counts as meeting the constraint when its worst selection run's increase is at most this
     share of the allowed one. With 1.0 push_pull's strict policy was kept at 0.94 of the allowed increase on
-    its selection runs and met the constraint on 80 % of the 40 held-out runs; 0.9 leaves room for seeds the
-    selection did not see."""
+    its selection runs and met the constraint on 80 % of the 40 held-out runs (at 3e3213c). With p_smoothing
+    0.5 and target_margin 0.7, 0.9 kept push_pull's strict network at 0.89 of the allowed increase on its
+    selection runs and it met the constraint on 50 % of the held-out runs (episodes 3-4 x seeds 0-9); 0.8 on
+    all, as every other cell (pick_place 84.4 / 95.7 %, pick_toss 81.8 / 96.3 %, push_pull 91.3 / 96.5 %)."""
     seed: int = 0
     """Seeds the network initialisation, exploration and replay sampling."""
 

@@ -16,7 +16,7 @@ from tests.conftest import DEFAULT_DATASET
 
 
 def test_pid_update_by_hand():
-    pid = P.PIDLagrangian(P.PPDQNConfig(kp=2.0, ki=0.5, kd=1.0))
+    pid = P.PIDLagrangian(P.PPDQNConfig(kp=2.0, ki=0.5, kd=1.0, p_smoothing=1.0))  # the paper's Eq. PID
     # episode 1: errors 3, 1 against bound 2, 2 -> Delta (1, -1), I (1, 0), D 0 (no previous)
     assert np.allclose(pid.update([3.0, 1.0], [2.0, 2.0]), [2 * 1 + 0.5 * 1, 0.0])
     # episode 2: errors 4, 3 -> Delta (2, 1), I (3, 1), D (1, 2) -> 2*2+0.5*3+1*1, 2*1+0.5*1+1*2
@@ -138,6 +138,25 @@ def test_tiny_training_run_records_curves():
     assert res.curves[0]["channel_seeds"] == [100, 101] and res.curves[2]["channel_seeds"] == [104, 105]
     again = P.train([short], P.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200)))
     assert [c["return"] for c in again.curves] == [c["return"] for c in res.curves]  # one seed fixes everything
+
+
+def test_target_margin_lowers_the_pids_bound(monkeypatch):
+    tr = load_trajectory(DEFAULT_DATASET / "pick_place_seed0.mcap").head(300)
+    seen = []
+    real = P.PIDLagrangian.update
+
+    def spy(self, mean_error, bound):
+        seen.append((np.asarray(mean_error, float), np.asarray(bound, float)))
+        return real(self, mean_error, bound)
+
+    monkeypatch.setattr(P.PIDLagrangian, "update", spy)
+    for m in (1.0, 0.7):
+        P.train([tr], P.CONSTRAINTS["strict"], P.PPDQNConfig(episodes=1, parallel=2, memory=1000, target_margin=m),
+                channel_seeds=iter(range(100, 200)))
+    (e1, b1), (e2, b2) = seen
+    # the same first episode (lambda 0, same seeds); the bound, in units of the allowed increase, is Wireless + m
+    assert np.array_equal(e1, e2)
+    assert np.allclose(b1 - b2, 0.3)
 
 
 def test_bad_config():

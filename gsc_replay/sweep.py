@@ -36,7 +36,7 @@ from .fsutil import atomic_write
 from .ppdqn import Constraint, PPDQNConfig, load_checkpoint, save_checkpoint, train
 from .provenance import git_revision, package_versions
 from .replay import ReplayConfig
-from .training import TRAIN_SEED_BASE, evaluate_policies, split_episodes
+from .training import TRAIN_SEED_BASE, constraint_met, evaluate_policies, split_episodes
 from .trajectory import load_trajectory
 
 RESULTS_VERSION = 1
@@ -440,9 +440,24 @@ def _all_episodes(dataset: Path, task: str) -> list[Path]:
 def _test(files, nets: dict, cfg: SweepConfig, log, task: str) -> dict:
     """Every policy on the test dataset's episodes x the evaluation seeds (summaries without per-seed lists)."""
     log(f"[{task}] test: {len(files)} episodes x {cfg.eval_seeds} channel seeds")
+    from .metrics import mean_ci95  # noqa: PLC0415
+
     ev = evaluate_policies(files, nets, range(cfg.eval_seeds), cfg.replay, cfg.max_slots)
-    return {"variants": {v: _slim(s) for v, s in ev.items()}, "episodes": [f.name for f in files],
-            "dataset": str(cfg.test_dataset), "seeds": cfg.eval_seeds}
+    out = {}
+    for v, s in ev.items():
+        per_ep = {}
+        for f in files:
+            recs = [x for x in s["per_seed"] if x["episode"] == f.name]
+            if not recs:
+                continue
+            per_ep[f.name] = {m: mean_ci95([x[m] for x in recs])["mean"] for m in
+                              ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct")}
+            if "constraint" in s:
+                c = Constraint(s["constraint"]["name"], s["constraint"]["angle_pct"], s["constraint"]["velocity_pct"])
+                per_ep[f.name]["constraint_met_fraction"] = sum(constraint_met(x, c) for x in recs) / len(recs)
+        out[v] = {**_slim(s), "per_episode": per_ep}
+    return {"variants": out, "episodes": [f.name for f in files], "dataset": str(cfg.test_dataset),
+            "seeds": cfg.eval_seeds}
 
 
 def study_conditions(cfg: SweepConfig) -> list[tuple[str, str, ReplayConfig]]:

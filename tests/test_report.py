@@ -135,6 +135,12 @@ def test_report_content_from_store(tiny_sweep):
     for var in v:
         for m in ("load_reduction_pct", "velocity_error_increase_pct", "constraint_met_fraction"):
             assert t["test"]["variants"][var].get(m) == v[var].get(m)
+    pe = t["test"]["variants"]["fs_ppdqn_sc"]["per_episode"]
+    assert set(pe) == {"push_pull_seed3.mcap", "push_pull_seed4.mcap"}
+    recs = v["fs_ppdqn_sc"]["per_seed"]
+    for ep, got in pe.items():
+        mine = [x["velocity_error_increase_pct"] for x in recs if x["episode"] == ep]
+        assert got["velocity_error_increase_pct"] == pytest.approx(sum(mine) / len(mine))
     assert 'id="test-push_pull"' in page
     conds = [c["condition"] for c in t["study"]["conditions"]]
     assert conds == ["d = 80 m", "d = 140 m", "10% of ACKs lost", "30% of ACKs lost"]

@@ -343,14 +343,22 @@ def test_html(task: str, test: dict) -> str:
         if "load_reduction_pct" not in s:
             continue
         met = s.get("constraint_met_fraction")
+        pe = s.get("per_episode") or {}
+        worst = ""
+        if pe:
+            ep, w = max(pe.items(), key=lambda kv: kv[1]["velocity_error_increase_pct"])
+            wm = w.get("constraint_met_fraction")
+            worst = f"{ep}: +{w['velocity_error_increase_pct']:.5f} %" + ("" if wm is None else f", {100 * wm:.0f} % met")
         rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td><td>−{s["load_reduction_pct"]:.2f} %</td>'
                     f"<td>+{s['angle_error_increase_pct']:.5f} %</td><td>+{s['velocity_error_increase_pct']:.5f} %</td>"
-                    f"<td>{'' if met is None else f'{100 * met:.0f} %'}</td><td>{s.get('runs', '')}</td></tr>")
+                    f"<td>{'' if met is None else f'{100 * met:.0f} %'}</td><td>{s.get('runs', '')}</td>"
+                    f"<td>{esc(worst)}</td></tr>")
     eps = ", ".join(test.get("episodes", []))
     return (f'<table class="results" id="test-{esc(task)}"><caption>Every policy, as trained and tuned above, on '
             f"{esc(eps)} of {esc(test.get('dataset'))} x {esc(test.get('seeds'))} channel seeds: episodes no "
             "training, tuning or choice of setting has seen</caption>\n<tr><th>Method</th><th>Load reduction</th>"
-            "<th>Angle incr.</th><th>Velocity incr.</th><th>Constraint met</th><th>Runs</th></tr>\n"
+            "<th>Angle incr.</th><th>Velocity incr.</th><th>Constraint met</th><th>Runs</th>"
+            "<th>Episode with the largest velocity increase</th></tr>\n"
             + "\n".join(rows) + "\n</table>")
 
 

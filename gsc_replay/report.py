@@ -336,6 +336,14 @@ def pareto_figure(task: str, pareto: dict, variants: dict) -> str:
                    "of it, its held-out points); dashed: the constraints.")
 
 
+def _load_txt(x: float) -> str:
+    return f"−{x:.2f} %" if x > 0 else f"{-x + 0.0:+.2f} %".replace("-", "−")  # + 0.0: no "-0.00"
+
+
+def _inc_txt(x: float) -> str:
+    return f"{x + 0.0:+.5f} %".replace("-", "−")
+
+
 def test_html(task: str, test: dict) -> str:
     """Every variant on the test dataset's episodes: load reduction, error increases, constraint met."""
     rows = []
@@ -348,9 +356,9 @@ def test_html(task: str, test: dict) -> str:
         if pe:
             ep, w = max(pe.items(), key=lambda kv: kv[1]["velocity_error_increase_pct"])
             wm = w.get("constraint_met_fraction")
-            worst = f"{ep}: +{w['velocity_error_increase_pct']:.5f} %" + ("" if wm is None else f", {100 * wm:.0f} % met")
-        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td><td>−{s["load_reduction_pct"]:.2f} %</td>'
-                    f"<td>+{s['angle_error_increase_pct']:.5f} %</td><td>+{s['velocity_error_increase_pct']:.5f} %</td>"
+            worst = f"{ep}: {_inc_txt(w['velocity_error_increase_pct'])}" + ("" if wm is None else f", {100 * wm:.0f} % met")
+        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td><td>{_load_txt(s["load_reduction_pct"])}</td>'
+                    f"<td>{_inc_txt(s['angle_error_increase_pct'])}</td><td>{_inc_txt(s['velocity_error_increase_pct'])}</td>"
                     f"<td>{'' if met is None else f'{100 * met:.0f} %'}</td><td>{s.get('runs', '')}</td>"
                     f"<td>{esc(worst)}</td></tr>")
     eps = ", ".join(test.get("episodes", []))
@@ -371,8 +379,8 @@ def pareto_ppdqn_html(task: str, pareto: dict) -> str:
     for p in pts:
         c = p.get("constraint", {})
         rows.append(f"<tr><td>{p['scale']:g} x strict ({c.get('angle_pct', float('nan')):g} % / "
-                    f"{c.get('velocity_pct', float('nan')):g} %)</td><td>−{p['load_reduction_pct']:.2f} %</td>"
-                    f"<td>+{p['angle_error_increase_pct']:.5f} %</td><td>+{p['velocity_error_increase_pct']:.5f} %</td>"
+                    f"{c.get('velocity_pct', float('nan')):g} %)</td><td>{_load_txt(p['load_reduction_pct'])}</td>"
+                    f"<td>{_inc_txt(p['angle_error_increase_pct'])}</td><td>{_inc_txt(p['velocity_error_increase_pct'])}</td>"
                     f"<td>{100 * p.get('constraint_met_fraction', float('nan')):.0f} %</td></tr>")
     return (f'<table class="results" id="pareto-ppdqn-{esc(task)}"><caption>FS&amp;PPDQN trained under each '
             f"constraint of the Pareto study, evaluated on the held-out episodes x {esc(pareto.get('seeds'))} "
@@ -461,6 +469,7 @@ def _summary(res: dict, run_dir: Path) -> str:
         ("twin", _twin_text(cfg.get("replay", {}).get("twin", {}))),
         ("baselines", ", ".join(cfg.get("baselines", [])) or "none"),
         ("episode length", "whole episodes" if cfg.get("max_slots") is None else f"first {cfg['max_slots']} slots"),
+        ("test dataset", cfg.get("test_dataset") or "none"),
     ]
     dl = "".join(f"<dt>{esc(k)}</dt><dd>{esc(v)}</dd>" for k, v in items)
     walls = "".join(f"<tr><td>{esc(k)}</td><td>{v:.1f}</td></tr>" for k, v in res.get("wall_s", {}).items())
@@ -496,7 +505,9 @@ def _channel_text(ch: dict) -> str:
 
 def _twin_text(tw: dict) -> str:
     mm = [f"{k} {tw[k]}" for k in ("mass_error", "viscous_friction", "coulomb_friction") if tw.get(k)]
+    win = tw.get("fit_window_s")
     return f"predictor {tw.get('predictor', '?')}, omega_n {tw.get('omega_n', '?')} rad/s" + (
+        f", estimate window {1000 * win:g} ms" if win is not None else "") + (
         "; model mismatch: " + ", ".join(mm) if mm else "; no model mismatch")
 
 

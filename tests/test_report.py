@@ -249,3 +249,10 @@ def test_report_in_headless_chromium(tiny_sweep, tmp_path):
     colours = np.unique((img.reshape(-1, 3) * 255).astype(np.uint8), axis=0)
     assert img.std() > 0.05 and len(colours) > 20  # text, tables and figures, not a blank page
     assert (img.mean(axis=2) < 0.5).mean() > 0.005  # some dark pixels: text was drawn
+
+
+def test_signed_cells():
+    from gsc_replay.report import _inc_txt, _load_txt
+
+    assert _load_txt(92.0234) == "−92.02 %" and _load_txt(0.0) == "+0.00 %" and _load_txt(-1.5) == "+1.50 %"
+    assert _inc_txt(0.0043) == "+0.00430 %" and _inc_txt(-0.0003) == "−0.00030 %"

@@ -386,30 +386,27 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
               + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
 
 
-def _scales(text: str) -> tuple[float, ...]:
+def _number_list(text: str, what: str, example: str, valid: str, ok) -> tuple[float, ...]:
+    """Comma-separated numbers, each passing ``ok``; a one-line error names the bad one and what is valid."""
     out = []
     for x in (t.strip() for t in text.split(",") if t.strip()):
         try:
-            k = float(x)
+            v = float(x)
         except ValueError:
-            raise GscError(f"--pareto-scales: {x!r} is not a number; give positive multiples such as 0.5,3,30") from None
-        if not (math.isfinite(k) and 0 < k <= 1000):
-            raise GscError(f"--pareto-scales: {x} is out of range; each multiple must be in (0, 1000]")
-        out.append(k)
+            raise GscError(f"{what} {x!r} is not a number; give {example}") from None
+        if not (math.isfinite(v) and ok(v)):
+            raise GscError(f"{what} {x!r} is out of range; it must be {valid}")
+        out.append(v)
     return tuple(out)
+
+
+def _scales(text: str) -> tuple[float, ...]:
+    return _number_list(text, "--pareto-scales value", "positive multiples such as 0.5,3,30", "in (0, 1000]",
+                        lambda k: 0 < k <= 1000)
 
 
 def _distances(text: str) -> tuple[float, ...]:
-    out = []
-    for x in (t.strip() for t in text.split(",") if t.strip()):
-        try:
-            d = float(x)
-        except ValueError:
-            raise GscError(f"distance {x!r} is not a number; give metres like 50,80,110") from None
-        if not (d > 0 and d < 1e6):
-            raise GscError(f"distance {x!r} is out of range; it must be > 0 m")
-        out.append(d)
-    return tuple(out)
+    return _number_list(text, "distance", "metres like 50,80,110", "> 0 m", lambda d: 0 < d < 1e6)
 
 
 def _study_names(text: str) -> tuple[str, ...]:

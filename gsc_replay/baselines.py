@@ -143,8 +143,11 @@ class PeriodicEventTriggered(_Bound):
         eng, t = self.eng, self.eng.t
         # since_delivery counts the slots after the last ACK'd delivery before this one: k - 1 means k slots
         due = eng.since_delivery[self.rows] >= int(self.value) - 1
-        e_q, e_dq = eng.predicted_errors(t, self.rows)
-        return due & (np.maximum(e_q / SHADOW_UNITS[0], e_dq / SHADOW_UNITS[1]) > PETC_IDLE)
+        send = np.zeros(len(self.rows), dtype=bool)
+        if due.any():  # the prediction only for the rows whose send is due
+            e_q, e_dq = eng.predicted_errors(t, self.rows[due])
+            send[due] = np.maximum(e_q / SHADOW_UNITS[0], e_dq / SHADOW_UNITS[1]) > PETC_IDLE
+        return send
 
 
 CLASSES = {"periodic": Periodic, "delta": SendOnDelta, "weber": Weber, "shadow": ShadowTwin,

@@ -22,7 +22,8 @@ LOG = REPO / "datasets" / "default" / "pick_place_seed3.mcap"
 def engine(t, q, dq, delivered_q, delivered_dq, predicted=None, since=None):
     return SimpleNamespace(t=t, traj=SimpleNamespace(q=q, dq=dq), delivered_q=np.asarray(delivered_q, float),
                            delivered_dq=np.asarray(delivered_dq, float),
-                           predicted_errors=lambda t_, rows: predicted, since_delivery=since)
+                           predicted_errors=lambda t_, rows: None if predicted is None else (
+                               predicted[0][rows], predicted[1][rows]), since_delivery=since)
 
 
 def test_periodic_by_hand():

@@ -299,22 +299,22 @@ def pareto_figure(task: str, pareto: dict, variants: dict) -> str:
     fams = pareto.get("families", {})
     from .baselines import FAMILIES  # noqa: PLC0415
 
+    def curve(ax, key, pts, **style):
+        ax.errorbar([p[key] for p in pts], [p["load_reduction_pct"] for p in pts],
+                    xerr=[p.get(f"{key}_ci95") or 0 for p in pts],
+                    yerr=[p.get("load_reduction_pct_ci95") or 0 for p in pts], capsize=2, **style)
+
     for k, (fam, pts) in enumerate(fams.items()):
         pts = sorted(pts, key=lambda p: p["value"])
-        y = [p["load_reduction_pct"] for p in pts]
         for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
-            ax.errorbar([p[key] for p in pts], y, xerr=[p.get(f"{key}_ci95") or 0 for p in pts],
-                        yerr=[p.get("load_reduction_pct_ci95") or 0 for p in pts], marker="o", ms=3, lw=1,
-                        capsize=2, color=COLOURS[(k + 3) % len(COLOURS)], label=FAMILIES[fam].label if fam in FAMILIES else fam)
+            curve(ax, key, pts, marker="o", ms=3, lw=1, color=COLOURS[(k + 3) % len(COLOURS)],
+                  label=FAMILIES[fam].label if fam in FAMILIES else fam)
     cons = {}
     learned = pareto.get("ppdqn") or []
     if learned:
         # FS&PPDQN trained under each constraint of the study, evaluated like the baselines' grids
         for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
-            ax.errorbar([p[key] for p in learned], [p["load_reduction_pct"] for p in learned],
-                        xerr=[p.get(f"{key}_ci95") or 0 for p in learned],
-                        yerr=[p.get("load_reduction_pct_ci95") or 0 for p in learned], marker="*", ms=9, lw=1.2,
-                        capsize=2, color="k", label="FS&PPDQN (one policy per constraint)")
+            curve(ax, key, learned, marker="*", ms=9, lw=1.2, color="k", label="FS&PPDQN (one policy per constraint)")
             for p in learned:
                 ax.annotate(f"{p['scale']:g}x", (p[key], p["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
                             textcoords="offset points")

@@ -174,3 +174,24 @@ def test_header_bytes_make_temporal_selection_matter_more(short_log):
     assert t64 > 2 * fs64  # dropping whole packets saves the header too
     with pytest.raises(ConfigError, match="header bytes"):
         ReplayConfig(header_bytes=-1)
+
+
+class _Pairs(B._Bound):
+    """Two sends ``gap`` slots apart in every 8 slots (a probe of the twin's estimate, not a policy on offer)."""
+
+    gap = 1
+
+    def decide(self, obs, has_message):
+        t = self.eng.t
+        return np.full(len(obs), t % 8 in (0, self.gap))
+
+
+def test_deliveries_one_slot_apart_spoil_the_velocity_estimate():
+    # Why policies that resend after a lost ACK break their constraints: at the same rate (2 in 8 slots),
+    # two deliveries 1 slot apart give the twin a worse velocity estimate than evenly spaced ones.
+    log = load_trajectory(REPO / "datasets" / "default" / "push_pull_seed3.mcap").head(3000)
+    pols = {"even": B.make_policy("periodic", 4), "pairs": _Pairs(8)}
+    r = replay(log, ("wireless",) + tuple(pols), [0, 1], policies=pols)["variants"]
+    assert abs(r["pairs"]["packets_sent"] - r["even"]["packets_sent"]) <= 1  # the same rate
+    assert r["pairs"]["velocity_error_increase_pct"] > 1.5 * r["even"]["velocity_error_increase_pct"]
+    assert r["pairs"]["angle_error_increase_pct"] < r["even"]["angle_error_increase_pct"]

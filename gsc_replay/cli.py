@@ -333,6 +333,8 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
               help="With --pareto: also train FS&PPDQN under these multiples of the strict constraint.")
 @click.option("--distances", default="", help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
 @click.option("--study", default="", help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
+@click.option("--train-seed", type=click.IntRange(min=0), default=None,
+              help="Seed of the networks' initialisation, exploration and sampling [default: 0].")
 @click.option("--test-dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Also evaluate every policy on all of this dataset's episodes (e.g. other recording seeds).")
 @click.option("--study-seeds", type=click.IntRange(min=1), default=10, show_default=True,
@@ -341,8 +343,8 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
 @_twin_options
 @handle_errors
 def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, state_layout, max_slots,
-          report_dir, baseline_list, header_bytes, jobs, pareto, pareto_scales, distances, study, test_dataset,
-          study_seeds, **channel) -> None:
+          report_dir, baseline_list, header_bytes, jobs, pareto, pareto_scales, distances, study, train_seed,
+          test_dataset, study_seeds, **channel) -> None:
     """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
     from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
     from .sweep import SweepConfig, run_sweep  # noqa: PLC0415
@@ -354,7 +356,8 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
     cons = tuple(parse_constraint(c.strip().replace(":", ",")) for c in constraints.split(",") if c.strip())
     if not cons:
         raise GscError("no constraint given; use strict, relaxed or ANGLE_PCT:VELOCITY_PCT")
-    kw = {k: v for k, v in (("episodes", episodes), ("parallel", parallel), ("state", state_layout)) if v is not None}
+    kw = {k: v for k, v in (("episodes", episodes), ("parallel", parallel), ("state", state_layout),
+                            ("seed", train_seed)) if v is not None}
     from .baselines import FAMILIES  # noqa: PLC0415
     from .replay import ReplayConfig  # noqa: PLC0415
 

@@ -44,6 +44,10 @@ def test_sweep_store_tables_and_resume(tmp_path):
     r3 = run(out)
     assert r3.exit_code == 0 and "trained policy reused" in _err(r3) and "evaluating on" in _err(r3)
     assert json.loads((out / "results.json").read_text())["tasks"]["push_pull"]["variants"]["fs"] == t["variants"]["fs"]
+    # another training seed is another stage, recorded in the config
+    r4 = CliRunner().invoke(main, ARGS + ["--constraints", "strict", "--train-seed", "3", "--out", str(out)])
+    assert r4.exit_code == 0 and "training 1 episodes" in _err(r4)
+    assert json.loads((out / "results.json").read_text())["config"]["ppdqn"]["seed"] == 3
 
 
 def _err(r):

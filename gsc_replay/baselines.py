@@ -86,6 +86,11 @@ def check_param(family: str, value: float) -> float:
     return value
 
 
+def in_strict_units(e_q: np.ndarray, e_dq: np.ndarray) -> np.ndarray:
+    """The larger of the two predicted errors, in units of the strict constraint's allowed increases."""
+    return np.maximum(e_q / SHADOW_UNITS[0], e_dq / SHADOW_UNITS[1])
+
+
 class _Bound(TemporalPolicy):
     """A policy that reads the engine (robot state at slot t, ACK'd deliveries, the twin it feeds)."""
 
@@ -132,8 +137,7 @@ class ShadowTwin(_Bound):
 
     def decide(self, obs, has_message):
         eng, t = self.eng, self.eng.t
-        e_q, e_dq = eng.predicted_errors(t, self.rows)
-        return np.maximum(e_q / SHADOW_UNITS[0], e_dq / SHADOW_UNITS[1]) > self.value
+        return in_strict_units(*eng.predicted_errors(t, self.rows)) > self.value
 
 
 class PeriodicEventTriggered(_Bound):
@@ -145,8 +149,7 @@ class PeriodicEventTriggered(_Bound):
         due = eng.since_delivery[self.rows] >= int(self.value) - 1
         send = np.zeros(len(self.rows), dtype=bool)
         if due.any():  # the prediction only for the rows whose send is due
-            e_q, e_dq = eng.predicted_errors(t, self.rows[due])
-            send[due] = np.maximum(e_q / SHADOW_UNITS[0], e_dq / SHADOW_UNITS[1]) > PETC_IDLE
+            send[due] = in_strict_units(*eng.predicted_errors(t, self.rows[due])) > PETC_IDLE
         return send
 
 

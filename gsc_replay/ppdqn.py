@@ -157,11 +157,13 @@ class PPDQNConfig:
     p_smoothing: float = 0.5
     """Weight of the newest episode in an exponential moving average of the (bounded) violation that the P
     term sees, as PID Lagrangian methods smooth it (Stooke et al., 2020); 1: no smoothing (the paper).
-    Measured with the twin's 50 ms estimate window (held-out episodes 3-4 x channel seeds 0-9; SC / RC load
-    reduction): without smoothing the multipliers swung between about 0 and 1 from one episode to the next,
-    the policies between sending little and breaking the constraint and sending much, and the kept networks
-    gave pick_place 71.8 / 86.7 %, pick_toss 63.0 / 64.9 %, push_pull 76.5 / 75.8 % (the last within its
-    constraint on 50 % of runs; ki = 0.05 instead: 88.2 / 96.3, 86.0 / 84.2, 66.6 / 93.2 %); with 0.5 and
+    Measured with the twin's 50 ms estimate window (SC / RC held-out load reduction): without smoothing
+    (and target_margin 1, select_margin 0.9; the default sweep at b056be8, 20 seeds) the multipliers swung
+    between about 0 and 1 from one episode to the next, the policies between sending little and breaking the
+    constraint and sending much, and the kept networks gave pick_place 71.8 / 86.7 %, pick_toss 63.0 / 64.9 %,
+    push_pull 76.5 / 75.8 % (the last within its constraint on 50 % of runs). The rest on channel seeds 0-9
+    with ``python -m benchmarks.ppdqn_settings``: ki = 0.05 instead: 88.2 / 96.3, 86.0 / 84.2,
+    66.6 / 93.2 %; with 0.5 and
     target_margin 0.7 the runs settle near their target: 86.6 / 96.2, 86.6 / 96.5, 91.6 / 96.5 % (select_margin
     0.9; see there for 0.8). (These
     settings were chosen on held-out figures; ``gsc-replay sweep --test-dataset`` evaluates on episodes that

@@ -438,10 +438,11 @@ def _all_episodes(dataset: Path, task: str) -> list[Path]:
 
 
 def _test(files, nets: dict, cfg: SweepConfig, log, task: str) -> dict:
-    """Every policy on the test dataset's episodes x the evaluation seeds (summaries without per-seed lists)."""
-    log(f"[{task}] test: {len(files)} episodes x {cfg.eval_seeds} channel seeds")
-    from .metrics import mean_ci95  # noqa: PLC0415
+    """Every policy on the test dataset's episodes x the evaluation seeds: summaries, and per episode the mean
+    load reduction and increases and the share of runs within the constraint (no per-seed lists)."""
+    import numpy as np  # noqa: PLC0415
 
+    log(f"[{task}] test: {len(files)} episodes x {cfg.eval_seeds} channel seeds")
     ev = evaluate_policies(files, nets, range(cfg.eval_seeds), cfg.replay, cfg.max_slots)
     out = {}
     for v, s in ev.items():
@@ -450,7 +451,7 @@ def _test(files, nets: dict, cfg: SweepConfig, log, task: str) -> dict:
             recs = [x for x in s["per_seed"] if x["episode"] == f.name]
             if not recs:
                 continue
-            per_ep[f.name] = {m: mean_ci95([x[m] for x in recs])["mean"] for m in
+            per_ep[f.name] = {m: float(np.mean([x[m] for x in recs])) for m in
                               ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct")}
             if "constraint" in s:
                 c = Constraint(s["constraint"]["name"], s["constraint"]["angle_pct"], s["constraint"]["velocity_pct"])

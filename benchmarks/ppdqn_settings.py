@@ -13,8 +13,9 @@ import sys
 import time
 from pathlib import Path
 
-from gsc_replay.ppdqn import CONSTRAINTS, PPDQNConfig
-from gsc_replay.sweep import SweepConfig, run_sweep
+from gsc_replay.policies.ppdqn import PPDQNConfig
+from gsc_replay.results import CONSTRAINTS
+from gsc_replay.study.sweep import SweepConfig, run_sweep
 
 DATASET = Path(__file__).resolve().parent.parent / "datasets" / "default"
 

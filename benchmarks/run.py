@@ -42,7 +42,7 @@ def bench_record(repeats: int) -> dict:
     """
     from gsc_replay.config import TASKS
     from gsc_replay.logs.writer import write_episode
-    from recorders.record import record_episode
+    from gsc_replay.recorders.record import record_episode
 
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -123,7 +123,7 @@ def bench_replay(repeats: int, seeds: int = 100) -> dict:
 
     from gsc_replay import robot
     from gsc_replay.replay import replay
-    from gsc_replay.trajectory import load_trajectory
+    from gsc_replay.logs.trajectory import load_trajectory
 
     out = {}
     rows = 1 + 2 * seeds
@@ -167,7 +167,7 @@ def bench_policy(repeats: int) -> dict:
     """
     import torch
 
-    from gsc_replay import ppdqn as P
+    from gsc_replay.policies import ppdqn as P
 
     torch.set_num_threads(1)
     cfg = P.PPDQNConfig()
@@ -214,7 +214,7 @@ def _hour_child(minutes: float, path: str) -> None:  # runs in a subprocess: pea
     import resource
 
     from gsc_replay.replay import replay
-    from gsc_replay.trajectory import load_trajectory
+    from gsc_replay.logs.trajectory import load_trajectory
 
     t0 = time.perf_counter()
     tr = load_trajectory(path)
@@ -286,10 +286,10 @@ def bench_baselines(repeats: int, seeds: int = 20) -> dict:
     The figure is the extra wall time per slot (for all its twins at once, and per twin) that a policy adds
     over a reference policy that decides nothing (same rows, same loop), measured in the same run.
     """
-    from gsc_replay.baselines import make_policy
-    from gsc_replay.ppdqn import DQNPolicy, PPDQNConfig, make_network
+    from gsc_replay.policies.baselines import make_policy
+    from gsc_replay.policies.ppdqn import DQNPolicy, PPDQNConfig, make_network
     from gsc_replay.replay import replay
-    from gsc_replay.trajectory import load_trajectory
+    from gsc_replay.logs.trajectory import load_trajectory
 
     from gsc_replay.replay import TemporalPolicy
 
@@ -317,8 +317,8 @@ def bench_baselines(repeats: int, seeds: int = 20) -> dict:
 def bench_sweep() -> dict:
     """The default sweep (3 tasks x strict, relaxed, all baselines, 20 evaluation seeds) in a fresh directory:
     wall time per stage and in all, and training steps per second (goal: <= 2 min a policy, <= 15 min in all)."""
-    from gsc_replay.ppdqn import CONSTRAINTS
-    from gsc_replay.sweep import SweepConfig, run_sweep
+    from gsc_replay.results import CONSTRAINTS
+    from gsc_replay.study.sweep import SweepConfig, run_sweep
 
     with tempfile.TemporaryDirectory() as d:
         cfg = SweepConfig(("pick_place", "pick_toss", "push_pull"), (CONSTRAINTS["strict"], CONSTRAINTS["relaxed"]),

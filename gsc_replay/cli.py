@@ -14,9 +14,9 @@ from pathlib import Path
 
 import click
 
-from . import __version__
-from .config import TASKS
-from .errors import GscError
+from gsc_replay import __version__
+from gsc_replay.config import TASKS
+from gsc_replay.errors import GscError
 
 DEFAULT_RECORD_DIR = Path("datasets/recorded")
 DEFAULT_DATASET = Path("datasets/default")
@@ -82,9 +82,9 @@ def main() -> None:
 @handle_errors
 def record(task: str, seed: int, out: Path | None, force: bool) -> None:
     """Record one 1 kHz episode of TASK with the PyBullet physical twin to an MCAP file."""
-    from recorders.record import record_to_file  # noqa: PLC0415
+    from gsc_replay.recorders.record import record_to_file  # noqa: PLC0415
 
-    from .logs.dataset import episode_filename  # noqa: PLC0415
+    from gsc_replay.logs.dataset import episode_filename  # noqa: PLC0415
 
     out = out or DEFAULT_RECORD_DIR / episode_filename(task, seed)
     path, outcome, n = record_to_file(task, seed, out, force=force, progress=_Progress(f"{task} seed {seed}"))
@@ -102,7 +102,7 @@ def record(task: str, seed: int, out: Path | None, force: bool) -> None:
 @handle_errors
 def inspect(log: Path, joint_topic: str | None, as_json: bool) -> None:
     """Summarise LOG: topics, counts, rate, duration, gaps, phases."""
-    from .logs.inspect import inspect_log  # noqa: PLC0415
+    from gsc_replay.logs.inspect import inspect_log  # noqa: PLC0415
 
     summary = inspect_log(log, joint_topic=joint_topic)
     if as_json:
@@ -140,7 +140,7 @@ def render_inspect(s: dict) -> str:
 
 
 def _channel_options(fn):
-    from .channel import ChannelConfig  # noqa: PLC0415
+    from gsc_replay.sim.channel import ChannelConfig  # noqa: PLC0415
 
     d = ChannelConfig()
     opts = [
@@ -218,10 +218,10 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
            json_out: Path | None, trace_out: Path | None, predictor: str, omega_n: float | None, threads: int,
            policy_specs: tuple[str, ...], header_bytes: int, force: bool, **channel) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
-    from .channel import ChannelConfig  # noqa: PLC0415
-    from .replay import VARIANTS, ReplayConfig  # noqa: PLC0415
-    from .replay_io import run_replay_command  # noqa: PLC0415
-    from .twin import TwinConfig  # noqa: PLC0415
+    from gsc_replay.sim.channel import ChannelConfig  # noqa: PLC0415
+    from gsc_replay.replay import VARIANTS, ReplayConfig  # noqa: PLC0415
+    from gsc_replay.study.replay_io import run_replay_command  # noqa: PLC0415
+    from gsc_replay.sim.twin import TwinConfig  # noqa: PLC0415
 
     chosen = None
     if variants is not None:
@@ -239,7 +239,7 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
             raise GscError(f"{out} exists; pass --force to overwrite it")
     policies = {}
     for spec in policy_specs:
-        from .baselines import make_policy, parse_policy_spec  # noqa: PLC0415
+        from gsc_replay.policies.baselines import make_policy, parse_policy_spec  # noqa: PLC0415
 
         family, value = parse_policy_spec(spec)
         policies[f"fs_{family}@{value:g}"] = make_policy(family, value)
@@ -272,8 +272,9 @@ def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_
 def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagrangian, state_layout, seed,
               eval_seeds) -> None:
     """Train one PPDQN policy (Alg. PPDQN) on the dataset's training episodes and evaluate it on held-out ones."""
-    from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
-    from .training import run_train  # noqa: PLC0415
+    from gsc_replay.policies.ppdqn import PPDQNConfig  # noqa: PLC0415
+    from gsc_replay.results import parse_constraint  # noqa: PLC0415
+    from gsc_replay.study.training import run_train  # noqa: PLC0415
 
     c = parse_constraint(constraint)
     kw = {"lagrangian": lagrangian, "seed": seed}
@@ -346,8 +347,9 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
           report_dir, baseline_list, header_bytes, jobs, pareto, pareto_scales, distances, study, train_seed,
           test_dataset, study_seeds, **channel) -> None:
     """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
-    from .ppdqn import PPDQNConfig, parse_constraint  # noqa: PLC0415
-    from .sweep import SweepConfig, run_sweep  # noqa: PLC0415
+    from gsc_replay.policies.ppdqn import PPDQNConfig  # noqa: PLC0415
+    from gsc_replay.results import parse_constraint  # noqa: PLC0415
+    from gsc_replay.study.sweep import SweepConfig, run_sweep  # noqa: PLC0415
 
     task_list = tuple(t.strip() for t in tasks.split(",") if t.strip())
     for t in task_list:
@@ -358,16 +360,16 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
         raise GscError("no constraint given; use strict, relaxed or ANGLE_PCT:VELOCITY_PCT")
     kw = {k: v for k, v in (("episodes", episodes), ("parallel", parallel), ("state", state_layout),
                             ("seed", train_seed)) if v is not None}
-    from .baselines import FAMILIES  # noqa: PLC0415
-    from .replay import ReplayConfig  # noqa: PLC0415
+    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
+    from gsc_replay.replay import ReplayConfig  # noqa: PLC0415
 
     fams = () if baseline_list.strip() == "none" else tuple(b.strip() for b in baseline_list.split(",") if b.strip())
     for b in fams:
         if b not in FAMILIES:
             raise GscError(f"unknown baseline {b!r}; baselines: {', '.join(FAMILIES)} or none")
-    from .channel import ChannelConfig  # noqa: PLC0415
+    from gsc_replay.sim.channel import ChannelConfig  # noqa: PLC0415
 
-    from .twin import TwinConfig  # noqa: PLC0415
+    from gsc_replay.sim.twin import TwinConfig  # noqa: PLC0415
 
     rcfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}),
                         twin=TwinConfig(**{k: channel[k] for k in TWIN_KEYS}), header_bytes=header_bytes)
@@ -376,8 +378,8 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
                       distances=_distances(distances),
                       study=_study_names(study), study_seeds=study_seeds, jobs=jobs, test_dataset=test_dataset)
     results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
-    from .report import write_report  # noqa: PLC0415
-    from .sweep import tables  # noqa: PLC0415
+    from gsc_replay.study.report import write_report  # noqa: PLC0415
+    from gsc_replay.study.sweep import tables  # noqa: PLC0415
 
     click.echo(tables(results)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
@@ -427,7 +429,7 @@ def _study_names(text: str) -> tuple[str, ...]:
 @handle_errors
 def report(run_dir: Path, report_dir: Path | None) -> None:
     """Render RUN_DIR's results store as a self-contained HTML report (never recomputes)."""
-    from .report import write_report  # noqa: PLC0415
+    from gsc_replay.study.report import write_report  # noqa: PLC0415
 
     if not run_dir.is_dir():
         raise GscError(f"run directory {run_dir} does not exist; give the --out directory of a sweep")
@@ -448,7 +450,7 @@ def dataset() -> None:
 @handle_errors
 def dataset_build(out: Path, tasks: str, seeds: str, force: bool) -> None:
     """Record TASKS x SEEDS episodes into a directory and write its manifest.json."""
-    from .logs.dataset import build_dataset, parse_seeds  # noqa: PLC0415
+    from gsc_replay.logs.dataset import build_dataset, parse_seeds  # noqa: PLC0415
 
     task_list = [t.strip() for t in tasks.split(",") if t.strip()]
     for t in task_list:
@@ -474,7 +476,7 @@ def dataset_build(out: Path, tasks: str, seeds: str, force: bool) -> None:
 @handle_errors
 def dataset_verify(directory: Path, manifest: Path | None) -> None:
     """Check every file of DIRECTORY against the sha256 in its manifest (or another one)."""
-    from .logs.dataset import verify_dataset  # noqa: PLC0415
+    from gsc_replay.logs.dataset import verify_dataset  # noqa: PLC0415
 
     results = verify_dataset(directory, manifest.parent if manifest else None)
     for r in results:

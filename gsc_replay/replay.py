@@ -19,14 +19,14 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import features as F
-from . import robot
-from .channel import ChannelConfig, simulate_acks, simulate_channel
-from .errors import ConfigError
-from .features import FSConfig
-from .metrics import error_scales, mean_ci95
-from .trajectory import Trajectory
-from .twin import TwinBatch, TwinConfig, object_from_metadata
+from gsc_replay.sim import features as F
+from gsc_replay import robot
+from gsc_replay.sim.channel import ChannelConfig, simulate_acks, simulate_channel
+from gsc_replay.errors import ConfigError
+from gsc_replay.sim.features import FSConfig
+from gsc_replay.sim.metrics import error_scales, mean_ci95
+from gsc_replay.logs.trajectory import Trajectory
+from gsc_replay.sim.twin import TwinBatch, TwinConfig, object_from_metadata
 
 STALENESS_SCALE = 32.0
 """Slots since the last decoded packet are given to policies as min(slots / 32, 1)."""

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GscError
+from gsc_replay.errors import GscError
 
 URDF_SUBPATH = "panda_description/urdf/panda.urdf"
 PACKAGE_PREFIX = "package://example-robot-data/"

@@ -11,7 +11,7 @@ from importlib import metadata
 from typing import Callable
 
 import numpy as np
-from ._pybullet import p
+from gsc_replay.recorders._pybullet import p
 
 from gsc_replay import __version__, robot
 from gsc_replay.config import SLOT_NS, TASKS
@@ -19,9 +19,9 @@ from gsc_replay.errors import ConfigError
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.episode import EpisodeData
 
-from . import scene as S
-from .sensors import ForceSensorModel
-from .tasks import Outcome, judge, plan_task
+from gsc_replay.recorders import scene as S
+from gsc_replay.recorders.sensors import ForceSensorModel
+from gsc_replay.recorders.tasks import Outcome, judge, plan_task
 
 T0_NS = 1_700_000_000 * 1_000_000_000
 """Log time of slot 0. Fixed, so that a seed always gives the same bytes."""

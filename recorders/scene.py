@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from ._pybullet import p
+from gsc_replay.recorders._pybullet import p
 import pybullet_data
 
 from gsc_replay import robot

@@ -14,8 +14,8 @@ import numpy as np
 
 from gsc_replay.config import TASKS
 
-from . import scene as S
-from .planner import Q_READY, Plan, down_pose
+from gsc_replay.recorders import scene as S
+from gsc_replay.recorders.planner import Q_READY, Plan, down_pose
 
 GRASP_Z_M = S.CUBE_SIZE_M / 2 + 0.002
 HOVER_Z_M = 0.15

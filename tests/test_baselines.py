@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from gsc_replay import baselines as B
+from gsc_replay.policies import baselines as B
 from gsc_replay.cli import main
 from gsc_replay.errors import ConfigError
-from gsc_replay.ppdqn import CONSTRAINTS, Constraint
+from gsc_replay.results import CONSTRAINTS, Constraint
 from gsc_replay.replay import ReplayConfig, replay
-from gsc_replay.trajectory import load_trajectory
+from gsc_replay.logs.trajectory import load_trajectory
 from tests.conftest import REPO
 
 LOG = REPO / "datasets" / "default" / "pick_place_seed3.mcap"
@@ -143,7 +143,7 @@ def test_tune_finds_the_largest_feasible_period(short_log):
     # k meets the constraint on the tuning runs and k + 1 does not (checked independently)
     pols = {"k": B.make_policy("periodic", k), "k1": B.make_policy("periodic", k + 1)}
     r = replay(short_log, ("wireless",) + tuple(pols), [10_000, 10_001], policies=pols)
-    from gsc_replay.training import constraint_met
+    from gsc_replay.results import constraint_met
 
     assert all(constraint_met(x, c) for x in r["variants"]["k"]["per_seed"])
     assert not all(constraint_met(x, c) for x in r["variants"]["k1"]["per_seed"])

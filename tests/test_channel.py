@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gsc_replay.channel import ChannelConfig, gammainc, simulate_channel
+from gsc_replay.sim.channel import ChannelConfig, gammainc, simulate_channel
 from gsc_replay.errors import ConfigError
 
 
@@ -111,7 +111,7 @@ def test_jakes_loss_fade_duration_and_correlation():
     assert 8 < afd < 12  # 8 Hz Doppler, threshold at 3.5 % loss: about 10 ms fades
     assert abs(fades.mean() - afd) < 4 * fades.std(ddof=1) / math.sqrt(len(fades)) + 0.05 * afd
     # power-gain autocorrelation of Rayleigh fading: J0(2 pi f_d tau)^2
-    from gsc_replay.channel import jakes_gain
+    from gsc_replay.sim.channel import jakes_gain
 
     g = np.stack([jakes_gain(np.random.default_rng(s), 40_000, cfg.doppler_hz) for s in range(30)])
     for lag in (10, 30):
@@ -138,7 +138,7 @@ def test_bad_channel_models(kw, msg):
 
 def test_lost_acks_change_what_the_sender_knows_not_what_the_twin_gets():
     from gsc_replay.replay import ReplayConfig, replay
-    from gsc_replay.trajectory import load_trajectory
+    from gsc_replay.logs.trajectory import load_trajectory
     from tests.conftest import REPO
 
     traj = load_trajectory(REPO / "datasets" / "default" / "pick_place_seed0.mcap").head(2500)

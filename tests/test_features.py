@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gsc_replay import features as F
+from gsc_replay.sim import features as F
 from gsc_replay.errors import ConfigError
 
 TH = F.FSConfig().resolved({})  # v_th 1e-3 m/s, rho1 0.05 N, rho2 0.156 N/slot

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from gsc_replay import ppdqn as P
+from gsc_replay import results as R
+from gsc_replay.policies import ppdqn as P
 from gsc_replay.errors import ConfigError, GscError
-from gsc_replay.trajectory import load_trajectory
+from gsc_replay.logs.trajectory import load_trajectory
 from tests.conftest import DEFAULT_DATASET
 
 
@@ -92,13 +93,13 @@ def test_replay_memory_ring():
 
 
 def test_constraints():
-    assert P.parse_constraint("strict").delta_q == pytest.approx(2e-5)
-    assert P.parse_constraint("relaxed").delta_dq == pytest.approx(5e-4)
-    c = P.parse_constraint("0.01,0.03")
+    assert R.parse_constraint("strict").delta_q == pytest.approx(2e-5)
+    assert R.parse_constraint("relaxed").delta_dq == pytest.approx(5e-4)
+    c = R.parse_constraint("0.01,0.03")
     assert (c.angle_pct, c.velocity_pct) == (0.01, 0.03)
     for bad in ("loose", "1", "a,b", "-1,2", "0,1"):
         with pytest.raises(ConfigError):
-            P.parse_constraint(bad)
+            R.parse_constraint(bad)
 
 
 def test_checkpoint_round_trip_and_refusals(tmp_path):
@@ -130,13 +131,13 @@ def test_tiny_training_run_records_curves():
                                 gripper_width=tr.gripper_width[:400], gripper_closed=tr.gripper_closed[:400],
                                 force=tr.force[:400], object_position=tr.object_position[:400], phase=tr.phase[:400])
     cfg = P.PPDQNConfig(episodes=3, parallel=2, memory=1000)
-    res = P.train([short], P.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200)))
+    res = P.train([short], R.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200)))
     assert [c["episode"] for c in res.curves] == [0, 1, 2]
     assert res.curves[0]["epsilon"] == 0.99 and res.curves[0]["lambda1"] == 0.0
     assert res.curves[1]["lambda2"] == res.curves[0]["lambda2_next"]
     assert all(c["gradient_steps"] > 0 for c in res.curves[1:])
     assert res.curves[0]["channel_seeds"] == [100, 101] and res.curves[2]["channel_seeds"] == [104, 105]
-    again = P.train([short], P.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200)))
+    again = P.train([short], R.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200)))
     assert [c["return"] for c in again.curves] == [c["return"] for c in res.curves]  # one seed fixes everything
 
 
@@ -151,7 +152,7 @@ def test_target_margin_lowers_the_pids_bound(monkeypatch):
 
     monkeypatch.setattr(P.PIDLagrangian, "update", spy)
     for m in (1.0, 0.7):
-        P.train([tr], P.CONSTRAINTS["strict"], P.PPDQNConfig(episodes=1, parallel=2, memory=1000, target_margin=m),
+        P.train([tr], R.CONSTRAINTS["strict"], P.PPDQNConfig(episodes=1, parallel=2, memory=1000, target_margin=m),
                 channel_seeds=iter(range(100, 200)))
     (e1, b1), (e2, b2) = seen
     # the same first episode (lambda 0, same seeds); the bound, in units of the allowed increase, is Wireless + m

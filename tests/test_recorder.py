@@ -13,9 +13,9 @@ from gsc_replay.logs.writer import write_episode
 from tests.test_logs import check_against_episode
 
 pytest.importorskip("pybullet")
-from recorders import scene as S  # noqa: E402
-from recorders.record import check_task_seed, record_episode  # noqa: E402
-from recorders.tasks import TOSS_TARGET_MIN_BEYOND_M  # noqa: E402
+from gsc_replay.recorders import scene as S  # noqa: E402
+from gsc_replay.recorders.record import check_task_seed, record_episode  # noqa: E402
+from gsc_replay.recorders.tasks import TOSS_TARGET_MIN_BEYOND_M  # noqa: E402
 
 
 @pytest.fixture(scope="module")

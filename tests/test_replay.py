@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from gsc_replay.cli import main
 from gsc_replay.errors import ConfigError
 from gsc_replay.replay import replay
-from gsc_replay.trajectory import load_trajectory
+from gsc_replay.logs.trajectory import load_trajectory
 from tests.conftest import DEFAULT_DATASET
 from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states
 
@@ -134,8 +134,9 @@ def test_replay_command_on_a_joints_only_log_and_errors(tmp_path):
 
 def test_temporal_policy_on_a_joints_only_log(tmp_path):
     """Without FS's inputs a temporal policy gates the 28-byte joint message; FS itself is refused."""
-    from gsc_replay.baselines import make_policy
-    from gsc_replay.ppdqn import CONSTRAINTS, PPDQNConfig, train
+    from gsc_replay.policies.baselines import make_policy
+    from gsc_replay.policies.ppdqn import PPDQNConfig, train
+    from gsc_replay.results import CONSTRAINTS
 
     t = np.arange(0, 1.0, 1 / 100)
     stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)

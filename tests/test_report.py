@@ -15,8 +15,8 @@ import pytest
 from click.testing import CliRunner
 
 from gsc_replay.cli import main
-from gsc_replay.report import breaches, table_html, write_report
-from gsc_replay.sweep import tables
+from gsc_replay.study.report import breaches, table_html, write_report
+from gsc_replay.study.sweep import tables
 from tests.conftest import DEFAULT_DATASET
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -252,7 +252,7 @@ def test_report_in_headless_chromium(tiny_sweep, tmp_path):
 
 
 def test_signed_cells():
-    from gsc_replay.report import _inc_txt, _load_txt
+    from gsc_replay.study.report import _inc_txt, _load_txt
 
     assert _load_txt(92.0234) == "−92.02 %" and _load_txt(0.0) == "+0.00 %" and _load_txt(-1.5) == "+1.50 %"
     assert _inc_txt(0.0043) == "+0.00430 %" and _inc_txt(-0.0003) == "−0.00030 %"

@@ -16,7 +16,7 @@ MASS_MATRIX_RTOL = 1e-8
 
 @pytest.fixture(scope="module")
 def bullet(tmp_path_factory):
-    from recorders._pybullet import p
+    from gsc_replay.recorders._pybullet import p
 
     cid = p.connect(p.DIRECT)
     urdf = robot.write_resolved_urdf(tmp_path_factory.mktemp("urdf"))

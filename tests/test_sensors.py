@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
-from recorders.sensors import ForceSensorModel  # noqa: E402
+from gsc_replay.recorders.sensors import ForceSensorModel  # noqa: E402
 
 
 def test_readings_are_quantised_and_within_the_noise_bound():

@@ -7,7 +7,7 @@ import json
 from click.testing import CliRunner
 
 from gsc_replay.cli import main
-from gsc_replay.sweep import tables
+from gsc_replay.study.sweep import tables
 
 ARGS = ["sweep", "--tasks", "push_pull", "--constraints", "strict,0.01:0.02", "--episodes", "1", "--parallel", "1",
         "--eval-seeds", "2", "--max-slots", "1500", "--baselines", "none"]

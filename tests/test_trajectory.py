@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gsc_replay.errors import LogFormatError, TopicError
-from gsc_replay.trajectory import find_gaps, load_trajectory, match_joints, resample_hold, resample_linear, slot_grid
+from gsc_replay.logs.trajectory import find_gaps, load_trajectory, match_joints, resample_hold, resample_linear, slot_grid
 from tests.conftest import DEFAULT_DATASET
 from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states, write_rosbag1, write_rosbag2
 
@@ -95,7 +95,7 @@ def test_bad_inputs(tmp_path):
     tr = load_trajectory(write_mcap_joint_states(tmp_path / "dup.mcap", dup, FR3, q))
     assert tr.source["duplicates_dropped"] == 1
     with pytest.raises(TopicError, match="no topic /arm/joints; topics: /joint_states"):
-        from gsc_replay.trajectory import TopicMap
+        from gsc_replay.logs.trajectory import TopicMap
         load_trajectory(tmp_path / "dup.mcap", TopicMap(joints="/arm/joints"))
     ur5 = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
     with pytest.raises(TopicError, match="do not match the 7-joint Panda model .*shoulder_pan_joint"):

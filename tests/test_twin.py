@@ -8,7 +8,7 @@ import pytest
 
 from gsc_replay import robot
 from gsc_replay.errors import ConfigError
-from gsc_replay.twin import ObjectSpec, TwinBatch, TwinConfig
+from gsc_replay.sim.twin import ObjectSpec, TwinBatch, TwinConfig
 
 NONE = ObjectSpec("none", np.zeros(3))
 Q0 = np.array([0.1, -0.6, 0.2, -2.1, 0.1, 1.6, 0.8])

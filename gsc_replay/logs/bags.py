@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import LogFormatError, TopicError
-from .mcap_reader import JointStates
+from gsc_replay.errors import LogFormatError, TopicError
+from gsc_replay.logs.mcap_reader import JointStates
 
 
 def _open(path: Path):

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import LogFormatError
+from gsc_replay.errors import LogFormatError
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 """Encapsulation header: CDR, little endian."""

@@ -8,8 +8,8 @@ import os
 from pathlib import Path
 from typing import Callable
 
-from ..errors import GscError, LogFormatError
-from ..fsutil import atomic_write
+from gsc_replay.errors import GscError, LogFormatError
+from gsc_replay.fsutil import atomic_write
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 1
@@ -48,11 +48,11 @@ def build_dataset(
     Returns:
         The manifest.
     """
-    from recorders.record import check_task_seed, record_to_file  # noqa: PLC0415
+    from gsc_replay.recorders.record import check_task_seed, record_to_file  # noqa: PLC0415
 
-    from .. import __version__  # noqa: PLC0415
-    from ..provenance import git_revision, package_versions  # noqa: PLC0415
-    from .mcap_reader import episode_metadata, read_index  # noqa: PLC0415
+    from gsc_replay import __version__  # noqa: PLC0415
+    from gsc_replay.provenance import git_revision, package_versions  # noqa: PLC0415
+    from gsc_replay.logs.mcap_reader import episode_metadata, read_index  # noqa: PLC0415
 
     for task in tasks:
         for seed in seeds:

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import GAP_FACTOR
-from ..errors import LogFormatError, TopicError
-from . import cdr
-from . import mcap_reader as R
-from . import topics as T
+from gsc_replay.config import GAP_FACTOR
+from gsc_replay.errors import LogFormatError, TopicError
+from gsc_replay.logs import cdr
+from gsc_replay.logs import mcap_reader as R
+from gsc_replay.logs import topics as T
 
 JOINT_STATE_TYPES = (T.JOINT_STATE, "sensor_msgs/JointState")
 

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import zstandard
 
-from ..errors import LogFormatError, TopicError
-from . import cdr
-from . import topics as T
+from gsc_replay.errors import LogFormatError, TopicError
+from gsc_replay.logs import cdr
+from gsc_replay.logs import topics as T
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_CHUNK = 0x06

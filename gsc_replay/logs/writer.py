@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from ..errors import GscError, OutputExistsError
-from ..fsutil import atomic_write
-from . import cdr
-from . import topics as T
-from .episode import EpisodeData
+from gsc_replay.errors import GscError, OutputExistsError
+from gsc_replay.fsutil import atomic_write
+from gsc_replay.logs import cdr
+from gsc_replay.logs import topics as T
+from gsc_replay.logs.episode import EpisodeData
 
 CHUNK_SIZE = 1 << 20
 BLOCK_SLOTS = 1000
@@ -50,7 +50,7 @@ def encode_topics(ep: EpisodeData) -> dict[str, list[bytes]]:
             js, {**stamps, "position": ep.position, "velocity": ep.velocity, "effort": ep.effort}
         )
     }
-    from ..robot import HAND_FRAME  # noqa: PLC0415
+    from gsc_replay.robot import HAND_FRAME  # noqa: PLC0415
 
     wr = cdr.encode_wrench_stamped(0, HAND_FRAME, (0, 0, 0), (0, 0, 0))
     out[T.TOPIC_CONTACT_FORCE] = cdr.bulk_encode(
@@ -121,7 +121,7 @@ def write_episode(path: str | os.PathLike, ep: EpisodeData, force: bool = False)
 
 
 def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
-    from .. import __version__  # noqa: PLC0415
+    from gsc_replay import __version__  # noqa: PLC0415
 
     w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
     w.start(profile="ros2", library=f"gsc-replay {__version__}")

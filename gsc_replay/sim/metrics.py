@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from . import robot
+from gsc_replay import robot
 
 
 def error_scales() -> tuple[np.ndarray, np.ndarray]:

@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .errors import ConfigError
+from gsc_replay.errors import ConfigError
 
 BYTES_Q = 28
 BYTES_GRIPPER = 4
@@ -123,7 +123,7 @@ def end_effector_velocity(q: np.ndarray, dq: np.ndarray) -> np.ndarray:
     """v_ee = J(q) q_dot of the tool frame in world axes (Eq. ee) with Pinocchio, shape ``(T, 3)`` m/s."""
     import pinocchio as pin  # noqa: PLC0415
 
-    from . import robot  # noqa: PLC0415
+    from gsc_replay import robot  # noqa: PLC0415
 
     model = robot.load_model(with_fingers=False)
     data = model.createData()

@@ -28,21 +28,21 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-from . import __version__
-from .baselines import FAMILIES, tune
-from .baselines import make_policy as make_baseline
-from .errors import GscError
-from .fsutil import atomic_write
-from .ppdqn import Constraint, PPDQNConfig, load_checkpoint, save_checkpoint, train
-from .provenance import git_revision, package_versions
-from .replay import ReplayConfig
-from .training import TRAIN_SEED_BASE, constraint_met, evaluate_policies, split_episodes
-from .trajectory import load_trajectory
+from gsc_replay import __version__
+from gsc_replay.policies.baselines import FAMILIES, tune
+from gsc_replay.policies.baselines import make_policy as make_baseline
+from gsc_replay.errors import GscError
+from gsc_replay.fsutil import atomic_write
+from gsc_replay.results import CONSTRAINTS, METRICS, Constraint
+from gsc_replay.policies.ppdqn import PPDQNConfig, load_checkpoint, save_checkpoint, train
+from gsc_replay.provenance import git_revision, package_versions
+from gsc_replay.replay import ReplayConfig
+from gsc_replay.results import constraint_met
+from gsc_replay.study.training import TRAIN_SEED_BASE, evaluate_policies, split_episodes
+from gsc_replay.logs.trajectory import load_trajectory
 
 RESULTS_VERSION = 1
 VARIANT_NAMES = {"strict": "fs_ppdqn_sc", "relaxed": "fs_ppdqn_rc"}
-METRICS = ("cumulative_load_bytes", "load_reduction_pct", "mean_angle_error", "angle_error_increase_pct",
-           "mean_velocity_error", "velocity_error_increase_pct", "packets_sent", "packets_delivered")
 
 
 @dataclass(frozen=True)
@@ -117,8 +117,6 @@ def pareto_constraints(cfg: SweepConfig) -> list[Constraint]:
     """The extra constraints FS&PPDQN is trained under for the Pareto study (none without ``pareto``)."""
     if not cfg.pareto:
         return []
-    from .ppdqn import CONSTRAINTS  # noqa: PLC0415
-
     strict = CONSTRAINTS["strict"]
     have = {(c.angle_pct, c.velocity_pct) for c in cfg.constraints}
     out = []
@@ -138,7 +136,7 @@ def _hash(obj) -> str:
 
 
 def _files_digest(files) -> list:
-    from .logs.dataset import sha256_file  # noqa: PLC0415
+    from gsc_replay.logs.dataset import sha256_file  # noqa: PLC0415
 
     return [(f.name, sha256_file(f)) for f in files]
 
@@ -147,7 +145,7 @@ def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
     """Run (or resume) the sweep into ``out``; returns the results store."""
     import torch  # noqa: PLC0415
 
-    from .logs.dataset import load_manifest  # noqa: PLC0415
+    from gsc_replay.logs.dataset import load_manifest  # noqa: PLC0415
 
     torch.set_num_threads(1)
     load_manifest(cfg.dataset)  # a missing or broken dataset stops the sweep before any stage
@@ -413,8 +411,6 @@ def _slim(summary: dict) -> dict:
 def _pareto(eval_files, cfg: SweepConfig, log, task: str, ppdqn: dict | None = None) -> dict:
     """Load and error of every baseline family over its parameter grid and of FS&PPDQN under each of its
     constraints (``variant -> (net, constraint)``), on the held-out episodes."""
-    from .ppdqn import CONSTRAINTS  # noqa: PLC0415
-
     ppdqn = ppdqn or {}
     log(f"[{task}] Pareto study: {', '.join(cfg.baselines) or 'no baselines'}, FS&PPDQN under "
         f"{len(ppdqn)} constraints x {cfg.study_seeds} seeds")
@@ -547,8 +543,8 @@ def _write_trace(path: Path, eval_file: Path, nets: dict, cfg: SweepConfig) -> N
     """Per-slot bytes, errors and phases of every variant on one held-out episode and seed, as ``.npz``."""
     import numpy as np  # noqa: PLC0415
 
-    from .replay import replay  # noqa: PLC0415
-    from .training import make_policy  # noqa: PLC0415
+    from gsc_replay.replay import replay  # noqa: PLC0415
+    from gsc_replay.study.training import make_policy  # noqa: PLC0415
 
     traj = load_trajectory(eval_file).head(cfg.max_slots)
     variants = ("wired", "wireless", "fs") + tuple(nets)
@@ -569,8 +565,8 @@ def _write_trace(path: Path, eval_file: Path, nets: dict, cfg: SweepConfig) -> N
 
 def tables(results: dict) -> tuple[str, list[list]]:
     """Markdown (one table per task) and CSV rows of the comparison table, from a results store."""
-    from .report import breaches, label  # noqa: PLC0415
-    from .tables import COLUMNS  # noqa: PLC0415
+    from gsc_replay.study.report import breaches, label  # noqa: PLC0415
+    from gsc_replay.study.tables import COLUMNS  # noqa: PLC0415
 
     cols = [c for c in COLUMNS if c[0] in METRICS]
     header = ["task", "method"] + [c[1] for c in cols] + ["constraint met (%)"]

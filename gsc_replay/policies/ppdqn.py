@@ -35,13 +35,13 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, GscError
+from gsc_replay.errors import ConfigError, GscError
+from gsc_replay.results import Constraint
 
 STATE_LAYOUTS = {
     "paper": "q_norm[7],dq_norm[7],delta_c_prev[1]",
@@ -53,47 +53,6 @@ STATE_DIMS = {"paper": 15, "staleness": 16}
 STATE_DIM = STATE_DIMS["paper"]
 STATE_LAYOUT = STATE_LAYOUTS["paper"]
 CHECKPOINT_VERSION = 1
-
-
-@dataclass(frozen=True)
-class Constraint:
-    """Allowed increase of the average normalised errors over Wireless, in percent (paper Sec. V-A)."""
-
-    name: str
-    angle_pct: float
-    velocity_pct: float
-
-    def __post_init__(self) -> None:
-        if not (self.angle_pct > 0 and self.velocity_pct > 0 and math.isfinite(self.angle_pct)
-                and math.isfinite(self.velocity_pct)):
-            raise ConfigError(f"constraint {self.name!r}: increases must be positive numbers (percent)")
-
-    @property
-    def delta_q(self) -> float:
-        return self.angle_pct / 100.0
-
-    @property
-    def delta_dq(self) -> float:
-        return self.velocity_pct / 100.0
-
-
-CONSTRAINTS = {
-    "strict": Constraint("strict", 0.002, 0.005),
-    "relaxed": Constraint("relaxed", 0.02, 0.05),
-}
-
-
-def parse_constraint(text: str) -> Constraint:
-    """``strict``, ``relaxed`` or ``ANGLE_PCT,VELOCITY_PCT`` (e.g. ``0.01,0.02``)."""
-    if text in CONSTRAINTS:
-        return CONSTRAINTS[text]
-    try:
-        a, b = (float(x) for x in text.split(","))
-    except ValueError:
-        raise ConfigError(
-            f"constraint {text!r} is not 'strict', 'relaxed' or two numbers 'ANGLE_PCT,VELOCITY_PCT' (e.g. 0.01,0.02)"
-        ) from None
-    return Constraint(f"custom({a:g},{b:g})", a, b)
 
 
 @dataclass(frozen=True)
@@ -402,7 +361,7 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
     """
     import torch  # noqa: PLC0415
 
-    from .replay import ReplayConfig, ReplayEngine, RowSpec  # noqa: PLC0415
+    from gsc_replay.replay import ReplayConfig, ReplayEngine, RowSpec  # noqa: PLC0415
 
     if not trajs:
         raise GscError("no training episodes")
@@ -513,7 +472,7 @@ def _select_snapshot(net, snapshots, trajs, constraint: Constraint, cfg: PPDQNCo
     """
     import copy  # noqa: PLC0415
 
-    from .replay import replay  # noqa: PLC0415
+    from gsc_replay.replay import replay  # noqa: PLC0415
 
     seeds = list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + cfg.select_seeds))
     pols = {}
@@ -546,7 +505,7 @@ def save_checkpoint(path: str | Path, net, meta: dict) -> None:
 
     import torch  # noqa: PLC0415
 
-    from .fsutil import atomic_write  # noqa: PLC0415
+    from gsc_replay.fsutil import atomic_write  # noqa: PLC0415
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -42,8 +42,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import robot
-from .errors import ConfigError
+from gsc_replay import robot
+from gsc_replay.errors import ConfigError
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 KIN_EVERY = 10

@@ -14,14 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .errors import GscError
-from .fsutil import atomic_write
-from .logs.dataset import load_manifest
-from .ppdqn import Constraint, DQNPolicy, PPDQNConfig, save_checkpoint, train
-from .provenance import git_revision, package_versions
-from .replay import ReplayConfig, replay
-from .trajectory import load_trajectory
+from gsc_replay import __version__
+from gsc_replay.errors import GscError
+from gsc_replay.fsutil import atomic_write
+from gsc_replay.logs.dataset import load_manifest
+from gsc_replay.results import METRICS, Constraint, constraint_met
+from gsc_replay.policies.ppdqn import DQNPolicy, PPDQNConfig, save_checkpoint, train
+from gsc_replay.provenance import git_revision, package_versions
+from gsc_replay.replay import ReplayConfig, replay
+from gsc_replay.logs.trajectory import load_trajectory
 
 TRAIN_SEED_BASE = 10_000
 
@@ -36,10 +37,6 @@ def split_episodes(dataset: Path, task: str, train_fraction: float = 0.6) -> tup
         return files, files
     k = min(len(files) - 1, max(1, int(round(train_fraction * len(files)))))
     return files[:k], files[k:]
-
-
-def constraint_met(rec: dict, c: Constraint) -> bool:
-    return rec["angle_error_increase_pct"] <= c.angle_pct and rec["velocity_error_increase_pct"] <= c.velocity_pct
 
 
 def make_policy(x):
@@ -59,8 +56,7 @@ def evaluate_policies(eval_files, nets: dict, seeds, replay_cfg: ReplayConfig, m
         variant -> summary over all (episode, seed) runs: each metric's mean and 95 % interval, ``per_seed``
         records (with their episode), and for a policy ``constraint_met_fraction`` and ``constraint_met_on_mean``.
     """
-    from .metrics import mean_ci95  # noqa: PLC0415
-    from .sweep import METRICS  # noqa: PLC0415
+    from gsc_replay.sim.metrics import mean_ci95  # noqa: PLC0415
 
     variants = ("wired", "wireless", "fs") + tuple(nets)
     runs = {v: [] for v in variants}

@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import GAP_FACTOR, SLOT_NS
-from .errors import LogFormatError, TopicError
-from .logs import topics as T
-from .logs.mcap_reader import JointStates
+from gsc_replay.config import GAP_FACTOR, SLOT_NS
+from gsc_replay.errors import LogFormatError, TopicError
+from gsc_replay.logs import topics as T
+from gsc_replay.logs.mcap_reader import JointStates
 
 
 _ARM_RE = re.compile(r"^(?:.*[_/])?joint([1-7])$")
@@ -342,7 +342,7 @@ def _pick_joint_topic(topics: dict[str, str], wanted: str | None, path: Path) ->
 
 class _McapSource:
     def __init__(self, path: Path):
-        from .logs import mcap_reader as R  # noqa: PLC0415
+        from gsc_replay.logs import mcap_reader as R  # noqa: PLC0415
 
         self.R = R
         self.truncated = False
@@ -398,7 +398,7 @@ class _McapSource:
 
 class _BagSource:
     def __init__(self, path: Path):
-        from .logs import bags  # noqa: PLC0415
+        from gsc_replay.logs import bags  # noqa: PLC0415
 
         self.bags = bags
         self.path = path

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .errors import ConfigError
+from gsc_replay.errors import ConfigError
 
 CHANNEL_MODELS = ("nakagami", "gilbert_elliott", "jakes")
 

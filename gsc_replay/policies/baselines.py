@@ -41,8 +41,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ConfigError
-from .replay import TemporalPolicy
+from gsc_replay.errors import ConfigError
+from gsc_replay.results import Constraint, constraint_met
+from gsc_replay.replay import TemporalPolicy
 
 SHADOW_UNITS = (2e-5, 5e-5)
 """The shadow trigger's error units: the strict constraint's allowed increases (0.002 %, 0.005 %)."""
@@ -202,9 +203,7 @@ def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, pe
         "training_load_reduction_pct", "evaluated": number of values tried}``;
         ``value`` None says no candidate met the constraint (down to the family's smallest value).
     """
-    from .ppdqn import Constraint  # noqa: PLC0415
-    from .replay import replay  # noqa: PLC0415
-    from .training import constraint_met  # noqa: PLC0415
+    from gsc_replay.replay import replay  # noqa: PLC0415
 
     fam = FAMILIES[family]
     brackets = {c.name: (fam.lo, fam.hi) for c in constraints}

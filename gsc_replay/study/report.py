@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GscError
-from .fsutil import atomic_write
-from .paper import PAPER_COLUMNS, PAPER_TABLE
-from .tables import COLUMNS
+from gsc_replay.errors import GscError
+from gsc_replay.fsutil import atomic_write
+from gsc_replay.study.paper import PAPER_COLUMNS, PAPER_TABLE
+from gsc_replay.study.tables import COLUMNS
 
 REPORT_COLUMNS = tuple(c for c in COLUMNS if c[0] not in ("packets_delivered",))
 LABELS = {"wired": "Wired", "wireless": "Wireless", "fs": "FS", "fs_ppdqn_sc": "FS&PPDQN(SC)",
@@ -77,7 +77,7 @@ def load_results(run_dir: Path) -> dict:
 
 def label(v: str) -> str:
     """Display name of a variant: ``fs_ppdqn_sc`` -> FS&PPDQN(SC), ``fs_periodic_rc`` -> FS&Periodic(RC)."""
-    from .baselines import FAMILIES  # noqa: PLC0415
+    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
 
     if v in LABELS:
         return LABELS[v]
@@ -206,7 +206,7 @@ def trace_figures(task: str, trace: dict) -> list[str]:
         out.append(_figure(_png(fig), f"{what} error, {task}",
                            f"Normalised {what} error against time for every variant (log scale)."))
     if "fs" in names and "fs_phase" in trace:
-        from .features import FS_PHASES  # noqa: PLC0415
+        from gsc_replay.sim.features import FS_PHASES  # noqa: PLC0415
 
         rows = [("FS", [FS_PHASES[i] for i in trace["fs_phase"][names.index("fs")]])]
         if "log_phase" in trace:
@@ -297,7 +297,7 @@ def pareto_figure(task: str, pareto: dict, variants: dict) -> str:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
     fams = pareto.get("families", {})
-    from .baselines import FAMILIES  # noqa: PLC0415
+    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
 
     def curve(ax, key, pts, **style):
         ax.errorbar([p[key] for p in pts], [p["load_reduction_pct"] for p in pts],
@@ -592,7 +592,7 @@ def _task_section(task: str, t: dict, res: dict, run_dir: Path, out_dir: Path) -
 
 
 def markdown_and_csv(res: dict) -> tuple[str, str]:
-    from .sweep import tables  # noqa: PLC0415
+    from gsc_replay.study.sweep import tables  # noqa: PLC0415
 
     md, rows = tables(res)
     buf = io.StringIO()

@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .features import FS_PHASES
-from .fsutil import atomic_write
-from .provenance import git_revision, package_versions
-from .replay import VARIANTS, ReplayConfig, replay
-from .tables import replay_table
-from .trajectory import TopicMap, load_trajectory
+from gsc_replay import __version__
+from gsc_replay.sim.features import FS_PHASES
+from gsc_replay.fsutil import atomic_write
+from gsc_replay.provenance import git_revision, package_versions
+from gsc_replay.replay import VARIANTS, ReplayConfig, replay
+from gsc_replay.study.tables import replay_table
+from gsc_replay.logs.trajectory import TopicMap, load_trajectory
 
 
 def _jsonable(x):

@@ -13,9 +13,13 @@ from __future__ import annotations
 
 import functools
 import os
+import re
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import example_robot_data
 import numpy as np
+import pinocchio as pin
 
 from gsc_replay.errors import GscError
 
@@ -44,15 +48,7 @@ FINGER_MAX_M = 0.04
 def panda_urdf_path() -> Path:
     """Path of the Panda URDF shipped by example-robot-data.
 
-    Raises:
-        GscError: example-robot-data (with its loaders) is not installed.
     """
-    try:
-        import example_robot_data  # noqa: PLC0415
-    except ImportError as exc:  # pragma: no cover - a packaging problem
-        raise GscError(
-            "example-robot-data-loaders is not installed; install gsc-replay with its dependencies"
-        ) from exc
     robots = Path(os.path.realpath(example_robot_data.getModelPath(URDF_SUBPATH)))
     return robots / URDF_SUBPATH
 
@@ -86,8 +82,6 @@ def write_resolved_urdf(directory: str | os.PathLike, visuals: bool = True) -> P
             time PyBullet takes to load the arm (0.4 s of 0.4 s); collision
             shapes and inertias are untouched.
     """
-    import re  # noqa: PLC0415
-
     text = resolved_urdf_text()
     if not visuals:
         text = re.sub(r"<visual>.*?</visual>", "", text, flags=re.S)
@@ -98,8 +92,6 @@ def write_resolved_urdf(directory: str | os.PathLike, visuals: bool = True) -> P
 
 @functools.lru_cache(maxsize=2)
 def _full_model():
-    import pinocchio as pin  # noqa: PLC0415
-
     return pin.buildModelFromXML(urdf_text())
 
 
@@ -114,8 +106,6 @@ def load_model(with_fingers: bool = True):
     Returns:
         A fresh ``pinocchio.Model`` (callers make their own ``createData()``).
     """
-    import pinocchio as pin  # noqa: PLC0415
-
     full = _full_model()
     if with_fingers:
         return pin.Model(full)
@@ -145,7 +135,14 @@ def arm_limits() -> dict[str, np.ndarray]:
 
 def urdf_joints() -> list[dict]:
     """The URDF's joints in file order: name, type, parent, child, origin ``xyz``/``rpy``, ``axis``."""
-    import xml.etree.ElementTree as ET  # noqa: PLC0415
+    def numbers(text: str) -> np.ndarray:
+        return np.array([float(v) for v in text.split()])
+
+    def link(joint: ET.Element, tag: str) -> str | None:
+        elem = joint.find(tag)
+        if elem is None:
+            raise GscError(f"URDF joint {joint.get('name')} has no <{tag}>")
+        return elem.get("link")
 
     out = []
     for j in ET.fromstring(urdf_text()).iter("joint"):
@@ -154,11 +151,11 @@ def urdf_joints() -> list[dict]:
         out.append({
             "name": j.get("name"),
             "type": j.get("type"),
-            "parent": j.find("parent").get("link"),
-            "child": j.find("child").get("link"),
-            "xyz": np.array([float(v) for v in (origin.get("xyz", "0 0 0") if origin is not None else "0 0 0").split()]),
-            "rpy": np.array([float(v) for v in (origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split()]),
-            "axis": np.array([float(v) for v in (axis.get("xyz") if axis is not None else "1 0 0").split()]),
+            "parent": link(j, "parent"),
+            "child": link(j, "child"),
+            "xyz": numbers(origin.get("xyz", "0 0 0") if origin is not None else "0 0 0"),
+            "rpy": numbers(origin.get("rpy", "0 0 0") if origin is not None else "0 0 0"),
+            "axis": numbers(axis.get("xyz", "1 0 0") if axis is not None else "1 0 0"),
         })
     return out
 
@@ -206,8 +203,6 @@ def matrix_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
     R = R.reshape(-1, 3, 3)
     out = np.empty((R.shape[0], 4))
     for i, m in enumerate(R):
-        import pinocchio as pin  # noqa: PLC0415
-
         qv = pin.Quaternion(m).coeffs()
         out[i] = qv if qv[3] >= 0 else -qv
     return out.reshape(*shape, 4)
@@ -237,10 +232,10 @@ class BatchKinematics:
             raise GscError(f"the chain to {frame} does not hold the seven arm joints")
         self.origins = [(j["xyz"], rpy_matrix(j["rpy"])) for j in self.chain]
         axes = [j["axis"] / np.linalg.norm(j["axis"]) for j in self.chain]
-        if not all(np.allclose(a, [0, 0, 1]) for a, c in zip(axes, self.cols) if c is not None):
+        if not all(np.allclose(a, [0, 0, 1]) for a, c in zip(axes, self.cols, strict=True) if c is not None):
             raise GscError("BatchKinematics handles arm joints about their z axis only")
         # fold each fixed origin into one (translation, rotation) step
-        self.steps = [(xyz, R0, c) for (xyz, R0), c in zip(self.origins, self.cols)]
+        self.steps = [(xyz, R0, c) for (xyz, R0), c in zip(self.origins, self.cols, strict=True)]
 
     def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Returns ``pos (R, 3)`` m and ``J (R, 3, 7)`` (d pos / d q) in the base frame."""

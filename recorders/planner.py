@@ -81,7 +81,7 @@ class Plan:
 
     # -- segments --------------------------------------------------------------
     def hold(self, duration_s: float, phase: str) -> None:
-        n = int(round(duration_s / DT_S))
+        n = round(duration_s / DT_S)
         self._append(np.tile(self.q_last, (n, 1)), np.zeros((n, 7)), phase)
 
     def set_gripper(self, closed: bool, duration_s: float, phase: str) -> None:
@@ -93,7 +93,7 @@ class Plan:
     def joint_move(self, q_goal: np.ndarray, duration_s: float, phase: str,
                    open_at_fraction: float | None = None) -> None:
         """Minimum-jerk joint-space move; optionally open the gripper part-way (a toss)."""
-        n = int(round(duration_s / DT_S))
+        n = round(duration_s / DT_S)
         s, ds = min_jerk(n)
         q_start = self.q_last
         dqv = np.asarray(q_goal) - q_start
@@ -101,7 +101,7 @@ class Plan:
         dq = ds[:, None] * dqv
         grip = None
         if open_at_fraction is not None:
-            k = int(round(open_at_fraction * n))
+            k = round(open_at_fraction * n)
             grip = np.r_[np.full(k, self.gripper_closed), np.zeros(n - k, dtype=bool)]
             self.events["gripper_open"] = self.n_slots + k
             self._append(q, dq, phase, grip)
@@ -111,7 +111,7 @@ class Plan:
 
     def cartesian_move(self, target: pin.SE3, duration_s: float, phase: str) -> None:
         """Straight-line (and slerp) tool motion with minimum-jerk timing, IK at every slot."""
-        n = int(round(duration_s / DT_S))
+        n = round(duration_s / DT_S)
         s, _ = min_jerk(n)
         start = self.fk(self.q_last)
         dp = target.translation - start.translation

@@ -7,19 +7,21 @@ message encoding are done afterwards, in bulk.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from importlib import metadata
-from typing import Callable
+from pathlib import Path
 
 import numpy as np
-from gsc_replay.recorders._pybullet import p
+import pinocchio as pin
 
 from gsc_replay import __version__, robot
 from gsc_replay.config import SLOT_NS, TASKS
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.episode import EpisodeData
-
+from gsc_replay.logs.writer import check_output, write_episode
 from gsc_replay.recorders import scene as S
+from gsc_replay.recorders._pybullet import p
 from gsc_replay.recorders.sensors import ForceSensorModel
 from gsc_replay.recorders.tasks import Outcome, judge, plan_task
 
@@ -80,7 +82,7 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
     rid, obj = info.robot_id, info.object_id
     arm, fingers = info.movable[:7], info.movable[7:]
     tau_max = robot.arm_limits()["tau_max"].tolist()
-    for j, q in zip(arm, plan.q0):
+    for j, q in zip(arm, plan.q0, strict=True):
         p.resetJointState(rid, j, float(q), physicsClientId=client)
     for j in fingers:
         p.resetJointState(rid, j, FINGER_OPEN_M, physicsClientId=client)
@@ -141,9 +143,9 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
             bp, bq = ls[4], ls[5]
             drawer[t] = p.getJointState(obj, 0, physicsClientId=client)[0]
         obj_pose.append(bp + bq)
-        if task == "pick_toss" and landing is None and t > release_slot:
-            if p.getContactPoints(bodyA=obj, bodyB=0, physicsClientId=client):
-                landing = np.array(bp)
+        if (task == "pick_toss" and landing is None and t > release_slot
+                and p.getContactPoints(bodyA=obj, bodyB=0, physicsClientId=client)):
+            landing = np.array(bp)
         if progress is not None and (t % report_every == 0 or t == n - 1):
             progress(t + 1, n)
     js = np.array(states)  # (n, 9, position / velocity / applied torque)
@@ -165,8 +167,6 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
 
 def _to_hand_frame(pos: np.ndarray, sums: np.ndarray):
     """World-frame contact sums -> pad force and net wrench (torque about the TCP) in the hand frame."""
-    import pinocchio as pin  # noqa: PLC0415
-
     model = robot.load_model(with_fingers=True)
     data = model.createData()
     hand, tcp = model.getFrameId(robot.HAND_FRAME), model.getFrameId(robot.EE_FRAME)
@@ -188,7 +188,7 @@ def _tf(pos: np.ndarray, slots: np.ndarray, obj_pos, obj_quat, object_frame: str
     col = {name: i for i, name in enumerate(robot.ALL_JOINTS)}
     dynamic = [j for j in joints if j["type"] != "fixed"]
     static = [j for j in joints if j["type"] == "fixed"]
-    edges = tuple((j["parent"], j["child"]) for j in dynamic) + ((T.WORLD_FRAME, object_frame),)
+    edges = (*((j["parent"], j["child"]) for j in dynamic), (T.WORLD_FRAME, object_frame))
     k = len(slots)
     trans = np.empty((k, len(edges), 3))
     rot = np.empty((k, len(edges), 4))
@@ -266,10 +266,6 @@ def record_to_file(task: str, seed: int, out, force: bool = False, progress=None
     Returns:
         ``(path, outcome, n_slots)``.
     """
-    from pathlib import Path  # noqa: PLC0415
-
-    from gsc_replay.logs.writer import check_output, write_episode  # noqa: PLC0415
-
     check_task_seed(task, seed)
     check_output(Path(out), force)  # refuse before spending the simulation time
     ep, outcome = record_episode(task, seed, progress=progress)

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from gsc_replay.recorders._pybullet import p
 import pybullet_data
 
 from gsc_replay import robot
+from gsc_replay.recorders._pybullet import p
 
 CUBE_SIZE_M = 0.05
 CUBE_MASS_KG = 0.0875
@@ -86,12 +86,18 @@ def _drawer_urdf(front_x: float, y: float) -> str:
   <link name="drawer">
     <inertial><origin xyz="{body_len / 2} 0 0"/><mass value="1.5"/>
       <inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/></inertial>
-    <visual><origin xyz="{body_len / 2} 0 0"/><geometry><box size="{body_len} {body_w} {body_h}"/></geometry></visual>
-    <collision><origin xyz="{body_len / 2} 0 0"/><geometry><box size="{body_len} {body_w} {body_h}"/></geometry></collision>
-    <visual><origin xyz="{hx / 2} 0.07 {body_h / 2}"/><geometry><box size="{post_len} 0.02 0.02"/></geometry></visual>
-    <collision><origin xyz="{hx / 2} 0.07 {body_h / 2}"/><geometry><box size="{post_len} 0.02 0.02"/></geometry></collision>
-    <visual><origin xyz="{hx / 2} -0.07 {body_h / 2}"/><geometry><box size="{post_len} 0.02 0.02"/></geometry></visual>
-    <collision><origin xyz="{hx / 2} -0.07 {body_h / 2}"/><geometry><box size="{post_len} 0.02 0.02"/></geometry></collision>
+    <visual><origin xyz="{body_len / 2} 0 0"/>
+      <geometry><box size="{body_len} {body_w} {body_h}"/></geometry></visual>
+    <collision><origin xyz="{body_len / 2} 0 0"/>
+      <geometry><box size="{body_len} {body_w} {body_h}"/></geometry></collision>
+    <visual><origin xyz="{hx / 2} 0.07 {body_h / 2}"/>
+      <geometry><box size="{post_len} 0.02 0.02"/></geometry></visual>
+    <collision><origin xyz="{hx / 2} 0.07 {body_h / 2}"/>
+      <geometry><box size="{post_len} 0.02 0.02"/></geometry></collision>
+    <visual><origin xyz="{hx / 2} -0.07 {body_h / 2}"/>
+      <geometry><box size="{post_len} 0.02 0.02"/></geometry></visual>
+    <collision><origin xyz="{hx / 2} -0.07 {body_h / 2}"/>
+      <geometry><box size="{post_len} 0.02 0.02"/></geometry></collision>
   </link>
   <joint name="handle_joint" type="fixed">
     <parent link="drawer"/><child link="handle"/>

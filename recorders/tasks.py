@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from gsc_replay.config import TASKS
-
 from gsc_replay.recorders import scene as S
 from gsc_replay.recorders.planner import Q_READY, Plan, down_pose
 

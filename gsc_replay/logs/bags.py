@@ -11,15 +11,14 @@ import os
 from pathlib import Path
 
 import numpy as np
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.typesys import Stores, get_typestore
 
 from gsc_replay.errors import LogFormatError, TopicError
 from gsc_replay.logs.mcap_reader import JointStates
 
 
 def _open(path: Path):
-    from rosbags.highlevel import AnyReader, AnyReaderError  # noqa: PLC0415
-    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
-
     store = Stores.ROS1_NOETIC if path.suffix == ".bag" else Stores.ROS2_HUMBLE
     try:
         return AnyReader([path], default_typestore=get_typestore(store))
@@ -80,8 +79,8 @@ def joint_states_from_bag(path: str | os.PathLike, topic: str) -> JointStates:
     for i, m in enumerate(msgs):
         stamps[i] = _stamp(m)
         cols = [names[x] for x in m.name]
-        for k in out:
+        for k, arr in out.items():
             vals = np.asarray(getattr(m, k))
             if len(vals) == len(cols):
-                out[k][i, cols] = vals
+                arr[i, cols] = vals
     return JointStates(tuple(names), stamps, times, out["position"], out["velocity"], out["effort"])

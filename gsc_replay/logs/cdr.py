@@ -45,7 +45,7 @@ class Layout:
         """``(start, stop)`` byte ranges that hold fixed structure (not numbers)."""
         mask = self.numeric_mask()
         edges = np.flatnonzero(np.diff(np.r_[1, mask.astype(np.int8), 1]))  # starts/stops of runs of False
-        return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+        return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
     def numeric_mask(self) -> np.ndarray:
         """Boolean mask of the bytes that hold numbers (True) rather than fixed structure."""
@@ -217,7 +217,7 @@ def bulk_encode(layout: Layout, values: dict[str, np.ndarray]) -> np.ndarray:
     out = np.tile(np.frombuffer(layout.template, dtype=np.uint8), (n, 1))
     for key, val in values.items():
         occurrences = layout.fields[key]
-        _, dtype, count = occurrences[0]
+        _, dtype, _ = occurrences[0]
         arr = np.asarray(val, dtype=dtype)
         if arr.ndim == 1:
             arr = arr[:, None]

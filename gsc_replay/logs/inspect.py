@@ -25,7 +25,7 @@ JOINT_STATE_TYPES = (T.JOINT_STATE, "sensor_msgs/JointState")
 def _time_stats(times_ns: np.ndarray) -> dict:
     times_ns = np.sort(np.asarray(times_ns, dtype=np.int64))
     n = int(times_ns.size)
-    out = {"count": n}
+    out: dict[str, int | float | None] = {"count": n}
     if n == 0:
         return out
     out["first_ns"] = int(times_ns[0])
@@ -47,7 +47,10 @@ def _time_stats(times_ns: np.ndarray) -> dict:
 
 
 def phase_segments(times_ns: np.ndarray, labels: list[str]) -> list[dict]:
-    """Runs of equal phase labels: ``[{phase, start_s, end_s, duration_s, messages}]`` (seconds from the first label)."""
+    """Runs of equal phase labels: ``[{phase, start_s, end_s, duration_s, messages}]``.
+
+    Times are in seconds from the first label.
+    """
     if not labels:
         return []
     t = np.asarray(times_ns, dtype=np.int64)
@@ -139,7 +142,7 @@ def _summary(path, complete, error, profile, meta, topics, joint, joint_names, p
         "episode": meta,
         "start_ns": start,
         "end_ns": end,
-        "duration_s": (end - start) / 1e9 if firsts else 0.0,
+        "duration_s": (end - start) / 1e9 if start is not None and end is not None else 0.0,
         "messages": int(sum(v["count"] for v in topics.values())),
         "joint_topic": joint,
         "joint_names": joint_names,

@@ -13,14 +13,19 @@ streaming path instead, which yields what is readable and says where it stopped.
 
 from __future__ import annotations
 
+import functools
 import os
 import struct
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import lz4.frame
 import numpy as np
 import zstandard
+from mcap.reader import make_reader
+from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
 
 from gsc_replay.errors import LogFormatError, TopicError
 from gsc_replay.logs import cdr
@@ -86,8 +91,6 @@ def read_index(path: str | os.PathLike) -> LogIndex:
         LogFormatError: not an MCAP file, or no readable summary (truncated or
             corrupt: use :func:`scan_log` for what is readable).
     """
-    from mcap.reader import make_reader  # noqa: PLC0415
-
     path = Path(path)
     check_magic(path)
     with open(path, "rb") as f:
@@ -96,7 +99,7 @@ def read_index(path: str | os.PathLike) -> LogIndex:
             header = reader.get_header()
             summary = reader.get_summary()
             metadata = dict(_read_metadata(reader))
-        except Exception as exc:  # the mcap library raises many types here
+        except Exception as exc:  # noqa: BLE001 - the mcap library raises many types here
             raise LogFormatError(
                 f"{path} has no readable summary (truncated or corrupt MCAP: {exc})"
             ) from None
@@ -167,8 +170,6 @@ def _decompress_chunk(raw: bytes) -> bytes:
     if compression == "":
         return data
     if compression == "lz4":
-        import lz4.frame  # noqa: PLC0415
-
         return lz4.frame.decompress(data)
     raise LogFormatError(f"unsupported chunk compression {compression!r}")
 
@@ -201,11 +202,15 @@ class RawTopic:
         return int(self.log_time_ns.shape[0])
 
     def payload(self, i: int) -> bytes:
-        return bytes(self.rows[i]) if self.rows is not None else self.payloads[i]
+        if self.rows is not None:
+            return bytes(self.rows[i])
+        assert self.payloads is not None  # one of the two is always set
+        return self.payloads[i]
 
     def all_payloads(self) -> list[bytes]:
         if self.payloads is not None:
             return self.payloads
+        assert self.rows is not None  # one of the two is always set
         return [bytes(r) for r in self.rows]
 
 
@@ -229,20 +234,15 @@ def iter_topic(index: LogIndex, topic: str, batch: int = 8):
             raws = [raw for _, raw in wanted]
             chunks = list(pool.map(_decompress_chunk, raws)) if pool and len(raws) > 1 else [
                 _decompress_chunk(r) for r in raws]
-            for (pairs, _), records in zip(wanted, chunks):
+            for (pairs, _), records in zip(wanted, chunks, strict=True):
                 yield _chunk_messages(topic, ch.msgtype, pairs, records)
 
 
-_POOL: ThreadPoolExecutor | None = None
-
-
+@functools.cache
 def _pool() -> ThreadPoolExecutor:
     """One thread pool for chunk decompression, made on first use and kept (creating one costs more than
     decompressing a short log's chunks)."""
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="gsc-zstd")
-    return _POOL
+    return ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="gsc-zstd")
 
 
 def _chunk_messages(topic: str, msgtype: str, pairs: np.ndarray, records: bytes) -> RawTopic:
@@ -253,7 +253,8 @@ def _chunk_messages(topic: str, msgtype: str, pairs: np.ndarray, records: bytes)
     if lens.size and np.all(lens == lens[0]):
         rows = _slices(records, offs + _MSG_HEADER, int(lens[0]))
         return RawTopic(topic, msgtype, t[order], rows[order], None)
-    payloads = [records[o + _MSG_HEADER : o + _MSG_HEADER + n] for o, n in zip(offs.tolist(), lens.tolist())]
+    starts = (offs + _MSG_HEADER).tolist()
+    payloads = [records[o : o + n] for o, n in zip(starts, lens.tolist(), strict=True)]
     if not isinstance(order, slice):
         payloads = [payloads[i] for i in order]
     return RawTopic(topic, msgtype, t[order], None, payloads)
@@ -364,10 +365,10 @@ def _decode_joint_states_slow(raw: RawTopic) -> JointStates:
     for i, m in enumerate(msgs):
         stamps[i] = m["stamp_ns"]
         cols = [names[x] for x in m["name"]]
-        for k in out:
+        for k, arr in out.items():
             vals = m[k]
             if len(vals) == len(cols):
-                out[k][i, cols] = vals
+                arr[i, cols] = vals
     return JointStates(tuple(names), stamps, raw.log_time_ns, out["position"], out["velocity"], out["effort"])
 
 
@@ -387,7 +388,11 @@ def read_joint_states(path: str | os.PathLike | LogIndex, topic: str = T.TOPIC_J
     ch = index.channel_for(topic)
     if ch.msgtype not in (T.JOINT_STATE, "sensor_msgs/JointState"):
         raise TopicError(f"topic {topic} is {ch.msgtype}, not {T.JOINT_STATE}")
-    layout, out, cols, filled, names = None, None, None, 0, None
+    layout = None
+    out: list[np.ndarray] = []  # position, velocity, effort (N, len(cols)); sized at the first chunk
+    cols: list[int] = []
+    filled = 0
+    names: tuple[str, ...] | None = None
     stamps, times = [], []
     for raw in iter_topic(index, topic):
         if not len(raw):
@@ -406,7 +411,7 @@ def read_joint_states(path: str | os.PathLike | LogIndex, topic: str = T.TOPIC_J
         k = len(part.log_time_ns)
         if filled + k > out[0].shape[0]:  # the summary undercounted: grow
             out = [np.concatenate([o, np.empty((filled + k - o.shape[0], o.shape[1]))]) for o in out]
-        for o, src in zip(out, (part.position, part.velocity, part.effort)):
+        for o, src in zip(out, (part.position, part.velocity, part.effort), strict=True):
             o[filled : filled + k] = src[:, cols]
         stamps.append(part.stamp_ns)
         times.append(part.log_time_ns)
@@ -448,9 +453,6 @@ def scan_log(path: str | os.PathLike, keep_phase_topic: str = T.TOPIC_PHASE) -> 
     Used for files whose summary cannot be read: it recovers every message in
     the intact chunks before the point of damage.
     """
-    from mcap.stream_reader import StreamReader  # noqa: PLC0415
-    from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema  # noqa: PLC0415
-
     path = Path(path)
     check_magic(path)
     channels: dict[int, ChannelInfo] = {}

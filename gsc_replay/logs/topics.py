@@ -45,9 +45,12 @@ TOPIC_TYPES: dict[str, str] = {
 """Every topic an episode holds, with its ROS 2 type."""
 
 TOPIC_DOCS: dict[str, str] = {
-    TOPIC_JOINT_STATES: "7 arm + 2 finger joints: position (rad, m), velocity, effort (applied torque N m / force N); every slot",
-    TOPIC_CONTACT_FORCE: "3-axis contact force f_t on the left finger pad, in panda_hand, after the force-sensor model (N); every slot",
-    TOPIC_OBJECT_WRENCH: "net force and torque the object exerts on both fingers, in panda_hand, noise-free ground truth; every slot",
+    TOPIC_JOINT_STATES: "7 arm + 2 finger joints: position (rad, m), velocity, effort (applied torque N m / force N); "
+    "every slot",
+    TOPIC_CONTACT_FORCE: "3-axis contact force f_t on the left finger pad, in panda_hand, after the force-sensor model "
+    "(N); every slot",
+    TOPIC_OBJECT_WRENCH: "net force and torque the object exerts on both fingers, in panda_hand, noise-free ground "
+    "truth; every slot",
     TOPIC_GRIPPER_CLOSED: "commanded binary gripper state delta^g_t (true = closed); every slot",
     TOPIC_GRIPPER_WIDTH: "gripper width r_t = sum of both finger positions (m); every slot",
     TOPIC_OBJECT_POSE: "pose of the task object (cube, or drawer handle) in world; every slot",

@@ -28,14 +28,17 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from gsc_replay.config import GAP_FACTOR, SLOT_NS
 from gsc_replay.errors import LogFormatError, TopicError
+from gsc_replay.logs import bags
+from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.mcap_reader import JointStates
-
 
 _ARM_RE = re.compile(r"^(?:.*[_/])?joint([1-7])$")
 _FINGER_RE = re.compile(r"^(?:.*[_/])?finger_joint([12])$")
@@ -90,12 +93,12 @@ class Trajectory:
         need = {"contact force": self.force, "gripper state": self.gripper_closed, "gripper width": self.gripper_width}
         return [k for k, v in need.items() if v is None]
 
-    def head(self, n: int | None) -> "Trajectory":
+    def head(self, n: int | None) -> Trajectory:
         """The first ``n`` slots (the whole trajectory for None): for quick runs and smoke tests."""
         if n is None or n >= self.n_slots:
             return self
-        cut = {k: (getattr(self, k)[:n] if getattr(self, k) is not None else None)
-               for k in ("t_ns", "q", "dq", "tau", "gripper_width", "gripper_closed", "force", "object_position", "phase")}
+        arrays = ("t_ns", "q", "dq", "tau", "gripper_width", "gripper_closed", "force", "object_position", "phase")
+        cut: dict[str, Any] = {k: (getattr(self, k)[:n] if getattr(self, k) is not None else None) for k in arrays}
         return Trajectory(**cut, phase_names=self.phase_names, metadata=self.metadata,
                           source={**self.source, "head_slots": n})
 
@@ -106,8 +109,6 @@ class Trajectory:
 
     def to_pandas(self):
         """A DataFrame view, one row per slot (time in seconds from the first slot)."""
-        import pandas as pd  # noqa: PLC0415
-
         cols = {"t_s": (self.t_ns - self.t_ns[0]) / 1e9}
         for k in range(7):
             cols[f"q{k + 1}"] = self.q[:, k]
@@ -163,7 +164,7 @@ def find_gaps(t_src: np.ndarray, factor: float = GAP_FACTOR) -> tuple[float, lis
     if steps.size == 0:
         return 0.0, []
     med = float(np.median(steps))
-    big = np.flatnonzero(steps > factor * med)
+    big = np.flatnonzero(np.greater(steps, factor * med))
     t0 = int(t_src[0])
     return med / 1e6, [{"start_s": (int(t_src[k]) - t0) / 1e9, "length_ms": float(steps[k]) / 1e6} for k in big]
 
@@ -191,7 +192,9 @@ def _kind(path: Path) -> str:
         return "mcap"
     if head.startswith(b"#ROSBAG V2.0"):
         return "ros1"
-    raise LogFormatError(f"{path}: unsupported log type; give an .mcap file, a .db3 or rosbag2 directory, or a ROS 1 .bag")
+    raise LogFormatError(
+        f"{path}: unsupported log type; give an .mcap file, a .db3 or rosbag2 directory, or a ROS 1 .bag"
+    )
 
 
 def match_joints(names) -> tuple[list[int], list[int]]:
@@ -230,10 +233,7 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     """
     path = Path(path)
     kind = _kind(path)
-    if kind == "mcap":
-        src = _McapSource(path)
-    else:
-        src = _BagSource(path)
+    src: _McapSource | _BagSource = _McapSource(path) if kind == "mcap" else _BagSource(path)
     joint_topic = _pick_joint_topic(src.topics, topics.joints, path)
     js = src.joint_states(joint_topic)
     if len(js.log_time_ns) == 0:
@@ -277,13 +277,14 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
         "format": kind,
         "joint_topic": joint_topic,
         "joint_names": list(js.names),
-        "messages": int(len(js.log_time_ns)),
+        "messages": len(js.log_time_ns),
         "duplicates_dropped": dropped,
         "timestamps": "header.stamp" if np.all(js.stamp_ns > 0) else "log time",
         "median_step_ms": med_ms,
         "gaps": gaps,
         "resampled": not on_grid,
-        "method": "on the slot grid already" if on_grid else "linear (angles, velocities, torques, force, width); zero-order hold (gripper, phase)",
+        "method": "on the slot grid already" if on_grid
+        else "linear (angles, velocities, torques, force, width); zero-order hold (gripper, phase)",
         "velocity": velocity_source,
         "missing_for_fs": traj.missing_for_fs(),
         "truncated": src.truncated,
@@ -337,13 +338,13 @@ def _pick_joint_topic(topics: dict[str, str], wanted: str | None, path: Path) ->
         return candidates[0]
     if not candidates:
         raise TopicError(f"{path.name} has no {T.JOINT_STATE} topic; topics: {', '.join(sorted(topics)) or 'none'}")
-    raise TopicError(f"{path.name} has several JointState topics ({', '.join(sorted(candidates))}); choose one with --joint-topic")
+    raise TopicError(
+        f"{path.name} has several JointState topics ({', '.join(sorted(candidates))}); choose one with --joint-topic"
+    )
 
 
 class _McapSource:
     def __init__(self, path: Path):
-        from gsc_replay.logs import mcap_reader as R  # noqa: PLC0415
-
         self.R = R
         self.truncated = False
         try:
@@ -398,8 +399,6 @@ class _McapSource:
 
 class _BagSource:
     def __init__(self, path: Path):
-        from gsc_replay.logs import bags  # noqa: PLC0415
-
         self.bags = bags
         self.path = path
         self.topics = bags.bag_topics(path)

@@ -13,23 +13,24 @@ from pathlib import Path
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
+from rosbags.typesys import Stores, get_typestore
 
+from gsc_replay import __version__
 from gsc_replay.errors import GscError, OutputExistsError
 from gsc_replay.fsutil import atomic_write
 from gsc_replay.logs import cdr
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.episode import EpisodeData
+from gsc_replay.robot import HAND_FRAME
 
 CHUNK_SIZE = 1 << 20
 BLOCK_SLOTS = 1000
 """Messages of one topic in one block of 1000 slots (1 s) form one chunk."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def ros2msg_definition(msgtype: str) -> bytes:
     """The concatenated ``.msg`` text of a standard type, as ``ros2 bag record`` stores it."""
-    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
-
     text, _ = get_typestore(Stores.ROS2_HUMBLE).generate_msgdef(msgtype, ros_version=2)
     return text.encode()
 
@@ -50,8 +51,6 @@ def encode_topics(ep: EpisodeData) -> dict[str, list[bytes]]:
             js, {**stamps, "position": ep.position, "velocity": ep.velocity, "effort": ep.effort}
         )
     }
-    from gsc_replay.robot import HAND_FRAME  # noqa: PLC0415
-
     wr = cdr.encode_wrench_stamped(0, HAND_FRAME, (0, 0, 0), (0, 0, 0))
     out[T.TOPIC_CONTACT_FORCE] = cdr.bulk_encode(
         wr, {**stamps, "force": ep.contact_force, "torque": np.zeros((n, 3))}
@@ -121,8 +120,6 @@ def write_episode(path: str | os.PathLike, ep: EpisodeData, force: bool = False)
 
 
 def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
-    from gsc_replay import __version__  # noqa: PLC0415
-
     w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
     w.start(profile="ros2", library=f"gsc-replay {__version__}")
     schema_ids: dict[str, int] = {}

@@ -74,8 +74,10 @@ class ChannelConfig:
         if not (isinstance(self.ge_burst, (int, float)) and math.isfinite(self.ge_burst) and self.ge_burst >= 1):
             raise ConfigError(f"channel ge_burst = {self.ge_burst!r} is out of range; it must be >= 1 slot")
         if self.ge_loss / (1 - self.ge_loss) / self.ge_burst > 1:
-            raise ConfigError(f"channel ge_loss = {self.ge_loss!r} needs ge_burst >= {self.ge_loss / (1 - self.ge_loss):.3g}"
-                              " (a loss rate that high cannot come in shorter bursts)")
+            raise ConfigError(
+                f"channel ge_loss = {self.ge_loss!r} needs ge_burst >= {self.ge_loss / (1 - self.ge_loss):.3g}"
+                " (a loss rate that high cannot come in shorter bursts)"
+            )
         if not (isinstance(self.ack_loss, (int, float)) and 0 <= self.ack_loss < 1):
             raise ConfigError(f"channel ack_loss = {self.ack_loss!r} is out of range; it must be in [0, 1)")
         for name in ("speed_mps", "carrier_ghz"):
@@ -97,7 +99,8 @@ class ChannelConfig:
     @property
     def mean_snr_db(self) -> float:
         """SNR at the mean fading gain Omega."""
-        return self.tx_power_dbm - self.noise_dbm - 10 * self.path_loss_exp * math.log10(self.distance_m) + 10 * math.log10(self.omega)
+        return (self.tx_power_dbm - self.noise_dbm - 10 * self.path_loss_exp * math.log10(self.distance_m)
+                + 10 * math.log10(self.omega))
 
     @property
     def gain_threshold(self) -> float:

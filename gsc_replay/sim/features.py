@@ -45,7 +45,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import pinocchio as pin
 
+from gsc_replay import robot
 from gsc_replay.errors import ConfigError
 
 BYTES_Q = 28
@@ -121,10 +123,6 @@ class FSInputs:
 
 def end_effector_velocity(q: np.ndarray, dq: np.ndarray) -> np.ndarray:
     """v_ee = J(q) q_dot of the tool frame in world axes (Eq. ee) with Pinocchio, shape ``(T, 3)`` m/s."""
-    import pinocchio as pin  # noqa: PLC0415
-
-    from gsc_replay import robot  # noqa: PLC0415
-
     model = robot.load_model(with_fingers=False)
     data = model.createData()
     ee = model.getFrameId(robot.EE_FRAME)
@@ -167,7 +165,9 @@ class FSTables:
 def fs_tables(task: str, x: FSInputs, thresholds: dict) -> FSTables:
     """Evaluate Algorithm 1 (pick_place), 2 (pick_toss) or 3 (push_pull) in every slot."""
     if task not in ("pick_place", "pick_toss", "push_pull"):
-        raise ConfigError(f"Feature Selection has no algorithm for task {task!r}; it knows pick_place, pick_toss, push_pull")
+        raise ConfigError(
+            f"Feature Selection has no algorithm for task {task!r}; it knows pick_place, pick_toss, push_pull"
+        )
     v_th, rho1, rho2 = thresholds["v_th_m_s"], thresholds["rho1_n"], thresholds["rho2_n_per_slot"]
     moving = x.vee_norm > v_th
     contact = x.fnorm > rho1
@@ -184,7 +184,7 @@ def fs_tables(task: str, x: FSInputs, thresholds: dict) -> FSTables:
         ph = np.full(n, _P["pause"], dtype=np.int8)
         fe = np.zeros(n, dtype=np.int8)
 
-        def put(mask, name, bits):
+        def put(mask, name, bits, ph=ph, fe=fe):  # bind this pass's arrays (called only within it)
             ph[mask] = _P[name]
             fe[mask] = bits
 
@@ -226,5 +226,5 @@ def phase_accuracy(fs_phase: np.ndarray, truth: np.ndarray, truth_names) -> dict
         mask = gt == ph
         if mask.any():
             labels, counts = np.unique(names[mask].astype(str), return_counts=True)
-            confusion[ph] = {str(k): float(c) / mask.sum() for k, c in zip(labels, counts)}
+            confusion[ph] = {str(k): float(c) / mask.sum() for k, c in zip(labels, counts, strict=True)}
     return {"accuracy": float(right.mean()), "per_phase": confusion}

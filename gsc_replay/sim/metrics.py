@@ -12,6 +12,7 @@ table (1.926e-3 - 1.909e-3 -> 0.0017).
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -37,7 +38,7 @@ def t_quantile_975(dof: int) -> float:
     if dof in _T975:
         return _T975[dof]
     keys = sorted(_T975)
-    for a, b in zip(keys, keys[1:]):
+    for a, b in itertools.pairwise(keys):
         if a < dof < b:  # interpolate in 1/dof, accurate to ~1e-3
             wa, wb = 1 / a, 1 / b
             return _T975[a] + (_T975[b] - _T975[a]) * (1 / dof - wa) / (wb - wa)

@@ -41,6 +41,7 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+import pinocchio as pin
 
 from gsc_replay import robot
 from gsc_replay.errors import ConfigError
@@ -159,8 +160,6 @@ class TwinBatch:
 
     def __init__(self, n: int, q0, v0, cfg: TwinConfig, obj: ObjectSpec, rho1_n: float = 0.05,
                  threads: int = 2, dt_s: float = 1e-3):
-        import pinocchio as pin  # noqa: PLC0415
-
         self.pin = pin
         self.model = robot.load_model(with_fingers=False)
         if not (self.model.nq == self.model.nv == 7 and all(

@@ -1,0 +1,245 @@
+"""The import graph of ``gsc_replay`` (ARCHITECTURE.md, "Layers"): no cycles, nothing imports upward.
+
+Every ``import`` statement counts, at module level or inside a function (a function-level import is
+still a dependency; it only runs later). The graph is read from the source with :mod:`ast`, so the
+tests see the checkout's files, not whatever an environment happens to have installed.
+"""
+
+from __future__ import annotations
+
+import ast
+import io
+import os
+import subprocess
+import sys
+import tokenize
+from concurrent.futures import ThreadPoolExecutor
+from importlib.util import find_spec
+from pathlib import Path
+
+import pytest
+
+# --- the layer table: the one place that says what may import what ---------------------------------------------
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    # (layer, module prefixes), bottom first: a module may import its own layer and the layers listed before it.
+    ("robot", ("gsc_replay.robot",)),
+    ("logs", ("gsc_replay.logs",)),
+    ("sim", ("gsc_replay.sim",)),
+    ("env", ("gsc_replay.env", "gsc_replay.replay", "gsc_replay.gym")),  # gsc_replay.gym: the Gymnasium adapter
+    ("policies", ("gsc_replay.policies",)),
+    ("study", ("gsc_replay.study",)),
+    ("cli", ("gsc_replay.cli",)),
+)
+BASE: tuple[str, ...] = (
+    # Importable by every module; they import only each other.
+    "gsc_replay", "gsc_replay.errors", "gsc_replay.fsutil", "gsc_replay.config", "gsc_replay.provenance",
+    "gsc_replay.results",
+)
+RECORDERS = "gsc_replay.recorders"
+"""The PyBullet physical twin (the folder ``recorders/``, installed as ``gsc_replay.recorders``); outside the line."""
+RECORDERS_MAY_IMPORT: tuple[str, ...] = ("gsc_replay", "gsc_replay.robot", "gsc_replay.logs", "gsc_replay.config",
+                                         "gsc_replay.errors", RECORDERS)
+"""``gsc_replay`` itself for ``__version__`` only."""
+RECORDERS_IMPORTED_BY: tuple[str, ...] = ("gsc_replay.cli", "gsc_replay.study")
+HEAVY_OPTIONAL: tuple[str, ...] = ("torch", "pybullet", "gymnasium", "ray", "stable_baselines3")
+"""Optional heavy dependencies: the only imports that may be deferred into a function (``# noqa: PLC0415``)."""
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE_DIRS: dict[str, Path] = {"gsc_replay": ROOT / "gsc_replay", RECORDERS: ROOT / "recorders"}
+
+
+def _modules() -> dict[str, Path]:
+    """Module name -> source file, for every module of the package (the recorders included)."""
+    out = {}
+    for package, folder in PACKAGE_DIRS.items():
+        for path in sorted(folder.rglob("*.py")):
+            rel = path.relative_to(folder).with_suffix("")
+            parts = [p for p in rel.parts if p != "__init__"]
+            out[".".join([package, *parts])] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _is_package(name: str) -> bool:
+    return MODULES[name].name == "__init__.py"
+
+
+def _imports(name: str) -> list[tuple[int, str]]:
+    """``(line, imported gsc_replay module)`` of every import statement in module ``name``."""
+    tree = ast.parse(MODULES[name].read_text(), str(MODULES[name]))
+    package = name if _is_package(name) else name.rpartition(".")[0]
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base_name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                base_name = node.module or ""
+            # `from pkg import sub` imports the submodule pkg.sub; `from pkg import name` imports pkg
+            targets = [f"{base_name}.{a.name}" if f"{base_name}.{a.name}" in MODULES else base_name
+                       for a in node.names]
+        else:
+            continue
+        for imported in targets:
+            target = imported
+            while target not in MODULES and "." in target:  # `import gsc_replay.x.y` of a non-module: its package
+                target = target.rpartition(".")[0]
+            if target in MODULES and target != name and (node.lineno, target) not in out:
+                out.append((node.lineno, target))
+    return sorted(out)
+
+
+GRAPH: dict[str, list[tuple[int, str]]] = {name: _imports(name) for name in MODULES}
+
+
+def _where(name: str, line: int) -> str:
+    return f"{MODULES[name].relative_to(ROOT)}:{line}"
+
+
+def _layer(name: str) -> int | None:
+    """Index of the module's layer in LAYERS (longest matching prefix), None for base modules and recorders."""
+    best, rank = -1, None
+    for i, (_, prefixes) in enumerate(LAYERS):
+        for prefix in prefixes:
+            if (name == prefix or name.startswith(prefix + ".")) and len(prefix) > best:
+                best, rank = len(prefix), i
+    return rank
+
+
+def _under(name: str, prefixes: tuple[str, ...]) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            scc = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                scc.append(w)
+                if w == v:
+                    break
+            if len(scc) > 1:
+                out.append(sorted(scc))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_table_covers_every_module():
+    unplaced = [n for n in MODULES if n not in BASE and not _under(n, (RECORDERS,)) and _layer(n) is None]
+    assert not unplaced, f"modules in no layer of LAYERS (add them to the table): {unplaced}"
+
+
+def test_import_graph_has_no_cycle():
+    cycles = _cycles({name: {t for _, t in edges} for name, edges in GRAPH.items()})
+    lines = []
+    for scc in cycles:
+        members = set(scc)
+        lines += [f"  {_where(a, line)}: {a} -> {b}" for a in scc for line, b in GRAPH[a] if b in members]
+    assert not cycles, "import cycles:\n" + "\n".join(f"  {' <-> '.join(c)}" for c in cycles) + "\n" + "\n".join(lines)
+
+
+def _layer_violation(a: str, b: str) -> str | None:
+    """Why module ``a`` may not import ``b``, or None when it may."""
+    if _under(b, (RECORDERS,)) and not _under(a, (RECORDERS, *RECORDERS_IMPORTED_BY)):
+        return f"only {', '.join(RECORDERS_IMPORTED_BY)} may import the recorders"
+    if _under(a, (RECORDERS,)):
+        ok = any(b == p or (p != "gsc_replay" and b.startswith(p + ".")) for p in RECORDERS_MAY_IMPORT)
+        return None if ok else "the recorders may import only robot, logs, config and errors"
+    if b in BASE:
+        return None
+    if a in BASE:
+        return "a base module may import only base modules"
+    la, lb = _layer(a), _layer(b)
+    if la is not None and lb is not None and lb > la:
+        return f"upward: {LAYERS[la][0]} imports {LAYERS[lb][0]}"
+    return None
+
+
+def test_nothing_imports_upward():
+    bad = []
+    for a, edges in GRAPH.items():
+        for line, b in edges:
+            why = _layer_violation(a, b)
+            if why:
+                bad.append(f"  {_where(a, line)}: {a} -> {b} ({why})")
+    assert not bad, "imports against the layers (ARCHITECTURE.md):\n" + "\n".join(bad)
+
+
+def _import_alone(name: str) -> tuple[str, int, str]:
+    code = f"import importlib; m = importlib.import_module({name!r}); print(m.__file__)"
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PYTHONWARNINGS": "ignore"}, check=False)
+    return name, run.returncode, (run.stdout.strip().splitlines() or [""])[-1] if run.returncode == 0 else run.stderr
+
+
+def test_every_module_imports_alone():
+    """Each module imports in a fresh interpreter, so none relies on another having been imported first."""
+    names = [n for n in MODULES if not (_under(n, (RECORDERS,)) and find_spec("pybullet") is None)]
+    if len(names) < len(MODULES):
+        pytest.skip("pybullet is not installed (the `sim` extra); the recorders cannot be imported")
+    with ThreadPoolExecutor(max_workers=2) as pool:  # two interpreters at a time: CI machines are small
+        results = list(pool.map(_import_alone, names))
+    failed = [f"{name}:\n{out.strip().splitlines()[-1] if out.strip() else ''}" for name, rc, out in results if rc]
+    assert not failed, "modules that do not import on their own:\n" + "\n".join(failed)
+    elsewhere = [f"{name}: {out}" for name, rc, out in results
+                 if not rc and Path(out).resolve() != MODULES[name].resolve()]
+    assert not elsewhere, ("modules imported from another checkout (reinstall with `pip install -e .` here):\n"
+                           + "\n".join(elsewhere))
+
+
+def _noqa_lines(path: Path) -> list[int]:
+    """Lines of ``path`` with a ``# noqa`` comment that names PLC0415."""
+    out = []
+    for tok in tokenize.generate_tokens(io.StringIO(path.read_text()).readline):
+        if tok.type == tokenize.COMMENT and "noqa" in tok.string and "PLC0415" in tok.string:
+            out.append(tok.start[0])
+    return out
+
+
+def test_deferred_imports_are_heavy_optional_dependencies():
+    """``# noqa: PLC0415`` (an import inside a function) only for torch, pybullet, gymnasium, ray, SB3."""
+    bad = []
+    for name, path in MODULES.items():
+        lines = _noqa_lines(path)
+        if not lines:
+            continue
+        tree = ast.parse(path.read_text())
+        imports = [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)]
+        for line in lines:
+            stmt = next((n for n in imports if n.lineno <= line <= (n.end_lineno or n.lineno)), None)
+            if stmt is None:
+                bad.append(f"  {_where(name, line)}: noqa PLC0415 on a line without an import")
+                continue
+            mods = [a.name for a in stmt.names] if isinstance(stmt, ast.Import) else [stmt.module or "."]
+            if stmt.__class__ is ast.ImportFrom and stmt.level:
+                mods = ["."]
+            if not all(m.split(".")[0] in HEAVY_OPTIONAL for m in mods):
+                bad.append(f"  {_where(name, line)}: {ast.unparse(stmt)}")
+    assert not bad, ("deferred imports (# noqa: PLC0415) of modules that are not optional heavy dependencies "
+                     f"({', '.join(HEAVY_OPTIONAL)}); import them at the top:\n" + "\n".join(bad))

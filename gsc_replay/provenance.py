@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import functools
 import subprocess
+import time
 from importlib import metadata
 from pathlib import Path
+from typing import Any
+
+from gsc_replay import __version__
 
 PACKAGES = (
     "gsc-replay", "numpy", "pandas", "mcap", "mcap-ros2-support", "rosbags", "pin",
@@ -36,3 +40,15 @@ def git_revision() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return rev + ("+dirty" if dirty else "")
+
+
+def provenance(when: bool = False) -> dict[str, Any]:
+    """What every writer records beside its results: ``gsc_replay`` version, ``git_revision``, ``packages``.
+
+    Args:
+        when: also record ``when``, the UTC time of the call (ISO 8601, seconds).
+    """
+    out: dict[str, Any] = {"gsc_replay": __version__, "git_revision": git_revision(), "packages": package_versions()}
+    if when:
+        out["when"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    return out

@@ -1,4 +1,4 @@
-"""Typed records shared by every layer above the twin: constraints, and what a run measured.
+"""Typed records shared by every layer above the twin: constraints, what a run measured, the results store.
 
 Data only: this module imports nothing of gsc-replay but its errors, so that policies (which train and are
 tuned under a :class:`Constraint`) and the study layer (which stores results) can both use it.
@@ -6,10 +6,14 @@ tuned under a :class:`Constraint`) and the study layer (which stores results) ca
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-from gsc_replay.errors import ConfigError
+from gsc_replay.errors import ConfigError, GscError
 
 METRICS = ("cumulative_load_bytes", "load_reduction_pct", "mean_angle_error", "angle_error_increase_pct",
            "mean_velocity_error", "velocity_error_increase_pct", "packets_sent", "packets_delivered")
@@ -57,6 +61,553 @@ def parse_constraint(text: str) -> Constraint:
     return Constraint(f"custom({a:g},{b:g})", a, b)
 
 
-def constraint_met(rec: dict, c: Constraint) -> bool:
-    """Whether a run record (or a summary of means) stays within both allowed increases of ``c``."""
+def constraint_met(rec: Mapping[str, float] | RunRecord, c: Constraint) -> bool:
+    """Whether a run record (or a mapping of means) stays within both allowed increases of ``c``."""
     return rec["angle_error_increase_pct"] <= c.angle_pct and rec["velocity_error_increase_pct"] <= c.velocity_pct
+
+
+# --- typed records of a results store -------------------------------------------------------------------------
+#
+# Each record's ``to_json`` writes exactly the dict the sweep wrote before records were typed (the same keys in
+# the same order: results.json is byte-for-byte the same apart from wall times and provenance); ``from_json``
+# reads it back and names the offending field when the shape is wrong.
+
+RESULTS_VERSION = 1
+"""Format version of ``results.json``; :meth:`ResultsStore.from_json` reads this version (and refuses others)."""
+
+Json = dict[str, Any]
+
+
+class RecordError(GscError):
+    """A stored record does not have the expected shape; ``field`` is the JSON path of the offending field."""
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"field {field or '/'}: {problem}")
+        self.field = field
+        self.problem = problem
+
+
+def _obj(d: object, where: str) -> Mapping[str, Any]:
+    if not isinstance(d, Mapping):
+        raise RecordError(where, f"expected an object, found {type(d).__name__}")
+    return d
+
+
+def _req(d: Mapping[str, Any], key: str, where: str, *types: type) -> Any:
+    if key not in d:
+        raise RecordError(f"{where}/{key}", "missing")
+    return _check(d[key], f"{where}/{key}", *types)
+
+
+def _opt(d: Mapping[str, Any], key: str, where: str, *types: type) -> Any:
+    return _check(d[key], f"{where}/{key}", *types) if key in d else None
+
+
+def _check(x: Any, where: str, *types: type) -> Any:
+    if types and not isinstance(x, types):
+        raise RecordError(where, f"expected {' or '.join(t.__name__ for t in types)}, found {type(x).__name__}")
+    return x
+
+
+def _only(d: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
+    extra = [k for k in d if k not in set(allowed)]
+    if extra:
+        raise RecordError(f"{where}/{extra[0]}", "unknown field")
+
+
+_NUM = (int, float)
+_NUM_OR_NONE = (int, float, type(None))
+
+
+def constraint_to_json(c: Constraint) -> Json:
+    return {"name": c.name, "angle_pct": c.angle_pct, "velocity_pct": c.velocity_pct}
+
+
+def constraint_from_json(d: object, where: str = "") -> Constraint:
+    d = _obj(d, where)
+    _only(d, ("name", "angle_pct", "velocity_pct"), where)
+    try:
+        return Constraint(_req(d, "name", where, str), _req(d, "angle_pct", where, *_NUM),
+                          _req(d, "velocity_pct", where, *_NUM))
+    except ConfigError as exc:
+        raise RecordError(where, str(exc)) from None
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """One (episode, channel seed) run's metrics, as the replay measured them."""
+
+    seed: int
+    """Channel seed of the run."""
+    metrics: dict[str, float]
+    """Metric name -> value (the :data:`METRICS` and the replay's others, e.g. ``mean_object_error_m``), in the
+    replay's order."""
+    episode: str | None = None
+    """File name of the episode the run replayed (None in a single log's replay)."""
+
+    def __getitem__(self, key: str) -> float:
+        return self.metrics[key]
+
+    def __contains__(self, key: object) -> bool:
+        return key in self.metrics
+
+    def to_json(self) -> Json:
+        head: Json = {} if self.episode is None else {"episode": self.episode}
+        return {**head, "seed": self.seed, **self.metrics}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> RunRecord:
+        d = _obj(d, where)
+        metrics = {}
+        for k, v in d.items():
+            if k not in ("episode", "seed"):
+                metrics[k] = _check(v, f"{where}/{k}", *_NUM)
+        return cls(seed=_req(d, "seed", where, int), metrics=metrics, episode=_opt(d, "episode", where, str))
+
+
+@dataclass(frozen=True)
+class TunedParameter:
+    """A baseline family's parameter as tuned on the training runs for one constraint."""
+
+    family: str
+    value: float | None
+    """The tuned value (None: no value of the family's range met the constraint on the training runs)."""
+    met_fraction: float
+    """Share of the training runs within the constraint at ``value``."""
+    training_load_reduction_pct: float | None
+    evaluated: int
+    """Number of values tried."""
+    parameter: str | None = None
+    """Name of the parameter (e.g. ``k (slots)``); absent for a family none of whose values met the constraint."""
+
+    def to_json(self) -> Json:
+        out: Json = {"value": self.value, "met_fraction": self.met_fraction,
+                     "training_load_reduction_pct": self.training_load_reduction_pct, "evaluated": self.evaluated,
+                     "family": self.family}
+        if self.parameter is not None:
+            out["parameter"] = self.parameter
+        return out
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> TunedParameter:
+        d = _obj(d, where)
+        _only(d, ("value", "met_fraction", "training_load_reduction_pct", "evaluated", "family", "parameter"), where)
+        return cls(family=_req(d, "family", where, str), value=_req(d, "value", where, *_NUM_OR_NONE),
+                   met_fraction=_req(d, "met_fraction", where, *_NUM),
+                   training_load_reduction_pct=_req(d, "training_load_reduction_pct", where, *_NUM_OR_NONE),
+                   evaluated=_req(d, "evaluated", where, int), parameter=_opt(d, "parameter", where, str))
+
+
+@dataclass(frozen=True)
+class VariantSummary:
+    """One variant's runs summarised: per metric the mean and the 95 % interval half-width over its runs.
+
+    Every field but ``mean``/``ci95`` is optional (None: absent from the JSON), because the store holds slimmer
+    summaries in its studies (no per-seed records) and a tuned baseline none of whose values met its constraint
+    holds only ``constraint``, ``tuned`` and ``not_met``.
+    """
+
+    mean: dict[str, float] = field(default_factory=dict)
+    """Metric (of :data:`METRICS`) -> mean over the runs."""
+    ci95: dict[str, float] = field(default_factory=dict)
+    """Metric -> half-width of the 95 % interval of the mean (Student t)."""
+    constraint: Constraint | None = None
+    """The constraint a policy was trained or tuned under (None for Wired, Wireless, FS)."""
+    constraint_met_fraction: float | None = None
+    """Share of the runs within ``constraint``."""
+    constraint_met_on_mean: bool | None = None
+    """Whether the means are within ``constraint``."""
+    runs: int | None = None
+    """Number of (episode, seed) runs summarised."""
+    per_seed: tuple[RunRecord, ...] | None = None
+    tuned: TunedParameter | None = None
+    not_met: str | None = None
+    """Why a baseline has no tuned value (it then has no runs)."""
+    per_episode: dict[str, dict[str, float]] | None = None
+    """Test study: episode -> mean load reduction, increases and constraint-met share on that episode."""
+
+    def value(self, metric: str) -> float | None:
+        """Mean of ``metric`` (None where not measured)."""
+        return self.mean.get(metric)
+
+    def to_json(self) -> Json:
+        out: Json = {}
+        for m in METRICS:
+            if m in self.mean:
+                out[m] = self.mean[m]
+            if m in self.ci95:
+                out[f"{m}_ci95"] = self.ci95[m]
+        if self.constraint is not None:
+            out["constraint"] = constraint_to_json(self.constraint)
+        if self.constraint_met_fraction is not None:
+            out["constraint_met_fraction"] = self.constraint_met_fraction
+        if self.constraint_met_on_mean is not None:
+            out["constraint_met_on_mean"] = self.constraint_met_on_mean
+        if self.runs is not None:
+            out["runs"] = self.runs
+        if self.per_seed is not None:
+            out["per_seed"] = [r.to_json() for r in self.per_seed]
+        if self.tuned is not None:
+            out["tuned"] = self.tuned.to_json()
+        if self.not_met is not None:
+            out["not_met"] = self.not_met
+        if self.per_episode is not None:
+            out["per_episode"] = self.per_episode
+        return out
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "", skip: Iterable[str] = ()) -> VariantSummary:
+        """Read a summary; ``skip``: keys of an enclosing record (e.g. a Pareto point's ``value``) to ignore."""
+        d = _obj(d, where)
+        known = {*METRICS, *(f"{m}_ci95" for m in METRICS), "constraint", "constraint_met_fraction",
+                 "constraint_met_on_mean", "runs", "per_seed", "tuned", "not_met", "per_episode", *skip}
+        _only(d, known, where)
+        mean = {m: _check(d[m], f"{where}/{m}", *_NUM_OR_NONE) for m in METRICS if m in d}
+        ci95 = {m: _check(d[f"{m}_ci95"], f"{where}/{m}_ci95", *_NUM_OR_NONE) for m in METRICS if f"{m}_ci95" in d}
+        per_seed = _opt(d, "per_seed", where, list)
+        per_episode = _opt(d, "per_episode", where, dict)
+        return cls(
+            mean=mean, ci95=ci95,
+            constraint=constraint_from_json(d["constraint"], f"{where}/constraint") if "constraint" in d else None,
+            constraint_met_fraction=_opt(d, "constraint_met_fraction", where, *_NUM),
+            constraint_met_on_mean=_opt(d, "constraint_met_on_mean", where, bool),
+            runs=_opt(d, "runs", where, int),
+            per_seed=None if per_seed is None else tuple(
+                RunRecord.from_json(r, f"{where}/per_seed[{i}]") for i, r in enumerate(per_seed)),
+            tuned=TunedParameter.from_json(d["tuned"], f"{where}/tuned") if "tuned" in d else None,
+            not_met=_opt(d, "not_met", where, str),
+            per_episode=None if per_episode is None else {
+                str(k): dict(_obj(v, f"{where}/per_episode/{k}")) for k, v in per_episode.items()},
+        )
+
+
+def _variants_to_json(v: Mapping[str, VariantSummary]) -> Json:
+    return {k: s.to_json() for k, s in v.items()}
+
+
+def _variants_from_json(d: object, where: str) -> dict[str, VariantSummary]:
+    return {k: VariantSummary.from_json(s, f"{where}/{k}") for k, s in _obj(d, where).items()}
+
+
+@dataclass(frozen=True)
+class TrainingRecord:
+    """How one FS&PPDQN policy of a task was trained (the sweep's training stage)."""
+
+    constraint: str
+    """Name of the constraint it was trained under."""
+    stage: str
+    """Directory name of its stage under ``stages/``."""
+    curves: list[dict[str, Any]]
+    """Per training episode: multipliers, load, increases, return, ... (as ``curves.json``)."""
+    wall_s: float
+    final_lambdas: list[float]
+    train_episodes: list[str]
+    selection: dict[str, Any] | None
+    """Which episode's network was kept, and why (see :func:`gsc_replay.policies.ppdqn.train`)."""
+
+    def to_json(self) -> Json:
+        return {"constraint": self.constraint, "stage": self.stage, "curves": self.curves, "wall_s": self.wall_s,
+                "final_lambdas": self.final_lambdas, "train_episodes": self.train_episodes,
+                "selection": self.selection}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> TrainingRecord:
+        d = _obj(d, where)
+        _only(d, ("constraint", "stage", "curves", "wall_s", "final_lambdas", "train_episodes", "selection"), where)
+        return cls(constraint=_req(d, "constraint", where, str), stage=_req(d, "stage", where, str),
+                   curves=_req(d, "curves", where, list), wall_s=_req(d, "wall_s", where, *_NUM),
+                   final_lambdas=_req(d, "final_lambdas", where, list),
+                   train_episodes=_req(d, "train_episodes", where, list),
+                   selection=_opt(d, "selection", where, dict, type(None)))
+
+
+@dataclass(frozen=True)
+class TraceRef:
+    """Where the per-slot traces the report plots are: one held-out episode under one channel seed."""
+
+    file: str
+    """Path of the ``.npz`` relative to the run directory."""
+    episode: str
+    seed: int
+
+    def to_json(self) -> Json:
+        return {"file": self.file, "episode": self.episode, "seed": self.seed}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> TraceRef:
+        d = _obj(d, where)
+        _only(d, ("file", "episode", "seed"), where)
+        return cls(_req(d, "file", where, str), _req(d, "episode", where, str), _req(d, "seed", where, int))
+
+
+@dataclass(frozen=True)
+class ParetoPoint:
+    """One value of a baseline family's parameter grid, evaluated."""
+
+    value: float
+    summary: VariantSummary
+
+    def to_json(self) -> Json:
+        return {"value": self.value, **self.summary.to_json()}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> ParetoPoint:
+        d = _obj(d, where)
+        return cls(_req(d, "value", where, *_NUM), VariantSummary.from_json(d, where, skip=("value",)))
+
+
+@dataclass(frozen=True)
+class LearnedPoint:
+    """FS&PPDQN trained under one constraint of the Pareto study (``scale`` x the strict one), evaluated."""
+
+    variant: str
+    scale: float
+    summary: VariantSummary
+
+    def to_json(self) -> Json:
+        return {"variant": self.variant, "scale": self.scale, **self.summary.to_json()}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> LearnedPoint:
+        d = _obj(d, where)
+        return cls(_req(d, "variant", where, str), _req(d, "scale", where, *_NUM),
+                   VariantSummary.from_json(d, where, skip=("variant", "scale")))
+
+
+@dataclass(frozen=True)
+class ParetoStudy:
+    """Load against error along every baseline family's grid and for FS&PPDQN under several constraints."""
+
+    families: dict[str, list[ParetoPoint]]
+    ppdqn: list[LearnedPoint]
+    seeds: int
+    episodes: list[str]
+    wall_s: float | None = None
+
+    def to_json(self) -> Json:
+        out: Json = {"families": {f: [p.to_json() for p in pts] for f, pts in self.families.items()},
+                     "ppdqn": [p.to_json() for p in self.ppdqn], "seeds": self.seeds, "episodes": self.episodes}
+        if self.wall_s is not None:
+            out["wall_s"] = self.wall_s
+        return out
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> ParetoStudy:
+        d = _obj(d, where)
+        _only(d, ("families", "ppdqn", "seeds", "episodes", "wall_s"), where)
+        fams = _req(d, "families", where, dict)
+        return cls(
+            families={f: [ParetoPoint.from_json(p, f"{where}/families/{f}[{i}]")
+                          for i, p in enumerate(_check(pts, f"{where}/families/{f}", list))] for f, pts in fams.items()},
+            ppdqn=[LearnedPoint.from_json(p, f"{where}/ppdqn[{i}]")
+                   for i, p in enumerate(_req(d, "ppdqn", where, list))],
+            seeds=_req(d, "seeds", where, int), episodes=_req(d, "episodes", where, list),
+            wall_s=_opt(d, "wall_s", where, *_NUM))
+
+
+@dataclass(frozen=True)
+class TestStudy:
+    """Every policy on a test dataset's episodes (no per-seed records; per-episode means instead)."""
+
+    __test__ = False  # not a pytest class
+
+    variants: dict[str, VariantSummary]
+    episodes: list[str]
+    dataset: str
+    seeds: int
+    wall_s: float | None = None
+
+    def to_json(self) -> Json:
+        out: Json = {"variants": _variants_to_json(self.variants), "episodes": self.episodes,
+                     "dataset": self.dataset, "seeds": self.seeds}
+        if self.wall_s is not None:
+            out["wall_s"] = self.wall_s
+        return out
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> TestStudy:
+        d = _obj(d, where)
+        _only(d, ("variants", "episodes", "dataset", "seeds", "wall_s"), where)
+        return cls(_variants_from_json(_req(d, "variants", where, dict), f"{where}/variants"),
+                   _req(d, "episodes", where, list), _req(d, "dataset", where, str), _req(d, "seeds", where, int),
+                   _opt(d, "wall_s", where, *_NUM))
+
+
+@dataclass(frozen=True)
+class Condition:
+    """Every policy replayed under one other condition (distance, channel model, ACK loss, twin mismatch)."""
+
+    condition: str
+    kind: str
+    replay: dict[str, Any]
+    """The resolved replay configuration of the condition (``ReplayConfig.as_dict()``)."""
+    variants: dict[str, VariantSummary]
+
+    def to_json(self) -> Json:
+        return {"condition": self.condition, "kind": self.kind, "replay": self.replay,
+                "variants": _variants_to_json(self.variants)}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> Condition:
+        d = _obj(d, where)
+        _only(d, ("condition", "kind", "replay", "variants"), where)
+        return cls(_req(d, "condition", where, str), _req(d, "kind", where, str), _req(d, "replay", where, dict),
+                   _variants_from_json(_req(d, "variants", where, dict), f"{where}/variants"))
+
+
+@dataclass(frozen=True)
+class ConditionStudy:
+    """The condition study of one task: one held-out episode under every condition."""
+
+    conditions: list[Condition]
+    episode: str
+    seeds: int
+    wall_s: float | None = None
+
+    def to_json(self) -> Json:
+        out: Json = {"conditions": [c.to_json() for c in self.conditions], "episode": self.episode,
+                     "seeds": self.seeds}
+        if self.wall_s is not None:
+            out["wall_s"] = self.wall_s
+        return out
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> ConditionStudy:
+        d = _obj(d, where)
+        _only(d, ("conditions", "episode", "seeds", "wall_s"), where)
+        return cls([Condition.from_json(c, f"{where}/conditions[{i}]")
+                    for i, c in enumerate(_req(d, "conditions", where, list))],
+                   _req(d, "episode", where, str), _req(d, "seeds", where, int), _opt(d, "wall_s", where, *_NUM))
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """Everything the sweep found for one task."""
+
+    variants: dict[str, VariantSummary]
+    """Variant -> its held-out evaluation (Wired, Wireless, FS, then the policies)."""
+    training: dict[str, TrainingRecord]
+    trace: TraceRef
+    logs: list[str]
+    train_episodes: list[str]
+    eval_episodes: list[str]
+    disjoint_episodes: bool
+    pareto: ParetoStudy | None = None
+    test: TestStudy | None = None
+    study: ConditionStudy | None = None
+
+    def to_json(self) -> Json:
+        out: Json = {}
+        for k in ("pareto", "test", "study"):
+            part = getattr(self, k)
+            if part is not None:
+                out[k] = part.to_json()
+        return {**out, "trace": self.trace.to_json(), "logs": self.logs, "variants": _variants_to_json(self.variants),
+                "train_episodes": self.train_episodes, "eval_episodes": self.eval_episodes,
+                "disjoint_episodes": self.disjoint_episodes,
+                "training": {v: t.to_json() for v, t in self.training.items()}}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> TaskResult:
+        d = _obj(d, where)
+        _only(d, ("variants", "training", "trace", "logs", "train_episodes", "eval_episodes", "disjoint_episodes",
+                  "pareto", "test", "study"), where)
+        tr = _req(d, "training", where, dict)
+        return cls(
+            variants=_variants_from_json(_req(d, "variants", where, dict), f"{where}/variants"),
+            training={v: TrainingRecord.from_json(t, f"{where}/training/{v}") for v, t in tr.items()},
+            trace=TraceRef.from_json(_req(d, "trace", where, dict), f"{where}/trace"),
+            logs=_req(d, "logs", where, list), train_episodes=_req(d, "train_episodes", where, list),
+            eval_episodes=_req(d, "eval_episodes", where, list),
+            disjoint_episodes=_req(d, "disjoint_episodes", where, bool),
+            pareto=ParetoStudy.from_json(d["pareto"], f"{where}/pareto") if "pareto" in d else None,
+            test=TestStudy.from_json(d["test"], f"{where}/test") if "test" in d else None,
+            study=ConditionStudy.from_json(d["study"], f"{where}/study") if "study" in d else None,
+        )
+
+
+@dataclass(frozen=True)
+class FailedTask:
+    """A task that did not run (the others went on); ``error`` says why."""
+
+    error: str
+
+    def to_json(self) -> Json:
+        return {"error": self.error}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> FailedTask:
+        d = _obj(d, where)
+        _only(d, ("error",), where)
+        return cls(_req(d, "error", where, str))
+
+
+@dataclass(frozen=True)
+class ResultsStore:
+    """A sweep's ``results.json``: what it ran, with which code, and per task what it found."""
+
+    config: dict[str, Any]
+    """The resolved sweep configuration (``SweepConfig.as_dict()``)."""
+    provenance: dict[str, Any]
+    """Package versions, git revision and time (:func:`gsc_replay.provenance.provenance`)."""
+    wall_s: dict[str, float]
+    """Stage -> wall time (s), and ``total (this invocation)``."""
+    tasks: dict[str, TaskResult | FailedTask]
+    failed: dict[str, str] = field(default_factory=dict)
+    """Task -> error, for every task that did not run."""
+    format_version: int = RESULTS_VERSION
+
+    def to_json(self) -> Json:
+        return {"format_version": self.format_version, "config": self.config, "provenance": self.provenance,
+                "wall_s": self.wall_s, "tasks": {k: t.to_json() for k, t in self.tasks.items()},
+                "failed": self.failed}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> ResultsStore:
+        """Read a store of format version 1.
+
+        Raises:
+            RecordError: another version, or a field of the wrong shape (its ``field`` names it).
+        """
+        d = _obj(d, where)
+        version = d.get("format_version")
+        if version != RESULTS_VERSION:
+            raise RecordError(f"{where}/format_version", f"format version {version!r} is not one this gsc-replay "
+                                                         f"reads (format version {RESULTS_VERSION})")
+        _only(d, ("format_version", "config", "provenance", "wall_s", "tasks", "failed"), where)
+        tasks: dict[str, TaskResult | FailedTask] = {}
+        for k, t in _req(d, "tasks", where, dict).items():
+            w = f"{where}/tasks/{k}"
+            tasks[k] = FailedTask.from_json(t, w) if isinstance(t, Mapping) and "error" in t else \
+                TaskResult.from_json(t, w)
+        # stores written before ``failed`` was recorded have none
+        return cls(config=_opt(d, "config", where, dict) or {}, provenance=_opt(d, "provenance", where, dict) or {},
+                   wall_s=_opt(d, "wall_s", where, dict) or {}, tasks=tasks,
+                   failed=_opt(d, "failed", where, dict) or {}, format_version=version)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ResultsStore:
+        """Read ``path`` (a ``results.json``).
+
+        Raises:
+            GscError: a missing or unreadable file, not JSON, another format version or a wrong shape, in one
+            line naming the file (and the field).
+        """
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise GscError(f"{path} cannot be read ({exc.strerror})") from None
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise GscError(f"{path} is not valid JSON (line {exc.lineno}); run the sweep again to rewrite it") from None
+        try:
+            return cls.from_json(d)
+        except RecordError as exc:
+            raise GscError(f"{path} is not a gsc-replay results store of format version {RESULTS_VERSION}: "
+                           f"{exc}") from None
+
+    def dumps(self) -> str:
+        """The JSON text of the store as the sweep writes it (NumPy scalars written as numbers)."""
+        return json.dumps(self.to_json(), indent=2, default=float) + "\n"

@@ -15,8 +15,9 @@ import pytest
 from click.testing import CliRunner
 
 from gsc_replay.cli import main
-from gsc_replay.study.report import breaches, table_html, write_report
-from gsc_replay.study.sweep import tables
+from gsc_replay.results import FailedTask, ResultsStore, TaskResult, TraceRef, VariantSummary
+from gsc_replay.study.report import write_report
+from gsc_replay.study.tables import breaches, store_tables, table_html
 from tests.conftest import DEFAULT_DATASET
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -39,15 +40,22 @@ VARIANTS = {
 }
 
 
+SUMMARIES = {v: VariantSummary.from_json(s) for v, s in VARIANTS.items()}
+
+
 def test_table_html_matches_golden():
-    got = table_html("pick_place", VARIANTS)
+    got = table_html("pick_place", SUMMARIES)
     assert got == (GOLDEN / "report_table.html").read_text()
-    assert breaches(VARIANTS["fs_ppdqn_sc"]) == {"velocity_error_increase_pct"}
-    assert breaches(VARIANTS["fs"]) == set()  # no constraint of its own
+    assert breaches(SUMMARIES["fs_ppdqn_sc"]) == {"velocity_error_increase_pct"}
+    assert breaches(SUMMARIES["fs"]) == set()  # no constraint of its own
 
 
 def test_markdown_table_matches_golden():
-    md, rows = tables({"tasks": {"pick_place": {"variants": VARIANTS}, "push_pull": {"error": "no episodes"}}})
+    task = TaskResult(variants=SUMMARIES, training={}, trace=TraceRef("stages/none.npz", "e.mcap", 0), logs=[],
+                      train_episodes=[], eval_episodes=[], disjoint_episodes=True)
+    store = ResultsStore(config={}, provenance={}, wall_s={},
+                         tasks={"pick_place": task, "push_pull": FailedTask("no episodes")})
+    md, rows = store_tables(store)
     assert md == (GOLDEN / "results.md").read_text()
     assert rows[0][:3] == ["task", "method", "Cumulative load (B)"] and rows[4][1] == "FS&PPDQN(SC)"
     assert rows[4][-1] == 0.25

@@ -6,20 +6,22 @@ Files are written atomically (temporary name, then rename).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pandas as pd
 
-from gsc_replay import __version__
-from gsc_replay.sim.features import FS_PHASES
 from gsc_replay.fsutil import atomic_write
-from gsc_replay.provenance import git_revision, package_versions
+from gsc_replay.logs.trajectory import TopicMap, Trajectory, load_trajectory
+from gsc_replay.provenance import provenance
 from gsc_replay.replay import VARIANTS, ReplayConfig, replay
+from gsc_replay.sim.features import FS_PHASES
 from gsc_replay.study.tables import replay_table
-from gsc_replay.logs.trajectory import TopicMap, load_trajectory
 
 
-def _jsonable(x):
+def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -35,10 +37,8 @@ def _jsonable(x):
     return x
 
 
-def trace_frame(result: dict, traj):
+def trace_frame(result: Mapping[str, Any], traj: Trajectory) -> pd.DataFrame:
     """The per-slot trace as a long DataFrame: one row per (variant, seed, slot)."""
-    import pandas as pd  # noqa: PLC0415
-
     tr = result["trace"]
     rows = tr["rows"]
     n = len(tr["t_s"])
@@ -64,8 +64,9 @@ def trace_frame(result: dict, traj):
     return df
 
 
-def run_replay_command(log, variants, seeds, cfg: ReplayConfig, joint_topic, json_out, trace_out, progress=None,
-                       policies=None) -> str:
+def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: Sequence[int], cfg: ReplayConfig,
+                       joint_topic: str | None, json_out: str | Path | None, trace_out: str | Path | None,
+                       progress: Callable[..., Any] | None = None, policies: Mapping[str, Any] | None = None) -> str:
     """Everything ``gsc-replay replay`` does; returns the text it prints."""
     traj = load_trajectory(log, TopicMap(joints=joint_topic))
     notes = []
@@ -86,7 +87,7 @@ def run_replay_command(log, variants, seeds, cfg: ReplayConfig, joint_topic, jso
         "n_slots": result["n_slots"],
         "message_bytes": result["message_bytes"],
         "joints_only": result["joints_only"],
-        "provenance": {"gsc_replay": __version__, "git_revision": git_revision(), "packages": package_versions()},
+        "provenance": provenance(),
     }
     if json_out is not None:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
@@ -99,7 +100,8 @@ def run_replay_command(log, variants, seeds, cfg: ReplayConfig, joint_topic, jso
     return render_replay(summary, notes, json_out, trace_out)
 
 
-def render_replay(s: dict, notes, json_out, trace_out) -> str:
+def render_replay(s: Mapping[str, Any], notes: Sequence[str], json_out: str | Path | None,
+                  trace_out: str | Path | None) -> str:
     tr = s["trajectory"]
     seeds = s["config"]["seeds"]
     lines = [f"{s['log']}: {s['n_slots']} slots ({s['n_slots'] / 1000:.3f} s), "

@@ -19,24 +19,34 @@ from __future__ import annotations
 
 import base64
 import csv
-import html
 import io
-import json
 import math
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write
+from gsc_replay.policies.baselines import FAMILIES
+from gsc_replay.results import (
+    ConditionStudy,
+    FailedTask,
+    ParetoStudy,
+    ResultsStore,
+    TaskResult,
+    TestStudy,
+    TrainingRecord,
+    VariantSummary,
+)
+from gsc_replay.sim.features import FS_PHASES
 from gsc_replay.study.paper import PAPER_COLUMNS, PAPER_TABLE
-from gsc_replay.study.tables import COLUMNS
+from gsc_replay.study.tables import breaches, esc, label, store_tables, table_html
 
-REPORT_COLUMNS = tuple(c for c in COLUMNS if c[0] not in ("packets_delivered",))
-LABELS = {"wired": "Wired", "wireless": "Wireless", "fs": "FS", "fs_ppdqn_sc": "FS&PPDQN(SC)",
-          "fs_ppdqn_rc": "FS&PPDQN(RC)"}
-SUFFIXES = {"sc": "SC", "rc": "RC"}
+__all__ = ["breaches", "label", "load_results", "render", "table_html", "write_report"]
+
 COLOURS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c")
 
 CSS = """
@@ -58,87 +68,22 @@ code{font-size:.85em}
 """
 
 
-def esc(x) -> str:
-    return html.escape(str(x), quote=True)
+def load_results(run_dir: Path) -> ResultsStore:
+    """The results store of a sweep's run directory.
 
-
-def load_results(run_dir: Path) -> dict:
+    Raises:
+        GscError: no ``results.json``, not JSON, or not a store of format version 1 (naming the file and field).
+    """
     path = Path(run_dir) / "results.json"
     if not path.exists():
         raise GscError(f"{run_dir} has no results.json; give the directory of a `gsc-replay sweep` run")
-    try:
-        res = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise GscError(f"{path} is not valid JSON (line {exc.lineno}); run the sweep again to rewrite it") from None
-    if not isinstance(res, dict) or res.get("format_version") != 1 or not isinstance(res.get("tasks"), dict):
-        raise GscError(f"{path} is not a gsc-replay results store of format version 1")
-    return res
+    return ResultsStore.load(path)
 
 
-def label(v: str) -> str:
-    """Display name of a variant: ``fs_ppdqn_sc`` -> FS&PPDQN(SC), ``fs_periodic_rc`` -> FS&Periodic(RC)."""
-    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
-
-    if v in LABELS:
-        return LABELS[v]
-    names = {"ppdqn": "FS&PPDQN", **{k: f.label for k, f in FAMILIES.items()}}
-    for key, name in names.items():
-        prefix = f"fs_{key}_"
-        if v.startswith(prefix):
-            rest = v[len(prefix):]
-            return f"{name}({SUFFIXES.get(rest, rest)})"
-    return v
-
-
-def _fmt(val, fmt: str) -> str:
+def _fmt(val: float | None, fmt: str) -> str:
     if val is None or (isinstance(val, float) and math.isnan(val)):
         return "N/A"
     return fmt.format(val)
-
-
-def breaches(summary: dict) -> set[str]:
-    """Metrics of a variant's mean that break its constraint (angle/velocity increase above the allowed %)."""
-    c = summary.get("constraint")
-    out = set()
-    if not c:
-        return out
-    if (summary.get("angle_error_increase_pct") or 0) > c["angle_pct"]:
-        out.add("angle_error_increase_pct")
-    if (summary.get("velocity_error_increase_pct") or 0) > c["velocity_pct"]:
-        out.add("velocity_error_increase_pct")
-    return out
-
-
-def table_html(task: str, variants: dict) -> str:
-    """The comparison table of one task (golden-file tested)."""
-    head = "".join(f"<th>{esc(name)}</th>" for _, name, _ in REPORT_COLUMNS)
-    rows = []
-    for v, s in variants.items():
-        bad = breaches(s)
-        cells = []
-        for key, _, fmt in REPORT_COLUMNS:
-            val, ci = s.get(key), s.get(f"{key}_ci95")
-            text = _fmt(val, fmt)
-            if text != "N/A" and ci:
-                text += f" ± {fmt.format(ci)}"
-            cls = ' class="breach"' if key in bad else ""
-            mark = " ✗" if key in bad else ""
-            cells.append(f'<td data-metric="{esc(key)}"{cls}>{esc(text)}{mark}</td>')
-        c = s.get("constraint")
-        if "not_met" in s:
-            met = f"not tuned: {esc(s['not_met'])}"
-        elif c:
-            met = f"{100 * s['constraint_met_fraction']:.0f} % of {s.get('runs', '?')} ({esc(c['name'])})"
-        else:
-            met = "—"
-        t = s.get("tuned")
-        if t and t.get("value") is not None:
-            met += f"; {esc(t['parameter'])} = {t['value']:.4g}"
-        cells.append(f'<td data-metric="constraint_met_fraction">{met}</td>')
-        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td>{"".join(cells)}</tr>')
-    return (f'<table class="results" id="table-{esc(task)}"><caption>gsc-replay, held-out runs: mean ± 95 % '
-            f'interval</caption>\n<tr><th>Method</th>{head}<th>Constraint met</th></tr>\n' + "\n".join(rows)
-            + "\n</table>")
 
 
 def paper_table_html(task: str) -> str:
@@ -153,9 +98,8 @@ def paper_table_html(task: str) -> str:
             f'for reference</caption>\n<tr><th>Method</th>{head}</tr>\n{body}\n</table>')
 
 
-def _png(fig) -> str:
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
+def _png(fig: Any) -> str:
+    plt = _plt()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
     plt.close(fig)
@@ -166,7 +110,8 @@ def _figure(uri: str, alt: str, caption: str) -> str:
     return f'<figure><img src="{uri}" alt="{esc(alt)}"><figcaption>{esc(caption)}</figcaption></figure>'
 
 
-def _plt():
+def _plt() -> Any:
+    """matplotlib's pyplot on the Agg backend (imported here, not at module level: heavy, and only for figures)."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -175,7 +120,7 @@ def _plt():
     return plt
 
 
-def trace_figures(task: str, trace: dict) -> list[str]:
+def trace_figures(task: str, trace: Mapping[str, np.ndarray]) -> list[str]:
     """Load against time (one panel per variant), errors against time, and the phase timelines."""
     plt = _plt()
     t = trace["t_s"]
@@ -206,8 +151,6 @@ def trace_figures(task: str, trace: dict) -> list[str]:
         out.append(_figure(_png(fig), f"{what} error, {task}",
                            f"Normalised {what} error against time for every variant (log scale)."))
     if "fs" in names and "fs_phase" in trace:
-        from gsc_replay.sim.features import FS_PHASES  # noqa: PLC0415
-
         rows = [("FS", [FS_PHASES[i] for i in trace["fs_phase"][names.index("fs")]])]
         if "log_phase" in trace:
             rows.append(("log (ground truth)", [str(x) for x in trace["log_phase"]]))
@@ -230,9 +173,9 @@ def trace_figures(task: str, trace: dict) -> list[str]:
     return out
 
 
-def training_figure(task: str, variant: str, tr: dict) -> str:
+def training_figure(task: str, variant: str, tr: TrainingRecord, constraint_pct: tuple[float, float] | None) -> str:
     plt = _plt()
-    curves = tr.get("curves") or []
+    curves = tr.curves
     ep = [c["episode"] + 1 for c in curves]
     fig, axes = plt.subplots(1, 4, figsize=(12, 2.8))
     axes[0].plot(ep, [c["lambda1"] for c in curves], label="λ1 (angle)")
@@ -241,12 +184,11 @@ def training_figure(task: str, variant: str, tr: dict) -> str:
     axes[0].legend(fontsize=7)
     axes[1].plot(ep, [c["cumulative_load_bytes"] for c in curves], color=COLOURS[2])
     axes[1].set_title("cumulative load (B)", fontsize=9)
-    cons = tr.get("constraint_pct")
     for ax, key, name, ci in ((axes[2], "angle_increase_pct", "angle error increase (%)", 0),
                               (axes[3], "velocity_increase_pct", "velocity error increase (%)", 1)):
         ax.plot(ep, [c[key] for c in curves], color=COLOURS[3])
-        if cons:
-            ax.axhline(cons[ci], color="k", ls="--", lw=1, label="constraint")
+        if constraint_pct:
+            ax.axhline(constraint_pct[ci], color="k", ls="--", lw=1, label="constraint")
             ax.legend(fontsize=7)
         ax.set_yscale("symlog", linthresh=1e-4)
         ax.set_title(name, fontsize=9)
@@ -259,32 +201,32 @@ def training_figure(task: str, variant: str, tr: dict) -> str:
                    "episode (dashed: the constraint).")
 
 
-def _increase_axes(axes, cons: dict, annotate: bool) -> None:
+def _increase_axes(axes: Any, cons: Mapping[str, Any], annotate: bool) -> None:
     """Angle (left) and velocity (right) error increase on x, load reduction on y, constraints dashed."""
     for ax, key, name in ((axes[0], "angle_pct", "angle error increase (%)"),
                           (axes[1], "velocity_pct", "velocity error increase (%)")):
         for c in cons.values():
-            ax.axvline(c[key], color="k", ls="--", lw=0.8)
+            ax.axvline(getattr(c, key), color="k", ls="--", lw=0.8)
             if annotate:
-                ax.annotate(c["name"], (c[key], 0), fontsize=7, rotation=90, va="bottom")
+                ax.annotate(c.name, (getattr(c, key), 0), fontsize=7, rotation=90, va="bottom")
         ax.set_xscale("symlog", linthresh=1e-4)
         ax.set_xlabel(name)
         ax.set_ylabel("load reduction (%)")
 
 
-def load_error_figure(task: str, variants: dict) -> str:
+def load_error_figure(task: str, variants: Mapping[str, VariantSummary]) -> str:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.4))
     cons = {}
     for k, (v, s) in enumerate(variants.items()):
-        recs = [r for r in s.get("per_seed", []) if "angle_error_increase_pct" in r]
+        recs = [r for r in s.per_seed or () if "angle_error_increase_pct" in r]
         if not recs:
             continue
         y = [r["load_reduction_pct"] for r in recs]
         for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
             ax.plot([r[key] for r in recs], y, "o", ms=3, alpha=0.7, color=COLOURS[k % len(COLOURS)], label=label(v))
-        if s.get("constraint"):
-            cons[s["constraint"]["name"]] = s["constraint"]
+        if s.constraint is not None:
+            cons[s.constraint.name] = s.constraint
     _increase_axes(axes, cons, annotate=True)
     axes[1].legend(fontsize=7)
     fig.tight_layout()
@@ -292,45 +234,44 @@ def load_error_figure(task: str, variants: dict) -> str:
                    "Load reduction against error increase, one point per held-out run (dashed: constraints).")
 
 
-def pareto_figure(task: str, pareto: dict, variants: dict) -> str:
+def pareto_figure(task: str, pareto: ParetoStudy, variants: Mapping[str, VariantSummary]) -> str:
     """Load reduction against error increase along each baseline's parameter grid, PPDQN's points beside."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
-    fams = pareto.get("families", {})
-    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
 
-    def curve(ax, key, pts, **style):
-        ax.errorbar([p[key] for p in pts], [p["load_reduction_pct"] for p in pts],
-                    xerr=[p.get(f"{key}_ci95") or 0 for p in pts],
-                    yerr=[p.get("load_reduction_pct_ci95") or 0 for p in pts], capsize=2, **style)
+    def curve(ax: Any, key: str, pts: Sequence[VariantSummary], **style: Any) -> None:
+        ax.errorbar([p.mean[key] for p in pts], [p.mean["load_reduction_pct"] for p in pts],
+                    xerr=[p.ci95.get(key) or 0 for p in pts],
+                    yerr=[p.ci95.get("load_reduction_pct") or 0 for p in pts], capsize=2, **style)
 
-    for k, (fam, pts) in enumerate(fams.items()):
-        pts = sorted(pts, key=lambda p: p["value"])
+    for k, (fam, pts) in enumerate(pareto.families.items()):
+        pts = sorted(pts, key=lambda p: p.value)
         for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
-            curve(ax, key, pts, marker="o", ms=3, lw=1, color=COLOURS[(k + 3) % len(COLOURS)],
+            curve(ax, key, [p.summary for p in pts], marker="o", ms=3, lw=1, color=COLOURS[(k + 3) % len(COLOURS)],
                   label=FAMILIES[fam].label if fam in FAMILIES else fam)
     cons = {}
-    learned = pareto.get("ppdqn") or []
+    learned = pareto.ppdqn
     if learned:
         # FS&PPDQN trained under each constraint of the study, evaluated like the baselines' grids
         for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
-            curve(ax, key, learned, marker="*", ms=9, lw=1.2, color="k", label="FS&PPDQN (one policy per constraint)")
+            curve(ax, key, [p.summary for p in learned], marker="*", ms=9, lw=1.2, color="k",
+                  label="FS&PPDQN (one policy per constraint)")
             for p in learned:
-                ax.annotate(f"{p['scale']:g}x", (p[key], p["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
-                            textcoords="offset points")
+                ax.annotate(f"{p.scale:g}x", (p.summary.mean[key], p.summary.mean["load_reduction_pct"]), fontsize=7,
+                            xytext=(4, -8), textcoords="offset points")
     for v, s in variants.items():
-        if v.startswith("fs_ppdqn") and "load_reduction_pct" in s and not learned:
+        if v.startswith("fs_ppdqn") and "load_reduction_pct" in s.mean and not learned:
             for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
-                ax.plot([s[key]], [s["load_reduction_pct"]], "*", ms=10, color="k")
-                ax.annotate(label(v), (s[key], s["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
+                ax.plot([s.mean[key]], [s.mean["load_reduction_pct"]], "*", ms=10, color="k")
+                ax.annotate(label(v), (s.mean[key], s.mean["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
                             textcoords="offset points")
-        if s.get("constraint"):
-            cons[s["constraint"]["name"]] = s["constraint"]
+        if s.constraint is not None:
+            cons[s.constraint.name] = s.constraint
     _increase_axes(axes, cons, annotate=False)
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     return _figure(_png(fig), f"Pareto curves, {task}",
-                   f"Load reduction against error increase along each baseline's parameter ({pareto.get('seeds')} "
+                   f"Load reduction against error increase along each baseline's parameter ({pareto.seeds} "
                    "seeds per held-out episode, 95 % intervals) and of FS&PPDQN trained under each constraint "
                    "(stars, labelled with the constraint as a multiple of the strict one; without a Pareto run "
                    "of it, its held-out points); dashed: the constraints.")
@@ -344,89 +285,91 @@ def _inc_txt(x: float) -> str:
     return f"{x + 0.0:+.5f} %".replace("-", "−")
 
 
-def test_html(task: str, test: dict) -> str:
+def test_html(task: str, test: TestStudy) -> str:
     """Every variant on the test dataset's episodes: load reduction, error increases, constraint met."""
     rows = []
-    for v, s in test.get("variants", {}).items():
-        if "load_reduction_pct" not in s:
+    for v, s in test.variants.items():
+        if "load_reduction_pct" not in s.mean:
             continue
-        met = s.get("constraint_met_fraction")
-        pe = s.get("per_episode") or {}
+        met = s.constraint_met_fraction
+        pe = s.per_episode or {}
         worst = ""
         if pe:
             ep, w = max(pe.items(), key=lambda kv: kv[1]["velocity_error_increase_pct"])
-            wm = w.get("constraint_met_fraction")
+            wm = w.get("constraint_met_fraction")  # a per-episode mapping: only policies have a constraint
             worst = f"{ep}: {_inc_txt(w['velocity_error_increase_pct'])}" + ("" if wm is None else f", {100 * wm:.0f} % met")
-        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td><td>{_load_txt(s["load_reduction_pct"])}</td>'
-                    f"<td>{_inc_txt(s['angle_error_increase_pct'])}</td><td>{_inc_txt(s['velocity_error_increase_pct'])}</td>"
-                    f"<td>{'' if met is None else f'{100 * met:.0f} %'}</td><td>{s.get('runs', '')}</td>"
+        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td><td>{_load_txt(s.mean["load_reduction_pct"])}</td>'
+                    f"<td>{_inc_txt(s.mean['angle_error_increase_pct'])}</td>"
+                    f"<td>{_inc_txt(s.mean['velocity_error_increase_pct'])}</td>"
+                    f"<td>{'' if met is None else f'{100 * met:.0f} %'}</td><td>{'' if s.runs is None else s.runs}</td>"
                     f"<td>{esc(worst)}</td></tr>")
-    eps = ", ".join(test.get("episodes", []))
+    eps = ", ".join(test.episodes)
     return (f'<table class="results" id="test-{esc(task)}"><caption>Every policy, as trained and tuned above, on '
-            f"{esc(eps)} of {esc(test.get('dataset'))} x {esc(test.get('seeds'))} channel seeds: episodes no "
+            f"{esc(eps)} of {esc(test.dataset)} x {esc(test.seeds)} channel seeds: episodes no "
             "training, tuning or choice of setting has seen</caption>\n<tr><th>Method</th><th>Load reduction</th>"
             "<th>Angle incr.</th><th>Velocity incr.</th><th>Constraint met</th><th>Runs</th>"
             "<th>Episode with the largest velocity increase</th></tr>\n"
             + "\n".join(rows) + "\n</table>")
 
 
-def pareto_ppdqn_html(task: str, pareto: dict) -> str:
+def pareto_ppdqn_html(task: str, pareto: ParetoStudy) -> str:
     """FS&PPDQN's points of the Pareto study: one row per constraint it was trained under."""
-    pts = pareto.get("ppdqn") or []
-    if not pts:
+    if not pareto.ppdqn:
         return ""
     rows = []
-    for p in pts:
-        c = p.get("constraint", {})
-        rows.append(f"<tr><td>{p['scale']:g} x strict ({c.get('angle_pct', float('nan')):g} % / "
-                    f"{c.get('velocity_pct', float('nan')):g} %)</td><td>{_load_txt(p['load_reduction_pct'])}</td>"
-                    f"<td>{_inc_txt(p['angle_error_increase_pct'])}</td><td>{_inc_txt(p['velocity_error_increase_pct'])}</td>"
-                    f"<td>{100 * p.get('constraint_met_fraction', float('nan')):.0f} %</td></tr>")
+    nan = float("nan")
+    for p in pareto.ppdqn:
+        c, m = p.summary.constraint, p.summary.mean
+        frac = p.summary.constraint_met_fraction
+        rows.append(f"<tr><td>{p.scale:g} x strict ({c.angle_pct if c else nan:g} % / "
+                    f"{c.velocity_pct if c else nan:g} %)</td><td>{_load_txt(m['load_reduction_pct'])}</td>"
+                    f"<td>{_inc_txt(m['angle_error_increase_pct'])}</td><td>{_inc_txt(m['velocity_error_increase_pct'])}</td>"
+                    f"<td>{100 * (nan if frac is None else frac):.0f} %</td></tr>")
     return (f'<table class="results" id="pareto-ppdqn-{esc(task)}"><caption>FS&amp;PPDQN trained under each '
-            f"constraint of the Pareto study, evaluated on the held-out episodes x {esc(pareto.get('seeds'))} "
+            f"constraint of the Pareto study, evaluated on the held-out episodes x {esc(pareto.seeds)} "
             "seeds: load reduction against Wireless, error increases, share of runs within the constraint it "
             "was trained for</caption>\n<tr><th>Constraint (angle / velocity)</th><th>Load</th><th>Angle</th>"
             "<th>Velocity</th><th>Met</th></tr>\n" + "\n".join(rows) + "\n</table>")
 
 
-def study_html(task: str, study: dict) -> str:
+def study_html(task: str, study: ConditionStudy) -> str:
     """One row per condition, one cell per variant: load reduction, velocity increase, constraint met."""
-    conds = study.get("conditions", [])
+    conds = study.conditions
     if not conds:
         return ""
-    names = list(conds[0]["variants"])
+    names = list(conds[0].variants)
     head = "".join(f"<th>{esc(label(v))}</th>" for v in names)
     rows = []
     for c in conds:
         cells = []
         for v in names:
-            s = c["variants"].get(v, {})
-            if "load_reduction_pct" not in s:
+            s = c.variants.get(v, VariantSummary())
+            if "load_reduction_pct" not in s.mean:
                 cells.append("<td>N/A</td>")
                 continue
-            txt = f"−{s['load_reduction_pct']:.1f} % / +{s.get('velocity_error_increase_pct', float('nan')):.4f} %"
+            txt = f"−{s.mean['load_reduction_pct']:.1f} % / +{s.mean.get('velocity_error_increase_pct', float('nan')):.4f} %"
             bad = bool(breaches(s))
-            if "constraint_met_fraction" in s:
-                txt += f" ({100 * s['constraint_met_fraction']:.0f} % met)"
+            if s.constraint_met_fraction is not None:
+                txt += f" ({100 * s.constraint_met_fraction:.0f} % met)"
             cls = ' class="breach"' if bad else ""
             cells.append(f"<td{cls}>{esc(txt)}</td>")
-        rows.append(f"<tr><td>{esc(c['condition'])}</td>{''.join(cells)}</tr>")
+        rows.append(f"<tr><td>{esc(c.condition)}</td>{''.join(cells)}</tr>")
     return (f'<table class="results" id="study-{esc(task)}"><caption>Every policy as trained or tuned for the '
-            f"sweep's own channel, replayed under other conditions on {esc(study.get('episode'))} x "
-            f"{esc(study.get('seeds'))} seeds: load reduction / velocity error increase (constraint met)</caption>\n"
+            f"sweep's own channel, replayed under other conditions on {esc(study.episode)} x "
+            f"{esc(study.seeds)} seeds: load reduction / velocity error increase (constraint met)</caption>\n"
             f"<tr><th>Condition</th>{head}</tr>\n" + "\n".join(rows) + "\n</table>")
 
 
-def distance_figure(task: str, study: dict) -> str | None:
-    conds = [c for c in study.get("conditions", []) if c["kind"] == "distance"]
+def distance_figure(task: str, study: ConditionStudy) -> str | None:
+    conds = [c for c in study.conditions if c.kind == "distance"]
     if len(conds) < 2:
         return None
     plt = _plt()
-    d = [c["replay"]["channel"]["distance_m"] for c in conds]
+    d = [c.replay["channel"]["distance_m"] for c in conds]
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.2))
-    for k, v in enumerate(conds[0]["variants"]):
-        ys = [c["variants"][v].get("load_reduction_pct") for c in conds]
-        es = [c["variants"][v].get("velocity_error_increase_pct") for c in conds]
+    for k, v in enumerate(conds[0].variants):
+        ys = [c.variants[v].mean.get("load_reduction_pct") for c in conds]
+        es = [c.variants[v].mean.get("velocity_error_increase_pct") for c in conds]
         axes[0].plot(d, ys, "o-", ms=3, color=COLOURS[k % len(COLOURS)], label=label(v))
         if v != "wired":
             axes[1].plot(d, es, "o-", ms=3, color=COLOURS[k % len(COLOURS)], label=label(v))
@@ -449,11 +392,12 @@ def _rel(path: str | Path, base: Path) -> str:
         return str(Path(path).resolve())
 
 
-def _summary(res: dict, run_dir: Path) -> str:
-    cfg, prov = res.get("config", {}), res.get("provenance", {})
+def _summary(res: ResultsStore, run_dir: Path) -> str:
+    # the config and provenance are the sweep's own mappings; older stores may lack some of their keys
+    cfg, prov = res.config, res.provenance
     items = [
         ("run", str(run_dir)),
-        ("tasks", ", ".join(cfg.get("tasks", res["tasks"].keys()))),
+        ("tasks", ", ".join(cfg.get("tasks", res.tasks.keys()))),
         ("constraints", "; ".join(f"{c['name']} (angle +{c['angle_pct']} %, velocity +{c['velocity_pct']} %)"
                                   for c in cfg.get("constraints", []))),
         ("evaluation channel seeds", _seed_text(cfg.get("eval_seeds", []))),
@@ -472,25 +416,24 @@ def _summary(res: dict, run_dir: Path) -> str:
         ("test dataset", cfg.get("test_dataset") or "none"),
     ]
     dl = "".join(f"<dt>{esc(k)}</dt><dd>{esc(v)}</dd>" for k, v in items)
-    walls = "".join(f"<tr><td>{esc(k)}</td><td>{v:.1f}</td></tr>" for k, v in res.get("wall_s", {}).items())
+    walls = "".join(f"<tr><td>{esc(k)}</td><td>{v:.1f}</td></tr>" for k, v in res.wall_s.items())
     out = f'<section id="summary"><h2>Summary</h2><dl class="summary">{dl}</dl>'
-    out += (f'<details><summary>Wall time per stage ({res.get("wall_s", {}).get("total (this invocation)", 0):.0f} s '
+    out += (f'<details><summary>Wall time per stage ({res.wall_s.get("total (this invocation)", 0):.0f} s '
             f'in this invocation)</summary><table id="walls"><tr><th>Stage</th><th>Wall time (s)</th></tr>{walls}'
             '</table></details>')
-    failed = res.get("failed") or {}
-    for task, why in failed.items():
+    for task, why in res.failed.items():
         out += f'<p class="missing">Task {esc(task)} failed: {esc(why)}</p>'
     return out + "</section>"
 
 
-def _accounting(rcfg: dict) -> str:
+def _accounting(rcfg: Mapping[str, Any]) -> str:
     h = rcfg.get("header_bytes", 0)
     if not h:
         return "payload only (the paper's: 44 B full message, FS's feature bytes)"
     return f"payload + {h} B header per packet sent"
 
 
-def _channel_text(ch: dict) -> str:
+def _channel_text(ch: Mapping[str, Any]) -> str:
     model = ch.get("model", "nakagami")
     if model == "gilbert_elliott":
         txt = f"Gilbert-Elliott, mean loss {ch.get('ge_loss')}, mean burst {ch.get('ge_burst')} slots"
@@ -503,7 +446,7 @@ def _channel_text(ch: dict) -> str:
     return txt
 
 
-def _twin_text(tw: dict) -> str:
+def _twin_text(tw: Mapping[str, Any]) -> str:
     mm = [f"{k} {tw[k]}" for k in ("mass_error", "viscous_friction", "coulomb_friction") if tw.get(k)]
     win = tw.get("fit_window_s")
     return f"predictor {tw.get('predictor', '?')}, omega_n {tw.get('omega_n', '?')} rad/s" + (
@@ -511,7 +454,7 @@ def _twin_text(tw: dict) -> str:
         "; model mismatch: " + ", ".join(mm) if mm else "; no model mismatch")
 
 
-def _seed_text(seeds) -> str:
+def _seed_text(seeds: Sequence[int]) -> str:
     if not seeds:
         return "?"
     if list(seeds) == list(range(seeds[0], seeds[0] + len(seeds))):
@@ -519,43 +462,40 @@ def _seed_text(seeds) -> str:
     return ", ".join(map(str, seeds))
 
 
-def _task_section(task: str, t: dict, res: dict, run_dir: Path, out_dir: Path) -> str:
+def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_dir: Path, out_dir: Path) -> str:
     parts = [f'<section id="task-{esc(task)}"><h2>{esc(task)}</h2>']
-    if "error" in t:
-        parts.append(f'<p class="missing">This task did not run: {esc(t["error"])}</p></section>')
+    if isinstance(t, FailedTask):
+        parts.append(f'<p class="missing">This task did not run: {esc(t.error)}</p></section>')
         return "".join(parts)
-    variants = t.get("variants", {})
-    parts.append(f"<p>Trained on {esc(', '.join(t.get('train_episodes', [])))}; evaluated on "
-                 f"{esc(', '.join(t.get('eval_episodes', [])))}"
-                 f"{' (disjoint episodes)' if t.get('disjoint_episodes') else ' (the same episodes: only one in the dataset)'}."
+    variants = t.variants
+    parts.append(f"<p>Trained on {esc(', '.join(t.train_episodes))}; evaluated on "
+                 f"{esc(', '.join(t.eval_episodes))}"
+                 f"{' (disjoint episodes)' if t.disjoint_episodes else ' (the same episodes: only one in the dataset)'}."
                  " Cells marked ✗ break their constraint on the mean.</p>")
     parts.append(table_html(task, variants))
-    wanted = [c["name"] for c in res.get("config", {}).get("constraints", [])]
-    have = {s["constraint"]["name"] for s in variants.values() if s.get("constraint")}
+    wanted = [c["name"] for c in res.config.get("constraints", [])]
+    have = {s.constraint.name for s in variants.values() if s.constraint is not None}
     for name in wanted:
         if name not in have:
             parts.append(f'<p class="missing">No evaluated policy for constraint {esc(name)} in this run.</p>')
     parts.append(paper_table_html(task))
-    tr = t.get("trace")
+    path = run_dir / t.trace.file
     trace = None
-    if tr:
-        path = run_dir / tr["file"]
-        if path.exists():
-            with np.load(path, allow_pickle=False) as z:
-                trace = {k: z[k] for k in z.files}
+    if path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            trace = {k: z[k] for k in z.files}
     if trace is not None:
-        parts.append(f"<h3>Per-slot traces</h3><p>Held-out episode {esc(tr['episode'])}, channel seed {esc(tr['seed'])}.</p>")
+        parts.append(f"<h3>Per-slot traces</h3><p>Held-out episode {esc(t.trace.episode)}, channel seed "
+                     f"{esc(t.trace.seed)}.</p>")
         parts.extend(trace_figures(task, trace))
     else:
         parts.append('<p class="missing">No per-slot trace in this results store: the time plots are missing.</p>')
     parts.append("<h3>Training</h3>")
-    training = t.get("training", {})
-    if not training:
+    if not t.training:
         parts.append('<p class="missing">No training curves in this run.</p>')
-    for v, info in training.items():
-        c = variants.get(v, {}).get("constraint")
-        info = {**info, "constraint_pct": (c["angle_pct"], c["velocity_pct"]) if c else None}
-        sel = info.get("selection")
+    for v, info in t.training.items():
+        c = variants[v].constraint if v in variants else None
+        sel = info.selection
         kept = ""
         if sel:
             kept = (f" Kept the network of episode {sel['kept_episode'] + 1} (least load among the last "
@@ -564,44 +504,42 @@ def _task_section(task: str, t: dict, res: dict, run_dir: Path, out_dir: Path) -
                        else "- none met the constraint on every selection run, so the least violating one")
                     + f", replayed on the training episodes under channel seeds {sel['channel_seeds'][0]}-"
                       f"{sel['channel_seeds'][-1]}).")
-        parts.append(f"<p>{esc(label(v))}: {len(info.get('curves', []))} episodes, {info.get('wall_s', 0):.1f} s, "
-                     f"final λ = {esc(', '.join(f'{x:.3g}' for x in info.get('final_lambdas', [])))}.{esc(kept)}</p>")
-        if info.get("curves"):
-            parts.append(training_figure(task, v, info))
+        parts.append(f"<p>{esc(label(v))}: {len(info.curves)} episodes, {info.wall_s:.1f} s, "
+                     f"final λ = {esc(', '.join(f'{x:.3g}' for x in info.final_lambdas))}.{esc(kept)}</p>")
+        if info.curves:
+            parts.append(training_figure(task, v, info, (c.angle_pct, c.velocity_pct) if c else None))
     parts.append("<h3>Load against error</h3>")
     parts.append(load_error_figure(task, variants))
-    if t.get("test"):
+    if t.test is not None:
         parts.append("<h3>Test episodes</h3>")
-        parts.append(test_html(task, t["test"]))
-    if t.get("pareto"):
+        parts.append(test_html(task, t.test))
+    if t.pareto is not None:
         parts.append("<h3>Pareto curves</h3>")
-        parts.append(pareto_figure(task, t["pareto"], variants))
-        parts.append(pareto_ppdqn_html(task, t["pareto"]))
-    if t.get("study"):
+        parts.append(pareto_figure(task, t.pareto, variants))
+        parts.append(pareto_ppdqn_html(task, t.pareto))
+    if t.study is not None:
         parts.append("<h3>Other conditions</h3>")
-        parts.append(study_html(task, t["study"]))
-        fig = distance_figure(task, t["study"])
+        parts.append(study_html(task, t.study))
+        fig = distance_figure(task, t.study)
         if fig:
             parts.append(fig)
-    logs = t.get("logs", [])
-    if logs:
-        links = "".join(f'<li><a href="{esc(_rel(p, out_dir))}">{esc(Path(p).name)}</a></li>' for p in logs)
+    if t.logs:
+        links = "".join(f'<li><a href="{esc(_rel(p, out_dir))}">{esc(Path(p).name)}</a></li>' for p in t.logs)
         parts.append(f"<h3>Logs</h3><ul>{links}</ul>")
     parts.append("</section>")
     return "".join(parts)
 
 
-def markdown_and_csv(res: dict) -> tuple[str, str]:
-    from gsc_replay.study.sweep import tables  # noqa: PLC0415
-
-    md, rows = tables(res)
+def markdown_and_csv(res: ResultsStore) -> tuple[str, str]:
+    """The store's comparison tables as Markdown and CSV text (the same as the sweep's results.md/.csv)."""
+    md, rows = store_tables(res)
     buf = io.StringIO()
     csv.writer(buf).writerows(rows)
     return md, buf.getvalue()
 
 
-def render(res: dict, run_dir: Path, out_dir: Path) -> str:
-    tasks = res["tasks"]
+def render(res: ResultsStore, run_dir: Path, out_dir: Path) -> str:
+    tasks = res.tasks
     nav = " · ".join(f'<a href="#task-{esc(k)}">{esc(k)}</a>' for k in tasks)
     body = [f"<h1>gsc-replay sweep report: {esc(Path(run_dir).name)}</h1>",
             f"<p>Generated from <code>{esc(run_dir / 'results.json')}</code> alone. Tasks: {nav}</p>",

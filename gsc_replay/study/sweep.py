@@ -24,24 +24,57 @@ import io
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field, replace
 from functools import partial
+from multiprocessing import get_context
 from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
 
 from gsc_replay import __version__
-from gsc_replay.policies.baselines import FAMILIES, tune
-from gsc_replay.policies.baselines import make_policy as make_baseline
 from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write
-from gsc_replay.results import CONSTRAINTS, METRICS, Constraint
-from gsc_replay.policies.ppdqn import PPDQNConfig, load_checkpoint, save_checkpoint, train
-from gsc_replay.provenance import git_revision, package_versions
-from gsc_replay.replay import ReplayConfig
-from gsc_replay.results import constraint_met
-from gsc_replay.study.training import TRAIN_SEED_BASE, evaluate_policies, split_episodes
+from gsc_replay.logs.dataset import load_manifest, sha256_file
 from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.policies.baselines import FAMILIES, tune
+from gsc_replay.policies.baselines import make_policy as make_baseline
+from gsc_replay.policies.ppdqn import PPDQNConfig, TrainResult, load_checkpoint
+from gsc_replay.provenance import provenance
+from gsc_replay.replay import ReplayConfig, replay
+from gsc_replay.results import (
+    CONSTRAINTS,
+    RESULTS_VERSION,
+    Condition,
+    ConditionStudy,
+    Constraint,
+    FailedTask,
+    LearnedPoint,
+    ParetoPoint,
+    ParetoStudy,
+    ResultsStore,
+    TaskResult,
+    TestStudy,
+    TraceRef,
+    TrainingRecord,
+    TunedParameter,
+    VariantSummary,
+    constraint_met,
+    constraint_to_json,
+)
+from gsc_replay.study.tables import store_tables
+from gsc_replay.study.training import TRAIN_SEED_BASE, evaluate_policies, make_policy, split_episodes, train_and_save
 
-RESULTS_VERSION = 1
+__all__ = ["RESULTS_VERSION", "SweepConfig", "run_sweep", "run_sweep_store", "tables"]
+
+Log = Callable[[str], None]
+Nets = dict[str, tuple[Any, Constraint]]
+R = TypeVar("R", ParetoStudy, TestStudy, ConditionStudy)
+
+tables = store_tables
+"""The comparison tables of a store (:func:`gsc_replay.study.tables.store_tables`), under the name the CLI uses."""
 VARIANT_NAMES = {"strict": "fs_ppdqn_sc", "relaxed": "fs_ppdqn_rc"}
 
 
@@ -88,11 +121,10 @@ class SweepConfig:
     episodes recorded with other seeds, which no training, tuning or choice of setting has seen), under the
     evaluation channel seeds."""
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {
             "tasks": list(self.tasks),
-            "constraints": [{"name": c.name, "angle_pct": c.angle_pct, "velocity_pct": c.velocity_pct}
-                            for c in self.constraints],
+            "constraints": [constraint_to_json(c) for c in self.constraints],
             "dataset": str(self.dataset),
             "eval_seeds": list(range(self.eval_seeds)),
             "train_channel_seeds_from": TRAIN_SEED_BASE,
@@ -128,24 +160,27 @@ def pareto_constraints(cfg: SweepConfig) -> list[Constraint]:
 
 
 def variant_name(c: Constraint) -> str:
+    """The store's name of FS&PPDQN under ``c``: ``fs_ppdqn_sc``, ``fs_ppdqn_rc``, ``fs_ppdqn_<name>``."""
     return VARIANT_NAMES.get(c.name, "fs_ppdqn_" + c.name.replace("(", "_").replace(")", "").replace(",", "_"))
 
 
-def _hash(obj) -> str:
+def _hash(obj: object) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def _files_digest(files) -> list:
-    from gsc_replay.logs.dataset import sha256_file  # noqa: PLC0415
-
+def _files_digest(files: Sequence[Path]) -> list[tuple[str, str]]:
     return [(f.name, sha256_file(f)) for f in files]
 
 
-def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
-    """Run (or resume) the sweep into ``out``; returns the results store."""
-    import torch  # noqa: PLC0415
+def run_sweep(cfg: SweepConfig, out: Path, log: Log = print) -> dict[str, Any]:
+    """:func:`run_sweep_store`, returning the store as the JSON it wrote (for callers that index it)."""
+    return run_sweep_store(cfg, out, log).to_json()
 
-    from gsc_replay.logs.dataset import load_manifest  # noqa: PLC0415
+
+def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print) -> ResultsStore:
+    """Run (or resume) the sweep into ``out``; write and return the results store."""
+    # torch is optional and heavy: imported by the commands that train, not at module level
+    import torch  # noqa: PLC0415
 
     torch.set_num_threads(1)
     load_manifest(cfg.dataset)  # a missing or broken dataset stops the sweep before any stage
@@ -155,8 +190,8 @@ def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
     (out / "stages").mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     walls: dict[str, float] = {}
-    tasks_out = {}
-    failed = {}
+    tasks_out: dict[str, TaskResult | FailedTask] = {}
+    failed: dict[str, str] = {}
     if cfg.jobs > 1:
         _run_pending_in_parallel(cfg, out, log)
     for task in cfg.tasks:
@@ -165,19 +200,14 @@ def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
         except GscError as exc:
             # A failed task is recorded and the others go on; the report says what is missing.
             log(f"[{task}] FAILED: {exc}")
-            tasks_out[task] = {"error": str(exc)}
+            tasks_out[task] = FailedTask(str(exc))
             failed[task] = str(exc)
-    results = {
-        "format_version": RESULTS_VERSION,
-        "config": cfg.as_dict(),
-        "provenance": {"gsc_replay": __version__, "git_revision": git_revision(), "packages": package_versions(),
-                       "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-        "wall_s": {**walls, "total (this invocation)": time.perf_counter() - t_start},
-        "tasks": tasks_out,
-        "failed": failed,
-    }
-    atomic_write(out / "results.json", lambda f: f.write(json.dumps(results, indent=2, default=float) + "\n"), binary=False)
-    md, rows = tables(results)
+    results = ResultsStore(config=cfg.as_dict(), provenance=provenance(when=True),
+                           wall_s={**walls, "total (this invocation)": time.perf_counter() - t_start},
+                           tasks=tasks_out, failed=failed)
+    text = results.dumps()
+    atomic_write(out / "results.json", lambda f: f.write(text), binary=False)
+    md, rows = store_tables(results)
     atomic_write(out / "results.md", lambda f: f.write(md), binary=False)
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -186,36 +216,35 @@ def run_sweep(cfg: SweepConfig, out: Path, log=print) -> dict:
     return results
 
 
-def _replay_key(cfg: SweepConfig) -> dict:
+def _replay_key(cfg: SweepConfig) -> dict[str, Any]:
     """The replay settings a stage's results depend on (the thread count does not change them)."""
     d = cfg.replay.as_dict()
     d.pop("threads", None)
     return d
 
 
-def _train_stage(task: str, c: Constraint, cfg: SweepConfig, out: Path, inputs: dict) -> Path:
+def _train_stage(task: str, c: Constraint, cfg: SweepConfig, out: Path, inputs: dict[str, Any]) -> Path:
     key = _hash({"task": task, "constraint": c.name, "d": [c.angle_pct, c.velocity_pct], "ppdqn": cfg.ppdqn.as_dict(),
                  "replay": _replay_key(cfg), "inputs": inputs["train"], "max_slots": cfg.max_slots,
                  "v": __version__})
     return out / "stages" / f"train_{task}_{variant_name(c)}_{key}"
 
 
-def _do_train(task: str, c: Constraint, cfg: SweepConfig, stage: Path, train_files, log) -> None:
+def _do_train(task: str, c: Constraint, cfg: SweepConfig, stage: Path, train_files: Sequence[Path], log: Log) -> None:
     """Train one policy and write its stage (policy.pt + sidecar, curves.json, then train.json last)."""
     log(f"[{task}] {c.name}: training {cfg.ppdqn.episodes} episodes x {cfg.ppdqn.parallel} twins")
     trajs = [load_trajectory(f).head(cfg.max_slots) for f in train_files]
-    t0 = time.perf_counter()
 
-    def show(rec):
+    def show(rec: dict[str, Any]) -> None:
         log(f"[{task}] {c.name}: episode {rec['episode'] + 1}/{cfg.ppdqn.episodes} lambda "
             f"{rec['lambda1']:.3g}/{rec['lambda2']:.3g} load -{rec['load_reduction_pct']:.1f}% "
             f"increase {rec['angle_increase_pct']:.5f}/{rec['velocity_increase_pct']:.5f} %")
 
-    res = train(trajs, c, cfg.ppdqn, cfg.replay, channel_seeds=range(TRAIN_SEED_BASE, 10**9), progress=show)
-    wall = time.perf_counter() - t0
-    stage.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(stage / "policy.pt", res.net, {"task": task, "constraint": c.name, "config": cfg.ppdqn.as_dict()})
-    atomic_write(stage / "curves.json", lambda f: f.write(json.dumps(res.curves, indent=2) + "\n"), binary=False)
+    def sidecar(_: TrainResult) -> dict[str, Any]:
+        # the stage's sidecar records no versions: its directory name is keyed by the package version
+        return {"task": task, "constraint": c.name, "config": cfg.ppdqn.as_dict()}
+
+    res, wall = train_and_save(trajs, c, cfg.ppdqn, cfg.replay, stage, sidecar, show)
     info = {"wall_s": wall, "final_lambdas": [float(x) for x in res.lambdas],
             "train_episodes": [f.name for f in train_files], "selection": res.selection}
     atomic_write(stage / "train.json", lambda f: f.write(json.dumps(info, indent=2) + "\n"), binary=False)
@@ -226,29 +255,26 @@ def _stderr_log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _job(kind: str, task: str, c, cfg: SweepConfig, path: Path, train_files) -> None:
+def _job(kind: str, task: str, c: Constraint | None, cfg: SweepConfig, path: Path, train_files: Sequence[Path]) -> None:
     """One stage in a worker process (one Pinocchio thread each, so that two workers share two cores)."""
-    import torch  # noqa: PLC0415
+    import torch  # noqa: PLC0415 - optional and heavy (see run_sweep_store)
 
     torch.set_num_threads(1)
     if kind == "train":
+        assert c is not None
         _do_train(task, c, cfg, path, train_files, _stderr_log)
     else:
         _do_tune(task, cfg, path, train_files, _stderr_log)
 
 
-def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log) -> None:
+def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
     """Run every unfinished training and tuning stage in ``cfg.jobs`` worker processes.
 
     The stages write the same files as in-process runs, so the per-task loop then finds them done; a stage
     whose worker fails is left unfinished and redone (and its error reported) in-process.
     """
-    from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: PLC0415
-    from dataclasses import replace  # noqa: PLC0415
-    from multiprocessing import get_context  # noqa: PLC0415
-
     wcfg = replace(cfg, replay=replace(cfg.replay, threads=1))
-    pending = []
+    pending: list[tuple[str, str, Constraint | None, Path, list[Path]]] = []
     for task in cfg.tasks:
         try:
             train_files, eval_files = split_episodes(cfg.dataset, task)
@@ -275,14 +301,14 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log) -> None:
                 log(f"[{futs[f][1]}] {futs[f][0]} stage failed in its worker ({type(exc).__name__}); redoing it here")
 
 
-def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
+def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str, float]) -> TaskResult:
     """Train (or reuse) the policies of one task, evaluate every variant, write the report's trace."""
     train_files, eval_files = split_episodes(cfg.dataset, task)
     inputs = {"train": _files_digest(train_files), "eval": _files_digest(eval_files)}
-    nets = {}
-    training = {}
+    nets: Nets = {}
+    training: dict[str, TrainingRecord] = {}
 
-    def trained(c: Constraint):
+    def trained(c: Constraint) -> tuple[Any, Path, dict[str, Any]]:
         stage = _train_stage(task, c, cfg, out, inputs)
         done = stage / "train.json"
         if done.exists():
@@ -298,10 +324,10 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
         net, stage, info = trained(c)
         nets[variant_name(c)] = (net, c)
         curves = json.loads((stage / "curves.json").read_text())
-        training[variant_name(c)] = {"constraint": c.name, "stage": stage.name, "curves": curves, **info}
+        training[variant_name(c)] = TrainingRecord(constraint=c.name, stage=stage.name, curves=curves, **info)
 
     tuned = _tune_stage(task, cfg, out, log, walls, train_files, inputs) if cfg.baselines else {}
-    unmet = {}
+    unmet: dict[str, VariantSummary] = {}
     for family, per_c in tuned.items():
         if family == "wall_s":
             continue
@@ -309,76 +335,78 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log, walls: dict) -> dict:
             r = per_c[c.name]
             vname = baseline_name(family, c)
             if r["value"] is None:
-                unmet[vname] = {"constraint": {"name": c.name, "angle_pct": c.angle_pct, "velocity_pct": c.velocity_pct},
-                                "tuned": {**r, "family": family},
-                                "not_met": f"no {FAMILIES[family].param} in [{FAMILIES[family].lo:g}, "
-                                           f"{FAMILIES[family].hi:g}] met the constraint on the training runs"}
+                unmet[vname] = VariantSummary(
+                    constraint=c, tuned=TunedParameter(family=family, **r),
+                    not_met=f"no {FAMILIES[family].param} in [{FAMILIES[family].lo:g}, "
+                            f"{FAMILIES[family].hi:g}] met the constraint on the training runs")
             else:
                 nets[vname] = (partial(make_baseline, family, r["value"]), c)
 
-    ekey = _hash({"task": task, "nets": [training[v]["stage"] for v in training],
+    ekey = _hash({"task": task, "nets": [training[v].stage for v in training],
                   "baselines": {v: [x[0].args, x[1].name] for v, x in nets.items() if v not in training},
                   "eval": inputs["eval"],
                   "seeds": cfg.eval_seeds, "replay": _replay_key(cfg), "max_slots": cfg.max_slots,
                   "v": __version__})
     epath = out / "stages" / f"eval_{task}_{ekey}.json"
     if epath.exists():
-        evaluation = json.loads(epath.read_text())
+        stored = json.loads(epath.read_text())
+        variants = {v: VariantSummary.from_json(x, f"{epath.name}/variants/{v}") for v, x in stored["variants"].items()}
+        eval_wall_s = stored["wall_s"]
         log(f"[{task}] evaluation reused ({epath.name})")
     else:
         log(f"[{task}] evaluating on {', '.join(f.name for f in eval_files)} x {cfg.eval_seeds} channel seeds")
         t0 = time.perf_counter()
-        evaluation = _evaluate(eval_files, nets, cfg)
-        evaluation["wall_s"] = time.perf_counter() - t0
-        atomic_write(epath, lambda f: f.write(json.dumps(evaluation, indent=2, default=float) + "\n"), binary=False)
-    walls[f"evaluate {task}"] = evaluation["wall_s"]
+        variants = evaluate_policies(eval_files, nets, range(cfg.eval_seeds), cfg.replay, cfg.max_slots)
+        eval_wall_s = time.perf_counter() - t0
+        text = json.dumps({"variants": {v: x.to_json() for v, x in variants.items()}, "wall_s": eval_wall_s},
+                          indent=2, default=float) + "\n"
+        atomic_write(epath, lambda f: f.write(text), binary=False)
+    walls[f"evaluate {task}"] = eval_wall_s
     for family, per_c in tuned.items():
         if family == "wall_s":
             continue
         for c in cfg.constraints:
             vname = baseline_name(family, c)
-            if vname in evaluation["variants"]:
-                evaluation["variants"][vname]["tuned"] = {**per_c[c.name], "family": family,
-                                                          "parameter": FAMILIES[family].param}
-    evaluation["variants"].update(unmet)
+            if vname in variants:
+                variants[vname] = replace(variants[vname], tuned=TunedParameter(
+                    family=family, parameter=FAMILIES[family].param, **per_c[c.name]))
+    variants.update(unmet)
     tpath = out / "stages" / f"trace_{task}_{ekey}.npz"
     if not tpath.exists():
         _write_trace(tpath, eval_files[0], nets, cfg)
-    trace = {"file": f"stages/{tpath.name}", "episode": eval_files[0].name, "seed": TRACE_SEED}
-    extra = {}
+    pareto = test = study = None
     if cfg.pareto:
         # FS&PPDQN under every constraint: the sweep's own and the Pareto study's extra ones
         ppdqn = {v: x for v, x in nets.items() if v in training}
-        stages = [training[v]["stage"] for v in training]
+        stages = [training[v].stage for v in training]
         for c in pareto_constraints(cfg):
             net, stage, _ = trained(c)
             ppdqn[variant_name(c)] = (net, c)
             stages.append(stage.name)
         key = {"ekey": ekey, "study_seeds": cfg.study_seeds, "grid": {f: PARETO_GRID[f] for f in cfg.baselines},
                "ppdqn": stages}
-        extra["pareto"] = _cached(out, f"pareto_{task}", key, log, lambda: _pareto(eval_files, cfg, log, task, ppdqn))
+        pareto = _cached(out, f"pareto_{task}", key, log, ParetoStudy,
+                         lambda: _pareto(eval_files, cfg, log, task, ppdqn))
     if cfg.test_dataset is not None:
         test_files = [f for f in _all_episodes(cfg.test_dataset, task) if f.resolve() not in
                       {g.resolve() for g in train_files}]
         if not test_files:
             raise GscError(f"test dataset {cfg.test_dataset} has no episodes of {task} besides the training ones")
-        extra["test"] = _cached(out, f"test_{task}", {"ekey": ekey, "files": _files_digest(test_files)}, log,
-                                lambda: _test(test_files, nets, cfg, log, task))
+        test = _cached(out, f"test_{task}", {"ekey": ekey, "files": _files_digest(test_files)}, log, TestStudy,
+                       lambda: _test(test_files, nets, cfg, log, task))
     conds = study_conditions(cfg)
     if conds:
-        extra["study"] = _cached(out, f"study_{task}", {"ekey": ekey, "conds": [c[0] for c in conds],
-                                                        "study_seeds": cfg.study_seeds}, log,
-                                 lambda: _study(eval_files, nets, conds, cfg, log, task))
-    return {
-        **extra,
-        "trace": trace,
-        "logs": [str(f) for f in train_files + eval_files],
-        "variants": evaluation["variants"],
-        "train_episodes": [f.name for f in train_files],
-        "eval_episodes": [f.name for f in eval_files],
-        "disjoint_episodes": set(train_files).isdisjoint(eval_files),
-        "training": training,
-    }
+        study = _cached(out, f"study_{task}", {"ekey": ekey, "conds": [c[0] for c in conds],
+                                               "study_seeds": cfg.study_seeds}, log, ConditionStudy,
+                        lambda: _study(eval_files, nets, conds, cfg, log, task))
+    return TaskResult(
+        variants=variants, training=training,
+        trace=TraceRef(file=f"stages/{tpath.name}", episode=eval_files[0].name, seed=TRACE_SEED),
+        logs=[str(f) for f in train_files + eval_files],
+        train_episodes=[f.name for f in train_files], eval_episodes=[f.name for f in eval_files],
+        disjoint_episodes=set(train_files).isdisjoint(eval_files),
+        pareto=pareto, test=test, study=study,
+    )
 
 
 PARETO_GRID = {
@@ -391,41 +419,43 @@ PARETO_GRID = {
 """Parameter values the Pareto study traces for each family."""
 
 
-def _cached(out: Path, name: str, key_obj: dict, log, compute):
+def _cached(out: Path, name: str, key_obj: dict[str, Any], log: Log, record: type[R], compute: Callable[[], R]) -> R:
     """A study stage: reuse ``stages/<name>_<hash>.json`` or compute and write it atomically."""
     path = out / "stages" / f"{name}_{_hash({**key_obj, 'v': __version__})}.json"
     if path.exists():
         log(f"{name}: reused ({path.name})")
-        return json.loads(path.read_text())
+        return record.from_json(json.loads(path.read_text()), path.name)
     t0 = time.perf_counter()
     data = compute()
-    data["wall_s"] = time.perf_counter() - t0
-    atomic_write(path, lambda f: f.write(json.dumps(data, indent=2, default=float) + "\n"), binary=False)
+    data = replace(data, wall_s=time.perf_counter() - t0)
+    text = json.dumps(data.to_json(), indent=2, default=float) + "\n"
+    atomic_write(path, lambda f: f.write(text), binary=False)
     return data
 
 
-def _slim(summary: dict) -> dict:
-    return {k: v for k, v in summary.items() if k != "per_seed"}
+def _slim(summary: VariantSummary) -> VariantSummary:
+    return replace(summary, per_seed=None)
 
 
-def _pareto(eval_files, cfg: SweepConfig, log, task: str, ppdqn: dict | None = None) -> dict:
+def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str, ppdqn: Nets | None = None) -> ParetoStudy:
     """Load and error of every baseline family over its parameter grid and of FS&PPDQN under each of its
     constraints (``variant -> (net, constraint)``), on the held-out episodes."""
     ppdqn = ppdqn or {}
     log(f"[{task}] Pareto study: {', '.join(cfg.baselines) or 'no baselines'}, FS&PPDQN under "
         f"{len(ppdqn)} constraints x {cfg.study_seeds} seeds")
-    pols = {f"{fam}@{v:g}": (partial(make_baseline, fam, v), None) for fam in cfg.baselines for v in PARETO_GRID[fam]}
+    pols: dict[str, tuple[Any, Constraint | None]] = {
+        f"{fam}@{v:g}": (partial(make_baseline, fam, v), None) for fam in cfg.baselines for v in PARETO_GRID[fam]}
     pols.update(ppdqn)
     ev = evaluate_policies(eval_files, pols, range(cfg.study_seeds), cfg.replay, cfg.max_slots)
-    out = {fam: [] for fam in cfg.baselines}
+    families: dict[str, list[ParetoPoint]] = {fam: [] for fam in cfg.baselines}
     for name, s in ev.items():
         if "@" in name:
             fam, v = name.split("@")
-            out[fam].append({"value": float(v), **_slim(s)})
+            families[fam].append(ParetoPoint(float(v), _slim(s)))
     strict = CONSTRAINTS["strict"]
-    learned = sorted(({"variant": v, "scale": c.velocity_pct / strict.velocity_pct, **_slim(ev[v])}
-                      for v, (_, c) in ppdqn.items()), key=lambda p: p["scale"])
-    return {"families": out, "ppdqn": learned, "seeds": cfg.study_seeds, "episodes": [f.name for f in eval_files]}
+    learned = sorted((LearnedPoint(v, c.velocity_pct / strict.velocity_pct, _slim(ev[v])) for v, (_, c) in ppdqn.items()),
+                     key=lambda p: p.scale)
+    return ParetoStudy(families=families, ppdqn=learned, seeds=cfg.study_seeds, episodes=[f.name for f in eval_files])
 
 
 def _all_episodes(dataset: Path, task: str) -> list[Path]:
@@ -433,34 +463,30 @@ def _all_episodes(dataset: Path, task: str) -> list[Path]:
     return list(dict.fromkeys(train + held))
 
 
-def _test(files, nets: dict, cfg: SweepConfig, log, task: str) -> dict:
+def _test(files: Sequence[Path], nets: Nets, cfg: SweepConfig, log: Log, task: str) -> TestStudy:
     """Every policy on the test dataset's episodes x the evaluation seeds: summaries, and per episode the mean
     load reduction and increases and the share of runs within the constraint (no per-seed lists)."""
-    import numpy as np  # noqa: PLC0415
-
     log(f"[{task}] test: {len(files)} episodes x {cfg.eval_seeds} channel seeds")
     ev = evaluate_policies(files, nets, range(cfg.eval_seeds), cfg.replay, cfg.max_slots)
     out = {}
     for v, s in ev.items():
-        per_ep = {}
+        per_ep: dict[str, dict[str, float]] = {}
         for f in files:
-            recs = [x for x in s["per_seed"] if x["episode"] == f.name]
+            recs = [x for x in s.per_seed or () if x.episode == f.name]
             if not recs:
                 continue
             per_ep[f.name] = {m: float(np.mean([x[m] for x in recs])) for m in
                               ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct")}
-            if "constraint" in s:
-                c = Constraint(s["constraint"]["name"], s["constraint"]["angle_pct"], s["constraint"]["velocity_pct"])
+            if s.constraint is not None:
+                c = s.constraint
                 per_ep[f.name]["constraint_met_fraction"] = sum(constraint_met(x, c) for x in recs) / len(recs)
-        out[v] = {**_slim(s), "per_episode": per_ep}
-    return {"variants": out, "episodes": [f.name for f in files], "dataset": str(cfg.test_dataset),
-            "seeds": cfg.eval_seeds}
+        out[v] = replace(s, per_seed=None, per_episode=per_ep)
+    return TestStudy(variants=out, episodes=[f.name for f in files], dataset=str(cfg.test_dataset),
+                     seeds=cfg.eval_seeds)
 
 
 def study_conditions(cfg: SweepConfig) -> list[tuple[str, str, ReplayConfig]]:
     """(name, kind, replay config) of every condition the study evaluates the fixed policies under."""
-    from dataclasses import replace  # noqa: PLC0415
-
     base = cfg.replay
     out = []
     for d in cfg.distances:
@@ -479,22 +505,23 @@ def study_conditions(cfg: SweepConfig) -> list[tuple[str, str, ReplayConfig]]:
     return out
 
 
-def _study(eval_files, nets: dict, conds, cfg: SweepConfig, log, task: str) -> dict:
+def _study(eval_files: Sequence[Path], nets: Nets, conds: list[tuple[str, str, ReplayConfig]], cfg: SweepConfig,
+           log: Log, task: str) -> ConditionStudy:
     """Every policy, as trained or tuned under the sweep's own conditions, replayed under each condition."""
     rows = []
     for name, kind, rcfg in conds:
         log(f"[{task}] study: {name}")
         ev = evaluate_policies(eval_files[:1], nets, range(cfg.study_seeds), rcfg, cfg.max_slots)
-        rows.append({"condition": name, "kind": kind, "replay": rcfg.as_dict(),
-                     "variants": {v: _slim(s) for v, s in ev.items()}})
-    return {"conditions": rows, "episode": eval_files[0].name, "seeds": cfg.study_seeds}
+        rows.append(Condition(condition=name, kind=kind, replay=rcfg.as_dict(),
+                              variants={v: _slim(s) for v, s in ev.items()}))
+    return ConditionStudy(conditions=rows, episode=eval_files[0].name, seeds=cfg.study_seeds)
 
 
 def baseline_name(family: str, c: Constraint) -> str:
     return "fs_" + family + variant_name(c)[len("fs_ppdqn"):]
 
 
-def _tune_path(task: str, cfg: SweepConfig, out: Path, inputs: dict) -> Path:
+def _tune_path(task: str, cfg: SweepConfig, out: Path, inputs: dict[str, Any]) -> Path:
     cons = [{"name": c.name, "d": [c.angle_pct, c.velocity_pct]} for c in cfg.constraints]
     key = _hash({"task": task, "families": list(cfg.baselines), "constraints": cons, "inputs": inputs["train"],
                  "seeds": cfg.tune_seeds, "rounds": cfg.tune_rounds, "margin": cfg.tune_margin,
@@ -503,11 +530,11 @@ def _tune_path(task: str, cfg: SweepConfig, out: Path, inputs: dict) -> Path:
     return out / "stages" / f"tune_{task}_{key}.json"
 
 
-def _do_tune(task: str, cfg: SweepConfig, path: Path, train_files, log) -> None:
+def _do_tune(task: str, cfg: SweepConfig, path: Path, train_files: Sequence[Path], log: Log) -> None:
     """Tune every baseline family for every constraint on the training episodes and seeds; write ``path``."""
     trajs = [load_trajectory(f) for f in train_files]
     seeds = list(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + cfg.tune_seeds))
-    tuned = {}
+    tuned: dict[str, Any] = {}
     t0 = time.perf_counter()
     for family in cfg.baselines:
         tuned[family] = tune(family, trajs, cfg.constraints, seeds, cfg.replay, rounds=cfg.tune_rounds,
@@ -519,8 +546,10 @@ def _do_tune(task: str, cfg: SweepConfig, path: Path, train_files, log) -> None:
     atomic_write(path, lambda f: f.write(json.dumps(tuned, indent=2) + "\n"), binary=False)
 
 
-def _tune_stage(task, cfg: SweepConfig, out: Path, log, walls: dict, train_files, inputs) -> dict:
-    """The tuned parameters of every baseline family (reused when the stage is done)."""
+def _tune_stage(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str, float], train_files: Sequence[Path],
+                inputs: dict[str, Any]) -> dict[str, Any]:
+    """The tuned parameters of every baseline family (reused when the stage is done): the tune stage's JSON,
+    ``family -> constraint name -> {"value", "met_fraction", ...}`` and ``wall_s``."""
     path = _tune_path(task, cfg, out, inputs)
     if path.exists():
         log(f"[{task}] baseline tuning reused ({path.name})")
@@ -531,21 +560,12 @@ def _tune_stage(task, cfg: SweepConfig, out: Path, log, walls: dict, train_files
     return tuned
 
 
-def _evaluate(eval_files, nets: dict, cfg: SweepConfig) -> dict:
-    return {"variants": evaluate_policies(eval_files, nets, range(cfg.eval_seeds), cfg.replay, cfg.max_slots)}
-
-
 TRACE_SEED = 0
 """The evaluation channel seed whose per-slot traces the report plots (first held-out episode)."""
 
 
-def _write_trace(path: Path, eval_file: Path, nets: dict, cfg: SweepConfig) -> None:
+def _write_trace(path: Path, eval_file: Path, nets: Nets, cfg: SweepConfig) -> None:
     """Per-slot bytes, errors and phases of every variant on one held-out episode and seed, as ``.npz``."""
-    import numpy as np  # noqa: PLC0415
-
-    from gsc_replay.replay import replay  # noqa: PLC0415
-    from gsc_replay.study.training import make_policy  # noqa: PLC0415
-
     traj = load_trajectory(eval_file).head(cfg.max_slots)
     variants = ("wired", "wireless", "fs") + tuple(nets)
     r = replay(traj, variants, [TRACE_SEED], cfg.replay, trace=True,
@@ -557,40 +577,7 @@ def _write_trace(path: Path, eval_file: Path, nets: dict, cfg: SweepConfig) -> N
     if tr["log_phase"] is not None:
         arrays["log_phase"] = np.asarray(tr["log_phase"]).astype(str)
 
-    def write(f):
+    def write(f: Any) -> None:
         np.savez_compressed(f, **arrays)
 
     atomic_write(path, write)
-
-
-def tables(results: dict) -> tuple[str, list[list]]:
-    """Markdown (one table per task) and CSV rows of the comparison table, from a results store."""
-    from gsc_replay.study.report import breaches, label  # noqa: PLC0415
-    from gsc_replay.study.tables import COLUMNS  # noqa: PLC0415
-
-    cols = [c for c in COLUMNS if c[0] in METRICS]
-    header = ["task", "method"] + [c[1] for c in cols] + ["constraint met (%)"]
-    rows = [header]
-    md = []
-    for task, t in results["tasks"].items():
-        md.append(f"### {task}\n")
-        if "error" in t:
-            md.append(f"Not run: {t['error']}\n")
-            continue
-        md.append("| Method | " + " | ".join(c[1] for c in cols) + " | Constraint met (%) |")
-        md.append("|" + " --- |" * (len(cols) + 2))
-        for v, s in t["variants"].items():
-            cells = []
-            bad = breaches(s)
-            for key, _, fmt in cols:
-                val, ci = s.get(key), s.get(f"{key}_ci95")
-                cells.append("N/A" if val is None else (fmt.format(val) + (f" ± {fmt.format(ci)}" if ci else "")
-                                                        + (" ✗" if key in bad else "")))
-            met = f"{100 * s['constraint_met_fraction']:.0f}" if "constraint_met_fraction" in s else ""
-            if "not_met" in s:
-                met = f"not tuned: {s['not_met']}"
-            md.append(f"| {label(v)} | " + " | ".join(cells) + f" | {met} |")
-            rows.append([task, label(v)] + [s.get(k) for k, _, _ in cols]
-                        + [s.get("constraint_met_fraction", "") if "not_met" not in s else "not tuned"])
-        md.append("")
-    return "\n".join(md) + "\n", rows

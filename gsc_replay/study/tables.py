@@ -1,8 +1,21 @@
-"""Text tables in the layout of the paper's Table "Overall performance comparison"."""
+"""The one table renderer: the paper's Table "Overall performance comparison" as terminal text, Markdown, CSV
+and HTML, and the display names of the variants (:data:`LABELS`, :func:`label`).
+
+A table is built once (:class:`Table`: a header and rows of :class:`Cell`) and rendered by
+:func:`render_terminal`, :func:`render_markdown`, :func:`render_csv` or :func:`render_html`. This module formats;
+it reads and writes no files and computes no statistics.
+"""
 
 from __future__ import annotations
 
+import html
 import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from gsc_replay.policies.baselines import FAMILIES
+from gsc_replay.results import METRICS, ResultsStore, TaskResult, VariantSummary
 
 COLUMNS = (
     ("cumulative_load_bytes", "Cumulative load (B)", "{:.0f}"),
@@ -14,26 +27,198 @@ COLUMNS = (
     ("packets_sent", "Packets sent", "{:.0f}"),
     ("packets_delivered", "Delivered", "{:.0f}"),
 )
-LABELS = {"wired": "Wired", "wireless": "Wireless", "fs": "FS"}
+"""(metric, column title, format) of the comparison table, in the paper's order."""
+REPORT_COLUMNS = tuple(c for c in COLUMNS if c[0] not in ("packets_delivered",))
+"""The HTML report's columns (no delivered count)."""
+LABELS = {"wired": "Wired", "wireless": "Wireless", "fs": "FS", "fs_ppdqn_sc": "FS&PPDQN(SC)",
+          "fs_ppdqn_rc": "FS&PPDQN(RC)"}
+"""Display names of the fixed variants (the paper's); others are named by :func:`label`."""
+SUFFIXES = {"sc": "SC", "rc": "RC"}
+BREACH = " ✗"
+"""Appended to a cell whose mean breaks its variant's constraint."""
 
 
-def _cell(summary: dict, key: str, fmt: str) -> str:
-    if key not in summary or summary[key] is None or (isinstance(summary[key], float) and math.isnan(summary[key])):
+def esc(x: object) -> str:
+    """HTML-escaped text of ``x`` (quotes too)."""
+    return html.escape(str(x), quote=True)
+
+
+def label(v: str) -> str:
+    """Display name of a variant: ``fs_ppdqn_sc`` -> FS&PPDQN(SC), ``fs_periodic_rc`` -> FS&Periodic(RC)."""
+    if v in LABELS:
+        return LABELS[v]
+    names = {"ppdqn": "FS&PPDQN", **{k: f.label for k, f in FAMILIES.items()}}
+    for key, name in names.items():
+        prefix = f"fs_{key}_"
+        if v.startswith(prefix):
+            rest = v[len(prefix):]
+            return f"{name}({SUFFIXES.get(rest, rest)})"
+    return v
+
+
+def breaches(summary: VariantSummary) -> set[str]:
+    """Metrics of a variant's mean that break its constraint (angle/velocity increase above the allowed %)."""
+    c = summary.constraint
+    out: set[str] = set()
+    if c is None:
+        return out
+    if (summary.mean.get("angle_error_increase_pct") or 0) > c.angle_pct:
+        out.add("angle_error_increase_pct")
+    if (summary.mean.get("velocity_error_increase_pct") or 0) > c.velocity_pct:
+        out.add("velocity_error_increase_pct")
+    return out
+
+
+def _missing(x: float | None) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
+
+
+def metric_text(mean: float | None, ci: float | None, fmt: str) -> str:
+    """``mean ± ci`` in ``fmt``; ``N/A`` for no (or a NaN) mean; the mean alone for no, zero or NaN interval."""
+    if _missing(mean):
         return "N/A"
-    mean = fmt.format(summary[key])
-    ci = summary.get(f"{key}_ci95")
-    if ci is None or ci == 0 or math.isnan(ci):
-        return mean
-    return f"{mean} ± {fmt.format(ci)}"
+    text = fmt.format(mean)
+    return text if _missing(ci) or not ci else f"{text} ± {fmt.format(ci)}"
 
 
-def replay_table(variants: dict[str, dict]) -> str:
-    """One row per variant, each cell the mean over seeds ± the 95 % interval half-width."""
-    header = ["Method"] + [c[1] for c in COLUMNS]
-    rows = [[LABELS.get(v, v)] + [_cell(s, k, f) for k, _, f in COLUMNS] for v, s in variants.items()]
-    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
-    line = "  ".join(h.ljust(w) if i == 0 else h.rjust(w) for i, (h, w) in enumerate(zip(header, widths)))
-    out = [line, "-" * len(line)]
-    for r in rows:
-        out.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))))
+@dataclass(frozen=True)
+class Cell:
+    """One table cell."""
+
+    text: str
+    """What the cell shows (plain text)."""
+    value: Any = None
+    """What the CSV holds (the raw number; None: empty)."""
+    metric: str | None = None
+    """The metric the cell shows (HTML ``data-metric``)."""
+    breach: bool = False
+    """The mean breaks the variant's constraint (marked ✗, and in HTML class ``breach``)."""
+    html: str | None = None
+    """Pre-escaped HTML content, where it differs from the escaped ``text``."""
+
+
+@dataclass(frozen=True)
+class Row:
+    variant: str
+    """Variant key (HTML ``data-variant``); the first cell shows its label."""
+    cells: tuple[Cell, ...]
+
+
+@dataclass(frozen=True)
+class Table:
+    header: tuple[str, ...]
+    """Column titles, the first one naming the row labels."""
+    rows: tuple[Row, ...]
+
+
+def _shown(c: Cell) -> str:
+    return c.text + (BREACH if c.breach and c.text != "N/A" else "")
+
+
+def _line(cells: Sequence[str], widths: Sequence[int]) -> str:
+    return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+
+def render_terminal(t: Table) -> str:
+    """Aligned plain text: the label column left-aligned, numbers right-aligned, a rule under the header."""
+    rows = [[label(r.variant)] + [_shown(c) for c in r.cells] for r in t.rows]
+    widths = [max(len(r[i]) for r in [list(t.header)] + rows) for i in range(len(t.header))]
+    head = _line(t.header, widths)
+    return "\n".join([head, "-" * len(head)] + [_line(r, widths) for r in rows])
+
+
+def render_markdown(t: Table) -> str:
+    """A GitHub-flavoured Markdown table (no trailing newline)."""
+    out = ["| " + " | ".join(t.header) + " |", "|" + " --- |" * len(t.header)]
+    out.extend("| " + " | ".join([label(r.variant)] + [_shown(c) for c in r.cells]) + " |" for r in t.rows)
     return "\n".join(out)
+
+
+def render_csv(t: Table, header: Sequence[str], prefix: Sequence[Any] = ()) -> list[list[Any]]:
+    """CSV rows (header first) of the raw values: ``prefix`` (e.g. the task), the label, then every cell's value."""
+    return [list(header)] + [list(prefix) + [label(r.variant)] + [c.value for c in r.cells] for r in t.rows]
+
+
+def render_html(t: Table, table_id: str, caption: str, css_class: str = "results") -> str:
+    """An HTML table; every text escaped, breaking cells in class ``breach``."""
+    head = "".join(f"<th>{esc(h)}</th>" for h in t.header)
+    rows = []
+    for r in t.rows:
+        cells = []
+        for c in r.cells:
+            attrs = (f' data-metric="{esc(c.metric)}"' if c.metric else "") + (' class="breach"' if c.breach else "")
+            body = c.html if c.html is not None else esc(c.text) + (BREACH if c.breach else "")
+            cells.append(f"<td{attrs}>{body}</td>")
+        rows.append(f'<tr data-variant="{esc(r.variant)}"><td>{esc(label(r.variant))}</td>{"".join(cells)}</tr>')
+    return (f'<table class="{esc(css_class)}" id="{esc(table_id)}"><caption>{esc(caption)}</caption>\n'
+            f"<tr>{head}</tr>\n" + "\n".join(rows) + "\n</table>")
+
+
+# --- the comparison table ---------------------------------------------------------------------------------------
+
+def _metric_cells(s: VariantSummary, columns: Sequence[tuple[str, str, str]]) -> list[Cell]:
+    bad = breaches(s)
+    return [Cell(metric_text(s.mean.get(k), s.ci95.get(k), fmt), s.mean.get(k), k, k in bad) for k, _, fmt in columns]
+
+
+def _met_markdown(s: VariantSummary) -> Cell:
+    if s.not_met is not None:
+        return Cell(f"not tuned: {s.not_met}", "not tuned")
+    if s.constraint_met_fraction is not None:
+        return Cell(f"{100 * s.constraint_met_fraction:.0f}", s.constraint_met_fraction)
+    return Cell("", "")
+
+
+def _met_html(s: VariantSummary) -> Cell:
+    if s.not_met is not None:
+        met = f"not tuned: {esc(s.not_met)}"
+    elif s.constraint is not None:
+        frac = s.constraint_met_fraction if s.constraint_met_fraction is not None else math.nan
+        met = f"{100 * frac:.0f} % of {s.runs if s.runs is not None else '?'} ({esc(s.constraint.name)})"
+    else:
+        met = "—"
+    if s.tuned is not None and s.tuned.value is not None:
+        met += f"; {esc(s.tuned.parameter)} = {s.tuned.value:.4g}"
+    return Cell(met, s.constraint_met_fraction, "constraint_met_fraction", html=met)
+
+
+def comparison_table(variants: Mapping[str, VariantSummary], style: Literal["markdown", "html"]) -> Table:
+    """One row per variant: every metric's mean ± 95 % interval (✗ where it breaks the constraint), then the share
+    of runs within the constraint (Markdown/CSV: percent; HTML: with the run count, constraint and tuned value)."""
+    columns = COLUMNS if style == "markdown" else REPORT_COLUMNS
+    met = _met_markdown if style == "markdown" else _met_html
+    header = ("Method", *(c[1] for c in columns), "Constraint met (%)" if style == "markdown" else "Constraint met")
+    return Table(header, tuple(Row(v, (*_metric_cells(s, columns), met(s))) for v, s in variants.items()))
+
+
+def table_html(task: str, variants: Mapping[str, VariantSummary]) -> str:
+    """The report's comparison table of one task (golden-file tested)."""
+    return render_html(comparison_table(variants, "html"), f"table-{task}",
+                       "gsc-replay, held-out runs: mean ± 95 % interval")
+
+
+def store_tables(store: ResultsStore | Mapping[str, Any]) -> tuple[str, list[list[Any]]]:
+    """Markdown (one table per task) and CSV rows of the comparison table, from a results store."""
+    if not isinstance(store, ResultsStore):
+        store = ResultsStore.from_json(store)
+    cols = [c for c in COLUMNS if c[0] in METRICS]
+    csv_rows: list[list[Any]] = [["task", "method"] + [c[1] for c in cols] + ["constraint met (%)"]]
+    md = []
+    for task, t in store.tasks.items():
+        md.append(f"### {task}\n")
+        if not isinstance(t, TaskResult):
+            md.append(f"Not run: {t.error}\n")
+            continue
+        table = comparison_table(t.variants, "markdown")
+        md.append(render_markdown(table))
+        md.append("")
+        csv_rows.extend(render_csv(table, [], [task])[1:])
+    return "\n".join(md) + "\n", csv_rows
+
+
+def replay_table(variants: Mapping[str, Mapping[str, Any]]) -> str:
+    """The replay command's terminal table: one row per variant of a replay's summary (``replay()["variants"]``),
+    each cell the mean over seeds ± the 95 % interval half-width."""
+    rows = tuple(Row(v, tuple(Cell(metric_text(s.get(k), s.get(f"{k}_ci95"), fmt), s.get(k), k) for k, _, fmt in COLUMNS))
+                 for v, s in variants.items())
+    return render_terminal(Table(("Method", *(c[1] for c in COLUMNS)), rows))

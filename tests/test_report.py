@@ -15,7 +15,13 @@ import pytest
 from click.testing import CliRunner
 
 from gsc_replay.cli import main
-from gsc_replay.results import FailedTask, ResultsStore, TaskResult, TraceRef, VariantSummary
+from gsc_replay.results import (
+    FailedTask,
+    ResultsStore,
+    TaskResult,
+    TraceRef,
+    VariantSummary,
+)
 from gsc_replay.study.report import write_report
 from gsc_replay.study.tables import breaches, store_tables, table_html
 from tests.conftest import DEFAULT_DATASET

@@ -30,8 +30,8 @@ GOLDEN = Path(__file__).parent / "golden" / "sweep_ci_results.json"
 
 
 def _summary(**kw: object) -> VariantSummary:
-    base = dict(mean={"cumulative_load_bytes": 100.0, "load_reduction_pct": 50.0, "angle_error_increase_pct": 0.001},
-                ci95={"cumulative_load_bytes": 2.5, "load_reduction_pct": 0.0})
+    base = {"mean": {"cumulative_load_bytes": 100.0, "load_reduction_pct": 50.0, "angle_error_increase_pct": 0.001},
+            "ci95": {"cumulative_load_bytes": 2.5, "load_reduction_pct": 0.0}}
     return VariantSummary(**{**base, **kw})  # type: ignore[arg-type]
 
 

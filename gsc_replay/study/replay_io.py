@@ -66,7 +66,7 @@ def trace_frame(result: Mapping[str, Any], traj: Trajectory) -> pd.DataFrame:
 
 def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: Sequence[int], cfg: ReplayConfig,
                        joint_topic: str | None, json_out: str | Path | None, trace_out: str | Path | None,
-                       progress: Callable[..., Any] | None = None, policies: Mapping[str, Any] | None = None) -> str:
+                       progress: Callable[..., Any] | None = None, policies: dict[str, Any] | None = None) -> str:
     """Everything ``gsc-replay replay`` does; returns the text it prints."""
     traj = load_trajectory(log, TopicMap(joints=joint_topic))
     notes = []

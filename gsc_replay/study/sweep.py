@@ -65,7 +65,14 @@ from gsc_replay.results import (
     constraint_to_json,
 )
 from gsc_replay.study.tables import store_tables
-from gsc_replay.study.training import TRAIN_SEED_BASE, evaluate_policies, make_policy, split_episodes, train_and_save
+from gsc_replay.study.training import (
+    TRAIN_SEED_BASE,
+    evaluate_policies,
+    final_lambdas,
+    make_policy,
+    split_episodes,
+    train_and_save,
+)
 
 __all__ = ["RESULTS_VERSION", "SweepConfig", "run_sweep", "run_sweep_store", "tables"]
 
@@ -245,7 +252,7 @@ def _do_train(task: str, c: Constraint, cfg: SweepConfig, stage: Path, train_fil
         return {"task": task, "constraint": c.name, "config": cfg.ppdqn.as_dict()}
 
     res, wall = train_and_save(trajs, c, cfg.ppdqn, cfg.replay, stage, sidecar, show)
-    info = {"wall_s": wall, "final_lambdas": [float(x) for x in res.lambdas],
+    info = {"wall_s": wall, "final_lambdas": final_lambdas(res),
             "train_episodes": [f.name for f in train_files], "selection": res.selection}
     atomic_write(stage / "train.json", lambda f: f.write(json.dumps(info, indent=2) + "\n"), binary=False)
     log(f"[{task}] {c.name}: trained in {wall:.0f} s")
@@ -409,7 +416,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
     )
 
 
-PARETO_GRID = {
+PARETO_GRID: dict[str, list[float]] = {
     "periodic": [1, 2, 4, 8, 12, 16, 20, 24],
     "delta": [1e-4, 3e-4, 1e-3, 2e-3, 4e-3, 8e-3, 1.6e-2, 3.2e-2],
     "weber": [0.01, 0.03, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2],

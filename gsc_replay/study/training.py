@@ -20,10 +20,23 @@ from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write
 from gsc_replay.logs.dataset import load_manifest
 from gsc_replay.logs.trajectory import load_trajectory
-from gsc_replay.policies.ppdqn import DQNPolicy, PPDQNConfig, TrainResult, save_checkpoint, train
+from gsc_replay.policies.ppdqn import (
+    DQNPolicy,
+    PPDQNConfig,
+    TrainResult,
+    save_checkpoint,
+    train,
+)
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import ReplayConfig, replay
-from gsc_replay.results import METRICS, Constraint, RunRecord, VariantSummary, constraint_met, constraint_to_json
+from gsc_replay.results import (
+    METRICS,
+    Constraint,
+    RunRecord,
+    VariantSummary,
+    constraint_met,
+    constraint_to_json,
+)
 from gsc_replay.sim.metrics import mean_ci95
 
 TRAIN_SEED_BASE = 10_000
@@ -88,6 +101,11 @@ def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, 
     return out
 
 
+def final_lambdas(res: TrainResult) -> list[float]:
+    """The Lagrange multipliers at the end of training, as JSON numbers."""
+    return [float(x) for x in (res.lambdas if res.lambdas is not None else ())]
+
+
 def train_and_save(trajs: Sequence[Any], constraint: Constraint, cfg: PPDQNConfig, replay_cfg: ReplayConfig,
                    out: Path, sidecar: Callable[[TrainResult], dict[str, Any]],
                    progress: Callable[[dict], None] | None = None) -> tuple[TrainResult, float]:
@@ -132,7 +150,7 @@ def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: 
             "replay_config": replay_cfg.as_dict(),
             "train_episodes": [f.name for f in train_files],
             "train_channel_seeds": f"{TRAIN_SEED_BASE}..{TRAIN_SEED_BASE + cfg.episodes * cfg.parallel - 1}",
-            "final_lambdas": [float(x) for x in res.lambdas],
+            "final_lambdas": final_lambdas(res),
             "selection": res.selection,
             **provenance(),
         }

@@ -7,13 +7,16 @@ and a killed run resumes at the first unfinished stage):
 - ``stages/train_<task>_<constraint>_<hash>/``: the policy (``policy.pt`` +
   sidecar), ``curves.json``, ``train.json`` (wall time, lambdas);
 - ``stages/eval_<task>_<hash>.json``: the held-out replay of every variant;
-- ``results.json`` (format version 1): config, seeds, versions, git revision,
-  per task and variant the metrics (means, 95 % intervals, per seed) and the
-  share of evaluation runs that meet each learned variant's constraint;
-- ``results.md`` and ``results.csv``: the paper's comparison table per task.
+- ``results.json`` (format version 1, a :class:`~gsc_replay.results.ResultsStore`):
+  config, seeds, versions, git revision, per task and variant the metrics
+  (means, 95 % intervals, per seed) and the share of evaluation runs that meet
+  each learned variant's constraint;
+- ``results.md`` and ``results.csv``: the paper's comparison table per task
+  (rendered by :mod:`gsc_replay.study.tables`).
 
-``results.json`` is what the report reads; the sweep never reads it back for
-computing.
+Every stage holds typed records (:mod:`gsc_replay.results`) and writes their
+``to_json()``; a reused stage is read back with ``from_json()``. ``results.json``
+is what the report reads; the sweep never reads it back for computing.
 """
 
 from __future__ import annotations

@@ -291,13 +291,16 @@ def bench_baselines(repeats: int, seeds: int = 20) -> dict:
     from gsc_replay.replay import replay
     from gsc_replay.logs.trajectory import load_trajectory
 
-    from gsc_replay.replay import TemporalPolicy
+    from gsc_replay.env import SenderView, TemporalPolicy
 
     class SendAll(TemporalPolicy):
         """The reference: a policy that decides nothing (FS's message always goes), same rows and loop."""
 
-        def decide(self, obs, has_message):
-            return np.ones(len(obs), dtype=bool)
+        def reset(self, view: SenderView, rows: np.ndarray) -> None:
+            pass
+
+        def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+            return np.ones(len(rows), dtype=bool)
 
     tr = load_trajectory(DATASET / "pick_place_seed0.mcap")
     base, _ = _median_time(lambda: replay(tr, ("fs", "p"), range(seeds), policies={"p": SendAll()}), repeats)

@@ -2,81 +2,115 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from gsc_replay.policies import baselines as B
 from gsc_replay.cli import main
+from gsc_replay.env import ReplayConfig, ReplayEnv, RowSpec, SenderView
 from gsc_replay.errors import ConfigError
-from gsc_replay.results import CONSTRAINTS, Constraint
-from gsc_replay.replay import ReplayConfig, replay
 from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.policies import baselines as B
+from gsc_replay.replay import replay
+from gsc_replay.results import CONSTRAINTS, Constraint
+from gsc_replay.sim import features as F
 from tests.conftest import REPO
 
 LOG = REPO / "datasets" / "default" / "pick_place_seed3.mcap"
 
 
-def engine(t, q, dq, delivered_q, delivered_dq, predicted=None, since=None):
-    return SimpleNamespace(t=t, traj=SimpleNamespace(q=q, dq=dq), delivered_q=np.asarray(delivered_q, float),
-                           delivered_dq=np.asarray(delivered_dq, float),
-                           predicted_errors=lambda t_, rows: None if predicted is None else (
-                               predicted[0][rows], predicted[1][rows]), since_delivery=since)
+def _env(log, n_rows: int) -> tuple[ReplayEnv, SenderView]:
+    """A real environment of ``n_rows`` gated FS rows under channel seed 0."""
+    env = ReplayEnv(log, [RowSpec(f"r{k}", 0, 0, "fs", gated=True) for k in range(n_rows)], [0], ReplayConfig())
+    return env, env.reset()
 
 
-def test_periodic_by_hand():
+def _drive(env, patterns, slots: int) -> list:
+    """Step ``slots`` slots; row k sends when ``patterns[k](t)``. Returns the step results."""
+    return [env.step(np.array([p(t) for p in patterns])) for t in range(slots)]
+
+
+def _last_q_delivery(hist, k: int) -> int | None:
+    """The last slot whose packet carried angles to row k's twin and was ACK'd, by hand from the step results."""
+    got = [r.t for r in hist if r.acked[k] and r.features[k] & F.FEAT_Q]
+    return got[-1] if got else None
+
+
+ALWAYS, NEVER = (lambda t: True), (lambda t: False)
+T = 300  # the slot decided by hand (the arm is moving: pick_place_seed3)
+ROWS = np.arange(3)
+
+
+def test_periodic_by_hand(short_log):
+    env, view = _env(short_log, 2)
     p = B.make_policy("periodic", 3)
+    p.reset(view, np.arange(2))
     sends = []
     for t in range(7):
-        p.bind(engine(t, None, None, np.zeros((2, 7)), np.zeros((2, 7))), np.array([0, 1]))
-        sends.append(p.decide(np.zeros((2, 16)), np.ones(2, bool)).tolist())
+        sends.append(p.decide(view, np.arange(2)).tolist())
+        env.step(np.array(sends[-1]))
     assert sends == [[True, True], [False, False], [False, False], [True, True], [False, False], [False, False],
                      [True, True]]
 
 
-def test_send_on_delta_by_hand():
-    q = np.zeros((1, 7))
-    q[0, 3] = 0.010
-    last = np.zeros((3, 7))
-    last[1, 3] = 0.0095  # moved 0.0005 since its last delivery
-    last[2, 3] = -0.01   # moved 0.02
-    p = B.make_policy("delta", 0.005)
-    p.bind(engine(0, q, np.zeros((1, 7)), last, np.zeros((3, 7))), np.arange(3))
-    assert p.decide(np.zeros((3, 16)), np.ones(3, bool)).tolist() == [True, False, True]
+def test_send_on_delta_by_hand(short_log):
+    env, view = _env(short_log, 3)
+    hist = _drive(env, [ALWAYS, NEVER, lambda t: t == 0], T)
+    # by hand: the angles each twin last got (slot 0's if none), and how far the arm has moved since
+    last = [_last_q_delivery(hist, k) for k in ROWS]
+    moved = np.array([np.abs(short_log.q[T] - short_log.q[0 if s is None else s]).max() for s in last])
+    assert last[0] == T - 1 and moved[0] < moved[1] / 10
+    delta = float(np.sqrt(moved[0] * moved[1]))
+    assert B.make_policy("delta", delta).decide(view, ROWS).tolist() == (moved > delta).tolist() == [False, True, True]
+    # and one row at a time, in any order
+    assert B.make_policy("delta", delta).decide(view, np.array([1])).tolist() == [True]
 
 
-def test_weber_by_hand():
-    dq = np.zeros((1, 7))
-    dq[0, :2] = [0.30, 0.40]  # |dq| = 0.5
-    last = np.zeros((2, 7))
-    last[0, :2] = [0.30, 0.38]  # change 0.02 < 0.1 * 0.484 + 1e-3
-    last[1, :2] = [0.10, 0.10]  # change 0.36 > 0.1 * 0.141 + 1e-3
-    p = B.make_policy("weber", 0.1)
-    p.bind(engine(0, np.zeros((1, 7)), dq, np.zeros((2, 7)), last), np.arange(2))
-    assert p.decide(np.zeros((2, 16)), np.ones(2, bool)).tolist() == [False, True]
+def test_weber_by_hand(short_log):
+    env, view = _env(short_log, 3)
+    hist = _drive(env, [ALWAYS, NEVER, lambda t: t == 0], T)
+    last = [_last_q_delivery(hist, k) for k in ROWS]
+    ref = np.array([short_log.dq[0 if s is None else s] for s in last])  # the velocity when those angles went out
+    change = np.linalg.norm(short_log.dq[T] - ref, axis=1)
+    k = 0.5
+    expected = change > k * np.linalg.norm(ref, axis=1) + B.WEBER_FLOOR
+    assert B.make_policy("weber", k).decide(view, ROWS).tolist() == expected.tolist()
+    assert expected[0] != expected[1]  # the row that sends in every slot stays quiet, the silent one does not
 
 
-def test_shadow_by_hand():
-    # predicted errors in units of the strict allowed increases (2e-5 angle, 5e-5 velocity)
-    pred = (np.array([1e-5, 5e-5, 1e-6]), np.array([1e-5, 1e-5, 2e-4]))
-    p = B.make_policy("shadow", 1.5)
-    p.bind(engine(0, None, None, np.zeros((3, 7)), np.zeros((3, 7)), pred), np.arange(3))
-    # row 0: max(0.5, 0.2) < 1.5; row 1: 2.5 > 1.5; row 2: 4 > 1.5
-    assert p.decide(np.zeros((3, 16)), np.ones(3, bool)).tolist() == [False, True, True]
+def test_shadow_by_hand(short_log):
+    env, view = _env(short_log, 3)
+    _drive(env, [ALWAYS, NEVER, lambda t: t % 5 == 0], T)
+    pred = view.predicted_errors(ROWS)
+    quiet = env.step(np.zeros(3, bool))  # nothing arrives in slot T: the twins do what the sender predicted
+    assert np.allclose(pred[0], quiet.e_q, rtol=1e-2) and np.allclose(pred[1], quiet.e_dq, rtol=1e-2)
+    units = np.maximum(quiet.e_q / 2e-5, quiet.e_dq / 5e-5)  # strict units (0.002 %, 0.005 %)
+    theta = float(np.sqrt(units[0] * units[2]))
+    env, view = _env(short_log, 3)  # again, to decide slot T
+    _drive(env, [ALWAYS, NEVER, lambda t: t % 5 == 0], T)
+    assert B.make_policy("shadow", theta).decide(view, ROWS).tolist() == (units > theta).tolist() == [False, True, True]
 
 
-def test_petc_by_hand():
-    # k = 4: due once 4 slots have passed since the last ACK'd delivery (since_delivery counts the slots
-    # after it, so 3 or more); sent only if a predicted error exceeds PETC_IDLE (0.1) strict units
-    since = np.array([2.0, 3.0, 3.0, 9.0, 3.0])
-    pred = (np.array([1e-5, 1e-5, 1e-6, 1e-6, 1e-6]), np.array([0.0, 0.0, 1e-6, 6e-6, 4e-6]))
-    p = B.make_policy("petc", 4)
-    p.bind(engine(0, None, None, np.zeros((5, 7)), np.zeros((5, 7)), pred, since), np.arange(5))
-    # row 0: not due; row 1: due, angle 0.5 units; row 2: due, 0.05 and 0.02 units (idle); row 3: due,
-    # velocity 0.12 units; row 4: due, max(0.05, 0.08) below 0.1 (idle)
-    assert p.decide(np.zeros((5, 16)), np.ones(5, bool)).tolist() == [False, True, False, True, False]
+def test_petc_by_hand(short_log, monkeypatch):
+    # k = 4: due once 4 slots have passed since the last ACK'd delivery (since_delivery counts the slots after
+    # it, so 3 or more); then sent only if the twin's predicted error exceeds PETC_IDLE (0.1) strict units
+    pats = [ALWAYS, NEVER, lambda t: t < T - 3, lambda t: t < T - 2]
+    env, view = _env(short_log, 4)
+    hist = _drive(env, pats, T)
+    since = np.array([next((T - 1 - r.t for r in reversed(hist) if r.acked[k]), T) for k in range(4)])
+    assert since.tolist() == [0, T, 3, 2]
+    quiet = env.step(np.zeros(4, bool))
+    units = np.maximum(quiet.e_q / 2e-5, quiet.e_dq / 5e-5)
+    env, view = _env(short_log, 4)
+    _drive(env, pats, T)
+    rows = np.arange(4)
+    # row 0: not due; rows 1 and 2: due, and off by more than 0.1 units; row 3: not due
+    expected = (since >= 3) & (units > B.PETC_IDLE)
+    assert B.make_policy("petc", 4).decide(view, rows).tolist() == expected.tolist() == [False, True, True, False]
+    # an idle bound between rows 2 and 1: row 2 is due but its twin close enough (idle)
+    assert units[2] < units[1] / 10
+    monkeypatch.setattr(B, "PETC_IDLE", float(np.sqrt(units[1] * units[2])))
+    assert B.make_policy("petc", 4).decide(view, rows).tolist() == [False, True, False, False]
 
 
 def test_bad_parameters():
@@ -176,14 +210,13 @@ def test_header_bytes_make_temporal_selection_matter_more(short_log):
         ReplayConfig(header_bytes=-1)
 
 
-class _Pairs(B._Bound):
+class _Pairs(B._Baseline):
     """Two sends ``gap`` slots apart in every 8 slots (a probe of the twin's estimate, not a policy on offer)."""
 
     gap = 1
 
-    def decide(self, obs, has_message):
-        t = self.eng.t
-        return np.full(len(obs), t % 8 in (0, self.gap))
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+        return np.full(len(rows), view.t % 8 in (0, self.gap))
 
 
 def test_deliveries_one_slot_apart_spoil_the_velocity_estimate():

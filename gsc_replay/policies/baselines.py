@@ -1,9 +1,9 @@
 """Non-learning temporal-selection policies that gate FS's messages, and their automatic tuning.
 
-Each policy has one parameter and plugs into the replay engine next to PPDQN
-(:class:`gsc_replay.replay.TemporalPolicy`); it sees only what the sender
-knows: the robot's own state, the ACKs of its earlier packets and so what the
-twin has been given.
+Each policy has one parameter and plugs into the environment next to PPDQN
+(a :class:`gsc_replay.env.TemporalPolicy`); it sees only a
+:class:`gsc_replay.env.SenderView`: the robot's own state, the ACKs of its
+earlier packets and so what the twin has been given.
 
 - ``periodic`` (k, slots): send in every k-th slot.
 - ``delta`` (send-on-delta, level crossing, as in haptic deadband coding;
@@ -37,13 +37,16 @@ its docstring.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from gsc_replay.env import ReplayConfig, SenderView, TemporalPolicy
 from gsc_replay.errors import ConfigError
+from gsc_replay.logs.trajectory import Trajectory
+from gsc_replay.replay import replay
 from gsc_replay.results import Constraint, constraint_met
-from gsc_replay.replay import TemporalPolicy
 
 SHADOW_UNITS = (2e-5, 5e-5)
 """The shadow trigger's error units: the strict constraint's allowed increases (0.002 %, 0.005 %)."""
@@ -92,69 +95,65 @@ def in_strict_units(e_q: np.ndarray, e_dq: np.ndarray) -> np.ndarray:
     return np.maximum(e_q / SHADOW_UNITS[0], e_dq / SHADOW_UNITS[1])
 
 
-class _Bound(TemporalPolicy):
-    """A policy that reads the engine (robot state at slot t, ACK'd deliveries, the twin it feeds)."""
+class _Baseline(TemporalPolicy):
+    """A one-parameter policy; it keeps no state of its own (all it needs is in the view)."""
+
+    name = "baseline"
 
     def __init__(self, value: float):
         self.value = float(value)
-        self.eng = None
-        self.rows = None
 
-    def bind(self, engine, rows: np.ndarray) -> None:
-        self.eng, self.rows = engine, np.asarray(rows)
-
-    def reset(self, n_rows: int) -> None:
+    def reset(self, view: SenderView, rows: np.ndarray) -> None:
         pass
 
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
 
-class Periodic(_Bound):
+
+class Periodic(_Baseline):
     name = "periodic"
 
-    def decide(self, obs, has_message):
-        return np.full(len(obs), self.eng.t % int(self.value) == 0)
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+        return np.full(len(rows), view.t % int(self.value) == 0)
 
 
-class SendOnDelta(_Bound):
+class SendOnDelta(_Baseline):
     name = "delta"
 
-    def decide(self, obs, has_message):
-        eng, t = self.eng, self.eng.t
-        moved = np.abs(eng.traj.q[t][None, :] - eng.delivered_q[self.rows]).max(axis=1)
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+        moved = np.abs(view.q[None, :] - view.delivered_q[rows]).max(axis=1)
         return moved > self.value
 
 
-class Weber(_Bound):
+class Weber(_Baseline):
     name = "weber"
 
-    def decide(self, obs, has_message):
-        eng, t = self.eng, self.eng.t
-        ref = eng.delivered_dq[self.rows]
-        change = np.linalg.norm(eng.traj.dq[t][None, :] - ref, axis=1)
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+        ref = view.delivered_dq[rows]
+        change = np.linalg.norm(view.dq[None, :] - ref, axis=1)
         return change > self.value * np.linalg.norm(ref, axis=1) + WEBER_FLOOR
 
 
-class ShadowTwin(_Bound):
+class ShadowTwin(_Baseline):
     name = "shadow"
 
-    def decide(self, obs, has_message):
-        eng, t = self.eng, self.eng.t
-        return in_strict_units(*eng.predicted_errors(t, self.rows)) > self.value
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+        return in_strict_units(*view.predicted_errors(rows)) > self.value
 
 
-class PeriodicEventTriggered(_Bound):
+class PeriodicEventTriggered(_Baseline):
     name = "petc"
 
-    def decide(self, obs, has_message):
-        eng, t = self.eng, self.eng.t
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
         # since_delivery counts the slots after the last ACK'd delivery before this one: k - 1 means k slots
-        due = eng.since_delivery[self.rows] >= int(self.value) - 1
-        send = np.zeros(len(self.rows), dtype=bool)
+        due = view.since_delivery[rows] >= int(self.value) - 1
+        send = np.zeros(len(rows), dtype=bool)
         if due.any():  # the prediction only for the rows whose send is due
-            send[due] = in_strict_units(*eng.predicted_errors(t, self.rows[due])) > PETC_IDLE
+            send[due] = in_strict_units(*view.predicted_errors(rows[due])) > PETC_IDLE
         return send
 
 
-CLASSES = {"periodic": Periodic, "delta": SendOnDelta, "weber": Weber, "shadow": ShadowTwin,
+CLASSES: dict[str, type[_Baseline]] = {"periodic": Periodic, "delta": SendOnDelta, "weber": Weber, "shadow": ShadowTwin,
            "petc": PeriodicEventTriggered}
 
 
@@ -184,8 +183,9 @@ def candidates(fam: Family, lo: float, hi: float, n: int) -> list[float]:
     return [float(v) for v in np.geomspace(lo, hi, n)]
 
 
-def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, per_round: int = 8,
-         max_slots: int | None = None, margin: float = 1.0) -> dict:
+def tune(family: str, trajs: Sequence[Trajectory], constraints: Sequence[Constraint], seeds: Sequence[int],
+         replay_cfg: ReplayConfig, rounds: int = 3, per_round: int = 8, max_slots: int | None = None,
+         margin: float = 1.0) -> dict:
     """The largest parameter of ``family`` that meets each constraint on every training run.
 
     ``margin`` < 1 asks the training runs to stay within that share of the allowed increase, leaving
@@ -203,16 +203,14 @@ def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, pe
         "training_load_reduction_pct", "evaluated": number of values tried}``;
         ``value`` None says no candidate met the constraint (down to the family's smallest value).
     """
-    from gsc_replay.replay import replay  # noqa: PLC0415
-
     fam = FAMILIES[family]
     brackets = {c.name: (fam.lo, fam.hi) for c in constraints}
-    best = {c.name: None for c in constraints}
+    best: dict[str, float | None] = {c.name: None for c in constraints}
     seen: dict[float, list[dict]] = {}
     for _ in range(rounds):
         vals = sorted({v for lo, hi in brackets.values() for v in candidates(fam, lo, hi, per_round)} - set(seen))
         if vals:
-            pols = {f"{family}@{v:.6g}": make_policy(family, v) for v in vals}
+            pols: dict[str, TemporalPolicy] = {f"{family}@{v:.6g}": make_policy(family, v) for v in vals}
             names = dict(zip(pols, vals))
             for traj in trajs:
                 r = replay(traj.head(max_slots), ("wireless",) + tuple(pols), list(seeds), replay_cfg, policies=pols)
@@ -227,15 +225,16 @@ def tune(family: str, trajs, constraints, seeds, replay_cfg, rounds: int = 3, pe
                 brackets[c.name] = (fam.lo, min(grid))
                 continue
             b = max(ok)
-            best[c.name] = b if best[c.name] is None else max(best[c.name], b)
+            prev = best[c.name]
+            best[c.name] = b if prev is None else max(prev, b)
             above = [v for v in grid if v > b]
             brackets[c.name] = (b, above[0] if above else b)
     out = {}
     for c in constraints:
-        b = best[c.name]
-        runs = seen.get(b, []) if b is not None else []
+        kept = best[c.name]
+        runs = seen.get(kept, []) if kept is not None else []
         out[c.name] = {
-            "value": b,
+            "value": kept,
             "met_fraction": float(np.mean([constraint_met(x, c) for x in runs])) if runs else 0.0,
             "training_load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs])) if runs else None,
             "evaluated": len(seen),

@@ -34,14 +34,25 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
 
 from __future__ import annotations
 
+import copy
+import io
 import json
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from gsc_replay.env import ReplayConfig, ReplayEnv, RowSpec, SenderView, TemporalPolicy
 from gsc_replay.errors import ConfigError, GscError
+from gsc_replay.fsutil import atomic_write
+from gsc_replay.logs.trajectory import Trajectory
+from gsc_replay.replay import replay
 from gsc_replay.results import Constraint
+
+# torch is an optional, heavy dependency (the ``learn`` extra): it is imported inside the functions that
+# need it, so that importing this module (for the config, checkpoints' metadata, the CLI) does not load it.
 
 STATE_LAYOUTS = {
     "paper": "q_norm[7],dq_norm[7],delta_c_prev[1]",
@@ -274,7 +285,7 @@ class ReplayMemory:
 
 
 def make_network(cfg: PPDQNConfig):
-    import torch  # noqa: PLC0415
+    import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
 
     layers, width = [], STATE_DIMS[cfg.state]
     for h in cfg.hidden:
@@ -286,35 +297,39 @@ def make_network(cfg: PPDQNConfig):
 
 def td_targets(r, s2, gamma: float, target_net):
     """r + gamma max_a Q_target(s', a) (the cost is already in r), for a batch."""
-    import torch  # noqa: PLC0415
+    import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
 
     with torch.no_grad():
         return r + gamma * target_net(s2).max(dim=1).values
 
 
-class DQNPolicy:
-    """The greedy policy of a trained network, as a temporal policy of the replay engine."""
+class DQNPolicy(TemporalPolicy):
+    """The policy of a network (greedy, or epsilon-greedy for training), as a temporal policy of the env.
+
+    ``decide`` reads the view's state (Sec. IV-B: ``observation`` columns 0-14, and 15 with the staleness
+    layout) and keeps it and the action taken in ``last_obs`` and ``last_action`` for the replay memory.
+    """
 
     name = "ppdqn"
 
-    def __init__(self, net, epsilon: float = 0.0, rng: np.random.Generator | None = None, state: str | None = None):
-        import torch  # noqa: PLC0415
+    def __init__(self, net: Any, epsilon: float = 0.0, rng: np.random.Generator | None = None,
+                 state: str | None = None):
+        import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
 
-        self.torch = torch
         self.net = net
         # The network's input width tells its state layout (15: paper, 16: staleness).
         self.dim = STATE_DIMS[state] if state is not None else int(net[0].in_features)
         self.epsilon = epsilon
         self.rng = rng or np.random.default_rng(0)
-        self.last_obs = None
-        self.last_action = None
+        self.last_obs: np.ndarray | None = None
+        self.last_action: np.ndarray | None = None
         # NumPy views of the weights (they share memory with the parameters, so they follow every optimiser
         # step): a forward pass of a few rows costs ~10 us instead of torch's ~60 us of call overhead.
         self._layers = [(m.weight.detach().numpy(), m.bias.detach().numpy())
                         for m in net if isinstance(m, torch.nn.Linear)]
 
-    def reset(self, n_rows: int) -> None:
-        pass
+    def reset(self, view: SenderView, rows: np.ndarray) -> None:
+        self.last_obs = self.last_action = None
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs[:, :self.dim], dtype=np.float32)
@@ -324,11 +339,13 @@ class DQNPolicy:
                 x = np.maximum(x, 0.0)
         return x
 
-    def decide(self, obs: np.ndarray, has_message: np.ndarray) -> np.ndarray:
-        obs = obs[:, :self.dim]
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+        obs = view.observation(rows)[:, :self.dim]
         q = self.q_values(obs)
         action = q.argmax(axis=1)
         if self.epsilon > 0:
+            # exploration: one uniform draw per row, then one random action per row (this draw order is
+            # part of a training run's seed)
             explore = self.rng.random(len(action)) < self.epsilon
             action = np.where(explore, self.rng.integers(0, 2, len(action)), action)
         self.last_obs, self.last_action = obs, action
@@ -337,31 +354,30 @@ class DQNPolicy:
 
 @dataclass
 class TrainResult:
-    net: object
+    net: Any
     curves: list[dict] = field(default_factory=list)
     lambdas: np.ndarray | None = None
     selection: dict | None = None
     """With ``select = 'best_feasible'``: the snapshots tried on the selection runs and which was kept."""
 
 
-def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), replay_cfg=None,
-          channel_seeds=None, progress=None) -> TrainResult:
+def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(),
+          replay_cfg: ReplayConfig | None = None, channel_seeds: Iterable[int] | None = None,
+          progress: Callable[[dict], object] | None = None) -> TrainResult:
     """Train a PPDQN policy on training episodes under training channel seeds.
 
     Args:
         trajs: training trajectories (cycled through, one per episode).
         constraint: the allowed error increase over Wireless.
         cfg: hyperparameters.
-        replay_cfg: channel, FS and twin settings (:class:`gsc_replay.replay.ReplayConfig`).
+        replay_cfg: channel, FS and twin settings (:class:`gsc_replay.env.ReplayConfig`).
         channel_seeds: iterator of channel seeds for training (must not overlap evaluation seeds).
         progress: called with each episode's curve record.
 
     Returns:
         The trained network and per-episode curves (lambda1, lambda2, cumulative load, average errors, return).
     """
-    import torch  # noqa: PLC0415
-
-    from gsc_replay.replay import ReplayConfig, ReplayEngine, RowSpec  # noqa: PLC0415
+    import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
 
     if not trajs:
         raise GscError("no training episodes")
@@ -379,33 +395,38 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
     steps = 0
     result = TrainResult(net)
     P = cfg.parallel
-    snapshots = []
+    snapshots: list[tuple[int, dict]] = []
     for ep in range(cfg.episodes):
         traj = trajs[ep % len(trajs)]
         seeds = [next(seeds_iter) for _ in range(P)]
-        rows = [RowSpec("ppdqn", s, k, "fs") for k, s in enumerate(seeds)] + [
+        rows = [RowSpec("ppdqn", s, k, "fs", gated=True) for k, s in enumerate(seeds)] + [
             RowSpec("wireless", s, k, "wireless") for k, s in enumerate(seeds)]
-        eng = ReplayEngine(traj, rows, seeds, replay_cfg)
+        env = ReplayEnv(traj, rows, seeds, replay_cfg)
+        view = env.reset()
+        learners = np.arange(P)  # the learning rows; rows P..2P-1 are their Wireless twins (the constraint)
         eps = epsilon(cfg, ep)
         policy = DQNPolicy(net, eps, rng, cfg.state)
+        policy.reset(view, learners)
         lam = pid.lam.copy()
         sum_e = np.zeros((2 * P, 2))
         load = np.zeros(P)
         ret = np.zeros(P)
-        obs = eng.observation(0)[:P, :dim].astype(np.float32)
-        for t in range(eng.n):
-            feats = eng.features(t)
-            send = policy.decide(obs, feats[:P] != 0)
+        full = env.full_bytes + env.header_bytes
+        send = np.ones(2 * P, dtype=bool)
+        obs = view.observation(learners)[:, :dim].astype(np.float32)  # S_t (Sec. IV-B)
+        for t in range(env.n):
+            send[:P] = policy.decide(view, learners)
             action = policy.last_action
-            feats[:P] = np.where(send, feats[:P], 0)
-            nbytes, _, _, e_q, e_dq, _ = eng.advance(t, feats)
+            step = env.step(send)
+            nbytes, e_q, e_dq = step.nbytes, step.e_q, step.e_dq
             sum_e[:, 0] += e_q
             sum_e[:, 1] += e_dq
-            reward = -nbytes[:P] / (eng.full_bytes + eng.header_bytes)  # -L_t / L^th (44 B, plus any header)
+            reward = -nbytes[:P] / full  # -L_t / L^th (44 B, plus any header)
             costs = np.stack([e_q[:P] / scale[0], e_dq[:P] / scale[1]], axis=1)  # errors in units of Delta
             load += nbytes[:P]
             ret += reward - costs @ lam  # C_t = lambda1 e_q + lambda2 e_dq
-            nxt = eng.observation(min(t + 1, eng.n - 1))[:P, :dim].astype(np.float32)
+            # S_{t+1}: the view is at slot t + 1 now (after the last slot, the log's last sample stands in)
+            nxt = view.observation(learners)[:, :dim].astype(np.float32)
             if cfg.cost_clip < float("inf"):
                 costs = np.minimum(costs, cfg.cost_clip)
             memory.add(obs, action, reward, nxt, costs, lam)
@@ -424,7 +445,7 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
                 steps += 1
                 if steps % cfg.target_period == 0:
                     target.load_state_dict(net.state_dict())
-        mean_e = sum_e / eng.n  # (2P, 2)
+        mean_e = sum_e / env.n  # (2P, 2)
         learn, wl = mean_e[:P], mean_e[P:]
         bound = (wl + cfg.target_margin * scale) / scale  # the constraint the PID aims at, in units of Delta
         avg = (learn / scale).mean(axis=0)
@@ -437,7 +458,7 @@ def train(trajs, constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(), repla
             "lambda1_next": float(lam_new[0]),
             "lambda2_next": float(lam_new[1]),
             "cumulative_load_bytes": float(load.mean()),
-            "load_reduction_pct": float(100 * (1 - load.mean() / ((eng.full_bytes + eng.header_bytes) * eng.n))),
+            "load_reduction_pct": float(100 * (1 - load.mean() / (full * env.n))),
             "mean_angle_error": float(learn[:, 0].mean()),
             "mean_velocity_error": float(learn[:, 1].mean()),
             "angle_increase_pct": float(100 * (learn[:, 0] - wl[:, 0]).mean()),
@@ -462,7 +483,8 @@ SELECT_SEED_BASE = 20_000
 """Channel seeds of the snapshot-selection runs (disjoint from training, 10 000 up, and evaluation, 0 up)."""
 
 
-def _select_snapshot(net, snapshots, trajs, constraint: Constraint, cfg: PPDQNConfig, replay_cfg) -> dict:
+def _select_snapshot(net: Any, snapshots: list[tuple[int, dict]], trajs: Sequence[Trajectory], constraint: Constraint,
+                     cfg: PPDQNConfig, replay_cfg: ReplayConfig) -> dict:
     """Keep the snapshot with the least load among those meeting the constraint on every selection run.
 
     Each snapshot (the network at the end of one of the last ``select_last`` episodes) is replayed greedily,
@@ -470,22 +492,18 @@ def _select_snapshot(net, snapshots, trajs, constraint: Constraint, cfg: PPDQNCo
     meets the constraint on every run, the one with the smallest worst violation is kept and the record says so.
     Loads ``net`` with the kept weights.
     """
-    import copy  # noqa: PLC0415
-
-    from gsc_replay.replay import replay  # noqa: PLC0415
-
     seeds = list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + cfg.select_seeds))
-    pols = {}
+    pols: dict[str, TemporalPolicy] = {}
     for ep, state in snapshots:
         n = copy.deepcopy(net)
         n.load_state_dict(state)
         pols[f"ep{ep}"] = DQNPolicy(n, state=cfg.state)
-    runs = {k: [] for k in pols}
+    runs: dict[str, list[dict]] = {k: [] for k in pols}
     for traj in trajs:
         r = replay(traj, ("wireless",) + tuple(pols), seeds, replay_cfg, policies=pols)
         for k in pols:
             runs[k].extend(r["variants"][k]["per_seed"])
-    rows = []
+    rows: list[dict[str, Any]] = []
     for (ep, _), k in zip(snapshots, pols):
         worst = max(max(x["angle_error_increase_pct"] / constraint.angle_pct,
                         x["velocity_error_increase_pct"] / constraint.velocity_pct) for x in runs[k])
@@ -501,11 +519,7 @@ def _select_snapshot(net, snapshots, trajs, constraint: Constraint, cfg: PPDQNCo
 
 def save_checkpoint(path: str | Path, net, meta: dict) -> None:
     """State dict to ``path`` and a JSON sidecar ``path.json`` (task, state layout, config, constraint, ...)."""
-    import io  # noqa: PLC0415
-
-    import torch  # noqa: PLC0415
-
-    from gsc_replay.fsutil import atomic_write  # noqa: PLC0415
+    import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -530,7 +544,7 @@ def load_checkpoint(path: str | Path, task: str | None = None, state: str | None
     Raises:
         GscError: missing, corrupt or mismatched checkpoint.
     """
-    import torch  # noqa: PLC0415
+    import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
 
     path = Path(path)
     side_path = path.with_suffix(path.suffix + ".json")

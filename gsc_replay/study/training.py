@@ -50,7 +50,7 @@ def evaluate_policies(eval_files, nets: dict, seeds, replay_cfg: ReplayConfig, m
     """Replay held-out episodes with Wired, Wireless, FS and each policy (``name -> (net or factory, constraint)``).
 
     A value's first element is a trained network (run greedily) or a callable returning a fresh
-    :class:`~gsc_replay.replay.TemporalPolicy`.
+    :class:`~gsc_replay.env.TemporalPolicy`.
 
     Returns:
         variant -> summary over all (episode, seed) runs: each metric's mean and 95 % interval, ``per_seed``

@@ -1,0 +1,460 @@
+"""The environment: a log through FS, temporal gating, the channel and the digital twin, one 1 ms slot a step.
+
+Every row of the environment is one (variant, channel seed) twin; all rows advance together. Per slot:
+
+1. the env knows, for every row, the message FS would send in the slot before any temporal gating
+   (Wired and Wireless: the full message; FS rows: the semantic message of Algorithms 1-3, with the
+   gripper state the sender knows from its ACKs);
+2. :meth:`ReplayEnv.step` takes a send mask, gates the rows that ride a temporal policy (the rest always
+   send what they have), draws the channel (Wired: everything arrives) and the ACKs, advances the twins
+   and returns a :class:`StepResult` (bytes, delivery, errors against the log).
+
+A temporal policy sees the env only through a :class:`SenderView`: the robot's own measurements up to now,
+what it heard back by ACKs, and its shadow copy of the twin's one-step prediction (paper Sec. IV-B: the
+sender knows its own state and delta^c_{t-1}). It never holds the env, the log or the twins. This module
+must not import the policies (they import it) nor touch the file system.
+
+``replay`` (summaries over seeds), PPDQN training and baseline tuning all drive :meth:`ReplayEnv.step`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from gsc_replay import robot
+from gsc_replay.errors import ConfigError, GscError
+from gsc_replay.logs.trajectory import Trajectory
+from gsc_replay.sim import features as F
+from gsc_replay.sim.channel import ChannelConfig, simulate_acks, simulate_channel
+from gsc_replay.sim.features import FSConfig
+from gsc_replay.sim.metrics import error_scales
+from gsc_replay.sim.twin import TwinBatch, TwinConfig, object_from_metadata
+
+STALENESS_SCALE = 32.0
+"""Slots since the last decoded packet are given to policies as min(slots / 32, 1)."""
+
+VARIANTS = ("wired", "wireless", "fs")
+"""The paper's baselines (Sec. V-A): Traditional Wired, Traditional Wireless, GSC with FS only."""
+
+FS_TASKS = ("pick_place", "pick_toss", "push_pull")
+"""The tasks FS has phase rules for (Algorithms 1-3)."""
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """Everything a replay depends on besides the log and the seeds."""
+
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    fs: FSConfig = field(default_factory=FSConfig)
+    twin: TwinConfig = field(default_factory=TwinConfig)
+    threads: int = 2
+    """Threads for Pinocchio's batched dynamics."""
+    header_bytes: int = 0
+    """Per-packet overhead added to every transmission (0: the paper's accounting, payload only)."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.header_bytes, int) and 0 <= self.header_bytes <= 65_535):
+            raise ConfigError(f"header bytes must be an integer in 0..65535, got {self.header_bytes!r}")
+
+    def as_dict(self) -> dict:
+        return {"channel": self.channel.as_dict(), "fs": asdict(self.fs), "twin": self.twin.as_dict(),
+                "threads": self.threads, "header_bytes": self.header_bytes}
+
+
+@dataclass
+class RowSpec:
+    """One twin of a replay: which variant, under which channel seed."""
+
+    variant: str
+    seed: int
+    seed_index: int
+    kind: str
+    """'wired', 'wireless' or 'fs' (temporal policies ride on 'fs')."""
+    gated: bool = False
+    """A temporal policy gates this row's messages (the send mask of :meth:`ReplayEnv.step` applies)."""
+
+
+def make_rows(variants: Sequence[str], seeds: Sequence[int], policies: dict | Sequence[str]) -> list[RowSpec]:
+    """Rows for ``variants`` under ``seeds``; variants named in ``policies`` ride on FS and are gated."""
+    rows = []
+    for var in variants:
+        gated = var in policies
+        kind = "fs" if gated else var
+        # Wired has no channel: one row stands for every seed.
+        for k, seed in enumerate(seeds[:1] if var == "wired" else seeds):
+            rows.append(RowSpec(var, int(seed), k, kind, gated))
+    return rows
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """What one slot did, per row (arrays of length R, the env's rows in order)."""
+
+    t: int
+    """The slot index."""
+    features: np.ndarray
+    """int8: the feature mask sent (0: nothing; ``features.FEAT_*`` bits)."""
+    nbytes: np.ndarray
+    """int: bytes sent, payload plus any header (L_t of Sec. IV-B)."""
+    sent: np.ndarray
+    """bool: a packet went out."""
+    delivered: np.ndarray
+    """bool: it was decoded by the twin."""
+    acked: np.ndarray
+    """bool: it was decoded and the sender heard so (the ACK arrived); delta^c_t of Sec. IV-B."""
+    e_q: np.ndarray
+    """Normalised mean absolute joint-angle error of the twin against the log after the slot."""
+    e_dq: np.ndarray
+    """The same for joint velocities."""
+    obj_err: np.ndarray | None
+    """Distance (m) of the twin's object from the logged one; None when the replay has no object model."""
+    fs_phase: np.ndarray
+    """int8: FS's phase (index into ``features.FS_PHASES``) on FS rows; 0 on rows FS does not run on, and on
+    every row of a joints-only log."""
+
+
+@runtime_checkable
+class SenderView(Protocol):
+    """All a temporal policy may see: the sender's own measurements, its ACKs, its shadow of the twin.
+
+    Arrays are copies or read-only and describe the current slot only; ``rows`` index the env's rows.
+    """
+
+    @property
+    def t(self) -> int:
+        """The current slot (the one being decided); ``n_slots`` once the log is done."""
+        ...
+
+    @property
+    def n_rows(self) -> int:
+        """Rows of the env (R)."""
+        ...
+
+    @property
+    def q(self) -> np.ndarray:
+        """``(7,)`` rad: the robot's measured joint angles in slot t (the log's)."""
+        ...
+
+    @property
+    def dq(self) -> np.ndarray:
+        """``(7,)`` rad/s: the measured joint velocities in slot t."""
+        ...
+
+    def observation(self, rows: np.ndarray) -> np.ndarray:
+        """``(k, 16)``: the paper's state (Sec. IV-B) and the staleness column for ``rows``."""
+        ...
+
+    @property
+    def last_delivered(self) -> np.ndarray:
+        """``bool (R,)``: delta^c_{t-1}, the previous slot's packet was sent, decoded and ACK'd."""
+        ...
+
+    @property
+    def since_delivery(self) -> np.ndarray:
+        """``(R,)``: slots since the last ACK'd delivery (0 when the previous slot's was)."""
+        ...
+
+    @property
+    def delivered_q(self) -> np.ndarray:
+        """``(R, 7)`` rad: the angles the twin was last given, as known from ACKs."""
+        ...
+
+    @property
+    def delivered_dq(self) -> np.ndarray:
+        """``(R, 7)`` rad/s: the robot's velocities when those angles were measured."""
+        ...
+
+    @property
+    def ack_gripper(self) -> np.ndarray:
+        """``bool (R,)``: the twin's gripper state, as known from ACKs (closed: True)."""
+        ...
+
+    def predicted_errors(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised angle and velocity errors the sender's copy of the twin predicts after slot t if
+        nothing arrives in it (see :meth:`ReplayEnv.predicted_errors`)."""
+        ...
+
+
+class TemporalPolicy(Protocol):
+    """Decides, in every slot and for every row it drives, whether to send FS's semantic message.
+
+    ``reset`` is called once before the first slot with the rows the policy drives; ``decide`` once per
+    slot with the same rows, and returns ``bool (len(rows),)``: send in this slot. Both see only the view
+    (paper Sec. IV-B: the state S_t = (Q_t, Q_dot_t, delta^c_{t-1}) and what the sender knows beyond it).
+    """
+
+    def reset(self, view: SenderView, rows: np.ndarray) -> None: ...
+
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray: ...
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only copy (a copy has no ``base`` through which the env's own array could be reached)."""
+    c = np.array(a, copy=True)
+    c.flags.writeable = False
+    return c
+
+
+class ReplayEnv:
+    """The vectorised environment over R rows: construct, :meth:`reset`, then :meth:`step` once per slot.
+
+    Construction draws the channel and ACK realisations from ``seeds`` and builds the twins and FS's
+    tables; :meth:`reset` prepares slot 0 and returns the :class:`SenderView` for the policies.
+    The attributes are the driver's (``replay``, training); policies get the view only.
+    """
+
+    def __init__(self, traj: Trajectory, rows: list[RowSpec], seeds: Sequence[int], cfg: ReplayConfig):
+        self.traj, self.rows, self.cfg = traj, rows, cfg
+        missing = traj.missing_for_fs()
+        self.joints_only = bool(missing)
+        # On a log without FS's inputs a temporal policy gates the joint-angle message itself (28 B): the
+        # policy runs on joint angles alone. The FS variant itself needs the inputs.
+        if any(r.variant == "fs" for r in rows) and missing:
+            raise ConfigError(f"FS needs {', '.join(missing)} topics, which this log lacks; run --variant wired,wireless")
+        if any(r.kind == "fs" for r in rows) and not missing and traj.task not in FS_TASKS:
+            raise ConfigError("FS needs the task (pick_place, pick_toss or push_pull); this log does not say which")
+        self.seeds = [int(s) for s in seeds]
+        self.full_bits = F.FEAT_Q if self.joints_only else F.FEAT_FULL
+        self.full_bytes = int(F.FEATURE_BYTES[self.full_bits])
+        self.header_bytes = int(cfg.header_bytes)
+        self.n = traj.n_slots
+        self.dt = 1e-3
+        self.R = len(rows)
+        self.chan = simulate_channel(cfg.channel, self.n, self.seeds)  # (S, T)
+        self.thresholds = cfg.fs.resolved(traj.metadata)
+        self.tables = None
+        if any(r.kind == "fs" for r in rows) and not self.joints_only:
+            self.tables = F.fs_tables(str(traj.task), F.fs_inputs(traj, self.dt), self.thresholds)
+        self.obj = object_from_metadata(traj.metadata if not self.joints_only else {})
+        self.q_rng, self.v_rng = error_scales()
+        lim = robot.arm_limits()
+        self.q_min, self.v_max = lim["q_min"], lim["v_max"]
+        n = self.n
+        self.closed = traj.gripper_closed if traj.gripper_closed is not None else np.zeros(n, dtype=bool)
+        self.fnorm = np.linalg.norm(traj.force, axis=1) if traj.force is not None else np.zeros(n)
+        kinds = np.array([r.kind for r in rows])
+        self.fs_rows = np.flatnonzero(kinds == "fs")
+        self.gated = np.array([r.gated for r in rows], dtype=bool)
+        self.gated_rows = np.flatnonzero(self.gated)
+        wired = kinds == "wired"
+        self.chan_rows = np.where(wired[:, None], True, self.chan[[r.seed_index for r in rows]])
+        # The downlink: which outcomes reach the sender (Wired's always do). Without an ACK the sender takes
+        # the packet as lost, so everything it knows of the twin (below) follows ``known``, not ``delivered``.
+        self.ack_rows = np.where(wired[:, None], True, simulate_acks(cfg.channel, self.n, self.seeds)[
+            [r.seed_index for r in rows]])
+        self.have_obj = self.obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
+        self.t = 0
+        self._started = False
+
+    # -- episode ------------------------------------------------------------------------------------------
+
+    def reset(self) -> SenderView:
+        """Fresh twins and sender state at slot 0; returns the view policies see."""
+        traj, cfg, R = self.traj, self.cfg, self.R
+        self.twin = TwinBatch(R, traj.q[0], traj.dq[0], cfg.twin, self.obj, self.thresholds["rho1_n"], cfg.threads,
+                              self.dt)
+        self.sender_twin: TwinBatch | None = None
+        if cfg.channel.ack_loss > 0:
+            # the sender's copy of the twin, fed with the deliveries it knows of (the shadow trigger uses it)
+            self.sender_twin = TwinBatch(R, traj.q[0], traj.dq[0], cfg.twin, self.obj, self.thresholds["rho1_n"],
+                                         cfg.threads, self.dt)
+        self.ack_gripper = np.zeros(R, dtype=bool)  # the sender's copy of the twin's gripper state, kept by ACKs
+        self.last_delivered = np.ones(R, dtype=bool)  # delta^c_{t-1}: a packet went out and was decoded
+        self.since_delivery = np.zeros(R)  # slots since the last decoded packet (known to the sender by ACKs)
+        # what the twin was last given (the sender knows it from the ACKs): angles, and the robot's velocity then
+        self.delivered_q = np.tile(traj.q[0], (R, 1))
+        self.delivered_dq = np.tile(traj.dq[0], (R, 1))
+        self.t = 0
+        self._ref_cache: tuple | None = None
+        self._obs_cache: np.ndarray | None = None
+        self._started = True
+        self._prepare_slot()
+        return _View(self)
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.n
+
+    @property
+    def message(self) -> np.ndarray:
+        """``int8 (R,)``: the feature mask each row's sender would send in the current slot, before gating."""
+        return _frozen(self._message)
+
+    def _prepare_slot(self) -> None:
+        """FS's message of every row in slot t (Alg. 1-3 with the ACK'd gripper state) and its phase."""
+        t = self.t
+        feats = np.full(self.R, self.full_bits, dtype=np.int8)
+        phase = np.zeros(self.R, dtype=np.int8)
+        if self.tables is not None and self.fs_rows.size:
+            mismatch = (self.ack_gripper[self.fs_rows] != self.closed[t]).astype(np.intp)
+            feats[self.fs_rows] = self.tables.features[mismatch, t]
+            phase[self.fs_rows] = self.tables.phase[mismatch, t]
+        self._message, self._phase = feats, phase
+
+    def step(self, send_mask: np.ndarray | None = None) -> StepResult:
+        """Slot t: gate FS's messages by ``send_mask``, send, draw the channel and ACKs, advance the twins.
+
+        Args:
+            send_mask: ``bool (R,)``; only the gated rows' entries count (a gated row with False sends
+                nothing); None: every row sends its message.
+
+        Returns:
+            The slot's :class:`StepResult`; afterwards the env (and its view) is at slot t + 1.
+
+        Raises:
+            GscError: stepping before :meth:`reset` or past the end of the log.
+        """
+        if not self._started or self.t >= self.n:
+            raise GscError("step() needs reset() first, and the log has no slot after the last")
+        t, traj, twin = self.t, self.traj, self.twin
+        feats = self._message
+        if send_mask is not None and self.gated_rows.size:
+            feats = np.where(self.gated & ~np.asarray(send_mask, dtype=bool), 0, feats).astype(np.int8)
+        sent = feats != 0
+        delivered = sent & self.chan_rows[:, t]
+        known = delivered & self.ack_rows[:, t]  # delivered, and the sender heard so
+        nbytes = F.FEATURE_BYTES[feats] + self.header_bytes * sent
+        has_q, has_g, has_f = ((feats & F.FEAT_Q) != 0), ((feats & F.FEAT_G) != 0), ((feats & F.FEAT_F) != 0)
+        kq = known & has_q
+        self.delivered_q[kq] = traj.q[t]
+        self.delivered_dq[kq] = traj.dq[t]
+        self.ack_gripper[known & has_g] = self.closed[t]
+        self.last_delivered = known
+        self.since_delivery = np.where(known, 0.0, self.since_delivery + 1.0)
+        got_g = delivered & has_g
+        twin.receive(t * self.dt, delivered & has_q, traj.q[t], got_g, bool(self.closed[t]),
+                     delivered & has_f, float(self.fnorm[t]))
+        twin.step(t * self.dt)
+        if self.sender_twin is not None:
+            self.sender_twin.receive(t * self.dt, kq, traj.q[t], known & has_g, bool(self.closed[t]),
+                                     known & has_f, float(self.fnorm[t]))
+            self.sender_twin.step(t * self.dt)
+        e_q = (np.abs(traj.q[t][:, None] - twin.q) / self.q_rng[:, None]).mean(axis=0)
+        e_dq = (np.abs(traj.dq[t][:, None] - twin.v) / self.v_rng[:, None]).mean(axis=0)
+        pos = traj.object_position  # not None when have_obj
+        obj_err = np.linalg.norm(twin.obj_pos - pos[t], axis=1) if self.have_obj and pos is not None else None
+        res = StepResult(t, feats, nbytes, sent, delivered, known, e_q, e_dq, obj_err, self._phase)
+        self.t = t + 1
+        self._obs_cache = None
+        if self.t < self.n:
+            self._prepare_slot()
+        return res
+
+    # -- what the sender knows (read through the view) ----------------------------------------------------
+
+    def observation(self) -> np.ndarray:
+        """``(R, 16)``: the paper's state (Sec. IV-B: min-max normalised joint angles and velocities, and
+        delta^c_{t-1}; columns 0-14), then the slots since the last decoded packet divided by
+        :data:`STALENESS_SCALE` and clipped at 1 (column 15, used by the ``staleness`` state layout).
+
+        Once the log is done, the last slot's measurements stand in for the next state (the terminal state
+        of training's last transition). Computed once per slot."""
+        if self._obs_cache is None:
+            s = min(self.t, self.n - 1)
+            qn = (self.traj.q[s] - self.q_min) / self.q_rng
+            vn = (self.traj.dq[s] + self.v_max) / self.v_rng
+            base = np.concatenate([qn, vn])
+            stale = np.minimum(self.since_delivery / STALENESS_SCALE, 1.0)
+            self._obs_cache = np.hstack([np.tile(base, (self.R, 1)), self.last_delivered[:, None].astype(float),
+                                         stale[:, None]])
+        return self._obs_cache
+
+    def predicted_errors(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised angle and velocity errors the given rows' twins would have after slot t if nothing
+        arrived in it: the twin's own reference and tracking law, one semi-implicit Euler step, without the
+        object's load (the computed-torque controller cancels the arm's dynamics on its own model). With a
+        lossy downlink this is the sender's copy of the twin, fed with the deliveries it knows of."""
+        t = self.t
+        tw = self.twin if self.sender_twin is None else self.sender_twin
+        if self._ref_cache is None or self._ref_cache[0] != t:
+            # one reference for every row per slot, however many policies ask for it
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self._ref_cache = (t, *tw.reference(t * self.dt))
+        _, q_fb, v_fb, a_ff = self._ref_cache
+        c = rows
+        a = a_ff[:, c] + tw.cfg.kp * (q_fb[:, c] - tw.q[:, c]) + tw.cfg.kd * (v_fb[:, c] - tw.v[:, c])
+        v = tw.v[:, c] + a * self.dt
+        q = tw.q[:, c] + v * self.dt
+        e_q = (np.abs(self.traj.q[t][:, None] - q) / self.q_rng[:, None]).mean(axis=0)
+        e_dq = (np.abs(self.traj.dq[t][:, None] - v) / self.v_rng[:, None]).mean(axis=0)
+        return e_q, e_dq
+
+    def fs_phase_of_row(self, k: int) -> np.ndarray:
+        """FS's phase label in every slot for row ``k``'s channel realisation (the ACK loop, replayed)."""
+        tables = self.tables
+        assert tables is not None, "FS's phases need FS's tables"
+        n = len(self.closed)
+        ack = False
+        out = np.empty(n, dtype=np.int8)
+        chan_row = self.chan_rows[k]
+        for t in range(n):
+            m = int(ack != self.closed[t])
+            out[t] = tables.phase[m, t]
+            if chan_row[t] and (tables.features[m, t] & F.FEAT_G):
+                ack = bool(self.closed[t])
+        return out
+
+
+class _View:
+    """The :class:`SenderView` over a :class:`ReplayEnv`: read-only copies of the sender's knowledge.
+
+    The env sits in one name-mangled slot and the class has no ``__dict__``; nothing public leads to the
+    env, the log or the twins (Python cannot forbid reaching into the slot; a policy that does breaks the
+    contract the tests check).
+    """
+
+    __slots__ = ("__env",)
+
+    def __init__(self, env: ReplayEnv):
+        self.__env = env
+
+    @property
+    def t(self) -> int:
+        return self.__env.t
+
+    @property
+    def n_rows(self) -> int:
+        return self.__env.R
+
+    @property
+    def q(self) -> np.ndarray:
+        e = self.__env
+        return _frozen(e.traj.q[min(e.t, e.n - 1)])
+
+    @property
+    def dq(self) -> np.ndarray:
+        e = self.__env
+        return _frozen(e.traj.dq[min(e.t, e.n - 1)])
+
+    def observation(self, rows: np.ndarray) -> np.ndarray:
+        return _frozen(self.__env.observation()[rows])
+
+    @property
+    def last_delivered(self) -> np.ndarray:
+        return _frozen(self.__env.last_delivered)
+
+    @property
+    def since_delivery(self) -> np.ndarray:
+        return _frozen(self.__env.since_delivery)
+
+    @property
+    def delivered_q(self) -> np.ndarray:
+        return _frozen(self.__env.delivered_q)
+
+    @property
+    def delivered_dq(self) -> np.ndarray:
+        return _frozen(self.__env.delivered_dq)
+
+    @property
+    def ack_gripper(self) -> np.ndarray:
+        return _frozen(self.__env.ack_gripper)
+
+    def predicted_errors(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.__env.predicted_errors(np.asarray(rows))
+
+    def __repr__(self) -> str:
+        return f"SenderView(t={self.t}, rows={self.n_rows})"

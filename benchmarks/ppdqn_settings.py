@@ -2,8 +2,12 @@
 
     python -m benchmarks.ppdqn_settings '{"p_smoothing": 1.0, "target_margin": 1.0, "select_margin": 0.9}' runs/p1
 
-The JSON object overrides fields of :class:`gsc_replay.ppdqn.PPDQNConfig`; the sweep runs without
-baselines on 10 held-out channel seeds (the comparisons behind the multiplier settings' docstrings).
+The JSON object overrides fields of :class:`gsc_replay.policies.ppdqn.PPDQNConfig`, read by
+:func:`gsc_replay.configio.from_dict` as ``--config`` reads a config file's ``ppdqn`` table (unknown keys and
+wrong types are one-line errors naming the key); the sweep runs without baselines on 10 held-out channel
+seeds (the comparisons behind the multiplier settings' docstrings). The same sweep from the command line:
+``gsc-replay sweep --config FILE --baselines none --eval-seeds 10 --out OUT`` with the overrides in FILE's
+``[ppdqn]`` table.
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from gsc_replay.configio import from_dict
+from gsc_replay.errors import GscError
 from gsc_replay.policies.ppdqn import PPDQNConfig
 from gsc_replay.results import CONSTRAINTS
 from gsc_replay.study.sweep import SweepConfig, run_sweep
@@ -24,8 +30,12 @@ def main(argv: list[str]) -> None:
     if len(argv) != 2:
         sys.exit("usage: python -m benchmarks.ppdqn_settings 'JSON OVERRIDES' OUT_DIR")
     over, out = json.loads(argv[0]), Path(argv[1])
+    try:
+        ppdqn = from_dict(PPDQNConfig, over, where="ppdqn")
+    except GscError as exc:
+        sys.exit(f"error: {exc}")
     cfg = SweepConfig(("pick_place", "pick_toss", "push_pull"), (CONSTRAINTS["strict"], CONSTRAINTS["relaxed"]),
-                      DATASET, eval_seeds=10, ppdqn=PPDQNConfig(**over), baselines=())
+                      DATASET, eval_seeds=10, ppdqn=ppdqn, baselines=())
     t0 = time.perf_counter()
     res = run_sweep(cfg, out, log=lambda m: None)
     figures = {task: {v: {"load_reduction_pct": t["variants"][v]["load_reduction_pct"],

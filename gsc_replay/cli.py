@@ -1,7 +1,10 @@
 """The ``gsc-replay`` command: thin click wiring over one library call per command.
 
-Each command turns flags into arguments, calls the library, prints, and turns
-the library's own exceptions into a one-line ``error: ...`` and exit status 1.
+Each command composes its options from the shared groups of :mod:`gsc_replay.cliopts` (one vocabulary:
+``--seeds`` is a seed set, ``--constraint(s)`` one syntax, ``--train-seed``, the channel / twin / PPDQN
+groups, ``--config FILE``), turns them into a config, calls the library, prints, and turns the library's own
+exceptions into a one-line ``error: ...``. Exit status: 0 ok, 1 an error, 2 a usage error, 3 the command
+ran and what it checked failed (``record``: the task; ``inspect``: the log is incomplete).
 """
 
 from __future__ import annotations
@@ -10,28 +13,34 @@ import functools
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import click
 
 from gsc_replay import __version__
-from gsc_replay.config import TASKS
+from gsc_replay import cliopts as O
+from gsc_replay.cliopts import EXIT_FAILED, Cli, usage_errors
 from gsc_replay.errors import GscError
 
 DEFAULT_RECORD_DIR = Path("datasets/recorded")
 DEFAULT_DATASET = Path("datasets/default")
 
 
+F = TypeVar("F", bound=Callable[..., Any])
+
+
 def _fail(message: str) -> None:
     click.echo(f"error: {message}", err=True)
-    sys.exit(1)
+    sys.exit(O.EXIT_ERROR)
 
 
-def handle_errors(fn):
+def handle_errors(fn: F) -> F:
     """Report the toolkit's errors (and a missing optional dependency) in one line, exit 1."""
 
     @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
         except GscError as exc:
@@ -43,15 +52,15 @@ def handle_errors(fn):
         except KeyboardInterrupt:
             _fail("interrupted; nothing was written under the output name")
 
-    return wrapper
+    return wrapper  # type: ignore[return-value]
 
 
 class _Progress:
     """A progress bar on a terminal, nothing otherwise."""
 
-    def __init__(self, label: str):
+    def __init__(self, label: str) -> None:
         self.label = label
-        self.bar = None
+        self.bar: Any = None
         self.done = 0
 
     def __call__(self, done: int, total: int) -> None:
@@ -67,32 +76,39 @@ class _Progress:
             self.bar, self.done = None, 0
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+
+@click.group(cls=Cli, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="gsc-replay")
 def main() -> None:
-    """Record, replay and compare goal-oriented semantic communication for robot-arm digital twins."""
+    """Record, replay and compare goal-oriented semantic communication for robot-arm digital twins.
+
+    Exit status: 0 ok, 1 an error, 2 a usage error (bad option or value), 3 the command ran and what it
+    checked failed (record: the task; inspect: the log is incomplete).
+    """
 
 
 @main.command()
-@click.option("--task", required=True, type=click.Choice(list(TASKS)), help="Task to perform.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed: object start and sensor noise.")
+@O.task_option("Task to perform.")
+@click.option("--seed", default=0, show_default=True, type=int,
+              help="Recording seed (one episode): object start and sensor noise.")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Output .mcap file [default: datasets/recorded/TASK_seedSEED.mcap].")
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @handle_errors
 def record(task: str, seed: int, out: Path | None, force: bool) -> None:
-    """Record one 1 kHz episode of TASK with the PyBullet physical twin to an MCAP file."""
-    from gsc_replay.recorders.record import record_to_file  # noqa: PLC0415
-
+    """Record one 1 kHz episode of TASK with the PyBullet physical twin to an MCAP file (exit 3: task failed)."""
     from gsc_replay.logs.dataset import episode_filename  # noqa: PLC0415
+    from gsc_replay.recorders.record import check_task_seed, record_to_file  # noqa: PLC0415
 
+    with usage_errors():
+        check_task_seed(task, seed)
     out = out or DEFAULT_RECORD_DIR / episode_filename(task, seed)
     path, outcome, n = record_to_file(task, seed, out, force=force, progress=_Progress(f"{task} seed {seed}"))
     detail = ", ".join(f"{k} {v:.3f}" for k, v in outcome.detail.items())
     click.echo(f"wrote {path} ({n} slots, {n / 1000:.3f} s, {path.stat().st_size / 1e6:.2f} MB); "
                f"task {'succeeded' if outcome.success else 'FAILED'}: {detail}")
     if not outcome.success:
-        sys.exit(3)
+        sys.exit(EXIT_FAILED)
 
 
 @main.command()
@@ -101,7 +117,7 @@ def record(task: str, seed: int, out: Path | None, force: bool) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @handle_errors
 def inspect(log: Path, joint_topic: str | None, as_json: bool) -> None:
-    """Summarise LOG: topics, counts, rate, duration, gaps, phases."""
+    """Summarise LOG: topics, counts, rate, duration, gaps, phases (exit 3: the log is incomplete)."""
     from gsc_replay.logs.inspect import inspect_log  # noqa: PLC0415
 
     summary = inspect_log(log, joint_topic=joint_topic)
@@ -110,10 +126,10 @@ def inspect(log: Path, joint_topic: str | None, as_json: bool) -> None:
     else:
         click.echo(render_inspect(summary))
     if not summary["complete"]:
-        sys.exit(2)
+        sys.exit(EXIT_FAILED)
 
 
-def render_inspect(s: dict) -> str:
+def render_inspect(s: dict[str, Any]) -> str:
     """The text form of an inspect summary."""
     lines = [f"{s['file']}  ({s['size_bytes'] / 1e6:.2f} MB, {s['messages']} messages, {s['duration_s']:.3f} s)"]
     if not s["complete"]:
@@ -139,159 +155,96 @@ def render_inspect(s: dict) -> str:
     return "\n".join(lines)
 
 
-def _channel_options(fn):
-    from gsc_replay.sim.channel import ChannelConfig  # noqa: PLC0415
-
-    d = ChannelConfig()
-    opts = [
-        click.option("--nakagami-m", type=float, default=d.nakagami_m, show_default=True, help="Nakagami shape m."),
-        click.option("--omega", type=float, default=d.omega, show_default=True, help="Nakagami scale Omega."),
-        click.option("--path-loss-exp", type=float, default=d.path_loss_exp, show_default=True, help="Path-loss exponent alpha."),
-        click.option("--distance-m", type=float, default=d.distance_m, show_default=True, help="Distance d (m)."),
-        click.option("--tx-power-dbm", type=float, default=d.tx_power_dbm, show_default=True, help="Transmit power P (dBm)."),
-        click.option("--noise-dbm", type=float, default=d.noise_dbm, show_default=True, help="Noise power (dBm)."),
-        click.option("--snr-threshold-db", type=float, default=d.snr_threshold_db, show_default=True, help="Decoding threshold beta (dB)."),
-        click.option("--channel-model", "model", type=click.Choice(["nakagami", "gilbert_elliott", "jakes"]),
-                     default=d.model, show_default=True,
-                     help="Independent Nakagami-m fading (the paper), bursty Gilbert-Elliott losses, or Jakes-correlated Rayleigh fading."),
-        click.option("--ge-loss", type=float, default=d.ge_loss, show_default=True, help="Gilbert-Elliott mean loss rate, in (0, 1)."),
-        click.option("--ge-burst", type=float, default=d.ge_burst, show_default=True, help="Gilbert-Elliott mean burst length (slots, >= 1)."),
-        click.option("--speed-mps", type=float, default=d.speed_mps, show_default=True, help="Speed for the Jakes Doppler frequency (m/s)."),
-        click.option("--carrier-ghz", type=float, default=d.carrier_ghz, show_default=True, help="Carrier frequency for the Jakes model (GHz)."),
-        click.option("--ack-loss", type=float, default=d.ack_loss, show_default=True, help="Probability that an ACK is lost on the downlink, in [0, 1)."),
-    ]
-    for o in reversed(opts):
-        fn = o(fn)
-    return fn
-
-
-def _twin_options(fn):
-    opts = [
-        click.option("--mass-error", type=float, default=0.0, show_default=True,
-                     help="Twin model mismatch: scale link masses and inertias of the twin's plant by 1 + this."),
-        click.option("--viscous-friction", type=float, default=0.0, show_default=True,
-                     help="Twin model mismatch: viscous joint friction in the twin's plant (N m s/rad)."),
-        click.option("--coulomb-friction", type=float, default=0.0, show_default=True,
-                     help="Twin model mismatch: Coulomb joint friction in the twin's plant (N m)."),
-        click.option("--fit-window-s", type=float, default=0.05, show_default=True,
-                     help="Twin: deliveries older than this (s) are not used for its velocity and acceleration estimate."),
-    ]
-    for o in reversed(opts):
-        fn = o(fn)
-    return fn
-
-
-TWIN_KEYS = ("mass_error", "viscous_friction", "coulomb_friction", "fit_window_s")
-"""Twin settings every replaying command takes (the model mismatch and the estimate's window)."""
-
-CHANNEL_KEYS = ("nakagami_m", "omega", "path_loss_exp", "distance_m", "tx_power_dbm", "noise_dbm", "snr_threshold_db",
-                "model", "ge_loss", "ge_burst", "speed_mps", "carrier_ghz", "ack_loss")
+REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
+"""Flags of ``replay`` -> fields of ReplayConfig."""
 
 
 @main.command()
 @click.argument("log", type=click.Path(path_type=Path))
 @click.option("--variant", "variants", default=None,
               help="Comma-separated: wired, wireless, fs [default: all the log's topics allow].")
-@click.option("--seeds", "n_seeds", type=click.IntRange(min=1), default=20, show_default=True,
-              help="Number of channel realisations.")
-@click.option("--seed-base", type=click.IntRange(min=0), default=0, show_default=True,
-              help="First channel seed (seeds are seed-base .. seed-base + seeds - 1).")
+@O.seeds_option("0-19", "Channel seeds (one channel realisation each)")
 @click.option("--joint-topic", default=None, help="JointState topic [default: /joint_states or the only one].")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the results as JSON here.")
 @click.option("--trace-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the per-slot trace (Parquet) here.")
-@_channel_options
-@_twin_options
-@click.option("--predictor", type=click.Choice(["extrapolate", "hold"]), default="extrapolate", show_default=True,
-              help="How the twin carries the last delivered angles forward.")
-@click.option("--omega-n", type=float, default=None, help="Twin tracking-loop natural frequency (rad/s) [default: 150].")
+@O.channel_options
+@O.twin_options
 @click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Threads for the twin's dynamics.")
 @click.option("--policy", "policy_specs", multiple=True, metavar="FAMILY=VALUE",
               help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA, petc=K "
                    "(repeatable).")
-@click.option("--header-bytes", type=click.IntRange(0, 65535), default=0, show_default=True,
-              help="Per-packet overhead added to every transmission (0: the paper's payload-only accounting).")
+@O.config_option("ReplayConfig (channel, fs, twin, threads, header_bytes)")
 @click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out files.")
+@click.pass_context
 @handle_errors
-def replay(log: Path, variants: str | None, n_seeds: int, seed_base: int, joint_topic: str | None,
-           json_out: Path | None, trace_out: Path | None, predictor: str, omega_n: float | None, threads: int,
-           policy_specs: tuple[str, ...], header_bytes: int, force: bool, **channel) -> None:
+def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int, ...], joint_topic: str | None,
+           json_out: Path | None, trace_out: Path | None, policy_specs: tuple[str, ...], config_file: Path | None,
+           force: bool, **_options: Any) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
-    from gsc_replay.sim.channel import ChannelConfig  # noqa: PLC0415
+    from gsc_replay.policies.baselines import make_policy, parse_policy_spec  # noqa: PLC0415
     from gsc_replay.replay import VARIANTS, ReplayConfig  # noqa: PLC0415
     from gsc_replay.study.replay_io import run_replay_command  # noqa: PLC0415
-    from gsc_replay.sim.twin import TwinConfig  # noqa: PLC0415
 
     chosen = None
-    if variants is not None:
-        chosen = [v.strip() for v in variants.split(",") if v.strip()]
-        bad = [v for v in chosen if v not in VARIANTS]
-        if bad or not chosen:
-            raise GscError(f"unknown variant {bad[0] if bad else variants!r}; variants: {', '.join(VARIANTS)}")
-    twin_kw = {"predictor": predictor, **{k: channel.pop(k) for k in TWIN_KEYS}}
-    if omega_n is not None:
-        twin_kw["omega_n"] = omega_n
-    cfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}), twin=TwinConfig(**twin_kw),
-                       threads=threads, header_bytes=header_bytes)
+    with usage_errors():
+        if variants is not None:
+            chosen = [v.strip() for v in variants.split(",") if v.strip()]
+            bad = [v for v in chosen if v not in VARIANTS]
+            if bad or not chosen:
+                raise GscError(f"unknown variant {bad[0] if bad else variants!r}; variants: {', '.join(VARIANTS)}")
+        policies = {}
+        for spec in policy_specs:
+            family, value = parse_policy_spec(spec)
+            policies[f"fs_{family}@{value:g}"] = make_policy(family, value)
+    cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
     for out in (json_out, trace_out):
         if out is not None and out.exists() and not force:
             raise GscError(f"{out} exists; pass --force to overwrite it")
-    policies = {}
-    for spec in policy_specs:
-        from gsc_replay.policies.baselines import make_policy, parse_policy_spec  # noqa: PLC0415
-
-        family, value = parse_policy_spec(spec)
-        policies[f"fs_{family}@{value:g}"] = make_policy(family, value)
     if policies and chosen is None:
         chosen = list(VARIANTS)
     text = run_replay_command(log, (chosen or []) + list(policies) if policies else chosen,
-                              list(range(seed_base, seed_base + n_seeds)), cfg, joint_topic,
+                              list(seeds), cfg, joint_topic,
                               json_out, trace_out, progress=_Progress("replay"), policies=policies)
     click.echo(text)
 
 
+TRAIN_PATHS = {"constraint": "constraint", "dataset_dir": "dataset", "eval_seeds": "eval_seeds",
+               **O.prefixed("ppdqn.", O.PPDQN_PATHS), **O.prefixed("replay.", O.CHANNEL_PATHS, O.TWIN_PATHS)}
+"""Flags of ``train`` -> fields of :class:`gsc_replay.cliopts.TrainConfig`."""
+
+
 @main.command("train")
-@click.option("--task", required=True, type=click.Choice(list(TASKS)), help="Task whose episodes to learn on.")
-@click.option("--constraint", default="strict", show_default=True,
-              help="strict, relaxed, or ANGLE_PCT,VELOCITY_PCT (allowed increase over Wireless, in %).")
+@O.task_option("Task whose episodes to learn on.")
+@O.constraint_option()
 @click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
               show_default=True, help="Dataset directory with a manifest.json.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Run directory [default: runs/train/TASK_CONSTRAINT].")
-@click.option("--episodes", type=click.IntRange(min=1), default=None, help="Training episodes [default: 20].")
-@click.option("--parallel", type=click.IntRange(min=1), default=None, help="Twins per episode [default: 4].")
-@click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-4; the paper's is 1e-5].")
-@click.option("--lagrangian", type=click.Choice(["pid", "integral"]), default="pid", show_default=True)
-@click.option("--state", "state_layout", type=click.Choice(["paper", "staleness"]), default=None,
-              help="Policy state: the paper's 15 inputs, or those and the slots since the last ACK (a departure, see PPDQNConfig.state) [default: staleness].")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Training seed.")
-@click.option("--eval-seeds", type=click.IntRange(min=1), default=10, show_default=True,
-              help="Held-out channel seeds for the evaluation.")
+@O.ppdqn_options
+@O.count_option("--eval-seeds", 10, "held-out channel seeds per evaluation episode")
+@O.channel_options
+@O.twin_options
+@O.config_option("train's config (constraint, dataset, eval_seeds, tables ppdqn and replay)")
+@click.pass_context
 @handle_errors
-def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagrangian, state_layout, seed,
-              eval_seeds) -> None:
+def train_cmd(ctx: click.Context, task: str, out: Path | None, config_file: Path | None, **_options: Any) -> None:
     """Train one PPDQN policy (Alg. PPDQN) on the dataset's training episodes and evaluate it on held-out ones."""
-    from gsc_replay.policies.ppdqn import PPDQNConfig  # noqa: PLC0415
-    from gsc_replay.results import parse_constraint  # noqa: PLC0415
     from gsc_replay.study.training import run_train  # noqa: PLC0415
 
-    c = parse_constraint(constraint)
-    kw = {"lagrangian": lagrangian, "seed": seed}
-    for k, v in (("episodes", episodes), ("parallel", parallel), ("lr", lr), ("state", state_layout)):
-        if v is not None:
-            kw[k] = v
-    cfg = PPDQNConfig(**kw)
+    cfg = O.build_config(O.TrainConfig, ctx, TRAIN_PATHS, config_file)
+    c = cfg.constraint
     out = out or Path("runs/train") / f"{task}_{c.name.replace(',', '_').replace('(', '').replace(')', '')}"
 
-    def show(rec):
-        click.echo(f"  episode {rec['episode'] + 1:3d}/{cfg.episodes}  eps {rec['epsilon']:.3f}  "
+    def show(rec: dict[str, Any]) -> None:
+        click.echo(f"  episode {rec['episode'] + 1:3d}/{cfg.ppdqn.episodes}  eps {rec['epsilon']:.3f}  "
                    f"lambda {rec['lambda1']:.3g}/{rec['lambda2']:.3g}  load -{rec['load_reduction_pct']:.1f}%  "
                    f"increase {rec['angle_increase_pct']:.5f}/{rec['velocity_increase_pct']:.5f} %", err=True)
 
-    result = run_train(task, c, dataset_dir, out, cfg, eval_seeds=eval_seeds, progress=show)
+    result = run_train(task, c, cfg.dataset, out, cfg.ppdqn, cfg.replay, eval_seeds=cfg.eval_seeds, progress=show)
     click.echo(f"trained in {result['train_wall_s']:.1f} s on {', '.join(result['train_episodes'])}; "
-               f"evaluated on {', '.join(result['eval_episodes'])} x {eval_seeds} channel seeds")
+               f"evaluated on {', '.join(result['eval_episodes'])} x {cfg.eval_seeds} channel seeds")
     ev = result["evaluation"]
     p = ev["fs_ppdqn"]
     if "fs" not in ev:
@@ -303,84 +256,67 @@ def train_cmd(task, constraint, dataset_dir, out, episodes, parallel, lr, lagran
     click.echo(f"wrote {out / 'policy.pt'}, {out / 'curves.json'}, {out / 'result.json'}")
 
 
+SWEEP_PATHS = {"tasks": "tasks", "constraints": "constraints", "dataset_dir": "dataset", "eval_seeds": "eval_seeds",
+               "max_slots": "max_slots", "baseline_list": "baselines", "jobs": "jobs", "pareto": "pareto",
+               "pareto_scales": "pareto_scales", "distances": "distances", "study": "study",
+               "study_seeds": "study_seeds", "test_dataset": "test_dataset",
+               **O.prefixed("ppdqn.", O.PPDQN_PATHS), **O.prefixed("replay.", O.CHANNEL_PATHS, O.TWIN_PATHS)}
+"""Flags of ``sweep`` -> fields of SweepConfig."""
+
+
+def _list_callback(parse: Callable[[str], tuple[Any, ...]]) -> Callable[[click.Context, click.Parameter, Any], Any]:
+    def callback(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
+        if value is None or isinstance(value, tuple):
+            return value
+        try:
+            return parse(value)
+        except GscError as exc:
+            raise click.BadParameter(str(exc), ctx, param) from None
+    return callback
+
+
 @main.command()
-@click.option("--constraints", default="strict,relaxed", show_default=True,
-              help="Comma-separated: strict, relaxed, or ANGLE_PCT:VELOCITY_PCT pairs.")
-@click.option("--tasks", default=",".join(TASKS), show_default=True, help="Comma-separated tasks.")
-@click.option("--eval-seeds", type=click.IntRange(min=1), default=20, show_default=True,
-              help="Held-out channel seeds per evaluation episode.")
+@O.constraints_option()
+@O.tasks_option()
+@O.count_option("--eval-seeds", 20, "held-out channel seeds per evaluation episode")
 @click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
-              show_default=True)
+              show_default=True, help="Dataset directory with a manifest.json.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/sweep"), show_default=True,
               help="Run directory (a re-run reuses its finished stages).")
-@click.option("--episodes", type=click.IntRange(min=1), default=None, help="Training episodes per policy [default: 20].")
-@click.option("--parallel", type=click.IntRange(min=1), default=None, help="Twins per training episode [default: 4].")
-@click.option("--state", "state_layout", type=click.Choice(["paper", "staleness"]), default=None,
-              help="Policy state: the paper's 15 inputs, or those and the slots since the last ACK (a departure, see PPDQNConfig.state) [default: staleness].")
+@O.ppdqn_options
 @click.option("--max-slots", type=click.IntRange(min=10), default=None,
               help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
 @click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Where the HTML report goes [default: reports/RUN-NAME].")
 @click.option("--baselines", "baseline_list", default="periodic,delta,shadow,petc", show_default=True,
+              callback=_list_callback(lambda t: _baseline_names(t)),
               help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow, petc; "
                    "'none' for the paper's variants only).")
-@click.option("--header-bytes", type=click.IntRange(0, 65535), default=0, show_default=True,
-              help="Per-packet overhead added to every transmission (0: the paper's payload-only accounting).")
 @click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
               help="Worker processes for the training and tuning stages (1: everything in this process).")
 @click.option("--pareto", is_flag=True,
               help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
-@click.option("--pareto-scales", default="0.5,3,30", show_default=True,
+@click.option("--pareto-scales", default="0.5,3,30", show_default=True, callback=_list_callback(lambda t: _scales(t)),
               help="With --pareto: also train FS&PPDQN under these multiples of the strict constraint.")
-@click.option("--distances", default="", help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
-@click.option("--study", default="", help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
-@click.option("--train-seed", type=click.IntRange(min=0), default=None,
-              help="Seed of the networks' initialisation, exploration and sampling [default: 0].")
+@click.option("--distances", default="", callback=_list_callback(lambda t: _distances(t)),
+              help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
+@click.option("--study", default="", callback=_list_callback(lambda t: _study_names(t)),
+              help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
 @click.option("--test-dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Also evaluate every policy on all of this dataset's episodes (e.g. other recording seeds).")
-@click.option("--study-seeds", type=click.IntRange(min=1), default=10, show_default=True,
-              help="Held-out channel seeds per episode for --pareto, --distances and --study.")
-@_channel_options
-@_twin_options
+@O.count_option("--study-seeds", 10, "held-out channel seeds per episode for --pareto, --distances and --study")
+@O.channel_options
+@O.twin_options
+@O.config_option("SweepConfig (a sweep's results.json re-runs it)")
+@click.pass_context
 @handle_errors
-def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, state_layout, max_slots,
-          report_dir, baseline_list, header_bytes, jobs, pareto, pareto_scales, distances, study, train_seed,
-          test_dataset, study_seeds, **channel) -> None:
+def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, **_options: Any) -> None:
     """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
-    from gsc_replay.policies.ppdqn import PPDQNConfig  # noqa: PLC0415
-    from gsc_replay.results import parse_constraint  # noqa: PLC0415
-    from gsc_replay.study.sweep import SweepConfig, run_sweep  # noqa: PLC0415
-
-    task_list = tuple(t.strip() for t in tasks.split(",") if t.strip())
-    for t in task_list:
-        if t not in TASKS:
-            raise GscError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
-    cons = tuple(parse_constraint(c.strip().replace(":", ",")) for c in constraints.split(",") if c.strip())
-    if not cons:
-        raise GscError("no constraint given; use strict, relaxed or ANGLE_PCT:VELOCITY_PCT")
-    kw = {k: v for k, v in (("episodes", episodes), ("parallel", parallel), ("state", state_layout),
-                            ("seed", train_seed)) if v is not None}
-    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
-    from gsc_replay.replay import ReplayConfig  # noqa: PLC0415
-
-    fams = () if baseline_list.strip() == "none" else tuple(b.strip() for b in baseline_list.split(",") if b.strip())
-    for b in fams:
-        if b not in FAMILIES:
-            raise GscError(f"unknown baseline {b!r}; baselines: {', '.join(FAMILIES)} or none")
-    from gsc_replay.sim.channel import ChannelConfig  # noqa: PLC0415
-
-    from gsc_replay.sim.twin import TwinConfig  # noqa: PLC0415
-
-    rcfg = ReplayConfig(channel=ChannelConfig(**{k: channel[k] for k in CHANNEL_KEYS}),
-                        twin=TwinConfig(**{k: channel[k] for k in TWIN_KEYS}), header_bytes=header_bytes)
-    cfg = SweepConfig(task_list, cons, dataset_dir, eval_seeds, PPDQNConfig(**kw), rcfg,
-                      max_slots=max_slots, baselines=fams, pareto=pareto, pareto_scales=_scales(pareto_scales),
-                      distances=_distances(distances),
-                      study=_study_names(study), study_seeds=study_seeds, jobs=jobs, test_dataset=test_dataset)
-    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
     from gsc_replay.study.report import write_report  # noqa: PLC0415
-    from gsc_replay.study.sweep import tables  # noqa: PLC0415
+    from gsc_replay.study.sweep import SweepConfig, run_sweep, tables  # noqa: PLC0415
 
+    cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
+    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
     click.echo(tables(results)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
                f"({results['wall_s']['total (this invocation)']:.0f} s)")
@@ -391,7 +327,36 @@ def sweep(constraints, tasks, eval_seeds, dataset_dir, out, episodes, parallel, 
               + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
 
 
-def _number_list(text: str, what: str, example: str, valid: str, ok) -> tuple[float, ...]:
+def check_sweep_config(cfg: Any) -> None:
+    """The checks the sweep's flags make, on a config however it was given (flags or ``--config``).
+
+    Raises:
+        GscError: an unknown task, baseline or study, or a Pareto scale or distance out of range.
+    """
+    from gsc_replay.config import TASKS  # noqa: PLC0415
+
+    if not cfg.tasks or not cfg.constraints:
+        raise GscError("a sweep needs at least one task and one constraint")
+    for t in cfg.tasks:
+        if t not in TASKS:
+            raise GscError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
+    _baseline_names(",".join(cfg.baselines) or "none")
+    _study_names(",".join(cfg.study))
+    _scales(",".join(repr(x) for x in cfg.pareto_scales))
+    _distances(",".join(repr(x) for x in cfg.distances))
+
+
+def _baseline_names(text: str) -> tuple[str, ...]:
+    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
+
+    fams = () if text.strip() == "none" else tuple(b.strip() for b in text.split(",") if b.strip())
+    for b in fams:
+        if b not in FAMILIES:
+            raise GscError(f"unknown baseline {b!r}; baselines: {', '.join(FAMILIES)} or none")
+    return fams
+
+
+def _number_list(text: str, what: str, example: str, valid: str, ok: Callable[[float], bool]) -> tuple[float, ...]:
     """Comma-separated numbers, each passing ``ok``; a one-line error names the bad one and what is valid."""
     out = []
     for x in (t.strip() for t in text.split(",") if t.strip()):
@@ -406,7 +371,7 @@ def _number_list(text: str, what: str, example: str, valid: str, ok) -> tuple[fl
 
 
 def _scales(text: str) -> tuple[float, ...]:
-    return _number_list(text, "--pareto-scales value", "positive multiples such as 0.5,3,30", "in (0, 1000]",
+    return _number_list(text, "value", "positive multiples such as 0.5,3,30", "in (0, 1000]",
                         lambda k: 0 < k <= 1000)
 
 
@@ -444,24 +409,24 @@ def dataset() -> None:
 @dataset.command("build")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
               show_default=True, help="Dataset directory.")
-@click.option("--tasks", default=",".join(TASKS), show_default=True, help="Comma-separated tasks.")
-@click.option("--seeds", default="0-4", show_default=True, help="Seeds, like 0-4 or 0,3,7.")
+@O.tasks_option()
+@O.seeds_option("0-4", "Recording seeds (one episode per task and seed)")
 @click.option("--force", is_flag=True, help="Record every episode again, even those already matching.")
 @handle_errors
-def dataset_build(out: Path, tasks: str, seeds: str, force: bool) -> None:
+def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], force: bool) -> None:
     """Record TASKS x SEEDS episodes into a directory and write its manifest.json."""
-    from gsc_replay.logs.dataset import build_dataset, parse_seeds  # noqa: PLC0415
+    from gsc_replay.recorders.build import build_dataset  # noqa: PLC0415
+    from gsc_replay.recorders.record import check_task_seed  # noqa: PLC0415
 
-    task_list = [t.strip() for t in tasks.split(",") if t.strip()]
-    for t in task_list:
-        if t not in TASKS:
-            raise GscError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
+    with usage_errors():
+        for s in seeds:
+            check_task_seed(tasks[0], s)
 
-    def report(task, seed, path, outcome):
+    def report(task: str, seed: int, path: Path, outcome: Any) -> None:
         state = "kept (matches manifest)" if outcome is None else ("ok" if outcome.success else "TASK FAILED")
         click.echo(f"  {task} seed {seed}: {path} {state}")
 
-    manifest = build_dataset(out, task_list, parse_seeds(seeds), force=force, on_episode=report,
+    manifest = build_dataset(out, list(tasks), list(seeds), force=force, on_episode=report,
                              progress=_Progress("recording"))
     failed = [e["file"] for e in manifest["episodes"] if not e["success"]]
     click.echo(f"wrote {out / 'manifest.json'} ({len(manifest['episodes'])} episodes)")
@@ -472,13 +437,13 @@ def dataset_build(out: Path, tasks: str, seeds: str, force: bool) -> None:
 @dataset.command("verify")
 @click.argument("directory", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET)
 @click.option("--manifest", "manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Check against this manifest.json instead of DIRECTORY's own.")
+              help="Check against this manifest file (any name) instead of DIRECTORY's own manifest.json.")
 @handle_errors
 def dataset_verify(directory: Path, manifest: Path | None) -> None:
     """Check every file of DIRECTORY against the sha256 in its manifest (or another one)."""
     from gsc_replay.logs.dataset import verify_dataset  # noqa: PLC0415
 
-    results = verify_dataset(directory, manifest.parent if manifest else None)
+    results = verify_dataset(directory, manifest)
     for r in results:
         click.echo(f"  {'ok ' if r['ok'] else 'BAD'} {r['file']} {r['why']}")
     bad = [r["file"] for r in results if not r["ok"]]

@@ -45,14 +45,23 @@ CONSTRAINTS = {
 
 
 def parse_constraint(text: str) -> Constraint:
-    """``strict``, ``relaxed`` or ``ANGLE_PCT,VELOCITY_PCT`` (e.g. ``0.01,0.02``)."""
+    """``strict``, ``relaxed`` or ``ANGLE_PCT:VELOCITY_PCT``, the allowed increases in percent (``0.01:0.02``).
+
+    The one syntax of every command (``train --constraint``, ``sweep --constraints``, config files); a
+    custom constraint keeps the name ``custom(A,B)`` that results stores and stage keys already carry.
+
+    Raises:
+        ConfigError: not one of those forms, or increases that are not positive.
+    """
+    text = text.strip()
     if text in CONSTRAINTS:
         return CONSTRAINTS[text]
     try:
-        a, b = (float(x) for x in text.split(","))
+        a, b = (float(x) for x in text.split(":"))
     except ValueError:
         raise ConfigError(
-            f"constraint {text!r} is not 'strict', 'relaxed' or two numbers 'ANGLE_PCT,VELOCITY_PCT' (e.g. 0.01,0.02)"
+            f"constraint {text!r} is not 'strict', 'relaxed' or two numbers 'ANGLE_PCT:VELOCITY_PCT' "
+            "in percent (e.g. 0.01:0.02)"
         ) from None
     return Constraint(f"custom({a:g},{b:g})", a, b)
 

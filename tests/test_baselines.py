@@ -89,7 +89,7 @@ def test_bad_parameters():
     with pytest.raises(ConfigError, match="is not FAMILY=VALUE"):
         B.parse_policy_spec("periodic:4")
     r = CliRunner().invoke(main, ["replay", str(LOG), "--policy", "delta=-1"])
-    assert r.exit_code == 1 and "must be a positive number" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 2 and "must be a positive number" in r.output and "Traceback" not in r.output
 
 
 @pytest.fixture(scope="module")

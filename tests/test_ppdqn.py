@@ -95,9 +95,9 @@ def test_replay_memory_ring():
 def test_constraints():
     assert R.parse_constraint("strict").delta_q == pytest.approx(2e-5)
     assert R.parse_constraint("relaxed").delta_dq == pytest.approx(5e-4)
-    c = R.parse_constraint("0.01,0.03")
-    assert (c.angle_pct, c.velocity_pct) == (0.01, 0.03)
-    for bad in ("loose", "1", "a,b", "-1,2", "0,1"):
+    c = R.parse_constraint("0.01:0.03")
+    assert (c.angle_pct, c.velocity_pct, c.name) == (0.01, 0.03, "custom(0.01,0.03)")
+    for bad in ("loose", "1", "a:b", "-1:2", "0:1", "0.01,0.03", "1:2:3"):
         with pytest.raises(ConfigError):
             R.parse_constraint(bad)
 
@@ -188,4 +188,4 @@ def test_train_command_writes_a_run(tmp_path):
     net, side = P.load_checkpoint(out / "policy.pt", task="push_pull")
     assert side["constraint"]["name"] == "strict" and side["train_channel_seeds"].startswith("10000")
     bad = CliRunner().invoke(main, ["train", "--task", "push_pull", "--constraint", "tight"])
-    assert bad.exit_code == 1 and "constraint 'tight' is not" in bad.output
+    assert bad.exit_code == 2 and "constraint 'tight' is not" in bad.output

@@ -90,7 +90,7 @@ def test_bad_variant_and_seeds():
 def test_replay_command_json_and_trace(tmp_path):
     out, trace = tmp_path / "out.json", tmp_path / "trace.parquet"
     r = CliRunner().invoke(main, ["replay", str(DEFAULT_DATASET / "pick_toss_seed2.mcap"), "--variant", "wireless,fs",
-                                  "--seeds", "3", "--json", str(out), "--trace-out", str(trace)])
+                                  "--seeds", "0-2", "--json", str(out), "--trace-out", str(trace)])
     assert r.exit_code == 0, r.output
     assert "Cumulative load (B)" in r.output and "analytic 3.4734%" in r.output
     s = json.loads(out.read_text())
@@ -116,16 +116,16 @@ def test_replay_command_on_a_joints_only_log_and_errors(tmp_path):
     stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
     path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, [f"panda_joint{i}" for i in range(1, 8)],
                                    smooth_motion(t), topic="/franka/joint_states")
-    r = CliRunner().invoke(main, ["replay", str(path), "--joint-topic", "/franka/joint_states", "--seeds", "2"])
+    r = CliRunner().invoke(main, ["replay", str(path), "--joint-topic", "/franka/joint_states", "--seeds", "0,1"])
     assert r.exit_code == 0, r.output
     assert "FS needs contact force, gripper state" in r.output and "resampled onto 1 ms slots" in r.output
     r = CliRunner().invoke(main, ["replay", str(path), "--joint-topic", "/joint_states"])
     assert r.exit_code == 1 and "no topic /joint_states; topics: /franka/joint_states" in r.output
     assert "Traceback" not in r.output
     r = CliRunner().invoke(main, ["replay", str(path), "--distance-m", "-5"])
-    assert r.exit_code == 1 and "distance_m = -5.0 is out of range" in r.output
+    assert r.exit_code == 2 and "distance_m = -5.0 is out of range" in r.output
     r = CliRunner().invoke(main, ["replay", str(path), "--variant", "magic"])
-    assert r.exit_code == 1 and "unknown variant 'magic'" in r.output
+    assert r.exit_code == 2 and "unknown variant 'magic'" in r.output
     cut = tmp_path / "cut.mcap"
     cut.write_bytes((DEFAULT_DATASET / "push_pull_seed0.mcap").read_bytes()[:500_000])
     r = CliRunner().invoke(main, ["replay", str(cut)])

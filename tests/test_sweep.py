@@ -56,13 +56,13 @@ def _err(r):
 
 def test_sweep_bad_input(tmp_path):
     r = CliRunner().invoke(main, ["sweep", "--tasks", "stack", "--out", str(tmp_path)])
-    assert r.exit_code == 1 and "unknown task 'stack'" in r.output
+    assert r.exit_code == 2 and "unknown task 'stack'" in r.output
     r = CliRunner().invoke(main, ["sweep", "--constraints", "tight", "--out", str(tmp_path)])
-    assert r.exit_code == 1 and "constraint 'tight' is not" in r.output
+    assert r.exit_code == 2 and "constraint 'tight' is not" in r.output
     r = CliRunner().invoke(main, ["sweep", "--dataset", str(tmp_path), "--out", str(tmp_path / "o")])
     assert r.exit_code == 1 and "has no manifest.json" in r.output
     r = CliRunner().invoke(main, ["sweep", "--pareto", "--pareto-scales", "0.5,0", "--out", str(tmp_path / "o")])
-    assert r.exit_code == 1 and "--pareto-scales value '0' is out of range; it must be in (0, 1000]" in r.output
+    assert r.exit_code == 2 and "'--pareto-scales': value '0' is out of range; it must be in (0, 1000]" in r.output
     r = CliRunner().invoke(main, ["sweep", "--test-dataset", str(tmp_path), "--out", str(tmp_path / "o")])
     assert r.exit_code == 1 and "has no manifest.json" in r.output and "Traceback" not in r.output
 

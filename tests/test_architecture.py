@@ -28,12 +28,12 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("env", ("gsc_replay.env", "gsc_replay.replay", "gsc_replay.gym")),  # gsc_replay.gym: the Gymnasium adapter
     ("policies", ("gsc_replay.policies",)),
     ("study", ("gsc_replay.study",)),
-    ("cli", ("gsc_replay.cli",)),
+    ("cli", ("gsc_replay.cli", "gsc_replay.cliopts")),
 )
 BASE: tuple[str, ...] = (
     # Importable by every module; they import only each other.
     "gsc_replay", "gsc_replay.errors", "gsc_replay.fsutil", "gsc_replay.config", "gsc_replay.provenance",
-    "gsc_replay.results",
+    "gsc_replay.results", "gsc_replay.configio", "gsc_replay.seedset",
 )
 RECORDERS = "gsc_replay.recorders"
 """The PyBullet physical twin (the folder ``recorders/``, installed as ``gsc_replay.recorders``); outside the line."""

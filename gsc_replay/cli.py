@@ -115,16 +115,23 @@ def record(task: str, seed: int, out: Path | None, force: bool) -> None:
 @click.argument("log", type=click.Path(path_type=Path))
 @click.option("--joint-topic", default=None, help="JointState topic to use [default: the first one].")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option("--sensor-stats", is_flag=True,
+              help="Also measure the joint stream: angle and velocity noise at rest, |v - bd| in motion, missing "
+                   "samples, against a real Franka's (also for .bag/.db3 bags).")
 @handle_errors
-def inspect(log: Path, joint_topic: str | None, as_json: bool) -> None:
+def inspect(log: Path, joint_topic: str | None, as_json: bool, sensor_stats: bool) -> None:
     """Summarise LOG: topics, counts, rate, duration, gaps, phases (exit 3: the log is incomplete)."""
     from gsc_replay.logs.inspect import inspect_log  # noqa: PLC0415
+    from gsc_replay.logs.sensor_stats import render_sensor_stats  # noqa: PLC0415
 
-    summary = inspect_log(log, joint_topic=joint_topic)
+    summary = inspect_log(log, joint_topic=joint_topic, sensor_stats=sensor_stats)
+    stats = summary.get("sensor_stats")
+    if summary["complete"] and stats is not None and all(f["value"] is None for f in stats["figures"].values()):
+        _fail(f"sensor stats: nothing could be measured: {stats['not_computed']}")
     if as_json:
         click.echo(json.dumps(summary, indent=2))
     else:
-        click.echo(render_inspect(summary))
+        click.echo(render_inspect(summary) + ("" if stats is None else "\n" + render_sensor_stats(stats)))
     if not summary["complete"]:
         sys.exit(EXIT_FAILED)
 

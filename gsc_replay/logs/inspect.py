@@ -4,6 +4,10 @@ A complete file is summarised from its index (message times come from the
 chunks' message indexes, without decompressing the messages); a file whose
 summary cannot be read is streamed up to its first damage and reported as
 truncated, with how many messages and which time range are readable.
+
+With ``sensor_stats`` the summary also holds the JointState stream's noise, velocity and missing-sample
+figures (:mod:`gsc_replay.logs.sensor_stats`); a ROS 1 or ROS 2 bag is then summarised too, from its
+connections (topics, types, counts; no rates or phases).
 """
 
 from __future__ import annotations
@@ -14,9 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from gsc_replay.config import GAP_FACTOR
-from gsc_replay.errors import LogFormatError, TopicError
-from gsc_replay.logs import cdr
+from gsc_replay.errors import GscError, LogFormatError, TopicError
+from gsc_replay.logs import bags, cdr
 from gsc_replay.logs import mcap_reader as R
+from gsc_replay.logs import sensor_stats as S
 from gsc_replay.logs import topics as T
 
 JOINT_STATE_TYPES = (T.JOINT_STATE, "sensor_msgs/JointState")
@@ -81,24 +86,35 @@ def _channel_times(index: R.LogIndex) -> dict[int, np.ndarray]:
     return {cid: (np.concatenate(p) if p else np.zeros(0, np.int64)) for cid, p in parts.items()}
 
 
-def inspect_log(path: str | os.PathLike, joint_topic: str | None = None) -> dict:
+def inspect_log(path: str | os.PathLike, joint_topic: str | None = None, sensor_stats: bool = False) -> dict:
     """Summarise a log.
 
     Args:
-        path: an MCAP file.
+        path: an MCAP file (or, with ``sensor_stats``, a ROS 1 ``.bag``, ROS 2 ``.db3`` or bag directory).
         joint_topic: the JointState topic to require; by default the first
             topic of that type.
+        sensor_stats: add ``"sensor_stats"``: the stream's figures as
+            :meth:`SensorStats.to_dict` gives them; when the stream cannot be
+            measured (a truncated file, joints that are not the Panda's) every
+            figure is None with the reason.
 
     Raises:
         LogFormatError: not an MCAP file, or nothing readable.
         TopicError: the file has no joint-state topic.
     """
     path = Path(path)
+    if sensor_stats and _is_bag(path):
+        summary = _inspect_bag(path, joint_topic)
+        return {**summary, "sensor_stats": _measure(path, summary["joint_topic"]).to_dict()}
     try:
         index = R.read_index(path)
     except LogFormatError as exc:
         R.check_magic(path)
-        return _inspect_damaged(path, str(exc), joint_topic)
+        summary = _inspect_damaged(path, str(exc), joint_topic)
+        if sensor_stats:
+            why = "the log is truncated or damaged; sensor stats need a complete file"
+            summary["sensor_stats"] = S.unavailable(why, {"joint_topic": summary["joint_topic"]}).to_dict()
+        return summary
     meta = R.episode_metadata(index)
     times = _channel_times(index)
     topics = {}
@@ -111,7 +127,57 @@ def inspect_log(path: str | os.PathLike, joint_topic: str | None = None) -> dict
         labels = [cdr.decode_string(b) for b in raw.all_payloads()]
         phases = phase_segments(raw.log_time_ns, labels)
     joint_names = list(R.decode_joint_states(R.read_topic(index, joint)).names) if topics[joint]["count"] else []
-    return _summary(path, True, None, index.profile, meta, topics, joint, joint_names, phases)
+    summary = _summary(path, True, None, index.profile, meta, topics, joint, joint_names, phases)
+    if sensor_stats:
+        summary["sensor_stats"] = _measure(path, joint).to_dict()
+    return summary
+
+
+def _measure(path: Path, joint: str) -> S.SensorStats:
+    try:
+        return S.sensor_stats(path, joint)
+    except GscError as exc:
+        return S.unavailable(str(exc), {"joint_topic": joint})
+
+
+def _is_bag(path: Path) -> bool:
+    if path.is_dir():
+        return (path / "metadata.yaml").exists()
+    return path.suffix.lower() in (".bag", ".db3") and path.exists()
+
+
+def _inspect_bag(path: Path, joint_topic: str | None) -> dict:
+    """A bag's summary from its connections: topics, types and counts (times only overall)."""
+    try:
+        with bags._open(path) as r:
+            topics: dict[str, dict] = {}
+            for c in r.connections:
+                entry = topics.setdefault(c.topic, {"type": c.msgtype, "count": 0})
+                entry["count"] += int(c.msgcount)
+            start, end = int(r.start_time), int(r.end_time)
+    except GscError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several types
+        raise LogFormatError(f"{path} is not a readable bag: {exc}") from None
+    topics = dict(sorted(topics.items()))
+    joint = _pick_joint_topic(topics, joint_topic, path)
+    has = bool(sum(t["count"] for t in topics.values()))
+    return {
+        "file": str(path),
+        "size_bytes": sum(f.stat().st_size for f in path.iterdir()) if path.is_dir() else path.stat().st_size,
+        "complete": True,
+        "error": None,
+        "profile": "",
+        "episode": {},
+        "start_ns": start if has else None,
+        "end_ns": end if has else None,
+        "duration_s": (end - start) / 1e9 if has else 0.0,
+        "messages": int(sum(t["count"] for t in topics.values())),
+        "joint_topic": joint,
+        "joint_names": [],
+        "topics": topics,
+        "phases": [],
+    }
 
 
 def _pick_joint_topic(topics: dict, wanted: str | None, path: Path) -> str:

@@ -1,7 +1,7 @@
 """Speed figures of gsc-replay, printed as JSON. Each figure stands beside its reference, measured in the same run.
 
     python -m benchmarks.run                 # everything
-    python -m benchmarks.run --only read     # one group: record, read, replay, scale, policy, baselines, sweep
+    python -m benchmarks.run --only read     # one group: record, read, replay, scale, policy, baselines, sweep, gym
     python -m benchmarks.run --only scale --minutes 60   # a one-hour log (about 10 minutes)
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
 
@@ -94,8 +94,8 @@ def bench_read(repeats: int) -> dict:
     out = {}
     files = sorted(DATASET.glob("*_seed0.mcap"))
     for path in files:
-        t_ours, js = _median_time(lambda: ours(path), repeats * 3)
-        t_ref, ref = _median_time(lambda: rosbags(path), repeats)
+        t_ours, js = _median_time(lambda path=path: ours(path), repeats * 3)
+        t_ref, ref = _median_time(lambda path=path: rosbags(path), repeats)
         n = len(js.stamp_ns)
         identical = (
             np.array_equal(js.stamp_ns, ref[0]) and np.array_equal(js.position, ref[1])
@@ -122,14 +122,14 @@ def bench_replay(repeats: int, seeds: int = 100) -> dict:
     import pinocchio as pin
 
     from gsc_replay import robot
-    from gsc_replay.replay import replay
     from gsc_replay.logs.trajectory import load_trajectory
+    from gsc_replay.replay import replay
 
     out = {}
     rows = 1 + 2 * seeds
     for path in sorted(DATASET.glob("*_seed0.mcap")):
         tr = load_trajectory(path)
-        wall, _ = _median_time(lambda: replay(tr, seeds=range(seeds)), repeats)
+        wall, _ = _median_time(lambda tr=tr: replay(tr, seeds=range(seeds)), repeats)
         out[path.name] = {
             "slots": tr.n_slots,
             "seeds": seeds,
@@ -148,7 +148,8 @@ def bench_replay(repeats: int, seeds: int = 100) -> dict:
     a = np.zeros((7, rows))
     pool = pin.ModelPool(m, 2)
     n = 2000
-    t_ser, _ = _median_time(lambda: [pin.aba(m, d, q[:, k % rows], v[:, k % rows], tau[:, k % rows]) for k in range(n)], repeats)
+    t_ser, _ = _median_time(lambda: [pin.aba(m, d, q[:, k % rows], v[:, k % rows], tau[:, k % rows])
+                                     for k in range(n)], repeats)
     t_par, _ = _median_time(lambda: [pin.abaInParallel(2, pool, q, v, tau, a) for _ in range(n // 100)], repeats)
     out["pinocchio_aba_reference"] = {
         "serial_aba_per_s": n / t_ser,
@@ -181,7 +182,7 @@ def bench_policy(repeats: int) -> dict:
         x = torch.randn(batch, dim)
         n = 2000 if batch == 1 else 200
 
-        def run():
+        def run(n: int = n, x: torch.Tensor = x) -> None:
             with torch.no_grad():
                 for _ in range(n):
                     net(x).argmax(1)
@@ -191,7 +192,7 @@ def bench_policy(repeats: int) -> dict:
         out[f"decisions_per_s_batch_{batch}"] = n * batch / t
     pol = P.DQNPolicy(net)
     obs = np.random.default_rng(0).random((1, dim)).astype(np.float32)
-    t, _ = _median_time(lambda: [pol.decide(obs, None) for _ in range(2000)], repeats)
+    t, _ = _median_time(lambda: [pol.q_values(obs).argmax(axis=1) for _ in range(2000)], repeats)
     out["decision_us_batch_1_numpy_policy"] = 1e6 * t / 2000
     opt = torch.optim.RMSprop(net.parameters(), lr=1e-4)
     s, a, r, s2 = torch.randn(128, dim), torch.randint(0, 2, (128,)), torch.randn(128), torch.randn(128, dim)
@@ -213,8 +214,8 @@ def bench_policy(repeats: int) -> dict:
 def _hour_child(minutes: float, path: str) -> None:  # runs in a subprocess: peak memory of one replay
     import resource
 
-    from gsc_replay.replay import replay
     from gsc_replay.logs.trajectory import load_trajectory
+    from gsc_replay.replay import replay
 
     t0 = time.perf_counter()
     tr = load_trajectory(path)
@@ -241,7 +242,8 @@ def bench_scale(minutes_list) -> dict:
             n = int(minutes * 60_000)
             path = Path(tmp) / f"long_{minutes}.mcap"
             _write_long_log(path, n, smooth_motion)
-            res = subprocess.run([sys.executable, "-c", f"from benchmarks.run import _hour_child; _hour_child({minutes}, {str(path)!r})"],
+            child = f"from benchmarks.run import _hour_child; _hour_child({minutes}, {str(path)!r})"
+            res = subprocess.run([sys.executable, "-c", child],
                                  capture_output=True, text=True, cwd=REPO, check=True)
             rec = json.loads(res.stdout.strip().splitlines()[-1])
             rec["file_mb"] = path.stat().st_size / 1e6
@@ -253,9 +255,9 @@ def bench_scale(minutes_list) -> dict:
 
 
 def _write_long_log(path: Path, n: int, motion) -> None:
-    from gsc_replay.logs import cdr
     from mcap.writer import Writer
 
+    from gsc_replay.logs import cdr
     from gsc_replay.logs.writer import ros2msg_definition
 
     names = [f"panda_joint{i}" for i in range(1, 8)]
@@ -264,14 +266,16 @@ def _write_long_log(path: Path, n: int, motion) -> None:
     with open(path, "wb") as f:
         w = Writer(f)
         w.start("ros2", "benchmark")
-        sid = w.register_schema("sensor_msgs/msg/JointState", "ros2msg", ros2msg_definition("sensor_msgs/msg/JointState"))
+        sid = w.register_schema("sensor_msgs/msg/JointState", "ros2msg",
+                                ros2msg_definition("sensor_msgs/msg/JointState"))
         cid = w.register_channel("/joint_states", "cdr", sid)
         for b0 in range(0, n, 60_000):
             k = np.arange(b0, min(n, b0 + 60_000))
             t = t0 + k * 1_000_000
             q = motion(k / 1000.0)
             dq = np.gradient(q, 1e-3, axis=0)
-            rows = cdr.bulk_encode(layout, {**cdr.split_stamps(t), "position": q, "velocity": dq, "effort": np.zeros_like(q)})
+            rows = cdr.bulk_encode(layout, {**cdr.split_stamps(t), "position": q, "velocity": dq,
+                                            "effort": np.zeros_like(q)})
             blob, width = rows.tobytes(), rows.shape[1]
             for i, ti in enumerate(t.tolist()):
                 w.add_message(cid, ti, blob[i * width:(i + 1) * width], ti, int(k[i]))
@@ -286,12 +290,11 @@ def bench_baselines(repeats: int, seeds: int = 20) -> dict:
     The figure is the extra wall time per slot (for all its twins at once, and per twin) that a policy adds
     over a reference policy that decides nothing (same rows, same loop), measured in the same run.
     """
+    from gsc_replay.env import SenderView, TemporalPolicy
+    from gsc_replay.logs.trajectory import load_trajectory
     from gsc_replay.policies.baselines import make_policy
     from gsc_replay.policies.ppdqn import DQNPolicy, PPDQNConfig, make_network
     from gsc_replay.replay import replay
-    from gsc_replay.logs.trajectory import load_trajectory
-
-    from gsc_replay.env import SenderView, TemporalPolicy
 
     class SendAll(TemporalPolicy):
         """The reference: a policy that decides nothing (FS's message always goes), same rows and loop."""
@@ -339,16 +342,58 @@ def bench_sweep() -> dict:
             "goal_train_wall_s": 120}
 
 
+def bench_gym(repeats: int, rows: int = 64) -> dict:
+    """The Gymnasium vector env (``gsc_replay/TemporalSelection-v0``, ``rows`` twins and their Wireless twins in
+    one ReplayEnv) against the engine: ``replay()`` with an equivalent policy (the same periodic send mask),
+    same log, same rows, measured in the same run. Figures: learning-row slots per second (slots x rows / s)."""
+    from gsc_replay.env import SenderView
+    from gsc_replay.gym import TemporalSelectionVectorEnv
+    from gsc_replay.logs.trajectory import load_trajectory
+    from gsc_replay.replay import replay
+
+    tr = load_trajectory(DATASET / "pick_place_seed0.mcap")
+    n = tr.n_slots
+    mask = (np.arange(n)[:, None] + np.arange(rows)[None, :]) % 3 == 0  # periodic, phase-shifted per row
+    actions = mask.astype(np.int64)
+
+    class Periodic:
+        def reset(self, view: SenderView, rows: np.ndarray) -> None:
+            pass
+
+        def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+            return mask[view.t]
+
+    def engine():
+        return replay(tr, ("wireless", "p"), range(rows), policies={"p": Periodic()})
+
+    def vector():
+        venv = TemporalSelectionVectorEnv(tr, num_envs=rows)
+        venv.reset(seed=0)
+        total = np.zeros(rows)
+        for t in range(n):
+            _, _, _, _, info = venv.step(actions[t])
+            total += info["bytes"]
+        return total
+
+    t_engine, ref = _median_time(engine, repeats)
+    t_gym, load = _median_time(vector, repeats)
+    same = bool(np.array_equal(load, [r["cumulative_load_bytes"] for r in ref["variants"]["p"]["per_seed"]]))
+    return {"log": "pick_place_seed0.mcap", "slots": n, "rows": rows, "wireless_rows": rows,
+            "vector_env_slots_x_rows_per_s": n * rows / t_gym, "engine_replay_slots_x_rows_per_s": n * rows / t_engine,
+            "vector_env_wall_s_median": t_gym, "engine_wall_s_median": t_engine, "ratio_vector_env_to_engine":
+            t_engine / t_gym, "same_loads": same}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep"],
+    ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep", "gym"],
                     action="append")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=100, help="channel seeds for the replay benchmark")
     ap.add_argument("--minutes", default="1,2,4", help="log lengths for the scale benchmark (60 = one hour)")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args(argv)
-    groups = args.only or ["record", "read", "replay", "scale", "policy", "baselines"]
+    groups = args.only or ["record", "read", "replay", "scale", "policy", "baselines", "gym"]
     from gsc_replay.provenance import git_revision, package_versions
 
     result = {
@@ -369,6 +414,8 @@ def main(argv=None) -> int:
         result["baselines"] = bench_baselines(args.repeats)
     if "scale" in groups:
         result["scale"] = bench_scale([float(m) for m in args.minutes.split(",")])
+    if "gym" in groups:
+        result["gym"] = bench_gym(args.repeats)
     if "sweep" in groups:
         result["sweep"] = bench_sweep()
     text = json.dumps(result, indent=2)

@@ -177,7 +177,7 @@ def test_max_slots_truncates_and_the_vector_env_autoresets_next_step(log_1000):
     first, _ = venv.reset(seed=5)
     for _ in range(4):
         _, reward, term, trunc, info = venv.step(np.ones(3, dtype=np.int64))
-    assert trunc.all() and not term.any() and (reward < 0).all()
+    assert trunc.all() and not term.any() and (reward <= 0).all()  # FS may have nothing to send in a slot
     np.testing.assert_array_equal(info["episode_metrics"]["seed"], [5, 6, 7])
     # next step: the new episode's first observation, zero rewards, the next channel seeds
     obs, reward, term, trunc, info = venv.step(np.zeros(3, dtype=np.int64))

@@ -21,6 +21,11 @@ Q_READY = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi 
 """Franka's 'ready' configuration: hand pointing down, fingers closing along world y."""
 
 
+_DAMPING = 1e-6 * np.eye(6)
+"""Damping of the least-squares IK step (J J^T + 1e-6 I)."""
+_EYE7 = np.eye(7)
+
+
 class PlanError(RuntimeError):
     """A waypoint is unreachable or a segment breaks a joint limit."""
 
@@ -52,6 +57,7 @@ class Plan:
         self.data = self.model.createData()
         self.ee = self.model.getFrameId(robot.EE_FRAME)
         self.limits = robot.arm_limits()
+        self._ik_bounds = (self.limits["q_min"] + 1e-3, self.limits["q_max"] - 1e-3)
         self.gripper_closed = False
 
     # -- state ---------------------------------------------------------------
@@ -129,17 +135,19 @@ class Plan:
            null_gain: float = 0.05) -> np.ndarray:
         """Damped least-squares IK of the tool frame, pulled towards the ready posture in the null space."""
         q = q_init.copy()
+        q_lo, q_hi = self._ik_bounds
         for _ in range(iters):
             pin.framesForwardKinematics(self.model, self.data, q)
             err = pin.log6(self.data.oMf[self.ee].actInv(goal)).vector
             if err @ err < tol:
                 return q
             J = pin.computeFrameJacobian(self.model, self.data, q, self.ee, pin.LOCAL)
-            JJt = J @ J.T + 1e-6 * np.eye(6)
+            JJt = J @ J.T + _DAMPING
             step = J.T @ np.linalg.solve(JJt, err)
-            null = np.eye(7) - J.T @ np.linalg.solve(JJt, J)
-            step += null @ (null_gain * (Q_READY - q))
-            q = np.clip(q + step, self.limits["q_min"] + 1e-3, self.limits["q_max"] - 1e-3)
+            if null_gain != 0.0:  # the Cartesian moves track without a null-space pull
+                null = _EYE7 - J.T @ np.linalg.solve(JJt, J)
+                step += null @ (null_gain * (Q_READY - q))
+            q = np.minimum(np.maximum(q + step, q_lo), q_hi)  # np.clip without its Python wrapper
         pin.framesForwardKinematics(self.model, self.data, q)
         err = pin.log6(self.data.oMf[self.ee].actInv(goal)).vector
         if err @ err > 1e-8:

@@ -86,10 +86,9 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
         p.resetJointState(rid, j, float(q), physicsClientId=client)
     for j in fingers:
         p.resetJointState(rid, j, FINGER_OPEN_M, physicsClientId=client)
-    finger_set = {info.left_finger, info.right_finger}
 
     states: list = []
-    contact_sums = np.zeros((n, 9))  # world frame: f_left, f_net, sum of p x f about the origin
+    touching: list = []  # (slot, contact points between the robot and the object), slots with any
     obj_pose: list = []
     drawer = np.zeros(n)
     landing = None
@@ -97,58 +96,52 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
     step = p.stepSimulation
     get_states = p.getJointStates
     contacts = p.getContactPoints
+    set_arm = p.setJointMotorControlArray
     movable = info.movable
     q_list, dq_list = q_ref.tolist(), dq_ref.tolist()
+    # A motor keeps its target until changed: re-send the arm's only where the reference moves.
+    moved = np.ones(n, dtype=bool)
+    moved[1:] = np.any(q_ref[1:] != q_ref[:-1], axis=1) | np.any(dq_ref[1:] != dq_ref[:-1], axis=1)
+    moved_list = moved.tolist()
     kp, kd = [POSITION_GAIN] * 7, [VELOCITY_GAIN] * 7
-    left = info.left_finger
+    position_control = p.POSITION_CONTROL
     report_every = max(1, n // 50)
+    grip_list = grip.tolist()
     grip_now = None
+    on_base = info.object_link < 0
+    base_pose = p.getBasePositionAndOrientation
+    toss = task == "pick_toss"
     for t in range(n):
-        p.setJointMotorControlArray(
-            rid, arm, p.POSITION_CONTROL, targetPositions=q_list[t], targetVelocities=dq_list[t],
-            forces=tau_max, positionGains=kp, velocityGains=kd, physicsClientId=client,
-        )
-        if grip[t] != grip_now:  # PyBullet motors keep their settings until changed
-            grip_now = grip[t]
+        if moved_list[t]:
+            set_arm(rid, arm, position_control, targetPositions=q_list[t], targetVelocities=dq_list[t],
+                    forces=tau_max, positionGains=kp, velocityGains=kd, physicsClientId=client)
+        if grip_list[t] != grip_now:  # PyBullet motors keep their settings until changed
+            grip_now = grip_list[t]
             target = 0.0 if grip_now else FINGER_OPEN_M
             for j in fingers:
-                p.setJointMotorControl2(rid, j, p.POSITION_CONTROL, targetPosition=target,
+                p.setJointMotorControl2(rid, j, position_control, targetPosition=target,
                                         force=GRIP_FORCE_N, maxVelocity=FINGER_SPEED_M_S,
                                         physicsClientId=client)
         step(physicsClientId=client)
-        states.append([(s[0], s[1], s[3]) for s in get_states(rid, movable, physicsClientId=client)])
-        row = contact_sums[t]
-        for c in contacts(bodyA=rid, bodyB=obj, physicsClientId=client):
-            if c[3] not in finger_set:
-                continue
-            # Force on the finger (body A) from the object (B): the normal points from B to A.
-            nrm, d1, d2, x = c[7], c[11], c[13], c[5]
-            fx = c[9] * nrm[0] + c[10] * d1[0] + c[12] * d2[0]
-            fy = c[9] * nrm[1] + c[10] * d1[1] + c[12] * d2[1]
-            fz = c[9] * nrm[2] + c[10] * d1[2] + c[12] * d2[2]
-            if c[3] == left:
-                row[0] += fx
-                row[1] += fy
-                row[2] += fz
-            row[3] += fx
-            row[4] += fy
-            row[5] += fz
-            row[6] += x[1] * fz - x[2] * fy
-            row[7] += x[2] * fx - x[0] * fz
-            row[8] += x[0] * fy - x[1] * fx
-        if info.object_link < 0:
-            bp, bq = p.getBasePositionAndOrientation(obj, physicsClientId=client)
+        states.append(get_states(rid, movable, physicsClientId=client))
+        touch = contacts(bodyA=rid, bodyB=obj, physicsClientId=client)
+        if touch:
+            touching.append((t, touch))
+        if on_base:
+            bp, bq = base_pose(obj, physicsClientId=client)
         else:
             ls = p.getLinkState(obj, info.object_link, physicsClientId=client)
             bp, bq = ls[4], ls[5]
             drawer[t] = p.getJointState(obj, 0, physicsClientId=client)[0]
         obj_pose.append(bp + bq)
-        if (task == "pick_toss" and landing is None and t > release_slot
+        if (toss and landing is None and t > release_slot
                 and p.getContactPoints(bodyA=obj, bodyB=0, physicsClientId=client)):
             landing = np.array(bp)
         if progress is not None and (t % report_every == 0 or t == n - 1):
             progress(t + 1, n)
-    js = np.array(states)  # (n, 9, position / velocity / applied torque)
+    contact_sums = _contact_sums(n, touching, {info.left_finger, info.right_finger}, info.left_finger)
+    # (n, 9, position / velocity / applied torque); a joint state is (q, dq, reaction wrench, tau)
+    js = np.array([[(j[0], j[1], j[3]) for j in slot] for slot in states])
     pos, vel, eff = js[:, :, 0], js[:, :, 1], js[:, :, 2]
     pose = np.array(obj_pose)
     obj_pos, obj_quat = pose[:, :3], pose[:, 3:]
@@ -172,15 +165,57 @@ def _to_hand_frame(pos: np.ndarray, sums: np.ndarray):
     hand, tcp = model.getFrameId(robot.HAND_FRAME), model.getFrameId(robot.EE_FRAME)
     pad = np.zeros((len(pos), 3))
     wrench = np.zeros((len(pos), 6))
-    for t in np.flatnonzero(np.any(sums != 0, axis=1)):
+    slots = np.flatnonzero(np.any(sums != 0, axis=1))
+    c = np.empty((len(slots), 3))  # TCP position in the world (m)
+    Rts = []
+    for k, t in enumerate(slots.tolist()):
         pin.framesForwardKinematics(model, data, pos[t])
-        Rt = data.oMf[hand].rotation.T
-        c = data.oMf[tcp].translation
-        f_net = sums[t, 3:6]
+        Rts.append(data.oMf[hand].rotation.T.copy())  # oMf returns views into data
+        c[k] = data.oMf[tcp].translation
+    # The torque about the TCP, for all slots at once (np.cross is elementwise: same numbers per row).
+    tau_tcp = sums[slots, 6:9] - np.cross(c, sums[slots, 3:6])
+    for k, t in enumerate(slots.tolist()):
+        Rt = Rts[k]
         pad[t] = Rt @ sums[t, :3]
-        wrench[t, :3] = Rt @ f_net
-        wrench[t, 3:] = Rt @ (sums[t, 6:9] - np.cross(c, f_net))
+        wrench[t, :3] = Rt @ sums[t, 3:6]
+        wrench[t, 3:] = Rt @ tau_tcp[k]
     return pad, wrench
+
+
+def _contact_sums(n: int, touching: list, fingers: set[int], left: int) -> np.ndarray:
+    """Per-slot sums of the contact forces between the fingers and the object, world frame.
+
+    Args:
+        touching: ``(slot, getContactPoints(robot, object))`` for the slots with any contact.
+
+    Returns:
+        ``(n, 9)``: force on the left finger, net force on both fingers (N), and the sum of
+        ``x x f`` about the world origin (N m). The sums run in PyBullet's contact order
+        (``np.add.at`` adds repeated rows one after the other), as a per-slot loop would.
+    """
+    sums = np.zeros((n, 9))
+    rows = [(t, c[3], *c[5], *c[7], c[9], c[10], *c[11], c[12], *c[13])
+            for t, touch in touching for c in touch if c[3] in fingers]
+    if not rows:
+        return sums
+    a = np.array(rows)
+    slot, link = a[:, 0].astype(np.int64), a[:, 1]
+    x, nrm, fn, f1, d1, f2, d2 = a[:, 2:5], a[:, 5:8], a[:, 8:9], a[:, 9:10], a[:, 10:13], a[:, 13:14], a[:, 14:17]
+    # Force on the finger (body A) from the object (B): the normal points from B to A.
+    f = fn * nrm + f1 * d1 + f2 * d2
+    fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+    per_contact = np.zeros((len(a), 9))
+    is_left = link == left
+    per_contact[is_left, :3] = f[is_left]
+    per_contact[:, 3:6] = f
+    per_contact[:, 6] = x[:, 1] * fz - x[:, 2] * fy
+    per_contact[:, 7] = x[:, 2] * fx - x[:, 0] * fz
+    per_contact[:, 8] = x[:, 0] * fy - x[:, 1] * fx
+    # Only the left finger's contacts add to the first three columns (a right-finger row adds 0.0,
+    # which leaves a sum unchanged except for -0.0; skip those rows to keep the exact bytes).
+    np.add.at(sums[:, :3], slot[is_left], per_contact[is_left, :3])
+    np.add.at(sums[:, 3:], slot, per_contact[:, 3:])
+    return sums
 
 
 def _tf(pos: np.ndarray, slots: np.ndarray, obj_pos, obj_quat, object_frame: str):

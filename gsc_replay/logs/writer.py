@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import functools
 import os
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 from rosbags.typesys import Stores, get_typestore
 
@@ -153,20 +157,91 @@ def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
     ]
     # Chunks hold one topic for one block of slots: a reader of one topic decompresses only
     # that topic, and a cut file still holds every topic up to its last whole block.
-    tf_by_slot = {int(slot): k for k, slot in enumerate(ep.tf_slots)}
-    t_list = ep.t_ns.tolist()
-    add = w.add_message
-    for b0 in range(0, len(t_list), BLOCK_SLOTS):
-        block = range(b0, min(b0 + BLOCK_SLOTS, len(t_list)))
+    n = len(ep.t_ns)
+    t_ns = np.asarray(ep.t_ns, dtype=np.int64)
+    seq = np.arange(n, dtype=np.int64)
+    tf_slots = np.asarray(ep.tf_slots, dtype=np.int64)
+    for b0 in range(0, n, BLOCK_SLOTS):
+        b1 = min(b0 + BLOCK_SLOTS, n)
         for topic in per_slot:
-            cid, msgs = chan[topic], payloads[topic]
-            for i in block:
-                add(cid, t_list[i], msgs[i], t_list[i], i)
+            _add_messages(w, chan[topic], t_ns[b0:b1], payloads[topic][b0:b1], seq[b0:b1])
             w.flush()
-        tf_chan, tf_payloads = chan[T.TOPIC_TF], payloads[T.TOPIC_TF]
-        for i in block:
-            k = tf_by_slot.get(i)
-            if k is not None:
-                add(tf_chan, t_list[i], tf_payloads[k], t_list[i], k)
+        ks = np.flatnonzero((tf_slots >= b0) & (tf_slots < b1))
+        ks = ks[np.argsort(tf_slots[ks], kind="stable")]  # in slot order
+        tf_payloads = payloads[T.TOPIC_TF]
+        _add_messages(w, chan[T.TOPIC_TF], t_ns[tf_slots[ks]], [tf_payloads[k] for k in ks], ks)
         w.flush()
     w.finish()
+
+
+_MESSAGE_HEADER = np.dtype([
+    ("opcode", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("sequence", "<u4"),
+    ("log_time", "<u8"), ("publish_time", "<u8"),
+])
+"""An MCAP Message record before its data (31 bytes, packed)."""
+
+
+class _BulkMessageIndex(MessageIndex):
+    """A MessageIndex whose entries are numpy arrays, written in one piece (same bytes)."""
+
+    def __init__(self, channel_id: int, log_time: np.ndarray, offset: np.ndarray) -> None:
+        super().__init__(channel_id=channel_id, records=[])
+        self.entries = np.empty((len(log_time), 2), dtype="<u8")
+        self.entries[:, 0] = log_time
+        self.entries[:, 1] = offset
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(self.entries.size * 8)
+        stream.write(self.entries.tobytes())
+        stream.finish_record()
+
+
+def _add_messages(w: Writer, channel_id: int, log_time: np.ndarray, data: list[bytes], seq: np.ndarray) -> None:
+    """``w.add_message(channel_id, t, d, t, s)`` for every message of one channel, in bulk.
+
+    Writes the bytes the mcap library's per-message path writes (records, message index,
+    statistics), which a test checks; it falls back to that path where it would finish a
+    chunk part-way (a block larger than the chunk size) or the channel already has messages
+    in the open chunk.
+    """
+    k = len(data)
+    if k == 0:
+        return
+    builder = w._Writer__chunk_builder  # type: ignore[attr-defined]
+    stats = w._Writer__statistics  # type: ignore[attr-defined]
+    sizes = np.fromiter(map(len, data), dtype=np.int64, count=k)
+    ends = (builder.count if builder else 0) + np.cumsum(sizes + _MESSAGE_HEADER.itemsize)
+    if not builder or (k > 1 and ends[-2] > CHUNK_SIZE) or channel_id in builder.message_indices:
+        for t, d, s in zip(log_time.tolist(), data, seq.tolist(), strict=True):
+            w.add_message(channel_id, t, d, t, s)
+        return
+    head = np.empty(k, dtype=_MESSAGE_HEADER)
+    head["opcode"] = Opcode.MESSAGE
+    head["length"] = sizes + (_MESSAGE_HEADER.itemsize - 9)
+    head["channel_id"] = channel_id
+    head["sequence"] = seq
+    head["log_time"] = log_time
+    head["publish_time"] = log_time
+    raw = head.tobytes()
+    step = _MESSAGE_HEADER.itemsize
+    heads = [raw[i : i + step] for i in range(0, len(raw), step)]
+    offsets = ends - sizes - step
+    t_min, t_max = int(log_time.min()), int(log_time.max())
+    if stats.message_count == 0:
+        stats.message_start_time = t_min
+    else:
+        stats.message_start_time = min(t_min, stats.message_start_time)
+    stats.message_end_time = max(t_max, stats.message_end_time)
+    stats.channel_message_counts[channel_id] += k
+    stats.message_count += k
+    if builder.num_messages == 0:
+        builder.message_start_time = t_min
+    else:
+        builder.message_start_time = min(builder.message_start_time, t_min)
+    builder.message_end_time = max(builder.message_end_time, t_max)
+    builder.message_indices[channel_id] = _BulkMessageIndex(channel_id, log_time, offsets)
+    builder.num_messages += k
+    builder.record_writer.write(b"".join(chain.from_iterable(zip(heads, data, strict=True))))
+    w._Writer__maybe_finalize_chunk()  # type: ignore[attr-defined]

@@ -1,7 +1,7 @@
 """Speed figures of gsc-replay, printed as JSON. Each figure stands beside its reference, measured in the same run.
 
     python -m benchmarks.run                 # everything
-    python -m benchmarks.run --only read     # one group: record, read, replay, scale, policy, baselines, sweep
+    python -m benchmarks.run --only read     # one group: record, read, replay, scale, policy, baselines, sweep, build
     python -m benchmarks.run --only scale --minutes 60   # a one-hour log (about 10 minutes)
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
 
@@ -65,6 +65,7 @@ def bench_record(repeats: int) -> dict:
                 "simulate_s_median": statistics.median(sim),
                 "write_mcap_s_median": statistics.median(write),
                 "x_real_time": sim_s / statistics.median(total),
+                "reference_x_real_time": 1.0,
                 "goal_x_real_time": 10.0,
             }
     return out
@@ -339,9 +340,27 @@ def bench_sweep() -> dict:
             "goal_train_wall_s": 120}
 
 
+def bench_build(repeats: int) -> dict:
+    """Dataset build wall time (3 tasks x seed 0, files and manifest) with 1 and 2 worker processes,
+    interleaved; the reference is the 1-worker build in the same run."""
+    from gsc_replay.config import TASKS
+    from gsc_replay.recorders.build import build_dataset
+
+    times: dict[int, list[float]] = {1: [], 2: []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(repeats):
+            for jobs in (1, 2):
+                t = time.perf_counter()
+                build_dataset(Path(tmp) / f"j{jobs}_{k}", list(TASKS), [0], jobs=jobs)
+                times[jobs].append(time.perf_counter() - t)
+    one, two = statistics.median(times[1]), statistics.median(times[2])
+    return {"episodes": len(TASKS), "wall_s_median_1_worker": one, "wall_s_median_2_workers": two,
+            "speedup_2_workers": one / two, "cpus": os.cpu_count()}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep"],
+    ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep", "build"],
                     action="append")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=100, help="channel seeds for the replay benchmark")
@@ -371,6 +390,8 @@ def main(argv=None) -> int:
         result["scale"] = bench_scale([float(m) for m in args.minutes.split(",")])
     if "sweep" in groups:
         result["sweep"] = bench_sweep()
+    if "build" in groups:
+        result["build"] = bench_build(args.repeats)
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

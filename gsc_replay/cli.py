@@ -412,8 +412,11 @@ def dataset() -> None:
 @O.tasks_option()
 @O.seeds_option("0-4", "Recording seeds (one episode per task and seed)")
 @click.option("--force", is_flag=True, help="Record every episode again, even those already matching.")
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Episodes recorded in parallel processes [default: the number of CPUs, at most the episodes].")
 @handle_errors
-def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], force: bool) -> None:
+def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], force: bool,
+                  jobs: int | None) -> None:
     """Record TASKS x SEEDS episodes into a directory and write its manifest.json."""
     from gsc_replay.recorders.build import build_dataset  # noqa: PLC0415
     from gsc_replay.recorders.record import check_task_seed  # noqa: PLC0415
@@ -427,7 +430,7 @@ def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], for
         click.echo(f"  {task} seed {seed}: {path} {state}")
 
     manifest = build_dataset(out, list(tasks), list(seeds), force=force, on_episode=report,
-                             progress=_Progress("recording"))
+                             progress=_Progress("recording"), jobs=jobs)
     failed = [e["file"] for e in manifest["episodes"] if not e["success"]]
     click.echo(f"wrote {out / 'manifest.json'} ({len(manifest['episodes'])} episodes)")
     if failed:

@@ -52,3 +52,36 @@ def test_parse_seeds():
     for bad in ("", "a", "3-1", "-2", "1,,2"):
         with pytest.raises(GscError):
             parse_seeds(bad)
+
+
+def test_manifest_lists_episodes_in_tasks_x_seeds_order_whatever_order_they_finish():
+    from gsc_replay.recorders.build import default_jobs, manifest_order  # noqa: PLC0415
+
+    order = [(t, s) for t in ("pick_place", "push_pull") for s in (3, 0, 7)]
+    finished = list(reversed(order))  # as parallel workers might report them
+    entries = {ep: {"file": f"{ep[0]}_seed{ep[1]}.mcap"} for ep in finished}
+    assert [e["file"] for e in manifest_order(order, entries)] == [f"{t}_seed{s}.mcap" for t, s in order]
+    assert default_jobs(1) == 1 and default_jobs(0) == 1 and 1 <= default_jobs(100) <= 100
+
+
+@pytest.mark.slow
+def test_two_worker_build_gives_the_serial_builds_files_and_manifest(tmp_path):
+    """Two spawned workers write the same episode files and the same manifest bytes as one process."""
+    pytest.importorskip("pybullet")
+    from gsc_replay.recorders.build import build_dataset  # noqa: PLC0415
+
+    out = tmp_path / "ds"
+    built = {}
+    for jobs in (1, 2):
+        finished: list[tuple[int, bool]] = []
+
+        def note(task, seed, path, outcome, finished=finished):
+            finished.append((seed, outcome is not None))
+
+        build_dataset(out, ["pick_place"], [0, 1], force=True, jobs=jobs, on_episode=note)
+        assert sorted(finished) == [(0, True), (1, True)]
+        built[jobs] = {p.name: p.read_bytes() for p in sorted(out.iterdir())}
+    assert sorted(built[1]) == ["manifest.json", "pick_place_seed0.mcap", "pick_place_seed1.mcap"]
+    assert built[2] == built[1]
+    bundled = {e["file"]: e["sha256"] for e in load_manifest(DEFAULT_DATASET)["episodes"]}
+    assert all(sha256_file(out / name) == bundled[name] for name in built[2] if name != "manifest.json")

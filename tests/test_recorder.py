@@ -9,8 +9,28 @@ from gsc_replay import robot
 from gsc_replay.config import TASKS
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs import mcap_reader as R
+from gsc_replay.logs import writer as W
 from gsc_replay.logs.writer import write_episode
+from tests.fixtures.episodes import make_episode
 from tests.test_logs import check_against_episode
+
+
+def _per_message(w, channel_id, log_time, data, seq):
+    """The mcap library's own path, one ``add_message`` per message (the reference of the bulk writer)."""
+    for t, d, s in zip(log_time.tolist(), data, seq.tolist(), strict=True):
+        w.add_message(channel_id, t, d, t, s)
+
+
+@pytest.mark.parametrize("chunk_size", [W.CHUNK_SIZE, 20_000])
+def test_bulk_writer_writes_the_mcap_librarys_bytes(tmp_path, monkeypatch, chunk_size):
+    """The bulk message records and indexes equal the per-message path byte for byte, also where a
+    block is larger than a chunk (the bulk path then falls back)."""
+    monkeypatch.setattr(W, "CHUNK_SIZE", chunk_size)
+    ep = make_episode(n_slots=2345)
+    bulk = write_episode(tmp_path / "bulk.mcap", ep).read_bytes()
+    monkeypatch.setattr(W, "_add_messages", _per_message)
+    assert write_episode(tmp_path / "ref.mcap", ep).read_bytes() == bulk
+
 
 pytest.importorskip("pybullet")
 from gsc_replay.recorders import scene as S  # noqa: E402
@@ -27,7 +47,7 @@ def episodes():
 @pytest.mark.parametrize("task", list(TASKS))
 def test_task_succeeds_for_several_seeds(episodes, task):
     for seed in (2, 5, 11):
-        ep, outcome = episodes[(task, seed)]
+        _, outcome = episodes[(task, seed)]
         assert outcome.success, (task, seed, outcome.detail)
         if task == "pick_place":
             assert outcome.detail["distance_to_b_m"] <= 0.02
@@ -91,7 +111,7 @@ def test_same_seed_gives_byte_identical_file(tmp_path):
 
 
 def test_recorded_file_reads_back_through_rosbags(recorded_push_pull):
-    path, ep, outcome = recorded_push_pull
+    path, ep, _ = recorded_push_pull
     check_against_episode(path, ep)
     meta = R.episode_metadata(R.read_index(path))
     assert meta["task"] == "push_pull" and meta["seed"] == "1" and meta["success"] == "true"
@@ -99,8 +119,10 @@ def test_recorded_file_reads_back_through_rosbags(recorded_push_pull):
     assert path.stat().st_size <= 3_000_000
 
 
-@pytest.mark.parametrize("task,seed,match", [("stack", 0, "unknown task 'stack'"), ("pick_place", -1, "bad seed"),
-                                             ("pick_place", 2**32, "bad seed"), ("pick_place", True, "bad seed")])
+@pytest.mark.parametrize(("task", "seed", "match"), [
+    ("stack", 0, "unknown task 'stack'"), ("pick_place", -1, "bad seed"),
+    ("pick_place", 2**32, "bad seed"), ("pick_place", True, "bad seed"),
+])
 def test_bad_task_or_seed(task, seed, match):
     with pytest.raises(ConfigError, match=match):
         check_task_seed(task, seed)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from importlib import metadata
+from itertools import chain
+from operator import itemgetter
 from pathlib import Path
 
 import numpy as np
@@ -140,9 +142,10 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
         if progress is not None and (t % report_every == 0 or t == n - 1):
             progress(t + 1, n)
     contact_sums = _contact_sums(n, touching, {info.left_finger, info.right_finger}, info.left_finger)
-    # (n, 9, position / velocity / applied torque); a joint state is (q, dq, reaction wrench, tau)
-    js = np.array([[(j[0], j[1], j[3]) for j in slot] for slot in states])
-    pos, vel, eff = js[:, :, 0], js[:, :, 1], js[:, :, 2]
+    # A joint state is (q, dq, reaction wrench, applied torque): take columns 0, 1 and 3 in bulk.
+    flat = list(chain.from_iterable(states))
+    pos, vel, eff = (np.fromiter(map(itemgetter(k), flat), dtype=float, count=len(flat)).reshape(n, len(movable))
+                     for k in (0, 1, 3))
     pose = np.array(obj_pose)
     obj_pos, obj_quat = pose[:, :3], pose[:, 3:]
     pad, wrench = _to_hand_frame(pos, contact_sums)

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
 
+from gsc_replay import __version__
 from gsc_replay.logs.dataset import (
     MANIFEST,
     MANIFEST_VERSION,
@@ -26,6 +27,9 @@ from gsc_replay.logs.dataset import (
     sha256_file,
     write_manifest,
 )
+from gsc_replay.logs.mcap_reader import episode_metadata, read_index
+from gsc_replay.provenance import git_revision, package_versions
+from gsc_replay.recorders.record import check_task_seed, record_to_file
 from gsc_replay.seedset import format_seed_set
 
 Progress = Callable[[int, int], None]
@@ -47,9 +51,6 @@ def record_entry(task: str, seed: int, out_dir: str, progress: Progress | None =
 
     A module-level function, so that a spawned worker can run it.
     """
-    from gsc_replay.logs.mcap_reader import episode_metadata, read_index  # noqa: PLC0415
-    from gsc_replay.recorders.record import record_to_file  # noqa: PLC0415
-
     out = Path(out_dir)
     name = episode_filename(task, seed)
     path = out / name
@@ -96,10 +97,6 @@ def build_dataset(
     Raises:
         ConfigError: an unknown task or a bad seed (before anything is recorded).
     """
-    from gsc_replay import __version__  # noqa: PLC0415
-    from gsc_replay.provenance import git_revision, package_versions  # noqa: PLC0415
-    from gsc_replay.recorders.record import check_task_seed  # noqa: PLC0415
-
     for task in tasks:
         for seed in seeds:
             check_task_seed(task, seed)

@@ -4,10 +4,10 @@ The recording half of ``gsc-replay dataset build`` (installed as ``gsc_replay.re
 verifying manifests stays in :mod:`gsc_replay.logs.dataset`, which this module uses and which never imports
 the recorder. The recorded bytes and the manifest's layout are those the bundled dataset was made with.
 
-Episodes are recorded in worker processes (``jobs``; spawn context, so that each worker starts its own
-PyBullet and nothing is inherited by fork). Each worker writes its file atomically and returns the file's
-manifest entry; the manifest lists the entries in ``tasks x seeds`` order whatever order the workers
-finish in, so a parallel build writes the same bytes as a serial one.
+Episodes are recorded in ``jobs`` processes (this one and ``jobs - 1`` workers of the spawn context, so
+that each worker starts its own PyBullet and nothing is inherited by fork). Each writes its file atomically
+and returns the file's manifest entry; the manifest lists the entries in ``tasks x seeds`` order whatever
+order they finish in, so a parallel build writes the same bytes as a serial one.
 """
 
 from __future__ import annotations
@@ -153,15 +153,24 @@ def manifest_order(order: list[Episode], entries: dict[Episode, dict]) -> list[d
 
 def _record_parallel(todo: list[Episode], out: str, n_jobs: int,
                      done: Callable[[Episode, dict, object], None]) -> None:
-    """Record ``todo`` in ``n_jobs`` spawned worker processes; ``done`` is called as each finishes.
+    """Record ``todo`` in ``n_jobs`` processes: ``n_jobs - 1`` spawned workers and this one.
 
-    The first episode that fails cancels the ones not started and raises its error here,
-    once the running ones have finished (their files are complete: each is written atomically).
+    The workers take episodes from the front of the queue; this process, whose imports are
+    already loaded while a worker is still starting, takes them from the back, as long as no
+    worker has started them. ``done`` is called as each finishes. The first error cancels the
+    episodes not started and is raised here once the running ones end (their files are
+    complete: each is written atomically).
     """
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx) as pool:
-        running: dict[Future, Episode] = {pool.submit(record_entry, t, s, out): (t, s) for t, s in todo}
+    with ProcessPoolExecutor(max_workers=n_jobs - 1, mp_context=ctx) as pool:
+        queued = [(pool.submit(record_entry, t, s, out), (t, s)) for t, s in todo]
+        running: dict[Future, Episode] = dict(queued)
         try:
+            for fut, ep in reversed(queued):
+                if not fut.cancel():  # a worker has it, and so every episode before it
+                    break
+                del running[fut]
+                done(ep, *record_entry(ep[0], ep[1], out))
             while running:
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in finished:

@@ -47,6 +47,12 @@ from gsc_replay import robot
 from gsc_replay.errors import ConfigError
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
+ESTIMATORS = ("last3", "lsq", "kalman")
+"""The twin's velocity/acceleration estimators (``TwinConfig.estimator``)."""
+ESTIMATOR_FIELDS = ("estimator", "lsq_points", "lsq_window_s", "lsq_halflife_s", "kalman_jerk", "kalman_sigma_q")
+KALMAN_PRIOR = (1.0, 100.0)
+"""The Kalman filter's prior standard deviations of velocity (rad/s) and acceleration (rad/s^2) at its first
+delivery (the angle's is ``kalman_sigma_q``): wide, so the first few deliveries decide."""
 KIN_EVERY = 10
 """Slots between full evaluations of the tool kinematics used for object loads (see ``_tcp``)."""
 
@@ -81,6 +87,26 @@ class TwinConfig:
     """Model mismatch: viscous joint friction b (N m s/rad) in the twin's plant, unknown to its controller."""
     coulomb_friction: float = 0.0
     """Model mismatch: Coulomb joint friction c (N m) in the twin's plant, unknown to its controller."""
+    estimator: str = "last3"
+    """How the delivered angles give the reference's angle, velocity and acceleration at the newest delivery:
+    'last3' (divided differences of the last ``fit_points`` deliveries: exact with clean angles one slot apart,
+    but it amplifies angle noise and spoils on two deliveries one slot apart), 'lsq' (a weighted least-squares
+    polynomial of degree ``fit_points - 1`` over the deliveries within ``lsq_window_s``) or
+    'kalman' (a constant-acceleration Kalman filter per joint over the deliveries, reset after a gap longer
+    than ``fit_window_s``). 'last3' stays the default until the noisy dataset arrives (the golden results)."""
+    lsq_points: int = 32
+    """'lsq': the most recent deliveries the fit may use (3..64)."""
+    lsq_window_s: float = 0.024
+    """'lsq': deliveries older than this (relative to the newest) are not used (s; in place of fit_window_s).
+
+    A span in time rather than a count, so that a sender that delivers more often gives the fit more
+    samples over the same span (less noise, the same curvature bias): Wired stays the best variant."""
+    lsq_halflife_s: float = 0.0
+    """'lsq': a delivery's weight halves every this many seconds of age (0: equal weights)."""
+    kalman_jerk: float = 1e3
+    """'kalman': spectral density of the white jerk driving the model (rad^2/s^5)."""
+    kalman_sigma_q: float = 5.5e-6
+    """'kalman': standard deviation of the delivered angles' noise (rad; a Franka at rest: ~5.5e-6)."""
 
     def __post_init__(self) -> None:
         if not self.omega_n > 0 or self.omega_n * 1e-3 > 1.0:
@@ -100,6 +126,18 @@ class TwinConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v <= 100):
                 raise ConfigError(f"twin {name} = {v!r} is out of range; it must be in [0, 100]")
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(f"twin estimator {self.estimator!r} is not one of: {', '.join(ESTIMATORS)}")
+        if not (isinstance(self.lsq_points, int) and 3 <= self.lsq_points <= 64):
+            raise ConfigError(f"twin lsq_points must be an integer in 3..64, got {self.lsq_points!r}")
+        if not (math.isfinite(self.lsq_window_s) and 1e-3 <= self.lsq_window_s <= 10):
+            raise ConfigError(f"twin lsq_window_s = {self.lsq_window_s!r} is out of range; it must be in [0.001, 10] s")
+        if not (math.isfinite(self.lsq_halflife_s) and self.lsq_halflife_s >= 0):
+            raise ConfigError(f"twin lsq_halflife_s = {self.lsq_halflife_s!r} must be >= 0 s (0: equal weights)")
+        for name in ("kalman_jerk", "kalman_sigma_q"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"twin {name} = {v!r} must be a positive number")
 
     @property
     def mismatch(self) -> bool:
@@ -114,7 +152,13 @@ class TwinConfig:
         return 2 * self.omega_n
 
     def as_dict(self) -> dict:
-        return {**asdict(self), "kp": self.kp, "kd": self.kd}
+        """The settings (and derived gains); the estimator's only when it is not 'last3', so that the stores
+        and content keys of runs with the default estimator are unchanged."""
+        d = asdict(self)
+        if self.estimator == "last3":
+            for k in ESTIMATOR_FIELDS:
+                d.pop(k)
+        return {**d, "kp": self.kp, "kd": self.kd}
 
 
 @dataclass(frozen=True)
@@ -190,9 +234,16 @@ class TwinBatch:
         self.q = np.tile(np.asarray(q0, float)[:, None], (1, n))
         self.v = np.tile(np.asarray(v0, float)[:, None], (1, n))
         self.a = np.zeros((7, n))
-        # delivered-angle history, newest last: times (n, 3) s and angles (n, 3, 7)
-        self.h_t = np.full((n, 3), -np.inf)  # no delivery yet: the reference holds q0
-        self.h_q = np.tile(np.asarray(q0, float), (n, 3, 1))
+        # delivered-angle history, newest last: times (n, H) s and angles (n, H, 7)
+        H = cfg.lsq_points if cfg.estimator == "lsq" else 3
+        self.h_t = np.full((n, H), -np.inf)  # no delivery yet: the reference holds q0
+        self.h_q = np.tile(np.asarray(q0, float), (n, H, 1))
+        self._shift = [*range(1, H), H - 1]
+        # 'kalman': the estimate at the newest delivery, (angle, velocity, acceleration) x joint, and its
+        # covariance, shared by the joints (the same model and noise for each): (n, 3, 7) and (n, 3, 3)
+        self.kx = np.zeros((n, 3, 7))
+        self.kx[:, 0] = np.asarray(q0, float)
+        self.kP = np.zeros((n, 3, 3))
         self.gripper_closed = np.zeros(n, dtype=bool)
         self.contact_known = np.zeros(n, dtype=bool)
         self.attached = np.zeros(n, dtype=bool)
@@ -207,35 +258,67 @@ class TwinBatch:
                 rows_f: np.ndarray, fnorm: float) -> None:
         """Take in the features the channel delivered in this slot (boolean row masks)."""
         if rows_q.any():
-            shift = [1, 2, 2]
+            if self.cfg.estimator == "kalman":
+                self._kalman_update(t_s, rows_q, np.asarray(q, float))
+            shift = self._shift
             self.h_t[rows_q] = self.h_t[rows_q][:, shift]
             self.h_q[rows_q] = self.h_q[rows_q][:, shift]
-            self.h_t[rows_q, 2] = t_s
-            self.h_q[rows_q, 2] = q
+            self.h_t[rows_q, -1] = t_s
+            self.h_q[rows_q, -1] = q
         if rows_g.any():
             self.gripper_closed[rows_g] = closed
         if rows_f.any():
             self.contact_known[rows_f] = fnorm > self.rho1
 
-    # -- reference ---------------------------------------------------------------
-    def reference(self, t_s: float):
-        """Feedback reference at the state's time ``t_s - dt`` and feed-forward acceleration, ``(7, n)`` each.
+    def _kalman_update(self, t_s: float, rows: np.ndarray, z: np.ndarray) -> None:
+        """Carry the rows' Kalman estimates from their last delivery to ``t_s`` and take in the angles ``z``.
 
-        The delivered angles define, around the newest delivery (t2, q2), the
-        slot-discrete trajectory of a semi-implicit Euler integrator,
-        p(k) = q2 + v k dt + a dt^2 k (k + 1) / 2 with velocity v + a k dt,
-        where v is the backward difference of the last two deliveries and a
-        the divided difference of the last three. Its feedback terms are taken
-        at the twin's state time and ``a`` is fed forward, so with every message
-        delivered the twin reproduces a log whose velocities are backward
-        differences (as a 1 kHz controller's are) to rounding error.
+        Constant-acceleration model per joint, x = (q, v, a), driven by white jerk of density ``kalman_jerk``,
+        over the irregular time since the last delivery; a row without a delivery within ``fit_window_s``
+        starts again from ``z`` at rest with the wide prior :data:`KALMAN_PRIOR`.
         """
-        cfg, dt = self.cfg, self.dt
-        t0, t1, t2 = self.h_t[:, 0], self.h_t[:, 1], self.h_t[:, 2]
-        q0, q1, q2 = self.h_q[:, 0], self.h_q[:, 1], self.h_q[:, 2]
-        zeros = np.zeros_like(q2)
-        if cfg.predictor == "hold":
-            return q2.T, zeros.T, zeros.T
+        cfg = self.cfg
+        r = np.flatnonzero(rows)
+        d = t_s - self.h_t[r, -1]  # inf for a row's first delivery
+        fresh = np.isfinite(d) & (d <= cfg.fit_window_s)
+        d = np.where(fresh, d, 0.0)
+        one, zero = np.ones_like(d), np.zeros_like(d)
+        Fm = np.stack([np.stack([one, d, d * d / 2], -1), np.stack([zero, one, d], -1),
+                       np.stack([zero, zero, one], -1)], -2)  # (k, 3, 3)
+        j = cfg.kalman_jerk
+        Qm = j * np.stack([np.stack([d**5 / 20, d**4 / 8, d**3 / 6], -1), np.stack([d**4 / 8, d**3 / 3, d**2 / 2], -1),
+                           np.stack([d**3 / 6, d**2 / 2, d], -1)], -2)
+        x = Fm @ self.kx[r]
+        P = Fm @ self.kP[r] @ np.swapaxes(Fm, 1, 2) + Qm
+        r2 = cfg.kalman_sigma_q**2
+        # a first delivery (or one after a long gap): at rest, with the wide prior
+        x[~fresh] = 0.0
+        x[~fresh, 0] = z
+        P[~fresh] = np.diag([1.0, KALMAN_PRIOR[0] ** 2, KALMAN_PRIOR[1] ** 2])  # the update pins the angle to z
+        K = P[:, :, 0] / (P[:, 0, 0] + r2)[:, None]  # (k, 3): gain of the angle measurement
+        x = x + K[:, :, None] * (z[None, :] - x[:, 0])[:, None, :]
+        P = P - K[:, :, None] * P[:, 0, None, :]
+        self.kx[r], self.kP[r] = x, 0.5 * (P + np.swapaxes(P, 1, 2))
+
+    def estimate(self):
+        """The angle, velocity and acceleration at the newest delivery, each ``(n, 7)``, and its time ``(n,)``.
+
+        The velocity is that of the slot-discrete trajectory of a semi-implicit Euler integrator (see
+        :meth:`reference`): the backward difference a 1 kHz log holds, v = q'(t) - q''(t) dt / 2 for a
+        quadratic. A row without a usable delivery has velocity and acceleration 0 (and time -inf when it has
+        none at all: the reference holds its initial angle).
+        """
+        cfg = self.cfg
+        if cfg.estimator == "lsq":
+            return self._estimate_lsq()
+        if cfg.estimator == "kalman":
+            t2 = self.h_t[:, -1]
+            x = self.kx
+            order = np.isfinite(t2)[:, None]
+            v = np.where(order, x[:, 1] - x[:, 2] * (self.dt / 2), 0.0)
+            return t2, x[:, 0].copy(), v, np.where(order, x[:, 2], 0.0)
+        t0, t1, t2 = self.h_t[:, -3], self.h_t[:, -2], self.h_t[:, -1]
+        q0, q1, q2 = self.h_q[:, -3], self.h_q[:, -2], self.h_q[:, -1]
         fin2 = np.isfinite(t2)
         use1 = fin2 & np.isfinite(t1) & (cfg.fit_points >= 2)
         use1 &= np.where(use1, t2 - t1, np.inf) <= cfg.fit_window_s
@@ -247,6 +330,63 @@ class TwinBatch:
         d20 = np.where(use0, t2 - t0, 2.0)[:, None]
         v10 = (q1 - q0) / d10
         acc = np.where(use0[:, None], (v21 - v10) / (0.5 * d20), 0.0)
+        return t2, q2, v21, acc
+
+    def _estimate_lsq(self):
+        """'lsq': a weighted least-squares polynomial through the deliveries in the window, at the newest.
+
+        Degree ``min(fit_points, deliveries in the window) - 1``; the basis is (1, u, u^2 / 2) in slots
+        u = (t - t_newest) / dt, so the normal equations stay well conditioned; one (n, 3, 3) solve.
+        """
+        cfg, dt = self.cfg, self.dt
+        h_t, h_q = self.h_t, self.h_q
+        t2 = h_t[:, -1]
+        fin2 = np.isfinite(t2)
+        age = np.where(fin2[:, None], t2[:, None] - h_t, np.inf)  # (n, H) s, inf for empty slots
+        ok = np.isfinite(age) & (age <= cfg.lsq_window_s + 1e-9)
+        ok[:, -1] = True  # the newest delivery (or, with none, the initial angle) always counts
+        age[:, -1] = 0.0
+        w = ok.astype(float)
+        if cfg.lsq_halflife_s > 0:
+            w *= np.exp2(-np.where(ok, age, 0.0) / cfg.lsq_halflife_s)
+        u = np.where(ok, -age, 0.0) / dt
+        X = np.stack([np.ones_like(u), u, u * u / 2], -1)  # (n, H, 3)
+        A = np.einsum("nh,nhi,nhj->nij", w, X, X)
+        B = np.einsum("nh,nhi,nhj->nij", w, X, h_q)  # (n, 3, 7)
+        # lower the degree where the window holds too few deliveries: the unused coefficients are 0
+        deg = np.minimum(ok.sum(axis=1), cfg.fit_points) - 1
+        for i in (1, 2):
+            drop = deg < i
+            A[drop, i, :] = 0.0
+            A[drop, :, i] = 0.0
+            A[drop, i, i] = 1.0
+            B[drop, i, :] = 0.0
+        c = np.linalg.solve(A, B)
+        acc = c[:, 2] / (dt * dt)
+        v = c[:, 1] / dt - acc * (dt / 2)
+        return t2, c[:, 0], v, acc
+
+    # -- reference ---------------------------------------------------------------
+    def reference(self, t_s: float):
+        """Feedback reference at the state's time ``t_s - dt`` and feed-forward acceleration, ``(7, n)`` each.
+
+        The delivered angles define, around the newest delivery (t2, q2), the
+        slot-discrete trajectory of a semi-implicit Euler integrator,
+        p(k) = q2 + v k dt + a dt^2 k (k + 1) / 2 with velocity v + a k dt,
+        where q2, v and a are the estimator's (:meth:`estimate`; 'last3': the
+        newest angle, the backward difference of the last two deliveries and
+        the divided difference of the last three). Its feedback terms are taken
+        at the twin's state time and ``a`` is fed forward, so with every message
+        delivered the twin reproduces a log whose velocities are backward
+        differences (as a 1 kHz controller's are) to rounding error.
+        """
+        cfg, dt = self.cfg, self.dt
+        if cfg.predictor == "hold":
+            q2 = self.h_q[:, -1]
+            zeros = np.zeros_like(q2)
+            return q2.T, zeros.T, zeros.T
+        t2, q2, v21, acc = self.estimate()
+        fin2 = np.isfinite(t2)
         t_state = t_s - dt
         age = np.where(fin2, t_state - t2, np.inf)
         # Follow the estimate for at most horizon_s, and per joint only until its

@@ -22,7 +22,9 @@ import click
 from gsc_replay import __version__
 from gsc_replay import cliopts as O
 from gsc_replay.cliopts import EXIT_FAILED, Cli, usage_errors
+from gsc_replay.config import TASKS
 from gsc_replay.errors import GscError
+from gsc_replay.policies.baselines import FAMILIES
 
 DEFAULT_RECORD_DIR = Path("datasets/recorded")
 DEFAULT_DATASET = Path("datasets/default")
@@ -97,8 +99,8 @@ def main() -> None:
 @handle_errors
 def record(task: str, seed: int, out: Path | None, force: bool) -> None:
     """Record one 1 kHz episode of TASK with the PyBullet physical twin to an MCAP file (exit 3: task failed)."""
-    from gsc_replay.logs.dataset import episode_filename  # noqa: PLC0415
-    from gsc_replay.recorders.record import check_task_seed, record_to_file  # noqa: PLC0415
+    from gsc_replay.logs.dataset import episode_filename
+    from gsc_replay.recorders.record import check_task_seed, record_to_file
 
     with usage_errors():
         check_task_seed(task, seed)
@@ -118,7 +120,7 @@ def record(task: str, seed: int, out: Path | None, force: bool) -> None:
 @handle_errors
 def inspect(log: Path, joint_topic: str | None, as_json: bool) -> None:
     """Summarise LOG: topics, counts, rate, duration, gaps, phases (exit 3: the log is incomplete)."""
-    from gsc_replay.logs.inspect import inspect_log  # noqa: PLC0415
+    from gsc_replay.logs.inspect import inspect_log
 
     summary = inspect_log(log, joint_topic=joint_topic)
     if as_json:
@@ -183,9 +185,9 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
            json_out: Path | None, trace_out: Path | None, policy_specs: tuple[str, ...], config_file: Path | None,
            force: bool, **_options: Any) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
-    from gsc_replay.policies.baselines import make_policy, parse_policy_spec  # noqa: PLC0415
-    from gsc_replay.replay import VARIANTS, ReplayConfig  # noqa: PLC0415
-    from gsc_replay.study.replay_io import run_replay_command  # noqa: PLC0415
+    from gsc_replay.policies.baselines import make_policy, parse_policy_spec
+    from gsc_replay.replay import VARIANTS, ReplayConfig
+    from gsc_replay.study.replay_io import run_replay_command
 
     chosen = None
     with usage_errors():
@@ -231,7 +233,7 @@ TRAIN_PATHS = {"constraint": "constraint", "dataset_dir": "dataset", "eval_seeds
 @handle_errors
 def train_cmd(ctx: click.Context, task: str, out: Path | None, config_file: Path | None, **_options: Any) -> None:
     """Train one PPDQN policy (Alg. PPDQN) on the dataset's training episodes and evaluate it on held-out ones."""
-    from gsc_replay.study.training import run_train  # noqa: PLC0415
+    from gsc_replay.study.training import run_train
 
     cfg = O.build_config(O.TrainConfig, ctx, TRAIN_PATHS, config_file)
     c = cfg.constraint
@@ -312,8 +314,8 @@ def _list_callback(parse: Callable[[str], tuple[Any, ...]]) -> Callable[[click.C
 @handle_errors
 def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, **_options: Any) -> None:
     """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
-    from gsc_replay.study.report import write_report  # noqa: PLC0415
-    from gsc_replay.study.sweep import SweepConfig, run_sweep, tables  # noqa: PLC0415
+    from gsc_replay.study.report import write_report
+    from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
 
     cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
     results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
@@ -333,8 +335,6 @@ def check_sweep_config(cfg: Any) -> None:
     Raises:
         GscError: an unknown task, baseline or study, or a Pareto scale or distance out of range.
     """
-    from gsc_replay.config import TASKS  # noqa: PLC0415
-
     if not cfg.tasks or not cfg.constraints:
         raise GscError("a sweep needs at least one task and one constraint")
     for t in cfg.tasks:
@@ -347,8 +347,6 @@ def check_sweep_config(cfg: Any) -> None:
 
 
 def _baseline_names(text: str) -> tuple[str, ...]:
-    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
-
     fams = () if text.strip() == "none" else tuple(b.strip() for b in text.split(",") if b.strip())
     for b in fams:
         if b not in FAMILIES:
@@ -394,7 +392,7 @@ def _study_names(text: str) -> tuple[str, ...]:
 @handle_errors
 def report(run_dir: Path, report_dir: Path | None) -> None:
     """Render RUN_DIR's results store as a self-contained HTML report (never recomputes)."""
-    from gsc_replay.study.report import write_report  # noqa: PLC0415
+    from gsc_replay.study.report import write_report
 
     if not run_dir.is_dir():
         raise GscError(f"run directory {run_dir} does not exist; give the --out directory of a sweep")
@@ -415,8 +413,8 @@ def dataset() -> None:
 @handle_errors
 def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], force: bool) -> None:
     """Record TASKS x SEEDS episodes into a directory and write its manifest.json."""
-    from gsc_replay.recorders.build import build_dataset  # noqa: PLC0415
-    from gsc_replay.recorders.record import check_task_seed  # noqa: PLC0415
+    from gsc_replay.recorders.build import build_dataset
+    from gsc_replay.recorders.record import check_task_seed
 
     with usage_errors():
         for s in seeds:
@@ -441,7 +439,7 @@ def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], for
 @handle_errors
 def dataset_verify(directory: Path, manifest: Path | None) -> None:
     """Check every file of DIRECTORY against the sha256 in its manifest (or another one)."""
-    from gsc_replay.logs.dataset import verify_dataset  # noqa: PLC0415
+    from gsc_replay.logs.dataset import verify_dataset
 
     results = verify_dataset(directory, manifest)
     for r in results:

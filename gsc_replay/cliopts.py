@@ -39,6 +39,8 @@ from gsc_replay.results import Constraint, parse_constraint
 from gsc_replay.seedset import parse_seed_set
 from gsc_replay.sim.channel import ChannelConfig
 from gsc_replay.sim.twin import TwinConfig
+from gsc_replay.study.sweep import SweepConfig
+from gsc_replay.study.training import TRAIN_SEED_BASE
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_FAILED = 0, 1, 2, 3
 """Exit statuses of every command (see the module docstring)."""
@@ -305,9 +307,6 @@ def _seed_count(value: Any) -> Any:
 
 
 def _hooks() -> dict[str, Any]:
-    from gsc_replay.study.sweep import SweepConfig  # noqa: PLC0415
-    from gsc_replay.study.training import TRAIN_SEED_BASE  # noqa: PLC0415
-
     return {"parsers": {Constraint: parse_constraint},
             "readers": {(SweepConfig, "eval_seeds"): _seed_count, (TrainConfig, "eval_seeds"): _seed_count},
             "derived": {TwinConfig: {"kp": lambda t: t.kp, "kd": lambda t: t.kd},

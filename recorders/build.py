@@ -11,6 +11,7 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+from gsc_replay import __version__
 from gsc_replay.logs.dataset import (
     MANIFEST,
     MANIFEST_VERSION,
@@ -19,6 +20,9 @@ from gsc_replay.logs.dataset import (
     sha256_file,
     write_manifest,
 )
+from gsc_replay.logs.mcap_reader import episode_metadata, read_index
+from gsc_replay.provenance import git_revision, package_versions
+from gsc_replay.recorders.record import check_task_seed, record_to_file
 from gsc_replay.seedset import format_seed_set
 
 Progress = Callable[[int, int], None]
@@ -44,12 +48,6 @@ def build_dataset(
     Raises:
         ConfigError: an unknown task or a bad seed (before anything is recorded).
     """
-    from gsc_replay.recorders.record import check_task_seed, record_to_file  # noqa: PLC0415
-
-    from gsc_replay import __version__  # noqa: PLC0415
-    from gsc_replay.logs.mcap_reader import episode_metadata, read_index  # noqa: PLC0415
-    from gsc_replay.provenance import git_revision, package_versions  # noqa: PLC0415
-
     for task in tasks:
         for seed in seeds:
             check_task_seed(task, seed)

@@ -3,6 +3,17 @@
 Every ``import`` statement counts, at module level or inside a function (a function-level import is
 still a dependency; it only runs later). The graph is read from the source with :mod:`ast`, so the
 tests see the checkout's files, not whatever an environment happens to have installed.
+
+Deferred imports (an ``import`` inside a function): no lazy import may hide a cycle. One is allowed only
+
+(a) for a heavy or optional third-party dependency (:data:`HEAVY_OPTIONAL`: torch, pybullet, gymnasium,
+    ray, stable_baselines3, matplotlib, pandas, pyarrow), marked ``# noqa: PLC0415 - <reason>``; or
+(b) in the CLI layer (:data:`CLI_MODULES`: ``gsc_replay.cli``, ``gsc_replay.cliopts``), where each command
+    loads its own library on demand so that ``gsc-replay --help`` and ``inspect`` stay cheap; ruff's
+    PLC0415 is switched off for these files in pyproject.toml, and the graph above counts these imports
+    anyway, so they cannot hide a cycle or an upward import.
+
+Everything else is imported at the top of its module.
 """
 
 from __future__ import annotations
@@ -37,12 +48,14 @@ BASE: tuple[str, ...] = (
 )
 RECORDERS = "gsc_replay.recorders"
 """The PyBullet physical twin (the folder ``recorders/``, installed as ``gsc_replay.recorders``); outside the line."""
-RECORDERS_MAY_IMPORT: tuple[str, ...] = ("gsc_replay", "gsc_replay.robot", "gsc_replay.logs", "gsc_replay.config",
-                                         "gsc_replay.errors", RECORDERS)
-"""``gsc_replay`` itself for ``__version__`` only."""
+RECORDERS_MAY_IMPORT: tuple[str, ...] = (*BASE, "gsc_replay.robot", "gsc_replay.logs", RECORDERS)
+"""The base modules (``gsc_replay`` itself for ``__version__``), robot, logs and the recorders' own modules."""
 RECORDERS_IMPORTED_BY: tuple[str, ...] = ("gsc_replay.cli", "gsc_replay.study")
-HEAVY_OPTIONAL: tuple[str, ...] = ("torch", "pybullet", "gymnasium", "ray", "stable_baselines3")
-"""Optional heavy dependencies: the only imports that may be deferred into a function (``# noqa: PLC0415``)."""
+HEAVY_OPTIONAL: tuple[str, ...] = ("torch", "pybullet", "gymnasium", "ray", "stable_baselines3", "matplotlib", "pandas",
+                                   "pyarrow")
+"""Heavy or optional third-party dependencies: the imports any module may defer into a function (rule (a))."""
+CLI_MODULES: tuple[str, ...] = ("gsc_replay.cli", "gsc_replay.cliopts")
+"""The CLI layer, which may also defer importing the library a command runs (rule (b))."""
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_DIRS: dict[str, Path] = {"gsc_replay": ROOT / "gsc_replay", RECORDERS: ROOT / "recorders"}
@@ -170,7 +183,7 @@ def _layer_violation(a: str, b: str) -> str | None:
         return f"only {', '.join(RECORDERS_IMPORTED_BY)} may import the recorders"
     if _under(a, (RECORDERS,)):
         ok = any(b == p or (p != "gsc_replay" and b.startswith(p + ".")) for p in RECORDERS_MAY_IMPORT)
-        return None if ok else "the recorders may import only robot, logs, config and errors"
+        return None if ok else "the recorders may import only the base modules, robot and logs"
     if b in BASE:
         return None
     if a in BASE:
@@ -222,24 +235,53 @@ def _noqa_lines(path: Path) -> list[int]:
     return out
 
 
-def test_deferred_imports_are_heavy_optional_dependencies():
-    """``# noqa: PLC0415`` (an import inside a function) only for torch, pybullet, gymnasium, ray, SB3."""
+def _imported_names(stmt: ast.Import | ast.ImportFrom) -> list[str]:
+    """The modules an import statement names (``"."`` for a relative import)."""
+    if isinstance(stmt, ast.Import):
+        return [a.name for a in stmt.names]
+    return ["."] if stmt.level else [stmt.module or "."]
+
+
+def _deferred_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
+    """Import statements inside a function (at any depth), in line order."""
+    out: list[ast.Import | ast.ImportFrom] = []
+    for fn in ast.walk(tree):
+        if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda):
+            out += [n for n in ast.walk(fn) if isinstance(n, ast.Import | ast.ImportFrom) and n not in out]
+    return sorted(out, key=lambda n: n.lineno)
+
+
+def _heavy_optional(stmt: ast.Import | ast.ImportFrom) -> bool:
+    return all(m.split(".")[0] in HEAVY_OPTIONAL for m in _imported_names(stmt))
+
+
+def test_deferred_imports_follow_the_rule():
+    """An import inside a function is of a heavy optional dependency (a), or in the CLI layer (b)."""
+    bad = []
+    for name, path in MODULES.items():
+        if name in CLI_MODULES:
+            continue
+        for stmt in _deferred_imports(ast.parse(path.read_text())):
+            if not _heavy_optional(stmt):
+                bad.append(f"  {_where(name, stmt.lineno)}: {ast.unparse(stmt)}")
+    assert not bad, ("deferred imports of modules that are not heavy or optional dependencies "
+                     f"({', '.join(HEAVY_OPTIONAL)}) outside the CLI layer; import them at the top:\n"
+                     + "\n".join(bad))
+
+
+def test_noqa_plc0415_marks_a_heavy_optional_import():
+    """``# noqa: PLC0415`` sits on an import, of torch, pybullet, gymnasium, ray, SB3, matplotlib, pandas, pyarrow."""
     bad = []
     for name, path in MODULES.items():
         lines = _noqa_lines(path)
         if not lines:
             continue
-        tree = ast.parse(path.read_text())
-        imports = [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)]
+        imports = [n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.Import | ast.ImportFrom)]
         for line in lines:
             stmt = next((n for n in imports if n.lineno <= line <= (n.end_lineno or n.lineno)), None)
             if stmt is None:
                 bad.append(f"  {_where(name, line)}: noqa PLC0415 on a line without an import")
-                continue
-            mods = [a.name for a in stmt.names] if isinstance(stmt, ast.Import) else [stmt.module or "."]
-            if stmt.__class__ is ast.ImportFrom and stmt.level:
-                mods = ["."]
-            if not all(m.split(".")[0] in HEAVY_OPTIONAL for m in mods):
+            elif not _heavy_optional(stmt):
                 bad.append(f"  {_where(name, line)}: {ast.unparse(stmt)}")
-    assert not bad, ("deferred imports (# noqa: PLC0415) of modules that are not optional heavy dependencies "
-                     f"({', '.join(HEAVY_OPTIONAL)}); import them at the top:\n" + "\n".join(bad))
+    assert not bad, ("# noqa: PLC0415 on imports that are not heavy or optional dependencies "
+                     f"({', '.join(HEAVY_OPTIONAL)}):\n" + "\n".join(bad))

@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from gsc_replay.config import GAP_FACTOR, SLOT_NS
 from gsc_replay.errors import LogFormatError, TopicError
@@ -109,6 +108,8 @@ class Trajectory:
 
     def to_pandas(self):
         """A DataFrame view, one row per slot (time in seconds from the first slot)."""
+        import pandas as pd  # noqa: PLC0415 - heavy (~0.2-0.4 s), and only this view needs it
+
         cols = {"t_s": (self.t_ns - self.t_ns[0]) / 1e9}
         for k in range(7):
             cols[f"q{k + 1}"] = self.q[:, k]

@@ -141,7 +141,8 @@ def render_inspect(s: dict[str, Any]) -> str:
     if ep:
         lines.append(f"  episode: task {ep.get('task')}, seed {ep.get('seed')}, success {ep.get('success')}"
                      f" ({ep.get('success_detail', '')}), format v{ep.get('format_version')}")
-    lines.append(f"  {'topic':26s} {'type':34s} {'count':>7s} {'rate Hz':>9s} {'step ms':>8s} {'max ms':>8s} {'gaps':>5s}")
+    lines.append(f"  {'topic':26s} {'type':34s} {'count':>7s} {'rate Hz':>9s} {'step ms':>8s} {'max ms':>8s} "
+                 f"{'gaps':>5s}")
     for name, t in s["topics"].items():
         rate = f"{t['rate_hz']:.1f}" if t.get("rate_hz") else "-"
         step = f"{t['median_step_ms']:.3f}" if "median_step_ms" in t else "-"
@@ -173,10 +174,11 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
               help="Write the per-slot trace (Parquet) here.")
 @O.channel_options
 @O.twin_options
-@click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Threads for the twin's dynamics.")
+@click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Threads for the twin's dynamics.")
 @click.option("--policy", "policy_specs", multiple=True, metavar="FAMILY=VALUE",
-              help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA, petc=K "
-                   "(repeatable).")
+              help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA, "
+                   "petc=K (repeatable).")
 @O.config_option("ReplayConfig (channel, fs, twin, threads, header_bytes)")
 @click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out files.")
 @click.pass_context
@@ -277,58 +279,6 @@ def _list_callback(parse: Callable[[str], tuple[Any, ...]]) -> Callable[[click.C
     return callback
 
 
-@main.command()
-@O.constraints_option()
-@O.tasks_option()
-@O.count_option("--eval-seeds", 20, "held-out channel seeds per evaluation episode")
-@click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
-              show_default=True, help="Dataset directory with a manifest.json.")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/sweep"), show_default=True,
-              help="Run directory (a re-run reuses its finished stages).")
-@O.ppdqn_options
-@click.option("--max-slots", type=click.IntRange(min=10), default=None,
-              help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
-@click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Where the HTML report goes [default: reports/RUN-NAME].")
-@click.option("--baselines", "baseline_list", default="periodic,delta,shadow,petc", show_default=True,
-              callback=_list_callback(lambda t: _baseline_names(t)),
-              help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow, petc; "
-                   "'none' for the paper's variants only).")
-@click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
-              help="Worker processes for the training and tuning stages (1: everything in this process).")
-@click.option("--pareto", is_flag=True,
-              help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
-@click.option("--pareto-scales", default="0.5,3,30", show_default=True, callback=_list_callback(lambda t: _scales(t)),
-              help="With --pareto: also train FS&PPDQN under these multiples of the strict constraint.")
-@click.option("--distances", default="", callback=_list_callback(lambda t: _distances(t)),
-              help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
-@click.option("--study", default="", callback=_list_callback(lambda t: _study_names(t)),
-              help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
-@click.option("--test-dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Also evaluate every policy on all of this dataset's episodes (e.g. other recording seeds).")
-@O.count_option("--study-seeds", 10, "held-out channel seeds per episode for --pareto, --distances and --study")
-@O.channel_options
-@O.twin_options
-@O.config_option("SweepConfig (a sweep's results.json re-runs it)")
-@click.pass_context
-@handle_errors
-def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, **_options: Any) -> None:
-    """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
-    from gsc_replay.study.report import write_report
-    from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
-
-    cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
-    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
-    click.echo(tables(results)[0])
-    click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
-               f"({results['wall_s']['total (this invocation)']:.0f} s)")
-    index = write_report(out, report_dir)
-    click.echo(f"report: {index}")
-    if results.get("failed"):
-        _fail(f"{len(results['failed'])} task(s) failed: "
-              + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
-
-
 def check_sweep_config(cfg: Any) -> None:
     """The checks the sweep's flags make, on a config however it was given (flags or ``--config``).
 
@@ -383,6 +333,58 @@ def _study_names(text: str) -> tuple[str, ...]:
         if n not in ("channels", "acks", "mismatch"):
             raise GscError(f"unknown study {n!r}; studies: channels, acks, mismatch")
     return names
+
+
+@main.command()
+@O.constraints_option()
+@O.tasks_option()
+@O.count_option("--eval-seeds", 20, "held-out channel seeds per evaluation episode")
+@click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
+              show_default=True, help="Dataset directory with a manifest.json.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/sweep"), show_default=True,
+              help="Run directory (a re-run reuses its finished stages).")
+@O.ppdqn_options
+@click.option("--max-slots", type=click.IntRange(min=10), default=None,
+              help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
+@click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the HTML report goes [default: reports/RUN-NAME].")
+@click.option("--baselines", "baseline_list", default="periodic,delta,shadow,petc", show_default=True,
+              callback=_list_callback(_baseline_names),
+              help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow, petc; "
+                   "'none' for the paper's variants only).")
+@click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Worker processes for the training and tuning stages (1: everything in this process).")
+@click.option("--pareto", is_flag=True,
+              help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
+@click.option("--pareto-scales", default="0.5,3,30", show_default=True, callback=_list_callback(_scales),
+              help="With --pareto: also train FS&PPDQN under these multiples of the strict constraint.")
+@click.option("--distances", default="", callback=_list_callback(_distances),
+              help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
+@click.option("--study", default="", callback=_list_callback(_study_names),
+              help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
+@click.option("--test-dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also evaluate every policy on all of this dataset's episodes (e.g. other recording seeds).")
+@O.count_option("--study-seeds", 10, "held-out channel seeds per episode for --pareto, --distances and --study")
+@O.channel_options
+@O.twin_options
+@O.config_option("SweepConfig (a sweep's results.json re-runs it)")
+@click.pass_context
+@handle_errors
+def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, **_options: Any) -> None:
+    """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
+    from gsc_replay.study.report import write_report
+    from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
+
+    cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
+    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
+    click.echo(tables(results)[0])
+    click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
+               f"({results['wall_s']['total (this invocation)']:.0f} s)")
+    index = write_report(out, report_dir)
+    click.echo(f"report: {index}")
+    if results.get("failed"):
+        _fail(f"{len(results['failed'])} task(s) failed: "
+              + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
 
 
 @main.command()

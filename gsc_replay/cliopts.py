@@ -53,7 +53,7 @@ Decorator = Callable[[F], F]
 class Cli(click.Group):
     """The top-level group: click's own usage errors as one line ``error: ...`` and exit 2."""
 
-    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,  # type: ignore[override]
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
              complete_var: str | None = None, standalone_mode: bool = True, **extra: Any) -> Any:
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)

@@ -98,9 +98,8 @@ def from_dict(cls: type[T], data: Mapping[str, Any], *, where: str = "", parsers
     for key, value in data.items():
         name = f"{where}.{key}" if where else str(key)
         if key in fields:
-            if (cls, key) in readers:
-                value = readers[(cls, key)](value) if value is not None else value
-            kwargs[key] = _convert(hints[key], value, name, parsers, readers, derived)
+            read = readers[(cls, key)](value) if (cls, key) in readers and value is not None else value
+            kwargs[key] = _convert(hints[key], read, name, parsers, readers, derived)
         elif key not in extra:
             known = ", ".join(sorted([*fields, *extra]))
             raise ConfigError(f"unknown config key {name!r}; {where or 'the top level'} takes: {known}")
@@ -143,7 +142,7 @@ def _convert(tp: Any, value: Any, name: str, parsers: Parsers, readers: Readers,
         if len(args) != len(value):
             raise ConfigError(f"config key {name!r} must be a list of {len(args)} values, not {len(value)}")
         return tuple(_convert(a, v, f"{name}[{i}]", parsers, readers, derived)
-                     for i, (a, v) in enumerate(zip(args, value)))
+                     for i, (a, v) in enumerate(zip(args, value, strict=True)))
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value

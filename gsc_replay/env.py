@@ -214,7 +214,8 @@ class ReplayEnv:
         # On a log without FS's inputs a temporal policy gates the joint-angle message itself (28 B): the
         # policy runs on joint angles alone. The FS variant itself needs the inputs.
         if any(r.variant == "fs" for r in rows) and missing:
-            raise ConfigError(f"FS needs {', '.join(missing)} topics, which this log lacks; run --variant wired,wireless")
+            raise ConfigError(f"FS needs {', '.join(missing)} topics, which this log lacks; "
+                              "run --variant wired,wireless")
         if any(r.kind == "fs" for r in rows) and not missing and traj.task not in FS_TASKS:
             raise ConfigError("FS needs the task (pick_place, pick_toss or push_pull); this log does not say which")
         self.seeds = [int(s) for s in seeds]

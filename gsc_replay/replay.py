@@ -56,7 +56,8 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
     view = env.reset()
     R, n = env.R, env.n
     row_variant = [r.variant for r in rows]
-    gated = {name: np.array([k for k, v in enumerate(row_variant) if v == name]) for name in variants if name in policies}
+    gated = {name: np.array([k for k, v in enumerate(row_variant) if v == name])
+             for name in variants if name in policies}
     for name, prows in gated.items():
         policies[name].reset(view, prows)
 
@@ -126,7 +127,8 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
             if s in wl:
                 w = wl[s]
                 rec["angle_error_increase_pct"] = 100.0 * (rec["mean_angle_error"] - per_row["mean_angle_error"][w])
-                rec["velocity_error_increase_pct"] = 100.0 * (rec["mean_velocity_error"] - per_row["mean_velocity_error"][w])
+                rec["velocity_error_increase_pct"] = 100.0 * (rec["mean_velocity_error"]
+                                                              - per_row["mean_velocity_error"][w])
             if rows[k].kind == "fs":
                 rec["fs_anomalies"] = int(anomalies[k])
             per_seed.append(rec)
@@ -141,7 +143,8 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
         summary["per_seed"] = per_seed
         if rows[idx[0]].kind == "fs":
             hist = fs_phase_hist[idx].sum(axis=0)
-            summary["fs_phase_share"] = {F.FS_PHASES[i]: float(hist[i]) / hist.sum() for i in range(len(hist)) if hist[i]}
+            summary["fs_phase_share"] = {F.FS_PHASES[i]: float(hist[i]) / hist.sum()
+                                         for i in range(len(hist)) if hist[i]}
         out_variants[var] = summary
 
     result: dict = {

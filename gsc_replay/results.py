@@ -407,7 +407,8 @@ class ParetoStudy:
         fams = _req(d, "families", where, dict)
         return cls(
             families={f: [ParetoPoint.from_json(p, f"{where}/families/{f}[{i}]")
-                          for i, p in enumerate(_check(pts, f"{where}/families/{f}", list))] for f, pts in fams.items()},
+                          for i, p in enumerate(_check(pts, f"{where}/families/{f}", list))]
+                      for f, pts in fams.items()},
             ppdqn=[LearnedPoint.from_json(p, f"{where}/ppdqn[{i}]")
                    for i, p in enumerate(_req(d, "ppdqn", where, list))],
             seeds=_req(d, "seeds", where, int), episodes=_req(d, "episodes", where, list),

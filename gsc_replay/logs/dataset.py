@@ -103,7 +103,9 @@ def verify_dataset(directory: str | os.PathLike, manifest: str | os.PathLike | N
 
 
 def parse_seeds(spec: str) -> list[int]:
-    """``"0-4"`` or ``"0,3,7"`` (or a mix) to a sorted list of distinct seeds (:func:`~gsc_replay.seedset.parse_seed_set`).
+    """``"0-4"`` or ``"0,3,7"`` (or a mix) to a sorted list of distinct seeds.
+
+    The same sets as :func:`~gsc_replay.seedset.parse_seed_set`.
 
     Raises:
         GscError: the spec is not of that form.

@@ -211,9 +211,9 @@ def tune(family: str, trajs: Sequence[Trajectory], constraints: Sequence[Constra
         vals = sorted({v for lo, hi in brackets.values() for v in candidates(fam, lo, hi, per_round)} - set(seen))
         if vals:
             pols: dict[str, TemporalPolicy] = {f"{family}@{v:.6g}": make_policy(family, v) for v in vals}
-            names = dict(zip(pols, vals))
+            names = dict(zip(pols, vals, strict=True))  # one policy per distinct value
             for traj in trajs:
-                r = replay(traj.head(max_slots), ("wireless",) + tuple(pols), list(seeds), replay_cfg, policies=pols)
+                r = replay(traj.head(max_slots), ("wireless", *pols), list(seeds), replay_cfg, policies=pols)
                 for name, v in names.items():
                     seen.setdefault(v, []).extend(r["variants"][name]["per_seed"])
         for c in constraints:

@@ -213,7 +213,7 @@ class PPDQNConfig:
 
 def epsilon(cfg: PPDQNConfig, episode: int) -> float:
     """Exploration rate of an episode (0-based): linear from eps_start to eps_end, then flat."""
-    span = max(1, int(round(cfg.eps_decay_fraction * cfg.episodes)) - 1)
+    span = max(1, round(cfg.eps_decay_fraction * cfg.episodes) - 1)
     frac = min(1.0, episode / span)
     return cfg.eps_start + (cfg.eps_end - cfg.eps_start) * frac
 
@@ -500,11 +500,11 @@ def _select_snapshot(net: Any, snapshots: list[tuple[int, dict]], trajs: Sequenc
         pols[f"ep{ep}"] = DQNPolicy(n, state=cfg.state)
     runs: dict[str, list[dict]] = {k: [] for k in pols}
     for traj in trajs:
-        r = replay(traj, ("wireless",) + tuple(pols), seeds, replay_cfg, policies=pols)
+        r = replay(traj, ("wireless", *pols), seeds, replay_cfg, policies=pols)
         for k in pols:
             runs[k].extend(r["variants"][k]["per_seed"])
     rows: list[dict[str, Any]] = []
-    for (ep, _), k in zip(snapshots, pols):
+    for (ep, _), k in zip(snapshots, pols, strict=True):  # one policy per snapshot
         worst = max(max(x["angle_error_increase_pct"] / constraint.angle_pct,
                         x["velocity_error_increase_pct"] / constraint.velocity_pct) for x in runs[k])
         rows.append({"episode": ep, "load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs[k]])),

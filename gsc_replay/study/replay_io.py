@@ -45,7 +45,7 @@ def trace_frame(result: Mapping[str, Any], traj: Trajectory) -> pd.DataFrame:
     frames = []
     log_phase = tr["log_phase"]
     fs_names = np.asarray(FS_PHASES, dtype=object)
-    for k, (variant, seed) in enumerate(zip(rows["variant"], rows["seed"])):
+    for k, (variant, seed) in enumerate(zip(rows["variant"], rows["seed"], strict=True)):
         frames.append(pd.DataFrame({
             "variant": variant,
             "seed": seed,
@@ -118,12 +118,14 @@ def render_replay(s: Mapping[str, Any], notes: Sequence[str], json_out: str | Pa
     lines.append(replay_table(s["variants"]))
     ch = s["channel"]
     lines.append("")
-    lines.append(f"channel: mean SNR {ch['mean_snr_db']:.2f} dB; loss probability analytic {ch['analytic_loss_probability']:.4%}, "
+    lines.append(f"channel: mean SNR {ch['mean_snr_db']:.2f} dB; "
+                 f"loss probability analytic {ch['analytic_loss_probability']:.4%}, "
                  f"measured {ch['measured_loss_rate']:.4%} over {ch['slots_drawn']} slots")
     if s["fs"] is not None:
         fs = s["variants"]["fs"]
         th = s["fs"]["thresholds"]
-        lines.append(f"FS: v_th {th['v_th_m_s']:.4g} m/s, rho1 {th['rho1_n']:.4g} N, rho2 {th['rho2_n_per_slot']:.4g} N/slot; "
+        lines.append(f"FS: v_th {th['v_th_m_s']:.4g} m/s, rho1 {th['rho1_n']:.4g} N, "
+                     f"rho2 {th['rho2_n_per_slot']:.4g} N/slot; "
                      f"anomalies (full message sent) {fs.get('fs_anomalies', 0):.2f} per run")
         if "phase_accuracy" in s["fs"]:
             lines.append(f"FS phase accuracy against the log's labels: {s['fs']['phase_accuracy']['accuracy']:.1%} "

@@ -92,7 +92,8 @@ def paper_table_html(task: str) -> str:
         return '<p class="missing">The paper has no figures for this task.</p>'
     fmts = ("{:.0f}", "{:.1f}", "{:.3e}", "{:.4f}", "{:.3e}", "{:.4f}")
     head = "".join(f"<th>{esc(c)}</th>" for c in PAPER_COLUMNS)
-    body = "\n".join(f"<tr><td>{esc(m)}</td>" + "".join(f"<td>{esc(_fmt(v, f))}</td>" for v, f in zip(vals, fmts))
+    body = "\n".join(f"<tr><td>{esc(m)}</td>"
+                     + "".join(f"<td>{esc(_fmt(v, f))}</td>" for v, f in zip(vals, fmts, strict=True))
                      + "</tr>" for m, vals in rows.items())
     return (f'<table class="paper" id="paper-{esc(task)}"><caption>The paper\'s published figures (simulations), '
             f'for reference</caption>\n<tr><th>Method</th>{head}</tr>\n{body}\n</table>')
@@ -127,7 +128,7 @@ def trace_figures(task: str, trace: Mapping[str, np.ndarray]) -> list[str]:
     names = [str(v) for v in trace["variants"]]
     out = []
     fig, axes = plt.subplots(len(names), 1, figsize=(11, 1.25 * len(names) + 0.6), sharex=True, squeeze=False)
-    for k, (ax, v) in enumerate(zip(axes[:, 0], names)):
+    for k, (ax, v) in enumerate(zip(axes[:, 0], names, strict=True)):
         b = trace["bytes"][k]
         sent = b > 0
         ax.plot(t[sent], b[sent], ".", ms=1.5, color=COLOURS[k % len(COLOURS)])
@@ -160,7 +161,7 @@ def trace_figures(task: str, trace: Mapping[str, np.ndarray]) -> list[str]:
             idx = np.array([cats.index(p) for p in seq])
             starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
             ends = np.r_[starts[1:], len(idx)]
-            for s0, s1 in zip(starts, ends):
+            for s0, s1 in zip(starts, ends, strict=True):
                 ax.broken_barh([(t[s0], t[min(s1, len(t) - 1)] - t[s0] + 1e-3)], (y - 0.4, 0.8),
                                color=COLOURS[idx[s0] % len(COLOURS)])
         ax.set_yticks(range(len(rows)), [r[0] for r in rows])
@@ -244,8 +245,8 @@ def pareto_figure(task: str, pareto: ParetoStudy, variants: Mapping[str, Variant
                     xerr=[p.ci95.get(key) or 0 for p in pts],
                     yerr=[p.ci95.get("load_reduction_pct") or 0 for p in pts], capsize=2, **style)
 
-    for k, (fam, pts) in enumerate(pareto.families.items()):
-        pts = sorted(pts, key=lambda p: p.value)
+    for k, (fam, fam_pts) in enumerate(pareto.families.items()):
+        pts = sorted(fam_pts, key=lambda p: p.value)
         for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
             curve(ax, key, [p.summary for p in pts], marker="o", ms=3, lw=1, color=COLOURS[(k + 3) % len(COLOURS)],
                   label=FAMILIES[fam].label if fam in FAMILIES else fam)
@@ -297,8 +298,10 @@ def test_html(task: str, test: TestStudy) -> str:
         if pe:
             ep, w = max(pe.items(), key=lambda kv: kv[1]["velocity_error_increase_pct"])
             wm = w.get("constraint_met_fraction")  # a per-episode mapping: only policies have a constraint
-            worst = f"{ep}: {_inc_txt(w['velocity_error_increase_pct'])}" + ("" if wm is None else f", {100 * wm:.0f} % met")
-        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td><td>{_load_txt(s.mean["load_reduction_pct"])}</td>'
+            worst = (f"{ep}: {_inc_txt(w['velocity_error_increase_pct'])}"
+                     + ("" if wm is None else f", {100 * wm:.0f} % met"))
+        rows.append(f'<tr data-variant="{esc(v)}"><td>{esc(label(v))}</td>'
+                    f'<td>{_load_txt(s.mean["load_reduction_pct"])}</td>'
                     f"<td>{_inc_txt(s.mean['angle_error_increase_pct'])}</td>"
                     f"<td>{_inc_txt(s.mean['velocity_error_increase_pct'])}</td>"
                     f"<td>{'' if met is None else f'{100 * met:.0f} %'}</td><td>{'' if s.runs is None else s.runs}</td>"
@@ -347,7 +350,8 @@ def study_html(task: str, study: ConditionStudy) -> str:
             if "load_reduction_pct" not in s.mean:
                 cells.append("<td>N/A</td>")
                 continue
-            txt = f"−{s.mean['load_reduction_pct']:.1f} % / +{s.mean.get('velocity_error_increase_pct', float('nan')):.4f} %"
+            txt = (f"−{s.mean['load_reduction_pct']:.1f} % / "
+                   f"+{s.mean.get('velocity_error_increase_pct', float('nan')):.4f} %")
             bad = bool(breaches(s))
             if s.constraint_met_fraction is not None:
                 txt += f" ({100 * s.constraint_met_fraction:.0f} % met)"
@@ -438,7 +442,8 @@ def _channel_text(ch: Mapping[str, Any]) -> str:
     if model == "gilbert_elliott":
         txt = f"Gilbert-Elliott, mean loss {ch.get('ge_loss')}, mean burst {ch.get('ge_burst')} slots"
     elif model == "jakes":
-        txt = f"Jakes-correlated Rayleigh fading, {ch.get('speed_mps')} m/s at {ch.get('carrier_ghz')} GHz, d = {ch.get('distance_m')} m"
+        txt = (f"Jakes-correlated Rayleigh fading, {ch.get('speed_mps')} m/s at {ch.get('carrier_ghz')} GHz, "
+               f"d = {ch.get('distance_m')} m")
     else:
         txt = f"Nakagami-m = {ch.get('nakagami_m')}, d = {ch.get('distance_m')} m (the paper's)"
     if ch.get("ack_loss"):
@@ -470,7 +475,8 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
     variants = t.variants
     parts.append(f"<p>Trained on {esc(', '.join(t.train_episodes))}; evaluated on "
                  f"{esc(', '.join(t.eval_episodes))}"
-                 f"{' (disjoint episodes)' if t.disjoint_episodes else ' (the same episodes: only one in the dataset)'}."
+                 + (" (disjoint episodes)" if t.disjoint_episodes else " (the same episodes: only one in the dataset)")
+                 + "."
                  " Cells marked ✗ break their constraint on the mean.</p>")
     parts.append(table_html(task, variants))
     wanted = [c["name"] for c in res.config.get("constraints", [])]

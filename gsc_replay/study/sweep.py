@@ -303,7 +303,8 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
         return
     log(f"running {len(pending)} training and tuning stages in {cfg.jobs} processes")
     with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=get_context("spawn")) as ex:
-        futs = {ex.submit(_job, kind, task, c, wcfg, path, files): (kind, task) for kind, task, c, path, files in pending}
+        futs = {ex.submit(_job, kind, task, c, wcfg, path, files): (kind, task)
+                for kind, task, c, path, files in pending}
         for f in as_completed(futs):
             try:
                 f.result()
@@ -447,7 +448,8 @@ def _slim(summary: VariantSummary) -> VariantSummary:
     return replace(summary, per_seed=None)
 
 
-def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str, ppdqn: Nets | None = None) -> ParetoStudy:
+def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str,
+            ppdqn: Nets | None = None) -> ParetoStudy:
     """Load and error of every baseline family over its parameter grid and of FS&PPDQN under each of its
     constraints (``variant -> (net, constraint)``), on the held-out episodes."""
     ppdqn = ppdqn or {}
@@ -463,8 +465,8 @@ def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str, p
             fam, v = name.split("@")
             families[fam].append(ParetoPoint(float(v), _slim(s)))
     strict = CONSTRAINTS["strict"]
-    learned = sorted((LearnedPoint(v, c.velocity_pct / strict.velocity_pct, _slim(ev[v])) for v, (_, c) in ppdqn.items()),
-                     key=lambda p: p.scale)
+    learned = sorted((LearnedPoint(v, c.velocity_pct / strict.velocity_pct, _slim(ev[v]))
+                      for v, (_, c) in ppdqn.items()), key=lambda p: p.scale)
     return ParetoStudy(families=families, ppdqn=learned, seeds=cfg.study_seeds, episodes=[f.name for f in eval_files])
 
 
@@ -503,8 +505,10 @@ def study_conditions(cfg: SweepConfig) -> list[tuple[str, str, ReplayConfig]]:
         out.append((f"d = {d:g} m", "distance", replace(base, channel=replace(base.channel, distance_m=float(d)))))
     if "channels" in cfg.study:
         out.append(("Gilbert-Elliott (3.47 %, bursts of 4)", "channel",
-                    replace(base, channel=replace(base.channel, model="gilbert_elliott", ge_loss=0.0347, ge_burst=4.0))))
-        out.append(("Jakes fading (1 m/s, 2.4 GHz)", "channel", replace(base, channel=replace(base.channel, model="jakes"))))
+                    replace(base, channel=replace(base.channel, model="gilbert_elliott", ge_loss=0.0347,
+                                                  ge_burst=4.0))))
+        out.append(("Jakes fading (1 m/s, 2.4 GHz)", "channel",
+                    replace(base, channel=replace(base.channel, model="jakes"))))
     if "acks" in cfg.study:
         for a in (0.1, 0.3):
             out.append((f"{a:.0%} of ACKs lost", "acks", replace(base, channel=replace(base.channel, ack_loss=a))))
@@ -577,7 +581,7 @@ TRACE_SEED = 0
 def _write_trace(path: Path, eval_file: Path, nets: Nets, cfg: SweepConfig) -> None:
     """Per-slot bytes, errors and phases of every variant on one held-out episode and seed, as ``.npz``."""
     traj = load_trajectory(eval_file).head(cfg.max_slots)
-    variants = ("wired", "wireless", "fs") + tuple(nets)
+    variants = ("wired", "wireless", "fs", *nets)
     r = replay(traj, variants, [TRACE_SEED], cfg.replay, trace=True,
                policies={v: make_policy(x) for v, (x, _) in nets.items()})
     tr = r["trace"]

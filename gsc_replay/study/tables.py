@@ -116,13 +116,13 @@ def _shown(c: Cell) -> str:
 
 
 def _line(cells: Sequence[str], widths: Sequence[int]) -> str:
-    return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths, strict=True)))
 
 
 def render_terminal(t: Table) -> str:
     """Aligned plain text: the label column left-aligned, numbers right-aligned, a rule under the header."""
     rows = [[label(r.variant)] + [_shown(c) for c in r.cells] for r in t.rows]
-    widths = [max(len(r[i]) for r in [list(t.header)] + rows) for i in range(len(t.header))]
+    widths = [max(len(r[i]) for r in [list(t.header), *rows]) for i in range(len(t.header))]
     head = _line(t.header, widths)
     return "\n".join([head, "-" * len(head)] + [_line(r, widths) for r in rows])
 
@@ -219,6 +219,7 @@ def store_tables(store: ResultsStore | Mapping[str, Any]) -> tuple[str, list[lis
 def replay_table(variants: Mapping[str, Mapping[str, Any]]) -> str:
     """The replay command's terminal table: one row per variant of a replay's summary (``replay()["variants"]``),
     each cell the mean over seeds ± the 95 % interval half-width."""
-    rows = tuple(Row(v, tuple(Cell(metric_text(s.get(k), s.get(f"{k}_ci95"), fmt), s.get(k), k) for k, _, fmt in COLUMNS))
+    rows = tuple(Row(v, tuple(Cell(metric_text(s.get(k), s.get(f"{k}_ci95"), fmt), s.get(k), k)
+                              for k, _, fmt in COLUMNS))
                  for v, s in variants.items())
     return render_terminal(Table(("Method", *(c[1] for c in COLUMNS)), rows))

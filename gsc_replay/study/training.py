@@ -50,7 +50,7 @@ def split_episodes(dataset: Path, task: str, train_fraction: float = 0.6) -> tup
     files = [dataset / e["file"] for e in eps]
     if len(files) == 1:
         return files, files
-    k = min(len(files) - 1, max(1, int(round(train_fraction * len(files)))))
+    k = min(len(files) - 1, max(1, round(train_fraction * len(files))))
     return files[:k], files[k:]
 
 
@@ -74,7 +74,7 @@ def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, 
         variant -> summary over all (episode, seed) runs: each metric's mean and 95 % interval, ``per_seed``
         records (with their episode), and for a policy ``constraint_met_fraction`` and ``constraint_met_on_mean``.
     """
-    variants = ("wired", "wireless", "fs") + tuple(nets)
+    variants = ("wired", "wireless", "fs", *nets)
     runs: dict[str, list[RunRecord]] = {v: [] for v in variants}
     for f in eval_files:
         traj = load_trajectory(f).head(max_slots)
@@ -162,5 +162,6 @@ def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: 
               "disjoint_episodes": set(train_files).isdisjoint(eval_files),
               "train_wall_s": train_s, "eval_wall_s": time.perf_counter() - t1,
               "evaluation": {v: s.to_json() for v, s in evaluation.items()}}
-    atomic_write(out / "result.json", lambda f: f.write(json.dumps(result, indent=2, default=float) + "\n"), binary=False)
+    atomic_write(out / "result.json", lambda f: f.write(json.dumps(result, indent=2, default=float) + "\n"),
+                 binary=False)
     return result

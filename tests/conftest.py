@@ -23,7 +23,7 @@ def synthetic_log(tmp_path):
 def recorded_push_pull(tmp_path_factory):
     """A real recorded push_pull episode (seed 1) and its in-memory data."""
     pytest.importorskip("pybullet")
-    from gsc_replay.recorders.record import record_episode
+    from gsc_replay.recorders.record import record_episode  # noqa: PLC0415 - optional: the sim extra (PyBullet); skipped without it
 
     ep, outcome = record_episode("push_pull", 1)
     path = write_episode(tmp_path_factory.mktemp("rec") / "push_pull_seed1.mcap", ep)

@@ -12,7 +12,7 @@ from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies import baselines as B
 from gsc_replay.replay import replay
-from gsc_replay.results import CONSTRAINTS, Constraint
+from gsc_replay.results import CONSTRAINTS, Constraint, constraint_met
 from gsc_replay.sim import features as F
 from tests.conftest import REPO
 
@@ -46,7 +46,7 @@ def test_periodic_by_hand(short_log):
     p = B.make_policy("periodic", 3)
     p.reset(view, np.arange(2))
     sends = []
-    for t in range(7):
+    for _ in range(7):
         sends.append(p.decide(view, np.arange(2)).tolist())
         env.step(np.array(sends[-1]))
     assert sends == [[True, True], [False, False], [False, False], [True, True], [False, False], [False, False],
@@ -134,7 +134,7 @@ def short_log():
 def test_policies_on_a_real_replay(short_log):
     pols = {f"per{k}": B.make_policy("periodic", k) for k in (1, 2, 4, 8)}
     pols["shadow"] = B.make_policy("shadow", 1.0)
-    r = replay(short_log, ("wireless", "fs") + tuple(pols), [0, 1], policies=pols)
+    r = replay(short_log, ("wireless", "fs", *pols), [0, 1], policies=pols)
     v = r["variants"]
     # periodic with k = 1 is FS itself, slot for slot
     assert v["per1"]["per_seed"] == v["fs"]["per_seed"]
@@ -176,8 +176,7 @@ def test_tune_finds_the_largest_feasible_period(short_log):
     assert out["relaxed"]["value"] >= k  # a looser constraint never gets a smaller period
     # k meets the constraint on the tuning runs and k + 1 does not (checked independently)
     pols = {"k": B.make_policy("periodic", k), "k1": B.make_policy("periodic", k + 1)}
-    r = replay(short_log, ("wireless",) + tuple(pols), [10_000, 10_001], policies=pols)
-    from gsc_replay.results import constraint_met
+    r = replay(short_log, ("wireless", *pols), [10_000, 10_001], policies=pols)
 
     assert all(constraint_met(x, c) for x in r["variants"]["k"]["per_seed"])
     assert not all(constraint_met(x, c) for x in r["variants"]["k1"]["per_seed"])
@@ -224,7 +223,7 @@ def test_deliveries_one_slot_apart_spoil_the_velocity_estimate():
     # two deliveries 1 slot apart give the twin a worse velocity estimate than evenly spaced ones.
     log = load_trajectory(REPO / "datasets" / "default" / "push_pull_seed3.mcap").head(3000)
     pols = {"even": B.make_policy("periodic", 4), "pairs": _Pairs(8)}
-    r = replay(log, ("wireless",) + tuple(pols), [0, 1], policies=pols)["variants"]
+    r = replay(log, ("wireless", *pols), [0, 1], policies=pols)["variants"]
     assert abs(r["pairs"]["packets_sent"] - r["even"]["packets_sent"]) <= 1  # the same rate
     assert r["pairs"]["velocity_error_increase_pct"] > 1.5 * r["even"]["velocity_error_increase_pct"]
     assert r["pairs"]["angle_error_increase_pct"] < r["even"]["angle_error_increase_pct"]

@@ -43,7 +43,8 @@ def test_wrench_pose_bool_float_string_match_rosbags():
     V3 = TS.types["geometry_msgs/msg/Vector3"]
     W = TS.types["geometry_msgs/msg/Wrench"]
     WS = TS.types["geometry_msgs/msg/WrenchStamped"]
-    msg = WS(header=header(42, "panda_hand"), wrench=W(force=V3(x=1.0, y=-2.0, z=3.5), torque=V3(x=0.0, y=0.25, z=-9.0)))
+    msg = WS(header=header(42, "panda_hand"),
+             wrench=W(force=V3(x=1.0, y=-2.0, z=3.5), torque=V3(x=0.0, y=0.25, z=-9.0)))
     assert cdr.encode_wrench_stamped(42, "panda_hand", (1, -2, 3.5), (0, 0.25, -9)).template == bytes(
         TS.serialize_cdr(msg, WS.__msgtype__))
 
@@ -51,7 +52,8 @@ def test_wrench_pose_bool_float_string_match_rosbags():
     Q = TS.types["geometry_msgs/msg/Quaternion"]
     Pose = TS.types["geometry_msgs/msg/Pose"]
     PS = TS.types["geometry_msgs/msg/PoseStamped"]
-    msg = PS(header=header(7, "world"), pose=Pose(position=P(x=0.5, y=0.1, z=0.025), orientation=Q(x=0.0, y=0.0, z=0.6, w=0.8)))
+    msg = PS(header=header(7, "world"),
+             pose=Pose(position=P(x=0.5, y=0.1, z=0.025), orientation=Q(x=0.0, y=0.0, z=0.6, w=0.8)))
     assert cdr.encode_pose_stamped(7, "world", (0.5, 0.1, 0.025), (0, 0, 0.6, 0.8)).template == bytes(
         TS.serialize_cdr(msg, PS.__msgtype__))
 
@@ -69,7 +71,8 @@ def test_tf_message_matches_rosbags():
     Tr = TS.types["geometry_msgs/msg/Transform"]
     V3 = TS.types["geometry_msgs/msg/Vector3"]
     Q = TS.types["geometry_msgs/msg/Quaternion"]
-    edges = [("world", "panda_link0", (0, 0, 0), (0, 0, 0, 1)), ("panda_link0", "panda_link1", (0, 0, 0.333), (0, 0, 0.3826834, 0.9238795))]
+    edges = [("world", "panda_link0", (0, 0, 0), (0, 0, 0, 1)),
+             ("panda_link0", "panda_link1", (0, 0, 0.333), (0, 0, 0.3826834, 0.9238795))]
     ours = cdr.encode_tf_message(10**18 + 3, edges).template
     msg = TFM(transforms=[
         TrS(header=header(10**18 + 3, p), child_frame_id=c,
@@ -94,7 +97,8 @@ def test_bulk_round_trip_equals_rosbags(n, names, seed):
     layout = cdr.encode_joint_state(0, "f", names, np.zeros(j), np.zeros(j), np.zeros(j))
     rows = cdr.bulk_encode(layout, {**cdr.split_stamps(stamps), "position": pos, "velocity": vel, "effort": eff})
     d = cdr.bulk_decode(layout, rows, ["sec", "nanosec", "position", "velocity", "effort"])
-    assert np.array_equal(d["position"], pos) and np.array_equal(d["velocity"], vel) and np.array_equal(d["effort"], eff)
+    assert (np.array_equal(d["position"], pos) and np.array_equal(d["velocity"], vel)
+            and np.array_equal(d["effort"], eff))
     back = d["sec"].ravel().astype(np.int64) * 10**9 + d["nanosec"].ravel()
     assert np.array_equal(back, stamps)
     k = int(rng.integers(n))

@@ -9,8 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gsc_replay.sim.channel import ChannelConfig, gammainc, simulate_channel
 from gsc_replay.errors import ConfigError
+from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.replay import ReplayConfig, replay
+from gsc_replay.sim.channel import ChannelConfig, gammainc, jakes_gain, simulate_channel
+from tests.conftest import REPO
 
 
 def test_paper_operating_point():
@@ -60,7 +63,7 @@ def test_same_seed_same_channel_and_seeds_differ():
 @pytest.mark.parametrize("kw", [{"nakagami_m": 0.3}, {"distance_m": 0}, {"omega": -1}, {"path_loss_exp": float("nan")},
                                 {"tx_power_dbm": float("inf")}])
 def test_out_of_range_parameters(kw):
-    with pytest.raises(ConfigError, match=list(kw)[0]):
+    with pytest.raises(ConfigError, match=next(iter(kw))):
         ChannelConfig(**kw)
 
 
@@ -74,7 +77,7 @@ def _runs(lost_row: np.ndarray) -> np.ndarray:
     return (en - st_)[keep]
 
 
-@pytest.mark.parametrize("loss,burst", [(0.0347, 4.0), (0.10, 1.5), (0.02, 12.0)])
+@pytest.mark.parametrize(("loss", "burst"), [(0.0347, 4.0), (0.10, 1.5), (0.02, 12.0)])
 def test_gilbert_elliott_loss_and_bursts(loss, burst):
     cfg = ChannelConfig(model="gilbert_elliott", ge_loss=loss, ge_burst=burst)
     n, seeds = 200_000, range(8)
@@ -111,7 +114,6 @@ def test_jakes_loss_fade_duration_and_correlation():
     assert 8 < afd < 12  # 8 Hz Doppler, threshold at 3.5 % loss: about 10 ms fades
     assert abs(fades.mean() - afd) < 4 * fades.std(ddof=1) / math.sqrt(len(fades)) + 0.05 * afd
     # power-gain autocorrelation of Rayleigh fading: J0(2 pi f_d tau)^2
-    from gsc_replay.sim.channel import jakes_gain
 
     g = np.stack([jakes_gain(np.random.default_rng(s), 40_000, cfg.doppler_hz) for s in range(30)])
     for lag in (10, 30):
@@ -123,7 +125,7 @@ def test_jakes_loss_fade_duration_and_correlation():
     assert nak.mean_burst_slots() == pytest.approx(1 / (1 - nak.loss_probability()))
 
 
-@pytest.mark.parametrize("kw,msg", [
+@pytest.mark.parametrize(("kw", "msg"), [
     ({"model": "erasure"}, "channel model"),
     ({"model": "gilbert_elliott", "ge_loss": 1.0}, "ge_loss"),
     ({"model": "gilbert_elliott", "ge_burst": 0.5}, "ge_burst"),
@@ -137,10 +139,6 @@ def test_bad_channel_models(kw, msg):
 
 
 def test_lost_acks_change_what_the_sender_knows_not_what_the_twin_gets():
-    from gsc_replay.replay import ReplayConfig, replay
-    from gsc_replay.logs.trajectory import load_trajectory
-    from tests.conftest import REPO
-
     traj = load_trajectory(REPO / "datasets" / "default" / "pick_place_seed0.mcap").head(2500)
     seeds = [0, 1]
     ideal = replay(traj, ("wireless", "fs"), seeds, ReplayConfig())
@@ -148,5 +146,5 @@ def test_lost_acks_change_what_the_sender_knows_not_what_the_twin_gets():
     # Wireless sends everything whatever it hears back: same twin, same errors, same bytes
     assert lossy["variants"]["wireless"]["per_seed"] == ideal["variants"]["wireless"]["per_seed"]
     # FS repeats a gripper message until it hears it arrived: never fewer bytes with lost ACKs
-    for a, b in zip(lossy["variants"]["fs"]["per_seed"], ideal["variants"]["fs"]["per_seed"]):
+    for a, b in zip(lossy["variants"]["fs"]["per_seed"], ideal["variants"]["fs"]["per_seed"], strict=True):
         assert a["cumulative_load_bytes"] >= b["cumulative_load_bytes"]

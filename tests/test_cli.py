@@ -13,6 +13,14 @@ from click.testing import CliRunner, Result
 
 from gsc_replay.cli import main
 from gsc_replay.errors import GscError
+from gsc_replay.logs.dataset import sha256_file
+from gsc_replay.policies.ppdqn import PPDQNConfig
+from gsc_replay.replay import ReplayConfig
+from gsc_replay.results import CONSTRAINTS, parse_constraint
+from gsc_replay.sim.channel import ChannelConfig
+from gsc_replay.sim.twin import TwinConfig
+from gsc_replay.study import replay_io, sweep, training
+from gsc_replay.study.sweep import SweepConfig
 from tests.conftest import DEFAULT_DATASET
 
 
@@ -102,9 +110,7 @@ class Stop(GscError):
 
 @pytest.fixture
 def captured(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
-    from gsc_replay.recorders import build
-
-    from gsc_replay.study import replay_io, sweep, training
+    from gsc_replay.recorders import build  # noqa: PLC0415 - imports PyBullet (the sim extra); only this fixture needs it
 
     got: dict[str, Any] = {}
 
@@ -135,7 +141,8 @@ def train_call(captured: dict[str, Any], *args: object) -> tuple[Any, ...]:
     return captured["train"][0]
 
 
-@pytest.mark.parametrize("spec, seeds", [("0-2", [0, 1, 2]), ("0,3,7", [0, 3, 7]), ("5", [5]), ("7,1-2,7", [1, 2, 7])])
+@pytest.mark.parametrize(("spec", "seeds"),
+                         [("0-2", [0, 1, 2]), ("0,3,7", [0, 3, 7]), ("5", [5]), ("7,1-2,7", [1, 2, 7])])
 def test_seeds_is_a_seed_set_in_replay_and_dataset_build(captured: dict[str, Any], tmp_path: Path, spec: str,
                                                          seeds: list[int]) -> None:
     stopped(run("replay", DEFAULT_DATASET / "push_pull_seed0.mcap", "--seeds", spec))
@@ -169,7 +176,7 @@ def test_one_constraint_syntax_in_train_and_sweep(captured: dict[str, Any]) -> N
     for cmd, opt in ((("train", "--task", "push_pull"), "--constraint"), (("sweep",), "--constraints")):
         for bad in ("tight", "0.01,0.02", "-1:2", "1:2:3"):
             msg = one_line_error(run(*cmd, opt, bad), code=2)
-            assert f"Invalid value for '{opt}'" in msg and "ANGLE_PCT:VELOCITY_PCT" in msg or "positive" in msg
+            assert (f"Invalid value for '{opt}'" in msg and "ANGLE_PCT:VELOCITY_PCT" in msg) or "positive" in msg
 
 
 def test_train_seed_and_ppdqn_options_in_train_and_sweep(captured: dict[str, Any]) -> None:
@@ -216,13 +223,6 @@ def test_usage_error_2_against_error_1(captured: dict[str, Any], tmp_path: Path)
 
 
 def _custom_sweep_config() -> Any:
-    from gsc_replay.policies.ppdqn import PPDQNConfig
-    from gsc_replay.replay import ReplayConfig
-    from gsc_replay.results import CONSTRAINTS, parse_constraint
-    from gsc_replay.sim.channel import ChannelConfig
-    from gsc_replay.sim.twin import TwinConfig
-    from gsc_replay.study.sweep import SweepConfig
-
     return SweepConfig(("push_pull", "pick_toss"), (CONSTRAINTS["strict"], parse_constraint("0.01:0.03")),
                        DEFAULT_DATASET, eval_seeds=3,
                        ppdqn=PPDQNConfig(kp=0.3, integral_max=5.0, hidden=(64, 32), select="last", seed=4),
@@ -263,7 +263,7 @@ def test_toml_config_for_train_and_replay(captured: dict[str, Any], tmp_path: Pa
     assert (rc.threads, rc.header_bytes, rc.channel.nakagami_m, rc.fs.on_anomaly) == (1, 6, 2.0, "none")
 
 
-@pytest.mark.parametrize("text, key", [
+@pytest.mark.parametrize(("text", "key"), [
     ("[ppdqn]\nkq = 0.3\n", "'ppdqn.kq'"),
     ("[replay.channel]\ndistance_m = 'far'\n", "'replay.channel.distance_m' must be a number"),
     ("eval_seeds = 2.5\n", "'eval_seeds' must be a whole number"),
@@ -284,8 +284,6 @@ def test_config_errors_are_one_line_usage_errors_naming_the_key(captured: dict[s
 
 
 def test_dataset_verify_reads_the_manifest_file_it_is_given(tmp_path: Path) -> None:
-    from gsc_replay.logs.dataset import sha256_file
-
     data = tmp_path / "data"
     data.mkdir()
     (data / "a.mcap").write_bytes(b"abc")

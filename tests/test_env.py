@@ -116,7 +116,7 @@ def test_a_policy_cannot_reach_the_engine_through_the_view(short_log):
     for name, a in arrays.items():
         assert isinstance(a, np.ndarray) and not a.flags.writeable, name
         assert a.base is None, name  # a copy: no way back to the env's (or the log's) own arrays
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match="read-only"):
             a[...] = 0
     # the robot's own measurement of the current slot, and nothing later
     assert np.array_equal(view.q, short_log.q[1]) and np.array_equal(view.dq, short_log.dq[1])

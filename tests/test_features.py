@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
-from gsc_replay.sim import features as F
+from gsc_replay import robot
 from gsc_replay.errors import ConfigError
+from gsc_replay.sim import features as F
 
 TH = F.FSConfig().resolved({})  # v_th 1e-3 m/s, rho1 0.05 N, rho2 0.156 N/slot
 
@@ -91,10 +93,6 @@ def test_phase_accuracy_counts_push_pull_for_both():
 
 
 def test_end_effector_velocity_is_jacobian_times_qdot():
-    import pinocchio as pin
-
-    from gsc_replay import robot
-
     rng = np.random.default_rng(0)
     m = robot.load_model(False)
     q = rng.uniform(m.lowerPositionLimit, m.upperPositionLimit, (5, 7))

@@ -2,7 +2,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from mcap.writer import Writer
 
+import gsc_replay.logs.writer as W
 from gsc_replay.errors import LogFormatError, TopicError
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.inspect import inspect_log, phase_segments
@@ -35,8 +37,6 @@ def test_gaps_are_counted(tmp_path):
 
 
 def test_truncated_file_reports_what_is_readable(tmp_path, monkeypatch):
-    import gsc_replay.logs.writer as W
-
     monkeypatch.setattr(W, "BLOCK_SLOTS", 100)
     ep = make_episode(n_slots=600)
     path = write_episode(tmp_path / "full.mcap", ep)
@@ -51,10 +51,9 @@ def test_truncated_file_reports_what_is_readable(tmp_path, monkeypatch):
 
 
 def test_errors(tmp_path):
+    (tmp_path / "x.mcap").write_bytes(b"PK\x03\x04 zip")
     with pytest.raises(LogFormatError, match="not an MCAP"):
-        (tmp_path / "x.mcap").write_bytes(b"PK\x03\x04 zip")
         inspect_log(tmp_path / "x.mcap")
-    from mcap.writer import Writer
 
     with open(tmp_path / "nojoints.mcap", "wb") as f:
         w = Writer(f)
@@ -63,7 +62,7 @@ def test_errors(tmp_path):
         cid = w.register_channel("/chatter", "cdr", sid)
         w.add_message(cid, 1, b"\x00\x01\x00\x00\x03\x00\x00\x00hi\x00", 1)
         w.finish()
-    with pytest.raises(TopicError, match="no joint-state topic.*/chatter"):
+    with pytest.raises(TopicError, match=r"no joint-state topic.*/chatter"):
         inspect_log(tmp_path / "nojoints.mcap")
 
 

@@ -6,9 +6,12 @@ import os
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from gsc_replay.errors import LogFormatError, OutputExistsError, TopicError
+from gsc_replay.logs import cdr
 from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import topics as T
 from gsc_replay.logs import writer as W
@@ -46,7 +49,8 @@ def check_against_episode(path, ep):
     assert np.array_equal(np.array([m.effort for m in js]), ep.effort)
     cf = [m for _, m in msgs[T.TOPIC_CONTACT_FORCE]]
     assert all(m.header.frame_id == "panda_hand" for m in cf)
-    assert np.array_equal(np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in cf]), ep.contact_force)
+    forces = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in cf])
+    assert np.array_equal(forces, ep.contact_force)
     ow = [m for _, m in msgs[T.TOPIC_OBJECT_WRENCH]]
     got = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z, m.wrench.torque.x, m.wrench.torque.y,
                      m.wrench.torque.z] for m in ow])
@@ -63,7 +67,8 @@ def check_against_episode(path, ep):
     for k, (_, m) in enumerate(tf):
         assert [(x.header.frame_id, x.child_frame_id) for x in m.transforms] == list(ep.tf_edges)
         assert all(_stamp(x) == ep.t_ns[ep.tf_slots[k]] for x in m.transforms)
-        tr = np.array([[x.transform.translation.x, x.transform.translation.y, x.transform.translation.z] for x in m.transforms])
+        tr = np.array([[x.transform.translation.x, x.transform.translation.y, x.transform.translation.z]
+                       for x in m.transforms])
         rot = np.array([[x.transform.rotation.x, x.transform.rotation.y, x.transform.rotation.z, x.transform.rotation.w]
                         for x in m.transforms])
         assert np.array_equal(tr, ep.tf_translation[k]) and np.array_equal(rot, ep.tf_rotation[k])
@@ -92,9 +97,6 @@ def test_file_is_ros2_profile_with_qos_and_metadata(synthetic_log):
 
 def test_mcap_ros2_decoder_reads_schemas(synthetic_log):
     """The mcap library's own ROS 2 decoder parses our ros2msg schemas and payloads."""
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
     path, ep = synthetic_log
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
@@ -115,8 +117,6 @@ def test_bulk_reader_equals_written(synthetic_log):
 
 def test_slow_path_matches_names_and_fills_missing_joints(tmp_path):
     """Messages with varying joint sets (a real robot's mixed topics) are matched by name."""
-    from gsc_replay.logs import cdr
-
     payloads = [
         cdr.encode_joint_state(1, "", ["a", "b"], [1.0, 2.0], [0.1, 0.2], []).template,
         cdr.encode_joint_state(2, "", ["b", "c"], [3.0, 4.0], [0.3, 0.4], []).template,
@@ -140,7 +140,7 @@ def test_many_chunks_read_in_order(tmp_path, monkeypatch):
 
 
 def test_existing_output_is_refused_unless_forced(synthetic_log):
-    path, ep = synthetic_log
+    path, _ep = synthetic_log
     before = path.read_bytes()
     with pytest.raises(OutputExistsError):
         W.write_episode(path, make_episode(n_slots=10, seed=1))
@@ -179,11 +179,11 @@ def test_other_format_version_is_named(tmp_path):
     ep = make_episode(n_slots=10)
     ep.metadata["format_version"] = "99"
     path = W.write_episode(tmp_path / "future.mcap", ep)
-    with pytest.raises(LogFormatError, match="format version 99.*reads version 1"):
+    with pytest.raises(LogFormatError, match=r"format version 99.*reads version 1"):
         R.episode_metadata(R.read_index(path))
 
 
 def test_missing_topic_lists_topics(synthetic_log):
     path, _ = synthetic_log
-    with pytest.raises(TopicError, match="no topic /nope; topics: .*/joint_states"):
+    with pytest.raises(TopicError, match=r"no topic /nope; topics: .*/joint_states"):
         R.read_joint_states(path, topic="/nope")

@@ -8,11 +8,13 @@ import json
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
 from gsc_replay import results as R
-from gsc_replay.policies import ppdqn as P
+from gsc_replay.cli import main
 from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.policies import ppdqn as P
 from tests.conftest import DEFAULT_DATASET
 
 
@@ -88,7 +90,7 @@ def test_replay_memory_ring():
         m.add(np.full((3, 15), k), np.array([k, k, k]), np.full(3, float(k)), np.full((3, 15), k))
     assert m.n == 5 and m.pos == 4
     assert m.a.tolist() == [1, 2, 2, 2, 1]  # slots 0-2 <- 0, then 3, 4, 0 <- 1, then 1-3 <- 2
-    s, a, r, s2 = m.sample(50)
+    _s, a, r, _s2 = m.sample(50)
     assert set(a.tolist()) <= {1, 2} and np.all(r == a)
 
 
@@ -168,10 +170,6 @@ def test_bad_config():
 
 
 def test_train_command_writes_a_run(tmp_path):
-    from click.testing import CliRunner
-
-    from gsc_replay.cli import main
-
     out = tmp_path / "run"
     r = CliRunner().invoke(main, ["train", "--task", "push_pull", "--episodes", "1", "--parallel", "1",
                                   "--eval-seeds", "1", "--out", str(out)])
@@ -181,11 +179,12 @@ def test_train_command_writes_a_run(tmp_path):
                                                                          "push_pull_seed2.mcap"]
     assert result["eval_episodes"] == ["push_pull_seed3.mcap", "push_pull_seed4.mcap"]
     ev = result["evaluation"]["fs_ppdqn"]
-    assert ev["runs"] == 2 and {r["episode"] for r in ev["per_seed"]} == {"push_pull_seed3.mcap", "push_pull_seed4.mcap"}
+    assert ev["runs"] == 2
+    assert {r["episode"] for r in ev["per_seed"]} == {"push_pull_seed3.mcap", "push_pull_seed4.mcap"}
     met = [r["angle_error_increase_pct"] <= 0.002 and r["velocity_error_increase_pct"] <= 0.005 for r in ev["per_seed"]]
     assert ev["constraint_met_fraction"] == sum(met) / 2
     assert len(json.loads((out / "curves.json").read_text())) == 1
-    net, side = P.load_checkpoint(out / "policy.pt", task="push_pull")
+    _net, side = P.load_checkpoint(out / "policy.pt", task="push_pull")
     assert side["constraint"]["name"] == "strict" and side["train_channel_seeds"].startswith("10000")
     bad = CliRunner().invoke(main, ["train", "--task", "push_pull", "--constraint", "tight"])
     assert bad.exit_code == 2 and "constraint 'tight' is not" in bad.output

@@ -13,9 +13,9 @@ from gsc_replay.logs.writer import write_episode
 from tests.test_logs import check_against_episode
 
 pytest.importorskip("pybullet")
-from gsc_replay.recorders import scene as S  # noqa: E402
-from gsc_replay.recorders.record import check_task_seed, record_episode  # noqa: E402
-from gsc_replay.recorders.tasks import TOSS_TARGET_MIN_BEYOND_M  # noqa: E402
+from gsc_replay.recorders import scene as S
+from gsc_replay.recorders.record import check_task_seed, record_episode
+from gsc_replay.recorders.tasks import TOSS_TARGET_MIN_BEYOND_M
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def episodes():
 @pytest.mark.parametrize("task", list(TASKS))
 def test_task_succeeds_for_several_seeds(episodes, task):
     for seed in (2, 5, 11):
-        ep, outcome = episodes[(task, seed)]
+        _ep, outcome = episodes[(task, seed)]
         assert outcome.success, (task, seed, outcome.detail)
         if task == "pick_place":
             assert outcome.detail["distance_to_b_m"] <= 0.02
@@ -91,7 +91,7 @@ def test_same_seed_gives_byte_identical_file(tmp_path):
 
 
 def test_recorded_file_reads_back_through_rosbags(recorded_push_pull):
-    path, ep, outcome = recorded_push_pull
+    path, ep, _outcome = recorded_push_pull
     check_against_episode(path, ep)
     meta = R.episode_metadata(R.read_index(path))
     assert meta["task"] == "push_pull" and meta["seed"] == "1" and meta["success"] == "true"
@@ -99,8 +99,9 @@ def test_recorded_file_reads_back_through_rosbags(recorded_push_pull):
     assert path.stat().st_size <= 3_000_000
 
 
-@pytest.mark.parametrize("task,seed,match", [("stack", 0, "unknown task 'stack'"), ("pick_place", -1, "bad seed"),
-                                             ("pick_place", 2**32, "bad seed"), ("pick_place", True, "bad seed")])
+@pytest.mark.parametrize(("task", "seed", "match"),
+                         [("stack", 0, "unknown task 'stack'"), ("pick_place", -1, "bad seed"),
+                          ("pick_place", 2**32, "bad seed"), ("pick_place", True, "bad seed")])
 def test_bad_task_or_seed(task, seed, match):
     with pytest.raises(ConfigError, match=match):
         check_task_seed(task, seed)

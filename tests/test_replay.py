@@ -11,8 +11,11 @@ from click.testing import CliRunner
 
 from gsc_replay.cli import main
 from gsc_replay.errors import ConfigError
-from gsc_replay.replay import replay
 from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.policies.baselines import make_policy
+from gsc_replay.policies.ppdqn import PPDQNConfig, train
+from gsc_replay.replay import replay
+from gsc_replay.results import CONSTRAINTS
 from tests.conftest import DEFAULT_DATASET
 from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states
 
@@ -27,7 +30,7 @@ def result(request):
 
 def test_paper_picture(result):
     """Wired well below Wireless; FS cuts 35-55 % of the load inside the strict constraint."""
-    task, tr, r = result
+    _task, tr, r = result
     v = r["variants"]
     assert v["wired"]["mean_angle_error"] * 10 < v["wireless"]["mean_angle_error"]
     assert v["wired"]["mean_velocity_error"] * 10 < v["wireless"]["mean_velocity_error"]
@@ -41,7 +44,7 @@ def test_paper_picture(result):
 
 
 def test_accounting(result):
-    task, tr, r = result
+    _task, tr, r = result
     v = r["variants"]
     for rec in v["wireless"]["per_seed"]:
         assert rec["packets_sent"] == tr.n_slots
@@ -59,7 +62,7 @@ def test_trace_matches_summary():
     tr = load_trajectory(DEFAULT_DATASET / "pick_place_seed1.mcap")
     r = replay(tr, variants=("wireless", "fs"), seeds=[5, 6], trace=True)
     t = r["trace"]
-    for k, (var, seed) in enumerate(zip(t["rows"]["variant"], t["rows"]["seed"])):
+    for k, (var, seed) in enumerate(zip(t["rows"]["variant"], t["rows"]["seed"], strict=True)):
         rec = next(x for x in r["variants"][var]["per_seed"] if x["seed"] == seed)
         assert t["bytes"][k].sum() == rec["cumulative_load_bytes"]
         assert t["delivered"][k].sum() == rec["packets_delivered"]
@@ -69,7 +72,8 @@ def test_trace_matches_summary():
 def test_joints_only_log(tmp_path):
     t = np.arange(0, 1.0, 1 / 30)
     stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
-    path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, [f"fr3_joint{i}" for i in range(1, 8)], smooth_motion(t))
+    path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, [f"fr3_joint{i}" for i in range(1, 8)],
+                                   smooth_motion(t))
     tr = load_trajectory(path)
     with pytest.raises(ConfigError, match="FS needs contact force, gripper state, gripper width"):
         replay(tr, variants=("fs",), seeds=[0])
@@ -103,7 +107,8 @@ def test_replay_command_json_and_trace(tmp_path):
     assert s["provenance"]["packages"]["pin"]
     df = pd.read_parquet(trace)
     assert len(df) == 6 * 5800
-    assert {"variant", "seed", "slot", "t_s", "log_phase", "fs_phase", "bytes", "features", "delivered", "e_q", "e_dq"} <= set(df.columns)
+    assert {"variant", "seed", "slot", "t_s", "log_phase", "fs_phase", "bytes", "features", "delivered", "e_q",
+            "e_dq"} <= set(df.columns)
     fs0 = df[(df.variant == "fs") & (df.seed == 0)]
     rec = s["variants"]["fs"]["per_seed"][0]
     assert fs0["bytes"].sum() == rec["cumulative_load_bytes"]
@@ -134,13 +139,10 @@ def test_replay_command_on_a_joints_only_log_and_errors(tmp_path):
 
 def test_temporal_policy_on_a_joints_only_log(tmp_path):
     """Without FS's inputs a temporal policy gates the 28-byte joint message; FS itself is refused."""
-    from gsc_replay.policies.baselines import make_policy
-    from gsc_replay.policies.ppdqn import PPDQNConfig, train
-    from gsc_replay.results import CONSTRAINTS
-
     t = np.arange(0, 1.0, 1 / 100)
     stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
-    path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, [f"fr3_joint{i}" for i in range(1, 8)], smooth_motion(t))
+    path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, [f"fr3_joint{i}" for i in range(1, 8)],
+                                   smooth_motion(t))
     tr = load_trajectory(path)
     r = replay(tr, ("wireless", "p3"), [0, 1], policies={"p3": make_policy("periodic", 3)})
     p3 = r["variants"]["p3"]

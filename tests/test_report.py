@@ -22,7 +22,7 @@ from gsc_replay.results import (
     TraceRef,
     VariantSummary,
 )
-from gsc_replay.study.report import write_report
+from gsc_replay.study.report import _inc_txt, _load_txt, write_report
 from gsc_replay.study.tables import breaches, store_tables, table_html
 from tests.conftest import DEFAULT_DATASET
 
@@ -73,7 +73,8 @@ def tiny_sweep(tmp_path_factory):
     base = tmp_path_factory.mktemp("report")
     run = base / "run"
     r = CliRunner().invoke(main, ["sweep", "--tasks", "push_pull", "--constraints", "strict", "--episodes", "1",
-                                  "--parallel", "1", "--eval-seeds", "2", "--max-slots", "600", "--baselines", "periodic",
+                                  "--parallel", "1", "--eval-seeds", "2", "--max-slots", "600",
+                                  "--baselines", "periodic",
                                   "--pareto", "--pareto-scales", "3", "--distances", "80,140",
                                   "--test-dataset", str(DEFAULT_DATASET), "--study", "acks", "--study-seeds", "2",
                                   "--out", str(run),
@@ -229,7 +230,7 @@ def chromium() -> str:
 
 def browse(args, url, profile: Path) -> subprocess.CompletedProcess:
     return subprocess.run([chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--enable-logging=stderr",
-                           "--v=0", *args, url], capture_output=True, text=True, timeout=180)
+                           "--v=0", *args, url], capture_output=True, text=True, timeout=180, check=False)
 
 
 def test_report_in_headless_chromium(tiny_sweep, tmp_path):
@@ -256,7 +257,7 @@ def test_report_in_headless_chromium(tiny_sweep, tmp_path):
     r = browse([f"--screenshot={shot}", "--window-size=1280,900", "--hide-scrollbars"], (rep / "index.html").as_uri(),
                tmp_path / "p2")
     assert r.returncode == 0 and shot.exists(), r.stderr[-2000:]
-    import matplotlib.image as mpimg
+    import matplotlib.image as mpimg  # noqa: PLC0415 - heavy (matplotlib); only this test needs it
 
     img = mpimg.imread(shot)[..., :3]
     assert img.shape[:2] == (900, 1280)
@@ -266,7 +267,5 @@ def test_report_in_headless_chromium(tiny_sweep, tmp_path):
 
 
 def test_signed_cells():
-    from gsc_replay.study.report import _inc_txt, _load_txt
-
     assert _load_txt(92.0234) == "−92.02 %" and _load_txt(0.0) == "+0.00 %" and _load_txt(-1.5) == "+1.50 %"
     assert _inc_txt(0.0043) == "+0.00430 %" and _inc_txt(-0.0003) == "−0.00030 %"

@@ -108,5 +108,5 @@ def test_a_wrong_store_is_a_one_line_error_naming_file_and_field(tmp_path: Path,
 def test_not_json_names_the_file(tmp_path: Path) -> None:
     path = tmp_path / "results.json"
     path.write_text("{not json")
-    with pytest.raises(GscError, match="results.json is not valid JSON"):
+    with pytest.raises(GscError, match=r"results.json is not valid JSON"):
         ResultsStore.load(path)

@@ -16,7 +16,7 @@ MASS_MATRIX_RTOL = 1e-8
 
 @pytest.fixture(scope="module")
 def bullet(tmp_path_factory):
-    from gsc_replay.recorders._pybullet import p
+    from gsc_replay.recorders._pybullet import p  # noqa: PLC0415 - optional: the sim extra (PyBullet); skipped without it
 
     cid = p.connect(p.DIRECT)
     urdf = robot.write_resolved_urdf(tmp_path_factory.mktemp("urdf"))
@@ -45,7 +45,7 @@ def test_forward_kinematics_agree(bullet, frame):
     pos_err, rot_err = [], []
     for _ in range(60):
         q = rng.uniform(model.lowerPositionLimit, model.upperPositionLimit)
-        for j, v in zip(movable, q):
+        for j, v in zip(movable, q, strict=True):
             p.resetJointState(rid, j, float(v), physicsClientId=cid)
         ls = p.getLinkState(rid, links[frame], computeForwardKinematics=True, physicsClientId=cid)
         R = np.array(p.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
@@ -58,7 +58,7 @@ def test_forward_kinematics_agree(bullet, frame):
 
 
 def test_mass_matrix_agrees(bullet):
-    p, cid, rid, movable, _ = bullet
+    p, cid, rid, _movable, _ = bullet
     model = robot.load_model(with_fingers=True)
     data = model.createData()
     rng = np.random.default_rng(7)

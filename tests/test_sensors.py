@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
-from gsc_replay.recorders.sensors import ForceSensorModel  # noqa: E402
+from gsc_replay.recorders.sensors import ForceSensorModel
 
 
 def test_readings_are_quantised_and_within_the_noise_bound():
@@ -30,5 +30,5 @@ def test_no_contact_reads_zero_and_rho2_bounds_noise_steps():
 
 
 def test_invalid_parameters():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="rho1_n must be > 0"):
         ForceSensorModel(rho1_n=0)

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 
 from click.testing import CliRunner
 
@@ -14,7 +18,7 @@ ARGS = ["sweep", "--tasks", "push_pull", "--constraints", "strict,0.01:0.02", "-
 
 
 def run(out):
-    return CliRunner().invoke(main, ARGS + ["--out", str(out)])  # .output holds stdout and stderr
+    return CliRunner().invoke(main, [*ARGS, "--out", str(out)])  # .output holds stdout and stderr
 
 
 def test_sweep_store_tables_and_resume(tmp_path):
@@ -45,7 +49,7 @@ def test_sweep_store_tables_and_resume(tmp_path):
     assert r3.exit_code == 0 and "trained policy reused" in _err(r3) and "evaluating on" in _err(r3)
     assert json.loads((out / "results.json").read_text())["tasks"]["push_pull"]["variants"]["fs"] == t["variants"]["fs"]
     # another training seed is another stage, recorded in the config
-    r4 = CliRunner().invoke(main, ARGS + ["--constraints", "strict", "--train-seed", "3", "--out", str(out)])
+    r4 = CliRunner().invoke(main, [*ARGS, "--constraints", "strict", "--train-seed", "3", "--out", str(out)])
     assert r4.exit_code == 0 and "training 1 episodes" in _err(r4)
     assert json.loads((out / "results.json").read_text())["config"]["ppdqn"]["seed"] == 3
 
@@ -69,12 +73,7 @@ def test_sweep_bad_input(tmp_path):
 
 def test_a_killed_sweep_resumes_without_corrupt_files(tmp_path):
     """SIGKILL a live sweep once its first stage is written; the re-run reuses that stage and finishes."""
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    import torch
+    import torch  # noqa: PLC0415 - heavy (torch); only this test needs it
 
     out = tmp_path / "killed"
     args = ["sweep", "--tasks", "push_pull", "--constraints", "strict,relaxed", "--episodes", "2", "--parallel", "1",

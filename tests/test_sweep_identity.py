@@ -49,7 +49,7 @@ def _diff(a: Any, b: Any, path: str = "") -> list[str]:
     if isinstance(a, list) and isinstance(b, list):
         if len(a) != len(b):
             return [f"{path}: length {len(a)} != {len(b)}"]
-        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{path}[{i}]")]
+        return [d for i, (x, y) in enumerate(zip(a, b, strict=True)) for d in _diff(x, y, f"{path}[{i}]")]
     same = type(a) is type(b) and (a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)))
     return [] if same else [f"{path}: golden {a!r} != new {b!r}"]
 
@@ -57,7 +57,7 @@ def _diff(a: Any, b: Any, path: str = "") -> list[str]:
 def test_golden_sweep_results_are_identical(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(REPO)  # the golden store records the dataset as the relative path datasets/default
     out = tmp_path / "run"
-    r = CliRunner().invoke(main, SWEEP_ARGS + ["--out", str(out), "--report-dir", str(tmp_path / "report")])
+    r = CliRunner().invoke(main, [*SWEEP_ARGS, "--out", str(out), "--report-dir", str(tmp_path / "report")])
     assert r.exit_code == 0, r.output
     golden = _strip(json.loads(GOLDEN.read_text()))
     new = _strip(json.loads((out / "results.json").read_text()))

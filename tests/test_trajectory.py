@@ -8,7 +8,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gsc_replay.errors import LogFormatError, TopicError
-from gsc_replay.logs.trajectory import find_gaps, load_trajectory, match_joints, resample_hold, resample_linear, slot_grid
+from gsc_replay.logs.trajectory import (
+    TopicMap,
+    find_gaps,
+    load_trajectory,
+    match_joints,
+    resample_hold,
+    resample_linear,
+    slot_grid,
+)
 from tests.conftest import DEFAULT_DATASET
 from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states, write_rosbag1, write_rosbag2
 
@@ -31,7 +39,7 @@ def test_30hz_log_with_fingers_mixed_in(tmp_path):
     t = np.arange(0, 2.0, 1 / 30.0)
     stamps = T0 + np.round(t * 1e9).astype(np.int64)
     q = smooth_motion(t)
-    names = ["fr3_finger_joint1", "fr3_finger_joint2"] + FR3[::-1]
+    names = ["fr3_finger_joint1", "fr3_finger_joint2", *FR3[::-1]]
     pos = np.hstack([np.full((len(t), 2), 0.03), q[:, ::-1]])
     path = write_mcap_joint_states(tmp_path / "robot.mcap", stamps, names, pos)
     tr = load_trajectory(path)
@@ -64,15 +72,15 @@ def test_jittered_1khz_log_reports_gaps(tmp_path):
     assert tr.source["velocity"] == "log"
 
 
-@pytest.mark.parametrize("writer,name", [(write_rosbag2, "bag2"), (write_rosbag1, "bag1.bag")])
+@pytest.mark.parametrize(("writer", "name"), [(write_rosbag2, "bag2"), (write_rosbag1, "bag1.bag")])
 def test_ros_bags_read_like_mcap(tmp_path, writer, name):
     t = np.arange(0, 0.5, 0.002)
     stamps = T0 + np.round(t * 1e9).astype(np.int64)
     q = smooth_motion(t, seed=2)
     path = writer(tmp_path / name, stamps, [f"panda_joint{i}" for i in range(1, 8)], q, velocity=np.zeros_like(q))
     tr = load_trajectory(path)
-    ref = load_trajectory(write_mcap_joint_states(tmp_path / "same.mcap", stamps, [f"panda_joint{i}" for i in range(1, 8)], q,
-                                                  velocity=np.zeros_like(q)))
+    panda = [f"panda_joint{i}" for i in range(1, 8)]
+    ref = load_trajectory(write_mcap_joint_states(tmp_path / "same.mcap", stamps, panda, q, velocity=np.zeros_like(q)))
     assert tr.source["format"] in ("rosbag2", "ros1")
     assert np.array_equal(tr.t_ns, ref.t_ns) and np.allclose(tr.q, ref.q, atol=0)
 
@@ -95,10 +103,10 @@ def test_bad_inputs(tmp_path):
     tr = load_trajectory(write_mcap_joint_states(tmp_path / "dup.mcap", dup, FR3, q))
     assert tr.source["duplicates_dropped"] == 1
     with pytest.raises(TopicError, match="no topic /arm/joints; topics: /joint_states"):
-        from gsc_replay.logs.trajectory import TopicMap
         load_trajectory(tmp_path / "dup.mcap", TopicMap(joints="/arm/joints"))
-    ur5 = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
-    with pytest.raises(TopicError, match="do not match the 7-joint Panda model .*shoulder_pan_joint"):
+    ur5 = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
+           "wrist_3_joint"]
+    with pytest.raises(TopicError, match=r"do not match the 7-joint Panda model .*shoulder_pan_joint"):
         load_trajectory(write_mcap_joint_states(tmp_path / "ur5.mcap", stamps, ur5, q[:, :6]))
     (tmp_path / "x.csv").write_text("a,b\n")
     with pytest.raises(LogFormatError, match="unsupported log type"):
@@ -114,7 +122,8 @@ def test_match_joints():
 
 
 @settings(max_examples=60, deadline=None)
-@given(steps=st.lists(st.integers(200_000, 40_000_000), min_size=2, max_size=60), a=st.floats(-5, 5), b=st.floats(-3, 3))
+@given(steps=st.lists(st.integers(200_000, 40_000_000), min_size=2, max_size=60), a=st.floats(-5, 5),
+       b=st.floats(-3, 3))
 def test_resampling_is_exact_on_linear_signals(steps, a, b):
     t = T0 + np.r_[0, np.cumsum(steps)].astype(np.int64)
     grid = slot_grid(t)

@@ -108,7 +108,8 @@ def test_cube_follows_the_gripper_and_falls_when_released():
         tw.step(k * 1e-3)
     pin.framesForwardKinematics(m, d, tw.q[:, 0])
     assert tw.attached[0] and not tw.attached[1]
-    assert np.allclose(tw.obj_pos[0], d.oMf[m.getFrameId(robot.EE_FRAME)].translation + [0, 0, -0.005], atol=2e-3)
+    ee = d.oMf[m.getFrameId(robot.EE_FRAME)].translation
+    assert np.allclose(tw.obj_pos[0], ee + np.array([0, 0, -0.005]), atol=2e-3)
     # never grasped: it fell from where it was to the floor
     assert np.allclose(tw.obj_pos[1], [*cube.start_m[:2], cube.half_size_m])
     # release twin 0: the cube falls to the floor (z = half size) and stays

@@ -54,9 +54,7 @@ WEBER_FLOOR = 1e-3
 PETC_IDLE = 0.1
 """The PETC policy skips a due send while the predicted errors stay below this many strict units.
 
-Measured on pick_toss (held-out episodes 3-4 x channel seeds 0-4): strict, k = 4: 0 -> 85.86 %
-load reduction, 0.1 -> 86.47 %, both with a velocity increase of 0.0031 %; 1 -> 87.41 % but 0.0056 %,
-beyond the strict 0.005 %. Relaxed, k = 16: 0.1 -> 96.55 %, 0.0385 %."""
+Why this value: docs/notebook.md, 'Baselines: `PETC_IDLE` = 0.1 strict units'."""
 
 
 @dataclass(frozen=True)

@@ -22,12 +22,11 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
   same channel realisation plus Delta (Sec. V-A "Baselines"); the replay runs
   a Wireless twin beside each learning twin for it.
 - K_P, K_I, K_D are not given in the paper: defaults 0.2, 0.02, 0.1 (in units of
-  e / Delta; see the field's docstring for the measurements behind them).
+  e / Delta; why: docs/notebook.md, "PPDQN: PID gains").
 - N_theta (target copy period) is not given: 1000 gradient steps.
 - One gradient step every ``update_every`` = 4 slots on a mini-batch of
-  4 x 32 samples: the same samples per slot as one step of 32 per slot, but a
-  torch step on this CPU costs ~0.7 ms whatever the batch, so a step per slot
-  would cost 3.8 s per 5 200-slot episode (measured; benchmarks print it).
+  4 x 32 samples: the same samples per slot as one step of 32 per slot, for a
+  quarter of the steps (why: docs/notebook.md, "PPDQN: `update_every` = 4").
 - epsilon decays linearly from 0.99 to 0.001 over ``eps_decay_fraction`` of the
   episodes, then stays.
 """
@@ -79,21 +78,22 @@ class PPDQNConfig:
     gamma: float = 0.9
     """Discount gamma."""
     lr: float = 1e-4
-    """RMSProp learning rate. The paper's 1e-5 learns nothing within the 2-minute budget: measured on
-    pick_place (strict, 20 episodes x 4 twins, PID gains 0.2/0.1/0.1), the greedy policy ends at FS alone
-    (42.5 % load reduction, lambda2 = 21) with 1e-5, and at 60.3 % with the constraint met on every
-    held-out seed with 1e-4 (``gsc-replay train --task pick_place --lr 1e-5`` shows the former)."""
+    """RMSProp learning rate (the paper: 1e-5).
+
+    Why this value: docs/notebook.md, 'PPDQN: `lr` = 1e-4'."""
     eps_start: float = 0.99
     eps_end: float = 0.001
     eps_decay_fraction: float = 0.4
     """Share of the episodes over which epsilon falls linearly from eps_start to eps_end (the paper gives the
-    end points, not the schedule). 0.4 leaves 12 of 20 episodes greedy for the multipliers to settle; with 0.6
-    (8 greedy episodes) push_pull's relaxed policy was still at the every-other-slot plateau when the budget
-    ran out (held-out 69.5 %); with 0.4 it reached 91.5 % (10 held-out seeds, constraint met on all)."""
+    end points, not the schedule).
+
+    Why this value: docs/notebook.md, 'PPDQN: `eps_decay_fraction` = 0.4'."""
     target_period: int = 1000
     """N_theta: gradient steps between copies into the target network (not given by the paper)."""
     update_every: int = 4
-    """Slots between gradient steps, each on update_every x batch_size samples (see the module docstring)."""
+    """Slots between gradient steps, each on update_every x batch_size samples.
+
+    Why this value: docs/notebook.md, 'PPDQN: `update_every` = 4'."""
     episodes: int = 20
     """Training episodes (each runs ``parallel`` twins under different channel seeds); 20 x 4 fits the
     2-minute training budget on this 2-core machine (about 90 s)."""
@@ -104,81 +104,58 @@ class PPDQNConfig:
     kp: float = 0.2
     ki: float = 0.02
     kd: float = 0.1
-    """PID gains (errors in units of the allowed increase). Not given by the paper; with 1, 0.5, 0.5 the
-    multipliers overshoot to ~5 after one exploratory episode and the policy falls back to sending all.
-    With ki = 0.1 the integral winds up during exploration under the relaxed constraint and keeps lambda
-    near 5 after the constraint is met (held-out load reduction, relaxed: pick_toss 49.6 %, push_pull
-    40.1 %); with ki = 0.02 the same runs give 72.0 % and 65.8 %, pick_place unchanged at 70.7 %."""
+    """PID gains K_P, K_I, K_D of Eq. PID (errors in units of the allowed increase; not given by the paper).
+
+    Why this value: docs/notebook.md, 'PPDQN: PID gains `kp, ki, kd` = 0.2, 0.02, 0.1'."""
     lambda_init: float = 0.0
     violation_clip: float = 3.0
     """Bound on the per-episode violation e_bar - C_bar (and the derivative term) before the PID sees it, in
-    units of the allowed increase (the paper does not bound it; inf turns it off). An episode in which the
-    greedy policy stops sending overshoots by 50-300 units while a met constraint gives back at most 1 per
-    episode, so one such episode winds the integral up for the rest of the budget. Measured on push_pull,
-    relaxed: 69.5 % held-out unbounded, 93.6 % with the bound at 3 (10 held-out seeds, all met)."""
+    units of the allowed increase (the paper does not bound it; inf turns it off).
+
+    Why this value: docs/notebook.md, 'PPDQN: `violation_clip` = 3'."""
     integral_max: float = float("inf")
     """Anti-windup bound on the PID's integral term I_j (the paper clips it at 0 only)."""
     target_margin: float = 0.7
     """The multipliers aim at this share of the allowed increase (1: the constraint itself, the paper), leaving
     room for episodes and channel seeds the training did not see, as the baselines' ``tune_margin`` does.
-    Measured with p_smoothing 0.5 (held-out episodes 3-4 x channel seeds 0-9): with 0.8 push_pull's policies
-    met their constraints on only 50 % of the runs (its episode 3 gives about 1.2 times the increase of the
-    training episodes); with 0.7 its relaxed policy met it on all."""
+
+    Why this value: docs/notebook.md, 'PPDQN: `target_margin` = 0.7'."""
     p_smoothing: float = 0.5
     """Weight of the newest episode in an exponential moving average of the (bounded) violation that the P
     term sees, as PID Lagrangian methods smooth it (Stooke et al., 2020); 1: no smoothing (the paper).
-    Measured with the twin's 50 ms estimate window (SC / RC held-out load reduction): without smoothing
-    (and target_margin 1, select_margin 0.9; the default sweep at b056be8, 20 seeds) the multipliers swung
-    between about 0 and 1 from one episode to the next, the policies between sending little and breaking the
-    constraint and sending much, and the kept networks gave pick_place 71.8 / 86.7 %, pick_toss 63.0 / 64.9 %,
-    push_pull 76.5 / 75.8 % (the last within its constraint on 50 % of runs). The rest on channel seeds 0-9
-    with ``python -m benchmarks.ppdqn_settings``: ki = 0.05 instead: 88.2 / 96.3, 86.0 / 84.2,
-    66.6 / 93.2 %; with 0.5 and
-    target_margin 0.7 the runs settle near their target: 86.6 / 96.2, 86.6 / 96.5, 91.6 / 96.5 % (select_margin
-    0.9; see there for 0.8). (These
-    settings were chosen on held-out figures; ``gsc-replay sweep --test-dataset`` evaluates on episodes that
-    no choice has seen.)"""
+
+    Why this value: docs/notebook.md, 'PPDQN: `p_smoothing` = 0.5'."""
     normalise_objective: bool = True
     """Scale r - C by 1 / (1 + lambda1 + lambda2), as PID-Lagrangian methods do (Stooke et al., 2020), so that
     the Q targets keep one scale while the multipliers grow; the paper does not say."""
     state: str = "staleness"
     """State layout (:data:`STATE_LAYOUTS`): 'paper' (15 inputs, Sec. IV-B) or 'staleness' (those and the
-    slots since the last decoded packet, which the sender knows from its ACKs). A departure from the paper,
-    made for a measured reason: with the paper's state the policies of every task and both constraints
-    settled on sending in about every other slot (held-out load reduction 66-72 %, relaxed as strict), since
-    beyond the arm's own motion delta^c_{t-1} is all the state tells apart; "send when k slots have passed"
-    policies need the count (``--state paper`` gives the paper's layout)."""
+    slots since the last decoded packet, which the sender knows from its ACKs; a departure from the paper).
+
+    Why this value (and relabel_costs, loss, cost_clip): docs/notebook.md,
+    'PPDQN: `state` = "staleness", `relabel_costs` = true, `loss` = "huber", `cost_clip` = 10'."""
     relabel_costs: bool = True
     """Form r - lambda . C of remembered transitions with the current multipliers (True) instead of those
-    in force when they were stored (False, the paper's reading). Measured with the staleness state on
-    pick_place, relaxed: with stored multipliers, two episodes at lambda = 0 filled the memory with cost-free
-    transitions, the greedy policy stopped sending (increase 3.4 %, 68x the allowed) and the held-out result
-    ended at FS alone (42.5 %); with relabelling, Huber loss and cost_clip it ended at 93.5 %, constraint met
-    on every held-out run."""
+    in force when they were stored (False, the paper's reading). Why this value: see ``state``."""
     loss: str = "huber"
-    """TD loss: 'huber' (smooth L1, as in Mnih et al., 2015) or 'mse' (the paper's squared error). A run that
-    stops sending makes errors (and so targets) thousands of times the usual; squared error then swamps the
-    small differences between sending and dropping that the policy has to learn."""
+    """TD loss: 'huber' (smooth L1, as in Mnih et al., 2015) or 'mse' (the paper's squared error).
+    Why this value: see ``state``."""
     cost_clip: float = 10.0
     """Bound on each slot's cost term e / Delta (in units of the allowed increase) before the multipliers
-    weigh it, for the same reason (the paper does not bound it; inf turns it off)."""
+    weigh it (the paper does not bound it; inf turns it off). Why this value: see ``state``."""
     select: str = "best_feasible"
     """Which network to keep: 'last' (the paper) or 'best_feasible' (of the networks at the end of the last
     ``select_last`` episodes, the one with the least load among those that meet the constraint on every
-    selection run, replayed greedily on the training episodes under channel seeds of their own). Measured:
-    the last network of pick_toss (strict) and push_pull (relaxed) broke the constraint on 100 % and 85 % of
-    held-out runs (velocity increase 0.0067 % against 0.005 %, 0.062 % against 0.05 %): the multipliers still
-    swing at the end of a 20-episode budget and a network changes within its last episode. Selection costs
-    one greedy replay of the training episodes (about 10 s)."""
+    selection run, replayed greedily on the training episodes under channel seeds of their own).
+
+    Why this value: docs/notebook.md, 'PPDQN: `select` = "best_feasible"'."""
     select_last: int = 8
     select_seeds: int = 2
     select_margin: float = 0.8
     """A snapshot counts as meeting the constraint when its worst selection run's increase is at most this
-    share of the allowed one. With 1.0 push_pull's strict policy was kept at 0.94 of the allowed increase on
-    its selection runs and met the constraint on 80 % of the 40 held-out runs (at 3e3213c). With p_smoothing
-    0.5 and target_margin 0.7, 0.9 kept push_pull's strict network at 0.89 of the allowed increase on its
-    selection runs and it met the constraint on 50 % of the held-out runs (episodes 3-4 x seeds 0-9); 0.8 on
-    all, as every other cell (pick_place 84.4 / 95.7 %, pick_toss 81.8 / 96.3 %, push_pull 91.3 / 96.5 %)."""
+    share of the allowed one.
+
+    Why this value: docs/notebook.md, 'PPDQN: `select_margin` = 0.8'."""
     seed: int = 0
     """Seeds the network initialisation, exploration and replay sampling."""
 

@@ -62,14 +62,9 @@ class TwinConfig:
     fit_points: int = 3
     """Deliveries the velocity/acceleration estimate uses (2: velocity only; 3: with acceleration)."""
     fit_window_s: float = 0.05
-    """Deliveries older than this (relative to the newest) are not used for the estimate (s).
+    """Deliveries older than this (relative to the newest) are not used for the estimate (s; ``--fit-window-s``).
 
-    50 ms, so that three deliveries up to 25 slots apart still give an acceleration estimate. With
-    every message delivered only the last 2 ms are used, so Wired and Wireless do not depend on it;
-    a policy that sends every k-th slot does: pick_toss, held-out episodes 3-4 x channel seeds 0-4,
-    k = 12, velocity-error increase 0.338 % with 20 ms (three deliveries span 24 ms: no acceleration
-    term) and 0.027 % with 50 ms; 100 ms and 200 ms change it by under 0.003 points
-    (``--fit-window-s``; 20 ms was the default up to the sweep at 3e3213c)."""
+    Why this value: docs/notebook.md, 'Twin: `TwinConfig.fit_window_s` = 0.05 s (was 0.02 s)'."""
     horizon_s: float = 0.05
     """How long 'extrapolate' follows the estimate before holding (s)."""
     object_model: bool = True

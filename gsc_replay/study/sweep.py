@@ -121,9 +121,8 @@ class SweepConfig:
     """Rounds of the baselines' batched bisection (8 candidates each; see :func:`gsc_replay.baselines.tune`)."""
     tune_margin: float = 0.8
     """The baselines are tuned to stay within this share of the allowed increase on every training run.
-    With 1.0 the tuned periodic policies sat at the constraint's edge and met it on only 50-85 % of the
-    held-out runs under the strict constraint (default sweep at 3e3213c); with 0.9 still on 72.5 % (pick_toss)
-    and 85 % (push_pull) at da124a5."""
+
+    Why this value: docs/notebook.md, 'Baselines: `SweepConfig.tune_margin` = 0.8'."""
     jobs: int = 2
     """Worker processes for the training and tuning stages (1: all in this process)."""
     test_dataset: Path | None = None

@@ -22,7 +22,9 @@ import click
 from gsc_replay import __version__
 from gsc_replay import cliopts as O
 from gsc_replay.cliopts import EXIT_FAILED, Cli, usage_errors
+from gsc_replay.config import TASKS
 from gsc_replay.errors import GscError
+from gsc_replay.policies.baselines import FAMILIES
 
 DEFAULT_RECORD_DIR = Path("datasets/recorded")
 DEFAULT_DATASET = Path("datasets/default")
@@ -97,8 +99,8 @@ def main() -> None:
 @handle_errors
 def record(task: str, seed: int, out: Path | None, force: bool) -> None:
     """Record one 1 kHz episode of TASK with the PyBullet physical twin to an MCAP file (exit 3: task failed)."""
-    from gsc_replay.logs.dataset import episode_filename  # noqa: PLC0415
-    from gsc_replay.recorders.record import check_task_seed, record_to_file  # noqa: PLC0415
+    from gsc_replay.logs.dataset import episode_filename
+    from gsc_replay.recorders.record import check_task_seed, record_to_file
 
     with usage_errors():
         check_task_seed(task, seed)
@@ -121,8 +123,8 @@ def record(task: str, seed: int, out: Path | None, force: bool) -> None:
 @handle_errors
 def inspect(log: Path, joint_topic: str | None, as_json: bool, sensor_stats: bool) -> None:
     """Summarise LOG: topics, counts, rate, duration, gaps, phases (exit 3: the log is incomplete)."""
-    from gsc_replay.logs.inspect import inspect_log  # noqa: PLC0415
-    from gsc_replay.logs.sensor_stats import render_sensor_stats  # noqa: PLC0415
+    from gsc_replay.logs.inspect import inspect_log
+    from gsc_replay.logs.sensor_stats import render_sensor_stats
 
     summary = inspect_log(log, joint_topic=joint_topic, sensor_stats=sensor_stats)
     stats = summary.get("sensor_stats")
@@ -146,7 +148,8 @@ def render_inspect(s: dict[str, Any]) -> str:
     if ep:
         lines.append(f"  episode: task {ep.get('task')}, seed {ep.get('seed')}, success {ep.get('success')}"
                      f" ({ep.get('success_detail', '')}), format v{ep.get('format_version')}")
-    lines.append(f"  {'topic':26s} {'type':34s} {'count':>7s} {'rate Hz':>9s} {'step ms':>8s} {'max ms':>8s} {'gaps':>5s}")
+    lines.append(f"  {'topic':26s} {'type':34s} {'count':>7s} {'rate Hz':>9s} {'step ms':>8s} {'max ms':>8s} "
+                 f"{'gaps':>5s}")
     for name, t in s["topics"].items():
         rate = f"{t['rate_hz']:.1f}" if t.get("rate_hz") else "-"
         step = f"{t['median_step_ms']:.3f}" if "median_step_ms" in t else "-"
@@ -178,10 +181,11 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
               help="Write the per-slot trace (Parquet) here.")
 @O.channel_options
 @O.twin_options
-@click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Threads for the twin's dynamics.")
+@click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Threads for the twin's dynamics.")
 @click.option("--policy", "policy_specs", multiple=True, metavar="FAMILY=VALUE",
-              help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA, petc=K "
-                   "(repeatable).")
+              help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA, "
+                   "petc=K (repeatable).")
 @O.config_option("ReplayConfig (channel, fs, twin, threads, header_bytes)")
 @click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out files.")
 @click.pass_context
@@ -190,9 +194,9 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
            json_out: Path | None, trace_out: Path | None, policy_specs: tuple[str, ...], config_file: Path | None,
            force: bool, **_options: Any) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
-    from gsc_replay.policies.baselines import make_policy, parse_policy_spec  # noqa: PLC0415
-    from gsc_replay.replay import VARIANTS, ReplayConfig  # noqa: PLC0415
-    from gsc_replay.study.replay_io import run_replay_command  # noqa: PLC0415
+    from gsc_replay.policies.baselines import make_policy, parse_policy_spec
+    from gsc_replay.replay import VARIANTS, ReplayConfig
+    from gsc_replay.study.replay_io import run_replay_command
 
     chosen = None
     with usage_errors():
@@ -238,7 +242,7 @@ TRAIN_PATHS = {"constraint": "constraint", "dataset_dir": "dataset", "eval_seeds
 @handle_errors
 def train_cmd(ctx: click.Context, task: str, out: Path | None, config_file: Path | None, **_options: Any) -> None:
     """Train one PPDQN policy (Alg. PPDQN) on the dataset's training episodes and evaluate it on held-out ones."""
-    from gsc_replay.study.training import run_train  # noqa: PLC0415
+    from gsc_replay.study.training import run_train
 
     cfg = O.build_config(O.TrainConfig, ctx, TRAIN_PATHS, config_file)
     c = cfg.constraint
@@ -282,66 +286,12 @@ def _list_callback(parse: Callable[[str], tuple[Any, ...]]) -> Callable[[click.C
     return callback
 
 
-@main.command()
-@O.constraints_option()
-@O.tasks_option()
-@O.count_option("--eval-seeds", 20, "held-out channel seeds per evaluation episode")
-@click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
-              show_default=True, help="Dataset directory with a manifest.json.")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/sweep"), show_default=True,
-              help="Run directory (a re-run reuses its finished stages).")
-@O.ppdqn_options
-@click.option("--max-slots", type=click.IntRange(min=10), default=None,
-              help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
-@click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Where the HTML report goes [default: reports/RUN-NAME].")
-@click.option("--baselines", "baseline_list", default="periodic,delta,shadow,petc", show_default=True,
-              callback=_list_callback(lambda t: _baseline_names(t)),
-              help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow, petc; "
-                   "'none' for the paper's variants only).")
-@click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
-              help="Worker processes for the training and tuning stages (1: everything in this process).")
-@click.option("--pareto", is_flag=True,
-              help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
-@click.option("--pareto-scales", default="0.5,3,30", show_default=True, callback=_list_callback(lambda t: _scales(t)),
-              help="With --pareto: also train FS&PPDQN under these multiples of the strict constraint.")
-@click.option("--distances", default="", callback=_list_callback(lambda t: _distances(t)),
-              help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
-@click.option("--study", default="", callback=_list_callback(lambda t: _study_names(t)),
-              help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
-@click.option("--test-dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Also evaluate every policy on all of this dataset's episodes (e.g. other recording seeds).")
-@O.count_option("--study-seeds", 10, "held-out channel seeds per episode for --pareto, --distances and --study")
-@O.channel_options
-@O.twin_options
-@O.config_option("SweepConfig (a sweep's results.json re-runs it)")
-@click.pass_context
-@handle_errors
-def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, **_options: Any) -> None:
-    """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
-    from gsc_replay.study.report import write_report  # noqa: PLC0415
-    from gsc_replay.study.sweep import SweepConfig, run_sweep, tables  # noqa: PLC0415
-
-    cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
-    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
-    click.echo(tables(results)[0])
-    click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
-               f"({results['wall_s']['total (this invocation)']:.0f} s)")
-    index = write_report(out, report_dir)
-    click.echo(f"report: {index}")
-    if results.get("failed"):
-        _fail(f"{len(results['failed'])} task(s) failed: "
-              + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
-
-
 def check_sweep_config(cfg: Any) -> None:
     """The checks the sweep's flags make, on a config however it was given (flags or ``--config``).
 
     Raises:
         GscError: an unknown task, baseline or study, or a Pareto scale or distance out of range.
     """
-    from gsc_replay.config import TASKS  # noqa: PLC0415
-
     if not cfg.tasks or not cfg.constraints:
         raise GscError("a sweep needs at least one task and one constraint")
     for t in cfg.tasks:
@@ -354,8 +304,6 @@ def check_sweep_config(cfg: Any) -> None:
 
 
 def _baseline_names(text: str) -> tuple[str, ...]:
-    from gsc_replay.policies.baselines import FAMILIES  # noqa: PLC0415
-
     fams = () if text.strip() == "none" else tuple(b.strip() for b in text.split(",") if b.strip())
     for b in fams:
         if b not in FAMILIES:
@@ -395,13 +343,65 @@ def _study_names(text: str) -> tuple[str, ...]:
 
 
 @main.command()
+@O.constraints_option()
+@O.tasks_option()
+@O.count_option("--eval-seeds", 20, "held-out channel seeds per evaluation episode")
+@click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET,
+              show_default=True, help="Dataset directory with a manifest.json.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/sweep"), show_default=True,
+              help="Run directory (a re-run reuses its finished stages).")
+@O.ppdqn_options
+@click.option("--max-slots", type=click.IntRange(min=10), default=None,
+              help="Use only the first N slots of every episode (smoke tests) [default: whole episodes].")
+@click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the HTML report goes [default: reports/RUN-NAME].")
+@click.option("--baselines", "baseline_list", default="periodic,delta,shadow,petc", show_default=True,
+              callback=_list_callback(_baseline_names),
+              help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow, petc; "
+                   "'none' for the paper's variants only).")
+@click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Worker processes for the training and tuning stages (1: everything in this process).")
+@click.option("--pareto", is_flag=True,
+              help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
+@click.option("--pareto-scales", default="0.5,3,30", show_default=True, callback=_list_callback(_scales),
+              help="With --pareto: also train FS&PPDQN under these multiples of the strict constraint.")
+@click.option("--distances", default="", callback=_list_callback(_distances),
+              help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
+@click.option("--study", default="", callback=_list_callback(_study_names),
+              help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
+@click.option("--test-dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also evaluate every policy on all of this dataset's episodes (e.g. other recording seeds).")
+@O.count_option("--study-seeds", 10, "held-out channel seeds per episode for --pareto, --distances and --study")
+@O.channel_options
+@O.twin_options
+@O.config_option("SweepConfig (a sweep's results.json re-runs it)")
+@click.pass_context
+@handle_errors
+def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, **_options: Any) -> None:
+    """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
+    from gsc_replay.study.report import write_report
+    from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
+
+    cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
+    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
+    click.echo(tables(results)[0])
+    click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
+               f"({results['wall_s']['total (this invocation)']:.0f} s)")
+    index = write_report(out, report_dir)
+    click.echo(f"report: {index}")
+    if results.get("failed"):
+        _fail(f"{len(results['failed'])} task(s) failed: "
+              + "; ".join(f"{k}: {v}" for k, v in results["failed"].items()))
+
+
+@main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--out", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Report directory [default: reports/RUN-NAME].")
 @handle_errors
 def report(run_dir: Path, report_dir: Path | None) -> None:
     """Render RUN_DIR's results store as a self-contained HTML report (never recomputes)."""
-    from gsc_replay.study.report import write_report  # noqa: PLC0415
+    from gsc_replay.study.report import write_report
 
     if not run_dir.is_dir():
         raise GscError(f"run directory {run_dir} does not exist; give the --out directory of a sweep")
@@ -425,8 +425,8 @@ def dataset() -> None:
 def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], force: bool,
                   jobs: int | None) -> None:
     """Record TASKS x SEEDS episodes into a directory and write its manifest.json."""
-    from gsc_replay.recorders.build import build_dataset  # noqa: PLC0415
-    from gsc_replay.recorders.record import check_task_seed  # noqa: PLC0415
+    from gsc_replay.recorders.build import build_dataset
+    from gsc_replay.recorders.record import check_task_seed
 
     with usage_errors():
         for s in seeds:
@@ -451,7 +451,7 @@ def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], for
 @handle_errors
 def dataset_verify(directory: Path, manifest: Path | None) -> None:
     """Check every file of DIRECTORY against the sha256 in its manifest (or another one)."""
-    from gsc_replay.logs.dataset import verify_dataset  # noqa: PLC0415
+    from gsc_replay.logs.dataset import verify_dataset
 
     results = verify_dataset(directory, manifest)
     for r in results:

@@ -121,9 +121,8 @@ class SweepConfig:
     """Rounds of the baselines' batched bisection (8 candidates each; see :func:`gsc_replay.baselines.tune`)."""
     tune_margin: float = 0.8
     """The baselines are tuned to stay within this share of the allowed increase on every training run.
-    With 1.0 the tuned periodic policies sat at the constraint's edge and met it on only 50-85 % of the
-    held-out runs under the strict constraint (default sweep at 3e3213c); with 0.9 still on 72.5 % (pick_toss)
-    and 85 % (push_pull) at da124a5."""
+
+    Why this value: docs/notebook.md, 'Baselines: `SweepConfig.tune_margin` = 0.8'."""
     jobs: int = 2
     """Worker processes for the training and tuning stages (1: all in this process)."""
     test_dataset: Path | None = None
@@ -303,7 +302,8 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
         return
     log(f"running {len(pending)} training and tuning stages in {cfg.jobs} processes")
     with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=get_context("spawn")) as ex:
-        futs = {ex.submit(_job, kind, task, c, wcfg, path, files): (kind, task) for kind, task, c, path, files in pending}
+        futs = {ex.submit(_job, kind, task, c, wcfg, path, files): (kind, task)
+                for kind, task, c, path, files in pending}
         for f in as_completed(futs):
             try:
                 f.result()
@@ -447,7 +447,8 @@ def _slim(summary: VariantSummary) -> VariantSummary:
     return replace(summary, per_seed=None)
 
 
-def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str, ppdqn: Nets | None = None) -> ParetoStudy:
+def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str,
+            ppdqn: Nets | None = None) -> ParetoStudy:
     """Load and error of every baseline family over its parameter grid and of FS&PPDQN under each of its
     constraints (``variant -> (net, constraint)``), on the held-out episodes."""
     ppdqn = ppdqn or {}
@@ -463,8 +464,8 @@ def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str, p
             fam, v = name.split("@")
             families[fam].append(ParetoPoint(float(v), _slim(s)))
     strict = CONSTRAINTS["strict"]
-    learned = sorted((LearnedPoint(v, c.velocity_pct / strict.velocity_pct, _slim(ev[v])) for v, (_, c) in ppdqn.items()),
-                     key=lambda p: p.scale)
+    learned = sorted((LearnedPoint(v, c.velocity_pct / strict.velocity_pct, _slim(ev[v]))
+                      for v, (_, c) in ppdqn.items()), key=lambda p: p.scale)
     return ParetoStudy(families=families, ppdqn=learned, seeds=cfg.study_seeds, episodes=[f.name for f in eval_files])
 
 
@@ -503,8 +504,10 @@ def study_conditions(cfg: SweepConfig) -> list[tuple[str, str, ReplayConfig]]:
         out.append((f"d = {d:g} m", "distance", replace(base, channel=replace(base.channel, distance_m=float(d)))))
     if "channels" in cfg.study:
         out.append(("Gilbert-Elliott (3.47 %, bursts of 4)", "channel",
-                    replace(base, channel=replace(base.channel, model="gilbert_elliott", ge_loss=0.0347, ge_burst=4.0))))
-        out.append(("Jakes fading (1 m/s, 2.4 GHz)", "channel", replace(base, channel=replace(base.channel, model="jakes"))))
+                    replace(base, channel=replace(base.channel, model="gilbert_elliott", ge_loss=0.0347,
+                                                  ge_burst=4.0))))
+        out.append(("Jakes fading (1 m/s, 2.4 GHz)", "channel",
+                    replace(base, channel=replace(base.channel, model="jakes"))))
     if "acks" in cfg.study:
         for a in (0.1, 0.3):
             out.append((f"{a:.0%} of ACKs lost", "acks", replace(base, channel=replace(base.channel, ack_loss=a))))
@@ -577,7 +580,7 @@ TRACE_SEED = 0
 def _write_trace(path: Path, eval_file: Path, nets: Nets, cfg: SweepConfig) -> None:
     """Per-slot bytes, errors and phases of every variant on one held-out episode and seed, as ``.npz``."""
     traj = load_trajectory(eval_file).head(cfg.max_slots)
-    variants = ("wired", "wireless", "fs") + tuple(nets)
+    variants = ("wired", "wireless", "fs", *nets)
     r = replay(traj, variants, [TRACE_SEED], cfg.replay, trace=True,
                policies={v: make_policy(x) for v, (x, _) in nets.items()})
     tr = r["trace"]

@@ -197,6 +197,9 @@ def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print) -> ResultsSto
         load_manifest(cfg.test_dataset)
     out = Path(out)
     (out / "stages").mkdir(parents=True, exist_ok=True)
+    # the revision and versions the sweep starts with: the code it runs was loaded now, and the checkout may
+    # move on while it runs
+    started = provenance(when=True)
     t_start = time.perf_counter()
     walls: dict[str, float] = {}
     tasks_out: dict[str, TaskResult | FailedTask] = {}
@@ -211,7 +214,7 @@ def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print) -> ResultsSto
             log(f"[{task}] FAILED: {exc}")
             tasks_out[task] = FailedTask(str(exc))
             failed[task] = str(exc)
-    results = ResultsStore(config=cfg.as_dict(), provenance=provenance(when=True),
+    results = ResultsStore(config=cfg.as_dict(), provenance=started,
                            wall_s={**walls, "total (this invocation)": time.perf_counter() - t_start},
                            tasks=tasks_out, failed=failed)
     text = results.dumps()

@@ -19,6 +19,7 @@ import numpy as np
 
 from gsc_replay.config import GAP_FACTOR
 from gsc_replay.errors import GscError, LogFormatError, TopicError
+from gsc_replay.fsutil import require_log_path
 from gsc_replay.logs import bags, cdr
 from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import sensor_stats as S
@@ -102,7 +103,7 @@ def inspect_log(path: str | os.PathLike, joint_topic: str | None = None, sensor_
         LogFormatError: not an MCAP file, or nothing readable.
         TopicError: the file has no joint-state topic.
     """
-    path = Path(path)
+    path = require_log_path(path)
     if sensor_stats and _is_bag(path):
         summary = _inspect_bag(path, joint_topic)
         return {**summary, "sensor_stats": _measure(path, summary["joint_topic"]).to_dict()}

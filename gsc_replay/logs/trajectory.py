@@ -34,6 +34,7 @@ import numpy as np
 
 from gsc_replay.config import GAP_FACTOR, SLOT_NS
 from gsc_replay.errors import LogFormatError, TopicError
+from gsc_replay.fsutil import require_log_path
 from gsc_replay.logs import bags
 from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import topics as T
@@ -174,6 +175,7 @@ def find_gaps(t_src: np.ndarray, factor: float = GAP_FACTOR) -> tuple[float, lis
 
 
 def _kind(path: Path) -> str:
+    require_log_path(path)
     if path.is_dir():
         if (path / "metadata.yaml").exists():
             return "rosbag2"

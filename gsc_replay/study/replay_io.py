@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from gsc_replay.fsutil import atomic_write
+from gsc_replay.fsutil import atomic_write, check_outputs
 from gsc_replay.logs.trajectory import TopicMap, Trajectory, load_trajectory
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import VARIANTS, ReplayConfig, replay
@@ -68,6 +68,8 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
                        joint_topic: str | None, json_out: str | Path | None, trace_out: str | Path | None,
                        progress: Callable[..., Any] | None = None, policies: dict[str, Any] | None = None) -> str:
     """Everything ``gsc-replay replay`` does; returns the text it prints."""
+    # before any work: an output must not destroy the log, nor another output, and must be writable
+    check_outputs([log], [json_out, trace_out])
     traj = load_trajectory(log, TopicMap(joints=joint_topic))
     notes = []
     if variants is None:

@@ -1,0 +1,68 @@
+"""Hostile input (first cases): special files are refused at once, an output never destroys an input, and a
+command that cannot write its outputs says so before it spends any time."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+from click.testing import CliRunner
+
+from gsc_replay.cli import main
+from tests.conftest import REPO
+
+LOG = REPO / "datasets" / "default" / "push_pull_seed0.mcap"
+
+
+def _sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("command", ["inspect", "replay"])
+def test_a_fifo_is_refused_at_once(tmp_path, command):
+    fifo = tmp_path / "log.mcap"
+    os.mkfifo(fifo)
+    t0 = time.monotonic()
+    # a fresh interpreter with a timeout: a reader that opened the FIFO would block here forever
+    r = subprocess.run([sys.executable, "-c", "from gsc_replay.cli import main; main()", command, str(fifo)],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip().splitlines() == [f"error: {fifo} is a FIFO, not a log; give a regular .mcap, .bag or "
+                                             ".db3 file or a bag directory"]
+    assert "Traceback" not in r.stderr
+    assert time.monotonic() - t0 < 60
+
+
+def test_an_output_that_is_the_log_is_refused_and_the_log_kept(tmp_path):
+    log = tmp_path / "log.mcap"
+    log.write_bytes(LOG.read_bytes())
+    before = _sha(log)
+    for flag in ("--json", "--trace-out"):
+        r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", flag, str(log), "--force"])
+        assert r.exit_code == 1
+        assert r.output.strip() == (f"error: output {log} would overwrite the input {log.resolve()}; "
+                                    "give another output path")
+        assert _sha(log) == before
+
+
+def test_two_outputs_to_one_path_are_refused(tmp_path):
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--json", str(out), "--trace-out", str(out)])
+    assert r.exit_code == 1
+    assert r.output.strip() == f"error: two outputs go to {out}; give each output its own path"
+    assert not out.exists()
+
+
+def test_an_unwritable_output_is_refused_before_the_replay(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    ran = []
+    monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", lambda *a, **k: ran.append(1))
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--json", str(blocker / "out.json")])
+    assert r.exit_code == 1
+    assert r.output.strip() == f"error: cannot write {blocker / 'out.json'}: {blocker} is a file, not a directory"
+    assert ran == []  # refused before the log was even read

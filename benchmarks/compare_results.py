@@ -2,39 +2,17 @@
 
     python -m benchmarks.compare_results RUN_A RUN_B      # prints every differing path; exit 0 iff identical
 
-Used to show that a refactor changed no number: run the same sweep before and after, then compare.
+Used to show that a refactor changed no number: run the same sweep before and after, then compare
+(:func:`gsc_replay.study.compare.differences`).
 """
 
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
-from typing import Any
 
-IGNORE = {"wall_s", "provenance", "train_wall_s", "eval_wall_s", "git_revision", "when"}
-
-
-def differences(a: Any, b: Any, path: str = "") -> list[str]:
-    """Every path at which ``a`` and ``b`` differ (keys in IGNORE skipped; NaN equals NaN)."""
-    out: list[str] = []
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
-            if k in IGNORE:
-                continue
-            if k not in a or k not in b:
-                out.append(f"{path}/{k}: only in {'B' if k not in a else 'A'}")
-            else:
-                out += differences(a[k], b[k], f"{path}/{k}")
-    elif isinstance(a, list) and isinstance(b, list):
-        if len(a) != len(b):
-            out.append(f"{path}: length {len(a)} != {len(b)}")
-        for i, (x, y) in enumerate(zip(a, b)):  # noqa: B905 - a length difference is reported above
-            out += differences(x, y, f"{path}[{i}]")
-    elif a != b and not (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)):
-        out.append(f"{path}: {a!r} != {b!r}")
-    return out
+from gsc_replay.study.compare import differences
 
 
 def main(argv: list[str]) -> int:

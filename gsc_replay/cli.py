@@ -96,16 +96,20 @@ def main() -> None:
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Output .mcap file [default: datasets/recorded/TASK_seedSEED.mcap].")
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@O.sensor_profile_option()
 @handle_errors
-def record(task: str, seed: int, out: Path | None, force: bool) -> None:
+def record(task: str, seed: int, out: Path | None, force: bool, sensor_profile: str) -> None:
     """Record one 1 kHz episode of TASK with the PyBullet physical twin to an MCAP file (exit 3: task failed)."""
     from gsc_replay.logs.dataset import episode_filename
     from gsc_replay.recorders.record import check_task_seed, record_to_file
+    from gsc_replay.recorders.sensors import load_sensor_profile
 
     with usage_errors():
         check_task_seed(task, seed)
+        profile = load_sensor_profile(sensor_profile)
     out = out or DEFAULT_RECORD_DIR / episode_filename(task, seed)
-    path, outcome, n = record_to_file(task, seed, out, force=force, progress=_Progress(f"{task} seed {seed}"))
+    path, outcome, n = record_to_file(task, seed, out, force=force, progress=_Progress(f"{task} seed {seed}"),
+                                      joint_sensor=profile)
     detail = ", ".join(f"{k} {v:.3f}" for k, v in outcome.detail.items())
     click.echo(f"wrote {path} ({n} slots, {n / 1000:.3f} s, {path.stat().st_size / 1e6:.2f} MB); "
                f"task {'succeeded' if outcome.success else 'FAILED'}: {detail}")
@@ -245,6 +249,7 @@ def train_cmd(ctx: click.Context, task: str, out: Path | None, config_file: Path
     from gsc_replay.study.training import run_train
 
     cfg = O.build_config(O.TrainConfig, ctx, TRAIN_PATHS, config_file)
+    _complete_if_needed(cfg.dataset)
     c = cfg.constraint
     out = out or Path("runs/train") / f"{task}_{c.name.replace(',', '_').replace('(', '').replace(')', '')}"
 
@@ -383,6 +388,9 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
     from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
 
     cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
+    _complete_if_needed(cfg.dataset)
+    if cfg.test_dataset is not None:
+        _complete_if_needed(cfg.test_dataset)
     results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
     click.echo(tables(results)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
@@ -421,27 +429,74 @@ def dataset() -> None:
 @click.option("--force", is_flag=True, help="Record every episode again, even those already matching.")
 @click.option("--jobs", type=click.IntRange(min=1), default=None,
               help="Episodes recorded in parallel processes [default: the number of CPUs, at most the episodes].")
+@O.sensor_profile_option()
+@click.option("--split", "splits", type=O.SplitType(), multiple=True,
+              help="A named split of the seeds, e.g. --split train=0-7 --split validation=8-11 --split test=12-15 "
+                   "(each entry of the manifest then names its split).")
+@click.option("--bundled", type=O.SeedSet(), default=None,
+              help="Seeds whose files are kept with the dataset (the rest: `dataset complete` records them).")
 @handle_errors
 def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], force: bool,
-                  jobs: int | None) -> None:
+                  jobs: int | None, sensor_profile: str, splits: tuple, bundled: tuple[int, ...] | None) -> None:
     """Record TASKS x SEEDS episodes into a directory and write its manifest.json."""
     from gsc_replay.recorders.build import build_dataset
     from gsc_replay.recorders.record import check_task_seed
+    from gsc_replay.recorders.sensors import load_sensor_profile
 
     with usage_errors():
         for s in seeds:
             check_task_seed(tasks[0], s)
+        profile = load_sensor_profile(sensor_profile)
+        split_map = dict(splits) if splits else None
+        if split_map is not None and len(split_map) != len(splits):
+            raise GscError("a split name is given twice")
 
     def report(task: str, seed: int, path: Path, outcome: Any) -> None:
         state = "kept (matches manifest)" if outcome is None else ("ok" if outcome.success else "TASK FAILED")
         click.echo(f"  {task} seed {seed}: {path} {state}")
 
     manifest = build_dataset(out, list(tasks), list(seeds), force=force, on_episode=report,
-                             progress=_Progress("recording"), jobs=jobs)
+                             progress=_Progress("recording"), jobs=jobs, joint_sensor=profile,
+                             splits={k: list(v) for k, v in split_map.items()} if split_map else None,
+                             bundled=list(bundled) if bundled is not None else None)
     failed = [e["file"] for e in manifest["episodes"] if not e["success"]]
     click.echo(f"wrote {out / 'manifest.json'} ({len(manifest['episodes'])} episodes)")
     if failed:
         _fail(f"these episodes did not succeed at their task: {', '.join(failed)}")
+
+
+@dataset.command("complete")
+@click.argument("directory", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET)
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Episodes recorded in parallel processes [default: the number of CPUs, at most the episodes].")
+@handle_errors
+def dataset_complete(directory: Path, jobs: int | None) -> None:
+    """Record the episodes of DIRECTORY's manifest that are not bundled with it, and check their sha256."""
+    _complete(directory, jobs)
+
+
+def _complete_if_needed(directory: Path) -> None:
+    """Record a dataset's unbundled episodes before a command reads it (nothing when all are there)."""
+    from gsc_replay.logs.dataset import load_manifest
+
+    if not directory.is_dir() or not (directory / "manifest.json").is_file():
+        return  # the command's own checks name the problem
+    missing = [e for e in load_manifest(directory)["episodes"] if not (directory / e["file"]).exists()]
+    if missing:
+        click.echo(f"{directory}: {len(missing)} episodes are not bundled; recording them "
+                   f"(once; `gsc-replay dataset complete` does the same)", err=True)
+        _complete(directory)
+
+
+def _complete(directory: Path, jobs: int | None = None) -> None:
+    from gsc_replay.recorders.build import complete_dataset
+
+    def report(task: str, seed: int, path: Path, outcome: Any) -> None:
+        click.echo(f"  recorded {task} seed {seed}: {path}", err=True)
+
+    done = complete_dataset(directory, jobs=jobs, on_episode=report)
+    if done:
+        click.echo(f"{directory}: recorded {len(done)} episodes, each matching the manifest", err=True)
 
 
 @dataset.command("verify")

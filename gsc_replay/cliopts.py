@@ -252,6 +252,31 @@ def seeds_option(default: str, what: str) -> Decorator:
                         help=f"{what}: a seed set like 5, 0-19 or 0,3,7.")
 
 
+def sensor_profile_option() -> Decorator:
+    """``--sensor-profile NAME|FILE.json``: the joint sensor profile of recorded episodes."""
+    return click.option("--sensor-profile", "sensor_profile", default="franka", show_default=True,
+                        help="Joint sensor profile: franka (a real Panda's noise, filtered velocity, missing "
+                             "samples), ideal (the simulator's true state), or a JSON file of the parameters "
+                             "(see README, 'Sensor profiles').")
+
+
+class SplitType(click.ParamType):
+    """``NAME=SEEDS``: a named split of the recording seeds (``train=0-7``)."""
+
+    name = "NAME=SET"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> tuple[str, tuple]:
+        if isinstance(value, tuple):
+            return value
+        name, eq, seeds = str(value).partition("=")
+        if not eq or not name.strip() or not name.strip().isidentifier():
+            self.fail(f"{value!r} is not NAME=SEEDS (e.g. train=0-7)", param, ctx)
+        try:
+            return name.strip(), parse_seed_set(seeds)
+        except GscError as exc:
+            self.fail(f"{name}: {exc}", param, ctx)
+
+
 def count_option(name: str, default: int, what: str) -> Decorator:
     """A count of seeds (``--eval-seeds N``, ``--study-seeds N``): seeds 0 .. N-1."""
     return click.option(name, type=click.IntRange(min=1), default=default, show_default=True,

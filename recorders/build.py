@@ -19,6 +19,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from pathlib import Path
 
 from gsc_replay import __version__
+from gsc_replay.errors import GscError
 from gsc_replay.logs.dataset import (
     MANIFEST,
     MANIFEST_VERSION,
@@ -30,6 +31,7 @@ from gsc_replay.logs.dataset import (
 from gsc_replay.logs.mcap_reader import episode_metadata, read_index
 from gsc_replay.provenance import git_revision, package_versions
 from gsc_replay.recorders.record import check_task_seed, record_to_file
+from gsc_replay.recorders.sensors import PROFILES, JointSensorProfile
 from gsc_replay.seedset import format_seed_set
 
 Progress = Callable[[int, int], None]
@@ -46,7 +48,8 @@ def default_jobs(n_episodes: int) -> int:
     return max(1, min(cpus, n_episodes))
 
 
-def record_entry(task: str, seed: int, out_dir: str, progress: Progress | None = None) -> tuple[dict, object]:
+def record_entry(task: str, seed: int, out_dir: str, progress: Progress | None = None,
+                 joint_sensor: JointSensorProfile = PROFILES["franka"]) -> tuple[dict, object]:
     """Record one episode into ``out_dir`` (atomically) and return its manifest entry and outcome.
 
     A module-level function, so that a spawned worker can run it.
@@ -54,7 +57,8 @@ def record_entry(task: str, seed: int, out_dir: str, progress: Progress | None =
     out = Path(out_dir)
     name = episode_filename(task, seed)
     path = out / name
-    _, outcome, n_slots = record_to_file(task, seed, path, force=True, progress=progress)
+    _, outcome, n_slots = record_to_file(task, seed, path, force=True, progress=progress,
+                                         joint_sensor=joint_sensor)
     meta = episode_metadata(read_index(path))
     entry = {
         "file": name,
@@ -66,7 +70,9 @@ def record_entry(task: str, seed: int, out_dir: str, progress: Progress | None =
         "success_detail": meta.get("success_detail", ""),
         "bytes": path.stat().st_size,
         "sha256": sha256_file(path),
-        "command": f"gsc-replay record --task {task} --seed {seed} --out {out / name} --force",
+        "sensor_profile": joint_sensor.name,
+        "command": f"gsc-replay record --task {task} --seed {seed} --sensor-profile {joint_sensor.name} "
+                   f"--out {out / name} --force",
     }
     return entry, outcome
 
@@ -79,6 +85,9 @@ def build_dataset(
     on_episode: OnEpisode | None = None,
     progress: Progress | None = None,
     jobs: int | None = None,
+    joint_sensor: JointSensorProfile = PROFILES["franka"],
+    splits: dict[str, list[int]] | None = None,
+    bundled: list[int] | None = None,
 ) -> dict:
     """Record ``tasks x seeds`` episodes into ``out_dir`` and write its manifest.
 
@@ -90,6 +99,11 @@ def build_dataset(
             one job (or one episode) the episodes are recorded in this process and
             ``progress`` is called per slot; with more, ``progress`` is not called and
             ``on_episode`` is called as each episode finishes.
+        joint_sensor: the joint sensor profile of every episode.
+        splits: split name -> seeds (e.g. train, validation, test); every seed in at most one; each
+            entry then names its split (``"split"``), and a seed in none is an error.
+        bundled: the seeds whose files are kept in the repository (``"bundled": true``); the others are
+            recorded on demand by :func:`complete_dataset`. None: every entry is bundled.
 
     Returns:
         The manifest.
@@ -100,6 +114,7 @@ def build_dataset(
     for task in tasks:
         for seed in seeds:
             check_task_seed(task, seed)
+    split_of = _split_of(seeds, splits)
     if jobs is not None and jobs < 1:
         raise ValueError(f"jobs must be >= 1, not {jobs}")
     out = Path(out_dir)
@@ -112,7 +127,8 @@ def build_dataset(
         name = episode_filename(task, seed)
         path = out / name
         prev = old.get(name)
-        if not force and prev and path.exists() and sha256_file(path) == prev["sha256"]:
+        if (not force and prev and path.exists() and sha256_file(path) == prev["sha256"]
+                and prev.get("sensor_profile", "franka") == joint_sensor.name):
             entries[task, seed] = prev
             if on_episode:
                 on_episode(task, seed, path, None)
@@ -127,9 +143,21 @@ def build_dataset(
 
     if n_jobs <= 1:
         for ep in todo:
-            done(ep, *record_entry(ep[0], ep[1], str(out), progress))
+            done(ep, *record_entry(ep[0], ep[1], str(out), progress, joint_sensor))
     else:
-        _record_parallel(todo, str(out), n_jobs, done)
+        _record_parallel(todo, str(out), n_jobs, done, joint_sensor)
+    for (task, seed), old_entry in list(entries.items()):
+        entry = {k: v for k, v in old_entry.items() if k not in ("split", "bundled")}
+        if split_of:
+            entry["split"] = split_of[seed]
+        entry["bundled"] = bundled is None or seed in bundled
+        entries[task, seed] = entry
+    command = (f"gsc-replay dataset build --out {out} --tasks {','.join(tasks)} --seeds {format_seed_set(seeds)} "
+               f"--sensor-profile {joint_sensor.name}")
+    for name, ss in (splits or {}).items():
+        command += f" --split {name}={format_seed_set(ss)}"
+    if bundled is not None:
+        command += f" --bundled {format_seed_set(bundled)}"
     manifest = {
         "manifest_version": MANIFEST_VERSION,
         "description": "Episodes recorded by the gsc-replay PyBullet physical twin (1 kHz, ROS 2 MCAP, zstd).",
@@ -137,13 +165,75 @@ def build_dataset(
             "gsc_replay": __version__,
             "git_revision": git_revision(),
             "packages": package_versions(),
-            "command": f"gsc-replay dataset build --out {out} --tasks {','.join(tasks)} "
-                       f"--seeds {format_seed_set(seeds)}",
+            "command": command,
         },
         "episodes": manifest_order(order, entries),
     }
     write_manifest(out, manifest)
     return manifest
+
+
+def _split_of(seeds: list[int], splits: dict[str, list[int]] | None) -> dict[int, str]:
+    if not splits:
+        return {}
+    out: dict[int, str] = {}
+    for name, ss in splits.items():
+        for s in ss:
+            if s in out:
+                raise GscError(f"seed {s} is in two splits ({out[s]} and {name}); a seed belongs to one")
+            out[s] = name
+    missing = [s for s in seeds if s not in out]
+    if missing:
+        raise GscError(f"seed {missing[0]} is in no split; give every recorded seed one (--split NAME=SEEDS)")
+    return out
+
+
+def complete_dataset(directory: str | os.PathLike, jobs: int | None = None,
+                     on_episode: OnEpisode | None = None) -> list[dict]:
+    """Record every episode of a manifest whose file is missing (an unbundled part of a dataset), into the
+    dataset's own directory, and check each against the manifest's sha256.
+
+    Returns:
+        The entries recorded (empty when every file is there).
+
+    Raises:
+        GscError: an entry's profile is not built in, or a recorded file does not match its manifest entry
+            (the file is left under its name so that it can be compared, and named in the message).
+    """
+    out = Path(directory)
+    manifest = load_manifest(out)
+    todo = [e for e in manifest["episodes"] if not (out / e["file"]).exists()]
+    for e in todo:
+        if e.get("sensor_profile", "franka") not in PROFILES:
+            raise GscError(f"{e['file']}: cannot re-record with sensor profile {e['sensor_profile']!r} (not "
+                           f"built in: {', '.join(PROFILES)})")
+    if not todo:
+        return []
+    recorded: list[dict] = []
+    bad: list[str] = []
+
+    def done(ep: Episode, entry: dict, outcome: object) -> None:
+        want = next(e for e in todo if (e["task"], e["seed"]) == ep)
+        recorded.append(entry)
+        if entry["sha256"] != want["sha256"]:
+            bad.append(entry["file"])
+        if on_episode:
+            on_episode(ep[0], ep[1], out / entry["file"], outcome)
+
+    by_profile: dict[str, list[Episode]] = {}
+    for e in todo:
+        by_profile.setdefault(e.get("sensor_profile", "franka"), []).append((e["task"], int(e["seed"])))
+    for name, eps in by_profile.items():
+        n_jobs = default_jobs(len(eps)) if jobs is None else min(jobs, len(eps))
+        if n_jobs <= 1:
+            for ep in eps:
+                done(ep, *record_entry(ep[0], ep[1], str(out), None, PROFILES[name]))
+        else:
+            _record_parallel(eps, str(out), n_jobs, done, PROFILES[name])
+    if bad:
+        raise GscError(f"{len(bad)} recorded episode(s) differ from the manifest's sha256 (another build of the "
+                       f"recorder's dependencies?): {', '.join(sorted(bad))}")
+    return recorded
 
 
 def manifest_order(order: list[Episode], entries: dict[Episode, dict]) -> list[dict]:
@@ -152,7 +242,8 @@ def manifest_order(order: list[Episode], entries: dict[Episode, dict]) -> list[d
 
 
 def _record_parallel(todo: list[Episode], out: str, n_jobs: int,
-                     done: Callable[[Episode, dict, object], None]) -> None:
+                     done: Callable[[Episode, dict, object], None],
+                     joint_sensor: JointSensorProfile = PROFILES["franka"]) -> None:
     """Record ``todo`` in ``n_jobs`` processes: ``n_jobs - 1`` spawned workers and this one.
 
     The workers take episodes from the front of the queue; this process, whose imports are
@@ -163,14 +254,14 @@ def _record_parallel(todo: list[Episode], out: str, n_jobs: int,
     """
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=n_jobs - 1, mp_context=ctx) as pool:
-        queued = [(pool.submit(record_entry, t, s, out), (t, s)) for t, s in todo]
+        queued = [(pool.submit(record_entry, t, s, out, None, joint_sensor), (t, s)) for t, s in todo]
         running: dict[Future, Episode] = dict(queued)
         try:
             for fut, ep in reversed(queued):
                 if not fut.cancel():  # a worker has it, and so every episode before it
                     break
                 del running[fut]
-                done(ep, *record_entry(ep[0], ep[1], out))
+                done(ep, *record_entry(ep[0], ep[1], out, None, joint_sensor))
             while running:
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in finished:

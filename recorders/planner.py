@@ -26,6 +26,11 @@ _DAMPING = 1e-6 * np.eye(6)
 _EYE7 = np.eye(7)
 
 
+SPEED_SHARE = 0.8
+"""A segment is lengthened (never shortened) until no joint exceeds this share of its URDF velocity limit:
+a seed's scaled durations and via points keep every move within the arm's limits."""
+
+
 class PlanError(RuntimeError):
     """A waypoint is unreachable or a segment breaks a joint limit."""
 
@@ -98,11 +103,15 @@ class Plan:
 
     def joint_move(self, q_goal: np.ndarray, duration_s: float, phase: str,
                    open_at_fraction: float | None = None) -> None:
-        """Minimum-jerk joint-space move; optionally open the gripper part-way (a toss)."""
-        n = round(duration_s / DT_S)
-        s, ds = min_jerk(n)
+        """Minimum-jerk joint-space move; optionally open the gripper part-way (a toss).
+
+        The duration is at least the one at which the peak speed (1.875 |dq| / T) of every joint is
+        ``SPEED_SHARE`` of its limit."""
         q_start = self.q_last
         dqv = np.asarray(q_goal) - q_start
+        t_min = float(np.max(1.875 * np.abs(dqv) / (SPEED_SHARE * self.limits["v_max"])))
+        n = round(max(duration_s, t_min) / DT_S)
+        s, ds = min_jerk(n)
         q = q_start + s[:, None] * dqv
         dq = ds[:, None] * dqv
         grip = None
@@ -116,8 +125,16 @@ class Plan:
         self._append(q, dq, phase)
 
     def cartesian_move(self, target: pin.SE3, duration_s: float, phase: str) -> None:
-        """Straight-line (and slerp) tool motion with minimum-jerk timing, IK at every slot."""
+        """Straight-line (and slerp) tool motion with minimum-jerk timing, IK at every slot; lengthened (once,
+        by the ratio found) where a joint would exceed ``SPEED_SHARE`` of its velocity limit."""
         n = round(duration_s / DT_S)
+        qs, dq = self._cartesian(target, n)
+        ratio = float(np.max(np.abs(dq) / self.limits["v_max"])) / SPEED_SHARE
+        if ratio > 1:
+            qs, dq = self._cartesian(target, int(np.ceil(n * ratio * 1.05)))
+        self._append(qs, dq, phase)
+
+    def _cartesian(self, target: pin.SE3, n: int) -> tuple[np.ndarray, np.ndarray]:
         s, _ = min_jerk(n)
         start = self.fk(self.q_last)
         dp = target.translation - start.translation
@@ -129,7 +146,7 @@ class Plan:
             q = self.ik(goal, q, iters=20, tol=1e-12, null_gain=0.0)
             qs[i] = q
         dq = np.gradient(np.vstack([self.q_last, qs]), DT_S, axis=0)[1:]
-        self._append(qs, dq, phase)
+        return qs, dq
 
     def ik(self, goal: pin.SE3, q_init: np.ndarray, iters: int = 300, tol: float = 1e-12,
            null_gain: float = 0.05) -> np.ndarray:

@@ -24,20 +24,19 @@ from gsc_replay.logs.episode import EpisodeData
 from gsc_replay.logs.writer import check_output, write_episode
 from gsc_replay.recorders import scene as S
 from gsc_replay.recorders._pybullet import p
-from gsc_replay.recorders.sensors import ForceSensorModel
-from gsc_replay.recorders.tasks import Outcome, judge, plan_task
+from gsc_replay.recorders.physics import ArmPhysics
+from gsc_replay.recorders.sensors import PROFILES, ForceSensorModel, JointSensorProfile
+from gsc_replay.recorders.tasks import Outcome, judge, plan_task, variation
 
 T0_NS = 1_700_000_000 * 1_000_000_000
 """Log time of slot 0. Fixed, so that a seed always gives the same bytes."""
 
-POSITION_GAIN = 0.6
-VELOCITY_GAIN = 1.0
-"""PyBullet position-motor gains of the arm joints (motors capped at the URDF torque limits)."""
 GRIP_FORCE_N = 40.0
 """Force of each finger motor when closing (the Franka Hand holds 70 N continuously)."""
 FINGER_SPEED_M_S = 0.1
 FINGER_OPEN_M = robot.FINGER_MAX_M
 MAX_SEED = 2**32 - 1
+DEFAULT_PHYSICS = ArmPhysics()
 
 
 def check_task_seed(task: str, seed: int) -> None:
@@ -52,38 +51,68 @@ def record_episode(
     seed: int = 0,
     sensor: ForceSensorModel = ForceSensorModel(),
     progress: Callable[[int, int], None] | None = None,
+    joint_sensor: JointSensorProfile = PROFILES["franka"],
+    physics: ArmPhysics = DEFAULT_PHYSICS,
 ) -> tuple[EpisodeData, Outcome]:
     """Simulate one episode of ``task`` and return its log content and whether it succeeded.
 
     Args:
         task: ``pick_place``, ``pick_toss`` or ``push_pull``.
-        seed: moves the object's start (see :func:`recorders.scene.object_offset`) and
-            seeds the force-sensor noise; the same seed gives the same episode.
+        seed: moves (and turns) the object's start (:func:`recorders.scene.object_offset`,
+            :func:`recorders.scene.cube_yaw`), changes the script (:func:`recorders.tasks.variation`) and
+            seeds the sensor noise; the same seed gives the same episode.
         sensor: the force-sensor model.
         progress: called as ``progress(done_slots, total_slots)`` now and then.
+        joint_sensor: what the arm's joint sensors report (:mod:`recorders.sensors`; default ``franka``).
+        physics: the arm's friction, actuator limits and controller (:mod:`recorders.physics`).
     """
     check_task_seed(task, seed)
     client = p.connect(p.DIRECT)
     try:
         with S.new_workdir() as tmp:
             info = S.build_scene(client, task, seed, tmp)
-            plan = plan_task(task, info.object_start_m)
-            trace, extra = _simulate(client, info, plan, task, progress)
+            var = variation(task, seed)
+            yaw = S.cube_yaw(seed) if task != "push_pull" else 0.0
+            plan = plan_task(task, info.object_start_m, var, yaw)
+            trace, extra = _simulate(client, info, plan, task, progress, physics)
     finally:
         p.disconnect(client)
     outcome = judge(task, trace, extra)
     rng = np.random.default_rng([seed, 0xF0C])
     contact = sensor.measure(trace["pad_force"], rng)
+    # The judge saw the true state; the log gets what the joint sensors report.
+    q_rep, v_rep, tau_rep, logged = joint_sensor.measure(
+        trace["position"][:, :7], trace["velocity"][:, :7], trace["effort"][:, :7],
+        np.random.default_rng([seed, 0x5E5]))
+    for key, rep in (("position", q_rep), ("velocity", v_rep), ("effort", tau_rep)):
+        trace[key] = trace[key].copy()
+        trace[key][:, :7] = rep
     ep = _episode(task, seed, info, plan, trace, contact, sensor, outcome, extra)
+    ep.metadata.update(var.as_metadata())
+    if task != "push_pull":
+        ep.metadata["cube_yaw_rad"] = f"{yaw:.6f}"
+    ep.metadata.update(joint_sensor.as_metadata())
+    ep.metadata.update(physics.as_metadata())
+    ep.metadata["joint_states_missing"] = str(ep.n_slots - len(logged))
+    if len(logged) < ep.n_slots:
+        ep.joint_state_slots = logged
     return ep, outcome
 
 
-def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
+def feed_forward(q_ref: np.ndarray, dq_ref: np.ndarray) -> np.ndarray:
+    """The nominal model's inverse dynamics along the plan (N m, ``(T, 7)``), acceleration by central
+    differences of the reference velocity."""
+    model = robot.load_model(with_fingers=False)
+    data = model.createData()
+    ddq = np.gradient(dq_ref, 1e-3, axis=0)
+    return np.array([pin.rnea(model, data, q_ref[t], dq_ref[t], ddq[t]).copy() for t in range(len(q_ref))])
+
+
+def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: ArmPhysics):
     q_ref, dq_ref, grip, phase = plan.arrays()
     n = len(q_ref)
     rid, obj = info.robot_id, info.object_id
     arm, fingers = info.movable[:7], info.movable[7:]
-    tau_max = robot.arm_limits()["tau_max"].tolist()
     for j, q in zip(arm, plan.q0, strict=True):
         p.resetJointState(rid, j, float(q), physicsClientId=client)
     for j in fingers:
@@ -100,12 +129,18 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
     contacts = p.getContactPoints
     set_arm = p.setJointMotorControlArray
     movable = info.movable
-    q_list, dq_list = q_ref.tolist(), dq_ref.tolist()
-    # A motor keeps its target until changed: re-send the arm's only where the reference moves.
-    moved = np.ones(n, dtype=bool)
-    moved[1:] = np.any(q_ref[1:] != q_ref[:-1], axis=1) | np.any(dq_ref[1:] != dq_ref[:-1], axis=1)
-    moved_list = moved.tolist()
-    kp, kd = [POSITION_GAIN] * 7, [VELOCITY_GAIN] * 7
+    # The arm is torque controlled (recorders.physics): PyBullet's default velocity motors go off, and
+    # every step applies the impedance controller's torque less the friction the controller does not know.
+    set_arm(rid, arm, p.VELOCITY_CONTROL, forces=[0.0] * 7, physicsClientId=client)
+    torque_control = p.TORQUE_CONTROL
+    ff = feed_forward(q_ref, dq_ref)
+    K, D = np.asarray(physics.stiffness), np.asarray(physics.damping)
+    tau_max = robot.arm_limits()["tau_max"]
+    rate = physics.torque_rate_max * 1e-3
+    friction = physics.friction_torque
+    q_now, dq_now = plan.q0.astype(float).copy(), np.zeros(7)
+    tau_c = ff[0].copy()
+    applied = np.empty((n, 7))
     position_control = p.POSITION_CONTROL
     report_every = max(1, n // 50)
     grip_list = grip.tolist()
@@ -114,9 +149,11 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
     base_pose = p.getBasePositionAndOrientation
     toss = task == "pick_toss"
     for t in range(n):
-        if moved_list[t]:
-            set_arm(rid, arm, position_control, targetPositions=q_list[t], targetVelocities=dq_list[t],
-                    forces=tau_max, positionGains=kp, velocityGains=kd, physicsClientId=client)
+        want = ff[t] + K * (q_ref[t] - q_now) + D * (dq_ref[t] - dq_now)
+        tau_c = np.minimum(np.maximum(want, np.maximum(tau_c - rate, -tau_max)), np.minimum(tau_c + rate, tau_max))
+        tau = tau_c - friction(dq_now)
+        applied[t] = tau
+        set_arm(rid, arm, torque_control, forces=tau.tolist(), physicsClientId=client)
         if grip_list[t] != grip_now:  # PyBullet motors keep their settings until changed
             grip_now = grip_list[t]
             target = 0.0 if grip_now else FINGER_OPEN_M
@@ -125,7 +162,10 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
                                         force=GRIP_FORCE_N, maxVelocity=FINGER_SPEED_M_S,
                                         physicsClientId=client)
         step(physicsClientId=client)
-        states.append(get_states(rid, movable, physicsClientId=client))
+        st = get_states(rid, movable, physicsClientId=client)
+        states.append(st)
+        q_now = np.array([st[0][0], st[1][0], st[2][0], st[3][0], st[4][0], st[5][0], st[6][0]])
+        dq_now = np.array([st[0][1], st[1][1], st[2][1], st[3][1], st[4][1], st[5][1], st[6][1]])
         touch = contacts(bodyA=rid, bodyB=obj, physicsClientId=client)
         if touch:
             touching.append((t, touch))
@@ -146,6 +186,7 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress):
     flat = list(chain.from_iterable(states))
     pos, vel, eff = (np.fromiter(map(itemgetter(k), flat), dtype=float, count=len(flat)).reshape(n, len(movable))
                      for k in (0, 1, 3))
+    eff[:, :7] = applied  # the joint torque: the controller's less friction (PyBullet reports the command)
     pose = np.array(obj_pose)
     obj_pos, obj_quat = pose[:, :3], pose[:, 3:]
     pad, wrench = _to_hand_frame(pos, contact_sums)
@@ -298,7 +339,8 @@ def _episode(task, seed, info, plan, trace, contact, sensor, outcome, extra) -> 
     )
 
 
-def record_to_file(task: str, seed: int, out, force: bool = False, progress=None):
+def record_to_file(task: str, seed: int, out, force: bool = False, progress=None,
+                   joint_sensor: JointSensorProfile = PROFILES["franka"]):
     """Record one episode and write it atomically to ``out``.
 
     Returns:
@@ -306,6 +348,6 @@ def record_to_file(task: str, seed: int, out, force: bool = False, progress=None
     """
     check_task_seed(task, seed)
     check_output(Path(out), force)  # refuse before spending the simulation time
-    ep, outcome = record_episode(task, seed, progress=progress)
+    ep, outcome = record_episode(task, seed, progress=progress, joint_sensor=joint_sensor)
     path = write_episode(out, ep, force=force)
     return path, outcome, ep.n_slots

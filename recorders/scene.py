@@ -27,8 +27,11 @@ CUBE_B_M = np.array([0.45, 0.20, CUBE_SIZE_M / 2])
 DRAWER_FRONT_X_M = 0.62
 """Nominal x of the drawer's front face (push_pull)."""
 
-OBJECT_RANGE_M = 0.03
-"""The seed shifts the object's start by a uniform offset in [-3 cm, +3 cm] in x and in y."""
+OBJECT_RANGE_M = 0.08
+"""The seed shifts the object's start by a uniform offset in [-8 cm, +8 cm] in x and in y."""
+CUBE_YAW_RANGE_RAD = np.pi / 4
+"""The seed turns the cube about the vertical by a uniform angle in [-pi/4, pi/4] (every grasp of a cube is
+one of these up to its symmetry); the controllers grasp it square."""
 
 SOLVER_ITERATIONS = 20
 """Constraint-solver iterations per 1 ms step (PyBullet's default is 50; 20 holds every grasp
@@ -118,6 +121,12 @@ def object_offset(seed: int) -> np.ndarray:
     return rng.uniform(-OBJECT_RANGE_M, OBJECT_RANGE_M, size=2)
 
 
+def cube_yaw(seed: int) -> float:
+    """The seed's turn of the cube about the vertical (rad), uniform in ±CUBE_YAW_RANGE_RAD."""
+    rng = np.random.default_rng([seed, 0xCB])
+    return float(rng.uniform(-CUBE_YAW_RANGE_RAD, CUBE_YAW_RANGE_RAD))
+
+
 def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> SceneInfo:
     """Load the floor, the Panda and the task's object into a connected PyBullet client."""
     p.resetSimulation(physicsClientId=client)
@@ -151,7 +160,9 @@ def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> Scene
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[half] * 3, physicsClientId=client)
         vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[half] * 3, rgbaColor=[0.72, 0.53, 0.34, 1],
                                   physicsClientId=client)
-        obj = p.createMultiBody(CUBE_MASS_KG, col, vis, basePosition=start.tolist(), physicsClientId=client)
+        orn = p.getQuaternionFromEuler([0.0, 0.0, cube_yaw(seed)])
+        obj = p.createMultiBody(CUBE_MASS_KG, col, vis, basePosition=start.tolist(), baseOrientation=orn,
+                                physicsClientId=client)
         p.changeDynamics(obj, -1, lateralFriction=0.8, spinningFriction=0.001, rollingFriction=0.0005,
                          physicsClientId=client)
         return SceneInfo(rid, obj, -1, movable, links[robot.LEFT_FINGER_LINK],

@@ -33,35 +33,107 @@ TOSS_TARGET_DEPTH_M = 0.60
 TOSS_TARGET_HALF_WIDTH_M = 0.20
 
 
-def plan_task(task: str, start_m: np.ndarray) -> Plan:
-    """The reference trajectory for ``task`` with the object starting at ``start_m``."""
+@dataclass(frozen=True)
+class Variation:
+    """How a seed changes its task's script, beyond the object's start (:func:`recorders.scene.object_offset`)
+    and the cube's yaw (:func:`recorders.scene.cube_yaw`). Drawn by :func:`variation`."""
+
+    duration_scale: tuple[float, ...]
+    """One factor per segment of the script, uniform in [0.7, 1.3] (the toss swing: [0.85, 1.0], because its
+    speed sets how far the cube flies, and the target area is 0.3-0.9 m beyond the release)."""
+    hover_z_m: float
+    """Height of the approach above the object (pick tasks, m): uniform in [0.10, 0.22]."""
+    via_m: tuple[float, float, float]
+    """Offset of the reach's via point from the point above the object (m): x, y in [-0.15, 0.15], z in
+    [0.05, 0.20]."""
+    lift_z_m: float
+    """Height of pick_place's transport above the floor (m): [0.12, 0.30]; of push_pull's approach above the
+    handle: [0.08, 0.18]."""
+    pull_m: float
+    """How far push_pull pulls the drawer out (m): [0.17, 0.23] (success needs 0.15)."""
+    toss_offset_rad: tuple[float, ...]
+    """Offsets of the toss's wind-up and follow-through poses per joint (rad): joint 1 in [-0.15, 0.15]
+    (the throw's direction), joints 5 and 7 in [-0.4, 0.4], the rest 0."""
+
+    def as_metadata(self) -> dict[str, str]:
+        def fmt(v) -> str:
+            return ",".join(f"{x:.6f}" for x in v)
+        return {
+            "variation_duration_scale": fmt(self.duration_scale),
+            "variation_hover_z_m": f"{self.hover_z_m:.6f}",
+            "variation_via_m": fmt(self.via_m),
+            "variation_lift_z_m": f"{self.lift_z_m:.6f}",
+            "variation_pull_m": f"{self.pull_m:.6f}",
+            "variation_toss_offset_rad": fmt(self.toss_offset_rad),
+        }
+
+
+N_SEGMENTS_MAX = 16
+
+
+def variation(task: str, seed: int) -> Variation:
+    """The script changes of ``seed`` (the same seed, the same variation)."""
+    rng = np.random.default_rng([seed, 0x7A5, list(TASKS).index(task)])
+    scale = rng.uniform(0.7, 1.3, size=N_SEGMENTS_MAX)
+    hover = float(rng.uniform(0.10, 0.22))
+    via = (float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.15, 0.15)), float(rng.uniform(0.05, 0.20)))
+    lift = float(rng.uniform(0.12, 0.30)) if task != "push_pull" else float(rng.uniform(0.08, 0.18))
+    pull = float(rng.uniform(0.17, 0.23))
+    toss = np.zeros(7)
+    toss[0] = rng.uniform(-0.15, 0.15)
+    toss[4] = rng.uniform(-0.4, 0.4)
+    toss[6] = rng.uniform(-0.4, 0.4)
+    swing = float(rng.uniform(0.85, 1.0))
+    scale_list = [float(x) for x in scale]
+    scale_list[TOSS_SEGMENT] = swing
+    return Variation(tuple(scale_list), hover, via, lift, pull, tuple(float(x) for x in toss))
+
+
+TOSS_SEGMENT = 6
+"""Index of pick_toss's swing among its segments (its duration factor is drawn narrower)."""
+
+
+def plan_task(task: str, start_m: np.ndarray, var: Variation | None = None, yaw: float = 0.0) -> Plan:
+    """The reference trajectory for ``task`` with the object starting at ``start_m`` (turned by ``yaw``
+    about the vertical), changed by ``var`` (None: the nominal script)."""
     plan = Plan(Q_READY.copy(), TASKS[task].phases)
+    if var is None:
+        var = Variation((1.0,) * N_SEGMENTS_MAX, HOVER_Z_M, (0.0, 0.0, 0.05), HOVER_Z_M, PULL_M, (0.0,) * 7)
+    factors = iter(var.duration_scale)
+
+    def d(seconds: float) -> float:  # the next segment's duration
+        return seconds * next(factors)
+
     if task == "pick_place":
-        _grasp_cube(plan, start_m)
-        plan.cartesian_move(down_pose([start_m[0], start_m[1], HOVER_Z_M]), 0.5, "transport")
-        plan.joint_move_to_pose(down_pose([S.CUBE_B_M[0], S.CUBE_B_M[1], HOVER_Z_M]), 1.0, "transport")
-        plan.cartesian_move(down_pose([S.CUBE_B_M[0], S.CUBE_B_M[1], GRASP_Z_M + 0.002]), 0.6, "transport")
-        plan.hold(0.2, "pre_release")
-        plan.set_gripper(False, 0.3, "release")
-        plan.hold(0.4, "pause")
+        _grasp_cube(plan, start_m, var, yaw, d)
+        lift = var.lift_z_m
+        plan.cartesian_move(down_pose([start_m[0], start_m[1], lift], yaw), d(0.5), "transport")
+        plan.joint_move_to_pose(down_pose([S.CUBE_B_M[0], S.CUBE_B_M[1], lift], yaw), d(1.0), "transport")
+        plan.cartesian_move(down_pose([S.CUBE_B_M[0], S.CUBE_B_M[1], GRASP_Z_M + 0.002], yaw), d(0.6), "transport")
+        plan.hold(d(0.2), "pre_release")
+        plan.set_gripper(False, d(0.3), "release")
+        plan.hold(d(0.4), "pause")
     elif task == "pick_toss":
-        _grasp_cube(plan, start_m)
-        plan.cartesian_move(down_pose([start_m[0], start_m[1], HOVER_Z_M]), 0.5, "pre_toss")
-        plan.joint_move(TOSS_WINDUP, 1.2, "pre_toss")
-        plan.joint_move(TOSS_FOLLOW, TOSS_DURATION_S, "toss", open_at_fraction=TOSS_RELEASE_FRACTION)
-        plan.hold(0.9, "pause")
+        _grasp_cube(plan, start_m, var, yaw, d)
+        plan.cartesian_move(down_pose([start_m[0], start_m[1], var.hover_z_m], yaw), d(0.5), "pre_toss")
+        offset = np.asarray(var.toss_offset_rad)
+        plan.joint_move(TOSS_WINDUP + offset, d(1.2), "pre_toss")
+        plan.joint_move(TOSS_FOLLOW + offset, d(TOSS_DURATION_S), "toss", open_at_fraction=TOSS_RELEASE_FRACTION)
+        plan.hold(d(0.9), "pause")
     elif task == "push_pull":
         yaw = np.pi / 2  # fingers close along x, around the bar handle
         h = start_m
-        plan.joint_move_to_pose(down_pose([h[0], h[1], h[2] + 0.12], yaw), 1.2, "reach")
-        plan.cartesian_move(down_pose([h[0], h[1], h[2]], yaw), 0.6, "reach")
-        plan.set_gripper(True, 0.4, "grasp")
-        pulled = h - np.array([PULL_M, 0.0, 0.0])
-        plan.cartesian_move(down_pose(pulled, yaw), 1.3, "pull")
-        plan.cartesian_move(down_pose(h, yaw), 1.3, "push")
-        plan.hold(0.2, "pre_release")
-        plan.set_gripper(False, 0.3, "release")
-        plan.hold(0.4, "pause")
+        vx, vy, vz = var.via_m
+        plan.joint_move_to_pose(down_pose([h[0] + vx, h[1] + vy, h[2] + var.lift_z_m + vz], yaw), d(0.8), "reach")
+        plan.joint_move_to_pose(down_pose([h[0], h[1], h[2] + var.lift_z_m], yaw), d(0.6), "reach")
+        plan.cartesian_move(down_pose([h[0], h[1], h[2]], yaw), d(0.6), "reach")
+        plan.set_gripper(True, d(0.4), "grasp")
+        pulled = h - np.array([var.pull_m, 0.0, 0.0])
+        plan.cartesian_move(down_pose(pulled, yaw), d(1.3), "pull")
+        plan.cartesian_move(down_pose(h, yaw), d(1.3), "push")
+        plan.hold(d(0.2), "pre_release")
+        plan.set_gripper(False, d(0.3), "release")
+        plan.hold(d(0.4), "pause")
     else:
         raise ValueError(task)
     return plan
@@ -71,10 +143,14 @@ PULL_M = 0.20
 """How far the controller pulls the drawer out (m)."""
 
 
-def _grasp_cube(plan: Plan, start_m: np.ndarray) -> None:
-    plan.joint_move_to_pose(down_pose([start_m[0], start_m[1], HOVER_Z_M]), 1.2, "reach")
-    plan.cartesian_move(down_pose([start_m[0], start_m[1], GRASP_Z_M]), 0.6, "reach")
-    plan.set_gripper(True, 0.4, "grasp")
+def _grasp_cube(plan: Plan, start_m: np.ndarray, var: Variation, yaw: float, d) -> None:
+    """Reach the cube through a via point, come down square to it and close the gripper (3 + 1 segments)."""
+    vx, vy, vz = var.via_m
+    hover = var.hover_z_m
+    plan.joint_move_to_pose(down_pose([start_m[0] + vx, start_m[1] + vy, hover + vz], yaw), d(0.7), "reach")
+    plan.joint_move_to_pose(down_pose([start_m[0], start_m[1], hover], yaw), d(0.6), "reach")
+    plan.cartesian_move(down_pose([start_m[0], start_m[1], GRASP_Z_M], yaw), d(0.6), "reach")
+    plan.set_gripper(True, d(0.4), "grasp")
 
 
 @dataclass

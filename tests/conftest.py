@@ -28,3 +28,14 @@ def recorded_push_pull(tmp_path_factory):
     ep, outcome = record_episode("push_pull", 1)
     path = write_episode(tmp_path_factory.mktemp("rec") / "push_pull_seed1.mcap", ep)
     return path, ep, outcome
+
+
+@pytest.fixture(scope="session", autouse=True)
+def complete_default_dataset():
+    """Record the default dataset's unbundled episodes once (about 30 s on two cores), as `gsc-replay sweep` does
+    on first use; each is checked against the manifest's sha256."""
+    try:
+        from gsc_replay.recorders.build import complete_dataset  # noqa: PLC0415 - optional: the sim extra (PyBullet)
+    except ImportError:
+        return
+    complete_dataset(DEFAULT_DATASET)

@@ -91,7 +91,10 @@ def test_record_writes_a_successful_episode(tmp_path):
     assert "task succeeded" in r.output and out.exists()
     assert [p.name for p in tmp_path.iterdir()] == ["pp.mcap"]  # no temporary left behind
     s = json.loads(run("inspect", out, "--json").output)
-    assert s["episode"]["seed"] == "1" and s["topics"]["/joint_states"]["count"] == 5200
+    # a real Franka's state stream misses samples: fewer JointState messages than slots
+    missing = int(s["episode"]["joint_states_missing"])
+    assert s["episode"]["seed"] == "1" and missing > 0
+    assert s["topics"]["/joint_states"]["count"] == int(s["episode"]["n_slots"]) - missing
 
 
 def test_dataset_bad_seeds_and_tasks(tmp_path):

@@ -21,7 +21,7 @@ def test_manifest_covers_every_task_with_five_seeds():
         assert all(e["success"] for e in eps)
     for e in m["episodes"]:
         path = DEFAULT_DATASET / e["file"]
-        assert path.stat().st_size == e["bytes"] <= 3_000_000
+        assert path.stat().st_size == e["bytes"] <= 3_500_000
         assert e["command"].startswith("gsc-replay record --task ")
         meta = R.episode_metadata(R.read_index(path))
         assert meta["task"] == e["task"] and int(meta["seed"]) == e["seed"]
@@ -43,7 +43,7 @@ def test_re_recording_reproduces_a_bundled_file(tmp_path):
     assert sha256_file(out) == entry["sha256"]
     res = CliRunner().invoke(main, ["dataset", "verify", str(tmp_path), "--manifest",
                                     str(DEFAULT_DATASET / "manifest.json")])
-    assert res.exit_code == 1 and "14 of 15 files do not match" in res.output  # only one was re-recorded
+    assert res.exit_code == 1 and "47 of 48 files do not match" in res.output  # only one was re-recorded
 
 
 def test_parse_seeds():

@@ -37,10 +37,12 @@ def check_against_episode(path, ep):
     msgs, types = read_all_with_rosbags(path)
     assert types == T.TOPIC_TYPES
     n = ep.n_slots
+    js_slots = np.arange(n) if ep.joint_state_slots is None else np.asarray(ep.joint_state_slots)
     for topic in (T.TOPIC_JOINT_STATES, T.TOPIC_CONTACT_FORCE, T.TOPIC_OBJECT_WRENCH, T.TOPIC_GRIPPER_CLOSED,
                   T.TOPIC_GRIPPER_WIDTH, T.TOPIC_OBJECT_POSE, T.TOPIC_PHASE):
-        assert len(msgs[topic]) == n, topic
-        assert [t for t, _ in msgs[topic]] == ep.t_ns.tolist(), topic
+        slots = js_slots if topic == T.TOPIC_JOINT_STATES else np.arange(n)  # a real arm's stream misses samples
+        assert len(msgs[topic]) == len(slots), topic
+        assert [t for t, _ in msgs[topic]] == ep.t_ns[slots].tolist(), topic
     js = [m for _, m in msgs[T.TOPIC_JOINT_STATES]]
     assert all(list(m.name) == list(ep.joint_names) for m in js)
     assert [_stamp(m) for m in js] == ep.t_ns.tolist()  # header.stamp equals log time

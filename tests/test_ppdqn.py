@@ -175,14 +175,15 @@ def test_train_command_writes_a_run(tmp_path):
                                   "--eval-seeds", "1", "--out", str(out)])
     assert r.exit_code == 0, r.output
     result = json.loads((out / "result.json").read_text())
-    assert result["disjoint_episodes"] and result["train_episodes"] == ["push_pull_seed0.mcap", "push_pull_seed1.mcap",
-                                                                         "push_pull_seed2.mcap"]
-    assert result["eval_episodes"] == ["push_pull_seed3.mcap", "push_pull_seed4.mcap"]
+    # the manifest's splits: train seeds 0-7, test seeds 12-15 (validation 8-11 is neither)
+    assert result["disjoint_episodes"] and result["train_episodes"] == [f"push_pull_seed{s}.mcap" for s in range(8)]
+    test = [f"push_pull_seed{s}.mcap" for s in range(12, 16)]
+    assert result["eval_episodes"] == test
     ev = result["evaluation"]["fs_ppdqn"]
-    assert ev["runs"] == 2
-    assert {r["episode"] for r in ev["per_seed"]} == {"push_pull_seed3.mcap", "push_pull_seed4.mcap"}
+    assert ev["runs"] == 4
+    assert {r["episode"] for r in ev["per_seed"]} == set(test)
     met = [r["angle_error_increase_pct"] <= 0.002 and r["velocity_error_increase_pct"] <= 0.005 for r in ev["per_seed"]]
-    assert ev["constraint_met_fraction"] == sum(met) / 2
+    assert ev["constraint_met_fraction"] == sum(met) / 4
     assert len(json.loads((out / "curves.json").read_text())) == 1
     _net, side = P.load_checkpoint(out / "policy.pt", task="push_pull")
     assert side["constraint"]["name"] == "strict" and side["train_channel_seeds"].startswith("10000")

@@ -140,20 +140,20 @@ def test_report_content_from_store(tiny_sweep):
     assert [(x["variant"], x["scale"]) for x in learned] == [("fs_ppdqn_sc", 1.0), ("fs_ppdqn_strict_x3", 3.0)]
     c3 = learned[1]["constraint"]
     assert c3["name"] == "strict_x3" and (c3["angle_pct"], c3["velocity_pct"]) == pytest.approx((0.006, 0.015))
-    assert learned[1]["runs"] == 2 * 2  # 2 held-out episodes x 2 study seeds
+    assert learned[1]["runs"] == 4 * 2  # 4 test episodes x 2 study seeds
     assert len(list((run / "stages").glob("train_push_pull_fs_ppdqn_strict_x3_*"))) == 1
     assert 'id="pareto-ppdqn-push_pull"' in page
     for x in learned:
         assert f"<td>−{x['load_reduction_pct']:.2f} %</td>" in page
-    # the "test" episodes of the default dataset are its held-out ones: the same runs as the evaluation
-    assert t["test"]["episodes"] == ["push_pull_seed3.mcap", "push_pull_seed4.mcap"]
-    for var in v:
-        for m in ("load_reduction_pct", "velocity_error_increase_pct", "constraint_met_fraction"):
-            assert t["test"]["variants"][var].get(m) == v[var].get(m)
+    # the "test" study of the default dataset covers every episode but the training ones (validation and
+    # test splits); on the test split's episodes its runs are the evaluation's
+    assert t["test"]["episodes"] == [f"push_pull_seed{s}.mcap" for s in range(8, 16)]
     pe = t["test"]["variants"]["fs_ppdqn_sc"]["per_episode"]
-    assert set(pe) == {"push_pull_seed3.mcap", "push_pull_seed4.mcap"}
+    assert set(pe) == set(t["test"]["episodes"])
     recs = v["fs_ppdqn_sc"]["per_seed"]
     for ep, got in pe.items():
+        if ep not in t["eval_episodes"]:
+            continue
         mine = [x["velocity_error_increase_pct"] for x in recs if x["episode"] == ep]
         assert got["velocity_error_increase_pct"] == pytest.approx(sum(mine) / len(mine))
     assert 'id="test-push_pull"' in page

@@ -133,24 +133,25 @@ def test_no_rest_and_no_motion():
     assert "angle noise at rest, velocity noise at rest: no rest slots" in m.missing_line()
 
 
-# Today's figures of the bundled noise-free logs. The angle noise at rest is not 0: the rest slots include the
-# arm creeping (below 0.02 rad/s), whose curvature leaves a residual against the 51-slot mean.
+# The figures of the bundled logs (the franka sensor profile), pinned: rest and motion slots, angle and
+# velocity noise at rest, motion |v - bd| median, missing share. Each is within 2x of the real Panda's
+# (tests/test_realism.py checks every bundled log against those).
 BUNDLED = {
-    "pick_place_seed0": (1258, 3045, 8.53e-07, 1.11e-04),
-    "pick_toss_seed0": (1282, 3608, 1.35e-06, 1.31e-04),
-    "push_pull_seed0": (1412, 3397, 4.31e-07, 1.79e-05),
+    "pick_place_seed0": (1204, 3124, 5.821e-06, 9.900e-04, 1.293e-02, 0.003353),
+    "pick_toss_seed0": (1578, 4064, 5.688e-06, 1.005e-03, 1.289e-02, 0.002956),
+    "push_pull_seed0": (1156, 3610, 5.899e-06, 1.023e-03, 1.289e-02, 0.002972),
 }
 
 
 @pytest.mark.parametrize("name", sorted(BUNDLED))
-def test_bundled_logs_ideal_figures(name):
-    rest, motion, angle, vel = BUNDLED[name]
+def test_bundled_logs_figures(name):
+    rest, motion, angle, vel, mot, miss = BUNDLED[name]
     s = S.sensor_stats(DEFAULT_DATASET / f"{name}.mcap")
     assert (s.rest_slots, s.motion_slots) == (rest, motion)
     assert s.figures["angle_noise_rest_rad"].value == pytest.approx(angle, rel=5e-3)
     assert s.figures["velocity_noise_rest_rad_s"].value == pytest.approx(vel, rel=5e-3)
-    assert s.figures["motion_v_bd_median_rad_s"].value < 1e-13  # the twin logs v = bd up to rounding
-    assert s.figures["missing_share"].value == 0.0
+    assert s.figures["motion_v_bd_median_rad_s"].value == pytest.approx(mot, rel=5e-3)
+    assert s.figures["missing_share"].value == pytest.approx(miss, rel=5e-3)
 
 
 # --- CLI ----------------------------------------------------------------------------------------------------

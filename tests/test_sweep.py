@@ -29,11 +29,11 @@ def test_sweep_store_tables_and_resume(tmp_path):
     assert res["format_version"] == 1 and res["provenance"]["packages"]["torch"]
     t = res["tasks"]["push_pull"]
     assert set(t["variants"]) == {"wired", "wireless", "fs", "fs_ppdqn_sc", "fs_ppdqn_custom_0.01_0.02"}
-    assert t["disjoint_episodes"] and t["eval_episodes"] == ["push_pull_seed3.mcap", "push_pull_seed4.mcap"]
+    assert t["disjoint_episodes"] and t["eval_episodes"] == [f"push_pull_seed{s}.mcap" for s in range(12, 16)]
     sc = t["variants"]["fs_ppdqn_sc"]
-    assert sc["runs"] == 4 and len(sc["per_seed"]) == 4  # 2 held-out episodes x 2 channel seeds
+    assert sc["runs"] == 8 and len(sc["per_seed"]) == 8  # 4 test episodes x 2 channel seeds
     met = [x["angle_error_increase_pct"] <= 0.002 and x["velocity_error_increase_pct"] <= 0.005 for x in sc["per_seed"]]
-    assert sc["constraint_met_fraction"] == sum(met) / 4
+    assert sc["constraint_met_fraction"] == sum(met) / 8
     assert len(t["training"]["fs_ppdqn_sc"]["curves"]) == 1
     md = (out / "results.md").read_text()
     assert "| FS&PPDQN(SC) |" in md and md == tables(res)[0]

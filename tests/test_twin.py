@@ -63,7 +63,7 @@ def test_every_message_reproduces_a_backward_difference_log():
     t = np.arange(2000) * 1e-3
     q = Q0 + 0.4 * np.sin(2 * np.pi * 0.7 * t)[:, None] * np.linspace(0.5, 1.5, 7)
     dq = np.vstack([np.zeros(7), np.diff(q, axis=0) / 1e-3])
-    tw = TwinBatch(1, q[0], dq[0], TwinConfig(), NONE)
+    tw = TwinBatch(1, q[0], dq[0], TwinConfig(estimator="last3"), NONE)
     err_q, err_v = [], []
     for k in range(len(t)):
         tw.receive(t[k], np.ones(1, bool), q[k], np.zeros(1, bool), False, np.zeros(1, bool), 0.0)

@@ -43,6 +43,9 @@ class EpisodeData:
     tf_static: tuple[tuple[str, str, tuple, tuple], ...]
     robot_description: str
     metadata: dict[str, str] = field(default_factory=dict)
+    joint_state_slots: np.ndarray | None = None
+    """The slots whose JointState is logged (increasing), None: every slot. A real arm's state stream
+    misses samples; the other topics are logged at every slot."""
 
     @property
     def n_slots(self) -> int:

@@ -50,9 +50,11 @@ def encode_topics(ep: EpisodeData) -> dict[str, list[bytes]]:
     n = ep.n_slots
     stamps = cdr.split_stamps(ep.t_ns)
     js = cdr.encode_joint_state(0, "", ep.joint_names, np.zeros(9), np.zeros(9), np.zeros(9))
+    k = joint_state_slots(ep)
     out = {
         T.TOPIC_JOINT_STATES: cdr.bulk_encode(
-            js, {**stamps, "position": ep.position, "velocity": ep.velocity, "effort": ep.effort}
+            js, {**cdr.split_stamps(ep.t_ns[k]), "position": ep.position[k], "velocity": ep.velocity[k],
+                 "effort": ep.effort[k]}
         )
     }
     wr = cdr.encode_wrench_stamped(0, HAND_FRAME, (0, 0, 0), (0, 0, 0))
@@ -86,6 +88,16 @@ def encode_topics(ep: EpisodeData) -> dict[str, list[bytes]]:
     )
     payloads[T.TOPIC_TF] = _rows_to_list(tf_rows)
     return payloads
+
+
+def joint_state_slots(ep: EpisodeData) -> np.ndarray:
+    """The slots whose JointState is logged."""
+    if ep.joint_state_slots is None:
+        return np.arange(ep.n_slots, dtype=np.int64)
+    k = np.asarray(ep.joint_state_slots, dtype=np.int64)
+    if k.ndim != 1 or (len(k) and (k[0] < 0 or k[-1] >= ep.n_slots)) or np.any(np.diff(k) <= 0):
+        raise ValueError("joint_state_slots must be increasing slot indices")
+    return k
 
 
 def check_output(path: Path, force: bool) -> None:
@@ -161,10 +173,16 @@ def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
     t_ns = np.asarray(ep.t_ns, dtype=np.int64)
     seq = np.arange(n, dtype=np.int64)
     tf_slots = np.asarray(ep.tf_slots, dtype=np.int64)
+    js_slots = joint_state_slots(ep)
     for b0 in range(0, n, BLOCK_SLOTS):
         b1 = min(b0 + BLOCK_SLOTS, n)
         for topic in per_slot:
-            _add_messages(w, chan[topic], t_ns[b0:b1], payloads[topic][b0:b1], seq[b0:b1])
+            if topic == T.TOPIC_JOINT_STATES:  # a subset of the slots, in order; sequence = slot
+                k0, k1 = np.searchsorted(js_slots, [b0, b1])
+                ks = js_slots[k0:k1]
+                _add_messages(w, chan[topic], t_ns[ks], payloads[topic][k0:k1], ks)
+            else:
+                _add_messages(w, chan[topic], t_ns[b0:b1], payloads[topic][b0:b1], seq[b0:b1])
             w.flush()
         ks = np.flatnonzero((tf_slots >= b0) & (tf_slots < b1))
         ks = ks[np.argsort(tf_slots[ks], kind="stable")]  # in slot order

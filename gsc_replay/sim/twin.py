@@ -82,13 +82,14 @@ class TwinConfig:
     """Model mismatch: viscous joint friction b (N m s/rad) in the twin's plant, unknown to its controller."""
     coulomb_friction: float = 0.0
     """Model mismatch: Coulomb joint friction c (N m) in the twin's plant, unknown to its controller."""
-    estimator: str = "last3"
+    estimator: str = "kalman"
     """How the delivered angles give the reference's angle, velocity and acceleration at the newest delivery:
     'last3' (divided differences of the last ``fit_points`` deliveries: exact with clean angles one slot apart,
     but it amplifies angle noise and spoils on two deliveries one slot apart), 'lsq' (a weighted least-squares
     polynomial of degree ``fit_points - 1`` over the deliveries within ``lsq_window_s``) or
     'kalman' (a constant-acceleration Kalman filter per joint over the deliveries, reset after a gap longer
-    than ``fit_window_s``). 'last3' stays the default until the noisy dataset arrives (the golden results)."""
+    than ``fit_window_s``). The default since the dataset's sensors are a real Franka's: 'kalman' (why:
+    docs/notebook.md, 'Twin estimator on the noisy dataset')."""
     lsq_points: int = 32
     """'lsq': the most recent deliveries the fit may use (3..64)."""
     lsq_window_s: float = 0.024
@@ -98,7 +99,7 @@ class TwinConfig:
     samples over the same span (less noise, the same curvature bias): Wired stays the best variant."""
     lsq_halflife_s: float = 0.0
     """'lsq': a delivery's weight halves every this many seconds of age (0: equal weights)."""
-    kalman_jerk: float = 1e3
+    kalman_jerk: float = 1e4
     """'kalman': spectral density of the white jerk driving the model (rad^2/s^5)."""
     kalman_sigma_q: float = 5.5e-6
     """'kalman': standard deviation of the delivered angles' noise (rad; a Franka at rest: ~5.5e-6)."""

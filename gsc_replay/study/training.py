@@ -43,10 +43,20 @@ TRAIN_SEED_BASE = 10_000
 
 
 def split_episodes(dataset: Path, task: str, train_fraction: float = 0.6) -> tuple[list[Path], list[Path]]:
-    """Training and evaluation episode files of ``task`` in a dataset (disjoint where there are two or more)."""
+    """Training and evaluation episode files of ``task`` in a dataset (disjoint where there are two or more).
+
+    A manifest whose entries name their split gives its ``train`` and ``test`` episodes (``validation``
+    episodes are neither); otherwise the first ``train_fraction`` of the seeds train and the rest evaluate.
+    """
     eps = sorted((e for e in load_manifest(dataset)["episodes"] if e["task"] == task), key=lambda e: e["seed"])
     if not eps:
         raise GscError(f"dataset {dataset} has no episodes of task {task!r}")
+    if all("split" in e for e in eps):
+        train = [dataset / e["file"] for e in eps if e["split"] == "train"]
+        test = [dataset / e["file"] for e in eps if e["split"] == "test"]
+        if not train or not test:
+            raise GscError(f"dataset {dataset}: task {task!r} needs episodes in both the train and the test split")
+        return train, test
     files = [dataset / e["file"] for e in eps]
     if len(files) == 1:
         return files, files

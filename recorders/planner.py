@@ -56,6 +56,9 @@ class Plan:
     grip: list[np.ndarray] = field(default_factory=list)
     phase: list[np.ndarray] = field(default_factory=list)
     events: dict[str, int] = field(default_factory=dict)
+    posture: np.ndarray | None = None
+    """The arm's preferred posture: joint moves to a pose start their IK from it and pull towards it in the
+    null space (the Panda's one redundant degree of freedom, its elbow). None: the ready pose."""
 
     def __post_init__(self) -> None:
         self.model = robot.load_model(with_fingers=False)
@@ -64,6 +67,7 @@ class Plan:
         self.limits = robot.arm_limits()
         self._ik_bounds = (self.limits["q_min"] + 1e-3, self.limits["q_max"] - 1e-3)
         self.gripper_closed = False
+        self.posture = Q_READY.copy() if self.posture is None else np.asarray(self.posture, dtype=float)
 
     # -- state ---------------------------------------------------------------
     @property
@@ -150,7 +154,7 @@ class Plan:
 
     def ik(self, goal: pin.SE3, q_init: np.ndarray, iters: int = 300, tol: float = 1e-12,
            null_gain: float = 0.05) -> np.ndarray:
-        """Damped least-squares IK of the tool frame, pulled towards the ready posture in the null space."""
+        """Damped least-squares IK of the tool frame, pulled towards the preferred posture in the null space."""
         q = q_init.copy()
         q_lo, q_hi = self._ik_bounds
         for _ in range(iters):
@@ -163,7 +167,7 @@ class Plan:
             step = J.T @ np.linalg.solve(JJt, err)
             if null_gain != 0.0:  # the Cartesian moves track without a null-space pull
                 null = _EYE7 - J.T @ np.linalg.solve(JJt, J)
-                step += null @ (null_gain * (Q_READY - q))
+                step += null @ (null_gain * (self.posture - q))
             q = np.minimum(np.maximum(q + step, q_lo), q_hi)  # np.clip without its Python wrapper
         pin.framesForwardKinematics(self.model, self.data, q)
         err = pin.log6(self.data.oMf[self.ee].actInv(goal)).vector
@@ -172,7 +176,12 @@ class Plan:
         return q
 
     def joint_move_to_pose(self, target: pin.SE3, duration_s: float, phase: str) -> None:
-        self.joint_move(self.ik(target, self.q_last), duration_s, phase)
+        """A joint move to the IK solution nearest the preferred posture (from it, or else from the last angles)."""
+        try:
+            q = self.ik(target, self.posture)
+        except PlanError:
+            q = self.ik(target, self.q_last)
+        self.joint_move(q, duration_s, phase)
 
     # -- result ------------------------------------------------------------------
     def arrays(self):

@@ -29,9 +29,9 @@ DRAWER_FRONT_X_M = 0.62
 
 OBJECT_RANGE_M = 0.08
 """The seed shifts the object's start by a uniform offset in [-8 cm, +8 cm] in x and in y."""
-CUBE_YAW_RANGE_RAD = np.pi / 4
-"""The seed turns the cube about the vertical by a uniform angle in [-pi/4, pi/4] (every grasp of a cube is
-one of these up to its symmetry); the controllers grasp it square."""
+CUBE_YAW_LEVELS_RAD = (-0.6, -0.2, 0.2, 0.6)
+"""The seed turns the cube about the vertical by one of these (by ``seed // 4 % 4``) plus up to +-0.05 rad
+(every grasp of a cube is within +-pi/4 up to its symmetry); the controllers grasp it square."""
 
 SOLVER_ITERATIONS = 20
 """Constraint-solver iterations per 1 ms step (PyBullet's default is 50; 20 holds every grasp
@@ -122,9 +122,9 @@ def object_offset(seed: int) -> np.ndarray:
 
 
 def cube_yaw(seed: int) -> float:
-    """The seed's turn of the cube about the vertical (rad), uniform in ±CUBE_YAW_RANGE_RAD."""
+    """The seed's turn of the cube about the vertical (rad): a level of CUBE_YAW_LEVELS_RAD plus jitter."""
     rng = np.random.default_rng([seed, 0xCB])
-    return float(rng.uniform(-CUBE_YAW_RANGE_RAD, CUBE_YAW_RANGE_RAD))
+    return CUBE_YAW_LEVELS_RAD[(seed // 4) % 4] + float(rng.uniform(-0.05, 0.05))
 
 
 def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> SceneInfo:

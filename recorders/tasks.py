@@ -54,6 +54,11 @@ class Variation:
     toss_offset_rad: tuple[float, ...]
     """Offsets of the toss's wind-up and follow-through poses per joint (rad): joint 1 in [-0.15, 0.15]
     (the throw's direction), joints 5 and 7 in [-0.4, 0.4], the rest 0."""
+    elbow_rad: float = 0.0
+    """Offset of joint 3 in the preferred posture (the elbow's redundancy, :attr:`Plan.posture`): one of
+    :data:`ELBOW_LEVELS_RAD` by ``seed % 4``, plus up to +-0.05."""
+    hand_flip: bool = False
+    """push_pull: grasp the bar with the hand turned by pi (the gripper is symmetric), by ``seed // 4 % 2``."""
 
     def as_metadata(self) -> dict[str, str]:
         def fmt(v) -> str:
@@ -65,6 +70,8 @@ class Variation:
             "variation_lift_z_m": f"{self.lift_z_m:.6f}",
             "variation_pull_m": f"{self.pull_m:.6f}",
             "variation_toss_offset_rad": fmt(self.toss_offset_rad),
+            "variation_elbow_rad": f"{self.elbow_rad:.6f}",
+            "variation_hand_flip": str(self.hand_flip).lower(),
         }
 
 
@@ -86,7 +93,17 @@ def variation(task: str, seed: int) -> Variation:
     swing = float(rng.uniform(0.85, 1.0))
     scale_list = [float(x) for x in scale]
     scale_list[TOSS_SEGMENT] = swing
-    return Variation(tuple(scale_list), hover, via, lift, pull, tuple(float(x) for x in toss))
+    elbow = ELBOW_LEVELS_RAD[seed % 4] + float(rng.uniform(-0.05, 0.05))
+    if task == "push_pull":  # no cube yaw here: the hand's flip and a via point on one side or the other
+        via = (via[0], (0.2 if (seed // 8) % 2 else -0.2) + via[1] / 3, via[2])
+    return Variation(tuple(scale_list), hover, via, lift, pull, tuple(float(x) for x in toss), elbow,
+                     bool((seed // 4) % 2))
+
+
+ELBOW_LEVELS_RAD = (-1.2, -0.4, 0.4, 1.2)
+"""Levels of the elbow's offset by ``seed % 4``. With the cube's yaw levels (``seed // 4 % 4``, 0.4 rad apart) and
+push_pull's hand flip and via side, any two of 16 consecutive seeds differ in a discrete variation, so that any
+two episodes differ by 0.3 rad somewhere (the IK keeps about half of an elbow offset: hence 0.8 rad steps)."""
 
 
 TOSS_SEGMENT = 6
@@ -96,9 +113,11 @@ TOSS_SEGMENT = 6
 def plan_task(task: str, start_m: np.ndarray, var: Variation | None = None, yaw: float = 0.0) -> Plan:
     """The reference trajectory for ``task`` with the object starting at ``start_m`` (turned by ``yaw``
     about the vertical), changed by ``var`` (None: the nominal script)."""
-    plan = Plan(Q_READY.copy(), TASKS[task].phases)
     if var is None:
         var = Variation((1.0,) * N_SEGMENTS_MAX, HOVER_Z_M, (0.0, 0.0, 0.05), HOVER_Z_M, PULL_M, (0.0,) * 7)
+    posture = Q_READY.copy()
+    posture[2] += var.elbow_rad
+    plan = Plan(Q_READY.copy(), TASKS[task].phases, posture=posture)
     factors = iter(var.duration_scale)
 
     def d(seconds: float) -> float:  # the next segment's duration
@@ -121,7 +140,7 @@ def plan_task(task: str, start_m: np.ndarray, var: Variation | None = None, yaw:
         plan.joint_move(TOSS_FOLLOW + offset, d(TOSS_DURATION_S), "toss", open_at_fraction=TOSS_RELEASE_FRACTION)
         plan.hold(d(0.9), "pause")
     elif task == "push_pull":
-        yaw = np.pi / 2  # fingers close along x, around the bar handle
+        yaw = -np.pi / 2 if var.hand_flip else np.pi / 2  # fingers close along x, around the bar handle
         h = start_m
         vx, vy, vz = var.via_m
         plan.joint_move_to_pose(down_pose([h[0] + vx, h[1] + vy, h[2] + var.lift_z_m + vz], yaw), d(0.8), "reach")

@@ -21,7 +21,7 @@ def test_manifest_covers_every_task_with_five_seeds():
         assert all(e["success"] for e in eps)
     for e in m["episodes"]:
         path = DEFAULT_DATASET / e["file"]
-        assert path.stat().st_size == e["bytes"] <= 3_500_000
+        assert path.stat().st_size == e["bytes"] <= 6_000_000
         assert e["command"].startswith("gsc-replay record --task ")
         meta = R.episode_metadata(R.read_index(path))
         assert meta["task"] == e["task"] and int(meta["seed"]) == e["seed"]

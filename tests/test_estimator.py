@@ -92,22 +92,24 @@ FACTOR_NOISE = 4.0
 """Measured (seed 0, every slot delivered): last3 7.66e-3 rad/s RMS, lsq 1.46e-3 (5.2x)."""
 
 
-def test_lost_acks_and_an_ack_timed_sender_pinned():
-    """With 10 % of ACKs lost PETC resends more (829 against 773 packets) and its velocity-error increase grows
-    from 0.0599 % to 0.0716 % with the default Kalman estimate (lsq: 0.0112 % to 0.0130 %): the aim that lost ACKs
-    cost nothing is not met on the noisy dataset (issue 11 keeps it open); pinned, so that a change shows."""
+def test_lost_acks_barely_cost_an_ack_timed_sender():
+    """With 10 % of ACKs lost PETC (k = 4) resends after the lost ones (824 against 765 packets, mean of 5 channel
+    seeds); with the default Kalman estimate its velocity-error increase grows by 1.1 % (0.0530 % -> 0.0536 %):
+    close to, not within, the aim of no cost at all (last3 on the noise-free dataset: 0.0047 % -> 0.0103 %)."""
     log = load_trajectory(REPO / "datasets" / "default" / "push_pull_seed3.mcap").head(3000)
     inc = {}
     for ack_loss in (0.0, 0.1):
         cfg = ReplayConfig(channel=ChannelConfig(ack_loss=ack_loss))
-        r = replay(log, ("wireless", "petc"), [0], cfg, policies={"petc": B.make_policy("petc", 4)})["variants"]
+        r = replay(log, ("wireless", "petc"), range(5), cfg, policies={"petc": B.make_policy("petc", 4)})["variants"]
         inc[ack_loss] = (r["petc"]["velocity_error_increase_pct"], r["petc"]["packets_sent"])
+    assert inc[0.1][1] > inc[0.0][1]  # the resends
+    assert inc[0.1][0] <= 1.05 * inc[0.0][0]
     for k, (pct, sent) in PINNED_ACK.items():
         assert inc[k][0] == pytest.approx(pct, rel=1e-6) and inc[k][1] == sent
 
 
-PINNED_ACK = {0.0: (0.059879583208751204, 773.0), 0.1: (0.0715817741519781, 829.0)}
-"""Measured: petc k = 4, push_pull_seed3 head 3000, channel seed 0, default twin (kalman)."""
+PINNED_ACK = {0.0: (0.05302381962813255, 765.4), 0.1: (0.053608293425306, 823.8)}
+"""Measured: petc k = 4, push_pull_seed3 head 3000, channel seeds 0-4, default twin (kalman)."""
 
 
 def test_default_estimator_keeps_the_stored_config():

@@ -15,7 +15,7 @@ from gsc_replay.cli import main
 from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies import ppdqn as P
-from tests.conftest import DEFAULT_DATASET
+from tests.conftest import BUNDLED_DATASET, DEFAULT_DATASET
 
 
 def test_pid_update_by_hand():
@@ -171,19 +171,20 @@ def test_bad_config():
 
 def test_train_command_writes_a_run(tmp_path):
     out = tmp_path / "run"
-    r = CliRunner().invoke(main, ["train", "--task", "push_pull", "--episodes", "1", "--parallel", "1",
+    r = CliRunner().invoke(main, ["train", "--task", "push_pull", "--dataset", str(BUNDLED_DATASET), "--episodes", "1",
+                                  "--parallel", "1",
                                   "--eval-seeds", "1", "--out", str(out)])
     assert r.exit_code == 0, r.output
     result = json.loads((out / "result.json").read_text())
-    # the manifest's splits: train seeds 0-7, test seeds 12-15 (validation 8-11 is neither)
-    assert result["disjoint_episodes"] and result["train_episodes"] == [f"push_pull_seed{s}.mcap" for s in range(8)]
-    test = [f"push_pull_seed{s}.mcap" for s in range(12, 16)]
+    # the manifest's splits: train seeds 0-2, test seed 12 (validation 8 is neither)
+    assert result["disjoint_episodes"] and result["train_episodes"] == [f"push_pull_seed{s}.mcap" for s in range(3)]
+    test = ["push_pull_seed12.mcap"]
     assert result["eval_episodes"] == test
     ev = result["evaluation"]["fs_ppdqn"]
-    assert ev["runs"] == 4
+    assert ev["runs"] == 1
     assert {r["episode"] for r in ev["per_seed"]} == set(test)
     met = [r["angle_error_increase_pct"] <= 0.002 and r["velocity_error_increase_pct"] <= 0.005 for r in ev["per_seed"]]
-    assert ev["constraint_met_fraction"] == sum(met) / 4
+    assert ev["constraint_met_fraction"] == sum(met) / 1
     assert len(json.loads((out / "curves.json").read_text())) == 1
     _net, side = P.load_checkpoint(out / "policy.pt", task="push_pull")
     assert side["constraint"]["name"] == "strict" and side["train_channel_seeds"].startswith("10000")

@@ -135,20 +135,16 @@ def _phase_points(traj) -> dict[tuple[int, float], np.ndarray]:
     return out
 
 
-MIN_GAP_RAD = {"pick_place": 0.2083, "pick_toss": 0.3, "push_pull": 0.1915}
-"""The smallest largest-difference between two bundled episodes of a task (rad). The aim is 0.3 rad for any
-two seeds; pick_place (seeds 1, 2: 0.208) and push_pull (seeds 0, 1: 0.192) miss it (issue 11 stays open)."""
-
-
 @pytest.mark.parametrize("task", TASKS)
-def test_any_two_episodes_of_a_task_differ_somewhere(task):
-    files = [DEFAULT_DATASET / e["file"] for e in BUNDLED if e["task"] == task]
+def test_any_two_episodes_of_a_task_differ_by_03_rad_somewhere(task):
+    """All 16 episodes of a task (the unbundled ones recorded by the session fixture), 120 pairs."""
+    files = [DEFAULT_DATASET / e["file"] for e in MANIFEST["episodes"] if e["task"] == task]
+    assert len(files) == 16
     points = [_phase_points(load_trajectory(f)) for f in files]
-    gaps = []
     for a, b in combinations(range(len(files)), 2):
         common = points[a].keys() & points[b].keys()
-        gaps.append(max(float(np.max(np.abs(points[a][k] - points[b][k]))) for k in common))
-    assert min(gaps) >= MIN_GAP_RAD[task] - 1e-3, f"two episodes differ by only {min(gaps):.3f} rad"
+        gap = max(float(np.max(np.abs(points[a][k] - points[b][k]))) for k in common)
+        assert gap >= 0.3, f"{files[a].name} and {files[b].name} differ by only {gap:.3f} rad"
 
 
 def test_unbundled_episodes_are_recorded_to_the_manifests_bytes(tmp_path):

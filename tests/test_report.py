@@ -24,7 +24,7 @@ from gsc_replay.results import (
 )
 from gsc_replay.study.report import _inc_txt, _load_txt, write_report
 from gsc_replay.study.tables import breaches, store_tables, table_html
-from tests.conftest import DEFAULT_DATASET
+from tests.conftest import BUNDLED_DATASET
 
 GOLDEN = Path(__file__).parent / "golden"
 
@@ -72,11 +72,12 @@ def tiny_sweep(tmp_path_factory):
     """A real sweep of one task and one constraint on 600-slot episodes (about 20 s)."""
     base = tmp_path_factory.mktemp("report")
     run = base / "run"
-    r = CliRunner().invoke(main, ["sweep", "--tasks", "push_pull", "--constraints", "strict", "--episodes", "1",
+    r = CliRunner().invoke(main, ["sweep", "--dataset", str(BUNDLED_DATASET), "--tasks", "push_pull",
+                                  "--constraints", "strict", "--episodes", "1",
                                   "--parallel", "1", "--eval-seeds", "2", "--max-slots", "600",
                                   "--baselines", "periodic",
                                   "--pareto", "--pareto-scales", "3", "--distances", "80,140",
-                                  "--test-dataset", str(DEFAULT_DATASET), "--study", "acks", "--study-seeds", "2",
+                                  "--test-dataset", str(BUNDLED_DATASET), "--study", "acks", "--study-seeds", "2",
                                   "--out", str(run),
                                   "--report-dir", str(base / "rep")])
     assert r.exit_code == 0, r.output
@@ -140,14 +141,14 @@ def test_report_content_from_store(tiny_sweep):
     assert [(x["variant"], x["scale"]) for x in learned] == [("fs_ppdqn_sc", 1.0), ("fs_ppdqn_strict_x3", 3.0)]
     c3 = learned[1]["constraint"]
     assert c3["name"] == "strict_x3" and (c3["angle_pct"], c3["velocity_pct"]) == pytest.approx((0.006, 0.015))
-    assert learned[1]["runs"] == 4 * 2  # 4 test episodes x 2 study seeds
+    assert learned[1]["runs"] == 1 * 2  # 1 test episode x 2 study seeds
     assert len(list((run / "stages").glob("train_push_pull_fs_ppdqn_strict_x3_*"))) == 1
     assert 'id="pareto-ppdqn-push_pull"' in page
     for x in learned:
         assert f"<td>−{x['load_reduction_pct']:.2f} %</td>" in page
     # the "test" study of the default dataset covers every episode but the training ones (validation and
     # test splits); on the test split's episodes its runs are the evaluation's
-    assert t["test"]["episodes"] == [f"push_pull_seed{s}.mcap" for s in range(8, 16)]
+    assert t["test"]["episodes"] == ["push_pull_seed8.mcap", "push_pull_seed12.mcap"]
     pe = t["test"]["variants"]["fs_ppdqn_sc"]["per_episode"]
     assert set(pe) == set(t["test"]["episodes"])
     recs = v["fs_ppdqn_sc"]["per_seed"]

@@ -137,9 +137,9 @@ def test_no_rest_and_no_motion():
 # velocity noise at rest, motion |v - bd| median, missing share. Each is within 2x of the real Panda's
 # (tests/test_realism.py checks every bundled log against those).
 BUNDLED = {
-    "pick_place_seed0": (1204, 3124, 5.821e-06, 9.900e-04, 1.293e-02, 0.003353),
-    "pick_toss_seed0": (1578, 4064, 5.688e-06, 1.005e-03, 1.289e-02, 0.002956),
-    "push_pull_seed0": (1156, 3610, 5.899e-06, 1.023e-03, 1.289e-02, 0.002972),
+    "pick_place_seed0": (1138, 3132, 5.943e-06, 1.001e-03, 1.300e-02, 0.003353),
+    "pick_toss_seed0": (1546, 4115, 5.685e-06, 1.000e-03, 1.283e-02, 0.002927),
+    "push_pull_seed0": (1114, 4623, 6.584e-06, 1.043e-03, 1.280e-02, 0.003873),
 }
 
 

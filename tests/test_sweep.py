@@ -12,8 +12,10 @@ from click.testing import CliRunner
 
 from gsc_replay.cli import main
 from gsc_replay.study.sweep import tables
+from tests.conftest import BUNDLED_DATASET
 
-ARGS = ["sweep", "--tasks", "push_pull", "--constraints", "strict,0.01:0.02", "--episodes", "1", "--parallel", "1",
+ARGS = ["sweep", "--dataset", str(BUNDLED_DATASET), "--tasks", "push_pull", "--constraints", "strict,0.01:0.02",
+        "--episodes", "1", "--parallel", "1",
         "--eval-seeds", "2", "--max-slots", "1500", "--baselines", "none"]
 
 
@@ -29,11 +31,11 @@ def test_sweep_store_tables_and_resume(tmp_path):
     assert res["format_version"] == 1 and res["provenance"]["packages"]["torch"]
     t = res["tasks"]["push_pull"]
     assert set(t["variants"]) == {"wired", "wireless", "fs", "fs_ppdqn_sc", "fs_ppdqn_custom_0.01_0.02"}
-    assert t["disjoint_episodes"] and t["eval_episodes"] == [f"push_pull_seed{s}.mcap" for s in range(12, 16)]
+    assert t["disjoint_episodes"] and t["eval_episodes"] == ["push_pull_seed12.mcap"]
     sc = t["variants"]["fs_ppdqn_sc"]
-    assert sc["runs"] == 8 and len(sc["per_seed"]) == 8  # 4 test episodes x 2 channel seeds
+    assert sc["runs"] == 2 and len(sc["per_seed"]) == 2  # 1 test episode x 2 channel seeds
     met = [x["angle_error_increase_pct"] <= 0.002 and x["velocity_error_increase_pct"] <= 0.005 for x in sc["per_seed"]]
-    assert sc["constraint_met_fraction"] == sum(met) / 8
+    assert sc["constraint_met_fraction"] == sum(met) / 2
     assert len(t["training"]["fs_ppdqn_sc"]["curves"]) == 1
     md = (out / "results.md").read_text()
     assert "| FS&PPDQN(SC) |" in md and md == tables(res)[0]

@@ -101,8 +101,9 @@ class TwinConfig:
     """'lsq': a delivery's weight halves every this many seconds of age (0: equal weights)."""
     kalman_jerk: float = 1e4
     """'kalman': spectral density of the white jerk driving the model (rad^2/s^5)."""
-    kalman_sigma_q: float = 5.5e-6
-    """'kalman': standard deviation of the delivered angles' noise (rad; a Franka at rest: ~5.5e-6)."""
+    kalman_sigma_q: float = 1.3e-5
+    """'kalman': standard deviation of the delivered angles' noise (rad; a Franka in motion, as the franka sensor
+    profile: ~1.3e-5; at rest ~5.5e-6)."""
 
     def __post_init__(self) -> None:
         if not self.omega_n > 0 or self.omega_n * 1e-3 > 1.0:

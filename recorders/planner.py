@@ -177,6 +177,7 @@ class Plan:
 
     def joint_move_to_pose(self, target: pin.SE3, duration_s: float, phase: str) -> None:
         """A joint move to the IK solution nearest the preferred posture (from it, or else from the last angles)."""
+        assert self.posture is not None  # set in __post_init__
         try:
             q = self.ik(target, self.posture)
         except PlanError:

@@ -1,8 +1,8 @@
 """The sweep's numbers are pinned: a small sweep must write the golden results.json exactly.
 
-``golden/sweep_ci_results.json`` is the ``results.json`` of this command on the bundled part of the noisy default dataset (franka
-sensor profile, train/test splits, the Kalman twin estimate), 2026-12-13; before that it pinned the noise-free
-dataset's results (aea900e). Only wall times, provenance and the git revision may differ; every other key and
+``golden/sweep_ci_results.json`` is the ``results.json`` of this command on the bundled part of the noisy
+default dataset (franka sensor profile, train/test splits, the Kalman twin estimate), 2026-12-13; before that
+it pinned the noise-free dataset's results (aea900e). Only wall times, provenance and the git revision may differ; every other key and
 every number must be the same (and in the same order).
 """
 
@@ -22,7 +22,8 @@ from tests.conftest import REPO
 
 GOLDEN = Path(__file__).parent / "golden" / "sweep_ci_results.json"
 
-SWEEP_ARGS = ["sweep", "--dataset", "datasets/bundled", "--tasks", "push_pull", "--constraints", "strict", "--episodes", "2", "--parallel", "2",
+SWEEP_ARGS = ["sweep", "--dataset", "datasets/bundled", "--tasks", "push_pull", "--constraints", "strict",
+              "--episodes", "2", "--parallel", "2",
               "--eval-seeds", "2", "--max-slots", "800", "--baselines", "periodic,shadow,petc", "--study", "acks",
               "--study-seeds", "1", "--jobs", "1"]
 """The golden-1 command's flags (all in one place, for when the CLI's vocabulary changes); ``--out`` and

@@ -2,8 +2,8 @@
 
 ``golden/sweep_ci_results.json`` is the ``results.json`` of this command on the bundled part of the noisy
 default dataset (franka sensor profile, train/test splits, the Kalman twin estimate), 2026-12-13; before that
-it pinned the noise-free dataset's results (aea900e). Only wall times, provenance and the git revision may differ; every other key and
-every number must be the same (and in the same order).
+it pinned the noise-free dataset's results (aea900e). Only wall times, provenance and the git revision may
+differ; every other key and every number must be the same (and in the same order).
 """
 
 from __future__ import annotations

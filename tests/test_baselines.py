@@ -188,10 +188,12 @@ def test_tune_finds_the_largest_feasible_period(short_log):
     assert tight["t"]["value"] is not None and tight["t"]["value"] <= k
 
 
-def test_unreachable_constraint_is_reported_not_raised(short_log):
+def test_unreachable_constraint_is_reported_not_raised(short_log, monkeypatch):
+    # on noisy angles sending less can lower the error below Wireless's, so that no positive constraint is
+    # unreachable by data alone: make every run break it
     tiny = Constraint("tiny", 1e-9, 1e-9)
-    last3 = ReplayConfig(twin=TwinConfig(estimator="last3"))
-    out = B.tune("shadow", [short_log.head(400)], [tiny], [10_000], last3, rounds=1, per_round=3)
+    monkeypatch.setattr(B, "constraint_met", lambda rec, c: False)
+    out = B.tune("shadow", [short_log.head(400)], [tiny], [10_000], ReplayConfig(), rounds=1, per_round=3)
     assert out["tiny"]["value"] is None and out["tiny"]["met_fraction"] == 0.0
 
 

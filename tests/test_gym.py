@@ -142,13 +142,14 @@ def test_ppdqn_policy_runs_on_the_same_environment(log_1000):
     net = make_network(PPDQNConfig(hidden=(8,), state="paper"))
     traj, seeds = log_1000.head(500), [40, 41, 42, 43]
     venv = TemporalSelectionVectorEnv(traj, num_envs=len(seeds))
-    # An untrained network sends in every state or in none; shift its send output by the median Q difference
-    # over the log's states, so that it both sends and drops.
+    # An untrained network sends in every state or in none; shift its send output by the 1st percentile of the
+    # Q difference over an all-send run's states, so that it both sends and drops (with the median it dropped in
+    # every state it then visited: they differ from an all-send run's).
     states = [venv.reset(seed=seeds)[0]] + [venv.step(np.ones(len(seeds), dtype=np.int64))[0]
                                             for _ in range(traj.n_slots - 1)]
     q = DQNPolicy(net).q_values(np.concatenate(states))
     with torch.no_grad():
-        net[-1].bias[1] -= float(np.median(q[:, 1] - q[:, 0]))
+        net[-1].bias[1] -= float(np.percentile(q[:, 1] - q[:, 0], 1))
     policy = DQNPolicy(net)
     obs, _ = venv.reset(seed=seeds)
     load = np.zeros(len(seeds))

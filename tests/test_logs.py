@@ -45,10 +45,10 @@ def check_against_episode(path, ep):
         assert [t for t, _ in msgs[topic]] == ep.t_ns[slots].tolist(), topic
     js = [m for _, m in msgs[T.TOPIC_JOINT_STATES]]
     assert all(list(m.name) == list(ep.joint_names) for m in js)
-    assert [_stamp(m) for m in js] == ep.t_ns.tolist()  # header.stamp equals log time
-    assert np.array_equal(np.array([m.position for m in js]), ep.position)
-    assert np.array_equal(np.array([m.velocity for m in js]), ep.velocity)
-    assert np.array_equal(np.array([m.effort for m in js]), ep.effort)
+    assert [_stamp(m) for m in js] == ep.t_ns[js_slots].tolist()  # header.stamp equals log time
+    assert np.array_equal(np.array([m.position for m in js]), ep.position[js_slots])
+    assert np.array_equal(np.array([m.velocity for m in js]), ep.velocity[js_slots])
+    assert np.array_equal(np.array([m.effort for m in js]), ep.effort[js_slots])
     cf = [m for _, m in msgs[T.TOPIC_CONTACT_FORCE]]
     assert all(m.header.frame_id == "panda_hand" for m in cf)
     forces = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in cf])

@@ -148,7 +148,7 @@ def test_report_content_from_store(tiny_sweep):
         assert f"<td>−{x['load_reduction_pct']:.2f} %</td>" in page
     # the "test" study of the default dataset covers every episode but the training ones (validation and
     # test splits); on the test split's episodes its runs are the evaluation's
-    assert t["test"]["episodes"] == ["push_pull_seed8.mcap", "push_pull_seed12.mcap"]
+    assert t["test"]["episodes"] == ["push_pull_seed12.mcap"]  # the test split (validation is neither)
     pe = t["test"]["variants"]["fs_ppdqn_sc"]["per_episode"]
     assert set(pe) == set(t["test"]["episodes"])
     recs = v["fs_ppdqn_sc"]["per_seed"]

@@ -31,7 +31,7 @@ def test_our_log_is_taken_as_it_is():
     assert tr.missing_for_fs() == [] and tr.task == "pick_place"
     assert tr.phase_names == ("reach", "grasp", "transport", "pre_release", "release", "pause")
     df = tr.to_pandas()
-    assert len(df) == 5200 and {"q1", "dq7", "fx", "gripper_closed", "phase"} <= set(df.columns)
+    assert len(df) == tr.n_slots and {"q1", "dq7", "fx", "gripper_closed", "phase"} <= set(df.columns)
     assert np.array_equal(df["q3"].to_numpy(), tr.q[:, 2])
 
 

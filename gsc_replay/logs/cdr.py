@@ -302,7 +302,14 @@ class CdrReader:
         n = self.uint32()
         if n == 0 or self.pos + n > len(self.data):
             raise LogFormatError("bad string in message")
-        s = self.data[self.pos : self.pos + n - 1].decode()
+        raw = self.data[self.pos : self.pos + n - 1]
+        try:
+            s = raw.decode()
+        except UnicodeDecodeError as exc:
+            shown = bytes(raw[:40]) + (b"..." if len(raw) > 40 else b"")
+            raise LogFormatError(
+                f"a string in a message is not valid UTF-8 ({exc.reason} at byte {exc.start} of {shown!r})"
+            ) from None
         self.pos += n
         return s
 

@@ -1,0 +1,287 @@
+"""The reader under hostile input: fuzzed logs are read or refused in one line, CRCs are verified, declared
+sizes and decompression are bounded, and invalid UTF-8 in a message is a one-line error.
+
+The harness (mutations of real logs, and what each mutant must pass) is :mod:`tests.fixtures.mcap_mutants`;
+``python -m benchmarks.run --only fuzz`` runs 10 000 of its mutants.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import struct
+import subprocess
+import sys
+from collections import Counter
+
+import pytest
+from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from gsc_replay.cli import main
+from gsc_replay.errors import LogFormatError
+from gsc_replay.logs import cdr
+from gsc_replay.logs import mcap_reader as R
+from gsc_replay.logs.trajectory import load_trajectory
+from tests.conftest import REPO
+from tests.fixtures import mcap_mutants as M
+
+LOG = REPO / "datasets" / "default" / "push_pull_seed0.mcap"
+N_PER_KIND = 37
+
+
+@pytest.fixture(scope="module")
+def bases(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fuzz_bases")
+    return {name: M.parse_layout(data) for name, data in M.base_logs(tmp).items()}
+
+
+class _HypothesisChooser:
+    def __init__(self, data: st.DataObject) -> None:
+        self.data = data
+
+    def choice(self, options):
+        return options[self.data.draw(st.integers(0, len(options) - 1))]
+
+    def integer(self, lo: int, hi: int) -> int:
+        return self.data.draw(st.integers(lo, hi))
+
+
+def _chunk_of(index: R.LogIndex, topic: str, k: int = 0):
+    cid = index.channel_for(topic).id
+    return [ci for ci in index.chunk_indexes if cid in ci.message_index_offsets][k]
+
+
+def _record_at(lay: M.Layout, start: int) -> M.Record:
+    return next(r for r in lay.records if r.start == start)
+
+
+@pytest.mark.parametrize("kind", sorted(M.MUTATIONS))
+def test_fuzzed_logs_are_read_or_refused_with_a_one_line_error(bases, tmp_path, kind):
+    """Structured mutants of three real logs, of each kind (9 x 37 = 333 in all), each through `inspect`
+    (the CLI) and replay's reader: read, or refused with the toolkit's own one-line error; no traceback,
+    no hang (20 s each)."""
+    path = tmp_path / "mutant.mcap"
+    seen: Counter = Counter()
+
+    @settings(max_examples=N_PER_KIND, derandomize=True, database=None, deadline=None,
+              suppress_health_check=list(HealthCheck))
+    @given(base=st.sampled_from(sorted(bases)), data=st.data())
+    def one_mutant(base, data):
+        _, mutant = M.mutate(bases[base], _HypothesisChooser(data), kind)
+        path.write_bytes(mutant.data)
+        outcome = M.run_mutant(path)  # raises (failing the test) on a traceback, a hang or a bad CLI line
+        seen["refused" if outcome.refused else "read"] += 1
+
+    one_mutant()
+    assert seen["refused"] + seen["read"] >= N_PER_KIND - 3  # hypothesis may stop a few short of its budget
+    assert seen["refused"] >= N_PER_KIND // 2, seen  # most damage lands where inspect or replay reads
+
+
+def _crc_only_flip(lay: M.Layout, rec: M.Record) -> bytes:
+    """The log with one byte of the chunk's compressed data changed such that it still decompresses to the
+    declared size: only the CRC can tell (a literal byte of the zstd frame)."""
+    import zstandard  # noqa: PLC0415 - only this helper decompresses by hand
+
+    at, n = rec.fields["records"]
+    want = struct.unpack_from("<Q", lay.data, rec.fields["uncompressed_size"][0])[0]
+    for k in range(at + n // 2, at + n):
+        out = bytearray(lay.data)
+        out[k] ^= 0x20
+        try:
+            got = zstandard.ZstdDecompressor().decompress(bytes(out[at : at + n]), max_output_size=want)
+        except zstandard.ZstdError:
+            continue
+        if len(got) == want:
+            return bytes(out)
+    raise AssertionError("no byte of the frame decompresses after a flip")
+
+
+def test_a_chunk_crc_mismatch_names_the_chunk_and_its_time_range(tmp_path):
+    index = R.read_index(LOG)
+    ci = _chunk_of(index, "/joint_states", 2)
+    lay = M.parse_layout(LOG.read_bytes())
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(_crc_only_flip(lay, _record_at(lay, ci.chunk_start_offset)))
+    k = index.chunk_indexes.index(ci) + 1
+    t0 = index.chunk_indexes[0].message_start_time
+    a, b = ci.message_start_time, ci.message_end_time
+    assert (a - t0, b - t0) == (2_000_000_000, 2_999_000_000)  # the third second of the log
+    expected = re.escape(f"flipped.mcap: chunk {k} of {len(index.chunk_indexes)} at byte {ci.chunk_start_offset} "
+                         f"(/joint_states; log time 2.000 s to 2.999 s, {a} to {b} ns) is corrupt: the CRC32 of "
+                         "its records is ") + r"0x[0-9a-f]{8} but the chunk says 0x[0-9a-f]{8}"
+    with pytest.raises(LogFormatError, match=f"^{expected}$"):
+        R.read_joint_states(bad)
+    for command in (["inspect", str(bad)], ["replay", str(bad), "--seeds", "0"]):
+        r = CliRunner().invoke(main, command)
+        assert r.exit_code == 1, r.output
+        assert re.fullmatch(f"error: {expected}\n", r.stderr), r.stderr
+    assert R.read_joint_states(LOG).position.shape == (5700, 9)  # the intact log still reads
+
+
+def test_any_damaged_chunk_is_refused_with_its_name_and_time_range(tmp_path):
+    """A flip that breaks the zstd frame itself is refused too, naming the same chunk."""
+    index = R.read_index(LOG)
+    ci = _chunk_of(index, "/joint_states", 1)
+    data = bytearray(LOG.read_bytes())
+    lay = M.parse_layout(bytes(data))
+    at, _ = _record_at(lay, ci.chunk_start_offset).fields["records"]
+    data[at + 4] ^= 0xFF  # the zstd frame header
+    bad = tmp_path / "broken.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(LogFormatError, match=rf"^broken.mcap: chunk \d+ of 48 at byte {ci.chunk_start_offset} "
+                                             r"\(/joint_states; log time 1.000 s to 1.999 s, .*\) is corrupt: its zstd "
+                                             r"data do not decompress \(ZstdError: .*\)$"):
+        load_trajectory(bad)
+
+
+def test_the_data_section_crc_is_verified_where_present(tmp_path):
+    data = M.with_data_crc(LOG.read_bytes())
+    good = tmp_path / "with_crc.mcap"
+    good.write_bytes(data)
+    assert load_trajectory(good).n_slots == 5700  # a correct CRC is accepted
+    lay = M.parse_layout(data)
+    mi = lay.of("message_index")[3]  # outside every chunk: only the data section CRC covers it
+    out = bytearray(data)
+    out[mi.fields["entry0_time"][0]] ^= 0x01
+    bad = tmp_path / "bad_crc.mcap"
+    bad.write_bytes(bytes(out))
+    data_end = lay.of("data_end")[0].start
+    with pytest.raises(LogFormatError, match=rf"^bad_crc.mcap: the data section \(bytes 0-{data_end}: chunks and "
+                                             r"message indexes\) is corrupt: its CRC32 is 0x[0-9a-f]{8} but the "
+                                             r"data-end record says 0x[0-9a-f]{8}$"):
+        R.read_index(bad)
+    # without the data CRC, the same damage is caught where the index meets its chunk
+    plain = tmp_path / "no_crc.mcap"
+    out = bytearray(LOG.read_bytes())
+    out[M.parse_layout(bytes(out)).of("message_index")[3].fields["entry0_time"][0]] ^= 0x01
+    plain.write_bytes(bytes(out))
+    r = CliRunner().invoke(main, ["replay", str(plain), "--seeds", "0"])
+    assert r.exit_code == 1
+    assert "does not match the messages in it" in r.stderr and len(r.stderr.splitlines()) == 1
+
+
+def test_the_summary_crc_and_chunk_index_bounds_are_checked(tmp_path):
+    data = LOG.read_bytes()
+    lay = M.parse_layout(data)
+    cix = lay.of("chunk_index")[5]
+    out = bytearray(data)
+    at, _ = cix.fields["chunk_start_offset"]
+    out[at : at + 8] = (len(data) * 4).to_bytes(8, "little")
+    bad = tmp_path / "offset.mcap"
+    bad.write_bytes(bytes(out))
+    with pytest.raises(LogFormatError, match=r"^offset.mcap: the summary section \(bytes \d+-\d+: chunk indexes, "
+                                             r"channels, statistics\) is corrupt: its CRC32 is 0x"):
+        R.read_index(bad)
+    out[lay.footer.fields["summary_crc"][0] : lay.footer.fields["summary_crc"][0] + 4] = bytes(4)
+    bad.write_bytes(bytes(out))
+    with pytest.raises(LogFormatError, match=rf"chunk index \d+ of 48 puts its chunk at bytes {len(data) * 4}-\d+, "
+                                             rf"outside the file's {len(data)} bytes; the index is corrupt$"):
+        R.read_index(bad)
+
+
+def test_declared_sizes_and_bombs_are_refused_before_allocating(tmp_path):
+    """A 33 kB zstd frame of 1 GiB (size in its header or not), an lz4 frame of 32 MiB, and sizes or counts
+    of 2**40 and more: each refused with its reason, by inspect and by replay's reader."""
+    lay = M.parse_layout(LOG.read_bytes())
+    index = R.read_index(LOG)
+    rec = _record_at(lay, _chunk_of(index, "/joint_states", 1).chunk_start_offset)
+    orig = struct.unpack_from("<Q", lay.data, rec.fields["uncompressed_size"][0])[0]
+    cases = {
+        "zstd": (orig, r"its zstd frame holds 1073741824 bytes but the chunk declares \d+"),
+        "zstd-nosize": (orig, r"its zstd data do not decompress \(ZstdError: .*\)"),
+        "lz4": (orig, rf"its lz4 frame holds more than the {orig} bytes the chunk declares"),
+    }
+    for kind, (declared, why) in cases.items():
+        path = tmp_path / f"{kind}.mcap"
+        data = M.put_bomb(lay, rec, kind, declared, zero_crc=True)
+        assert data is not None
+        path.write_bytes(data)
+        with pytest.raises(LogFormatError, match=rf"chunk \d+ of 48 at byte {rec.start} .* is corrupt: {why}$"):
+            load_trajectory(path)
+        r = CliRunner().invoke(main, ["inspect", str(path)])
+        assert r.exit_code == 1 and len(r.stderr.splitlines()) == 1, r.stderr
+    path = tmp_path / "huge.mcap"
+    path.write_bytes(M.put_bomb(lay, rec, "zstd", 1 << 40, zero_crc=True) or b"")
+    with pytest.raises(LogFormatError, match=r"is corrupt: it declares 1099511627776 bytes uncompressed, more than "
+                                             rf"the reader's limit of {R.MAX_CHUNK_BYTES} bytes$"):
+        load_trajectory(path)
+    # a statistics count of 2**60 (summary CRC zeroed so that the count is believed) allocates nothing
+    out = bytearray(lay.data)
+    stats = lay.of("statistics")[0]
+    for name, (at, width) in stats.fields.items():
+        if name.startswith("channel_count") and width == 8:
+            out[at : at + 8] = (1 << 60).to_bytes(8, "little")
+    out[lay.footer.fields["summary_crc"][0] : lay.footer.fields["summary_crc"][0] + 4] = bytes(4)
+    path.write_bytes(bytes(out))
+    assert R.read_joint_states(path).position.shape == (5700, 9)
+
+
+_MEMORY_CHILD = """
+import json, resource, sys, tempfile
+from pathlib import Path
+from tests.fixtures import mcap_mutants as M
+tmp = Path(tempfile.mkdtemp())
+lay = M.parse_layout(M.base_logs(tmp)["recorded"])
+from gsc_replay.logs import mcap_reader as R
+index = R.read_index(M.DEFAULT_LOG)
+joints = {ci.chunk_start_offset for ci in index.chunk_indexes
+          if index.channel_for("/joint_states").id in ci.message_index_offsets}
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+outcomes = []
+for rec in [r for r in lay.of("chunk") if r.start in joints][:8]:
+    for kind, declared in (("zstd", 1 << 30), ("zstd", 255 << 20), ("zstd-nosize", 255 << 20), ("lz4", 255 << 20),
+                           ("zstd-64m", 64 << 20)):
+        data = M.put_bomb(lay, rec, kind, declared, zero_crc=True)
+        if data is None:
+            continue
+        path = tmp / "bomb.mcap"
+        path.write_bytes(data)
+        outcomes.append(M.run_mutant(path).refused)
+print(json.dumps({"cases": len(outcomes), "refused": sum(outcomes), "rss_before_kb": before,
+                  "peak_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+"""
+
+
+def test_bombs_stay_in_bounded_memory():
+    """Up to five bombs in each of eight /joint_states chunks (those a 33 kB frame fits in), all refused: the process
+    peaks far below the 1.5 GB of the issue's bound (the old reader took 1 GiB for one zstd frame declaring
+    1 GiB), in a fresh interpreter so that the peak is this test's."""
+    r = subprocess.run([sys.executable, "-c", _MEMORY_CHILD], capture_output=True, text=True, timeout=600,
+                       cwd=REPO, check=False)
+    assert r.returncode == 0, r.stderr
+    fig = json.loads(r.stdout.strip().splitlines()[-1])
+    assert fig["cases"] >= 25  # a frame is only put where it fits inside the chunk record
+    assert fig["refused"] == fig["cases"]
+    assert fig["peak_rss_kb"] < 1_000_000, fig  # kB: under 1 GB with 255 MiB chunks decompressed
+    assert fig["peak_rss_kb"] - fig["rss_before_kb"] < 2 * R.MAX_CHUNK_BYTES // 1024 + 200_000, fig
+
+
+def test_invalid_utf8_in_a_cdr_string_is_a_one_line_error(tmp_path):
+    layout = cdr.encode_joint_state(5, "base", ["panda_joint1", "panda_joint2"], [0.0, 1.0], [0.0, 0.0], [0.0, 0.0])
+    payload = bytearray(layout.template)
+    k = bytes(payload).index(b"panda_joint2")
+    payload[k + 5] = 0xFF
+    with pytest.raises(LogFormatError, match=r"^a string in a message is not valid UTF-8 \(invalid start byte at "
+                                             r"byte 5 of b'panda\\xffjoint2'\)$"):
+        cdr.decode_joint_state(bytes(payload))
+    # a phase label with a byte that is not UTF-8, in a log whose CRCs are all valid
+    index = R.read_index(LOG)
+    lay = M.parse_layout(LOG.read_bytes())
+    rec = _record_at(lay, _chunk_of(index, "/task/phase").chunk_start_offset)
+    label = M.chunk_records(lay, rec).index(b"reach")  # the first message's label
+
+    def edit(r: bytearray) -> None:
+        r[label] = 0xC3  # a two-byte sequence's lead with no continuation after it
+
+    data = M.rewrite_chunk(lay, rec, edit)
+    assert data is not None
+    bad = tmp_path / "phase.mcap"
+    bad.write_bytes(data)
+    for command in (["inspect", str(bad)], ["replay", str(bad), "--seeds", "0"]):
+        r = CliRunner().invoke(main, command)
+        assert r.exit_code == 1, r.output
+        lines = r.stderr.splitlines()
+        assert len(lines) == 1 and "not valid UTF-8" in lines[0] and lines[0].startswith("error: "), r.stderr
+        assert r.exception is None or isinstance(r.exception, SystemExit)

@@ -1,9 +1,10 @@
 """Speed figures of gsc-replay, printed as JSON. Each figure stands beside its reference, measured in the same run.
 
     python -m benchmarks.run                 # everything
-    python -m benchmarks.run --only read     # one group: record read replay scale policy baselines sweep gym build
+    python -m benchmarks.run --only read     # one group: record read replay scale policy baselines sweep gym build fuzz
     python -m benchmarks.run --only scale --minutes 60   # a one-hour log (about 10 minutes)
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
+    python -m benchmarks.run --only fuzz     # 10 000 fuzzed logs through inspect and replay's reader (~15 min)
 
 These machines are shared and noisy: compare the ratios and medians, not single timings.
 """
@@ -403,13 +404,72 @@ def bench_build(repeats: int) -> dict:
             "speedup_2_workers": one / two, "cpus": os.cpu_count()}
 
 
+def bench_fuzz(cases: int, seed: int = 0, timeout_s: float = 20.0) -> dict:
+    """The reader under fuzzing: ``cases`` record-aware mutants of three real logs (tests/fixtures/mcap_mutants),
+    each through ``gsc-replay inspect`` (in-process) and replay's reader, counted as read, refused (the
+    toolkit's one-line error), traceback (any other exception, or a CLI line that is not one ``error:``
+    line) or hang (over ``timeout_s``); peak RSS is this process's (run ``--only fuzz`` alone for it to be
+    the fuzzing's). The goal: zero tracebacks and hangs, peak RSS under 1.5 GB."""
+    import resource
+    from collections import Counter
+
+    from tests.fixtures import mcap_mutants as M
+
+    rng = M.RandomChooser(seed)
+    by_kind: Counter = Counter()
+    figures: Counter = Counter()
+    examples: list[dict] = []
+    slowest = (0.0, "")
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        bases = {name: M.parse_layout(data) for name, data in M.base_logs(Path(tmp)).items()}
+        path = Path(tmp) / "mutant.mcap"
+        for _ in range(cases):
+            base = rng.choice(sorted(bases))
+            kind, mutant = M.mutate(bases[base], rng)
+            path.write_bytes(mutant.data)
+            t = time.perf_counter()
+            try:
+                outcome = M.run_mutant(path, timeout_s)
+                how = "refused" if outcome.refused else "read"
+            except M.Hang:
+                how = "hangs"
+            except Exception as exc:  # noqa: BLE001 - counting them is the point
+                how = "tracebacks"
+                if len(examples) < 20:
+                    examples.append({"base": base, "mutation": mutant.what, "error": f"{type(exc).__name__}: {exc}"})
+            dt = time.perf_counter() - t
+            slowest = max(slowest, (dt, mutant.what))
+            figures[how] += 1
+            by_kind[f"{kind}:{how}"] += 1
+    wall = time.perf_counter() - t0
+    return {
+        "cases": cases,
+        "seed": seed,
+        "read": figures["read"],
+        "refused": figures["refused"],
+        "tracebacks": figures["tracebacks"],
+        "hangs": figures["hangs"],
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "goal_peak_rss_mb": 1500,
+        "wall_s": wall,
+        "mutants_per_s": cases / wall,
+        "slowest_s": slowest[0],
+        "slowest_mutation": slowest[1],
+        "by_kind": dict(sorted(by_kind.items())),
+        "traceback_examples": examples,
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep", "gym",
-                                       "build"], action="append")
+                                       "build", "fuzz"], action="append")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=100, help="channel seeds for the replay benchmark")
     ap.add_argument("--minutes", default="1,2,4", help="log lengths for the scale benchmark (60 = one hour)")
+    ap.add_argument("--fuzz-cases", type=int, default=10_000, help="mutants for the fuzz benchmark")
+    ap.add_argument("--fuzz-seed", type=int, default=0, help="seed of the fuzz benchmark's mutations")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args(argv)
     groups = args.only or ["record", "read", "replay", "scale", "policy", "baselines", "gym"]
@@ -439,6 +499,8 @@ def main(argv=None) -> int:
         result["sweep"] = bench_sweep()
     if "build" in groups:
         result["build"] = bench_build(args.repeats)
+    if "fuzz" in groups:
+        result["fuzz"] = bench_fuzz(args.fuzz_cases, args.fuzz_seed)
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

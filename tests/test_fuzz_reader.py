@@ -285,3 +285,18 @@ def test_invalid_utf8_in_a_cdr_string_is_a_one_line_error(tmp_path):
         lines = r.stderr.splitlines()
         assert len(lines) == 1 and "not valid UTF-8" in lines[0] and lines[0].startswith("error: "), r.stderr
         assert r.exception is None or isinstance(r.exception, SystemExit)
+
+
+def test_a_message_index_time_past_2262_is_one_line_not_a_numpy_warning(tmp_path):
+    """Found by the 10 000-mutant run: a message index time of 2**63 or more (outside every CRC) wrapped to a
+    negative int64 and inspect's time statistics printed an overflow warning above its error line."""
+    data = bytearray(LOG.read_bytes())
+    mi = M.parse_layout(bytes(data)).of("message_index")[0]
+    at, _ = mi.fields["entry0_time"]
+    data[at + 7] = 0xFF
+    bad = tmp_path / "time.mcap"
+    bad.write_bytes(bytes(data))
+    r = CliRunner().invoke(main, ["inspect", str(bad)])
+    assert r.exit_code == 1
+    assert re.fullmatch(rf"error: the message index at byte {mi.start} holds a log time past 2\*\*63 ns "
+                        r"\(year 2262\)\n", r.stderr), r.stderr

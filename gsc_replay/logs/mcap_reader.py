@@ -449,6 +449,8 @@ def _message_index(f, offset: int, channel_id: int | None = None) -> np.ndarray:
         raise LogFormatError(f"the message index at byte {offset} declares {nbytes} bytes of entries, which its "
                              f"record (and the file's {size} bytes) cannot hold")
     pairs = np.frombuffer(f.read(nbytes), dtype="<u8").reshape(-1, 2)
+    if pairs.size and int(pairs[:, 0].max()) >= 2**63:  # an int64 nanosecond time (ROS) ends in 2262
+        raise LogFormatError(f"the message index at byte {offset} holds a log time past 2**63 ns (year 2262)")
     return pairs  # (log_time, offset in the chunk's records)
 
 

@@ -28,6 +28,10 @@ from tests.conftest import REPO
 from tests.fixtures import mcap_mutants as M
 
 LOG = REPO / "datasets" / "default" / "push_pull_seed0.mcap"
+_META = R.episode_metadata(R.read_index(LOG))
+N_SLOTS = int(_META["n_slots"])
+N_JOINT_STATES = N_SLOTS - int(_META.get("joint_states_missing", 0))
+N_CHUNKS = len(R.read_index(LOG).chunk_indexes)
 N_PER_KIND = 37
 
 
@@ -117,7 +121,7 @@ def test_a_chunk_crc_mismatch_names_the_chunk_and_its_time_range(tmp_path):
         r = CliRunner().invoke(main, command)
         assert r.exit_code == 1, r.output
         assert re.fullmatch(f"error: {expected}\n", r.stderr), r.stderr
-    assert R.read_joint_states(LOG).position.shape == (5700, 9)  # the intact log still reads
+    assert R.read_joint_states(LOG).position.shape == (N_JOINT_STATES, 9)  # the intact log still reads
 
 
 def test_any_damaged_chunk_is_refused_with_its_name_and_time_range(tmp_path):
@@ -130,7 +134,7 @@ def test_any_damaged_chunk_is_refused_with_its_name_and_time_range(tmp_path):
     data[at + 4] ^= 0xFF  # the zstd frame header
     bad = tmp_path / "broken.mcap"
     bad.write_bytes(bytes(data))
-    with pytest.raises(LogFormatError, match=rf"^broken.mcap: chunk \d+ of 48 at byte {ci.chunk_start_offset} "
+    with pytest.raises(LogFormatError, match=rf"^broken.mcap: chunk \d+ of {N_CHUNKS} at byte {ci.chunk_start_offset} "
                                              r"\(/joint_states; log time 1.000 s to 1.999 s, .*\) is corrupt: its zstd "
                                              r"data do not decompress \(ZstdError: .*\)$"):
         load_trajectory(bad)
@@ -140,7 +144,7 @@ def test_the_data_section_crc_is_verified_where_present(tmp_path):
     data = M.with_data_crc(LOG.read_bytes())
     good = tmp_path / "with_crc.mcap"
     good.write_bytes(data)
-    assert load_trajectory(good).n_slots == 5700  # a correct CRC is accepted
+    assert load_trajectory(good).n_slots == N_SLOTS  # a correct CRC is accepted
     lay = M.parse_layout(data)
     mi = lay.of("message_index")[3]  # outside every chunk: only the data section CRC covers it
     out = bytearray(data)
@@ -176,7 +180,8 @@ def test_the_summary_crc_and_chunk_index_bounds_are_checked(tmp_path):
         R.read_index(bad)
     out[lay.footer.fields["summary_crc"][0] : lay.footer.fields["summary_crc"][0] + 4] = bytes(4)
     bad.write_bytes(bytes(out))
-    with pytest.raises(LogFormatError, match=rf"chunk index \d+ of 48 puts its chunk at bytes {len(data) * 4}-\d+, "
+    with pytest.raises(LogFormatError,
+                       match=rf"chunk index \d+ of {N_CHUNKS} puts its chunk at bytes {len(data) * 4}-\d+, "
                                              rf"outside the file's {len(data)} bytes; the index is corrupt$"):
         R.read_index(bad)
 
@@ -198,7 +203,7 @@ def test_declared_sizes_and_bombs_are_refused_before_allocating(tmp_path):
         data = M.put_bomb(lay, rec, kind, declared, zero_crc=True)
         assert data is not None
         path.write_bytes(data)
-        with pytest.raises(LogFormatError, match=rf"chunk \d+ of 48 at byte {rec.start} .* is corrupt: {why}$"):
+        with pytest.raises(LogFormatError, match=rf"chunk \d+ of {N_CHUNKS} at byte {rec.start} .* is corrupt: {why}$"):
             load_trajectory(path)
         r = CliRunner().invoke(main, ["inspect", str(path)])
         assert r.exit_code == 1 and len(r.stderr.splitlines()) == 1, r.stderr
@@ -215,7 +220,7 @@ def test_declared_sizes_and_bombs_are_refused_before_allocating(tmp_path):
             out[at : at + 8] = (1 << 60).to_bytes(8, "little")
     out[lay.footer.fields["summary_crc"][0] : lay.footer.fields["summary_crc"][0] + 4] = bytes(4)
     path.write_bytes(bytes(out))
-    assert R.read_joint_states(path).position.shape == (5700, 9)
+    assert R.read_joint_states(path).position.shape == (N_JOINT_STATES, 9)
 
 
 _MEMORY_CHILD = """

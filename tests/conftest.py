@@ -10,7 +10,7 @@ from tests.fixtures.episodes import make_episode
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_DATASET = REPO / "datasets" / "default"
 BUNDLED_DATASET = REPO / "datasets" / "bundled"
-"""The bundled part of the default dataset (train seeds 0-2, validation 8, test 12 of each task): the sweeps and
+"""The bundled part of the default dataset (train seeds 0-2, validation 10, test 12 of each task): the sweeps and
 training runs of the tests use it."""
 
 

@@ -489,7 +489,11 @@ def _complete_if_needed(directory: Path) -> None:
 
 
 def _complete(directory: Path, jobs: int | None = None) -> None:
-    from gsc_replay.recorders.build import complete_dataset
+    try:
+        from gsc_replay.recorders.build import complete_dataset
+    except ImportError as exc:
+        raise GscError(f"{directory}: recording its unbundled episodes needs the recorder ({exc.name} is not "
+                       "installed: pip install -e '.[sim]'), or record them elsewhere and copy them in") from None
 
     def report(task: str, seed: int, path: Path, outcome: Any) -> None:
         click.echo(f"  recorded {task} seed {seed}: {path}", err=True)

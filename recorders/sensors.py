@@ -106,10 +106,6 @@ class JointSensorProfile:
     def __post_init__(self) -> None:
         check_profile_values(self.name, {k: getattr(self, k) for k in PROFILE_NUMBERS})
 
-    @property
-    def is_ideal(self) -> bool:
-        return all(getattr(self, k) == 0 for k in PROFILE_NUMBERS)
-
     def measure(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray,
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Reported ``(angles, velocities, torques)`` of true ``(T, 7)`` arrays, and the logged slots.

@@ -12,7 +12,9 @@ from __future__ import annotations
 import functools
 import json
 import math
+import signal
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -87,6 +89,18 @@ def main() -> None:
     Exit status: 0 ok, 1 an error, 2 a usage error (bad option or value), 3 the command ran and what it
     checked failed (record: the task; inspect: the log is incomplete).
     """
+    _terminate_as_interrupt()
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _terminate_as_interrupt() -> None:
+    """SIGTERM (a job scheduler's stop, ``kill``) is handled as Ctrl-C: the one-line error, exit 1, temporary files
+    removed, nothing partial under a final name, finished stages kept for a resume."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)
 
 
 @main.command()

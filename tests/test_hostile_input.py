@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -66,3 +67,26 @@ def test_an_unwritable_output_is_refused_before_the_replay(tmp_path, monkeypatch
     assert r.exit_code == 1
     assert r.output.strip() == f"error: cannot write {blocker / 'out.json'}: {blocker} is a file, not a directory"
     assert ran == []  # refused before the log was even read
+
+
+def test_sigterm_is_handled_as_an_interrupt(tmp_path):
+    """SIGTERM during a 48-episode build (about 45 s): one error line, exit 1, no temporary file left behind,
+    and every episode file already there whole (it reads back)."""
+    pytest.importorskip("pybullet")
+    from gsc_replay.logs.mcap_reader import read_joint_states  # noqa: PLC0415 - only this test reads the files
+
+    out = tmp_path / "ds"
+    proc = subprocess.Popen([sys.executable, "-c", "from gsc_replay.cli import main; main()", "dataset", "build",
+                             "--out", str(out), "--seeds", "0-15", "--jobs", "1"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(out.glob("*.mcap")) and time.monotonic() < deadline:  # the first episode has landed
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    assert err.strip().splitlines() == ["error: interrupted; nothing was written under the output name"]
+    names = [p.name for p in out.iterdir()]
+    assert names and all(n.endswith(".mcap") for n in names), names  # no .tmp, no manifest of a partial build
+    for n in names:
+        assert read_joint_states(out / n).position.shape[1] == 9

@@ -90,3 +90,13 @@ def test_sigterm_is_handled_as_an_interrupt(tmp_path):
     assert names and all(n.endswith(".mcap") for n in names), names  # no .tmp, no manifest of a partial build
     for n in names:
         assert read_joint_states(out / n).position.shape[1] == 9
+
+
+def test_a_policy_without_the_fs_variant_replays(tmp_path):
+    """``--variant wired --policy periodic=4``: the policy gates FS's messages; the report has no FS row to
+    quote anomalies from, and says the rest (it raised KeyError: 'fs' after the whole replay)."""
+    log = REPO / "datasets" / "default" / "push_pull_seed0.mcap"
+    r = CliRunner().invoke(main, ["replay", str(log), "--variant", "wired", "--policy", "periodic=4", "--seeds", "0"])
+    assert r.exit_code == 0, r.output
+    assert "FS: v_th" in r.output and "anomalies" not in r.output
+    assert "fs_periodic@4" in r.output and "Wired" in r.output

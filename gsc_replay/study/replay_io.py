@@ -124,11 +124,11 @@ def render_replay(s: Mapping[str, Any], notes: Sequence[str], json_out: str | Pa
                  f"loss probability analytic {ch['analytic_loss_probability']:.4%}, "
                  f"measured {ch['measured_loss_rate']:.4%} over {ch['slots_drawn']} slots")
     if s["fs"] is not None:
-        fs = s["variants"]["fs"]
+        fs = s["variants"].get("fs")  # FS ran under a policy's gate even when the fs variant itself was not asked for
         th = s["fs"]["thresholds"]
         lines.append(f"FS: v_th {th['v_th_m_s']:.4g} m/s, rho1 {th['rho1_n']:.4g} N, "
-                     f"rho2 {th['rho2_n_per_slot']:.4g} N/slot; "
-                     f"anomalies (full message sent) {fs.get('fs_anomalies', 0):.2f} per run")
+                     f"rho2 {th['rho2_n_per_slot']:.4g} N/slot"
+                     + (f"; anomalies (full message sent) {fs.get('fs_anomalies', 0):.2f} per run" if fs else ""))
         if "phase_accuracy" in s["fs"]:
             lines.append(f"FS phase accuracy against the log's labels: {s['fs']['phase_accuracy']['accuracy']:.1%} "
                          f"(seed {s['fs']['phase_accuracy_seed']})")

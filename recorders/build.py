@@ -91,8 +91,10 @@ def build_dataset(
 ) -> dict:
     """Record ``tasks x seeds`` episodes into ``out_dir`` and write its manifest.
 
-    An episode file that already exists and matches the manifest is kept (so an
-    interrupted build resumes); ``force`` records everything again.
+    An episode file that already exists and matches the manifest is kept, and the manifest is written
+    as each episode lands, so that a killed build resumes where it stopped; ``force`` records everything
+    again. Episodes of an earlier build into the same directory that this build does not cover stay in the
+    manifest (after this build's); ``made_by.command`` is this build's.
 
     Args:
         jobs: worker processes; None: :func:`default_jobs` of the episodes to record. With
@@ -135,9 +137,40 @@ def build_dataset(
         else:
             todo.append((task, seed))
     n_jobs = default_jobs(len(todo)) if jobs is None else min(jobs, max(1, len(todo)))
+    # Episodes of an earlier build into this directory that this one does not cover stay in the manifest.
+    names = {episode_filename(t, s) for t, s in order}
+    kept = [e for name, e in old.items() if name not in names and (out / name).exists()]
+
+    def annotate(seed: int, entry: dict) -> dict:
+        entry = {k: v for k, v in entry.items() if k not in ("split", "bundled")}
+        if split_of:
+            entry["split"] = split_of[seed]
+        entry["bundled"] = bundled is None or seed in bundled
+        return entry
+
+    command = (f"gsc-replay dataset build --out {out} --tasks {','.join(tasks)} --seeds {format_seed_set(seeds)} "
+               f"--sensor-profile {joint_sensor.name}")
+    for name, ss in (splits or {}).items():
+        command += f" --split {name}={format_seed_set(ss)}"
+    if bundled is not None:
+        command += f" --bundled {format_seed_set(bundled)}"
+
+    def manifest_now() -> dict:
+        return {
+            "manifest_version": MANIFEST_VERSION,
+            "description": "Episodes recorded by the gsc-replay PyBullet physical twin (1 kHz, ROS 2 MCAP, zstd).",
+            "made_by": {
+                "gsc_replay": __version__,
+                "git_revision": git_revision(),
+                "packages": package_versions(),
+                "command": command,
+            },
+            "episodes": [annotate(int(e["seed"]), e) for e in manifest_order(order, entries)] + kept,
+        }
 
     def done(ep: Episode, entry: dict, outcome: object) -> None:
         entries[ep] = entry
+        write_manifest(out, manifest_now())  # as each episode lands: a killed build resumes from here
         if on_episode:
             on_episode(ep[0], ep[1], out / entry["file"], outcome)
 
@@ -146,29 +179,7 @@ def build_dataset(
             done(ep, *record_entry(ep[0], ep[1], str(out), progress, joint_sensor))
     else:
         _record_parallel(todo, str(out), n_jobs, done, joint_sensor)
-    for (task, seed), old_entry in list(entries.items()):
-        entry = {k: v for k, v in old_entry.items() if k not in ("split", "bundled")}
-        if split_of:
-            entry["split"] = split_of[seed]
-        entry["bundled"] = bundled is None or seed in bundled
-        entries[task, seed] = entry
-    command = (f"gsc-replay dataset build --out {out} --tasks {','.join(tasks)} --seeds {format_seed_set(seeds)} "
-               f"--sensor-profile {joint_sensor.name}")
-    for name, ss in (splits or {}).items():
-        command += f" --split {name}={format_seed_set(ss)}"
-    if bundled is not None:
-        command += f" --bundled {format_seed_set(bundled)}"
-    manifest = {
-        "manifest_version": MANIFEST_VERSION,
-        "description": "Episodes recorded by the gsc-replay PyBullet physical twin (1 kHz, ROS 2 MCAP, zstd).",
-        "made_by": {
-            "gsc_replay": __version__,
-            "git_revision": git_revision(),
-            "packages": package_versions(),
-            "command": command,
-        },
-        "episodes": manifest_order(order, entries),
-    }
+    manifest = manifest_now()
     write_manifest(out, manifest)
     return manifest
 
@@ -237,8 +248,8 @@ def complete_dataset(directory: str | os.PathLike, jobs: int | None = None,
 
 
 def manifest_order(order: list[Episode], entries: dict[Episode, dict]) -> list[dict]:
-    """The manifest's episode list: the entries in ``tasks x seeds`` order, whatever order they came in."""
-    return [entries[ep] for ep in order]
+    """The manifest's episode list: the entries so far in ``tasks x seeds`` order, whatever order they came in."""
+    return [entries[ep] for ep in order if ep in entries]
 
 
 def _record_parallel(todo: list[Episode], out: str, n_jobs: int,

@@ -85,3 +85,22 @@ def test_two_worker_build_gives_the_serial_builds_files_and_manifest(tmp_path):
     assert built[2] == built[1]
     bundled = {e["file"]: e["sha256"] for e in load_manifest(DEFAULT_DATASET)["episodes"]}
     assert all(sha256_file(out / name) == bundled[name] for name in built[2] if name != "manifest.json")
+
+
+def test_a_second_build_into_a_dataset_adds_to_its_manifest(tmp_path):
+    """Building seed 1 into a directory that holds seed 0 keeps seed 0 in the manifest (it used to shrink to
+    this build's episodes); the manifest is written as each episode lands."""
+    pytest.importorskip("pybullet")
+    from gsc_replay.recorders.build import build_dataset  # noqa: PLC0415
+
+    seen: list[list[str]] = []
+
+    def note(task, seed, path, outcome):
+        seen.append([e["file"] for e in load_manifest(tmp_path)["episodes"]])
+
+    first = build_dataset(tmp_path, ["push_pull"], [0], jobs=1)
+    second = build_dataset(tmp_path, ["push_pull"], [1], jobs=1, on_episode=note)
+    assert seen == [["push_pull_seed1.mcap", "push_pull_seed0.mcap"]]  # on disk before the callback
+    assert [e["file"] for e in second["episodes"]] == ["push_pull_seed1.mcap", "push_pull_seed0.mcap"]
+    assert second["episodes"][1] == first["episodes"][0]
+    assert all(r["ok"] for r in verify_dataset(tmp_path))

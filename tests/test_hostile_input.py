@@ -4,6 +4,7 @@ command that cannot write its outputs says so before it spends any time."""
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -71,7 +72,7 @@ def test_an_unwritable_output_is_refused_before_the_replay(tmp_path, monkeypatch
 
 def test_sigterm_is_handled_as_an_interrupt(tmp_path):
     """SIGTERM during a 48-episode build (about 45 s): one error line, exit 1, no temporary file left behind,
-    and every episode file already there whole (it reads back)."""
+    every episode file already there whole (it reads back), and a manifest of the finished ones."""
     pytest.importorskip("pybullet")
     from gsc_replay.logs.mcap_reader import read_joint_states  # noqa: PLC0415 - only this test reads the files
 
@@ -80,16 +81,20 @@ def test_sigterm_is_handled_as_an_interrupt(tmp_path):
                              "--out", str(out), "--seeds", "0-15", "--jobs", "1"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while not list(out.glob("*.mcap")) and time.monotonic() < deadline:  # the first episode has landed
+    while not (out / "manifest.json").exists() and time.monotonic() < deadline:  # the first episode has landed
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 1, err
     assert err.strip().splitlines() == ["error: interrupted; nothing was written under the output name"]
-    names = [p.name for p in out.iterdir()]
-    assert names and all(n.endswith(".mcap") for n in names), names  # no .tmp, no manifest of a partial build
-    for n in names:
+    names = sorted(p.name for p in out.iterdir())
+    episodes = [n for n in names if n.endswith(".mcap")]
+    assert episodes and names == sorted([*episodes, "manifest.json"]), names  # no temporary file
+    for n in episodes:
         assert read_joint_states(out / n).position.shape[1] == 9
+    # the manifest, written as each episode landed, lists whole files only: a re-run resumes from it
+    listed = [e["file"] for e in json.loads((out / "manifest.json").read_text())["episodes"]]
+    assert listed and set(listed) <= set(episodes)
 
 
 def test_a_policy_without_the_fs_variant_replays(tmp_path):

@@ -37,8 +37,8 @@ def test_paper_picture(result):
     assert v["wired"]["mean_angle_error"] * 1.04 < v["wireless"]["mean_angle_error"]
     assert v["wired"]["mean_velocity_error"] < v["wireless"]["mean_velocity_error"]
     assert v["wired"]["cumulative_load_bytes"] == v["wireless"]["cumulative_load_bytes"] == 44 * tr.n_slots
-    assert 25 <= v["fs"]["load_reduction_pct"] <= 55  # noisy logs: 28-31 % for pick_place and push_pull
-    for rec in v["fs"]["per_seed"]:  # noisy logs: FS alone can break strict (pick_place: 0.0073 % velocity)
+    assert 25 <= v["fs"]["load_reduction_pct"] <= 55  # noisy logs, seed 0: 31-32 % for pick_place and push_pull
+    for rec in v["fs"]["per_seed"]:  # noisy logs: FS alone can break strict (test split, sweep)
         assert rec["angle_error_increase_pct"] <= 2 * STRICT_Q
         assert rec["velocity_error_increase_pct"] <= 2 * STRICT_DQ
     assert v["wireless"]["per_seed"][0]["angle_error_increase_pct"] == 0.0

@@ -289,7 +289,7 @@ def train_cmd(ctx: click.Context, task: str, out: Path | None, config_file: Path
 SWEEP_PATHS = {"tasks": "tasks", "constraints": "constraints", "dataset_dir": "dataset", "eval_seeds": "eval_seeds",
                "max_slots": "max_slots", "baseline_list": "baselines", "jobs": "jobs", "pareto": "pareto",
                "pareto_scales": "pareto_scales", "distances": "distances", "study": "study",
-               "study_seeds": "study_seeds", "test_dataset": "test_dataset",
+               "study_seeds": "study_seeds", "test_dataset": "test_dataset", "train_seeds": "train_seeds",
                **O.prefixed("ppdqn.", O.PPDQN_PATHS), **O.prefixed("replay.", O.CHANNEL_PATHS, O.TWIN_PATHS)}
 """Flags of ``sweep`` -> fields of SweepConfig."""
 
@@ -380,6 +380,9 @@ def _study_names(text: str) -> tuple[str, ...]:
                    "'none' for the paper's variants only).")
 @click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
               help="Worker processes for the training and tuning stages (1: everything in this process).")
+@click.option("--train-seeds", type=click.IntRange(min=1, max=100), default=3, show_default=True,
+              help="Train every learned cell this many times (training seeds 0..N-1); figures are the mean across "
+                   "seeds with a t-interval.")
 @click.option("--pareto", is_flag=True,
               help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
 @click.option("--pareto-scales", default="0.5,3,30", show_default=True, callback=_list_callback(_scales),

@@ -22,11 +22,18 @@ METRICS = ("cumulative_load_bytes", "load_reduction_pct", "mean_angle_error", "a
 
 @dataclass(frozen=True)
 class Constraint:
-    """Allowed increase of the average normalised errors over Wireless, in percent (paper Sec. V-A)."""
+    """Allowed increase of the average normalised errors over Wireless under the same channel realisation.
+
+    Absolute (the paper, Sec. V-A): ``angle_pct`` and ``velocity_pct`` are percentage points of the normalised
+    error (strict: 0.002 and 0.005). Relative (``relative``): they are percent *of the Wireless twin's own error*
+    in the same run (``strict-rel``: 1 % and 1 %), which puts a constraint on the scale of the errors of the log at
+    hand; the paper's absolute strict allowance is about 1 % of its Wireless error.
+    """
 
     name: str
     angle_pct: float
     velocity_pct: float
+    relative: bool = False
 
     def __post_init__(self) -> None:
         if not (self.angle_pct > 0 and self.velocity_pct > 0 and math.isfinite(self.angle_pct)
@@ -41,18 +48,38 @@ class Constraint:
     def delta_dq(self) -> float:
         return self.velocity_pct / 100.0
 
+    def scaled(self, k: float, name: str | None = None) -> Constraint:
+        """The same kind of constraint with both allowances times ``k`` (a tuning or selection margin)."""
+        return Constraint(self.name if name is None else name, self.angle_pct * k, self.velocity_pct * k,
+                          self.relative)
+
+    def allowed(self, rec: Mapping[str, float] | RunRecord) -> tuple[float, float]:
+        """The allowed angle and velocity increases (in the records' unit, percentage points) for one run (or a
+        mapping of means): the constraint's own for an absolute one; A % and V % of that run's Wireless error
+        (its error minus its increase) for a relative one."""
+        if not self.relative:
+            return self.angle_pct, self.velocity_pct
+        wl_q = rec["mean_angle_error"] - rec["angle_error_increase_pct"] / 100.0
+        wl_dq = rec["mean_velocity_error"] - rec["velocity_error_increase_pct"] / 100.0
+        return self.angle_pct * wl_q, self.velocity_pct * wl_dq
+
 
 CONSTRAINTS = {
     "strict": Constraint("strict", 0.002, 0.005),
     "relaxed": Constraint("relaxed", 0.02, 0.05),
+    "strict-rel": Constraint("strict-rel", 1.0, 1.0, relative=True),
+    "relaxed-rel": Constraint("relaxed-rel", 10.0, 10.0, relative=True),
 }
+"""The presets: the paper's absolute ones (Sec. V-A) and relative ones on about the paper's own ratio of
+allowance to Wireless error (1 % strict, 10 % relaxed)."""
 
 
 def parse_constraint(text: str) -> Constraint:
-    """``strict``, ``relaxed`` or ``ANGLE_PCT:VELOCITY_PCT``, the allowed increases in percent (``0.01:0.02``).
+    """A preset (:data:`CONSTRAINTS`), ``ANGLE_PCT:VELOCITY_PCT`` (absolute allowed increases in percentage points,
+    ``0.01:0.02``) or ``rel:A,V`` (A % of Wireless's angle error, V % of its velocity error).
 
     The one syntax of every command (``train --constraint``, ``sweep --constraints``, config files); a
-    custom constraint keeps the name ``custom(A,B)`` that results stores and stage keys already carry.
+    custom constraint keeps the name ``custom(A,B)`` (or ``rel(A,V)``) that results stores and stage keys carry.
 
     Raises:
         ConfigError: not one of those forms, or increases that are not positive.
@@ -60,19 +87,33 @@ def parse_constraint(text: str) -> Constraint:
     text = text.strip()
     if text in CONSTRAINTS:
         return CONSTRAINTS[text]
+    if text.startswith("rel:"):
+        try:
+            a, b = (float(x) for x in text[4:].split(","))
+        except ValueError:
+            raise ConfigError(f"constraint {text!r} is not 'rel:A,V' with two numbers in percent of the Wireless "
+                              "error (e.g. rel:1,1)") from None
+        return Constraint(f"rel({a:g},{b:g})", a, b, relative=True)
     try:
         a, b = (float(x) for x in text.split(":"))
     except ValueError:
         raise ConfigError(
-            f"constraint {text!r} is not 'strict', 'relaxed' or two numbers 'ANGLE_PCT:VELOCITY_PCT' "
-            "in percent (e.g. 0.01:0.02)"
+            f"constraint {text!r} is not one of {', '.join(CONSTRAINTS)}, two numbers 'ANGLE_PCT:VELOCITY_PCT' "
+            "in percent (e.g. 0.01:0.02) or 'rel:A,V' (e.g. rel:1,1)"
         ) from None
     return Constraint(f"custom({a:g},{b:g})", a, b)
 
 
 def constraint_met(rec: Mapping[str, float] | RunRecord, c: Constraint) -> bool:
     """Whether a run record (or a mapping of means) stays within both allowed increases of ``c``."""
-    return rec["angle_error_increase_pct"] <= c.angle_pct and rec["velocity_error_increase_pct"] <= c.velocity_pct
+    a, v = c.allowed(rec)
+    return rec["angle_error_increase_pct"] <= a and rec["velocity_error_increase_pct"] <= v
+
+
+def worst_share(rec: Mapping[str, float] | RunRecord, c: Constraint) -> float:
+    """The larger of a run's two increases as a share of what ``c`` allows it (<= 1: met)."""
+    a, v = c.allowed(rec)
+    return max(rec["angle_error_increase_pct"] / a, rec["velocity_error_increase_pct"] / v)
 
 
 # --- typed records of a results store -------------------------------------------------------------------------
@@ -129,15 +170,18 @@ _NUM_OR_NONE = (int, float, type(None))
 
 
 def constraint_to_json(c: Constraint) -> Json:
-    return {"name": c.name, "angle_pct": c.angle_pct, "velocity_pct": c.velocity_pct}
+    out: Json = {"name": c.name, "angle_pct": c.angle_pct, "velocity_pct": c.velocity_pct}
+    if c.relative:
+        out["relative"] = True
+    return out
 
 
 def constraint_from_json(d: object, where: str = "") -> Constraint:
     d = _obj(d, where)
-    _only(d, ("name", "angle_pct", "velocity_pct"), where)
+    _only(d, ("name", "angle_pct", "velocity_pct", "relative"), where)
     try:
         return Constraint(_req(d, "name", where, str), _req(d, "angle_pct", where, *_NUM),
-                          _req(d, "velocity_pct", where, *_NUM))
+                          _req(d, "velocity_pct", where, *_NUM), bool(_opt(d, "relative", where, bool)))
     except ConfigError as exc:
         raise RecordError(where, str(exc)) from None
 
@@ -153,6 +197,8 @@ class RunRecord:
     replay's order."""
     episode: str | None = None
     """File name of the episode the run replayed (None in a single log's replay)."""
+    train_seed: int | None = None
+    """Training seed of the policy that ran (None: not a learned policy, or one seed only)."""
 
     def __getitem__(self, key: str) -> float:
         return self.metrics[key]
@@ -162,6 +208,8 @@ class RunRecord:
 
     def to_json(self) -> Json:
         head: Json = {} if self.episode is None else {"episode": self.episode}
+        if self.train_seed is not None:
+            head["train_seed"] = self.train_seed
         return {**head, "seed": self.seed, **self.metrics}
 
     @classmethod
@@ -169,9 +217,10 @@ class RunRecord:
         d = _obj(d, where)
         metrics = {}
         for k, v in d.items():
-            if k not in ("episode", "seed"):
+            if k not in ("episode", "seed", "train_seed"):
                 metrics[k] = _check(v, f"{where}/{k}", *_NUM)
-        return cls(seed=_req(d, "seed", where, int), metrics=metrics, episode=_opt(d, "episode", where, str))
+        return cls(seed=_req(d, "seed", where, int), metrics=metrics, episode=_opt(d, "episode", where, str),
+                   train_seed=_opt(d, "train_seed", where, int))
 
 
 @dataclass(frozen=True)
@@ -207,6 +256,74 @@ class TunedParameter:
                    evaluated=_req(d, "evaluated", where, int), parameter=_opt(d, "parameter", where, str))
 
 
+EPISODE_SEED_STRIDE = 1_000_000
+"""Channel seed s of the k-th episode of an evaluation, selection or tuning set is run as s + k x this stride,
+so that every (episode, seed) pair has its own channel realisation (the record keeps the seed it ran)."""
+MEET_SHARE = 0.95
+"""A training seed's policy *meets* its constraint when at least this share of its test runs stay within it."""
+
+
+def _metric_map(d: object, where: str) -> dict[str, float]:
+    d = _obj(d, where)
+    return {str(k): _check(v, f"{where}/{k}", *_NUM_OR_NONE) for k, v in d.items()}
+
+
+@dataclass(frozen=True)
+class SeedSummary:
+    """One training seed's policy on the test runs."""
+
+    train_seed: int
+    stage: str
+    """Directory name of its training stage under ``stages/``."""
+    mean: dict[str, float]
+    ci95: dict[str, float]
+    """Half-widths over its runs, clustered by episode (:func:`gsc_replay.sim.metrics.clustered_mean_ci95`)."""
+    constraint_met_fraction: float
+    meets: bool
+    """``constraint_met_fraction >= MEET_SHARE``."""
+
+    def to_json(self) -> Json:
+        return {"train_seed": self.train_seed, "stage": self.stage, "mean": self.mean, "ci95": self.ci95,
+                "constraint_met_fraction": self.constraint_met_fraction, "meets": self.meets}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> SeedSummary:
+        d = _obj(d, where)
+        _only(d, ("train_seed", "stage", "mean", "ci95", "constraint_met_fraction", "meets"), where)
+        return cls(train_seed=_req(d, "train_seed", where, int), stage=_req(d, "stage", where, str),
+                   mean=_metric_map(_req(d, "mean", where, dict), f"{where}/mean"),
+                   ci95=_metric_map(_req(d, "ci95", where, dict), f"{where}/ci95"),
+                   constraint_met_fraction=_req(d, "constraint_met_fraction", where, *_NUM),
+                   meets=_req(d, "meets", where, bool))
+
+
+@dataclass(frozen=True)
+class Paired:
+    """A policy against a reference policy on the same runs (same episode, channel seed): the mean of the paired
+    differences (policy - reference) per metric, with its 95 % interval."""
+
+    against: str
+    """The reference variant (the best non-learning baseline under the same constraint)."""
+    runs: int
+    mean: dict[str, float]
+    ci95: dict[str, float]
+    interval: str
+    """How ``ci95`` was obtained."""
+
+    def to_json(self) -> Json:
+        return {"against": self.against, "runs": self.runs, "mean": self.mean, "ci95": self.ci95,
+                "interval": self.interval}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> Paired:
+        d = _obj(d, where)
+        _only(d, ("against", "runs", "mean", "ci95", "interval"), where)
+        return cls(against=_req(d, "against", where, str), runs=_req(d, "runs", where, int),
+                   mean=_metric_map(_req(d, "mean", where, dict), f"{where}/mean"),
+                   ci95=_metric_map(_req(d, "ci95", where, dict), f"{where}/ci95"),
+                   interval=_req(d, "interval", where, str))
+
+
 @dataclass(frozen=True)
 class VariantSummary:
     """One variant's runs summarised: per metric the mean and the 95 % interval half-width over its runs.
@@ -234,6 +351,14 @@ class VariantSummary:
     """Why a baseline has no tuned value (it then has no runs)."""
     per_episode: dict[str, dict[str, float]] | None = None
     """Test study: episode -> mean load reduction, increases and constraint-met share on that episode."""
+    interval: str | None = None
+    """How ``ci95`` was obtained (e.g. across training seeds, or over channel seeds clustered by episode)."""
+    train_seeds: tuple[SeedSummary, ...] | None = None
+    """A learned policy trained under several seeds: each seed's own summary (``mean`` is their mean)."""
+    seeds_meeting: float | None = None
+    """Share of the training seeds whose policy meets its constraint on >= :data:`MEET_SHARE` of the runs."""
+    paired: Paired | None = None
+    """This policy against the best non-learning baseline on the same runs."""
 
     def value(self, metric: str) -> float | None:
         """Mean of ``metric`` (None where not measured)."""
@@ -262,6 +387,14 @@ class VariantSummary:
             out["not_met"] = self.not_met
         if self.per_episode is not None:
             out["per_episode"] = self.per_episode
+        if self.interval is not None:
+            out["interval"] = self.interval
+        if self.train_seeds is not None:
+            out["train_seeds"] = [x.to_json() for x in self.train_seeds]
+        if self.seeds_meeting is not None:
+            out["seeds_meeting"] = self.seeds_meeting
+        if self.paired is not None:
+            out["paired"] = self.paired.to_json()
         return out
 
     @classmethod
@@ -269,7 +402,8 @@ class VariantSummary:
         """Read a summary; ``skip``: keys of an enclosing record (e.g. a Pareto point's ``value``) to ignore."""
         d = _obj(d, where)
         known = {*METRICS, *(f"{m}_ci95" for m in METRICS), "constraint", "constraint_met_fraction",
-                 "constraint_met_on_mean", "runs", "per_seed", "tuned", "not_met", "per_episode", *skip}
+                 "constraint_met_on_mean", "runs", "per_seed", "tuned", "not_met", "per_episode", "interval",
+                 "train_seeds", "seeds_meeting", "paired", *skip}
         _only(d, known, where)
         mean = {m: _check(d[m], f"{where}/{m}", *_NUM_OR_NONE) for m in METRICS if m in d}
         ci95 = {m: _check(d[f"{m}_ci95"], f"{where}/{m}_ci95", *_NUM_OR_NONE) for m in METRICS if f"{m}_ci95" in d}
@@ -287,6 +421,12 @@ class VariantSummary:
             not_met=_opt(d, "not_met", where, str),
             per_episode=None if per_episode is None else {
                 str(k): dict(_obj(v, f"{where}/per_episode/{k}")) for k, v in per_episode.items()},
+            interval=_opt(d, "interval", where, str),
+            train_seeds=None if "train_seeds" not in d else tuple(
+                SeedSummary.from_json(x, f"{where}/train_seeds[{i}]")
+                for i, x in enumerate(_req(d, "train_seeds", where, list))),
+            seeds_meeting=_opt(d, "seeds_meeting", where, *_NUM),
+            paired=Paired.from_json(d["paired"], f"{where}/paired") if "paired" in d else None,
         )
 
 
@@ -313,21 +453,36 @@ class TrainingRecord:
     train_episodes: list[str]
     selection: dict[str, Any] | None
     """Which episode's network was kept, and why (see :func:`gsc_replay.policies.ppdqn.train`)."""
+    train_seed: int = 0
+    variant: str | None = None
+    """The variant the policy belongs to (None: the record's key in ``TaskResult.training``)."""
+    validation_episodes: list[str] | None = None
+    """The episodes its snapshot was selected on."""
 
     def to_json(self) -> Json:
-        return {"constraint": self.constraint, "stage": self.stage, "curves": self.curves, "wall_s": self.wall_s,
-                "final_lambdas": self.final_lambdas, "train_episodes": self.train_episodes,
-                "selection": self.selection}
+        out: Json = {"constraint": self.constraint, "stage": self.stage, "curves": self.curves,
+                     "wall_s": self.wall_s, "final_lambdas": self.final_lambdas,
+                     "train_episodes": self.train_episodes, "selection": self.selection}
+        if self.train_seed:
+            out["train_seed"] = self.train_seed
+        if self.variant is not None:
+            out["variant"] = self.variant
+        if self.validation_episodes is not None:
+            out["validation_episodes"] = self.validation_episodes
+        return out
 
     @classmethod
     def from_json(cls, d: object, where: str = "") -> TrainingRecord:
         d = _obj(d, where)
-        _only(d, ("constraint", "stage", "curves", "wall_s", "final_lambdas", "train_episodes", "selection"), where)
+        _only(d, ("constraint", "stage", "curves", "wall_s", "final_lambdas", "train_episodes", "selection",
+                  "train_seed", "variant", "validation_episodes"), where)
         return cls(constraint=_req(d, "constraint", where, str), stage=_req(d, "stage", where, str),
                    curves=_req(d, "curves", where, list), wall_s=_req(d, "wall_s", where, *_NUM),
                    final_lambdas=_req(d, "final_lambdas", where, list),
                    train_episodes=_req(d, "train_episodes", where, list),
-                   selection=_opt(d, "selection", where, dict, type(None)))
+                   selection=_opt(d, "selection", where, dict, type(None)),
+                   train_seed=_opt(d, "train_seed", where, int) or 0, variant=_opt(d, "variant", where, str),
+                   validation_episodes=_opt(d, "validation_episodes", where, list))
 
 
 @dataclass(frozen=True)
@@ -505,6 +660,11 @@ class TaskResult:
     pareto: ParetoStudy | None = None
     test: TestStudy | None = None
     study: ConditionStudy | None = None
+    validation_episodes: list[str] | None = None
+    """Episodes of the validation split (snapshot selection, baseline tuning); None in stores made before."""
+    allowances: dict[str, dict[str, float]] | None = None
+    """Constraint name -> the allowed angle and velocity increases as multiples of the Wireless twin's mean
+    error on the evaluation runs (``angle_x_wireless``, ``velocity_x_wireless``)."""
 
     def to_json(self) -> Json:
         out: Json = {}
@@ -512,6 +672,10 @@ class TaskResult:
             part = getattr(self, k)
             if part is not None:
                 out[k] = part.to_json()
+        if self.validation_episodes is not None:
+            out["validation_episodes"] = self.validation_episodes
+        if self.allowances is not None:
+            out["allowances"] = self.allowances
         return {**out, "trace": self.trace.to_json(), "logs": self.logs, "variants": _variants_to_json(self.variants),
                 "train_episodes": self.train_episodes, "eval_episodes": self.eval_episodes,
                 "disjoint_episodes": self.disjoint_episodes,
@@ -521,7 +685,7 @@ class TaskResult:
     def from_json(cls, d: object, where: str = "") -> TaskResult:
         d = _obj(d, where)
         _only(d, ("variants", "training", "trace", "logs", "train_episodes", "eval_episodes", "disjoint_episodes",
-                  "pareto", "test", "study"), where)
+                  "pareto", "test", "study", "validation_episodes", "allowances"), where)
         tr = _req(d, "training", where, dict)
         return cls(
             variants=_variants_from_json(_req(d, "variants", where, dict), f"{where}/variants"),
@@ -533,6 +697,10 @@ class TaskResult:
             pareto=ParetoStudy.from_json(d["pareto"], f"{where}/pareto") if "pareto" in d else None,
             test=TestStudy.from_json(d["test"], f"{where}/test") if "test" in d else None,
             study=ConditionStudy.from_json(d["study"], f"{where}/study") if "study" in d else None,
+            validation_episodes=_opt(d, "validation_episodes", where, list),
+            allowances=None if "allowances" not in d else {
+                str(k): _metric_map(v, f"{where}/allowances/{k}")
+                for k, v in _req(d, "allowances", where, dict).items()},
         )
 
 
@@ -566,10 +734,15 @@ class ResultsStore:
     failed: dict[str, str] = field(default_factory=dict)
     """Task -> error, for every task that did not run."""
     format_version: int = RESULTS_VERSION
+    protocol: dict[str, Any] | None = None
+    """The evaluation protocol the sweep ran: which episodes train, validate and test, which channel seeds each
+    stage uses, what every interval is (None in stores made before it was recorded)."""
 
     def to_json(self) -> Json:
-        return {"format_version": self.format_version, "config": self.config, "provenance": self.provenance,
-                "wall_s": self.wall_s, "tasks": {k: t.to_json() for k, t in self.tasks.items()},
+        out: Json = {"format_version": self.format_version, "config": self.config, "provenance": self.provenance}
+        if self.protocol is not None:
+            out["protocol"] = self.protocol
+        return {**out, "wall_s": self.wall_s, "tasks": {k: t.to_json() for k, t in self.tasks.items()},
                 "failed": self.failed}
 
     @classmethod
@@ -584,7 +757,7 @@ class ResultsStore:
         if version != RESULTS_VERSION:
             raise RecordError(f"{where}/format_version", f"format version {version!r} is not one this gsc-replay "
                                                          f"reads (format version {RESULTS_VERSION})")
-        _only(d, ("format_version", "config", "provenance", "wall_s", "tasks", "failed"), where)
+        _only(d, ("format_version", "config", "provenance", "wall_s", "tasks", "failed", "protocol"), where)
         tasks: dict[str, TaskResult | FailedTask] = {}
         for k, t in _req(d, "tasks", where, dict).items():
             w = f"{where}/tasks/{k}"
@@ -593,7 +766,8 @@ class ResultsStore:
         # stores written before ``failed`` was recorded have none
         return cls(config=_opt(d, "config", where, dict) or {}, provenance=_opt(d, "provenance", where, dict) or {},
                    wall_s=_opt(d, "wall_s", where, dict) or {}, tasks=tasks,
-                   failed=_opt(d, "failed", where, dict) or {}, format_version=version)
+                   failed=_opt(d, "failed", where, dict) or {}, format_version=version,
+                   protocol=_opt(d, "protocol", where, dict))
 
     @classmethod
     def load(cls, path: str | Path) -> ResultsStore:

@@ -73,7 +73,7 @@ def tiny_sweep(tmp_path_factory):
     base = tmp_path_factory.mktemp("report")
     run = base / "run"
     r = CliRunner().invoke(main, ["sweep", "--dataset", str(BUNDLED_DATASET), "--tasks", "push_pull",
-                                  "--constraints", "strict", "--episodes", "1",
+                                  "--constraints", "strict", "--episodes", "1", "--train-seeds", "2",
                                   "--parallel", "1", "--eval-seeds", "2", "--max-slots", "600",
                                   "--baselines", "periodic",
                                   "--pareto", "--pareto-scales", "3", "--distances", "80,140",
@@ -132,8 +132,14 @@ def test_report_content_from_store(tiny_sweep):
             f"{v[var]['cumulative_load_bytes']:.0f}")
     frac = v["fs_ppdqn_sc"]["constraint_met_fraction"]
     assert p.cells[("table-push_pull", "fs_ppdqn_sc", "constraint_met_fraction")].startswith(f"{100 * frac:.0f} %")
-    # load/time, two error plots, phases, training, load-error, Pareto, distance: eight inline PNGs
-    assert len(p.imgs) == 8 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
+    # the seeds table: each training seed's load reduction, and the paired difference against the baseline
+    seeds = v["fs_ppdqn_sc"]["train_seeds"]
+    assert [x["train_seed"] for x in seeds] == [0, 1]
+    assert p.cells[("seeds-push_pull", "fs_ppdqn_sc", "load_reduction_pct")].startswith(
+        f"{v['fs_ppdqn_sc']['paired']['mean']['load_reduction_pct']:+.2f}")
+    assert v["fs_ppdqn_sc"]["paired"]["against"] == "fs_periodic_sc"
+    # load/time, two error plots, phases, training (two seeds), load-error, Pareto, distance: nine inline PNGs
+    assert len(p.imgs) == 9 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
     t = res["tasks"]["push_pull"]
     assert [x["value"] for x in t["pareto"]["families"]["periodic"]] == [1, 2, 4, 8, 12, 16, 20, 24]
     # FS&PPDQN's curve: the sweep's strict policy and one trained under 3 x strict, evaluated on held-out data
@@ -245,7 +251,7 @@ def test_report_in_headless_chromium(tiny_sweep, tmp_path):
     m = re.search(r'<pre id="probe">(.*?)</pre>', r.stdout, re.S)
     assert m, r.stdout[-2000:]
     probe = json.loads(html.unescape(m.group(1)))
-    assert probe == {"images": 8, "bad": [], "errors": []}
+    assert probe == {"images": 9, "bad": [], "errors": []}
     assert not [ln for ln in r.stderr.splitlines() if "CONSOLE" in ln and ("ERROR" in ln or "Uncaught" in ln)]
     cells = Cells()
     cells.feed(r.stdout)  # the DOM as the browser built it

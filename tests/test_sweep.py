@@ -15,7 +15,7 @@ from gsc_replay.study.sweep import tables
 from tests.conftest import BUNDLED_DATASET
 
 ARGS = ["sweep", "--dataset", str(BUNDLED_DATASET), "--tasks", "push_pull", "--constraints", "strict,0.01:0.02",
-        "--episodes", "1", "--parallel", "1",
+        "--episodes", "1", "--parallel", "1", "--train-seeds", "1",
         "--eval-seeds", "2", "--max-slots", "1500", "--baselines", "none"]
 
 
@@ -43,7 +43,7 @@ def test_sweep_store_tables_and_resume(tmp_path):
 
     # a re-run reuses everything
     r2 = run(out)
-    assert r2.exit_code == 0 and "training" not in _err(r2) and "evaluation reused" in _err(r2)
+    assert r2.exit_code == 0 and "training 1 episodes" not in _err(r2) and "evaluation reused" in _err(r2)
     # an interrupted run (evaluation missing) redoes only the evaluation
     for p in (out / "stages").glob("eval_*.json"):
         p.unlink()
@@ -79,8 +79,8 @@ def test_a_killed_sweep_resumes_without_corrupt_files(tmp_path):
 
     out = tmp_path / "killed"
     args = ["sweep", "--tasks", "push_pull", "--constraints", "strict,relaxed", "--episodes", "2", "--parallel", "1",
-            "--eval-seeds", "2", "--max-slots", "800", "--baselines", "none", "--jobs", "1", "--out", str(out),
-            "--report-dir", str(tmp_path / "rep")]
+            "--train-seeds", "1", "--eval-seeds", "2", "--max-slots", "800", "--baselines", "none", "--jobs", "1",
+            "--out", str(out), "--report-dir", str(tmp_path / "rep")]
     proc = subprocess.Popen([sys.executable, "-c", "from gsc_replay.cli import main; main()", *args],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300

@@ -23,7 +23,7 @@ from tests.conftest import REPO
 GOLDEN = Path(__file__).parent / "golden" / "sweep_ci_results.json"
 
 SWEEP_ARGS = ["sweep", "--dataset", "datasets/bundled", "--tasks", "push_pull", "--constraints", "strict",
-              "--episodes", "2", "--parallel", "2",
+              "--episodes", "2", "--parallel", "2", "--train-seeds", "2",
               "--eval-seeds", "2", "--max-slots", "800", "--baselines", "periodic,shadow,petc", "--study", "acks",
               "--study-seeds", "1", "--jobs", "1"]
 """The golden-1 command's flags (all in one place, for when the CLI's vocabulary changes); ``--out`` and

@@ -46,7 +46,7 @@ from gsc_replay.env import ReplayConfig, SenderView, TemporalPolicy
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import Trajectory
 from gsc_replay.replay import replay
-from gsc_replay.results import Constraint, constraint_met
+from gsc_replay.results import EPISODE_SEED_STRIDE, Constraint, constraint_met
 
 SHADOW_UNITS = (2e-5, 5e-5)
 """The shadow trigger's error units: the strict constraint's allowed increases (0.002 %, 0.005 %)."""
@@ -210,12 +210,14 @@ def tune(family: str, trajs: Sequence[Trajectory], constraints: Sequence[Constra
         if vals:
             pols: dict[str, TemporalPolicy] = {f"{family}@{v:.6g}": make_policy(family, v) for v in vals}
             names = dict(zip(pols, vals, strict=True))  # one policy per distinct value
-            for traj in trajs:
-                r = replay(traj.head(max_slots), ("wireless", *pols), list(seeds), replay_cfg, policies=pols)
+            for i, traj in enumerate(trajs):
+                # every (episode, seed) pair its own channel realisation (see EPISODE_SEED_STRIDE)
+                r = replay(traj.head(max_slots), ("wireless", *pols),
+                           [s + i * EPISODE_SEED_STRIDE for s in seeds], replay_cfg, policies=pols)
                 for name, v in names.items():
                     seen.setdefault(v, []).extend(r["variants"][name]["per_seed"])
         for c in constraints:
-            tight = Constraint(c.name, c.angle_pct * margin, c.velocity_pct * margin)
+            tight = c.scaled(margin)
             lo, hi = brackets[c.name]
             grid = sorted(v for v in seen if lo <= v <= hi) or sorted(seen)
             ok = [v for v in grid if all(constraint_met(x, tight) for x in seen[v])]

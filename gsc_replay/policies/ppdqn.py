@@ -48,7 +48,7 @@ from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.fsutil import atomic_write
 from gsc_replay.logs.trajectory import Trajectory
 from gsc_replay.replay import replay
-from gsc_replay.results import Constraint
+from gsc_replay.results import EPISODE_SEED_STRIDE, Constraint, worst_share
 
 # torch is an optional, heavy dependency (the ``learn`` extra): it is imported inside the functions that
 # need it, so that importing this module (for the config, checkpoints' metadata, the CLI) does not load it.
@@ -340,7 +340,8 @@ class TrainResult:
 
 def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig = PPDQNConfig(),
           replay_cfg: ReplayConfig | None = None, channel_seeds: Iterable[int] | None = None,
-          progress: Callable[[dict], object] | None = None) -> TrainResult:
+          progress: Callable[[dict], object] | None = None,
+          select_trajs: Sequence[Trajectory] | None = None) -> TrainResult:
     """Train a PPDQN policy on training episodes under training channel seeds.
 
     Args:
@@ -350,6 +351,12 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
         replay_cfg: channel, FS and twin settings (:class:`gsc_replay.env.ReplayConfig`).
         channel_seeds: iterator of channel seeds for training (must not overlap evaluation seeds).
         progress: called with each episode's curve record.
+        select_trajs: the episodes the snapshot selection replays (the validation split); None: ``trajs``.
+
+    A relative constraint (:attr:`Constraint.relative`) allows a share of the Wireless twin's own error: the
+    costs are then in units of that share of each training episode's Wireless error (measured once, before
+    training, under one channel seed of the training seeds), and each episode's bound is its Wireless twins'
+    errors times (1 + target_margin x the share).
 
     Returns:
         The trained network and per-episode curves (lambda1, lambda2, cumulative load, average errors, return).
@@ -367,14 +374,20 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
     dim = STATE_DIMS[cfg.state]
     memory = ReplayMemory(cfg.memory, rng, dim)
     pid = PIDLagrangian(cfg)
-    scale = np.array([constraint.delta_q, constraint.delta_dq])
     seeds_iter = iter(channel_seeds) if channel_seeds is not None else iter(range(10_000, 10**9))
+    share = np.array([constraint.delta_q, constraint.delta_dq])
+    if constraint.relative:
+        ref_seed = next(seeds_iter)
+        scales = [share * _wireless_errors(t, ref_seed, replay_cfg) for t in trajs]
+    else:
+        scales = [share] * len(trajs)
     steps = 0
     result = TrainResult(net)
     P = cfg.parallel
     snapshots: list[tuple[int, dict]] = []
     for ep in range(cfg.episodes):
         traj = trajs[ep % len(trajs)]
+        scale = scales[ep % len(trajs)]
         seeds = [next(seeds_iter) for _ in range(P)]
         rows = [RowSpec("ppdqn", s, k, "fs", gated=True) for k, s in enumerate(seeds)] + [
             RowSpec("wireless", s, k, "wireless") for k, s in enumerate(seeds)]
@@ -424,7 +437,9 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
                     target.load_state_dict(net.state_dict())
         mean_e = sum_e / env.n  # (2P, 2)
         learn, wl = mean_e[:P], mean_e[P:]
-        bound = (wl + cfg.target_margin * scale) / scale  # the constraint the PID aims at, in units of Delta
+        # the constraint the PID aims at, in units of Delta: Wireless plus target_margin x the allowed increase
+        allowed = share * wl if constraint.relative else scale
+        bound = (wl + cfg.target_margin * allowed) / scale
         avg = (learn / scale).mean(axis=0)
         lam_new = pid.update(avg, bound.mean(axis=0))
         rec = {
@@ -452,20 +467,28 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
             snapshots.append((ep, {k: v.detach().clone() for k, v in net.state_dict().items()}))
     result.lambdas = pid.lam.copy()
     if cfg.select == "best_feasible" and snapshots:
-        result.selection = _select_snapshot(net, snapshots, trajs, constraint, cfg, replay_cfg)
+        result.selection = _select_snapshot(net, snapshots, select_trajs or trajs, constraint, cfg, replay_cfg)
     return result
 
 
-SELECT_SEED_BASE = 20_000
-"""Channel seeds of the snapshot-selection runs (disjoint from training, 10 000 up, and evaluation, 0 up)."""
+def _wireless_errors(traj: Trajectory, seed: int, replay_cfg: ReplayConfig) -> np.ndarray:
+    """The Wireless twin's mean angle and velocity errors on one episode under one channel seed."""
+    rec = replay(traj, ("wireless",), [seed], replay_cfg)["variants"]["wireless"]["per_seed"][0]
+    return np.array([rec["mean_angle_error"], rec["mean_velocity_error"]])
 
+
+SELECT_SEED_BASE = 500_000
+"""Channel seeds of the snapshot-selection runs (disjoint from evaluation, 0 up, training, 10 000 up, and
+baseline tuning, 600 000 up); the k-th selection episode adds k x
+:data:`gsc_replay.results.EPISODE_SEED_STRIDE`, so that every (episode, seed) pair has its own channel."""
 
 def _select_snapshot(net: Any, snapshots: list[tuple[int, dict]], trajs: Sequence[Trajectory], constraint: Constraint,
                      cfg: PPDQNConfig, replay_cfg: ReplayConfig) -> dict:
     """Keep the snapshot with the least load among those meeting the constraint on every selection run.
 
     Each snapshot (the network at the end of one of the last ``select_last`` episodes) is replayed greedily,
-    with no learning, on every training episode under ``select_seeds`` channel seeds of their own. If none
+    with no learning, on every selection episode (the validation split in a sweep) under ``select_seeds``
+    channel seeds of their own. If none
     meets the constraint on every run, the one with the smallest worst violation is kept and the record says so.
     Loads ``net`` with the kept weights.
     """
@@ -476,14 +499,14 @@ def _select_snapshot(net: Any, snapshots: list[tuple[int, dict]], trajs: Sequenc
         n.load_state_dict(state)
         pols[f"ep{ep}"] = DQNPolicy(n, state=cfg.state)
     runs: dict[str, list[dict]] = {k: [] for k in pols}
-    for traj in trajs:
-        r = replay(traj, ("wireless", *pols), seeds, replay_cfg, policies=pols)
+    for i, traj in enumerate(trajs):
+        r = replay(traj, ("wireless", *pols), [s + i * EPISODE_SEED_STRIDE for s in seeds], replay_cfg,
+                   policies=pols)
         for k in pols:
             runs[k].extend(r["variants"][k]["per_seed"])
     rows: list[dict[str, Any]] = []
     for (ep, _), k in zip(snapshots, pols, strict=True):  # one policy per snapshot
-        worst = max(max(x["angle_error_increase_pct"] / constraint.angle_pct,
-                        x["velocity_error_increase_pct"] / constraint.velocity_pct) for x in runs[k])
+        worst = max(worst_share(x, constraint) for x in runs[k])
         rows.append({"episode": ep, "load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs[k]])),
                      "worst_increase_over_allowed": float(worst), "feasible": bool(worst <= cfg.select_margin)})
     feasible = [r for r in rows if r["feasible"]]
@@ -491,6 +514,7 @@ def _select_snapshot(net: Any, snapshots: list[tuple[int, dict]], trajs: Sequenc
         rows, key=lambda r: r["worst_increase_over_allowed"])
     net.load_state_dict(dict(snapshots)[kept["episode"]])
     return {"kept_episode": kept["episode"], "any_feasible": bool(feasible), "channel_seeds": seeds,
+            "episodes": [t.source.get("path") for t in trajs], "episode_seed_stride": EPISODE_SEED_STRIDE,
             "candidates": rows}
 
 

@@ -55,3 +55,26 @@ def mean_ci95(values) -> dict:
         return {"mean": float(x[0]), "ci95": 0.0, "n": int(n)}
     sd = float(x.std(ddof=1))
     return {"mean": float(x.mean()), "ci95": t_quantile_975(n - 1) * sd / math.sqrt(n), "n": int(n)}
+
+
+def clustered_mean_ci95(values, clusters) -> dict:
+    """Mean and 95 % interval half-width of runs that are grouped in clusters (e.g. channel seeds of episodes).
+
+    Runs of one episode share its trajectory, so they are not independent draws of what a policy does on
+    unseen episodes. The variance of the mean is the cluster-robust one (CR1),
+    ``G / (G - 1) * sum_g (sum_{i in g} (x_i - mean))^2 / N^2``, with a Student t quantile on G - 1 degrees
+    of freedom; with equal cluster sizes this is the t-interval over the G cluster means. With one cluster it
+    falls back to :func:`mean_ci95` over the runs (an interval over channel seeds for that one episode).
+    """
+    x = np.asarray(values, dtype=float)
+    g = np.asarray(list(clusters), dtype=object)
+    if x.size != g.size:
+        raise ValueError("values and clusters differ in length")
+    labels = list(dict.fromkeys(g.tolist()))
+    if len(labels) < 2:
+        return {**mean_ci95(x), "clusters": len(labels)}
+    n, G = x.size, len(labels)
+    m = float(x.mean())
+    sums = np.array([float((x[g == lab] - m).sum()) for lab in labels])
+    var = G / (G - 1) * float((sums ** 2).sum()) / n ** 2
+    return {"mean": m, "ci95": t_quantile_975(G - 1) * math.sqrt(var), "n": int(n), "clusters": G}

@@ -43,7 +43,16 @@ from gsc_replay.results import (
 )
 from gsc_replay.sim.features import FS_PHASES
 from gsc_replay.study.paper import PAPER_COLUMNS, PAPER_TABLE
-from gsc_replay.study.tables import breaches, esc, label, store_tables, table_html
+from gsc_replay.study.tables import (
+    allowance_text,
+    breaches,
+    esc,
+    label,
+    render_html,
+    seeds_table,
+    store_tables,
+    table_html,
+)
 
 __all__ = ["breaches", "label", "load_results", "render", "table_html", "write_report"]
 
@@ -197,8 +206,9 @@ def training_figure(task: str, variant: str, tr: TrainingRecord, constraint_pct:
         ax.set_xlabel("episode", fontsize=8)
         ax.tick_params(labelsize=7)
     fig.tight_layout()
+    name = label(variant.partition("#s")[0]) + (f" (training seed {tr.train_seed})" if tr.variant else "")
     return _figure(_png(fig), f"training curves, {task}, {variant}",
-                   f"Training of {label(variant)} on {task}: multipliers, load and average error increase per "
+                   f"Training of {name} on {task}: multipliers, load and average error increase per "
                    "episode (dashed: the constraint).")
 
 
@@ -479,6 +489,13 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
                  + "."
                  " Cells marked ✗ break their constraint on the mean.</p>")
     parts.append(table_html(task, variants))
+    if t.allowances:
+        parts.append(f'<p class="allowances">{esc(allowance_text(t))}</p>')
+    if any(s.train_seeds or s.paired for s in variants.values()):
+        parts.append(render_html(seeds_table(variants), f"seeds-{task}",
+                                 "Training seeds and the paired comparison with the best baseline (chosen on its "
+                                 "validation runs): mean paired difference on the same test runs ± 95 % interval",
+                                 "results seeds"))
     wanted = [c["name"] for c in res.config.get("constraints", [])]
     have = {s.constraint.name for s in variants.values() if s.constraint is not None}
     for name in wanted:
@@ -499,21 +516,26 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
     parts.append("<h3>Training</h3>")
     if not t.training:
         parts.append('<p class="missing">No training curves in this run.</p>')
-    for v, info in t.training.items():
+    for key, info in t.training.items():
+        v = info.variant or key
         c = variants[v].constraint if v in variants else None
         sel = info.selection
+        where = ("the validation episodes " + ", ".join(info.validation_episodes) if info.validation_episodes
+                 else "the training episodes")
         kept = ""
         if sel:
             kept = (f" Kept the network of episode {sel['kept_episode'] + 1} (least load among the last "
                     f"{len(sel['candidates'])} episodes' networks "
                     + ("meeting the constraint on every selection run" if sel["any_feasible"]
                        else "- none met the constraint on every selection run, so the least violating one")
-                    + f", replayed on the training episodes under channel seeds {sel['channel_seeds'][0]}-"
+                    + f", replayed on {where} under channel seeds {sel['channel_seeds'][0]}-"
                       f"{sel['channel_seeds'][-1]}).")
-        parts.append(f"<p>{esc(label(v))}: {len(info.curves)} episodes, {info.wall_s:.1f} s, "
+        name = label(v) + (f" (training seed {info.train_seed})" if info.variant is not None else "")
+        parts.append(f"<p>{esc(name)}: {len(info.curves)} episodes, {info.wall_s:.1f} s, "
                      f"final λ = {esc(', '.join(f'{x:.3g}' for x in info.final_lambdas))}.{esc(kept)}</p>")
         if info.curves:
-            parts.append(training_figure(task, v, info, (c.angle_pct, c.velocity_pct) if c else None))
+            parts.append(training_figure(task, key, info, (c.angle_pct, c.velocity_pct) if c and not c.relative
+                                         else None))
     parts.append("<h3>Load against error</h3>")
     parts.append(load_error_figure(task, variants))
     if t.test is not None:

@@ -44,11 +44,13 @@ from gsc_replay.logs.dataset import load_manifest, sha256_file
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies.baselines import FAMILIES, tune
 from gsc_replay.policies.baselines import make_policy as make_baseline
-from gsc_replay.policies.ppdqn import PPDQNConfig, TrainResult, load_checkpoint
+from gsc_replay.policies.ppdqn import SELECT_SEED_BASE, PPDQNConfig, TrainResult, load_checkpoint
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import ReplayConfig, replay
 from gsc_replay.results import (
     CONSTRAINTS,
+    EPISODE_SEED_STRIDE,
+    MEET_SHARE,
     RESULTS_VERSION,
     Condition,
     ConditionStudy,
@@ -69,11 +71,16 @@ from gsc_replay.results import (
 )
 from gsc_replay.study.tables import store_tables
 from gsc_replay.study.training import (
+    SEED_TAG,
     TRAIN_SEED_BASE,
+    TRAIN_SEED_STRIDE,
+    TUNE_SEED_BASE,
+    Splits,
+    dataset_splits,
     evaluate_policies,
     final_lambdas,
     make_policy,
-    split_episodes,
+    paired_difference,
     train_and_save,
 )
 
@@ -116,15 +123,18 @@ class SweepConfig:
     baselines: tuple[str, ...] = ("periodic", "delta", "shadow", "petc")
     """Non-learning policy families tuned per constraint and evaluated beside PPDQN (:mod:`gsc_replay.baselines`)."""
     tune_seeds: int = 2
-    """Training channel seeds (from 10 000) per training episode for tuning the baselines."""
+    """Channel seeds (from 600 000) per validation episode for tuning the baselines."""
     tune_rounds: int = 2
     """Rounds of the baselines' batched bisection (8 candidates each; see :func:`gsc_replay.baselines.tune`)."""
     tune_margin: float = 0.8
-    """The baselines are tuned to stay within this share of the allowed increase on every training run.
+    """The baselines are tuned to stay within this share of the allowed increase on every tuning run.
 
     Why this value: docs/notebook.md, 'Baselines: `SweepConfig.tune_margin` = 0.8'."""
     jobs: int = 2
     """Worker processes for the training and tuning stages (1: all in this process)."""
+    train_seeds: int = 3
+    """Every learned cell is trained this many times (training seed j: network seed ``ppdqn.seed`` + j and the
+    training channel seeds from 10 000 + 1 000 j); its figures are the mean across seeds with a t-interval."""
     test_dataset: Path | None = None
     """Also evaluate every trained and tuned policy on all of this dataset's episodes of each task (e.g.
     episodes recorded with other seeds, which no training, tuning or choice of setting has seen), under the
@@ -145,6 +155,7 @@ class SweepConfig:
             "tune_rounds": self.tune_rounds,
             "tune_margin": self.tune_margin,
             "jobs": self.jobs,
+            "train_seeds": self.train_seeds,
             "pareto": self.pareto,
             "pareto_scales": list(self.pareto_scales),
             "test_dataset": None if self.test_dataset is None else str(self.test_dataset),
@@ -162,7 +173,7 @@ def pareto_constraints(cfg: SweepConfig) -> list[Constraint]:
     have = {(c.angle_pct, c.velocity_pct) for c in cfg.constraints}
     out = []
     for k in cfg.pareto_scales:
-        c = Constraint(f"strict_x{k:g}", strict.angle_pct * k, strict.velocity_pct * k)
+        c = strict.scaled(k, f"strict_x{k:g}")
         if (c.angle_pct, c.velocity_pct) not in have:
             out.append(c)
     return out
@@ -170,7 +181,8 @@ def pareto_constraints(cfg: SweepConfig) -> list[Constraint]:
 
 def variant_name(c: Constraint) -> str:
     """The store's name of FS&PPDQN under ``c``: ``fs_ppdqn_sc``, ``fs_ppdqn_rc``, ``fs_ppdqn_<name>``."""
-    return VARIANT_NAMES.get(c.name, "fs_ppdqn_" + c.name.replace("(", "_").replace(")", "").replace(",", "_"))
+    return VARIANT_NAMES.get(c.name, "fs_ppdqn_" + c.name.replace("(", "_").replace(")", "").replace(",", "_")
+                             .replace("-", "_"))
 
 
 def _hash(obj: object) -> str:
@@ -214,7 +226,7 @@ def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print) -> ResultsSto
             log(f"[{task}] FAILED: {exc}")
             tasks_out[task] = FailedTask(str(exc))
             failed[task] = str(exc)
-    results = ResultsStore(config=cfg.as_dict(), provenance=started,
+    results = ResultsStore(config=cfg.as_dict(), provenance=started, protocol=protocol(cfg),
                            wall_s={**walls, "total (this invocation)": time.perf_counter() - t_start},
                            tasks=tasks_out, failed=failed)
     text = results.dumps()
@@ -235,48 +247,71 @@ def _replay_key(cfg: SweepConfig) -> dict[str, Any]:
     return d
 
 
-def _train_stage(task: str, c: Constraint, cfg: SweepConfig, out: Path, inputs: dict[str, Any]) -> Path:
-    key = _hash({"task": task, "constraint": c.name, "d": [c.angle_pct, c.velocity_pct], "ppdqn": cfg.ppdqn.as_dict(),
-                 "replay": _replay_key(cfg), "inputs": inputs["train"], "max_slots": cfg.max_slots,
-                 "v": __version__})
-    return out / "stages" / f"train_{task}_{variant_name(c)}_{key}"
+def _inputs(splits: Splits) -> dict[str, Any]:
+    """The digests each kind of stage is keyed by: training stages by the train and validation episodes,
+    tuning by the validation episodes, evaluation by the test episodes. No test episode enters a training,
+    selection or tuning key, so changing one changes none of those stages."""
+    return {"train": _files_digest(splits.train), "validation": _files_digest(splits.validation),
+            "test": _files_digest(splits.test)}
 
 
-def _do_train(task: str, c: Constraint, cfg: SweepConfig, stage: Path, train_files: Sequence[Path], log: Log) -> None:
-    """Train one policy and write its stage (policy.pt + sidecar, curves.json, then train.json last)."""
-    log(f"[{task}] {c.name}: training {cfg.ppdqn.episodes} episodes x {cfg.ppdqn.parallel} twins")
-    trajs = [load_trajectory(f).head(cfg.max_slots) for f in train_files]
+def _seed_cfg(cfg: SweepConfig, j: int) -> PPDQNConfig:
+    return replace(cfg.ppdqn, seed=cfg.ppdqn.seed + j)
+
+
+def _train_stage(task: str, c: Constraint, cfg: SweepConfig, out: Path, inputs: dict[str, Any], j: int = 0) -> Path:
+    key = _hash({"task": task, "constraint": c.name, "d": [c.angle_pct, c.velocity_pct, c.relative],
+                 "ppdqn": _seed_cfg(cfg, j).as_dict(), "train_seed": j,
+                 "replay": _replay_key(cfg), "inputs": inputs["train"], "validation": inputs["validation"],
+                 "max_slots": cfg.max_slots, "v": __version__})
+    return out / "stages" / f"train_{task}_{variant_name(c)}_s{j}_{key}"
+
+
+def _do_train(task: str, c: Constraint, cfg: SweepConfig, stage: Path, splits: Splits, log: Log, j: int = 0) -> None:
+    """Train one policy (training seed ``j``) and write its stage (policy.pt + sidecar, curves.json, then
+    train.json last); its snapshot is selected on the validation episodes."""
+    pcfg = _seed_cfg(cfg, j)
+    log(f"[{task}] {c.name} seed {j}: training {pcfg.episodes} episodes x {pcfg.parallel} twins")
+    trajs = [load_trajectory(f).head(cfg.max_slots) for f in splits.train]
+    select = [load_trajectory(f).head(cfg.max_slots) for f in splits.validation]
 
     def show(rec: dict[str, Any]) -> None:
-        log(f"[{task}] {c.name}: episode {rec['episode'] + 1}/{cfg.ppdqn.episodes} lambda "
+        log(f"[{task}] {c.name} seed {j}: episode {rec['episode'] + 1}/{pcfg.episodes} lambda "
             f"{rec['lambda1']:.3g}/{rec['lambda2']:.3g} load -{rec['load_reduction_pct']:.1f}% "
             f"increase {rec['angle_increase_pct']:.5f}/{rec['velocity_increase_pct']:.5f} %")
 
     def sidecar(_: TrainResult) -> dict[str, Any]:
         # the stage's sidecar records no versions: its directory name is keyed by the package version
-        return {"task": task, "constraint": c.name, "config": cfg.ppdqn.as_dict()}
+        return {"task": task, "constraint": c.name, "config": pcfg.as_dict(), "train_seed": j}
 
-    res, wall = train_and_save(trajs, c, cfg.ppdqn, cfg.replay, stage, sidecar, show)
+    res, wall = train_and_save(trajs, c, pcfg, cfg.replay, stage, sidecar, show, train_seed=j, select_trajs=select)
     info = {"wall_s": wall, "final_lambdas": final_lambdas(res),
-            "train_episodes": [f.name for f in train_files], "selection": res.selection}
+            "train_episodes": [f.name for f in splits.train], "selection": res.selection}
     atomic_write(stage / "train.json", lambda f: f.write(json.dumps(info, indent=2) + "\n"), binary=False)
-    log(f"[{task}] {c.name}: trained in {wall:.0f} s")
+    log(f"[{task}] {c.name} seed {j}: trained in {wall:.0f} s")
 
 
 def _stderr_log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _job(kind: str, task: str, c: Constraint | None, cfg: SweepConfig, path: Path, train_files: Sequence[Path]) -> None:
+def _job(kind: str, task: str, c: Constraint | None, cfg: SweepConfig, path: Path, splits: Splits, j: int) -> None:
     """One stage in a worker process (one Pinocchio thread each, so that two workers share two cores)."""
     import torch  # noqa: PLC0415 - optional and heavy (see run_sweep_store)
 
     torch.set_num_threads(1)
     if kind == "train":
         assert c is not None
-        _do_train(task, c, cfg, path, train_files, _stderr_log)
+        _do_train(task, c, cfg, path, splits, _stderr_log, j)
     else:
-        _do_tune(task, cfg, path, train_files, _stderr_log)
+        _do_tune(task, cfg, path, splits, _stderr_log)
+
+
+def _train_cells(cfg: SweepConfig) -> list[tuple[Constraint, int]]:
+    """(constraint, training seed) of every policy a task trains: each sweep constraint x every training seed,
+    and each Pareto constraint under seed 0."""
+    return [(c, j) for c in cfg.constraints for j in range(cfg.train_seeds)] + [
+        (c, 0) for c in pareto_constraints(cfg)]
 
 
 def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
@@ -286,60 +321,97 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
     whose worker fails is left unfinished and redone (and its error reported) in-process.
     """
     wcfg = replace(cfg, replay=replace(cfg.replay, threads=1))
-    pending: list[tuple[str, str, Constraint | None, Path, list[Path]]] = []
+    pending: list[tuple[str, str, Constraint | None, Path, Splits, int]] = []
     for task in cfg.tasks:
         try:
-            train_files, eval_files = split_episodes(cfg.dataset, task)
+            splits = dataset_splits(cfg.dataset, task)
         except GscError:
             continue  # reported by the per-task loop
-        inputs = {"train": _files_digest(train_files), "eval": _files_digest(eval_files)}
-        for c in list(cfg.constraints) + pareto_constraints(cfg):
-            stage = _train_stage(task, c, cfg, out, inputs)
-            if not (stage / "train.json").exists():
-                pending.append(("train", task, c, stage, train_files))
+        inputs = _inputs(splits)
         if cfg.baselines:
             path = _tune_path(task, cfg, out, inputs)
             if not path.exists():
-                pending.append(("tune", task, None, path, train_files))
+                pending.append(("tune", task, None, path, splits, 0))
+        for c, j in _train_cells(cfg):
+            stage = _train_stage(task, c, cfg, out, inputs, j)
+            if not (stage / "train.json").exists():
+                pending.append(("train", task, c, stage, splits, j))
     if len(pending) < 2:
         return
     log(f"running {len(pending)} training and tuning stages in {cfg.jobs} processes")
     with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=get_context("spawn")) as ex:
-        futs = {ex.submit(_job, kind, task, c, wcfg, path, files): (kind, task)
-                for kind, task, c, path, files in pending}
-        for f in as_completed(futs):
+        futs = {ex.submit(_job, kind, task, c, wcfg, path, splits, j): (kind, task)
+                for kind, task, c, path, splits, j in pending}
+        for done, f in enumerate(as_completed(futs), 1):
             try:
                 f.result()
+                log(f"stages: {done}/{len(pending)} done")
             except Exception as exc:  # noqa: BLE001 - the stage is redone in-process, where its error is reported
                 log(f"[{futs[f][1]}] {futs[f][0]} stage failed in its worker ({type(exc).__name__}); redoing it here")
 
 
-def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str, float]) -> TaskResult:
-    """Train (or reuse) the policies of one task, evaluate every variant, write the report's trace."""
-    train_files, eval_files = split_episodes(cfg.dataset, task)
-    inputs = {"train": _files_digest(train_files), "eval": _files_digest(eval_files)}
-    nets: Nets = {}
-    training: dict[str, TrainingRecord] = {}
+def protocol(cfg: SweepConfig) -> dict[str, Any]:
+    """The evaluation protocol of a sweep, as its results store records it."""
+    return {
+        "splits": "the dataset manifest's: train episodes train, validation episodes select PPDQN's snapshot and "
+                  "tune the baselines, test episodes are evaluated; no test episode enters a training, selection "
+                  "or tuning stage",
+        "training_seeds": list(range(cfg.train_seeds)),
+        "channel_seeds": {
+            "evaluation": f"0..{cfg.eval_seeds - 1} (+ k x {EPISODE_SEED_STRIDE} on the k-th test episode)",
+            "training": f"{TRAIN_SEED_BASE} + {TRAIN_SEED_STRIDE} j up for training seed j",
+            "selection": f"{SELECT_SEED_BASE}..{SELECT_SEED_BASE + cfg.ppdqn.select_seeds - 1} "
+                         f"(+ k x {EPISODE_SEED_STRIDE} on the k-th validation episode)",
+            "tuning": f"{TUNE_SEED_BASE}..{TUNE_SEED_BASE + cfg.tune_seeds - 1} "
+                      f"(+ k x {EPISODE_SEED_STRIDE} on the k-th validation episode)",
+        },
+        "intervals": {
+            "single policy": "95 % over channel seeds, clustered by episode (CR1, t with episodes - 1 dof)",
+            "learned policy": "95 % t-interval across training seeds of each seed's mean (one seed: clustered)",
+            "paired": "mean paired difference against the best non-learning baseline on the same runs; t across "
+                      "training seeds (one seed: clustered by episode)",
+        },
+        "best_baseline": "per constraint, the tuned baseline with the highest load reduction on its tuning "
+                         "(validation) runs",
+        "meets": f"a training seed's policy meets its constraint on >= {MEET_SHARE:.0%} of its test runs",
+        "settings": "chosen on the training and validation splits (docs/notebook.md)",
+    }
 
-    def trained(c: Constraint) -> tuple[Any, Path, dict[str, Any]]:
-        stage = _train_stage(task, c, cfg, out, inputs)
+
+def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str, float]) -> TaskResult:
+    """Train (or reuse) the policies of one task, evaluate every variant on the test split, write the trace."""
+    splits = dataset_splits(cfg.dataset, task)
+    inputs = _inputs(splits)
+    eval_files = splits.test
+    training: dict[str, TrainingRecord] = {}
+    seeded: dict[str, tuple[Any, Constraint]] = {}  # <variant>#s<j> -> (net, constraint)
+    stage_names: dict[str, str] = {}
+
+    def trained(c: Constraint, j: int) -> tuple[Any, Path, dict[str, Any]]:
+        stage = _train_stage(task, c, cfg, out, inputs, j)
         done = stage / "train.json"
         if done.exists():
-            log(f"[{task}] {c.name}: trained policy reused ({stage.name})")
+            log(f"[{task}] {c.name} seed {j}: trained policy reused ({stage.name})")
         else:
-            _do_train(task, c, cfg, stage, train_files, log)
+            _do_train(task, c, cfg, stage, splits, log, j)
         net, _ = load_checkpoint(stage / "policy.pt", task=task)
         info = json.loads(done.read_text())
-        walls[f"train {task} {c.name}"] = info["wall_s"]
+        walls[f"train {task} {c.name} seed {j}"] = info["wall_s"]
         return net, stage, info
 
     for c in cfg.constraints:
-        net, stage, info = trained(c)
-        nets[variant_name(c)] = (net, c)
-        curves = json.loads((stage / "curves.json").read_text())
-        training[variant_name(c)] = TrainingRecord(constraint=c.name, stage=stage.name, curves=curves, **info)
+        for j in range(cfg.train_seeds):
+            net, stage, info = trained(c, j)
+            key = f"{variant_name(c)}{SEED_TAG}{j}"
+            seeded[key] = (net, c)
+            stage_names[key] = stage.name
+            curves = json.loads((stage / "curves.json").read_text())
+            training[variant_name(c) if j == 0 else key] = TrainingRecord(
+                constraint=c.name, stage=stage.name, curves=curves, train_seed=j, variant=variant_name(c),
+                validation_episodes=[f.name for f in splits.validation], **info)
 
-    tuned = _tune_stage(task, cfg, out, log, walls, train_files, inputs) if cfg.baselines else {}
+    tuned = _tune_stage(task, cfg, out, log, walls, splits, inputs) if cfg.baselines else {}
+    baselines: Nets = {}
     unmet: dict[str, VariantSummary] = {}
     for family, per_c in tuned.items():
         if family == "wall_s":
@@ -351,13 +423,13 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
                 unmet[vname] = VariantSummary(
                     constraint=c, tuned=TunedParameter(family=family, **r),
                     not_met=f"no {FAMILIES[family].param} in [{FAMILIES[family].lo:g}, "
-                            f"{FAMILIES[family].hi:g}] met the constraint on the training runs")
+                            f"{FAMILIES[family].hi:g}] met the constraint on the tuning (validation) runs")
             else:
-                nets[vname] = (partial(make_baseline, family, r["value"]), c)
+                baselines[vname] = (partial(make_baseline, family, r["value"]), c)
 
-    ekey = _hash({"task": task, "nets": [training[v].stage for v in training],
-                  "baselines": {v: [x[0].args, x[1].name] for v, x in nets.items() if v not in training},
-                  "eval": inputs["eval"],
+    ekey = _hash({"task": task, "nets": stage_names,
+                  "baselines": {v: [x[0].args, x[1].name] for v, x in baselines.items()},
+                  "eval": inputs["test"],
                   "seeds": cfg.eval_seeds, "replay": _replay_key(cfg), "max_slots": cfg.max_slots,
                   "v": __version__})
     epath = out / "stages" / f"eval_{task}_{ekey}.json"
@@ -367,9 +439,12 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         eval_wall_s = stored["wall_s"]
         log(f"[{task}] evaluation reused ({epath.name})")
     else:
-        log(f"[{task}] evaluating on {', '.join(f.name for f in eval_files)} x {cfg.eval_seeds} channel seeds")
+        log(f"[{task}] evaluating on the test split ({', '.join(f.name for f in eval_files)}) x "
+            f"{cfg.eval_seeds} channel seeds")
         t0 = time.perf_counter()
-        variants = evaluate_policies(eval_files, nets, range(cfg.eval_seeds), cfg.replay, cfg.max_slots)
+        variants = evaluate_policies(eval_files, {**seeded, **baselines}, range(cfg.eval_seeds), cfg.replay,
+                                     cfg.max_slots, stages=stage_names)
+        variants = _with_paired(variants, tuned, cfg)
         eval_wall_s = time.perf_counter() - t0
         text = json.dumps({"variants": {v: x.to_json() for v, x in variants.items()}, "wall_s": eval_wall_s},
                           indent=2, default=float) + "\n"
@@ -384,27 +459,31 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
                 variants[vname] = replace(variants[vname], tuned=TunedParameter(
                     family=family, parameter=FAMILIES[family].param, **per_c[c.name]))
     variants.update(unmet)
+    # the studies and the trace use every learned cell's training seed 0
+    nets: Nets = {variant_name(c): seeded[f"{variant_name(c)}{SEED_TAG}0"] for c in cfg.constraints}
+    nets.update(baselines)
     tpath = out / "stages" / f"trace_{task}_{ekey}.npz"
     if not tpath.exists():
         _write_trace(tpath, eval_files[0], nets, cfg)
     pareto = test = study = None
     if cfg.pareto:
-        # FS&PPDQN under every constraint: the sweep's own and the Pareto study's extra ones
-        ppdqn = {v: x for v, x in nets.items() if v in training}
-        stages = [training[v].stage for v in training]
+        # FS&PPDQN under every constraint: the sweep's own and the Pareto study's extra ones (seed 0)
+        ppdqn = {v: nets[v] for v in (variant_name(c) for c in cfg.constraints)}
+        stages = [stage_names[f"{v}{SEED_TAG}0"] for v in ppdqn]
         for c in pareto_constraints(cfg):
-            net, stage, _ = trained(c)
+            net, stage, _ = trained(c, 0)
             ppdqn[variant_name(c)] = (net, c)
             stages.append(stage.name)
-        key = {"ekey": ekey, "study_seeds": cfg.study_seeds, "grid": {f: PARETO_GRID[f] for f in cfg.baselines},
-               "ppdqn": stages}
-        pareto = _cached(out, f"pareto_{task}", key, log, ParetoStudy,
+        pkey = {"ekey": ekey, "study_seeds": cfg.study_seeds, "grid": {f: PARETO_GRID[f] for f in cfg.baselines},
+                "ppdqn": stages}
+        pareto = _cached(out, f"pareto_{task}", pkey, log, ParetoStudy,
                          lambda: _pareto(eval_files, cfg, log, task, ppdqn))
     if cfg.test_dataset is not None:
-        test_files = [f for f in _all_episodes(cfg.test_dataset, task) if f.resolve() not in
-                      {g.resolve() for g in train_files}]
+        seen = {g.resolve() for g in splits.train + splits.validation}
+        test_files = [f for f in _all_episodes(cfg.test_dataset, task) if f.resolve() not in seen]
         if not test_files:
-            raise GscError(f"test dataset {cfg.test_dataset} has no episodes of {task} besides the training ones")
+            raise GscError(f"test dataset {cfg.test_dataset} has no episodes of {task} besides the training and "
+                           "validation ones")
         test = _cached(out, f"test_{task}", {"ekey": ekey, "files": _files_digest(test_files)}, log, TestStudy,
                        lambda: _test(test_files, nets, cfg, log, task))
     conds = study_conditions(cfg)
@@ -415,11 +494,53 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
     return TaskResult(
         variants=variants, training=training,
         trace=TraceRef(file=f"stages/{tpath.name}", episode=eval_files[0].name, seed=TRACE_SEED),
-        logs=[str(f) for f in train_files + eval_files],
-        train_episodes=[f.name for f in train_files], eval_episodes=[f.name for f in eval_files],
-        disjoint_episodes=set(train_files).isdisjoint(eval_files),
+        logs=[str(f) for f in splits.train + splits.validation + eval_files],
+        train_episodes=[f.name for f in splits.train], eval_episodes=[f.name for f in eval_files],
+        disjoint_episodes=set(splits.train + splits.validation).isdisjoint(eval_files),
         pareto=pareto, test=test, study=study,
+        validation_episodes=[f.name for f in splits.validation],
+        allowances=allowances(variants.get("wireless"), cfg.constraints),
     )
+
+
+def allowances(wireless: VariantSummary | None, constraints: Sequence[Constraint]) -> dict[str, dict[str, float]]:
+    """Per constraint, its allowed increases as multiples of the Wireless twin's mean error on the same runs."""
+    if wireless is None:
+        return {}
+    wq, wdq = wireless.mean.get("mean_angle_error"), wireless.mean.get("mean_velocity_error")
+    if not wq or not wdq:
+        return {}
+    out = {}
+    for c in constraints:
+        a, v = (c.angle_pct / 100, c.velocity_pct / 100) if c.relative else (c.delta_q / wq, c.delta_dq / wdq)
+        out[c.name] = {"angle_x_wireless": float(a), "velocity_x_wireless": float(v)}
+    return out
+
+
+def best_baselines(tuned: dict[str, Any], constraints: Sequence[Constraint]) -> dict[str, str]:
+    """Constraint name -> the baseline variant with the highest load reduction on its tuning (validation) runs
+    among the families tuned under it (chosen without the test runs)."""
+    out = {}
+    for c in constraints:
+        cands = [(r[c.name]["training_load_reduction_pct"], fam) for fam, r in tuned.items()
+                 if fam != "wall_s" and r[c.name]["value"] is not None]
+        if cands:
+            out[c.name] = baseline_name(max(cands)[1], c)
+    return out
+
+
+def _with_paired(variants: dict[str, VariantSummary], tuned: dict[str, Any],
+                 cfg: SweepConfig) -> dict[str, VariantSummary]:
+    best = best_baselines(tuned, cfg.constraints) if tuned else {}
+    out = dict(variants)
+    for v, s in variants.items():
+        ref = best.get(s.constraint.name) if s.constraint is not None else None
+        if ref is None or ref == v or ref not in variants:
+            continue
+        p = paired_difference(s, variants[ref], ref)
+        if p is not None:
+            out[v] = replace(s, paired=p)
+    return out
 
 
 PARETO_GRID: dict[str, list[float]] = {
@@ -473,8 +594,9 @@ def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str,
 
 
 def _all_episodes(dataset: Path, task: str) -> list[Path]:
-    train, held = split_episodes(dataset, task)
-    return list(dict.fromkeys(train + held))
+    """Every episode of ``task`` in a dataset (split or not), in seed order."""
+    eps = sorted((e for e in load_manifest(dataset)["episodes"] if e["task"] == task), key=lambda e: e["seed"])
+    return [dataset / e["file"] for e in eps]
 
 
 def _test(files: Sequence[Path], nets: Nets, cfg: SweepConfig, log: Log, task: str) -> TestStudy:
@@ -538,18 +660,19 @@ def baseline_name(family: str, c: Constraint) -> str:
 
 
 def _tune_path(task: str, cfg: SweepConfig, out: Path, inputs: dict[str, Any]) -> Path:
-    cons = [{"name": c.name, "d": [c.angle_pct, c.velocity_pct]} for c in cfg.constraints]
-    key = _hash({"task": task, "families": list(cfg.baselines), "constraints": cons, "inputs": inputs["train"],
+    cons = [{"name": c.name, "d": [c.angle_pct, c.velocity_pct, c.relative]} for c in cfg.constraints]
+    key = _hash({"task": task, "families": list(cfg.baselines), "constraints": cons,
+                 "validation": inputs["validation"],
                  "seeds": cfg.tune_seeds, "rounds": cfg.tune_rounds, "margin": cfg.tune_margin,
                  "replay": _replay_key(cfg),
                  "max_slots": cfg.max_slots, "v": __version__})
     return out / "stages" / f"tune_{task}_{key}.json"
 
 
-def _do_tune(task: str, cfg: SweepConfig, path: Path, train_files: Sequence[Path], log: Log) -> None:
-    """Tune every baseline family for every constraint on the training episodes and seeds; write ``path``."""
-    trajs = [load_trajectory(f) for f in train_files]
-    seeds = list(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + cfg.tune_seeds))
+def _do_tune(task: str, cfg: SweepConfig, path: Path, splits: Splits, log: Log) -> None:
+    """Tune every baseline family for every constraint on the validation episodes and seeds; write ``path``."""
+    trajs = [load_trajectory(f) for f in splits.validation]
+    seeds = list(range(TUNE_SEED_BASE, TUNE_SEED_BASE + cfg.tune_seeds))
     tuned: dict[str, Any] = {}
     t0 = time.perf_counter()
     for family in cfg.baselines:
@@ -562,7 +685,7 @@ def _do_tune(task: str, cfg: SweepConfig, path: Path, train_files: Sequence[Path
     atomic_write(path, lambda f: f.write(json.dumps(tuned, indent=2) + "\n"), binary=False)
 
 
-def _tune_stage(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str, float], train_files: Sequence[Path],
+def _tune_stage(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str, float], splits: Splits,
                 inputs: dict[str, Any]) -> dict[str, Any]:
     """The tuned parameters of every baseline family (reused when the stage is done): the tune stage's JSON,
     ``family -> constraint name -> {"value", "met_fraction", ...}`` and ``wall_s``."""
@@ -570,7 +693,7 @@ def _tune_stage(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[st
     if path.exists():
         log(f"[{task}] baseline tuning reused ({path.name})")
     else:
-        _do_tune(task, cfg, path, train_files, log)
+        _do_tune(task, cfg, path, splits, log)
     tuned = json.loads(path.read_text())
     walls[f"tune baselines {task}"] = tuned["wall_s"]
     return tuned

@@ -33,7 +33,7 @@ REPORT_COLUMNS = tuple(c for c in COLUMNS if c[0] not in ("packets_delivered",))
 LABELS = {"wired": "Wired", "wireless": "Wireless", "fs": "FS", "fs_ppdqn_sc": "FS&PPDQN(SC)",
           "fs_ppdqn_rc": "FS&PPDQN(RC)"}
 """Display names of the fixed variants (the paper's); others are named by :func:`label`."""
-SUFFIXES = {"sc": "SC", "rc": "RC"}
+SUFFIXES = {"sc": "SC", "rc": "RC", "strict_rel": "SC-rel", "relaxed_rel": "RC-rel"}
 BREACH = " ✗"
 """Appended to a cell whose mean breaks its variant's constraint."""
 
@@ -57,14 +57,17 @@ def label(v: str) -> str:
 
 
 def breaches(summary: VariantSummary) -> set[str]:
-    """Metrics of a variant's mean that break its constraint (angle/velocity increase above the allowed %)."""
+    """Metrics of a variant's mean that break its constraint (angle/velocity increase above the allowed one)."""
     c = summary.constraint
     out: set[str] = set()
     if c is None:
         return out
-    if (summary.mean.get("angle_error_increase_pct") or 0) > c.angle_pct:
+    if c.relative and not all(k in summary.mean for k in ("mean_angle_error", "mean_velocity_error")):
+        return out
+    a, v = c.allowed(summary.mean) if c.relative else (c.angle_pct, c.velocity_pct)
+    if (summary.mean.get("angle_error_increase_pct") or 0) > a:
         out.add("angle_error_increase_pct")
-    if (summary.mean.get("velocity_error_increase_pct") or 0) > c.velocity_pct:
+    if (summary.mean.get("velocity_error_increase_pct") or 0) > v:
         out.add("velocity_error_increase_pct")
     return out
 
@@ -197,6 +200,51 @@ def table_html(task: str, variants: Mapping[str, VariantSummary]) -> str:
                        "gsc-replay, held-out runs: mean ± 95 % interval")
 
 
+def allowance_text(t: TaskResult) -> str:
+    """One line: every constraint's allowed increases as multiples of the Wireless twin's mean error."""
+    if not t.allowances:
+        return ""
+    parts = [f"{name} {a['angle_x_wireless']:.3g}x angle, {a['velocity_x_wireless']:.3g}x velocity"
+             for name, a in t.allowances.items()]
+    return "Allowed increase as a multiple of Wireless's mean error on these runs: " + "; ".join(parts) + "."
+
+
+def _pm(mean: float | None, ci: float | None, fmt: str = "{:+.2f}") -> str:
+    if _missing(mean):
+        return "N/A"
+    return fmt.format(mean) + ("" if _missing(ci) or not ci else f" ± {fmt.format(ci).lstrip('+')}")
+
+
+SEED_HEADER = ("Method", "Interval", "Load red. per training seed (%)", "Met per seed (%)", "Seeds meeting",
+               "Δ load vs best baseline (pts)", "Δ angle incr.", "Δ vel. incr.")
+
+
+def seeds_table(variants: Mapping[str, VariantSummary]) -> Table:
+    """Per policy: what its interval is, the training seeds' load reductions and met shares, the share of seeds
+    meeting their constraint on >= 95 % of runs, and the paired difference against the best baseline."""
+    rows = []
+    for v, s in variants.items():
+        if s.constraint is None or s.not_met is not None:
+            continue
+        per = s.train_seeds or ()
+        load = ", ".join(f"{x.mean.get('load_reduction_pct', math.nan):.2f}" for x in per) or "—"
+        met = ", ".join(f"{100 * x.constraint_met_fraction:.0f}" for x in per) or (
+            "—" if s.constraint_met_fraction is None else f"{100 * s.constraint_met_fraction:.0f}")
+        meeting = "—" if s.seeds_meeting is None else f"{round(s.seeds_meeting * len(per))}/{len(per)}"
+        p = s.paired
+        if p is None:
+            diff = [Cell("reference" if any(x.paired is not None and x.paired.against == v
+                                            for x in variants.values()) else "—")] + [Cell("")] * 2
+        else:
+            diff = [Cell(f"{_pm(p.mean.get(m), p.ci95.get(m), f)} ({label(p.against)})" if k == 0 else
+                         _pm(p.mean.get(m), p.ci95.get(m), f), p.mean.get(m), m)
+                    for k, (m, f) in enumerate((("load_reduction_pct", "{:+.2f}"),
+                                                ("angle_error_increase_pct", "{:+.5f}"),
+                                                ("velocity_error_increase_pct", "{:+.5f}")))]
+        rows.append(Row(v, (Cell(s.interval or ""), Cell(load), Cell(met), Cell(meeting, s.seeds_meeting), *diff)))
+    return Table(SEED_HEADER, tuple(rows))
+
+
 def store_tables(store: ResultsStore | Mapping[str, Any]) -> tuple[str, list[list[Any]]]:
     """Markdown (one table per task) and CSV rows of the comparison table, from a results store."""
     if not isinstance(store, ResultsStore):
@@ -212,6 +260,12 @@ def store_tables(store: ResultsStore | Mapping[str, Any]) -> tuple[str, list[lis
         table = comparison_table(t.variants, "markdown")
         md.append(render_markdown(table))
         md.append("")
+        if t.allowances:
+            md.append(allowance_text(t) + "\n")
+        seeds = seeds_table(t.variants)
+        if any(s.train_seeds or s.paired for s in t.variants.values()):
+            md.append(render_markdown(seeds))
+            md.append("")
         csv_rows.extend(render_csv(table, [], [task])[1:])
     return "\n".join(md) + "\n", csv_rows
 

@@ -9,8 +9,10 @@ evaluate). Everything the run depends on is written beside its results.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,16 +32,55 @@ from gsc_replay.policies.ppdqn import (
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import ReplayConfig, replay
 from gsc_replay.results import (
+    EPISODE_SEED_STRIDE,
+    MEET_SHARE,
     METRICS,
     Constraint,
+    Paired,
     RunRecord,
+    SeedSummary,
     VariantSummary,
     constraint_met,
     constraint_to_json,
 )
-from gsc_replay.sim.metrics import mean_ci95
+from gsc_replay.sim.metrics import clustered_mean_ci95, mean_ci95
 
 TRAIN_SEED_BASE = 10_000
+"""Training channel seeds of training seed j run from TRAIN_SEED_BASE + j x TRAIN_SEED_STRIDE up."""
+TRAIN_SEED_STRIDE = 1_000
+TUNE_SEED_BASE = 600_000
+"""Channel seeds of the baselines' tuning runs (disjoint from evaluation, training and snapshot selection)."""
+SEED_TAG = "#s"
+"""A policy name ``<variant>#s<j>`` in :func:`evaluate_policies` is training seed j of ``<variant>``."""
+
+
+@dataclass(frozen=True)
+class Splits:
+    """The train, validation and test episodes of one task in a dataset."""
+
+    train: list[Path]
+    validation: list[Path]
+    test: list[Path]
+
+
+def dataset_splits(dataset: Path, task: str) -> Splits:
+    """The named splits of ``task`` in a dataset whose manifest gives every episode's ``split``.
+
+    Raises:
+        GscError: no episodes of the task, a manifest without splits (with how to make one), or an empty split.
+    """
+    eps = sorted((e for e in load_manifest(dataset)["episodes"] if e["task"] == task), key=lambda e: e["seed"])
+    if not eps:
+        raise GscError(f"dataset {dataset} has no episodes of task {task!r}")
+    if not all("split" in e for e in eps):
+        raise GscError(f"dataset {dataset} names no train/validation/test split for task {task!r}; build one with "
+                       "'gsc-replay dataset build --split train=0-7 --split validation=8-11 --split test=12-15'")
+    parts = {k: [dataset / e["file"] for e in eps if e["split"] == k] for k in ("train", "validation", "test")}
+    empty = [k for k, v in parts.items() if not v]
+    if empty:
+        raise GscError(f"dataset {dataset}: task {task!r} has no episode in the {' and '.join(empty)} split; "
+                       "a sweep needs train, validation and test episodes")
+    return Splits(**parts)
 
 
 def split_episodes(dataset: Path, task: str, train_fraction: float = 0.6) -> tuple[list[Path], list[Path]]:
@@ -64,6 +105,12 @@ def split_episodes(dataset: Path, task: str, train_fraction: float = 0.6) -> tup
     return files[:k], files[k:]
 
 
+def validation_episodes(dataset: Path, task: str) -> list[Path]:
+    """The episodes of ``task`` in the dataset's validation split (none for a manifest without splits)."""
+    return [dataset / e["file"] for e in load_manifest(dataset)["episodes"]
+            if e["task"] == task and e.get("split") == "validation"]
+
+
 def make_policy(x: Any) -> Any:
     """A fresh temporal policy from a trained network (greedy DQN) or a policy factory."""
     # torch is imported where a network is handled, not at module level: it is optional and heavy
@@ -74,41 +121,137 @@ def make_policy(x: Any) -> Any:
 
 def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, Constraint | None]],
                       seeds: Iterable[int], replay_cfg: ReplayConfig,
-                      max_slots: int | None = None) -> dict[str, VariantSummary]:
+                      max_slots: int | None = None, stages: Mapping[str, str] | None = None,
+                      episode_offsets: bool = True) -> dict[str, VariantSummary]:
     """Replay held-out episodes with Wired, Wireless, FS and each policy (``name -> (net or factory, constraint)``).
 
     A value's first element is a trained network (run greedily) or a callable returning a fresh
-    :class:`~gsc_replay.env.TemporalPolicy`.
+    :class:`~gsc_replay.env.TemporalPolicy`. Names ``<variant>#s<j>`` are training seed j of one variant: their
+    runs are summarised together (see :func:`summarise`); ``stages`` names each one's training stage.
+
+    The k-th episode runs channel seed s as s + k x :data:`~gsc_replay.results.EPISODE_SEED_STRIDE`
+    (``episode_offsets``), so that every (episode, seed) pair has its own channel realisation.
 
     Returns:
-        variant -> summary over all (episode, seed) runs: each metric's mean and 95 % interval, ``per_seed``
-        records (with their episode), and for a policy ``constraint_met_fraction`` and ``constraint_met_on_mean``.
+        variant -> summary over all (episode, seed) runs: each metric's mean and 95 % interval (clustered by
+        episode; across training seeds for a variant of several), ``per_seed`` records (with their episode and
+        training seed), and for a policy ``constraint_met_fraction`` and ``constraint_met_on_mean``.
     """
     variants = ("wired", "wireless", "fs", *nets)
     runs: dict[str, list[RunRecord]] = {v: [] for v in variants}
-    for f in eval_files:
+    seeds = list(seeds)
+    for k, f in enumerate(eval_files):
         traj = load_trajectory(f).head(max_slots)
         # a log without FS's inputs: no FS row, and the policies gate the joint-angle message alone
         these = tuple(v for v in variants if v != "fs" or not traj.missing_for_fs())
-        r = replay(traj, these, list(seeds), replay_cfg, policies={v: make_policy(x) for v, (x, _) in nets.items()})
+        off = k * EPISODE_SEED_STRIDE if episode_offsets else 0
+        r = replay(traj, these, [s + off for s in seeds], replay_cfg,
+                   policies={v: make_policy(x) for v, (x, _) in nets.items()})
         for v in these:
-            runs[v].extend(RunRecord(seed=rec["seed"], metrics={k: x for k, x in rec.items() if k != "seed"},
-                                     episode=f.name) for rec in r["variants"][v]["per_seed"])
+            base, _, j = v.partition(SEED_TAG)
+            runs[v].extend(RunRecord(seed=rec["seed"], metrics={m: x for m, x in rec.items() if m != "seed"},
+                                     episode=f.name, train_seed=int(j) if j else None)
+                           for rec in r["variants"][v]["per_seed"])
+    groups: dict[str, list[str]] = {}
+    for v in variants:
+        groups.setdefault(v.partition(SEED_TAG)[0], []).append(v)
     out = {}
-    for v, recs in runs.items():
+    for base, members in groups.items():
+        recs = [x for v in members for x in runs[v]]
         if not recs:
             continue
-        mean, ci95 = {}, {}
-        for m in METRICS:
-            st = mean_ci95([x[m] for x in recs if m in x])
-            mean[m], ci95[m] = st["mean"], st["ci95"]
-        c = nets[v][1] if v in nets else None
-        out[v] = VariantSummary(
-            mean=mean, ci95=ci95, constraint=c,
-            constraint_met_fraction=None if c is None else float(np.mean([constraint_met(x, c) for x in recs])),
-            constraint_met_on_mean=None if c is None else bool(constraint_met(mean, c)),
-            runs=len(recs), per_seed=tuple(recs))
+        c = nets[members[0]][1] if members[0] in nets else None
+        seeded = SEED_TAG in members[0]
+        out[base] = summarise(recs, c, seeded, stages or {}, base)
     return out
+
+
+def _interval_text(recs: Sequence[RunRecord]) -> str:
+    g = len({x.episode for x in recs})
+    return (f"over channel seeds, clustered by episode ({g} episodes, t with {g - 1} dof)" if g > 1
+            else "over channel seeds of one episode (t)")
+
+
+def summarise(recs: Sequence[RunRecord], c: Constraint | None, seeded: bool = False,
+              stages: Mapping[str, str] | None = None, base: str = "") -> VariantSummary:
+    """One variant's summary of its runs.
+
+    Means are over all runs. Without training seeds (``seeded`` False) the interval is over the channel seeds,
+    clustered by episode (:func:`~gsc_replay.sim.metrics.clustered_mean_ci95`). With training seeds (records
+    with ``train_seed``), each seed gets its own summary, the variant's mean is the mean of the seeds' means, and
+    its interval is the t-interval across the seeds' means (with one seed: that seed's clustered interval).
+    """
+    def stat(rs: Sequence[RunRecord], m: str) -> dict[str, float]:
+        have = [x for x in rs if m in x]
+        return clustered_mean_ci95([x[m] for x in have], [x.episode for x in have])
+
+    mean, ci95 = {}, {}
+    per_train: list[SeedSummary] = []
+    interval = _interval_text(recs)
+    if seeded:
+        by_seed: dict[int, list[RunRecord]] = {}
+        for x in recs:
+            by_seed.setdefault(int(x.train_seed or 0), []).append(x)
+        for j, rs in sorted(by_seed.items()):
+            sm = {m: stat(rs, m) for m in METRICS if any(m in x for x in rs)}
+            frac = float(np.mean([constraint_met(x, c) for x in rs])) if c is not None else math.nan
+            per_train.append(SeedSummary(train_seed=j, stage=(stages or {}).get(f"{base}{SEED_TAG}{j}", ""),
+                                         mean={m: v["mean"] for m, v in sm.items()},
+                                         ci95={m: v["ci95"] for m, v in sm.items()},
+                                         constraint_met_fraction=frac, meets=bool(frac >= MEET_SHARE)))
+        for m in METRICS:
+            vals = [s.mean[m] for s in per_train if m in s.mean]
+            if not vals:
+                continue
+            if len(vals) > 1:
+                st = mean_ci95(vals)
+                mean[m], ci95[m] = st["mean"], st["ci95"]
+            else:
+                mean[m], ci95[m] = vals[0], per_train[0].ci95[m]
+        if len(per_train) > 1:
+            interval = f"across {len(per_train)} training seeds (t with {len(per_train) - 1} dof)"
+    else:
+        for m in METRICS:
+            if any(m in x for x in recs):
+                st = stat(recs, m)
+                mean[m], ci95[m] = st["mean"], st["ci95"]
+    return VariantSummary(
+        mean=mean, ci95=ci95, constraint=c,
+        constraint_met_fraction=None if c is None else float(np.mean([constraint_met(x, c) for x in recs])),
+        constraint_met_on_mean=None if c is None else bool(constraint_met(mean, c)),
+        runs=len(recs), per_seed=tuple(recs), interval=interval,
+        train_seeds=tuple(per_train) if seeded else None,
+        seeds_meeting=float(np.mean([s.meets for s in per_train])) if seeded and c is not None else None)
+
+
+PAIRED_METRICS = ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct")
+
+
+def paired_difference(policy: VariantSummary, ref: VariantSummary, ref_name: str) -> Paired | None:
+    """``policy - ref`` on the runs both made (same episode and channel seed), per :data:`PAIRED_METRICS`.
+
+    The interval is the t-interval across training seeds of each seed's mean difference when the policy has
+    several seeds, otherwise over the runs clustered by episode. None when the two share no run.
+    """
+    refs = {(x.episode, x.seed): x for x in ref.per_seed or ()}
+    pairs = [(x, refs[(x.episode, x.seed)]) for x in policy.per_seed or () if (x.episode, x.seed) in refs]
+    if not pairs:
+        return None
+    seeds = sorted({x.train_seed for x, _ in pairs if x.train_seed is not None})
+    mean, ci95 = {}, {}
+    for m in PAIRED_METRICS:
+        d = [(x, x[m] - y[m]) for x, y in pairs if m in x and m in y]
+        if not d:
+            continue
+        if len(seeds) > 1:
+            per = [float(np.mean([v for x, v in d if x.train_seed == j])) for j in seeds]
+            st = mean_ci95(per)
+        else:
+            st = clustered_mean_ci95([v for _, v in d], [x.episode for x, _ in d])
+        mean[m], ci95[m] = st["mean"], st["ci95"]
+    how = (f"across {len(seeds)} training seeds of the mean paired difference (t)" if len(seeds) > 1
+           else _interval_text([x for x, _ in pairs]))
+    return Paired(against=ref_name, runs=len(pairs), mean=mean, ci95=ci95, interval=how)
 
 
 def final_lambdas(res: TrainResult) -> list[float]:
@@ -118,8 +261,11 @@ def final_lambdas(res: TrainResult) -> list[float]:
 
 def train_and_save(trajs: Sequence[Any], constraint: Constraint, cfg: PPDQNConfig, replay_cfg: ReplayConfig,
                    out: Path, sidecar: Callable[[TrainResult], dict[str, Any]],
-                   progress: Callable[[dict], None] | None = None) -> tuple[TrainResult, float]:
-    """Train one PPDQN policy under the training channel seeds (from :data:`TRAIN_SEED_BASE` up) and write
+                   progress: Callable[[dict], None] | None = None, train_seed: int = 0,
+                   select_trajs: Sequence[Any] | None = None) -> tuple[TrainResult, float]:
+    """Train one PPDQN policy (network seed ``cfg.seed``) under the training channel seeds of ``train_seed``
+    (from :data:`TRAIN_SEED_BASE` + ``train_seed`` x :data:`TRAIN_SEED_STRIDE` up), selecting its snapshot on
+    ``select_trajs`` (None: the training episodes), and write
     ``out/policy.pt`` with its sidecar (``sidecar(result)``, see :func:`~gsc_replay.policies.ppdqn.save_checkpoint`)
     and ``out/curves.json``.
 
@@ -129,7 +275,9 @@ def train_and_save(trajs: Sequence[Any], constraint: Constraint, cfg: PPDQNConfi
         The training result and its wall time (s).
     """
     t0 = time.perf_counter()
-    res = train(trajs, constraint, cfg, replay_cfg, channel_seeds=range(TRAIN_SEED_BASE, 10**9), progress=progress)
+    first = TRAIN_SEED_BASE + train_seed * TRAIN_SEED_STRIDE
+    res = train(trajs, constraint, cfg, replay_cfg, channel_seeds=range(first, 10**9), progress=progress,
+                select_trajs=select_trajs)
     wall_s = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     save_checkpoint(out / "policy.pt", res.net, sidecar(res))
@@ -151,6 +299,8 @@ def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: 
     torch.set_num_threads(1)
     train_files, eval_files = split_episodes(dataset, task)
     trajs = [load_trajectory(f) for f in train_files]
+    val_files = validation_episodes(dataset, task)
+    select = [load_trajectory(f) for f in val_files] or None
 
     def meta(res: TrainResult) -> dict[str, Any]:
         return {
@@ -159,13 +309,14 @@ def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: 
             "config": cfg.as_dict(),
             "replay_config": replay_cfg.as_dict(),
             "train_episodes": [f.name for f in train_files],
+            "selection_episodes": [f.name for f in val_files or train_files],
             "train_channel_seeds": f"{TRAIN_SEED_BASE}..{TRAIN_SEED_BASE + cfg.episodes * cfg.parallel - 1}",
             "final_lambdas": final_lambdas(res),
             "selection": res.selection,
             **provenance(),
         }
 
-    res, train_s = train_and_save(trajs, constraint, cfg, replay_cfg, out, meta, progress)
+    res, train_s = train_and_save(trajs, constraint, cfg, replay_cfg, out, meta, progress, select_trajs=select)
     t1 = time.perf_counter()
     evaluation = evaluate_policies(eval_files, {"fs_ppdqn": (res.net, constraint)}, range(eval_seeds), replay_cfg)
     result = {**meta(res), "eval_episodes": [f.name for f in eval_files], "eval_channel_seeds": list(range(eval_seeds)),

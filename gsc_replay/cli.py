@@ -421,6 +421,44 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
 
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--seeds", type=click.IntRange(min=1, max=100_000), default=None,
+              help="Channel seeds per log [default: the sweep's evaluation seeds].")
+@click.option("--task", type=click.Choice(TASKS), default=None,
+              help="Whose policies replay the logs [default: each log's own task, or the run's only task].")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output directory, a results store [default: runs/evaluate-RUN-NAME].")
+@click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the HTML report goes [default: reports/OUT-NAME].")
+@click.option("--max-slots", type=click.IntRange(min=10), default=None,
+              help="Use only the first N slots of every log (smoke tests) [default: whole logs].")
+@handle_errors
+def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str | None, out: Path | None,
+             report_dir: Path | None, max_slots: int | None) -> None:
+    """Every policy a sweep trained or tuned in RUN_DIR, with Wired, Wireless and FS, on LOGS (log files or
+    dataset directories; robot bags of joint states alone too): the same tables, JSON and report."""
+    from gsc_replay.results import ResultsStore
+    from gsc_replay.study.evaluate import run_evaluate
+    from gsc_replay.study.report import write_report
+    from gsc_replay.study.tables import store_tables
+
+    if not (run_dir / "results.json").is_file():
+        raise GscError(f"{run_dir} is not a sweep's run directory (no results.json); give a sweep's --out")
+    store = ResultsStore.load(run_dir / "results.json")
+    replay_cfg = O.replay_config_of_store(store.config, str(run_dir / "results.json"))
+    n = seeds or len(store.config.get("eval_seeds", [])) or 20
+    out = out if out is not None else Path("runs") / f"evaluate-{run_dir.resolve().name}"
+    if out.resolve() == run_dir.resolve():
+        raise GscError(f"--out {out} is the run directory itself; its results.json would be replaced: give another")
+    res = run_evaluate(run_dir, logs, out, replay_cfg, n, task, log=lambda m: click.echo(m, err=True),
+                       max_slots=max_slots)
+    click.echo(store_tables(res)[0])
+    click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'}")
+    click.echo(f"report: {write_report(out, report_dir)}")
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--out", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Report directory [default: reports/RUN-NAME].")
 @handle_errors

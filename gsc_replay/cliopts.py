@@ -338,6 +338,21 @@ def _hooks() -> dict[str, Any]:
                         SweepConfig: {"train_channel_seeds_from": lambda s: TRAIN_SEED_BASE}}}
 
 
+def replay_config_of_store(config: dict[str, Any], where: str) -> ReplayConfig:
+    """The replay settings a results store's ``config`` records (a sweep's), as a :class:`ReplayConfig`.
+
+    Raises:
+        GscError: the stored settings are missing or not a replay configuration (one line naming ``where``).
+    """
+    data = config.get("replay")
+    if not isinstance(data, dict):
+        raise GscError(f"{where} records no replay settings (config/replay); is it a sweep's results store?")
+    try:
+        return from_dict(ReplayConfig, data, **_hooks())
+    except GscError as exc:
+        raise GscError(f"{where}: config/replay: {exc}") from None
+
+
 def read_config(path: Path) -> dict[str, Any]:
     """A ``--config`` file's table; a sweep's ``results.json`` gives its ``config`` entry."""
     data = load_config_file(path)

@@ -706,7 +706,7 @@ TRACE_SEED = 0
 def _write_trace(path: Path, eval_file: Path, nets: Nets, cfg: SweepConfig) -> None:
     """Per-slot bytes, errors and phases of every variant on one held-out episode and seed, as ``.npz``."""
     traj = load_trajectory(eval_file).head(cfg.max_slots)
-    variants = ("wired", "wireless", "fs", *nets)
+    variants = tuple(v for v in ("wired", "wireless", "fs", *nets) if v != "fs" or not traj.missing_for_fs())
     r = replay(traj, variants, [TRACE_SEED], cfg.replay, trace=True,
                policies={v: make_policy(x) for v, (x, _) in nets.items()})
     tr = r["trace"]

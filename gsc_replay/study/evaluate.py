@@ -1,0 +1,219 @@
+"""``gsc-replay evaluate RUN_DIR LOG_OR_DATASET...``: every policy a sweep trained or tuned, on any logs.
+
+This is the paper's own experiment: policies trained in simulation, applied to a robot's recordings. The
+policies are read from the sweep's run directory (its ``results.json`` names each learned policy's training
+stages, one per training seed, and each baseline's tuned parameter); Wired, Wireless and FS are replayed beside
+them as references, under the sweep's replay settings (channel, FS, twin) and evaluation channel seeds
+0..N-1 (+ k x :data:`~gsc_replay.results.EPISODE_SEED_STRIDE` on the k-th log).
+
+The output directory is a results store like a sweep's (``results.json``, ``results.md``, ``results.csv``,
+one per-slot trace), so ``gsc-replay report`` renders it with the same tables and figures. A log without
+FS's inputs (a robot bag of joint states alone: no gripper or force topics) has no FS row; every policy then
+gates the joint-state message alone, and the tables say so.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from gsc_replay.errors import GscError
+from gsc_replay.fsutil import atomic_write
+from gsc_replay.logs.dataset import load_manifest
+from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.policies.baselines import make_policy as make_baseline
+from gsc_replay.policies.ppdqn import load_checkpoint
+from gsc_replay.provenance import provenance
+from gsc_replay.replay import ReplayConfig
+from gsc_replay.results import ResultsStore, TaskResult, TraceRef, VariantSummary
+from gsc_replay.study.sweep import (
+    TRACE_SEED,
+    Nets,
+    SweepConfig,
+    _with_paired,
+    _write_trace,
+    allowances,
+)
+from gsc_replay.study.tables import store_tables
+from gsc_replay.study.training import SEED_TAG, evaluate_policies
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One log to evaluate and the task whose policies replay it."""
+
+    path: Path
+    task: str
+    split: str | None = None
+    """Its split in the dataset it came from (None: a log given by itself)."""
+
+
+def collect_episodes(inputs: Sequence[Path], store: ResultsStore, task: str | None) -> list[Episode]:
+    """The logs of ``inputs`` (log files, ROS 2 bag directories, or dataset directories with a manifest), each
+    with its task.
+
+    A log's task is ``task`` if given, else its own metadata's, else the run's only task.
+
+    Raises:
+        GscError: a missing input, a log whose task is unknown (say to give ``--task``), or a task the run
+        has no policies for.
+    """
+    trained = [k for k, t in store.tasks.items() if isinstance(t, TaskResult)]
+    out: list[Episode] = []
+    for p in map(Path, inputs):
+        if p.is_dir() and (p / "manifest.json").exists():
+            for e in load_manifest(p)["episodes"]:
+                if task is None or e["task"] == task:
+                    out.append(Episode(p / e["file"], e["task"], e.get("split")))
+            continue
+        if not (p.is_file() or (p / "metadata.yaml").is_file()):
+            raise GscError(f"{p} is neither a log (MCAP, ROS 1 bag, ROS 2 bag directory) nor a dataset directory "
+                           "with a manifest.json")
+        t = task or load_trajectory(p).task or (trained[0] if len(trained) == 1 else None)
+        if t is None:
+            raise GscError(f"{p.name} does not say which task it records and the run has policies for "
+                           f"{', '.join(trained)}; give --task")
+        out.append(Episode(p, t))
+    if not out:
+        raise GscError("no episodes to evaluate" + (f" of task {task!r}" if task else ""))
+    for ep in out:
+        if ep.task not in trained:
+            raise GscError(f"{ep.path.name}: the run has no policies for task {ep.task!r} "
+                           f"(it has {', '.join(trained) or 'none'})")
+    return out
+
+
+def policies_of(run_dir: Path, t: TaskResult, task: str) -> tuple[Nets, dict[str, str], dict[str, Any]]:
+    """The trained networks (``<variant>#s<j>``, every training seed) and tuned baselines of one task of a run,
+    their stage names, and the tuning record per family in the sweep's tune-stage form (for the paired
+    comparison's choice of the best baseline).
+
+    Raises:
+        GscError: the run has no trained or tuned policy for the task, or a checkpoint is missing or damaged.
+    """
+    nets: Nets = {}
+    stages: dict[str, str] = {}
+    for key, rec in t.training.items():
+        v = rec.variant or key
+        s = t.variants.get(v)
+        if s is None or s.constraint is None:
+            continue
+        net, _ = load_checkpoint(run_dir / "stages" / rec.stage / "policy.pt", task=task)
+        name = f"{v}{SEED_TAG}{rec.train_seed}"
+        nets[name] = (net, s.constraint)
+        stages[name] = rec.stage
+    tuned: dict[str, Any] = {}
+    for v, s in t.variants.items():
+        if s.tuned is None or s.constraint is None:
+            continue
+        fam = s.tuned.family
+        tuned.setdefault(fam, {})[s.constraint.name] = {
+            "value": s.tuned.value, "training_load_reduction_pct": s.tuned.training_load_reduction_pct}
+        if s.tuned.value is not None:
+            nets[v] = (partial(make_baseline, fam, s.tuned.value), s.constraint)
+    if not nets:
+        raise GscError(f"run directory {run_dir} has no trained or tuned policy for task {task!r}; run a sweep "
+                       "into it first")
+    return nets, stages, tuned
+
+
+def run_evaluate(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: ReplayConfig, seeds: int,
+                 task: str | None = None, log: Log = print, max_slots: int | None = None) -> ResultsStore:
+    """Evaluate every policy of ``run_dir`` on ``inputs``; write a results store (and its tables) into ``out``."""
+    # torch is optional and heavy: imported by the commands that run networks
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(1)
+    run_dir = Path(run_dir)
+    store = ResultsStore.load(run_dir / "results.json")
+    episodes = collect_episodes(inputs, store, task)
+    started = provenance(when=True)
+    t0 = time.perf_counter()
+    tasks: dict[str, TaskResult] = {}
+    walls: dict[str, float] = {}
+    notes: dict[str, str] = {}
+    # every policy is loaded (and every bad checkpoint found) before anything is written
+    loaded = {}
+    for tname in dict.fromkeys(e.task for e in episodes):
+        src = store.tasks[tname]
+        assert isinstance(src, TaskResult)
+        loaded[tname] = (src, policies_of(run_dir, src, tname))
+    (out / "stages").mkdir(parents=True, exist_ok=True)
+    for tname, (src, (nets, stages, tuned)) in loaded.items():
+        files = [e.path for e in episodes if e.task == tname]
+        constraints = list(dict.fromkeys(c for _, c in nets.values()))
+        trajs_missing = {f.name: load_trajectory(f).missing_for_fs() for f in files}
+        joints_only = [n for n, m in trajs_missing.items() if m]
+        if joints_only:
+            notes[tname] = (f"{len(joints_only)} of {len(files)} logs carry joint states alone (no "
+                            f"{', '.join(sorted({x for m in trajs_missing.values() for x in m}))}): no FS row "
+                            "for them, and every policy gates the joint-state message alone")
+            log(f"[{tname}] {notes[tname]}")
+        log(f"[{tname}] evaluating {len(nets)} policies on {len(files)} logs x {seeds} channel seeds")
+        t1 = time.perf_counter()
+        variants = evaluate_policies(files, nets, range(seeds), replay_cfg, max_slots, stages=stages)
+        cfg = SweepConfig(tasks=(tname,), constraints=tuple(constraints), dataset=run_dir, replay=replay_cfg,
+                          max_slots=max_slots)
+        variants = _with_paired(variants, tuned, cfg)
+        for v, s in src.variants.items():
+            if v in variants and s.tuned is not None:
+                variants[v] = replace(variants[v], tuned=s.tuned)
+            elif s.not_met is not None:
+                variants[v] = s
+        walls[f"evaluate {tname}"] = time.perf_counter() - t1
+        trace_nets: Nets = {v.partition(SEED_TAG)[0]: x for v, x in nets.items()
+                            if SEED_TAG not in v or v.endswith(f"{SEED_TAG}0")}
+        tpath = out / "stages" / f"trace_{tname}.npz"
+        _write_trace(tpath, files[0], trace_nets, cfg)
+        tasks[tname] = TaskResult(
+            variants=_order(variants), training=src.training,
+            trace=TraceRef(file=f"stages/{tpath.name}", episode=files[0].name, seed=TRACE_SEED),
+            logs=[str(f) for f in files], train_episodes=src.train_episodes,
+            eval_episodes=[f.name for f in files],
+            disjoint_episodes=set(src.train_episodes + (src.validation_episodes or [])).isdisjoint(
+                f.name for f in files),
+            validation_episodes=src.validation_episodes, allowances=allowances(variants.get("wireless"),
+                                                                               constraints))
+    config = {"evaluated_run": str(run_dir), "source_revision": store.provenance.get("git_revision"),
+              "inputs": [str(p) for p in inputs], "eval_seeds": list(range(seeds)), "max_slots": max_slots,
+              "episodes": [{"file": str(e.path), "task": e.task, "split": e.split} for e in episodes],
+              "replay": replay_cfg.as_dict(), "constraints": store.config.get("constraints", []),
+              "baselines": store.config.get("baselines", []), "notes": notes}
+    protocol = {**(store.protocol or {}), "evaluation": "gsc-replay evaluate: the run's policies, unchanged, on "
+                f"{len(episodes)} logs x {seeds} channel seeds"}
+    res = ResultsStore(config=config, provenance=started, protocol=protocol,
+                       wall_s={**walls, "total (this invocation)": time.perf_counter() - t0},
+                       tasks=dict(tasks))
+    write_store(res, out)
+    return res
+
+
+def _order(variants: dict[str, VariantSummary]) -> dict[str, VariantSummary]:
+    """Wired, Wireless, FS first, then the policies as evaluated."""
+    head = [v for v in ("wired", "wireless", "fs") if v in variants]
+    return {v: variants[v] for v in head + [v for v in variants if v not in head]}
+
+
+def write_store(res: ResultsStore, out: Path) -> None:
+    """``results.json``, ``results.md`` and ``results.csv`` of a store into ``out`` (each atomically)."""
+    text = res.dumps()
+    atomic_write(out / "results.json", lambda f: f.write(text), binary=False)
+    md, rows = store_tables(res)
+    notes = res.config.get("notes") or {}
+    if notes:
+        md += "\n" + "\n".join(f"- {k}: {v}" for k, v in notes.items()) + "\n"
+    atomic_write(out / "results.md", lambda f: f.write(md), binary=False)
+    buf = io.StringIO()
+    csv.writer(buf).writerows(rows)
+    atomic_write(out / "results.csv", lambda f: f.write(buf.getvalue()), binary=False)
+
+
+__all__ = ["Episode", "collect_episodes", "policies_of", "run_evaluate", "write_store"]

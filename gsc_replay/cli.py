@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import shlex
 import signal
 import sys
 import threading
@@ -408,7 +409,7 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
     _complete_if_needed(cfg.dataset)
     if cfg.test_dataset is not None:
         _complete_if_needed(cfg.test_dataset)
-    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True))
+    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True), command=_command_line(ctx))
     click.echo(tables(results)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
                f"({results['wall_s']['total (this invocation)']:.0f} s)")
@@ -451,23 +452,50 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
     if out.resolve() == run_dir.resolve():
         raise GscError(f"--out {out} is the run directory itself; its results.json would be replaced: give another")
     res = run_evaluate(run_dir, logs, out, replay_cfg, n, task, log=lambda m: click.echo(m, err=True),
-                       max_slots=max_slots)
+                       max_slots=max_slots, command=_command_line(click.get_current_context()))
     click.echo(store_tables(res)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'}")
     click.echo(f"report: {write_report(out, report_dir)}")
+
+
+def _command_line(ctx: click.Context) -> str:
+    """The command line that runs this command: the process's own arguments when it is ``gsc-replay``, else the
+    command and the parameters given on its command line, rebuilt (a call from Python, e.g. a test)."""
+    me = Path(sys.argv[0])
+    if me.name == "gsc-replay" or (me.name == "__main__.py" and me.parent.name == "gsc_replay"):
+        return shlex.join(["gsc-replay", *sys.argv[1:]])
+    words = ["gsc-replay", ctx.info_name or "?"]
+    for p in ctx.command.params:
+        if p.name is None or ctx.get_parameter_source(p.name) != click.core.ParameterSource.COMMANDLINE:
+            continue
+        v = ctx.params.get(p.name)
+        vals = list(v) if isinstance(v, tuple) else [v]
+        if isinstance(p, click.Argument):
+            words += [str(x) for x in vals]
+        elif isinstance(p, click.Option) and p.is_flag:
+            words.append(p.opts[0])
+        else:
+            words += [p.opts[0], ",".join(str(getattr(x, "name", x)) for x in vals)]
+    return shlex.join(words)
 
 
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--out", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Report directory [default: reports/RUN-NAME].")
+@click.option("--markdown", is_flag=True,
+              help="Print the store's tables as Markdown, headed by the command, revision and machine that made "
+                   "them (for a README), instead of writing the HTML report.")
 @handle_errors
-def report(run_dir: Path, report_dir: Path | None) -> None:
+def report(run_dir: Path, report_dir: Path | None, markdown: bool) -> None:
     """Render RUN_DIR's results store as a self-contained HTML report (never recomputes)."""
-    from gsc_replay.study.report import write_report
+    from gsc_replay.study.report import load_results, markdown_from_store, write_report
 
     if not run_dir.is_dir():
         raise GscError(f"run directory {run_dir} does not exist; give the --out directory of a sweep")
+    if markdown:
+        click.echo(markdown_from_store(load_results(run_dir), run_dir), nl=False)
+        return
     click.echo(f"report: {write_report(run_dir, report_dir)}")
 
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
+import platform
 import subprocess
 import time
 from importlib import metadata
@@ -42,13 +45,35 @@ def git_revision() -> str | None:
     return rev + ("+dirty" if dirty else "")
 
 
-def provenance(when: bool = False) -> dict[str, Any]:
+def machine() -> dict[str, Any]:
+    """The machine a run ran on: CPU model, logical cores, memory (GiB), OS and Python."""
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = None
+    with contextlib.suppress(ValueError, OSError, AttributeError):
+        mem = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"cpu": cpu or None, "cores": cores, "memory_gib": mem, "os": platform.platform(terse=True),
+            "python": platform.python_version()}
+
+
+def provenance(when: bool = False, command: str | None = None) -> dict[str, Any]:
     """What every writer records beside its results: ``gsc_replay`` version, ``git_revision``, ``packages``.
 
     Args:
-        when: also record ``when``, the UTC time of the call (ISO 8601, seconds).
+        when: also record ``when``, the UTC time of the call (ISO 8601, seconds), and the ``machine``.
+        command: the command line that made the results, recorded as ``command``.
     """
     out: dict[str, Any] = {"gsc_replay": __version__, "git_revision": git_revision(), "packages": package_versions()}
     if when:
         out["when"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        out["machine"] = machine()
+    if command is not None:
+        out["command"] = command
     return out

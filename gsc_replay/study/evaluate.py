@@ -126,7 +126,8 @@ def policies_of(run_dir: Path, t: TaskResult, task: str) -> tuple[Nets, dict[str
 
 
 def run_evaluate(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: ReplayConfig, seeds: int,
-                 task: str | None = None, log: Log = print, max_slots: int | None = None) -> ResultsStore:
+                 task: str | None = None, log: Log = print, max_slots: int | None = None,
+                 command: str | None = None) -> ResultsStore:
     """Evaluate every policy of ``run_dir`` on ``inputs``; write a results store (and its tables) into ``out``."""
     # torch is optional and heavy: imported by the commands that run networks
     import torch  # noqa: PLC0415
@@ -135,7 +136,7 @@ def run_evaluate(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: R
     run_dir = Path(run_dir)
     store = ResultsStore.load(run_dir / "results.json")
     episodes = collect_episodes(inputs, store, task)
-    started = provenance(when=True)
+    started = provenance(when=True, command=command)
     t0 = time.perf_counter()
     tasks: dict[str, TaskResult] = {}
     walls: dict[str, float] = {}

@@ -193,13 +193,14 @@ def _files_digest(files: Sequence[Path]) -> list[tuple[str, str]]:
     return [(f.name, sha256_file(f)) for f in files]
 
 
-def run_sweep(cfg: SweepConfig, out: Path, log: Log = print) -> dict[str, Any]:
+def run_sweep(cfg: SweepConfig, out: Path, log: Log = print, command: str | None = None) -> dict[str, Any]:
     """:func:`run_sweep_store`, returning the store as the JSON it wrote (for callers that index it)."""
-    return run_sweep_store(cfg, out, log).to_json()
+    return run_sweep_store(cfg, out, log, command).to_json()
 
 
-def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print) -> ResultsStore:
-    """Run (or resume) the sweep into ``out``; write and return the results store."""
+def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print, command: str | None = None) -> ResultsStore:
+    """Run (or resume) the sweep into ``out``; write and return the results store (``command``: the command
+    line that runs it, recorded in its provenance)."""
     # torch is optional and heavy: imported by the commands that train, not at module level
     import torch  # noqa: PLC0415
 
@@ -211,7 +212,7 @@ def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print) -> ResultsSto
     (out / "stages").mkdir(parents=True, exist_ok=True)
     # the revision and versions the sweep starts with: the code it runs was loaded now, and the checkout may
     # move on while it runs
-    started = provenance(when=True)
+    started = provenance(when=True, command=command)
     t_start = time.perf_counter()
     walls: dict[str, float] = {}
     tasks_out: dict[str, TaskResult | FailedTask] = {}

@@ -245,6 +245,52 @@ def seeds_table(variants: Mapping[str, VariantSummary]) -> Table:
     return Table(SEED_HEADER, tuple(rows))
 
 
+PAPER_CELL = {"strict": "FS&PPDQN(SC)", "strict-rel": "FS&PPDQN(SC)", "relaxed": "FS&PPDQN(RC)",
+              "relaxed-rel": "FS&PPDQN(RC)"}
+"""The paper's variant each constraint preset is compared with (its SC and RC rows)."""
+
+
+def headline_table(store: ResultsStore) -> str:
+    """Markdown: per task and constraint, FS&PPDQN's load reduction (mean ± across-seed interval, and each
+    training seed's), how many seeds meet the constraint, the best baseline (chosen on validation runs) and the
+    paired difference, beside the paper's figure for its analogous cell."""
+    from gsc_replay.study.paper import PAPER_TABLE  # noqa: PLC0415 - reference figures, only for this table
+
+    head = ("Task", "Constraint", "Allowance / Wireless error (angle, velocity)", "FS&PPDQN load red. (%)",
+            "Per seed", "Seeds meeting", "Best baseline load red. (%)", "Met (%)", "FS&PPDQN − baseline (pts)",
+            "Paper FS&PPDQN (%)")
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for task, t in store.tasks.items():
+        if not isinstance(t, TaskResult):
+            continue
+        for v, s in t.variants.items():
+            if not v.startswith("fs_ppdqn_") or s.constraint is None:
+                continue
+            c = s.constraint
+            al = (t.allowances or {}).get(c.name)
+            allow = "—" if al is None else f"{al['angle_x_wireless']:.3g}x, {al['velocity_x_wireless']:.3g}x"
+            per = ", ".join(f"{x.mean.get('load_reduction_pct', math.nan):.1f}" for x in s.train_seeds or ())
+            meeting = "—" if s.seeds_meeting is None else \
+                f"{round(s.seeds_meeting * len(s.train_seeds or ()))}/{len(s.train_seeds or ())}"
+            ref = t.variants.get(s.paired.against) if s.paired is not None else None
+            base = "—"
+            if ref is not None and s.paired is not None:
+                lr = _pm(ref.mean.get("load_reduction_pct"), ref.ci95.get("load_reduction_pct"), "{:.1f}")
+                base = f"{label(s.paired.against)} {lr}"
+            met = "—" if ref is None or ref.constraint_met_fraction is None else \
+                f"{100 * ref.constraint_met_fraction:.0f}"
+            diff = "—" if s.paired is None else _pm(s.paired.mean.get("load_reduction_pct"),
+                                                     s.paired.ci95.get("load_reduction_pct"), "{:+.1f}")
+            paper = PAPER_TABLE.get(task, {}).get(PAPER_CELL.get(c.name, ""))
+            lines.append("| " + " | ".join([
+                task, c.name + (" (relative)" if c.relative else ""), allow,
+                _pm(s.mean.get("load_reduction_pct"), s.ci95.get("load_reduction_pct"), "{:.1f}")
+                + (f" (met {100 * s.constraint_met_fraction:.0f} %)" if s.constraint_met_fraction is not None
+                   else ""),
+                per or "—", meeting, base, met, diff, "—" if paper is None else f"{paper[1]:.1f}"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def store_tables(store: ResultsStore | Mapping[str, Any]) -> tuple[str, list[list[Any]]]:
     """Markdown (one table per task) and CSV rows of the comparison table, from a results store."""
     if not isinstance(store, ResultsStore):

@@ -1,7 +1,7 @@
-"""Wired / Wireless / FS errors of the twin's estimators on a dataset's test split (the figures behind the
-estimator default; docs/notebook.md).
+"""Wired / Wireless / FS errors of the twin's estimators on a dataset's validation split (the figures behind the
+estimator default; docs/notebook.md). Settings are chosen on the validation split, never on the test split.
 
-    python -m benchmarks.estimators DATASET EST[:key=value...],... N_SEEDS TASKS [EPISODES]
+    python -m benchmarks.estimators DATASET EST[:key=value...],... N_SEEDS TASKS [EPISODES [SPLIT]]
 
 e.g. ``python -m benchmarks.estimators datasets/default last3,lsq,kalman:kalman_jerk=1e4 3 push_pull 1``.
 Prints one line per task and estimator: variant -> (mean angle error, mean velocity error).
@@ -24,9 +24,10 @@ from gsc_replay.sim.twin import TwinConfig
 def main(argv: list[str]) -> None:
     ds, ests, n_seeds, tasks = Path(argv[0]), argv[1].split(","), int(argv[2]), argv[3].split(",")
     n_eps = int(argv[4]) if len(argv) > 4 else 1
+    split = argv[5] if len(argv) > 5 else "validation"
     man = json.loads((ds / "manifest.json").read_text())
     for task in tasks:
-        files = [ds / e["file"] for e in man["episodes"] if e["task"] == task and e.get("split") == "test"][:n_eps]
+        files = [ds / e["file"] for e in man["episodes"] if e["task"] == task and e.get("split") == split][:n_eps]
         for est in ests:
             name, *kv = est.split(":")
             kw = {k: float(v) for k, v in (x.split("=") for x in kv)}

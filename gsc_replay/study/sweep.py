@@ -337,18 +337,44 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
             stage = _train_stage(task, c, cfg, out, inputs, j)
             if not (stage / "train.json").exists():
                 pending.append(("train", task, c, stage, splits, j))
-    if len(pending) < 2:
+    tasks = [t for t in cfg.tasks if any(p[1] == t for p in pending)]
+    if len(pending) + len(tasks) < 2:
         return
-    log(f"running {len(pending)} training and tuning stages in {cfg.jobs} processes")
+    # Longest first: training stages, then tuning; each task's evaluation (and its studies) follows in a worker
+    # as soon as that task's own stages are done, so that the tasks' evaluations overlap other tasks' training.
+    pending.sort(key=lambda p: p[0] != "train")
+    total = len(pending) + len(tasks)
+    log(f"running {len(pending)} training and tuning stages and {len(tasks)} evaluations in {cfg.jobs} processes")
+    t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=get_context("spawn")) as ex:
         futs = {ex.submit(_job, kind, task, c, wcfg, path, splits, j): (kind, task)
                 for kind, task, c, path, splits, j in pending}
-        for done, f in enumerate(as_completed(futs), 1):
+        left = {t: sum(p[1] == t for p in pending) for t in tasks}
+        done = 0
+        while futs:
+            f = next(as_completed(futs))
+            kind, task = futs.pop(f)
+            done += 1
             try:
                 f.result()
-                log(f"stages: {done}/{len(pending)} done")
             except Exception as exc:  # noqa: BLE001 - the stage is redone in-process, where its error is reported
-                log(f"[{futs[f][1]}] {futs[f][0]} stage failed in its worker ({type(exc).__name__}); redoing it here")
+                log(f"[{task}] {kind} stage failed in its worker ({type(exc).__name__}); redoing it here")
+            el = time.perf_counter() - t0
+            log(f"stages: {done}/{total} done, {len(futs)} running or queued, {el:.0f} s"
+                + (f", about {el / done * (total - done):.0f} s left" if done < total else ""))
+            if kind != "task":
+                left[task] -= 1
+                if left[task] == 0:
+                    futs[ex.submit(_task_job, task, wcfg, out)] = ("task", task)
+
+
+def _task_job(task: str, cfg: SweepConfig, out: Path) -> None:
+    """A task's evaluation, trace and studies in a worker (its stages are done): writes their stage files,
+    which the per-task loop of the sweep then reuses."""
+    import torch  # noqa: PLC0415 - optional and heavy (see run_sweep_store)
+
+    torch.set_num_threads(1)
+    _run_task(task, cfg, out, _stderr_log, {})
 
 
 def protocol(cfg: SweepConfig) -> dict[str, Any]:

@@ -246,14 +246,22 @@ def load_error_figure(task: str, variants: Mapping[str, VariantSummary]) -> str:
                    "Load reduction against error increase, one point per held-out run (dashed: constraints).")
 
 
+def _relative(s: VariantSummary, key: str) -> tuple[float, float]:
+    """An increase (mean, interval) as percent of the Wireless twin's error on the same runs."""
+    err = "mean_angle_error" if key.startswith("angle") else "mean_velocity_error"
+    wl = s.mean[err] - s.mean[key] / 100.0
+    return s.mean[key] / wl, (s.ci95.get(key) or 0.0) / wl
+
+
 def pareto_figure(task: str, pareto: ParetoStudy, variants: Mapping[str, VariantSummary]) -> str:
-    """Load reduction against error increase along each baseline's parameter grid, PPDQN's points beside."""
+    """Load reduction against error increase along each baseline's parameter grid, PPDQN's points beside, the
+    increases in relative units: percent of the Wireless twin's own error on the same runs."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
 
     def curve(ax: Any, key: str, pts: Sequence[VariantSummary], **style: Any) -> None:
-        ax.errorbar([p.mean[key] for p in pts], [p.mean["load_reduction_pct"] for p in pts],
-                    xerr=[p.ci95.get(key) or 0 for p in pts],
+        xs = [_relative(p, key) for p in pts]
+        ax.errorbar([x for x, _ in xs], [p.mean["load_reduction_pct"] for p in pts], xerr=[e for _, e in xs],
                     yerr=[p.ci95.get("load_reduction_pct") or 0 for p in pts], capsize=2, **style)
 
     for k, (fam, fam_pts) in enumerate(pareto.families.items()):
@@ -269,24 +277,35 @@ def pareto_figure(task: str, pareto: ParetoStudy, variants: Mapping[str, Variant
             curve(ax, key, [p.summary for p in learned], marker="*", ms=9, lw=1.2, color="k",
                   label="FS&PPDQN (one policy per constraint)")
             for p in learned:
-                ax.annotate(f"{p.scale:g}x", (p.summary.mean[key], p.summary.mean["load_reduction_pct"]), fontsize=7,
-                            xytext=(4, -8), textcoords="offset points")
+                ax.annotate(f"{p.scale:g}x", (_relative(p.summary, key)[0], p.summary.mean["load_reduction_pct"]),
+                            fontsize=7, xytext=(4, -8), textcoords="offset points")
     for v, s in variants.items():
         if v.startswith("fs_ppdqn") and "load_reduction_pct" in s.mean and not learned:
             for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
-                ax.plot([s.mean[key]], [s.mean["load_reduction_pct"]], "*", ms=10, color="k")
-                ax.annotate(label(v), (s.mean[key], s.mean["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
+                x = _relative(s, key)[0]
+                ax.plot([x], [s.mean["load_reduction_pct"]], "*", ms=10, color="k")
+                ax.annotate(label(v), (x, s.mean["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
                             textcoords="offset points")
         if s.constraint is not None:
             cons[s.constraint.name] = s.constraint
-    _increase_axes(axes, cons, annotate=False)
+    wl = variants.get("wireless")
+    wls = (wl.mean.get("mean_angle_error"), wl.mean.get("mean_velocity_error")) if wl is not None else (None, None)
+    for ax, key, name, w in ((axes[0], "angle_pct", "angle error increase (% of Wireless's)", wls[0]),
+                             (axes[1], "velocity_pct", "velocity error increase (% of Wireless's)", wls[1])):
+        for c in cons.values():
+            if c.relative or w:
+                ax.axvline(getattr(c, key) if c.relative else getattr(c, key) / w, color="k", ls="--", lw=0.8)
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.set_xlabel(name)
+        ax.set_ylabel("load reduction (%)")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     return _figure(_png(fig), f"Pareto curves, {task}",
-                   f"Load reduction against error increase along each baseline's parameter ({pareto.seeds} "
-                   "seeds per held-out episode, 95 % intervals) and of FS&PPDQN trained under each constraint "
-                   "(stars, labelled with the constraint as a multiple of the strict one; without a Pareto run "
-                   "of it, its held-out points); dashed: the constraints.")
+                   f"Load reduction against error increase, in percent of the Wireless twin's own error on the same "
+                   f"runs, along each baseline's parameter ({pareto.seeds} seeds per test episode, 95 % intervals) "
+                   "and of FS&PPDQN trained under each constraint (stars, labelled with the constraint as a multiple "
+                   "of the strict one; without a Pareto run of it, its test points); dashed: the constraints, the "
+                   "absolute ones converted with the Wireless twin's mean error.")
 
 
 def _load_txt(x: float) -> str:

@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 from gsc_replay.policies.baselines import FAMILIES
 from gsc_replay.results import METRICS, ResultsStore, TaskResult, VariantSummary
+from gsc_replay.study.paper import PAPER_TABLE
 
 COLUMNS = (
     ("cumulative_load_bytes", "Cumulative load (B)", "{:.0f}"),
@@ -254,8 +255,6 @@ def headline_table(store: ResultsStore) -> str:
     """Markdown: per task and constraint, FS&PPDQN's load reduction (mean ± across-seed interval, and each
     training seed's), how many seeds meet the constraint, the best baseline (chosen on validation runs) and the
     paired difference, beside the paper's figure for its analogous cell."""
-    from gsc_replay.study.paper import PAPER_TABLE  # noqa: PLC0415 - reference figures, only for this table
-
     head = ("Task", "Constraint", "Allowance / Wireless error (angle, velocity)", "FS&PPDQN load red. (%)",
             "Per seed", "Seeds meeting", "Best baseline load red. (%)", "Met (%)", "FS&PPDQN − baseline (pts)",
             "Paper FS&PPDQN (%)")

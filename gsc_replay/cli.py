@@ -206,12 +206,18 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
               help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA, "
                    "petc=K (repeatable).")
 @O.config_option("ReplayConfig (channel, fs, twin, threads, header_bytes)")
-@click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out files.")
+@click.option("--mcap-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the replay as a ROS 2 MCAP here (for Foxglove): the log's topics and, per variant, its "
+                   "twin under channel seed --seed (`gsc-replay foxglove-layout` prints a layout for it).")
+@click.option("--seed", "mcap_seed", type=int, default=None,
+              help="Channel seed of the twins in --mcap-out; one of --seeds [default: the first].")
+@O.max_slots_option()
+@click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out / --mcap-out files.")
 @click.pass_context
 @handle_errors
 def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int, ...], joint_topic: str | None,
            json_out: Path | None, trace_out: Path | None, policy_specs: tuple[str, ...], config_file: Path | None,
-           force: bool, **_options: Any) -> None:
+           mcap_out: Path | None, mcap_seed: int | None, max_slots: int | None, force: bool, **_options: Any) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
     from gsc_replay.policies.baselines import make_policy, parse_policy_spec
     from gsc_replay.replay import VARIANTS, ReplayConfig
@@ -229,14 +235,15 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
             family, value = parse_policy_spec(spec)
             policies[f"fs_{family}@{value:g}"] = make_policy(family, value)
     cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
-    for out in (json_out, trace_out):
+    for out in (json_out, trace_out, mcap_out):
         if out is not None and out.exists() and not force:
             raise GscError(f"{out} exists; pass --force to overwrite it")
     if policies and chosen is None:
         chosen = list(VARIANTS)
     text = run_replay_command(log, (chosen or []) + list(policies) if policies else chosen,
                               list(seeds), cfg, joint_topic,
-                              json_out, trace_out, progress=_Progress("replay"), policies=policies)
+                              json_out, trace_out, progress=_Progress("replay"), policies=policies,
+                              mcap_out=mcap_out, mcap_seed=mcap_seed, head=max_slots)
     click.echo(text)
 
 

@@ -252,6 +252,12 @@ def seeds_option(default: str, what: str) -> Decorator:
                         help=f"{what}: a seed set like 5, 0-19 or 0,3,7.")
 
 
+def max_slots_option() -> Decorator:
+    """``--max-slots N``: only the first N slots of the log (``sweep`` and ``evaluate`` spell it alike)."""
+    return click.option("--max-slots", type=click.IntRange(min=10), default=None,
+                        help="Use only the first N slots of the log [default: the whole log].")
+
+
 def sensor_profile_option() -> Decorator:
     """``--sensor-profile NAME|FILE.json``: the joint sensor profile of recorded episodes."""
     return click.option("--sensor-profile", "sensor_profile", default="franka", show_default=True,

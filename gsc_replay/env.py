@@ -117,6 +117,23 @@ class StepResult:
     every row of a joints-only log."""
 
 
+@dataclass(frozen=True, slots=True)
+class TwinState:
+    """The digital twins' state after a slot, per row (copies; for visualisation and replay files).
+
+    Nothing here feeds back into the replay: it is what a renderer of the digital world would draw.
+    """
+
+    q: np.ndarray
+    """``(R, 7)`` rad: each twin's joint angles."""
+    dq: np.ndarray
+    """``(R, 7)`` rad/s: its joint velocities."""
+    gripper_closed: np.ndarray
+    """``bool (R,)``: the gripper state each twin believes (the last one delivered)."""
+    obj_pos: np.ndarray
+    """``(R, 3)`` m: each twin's object position in world (its start position when the replay has no object)."""
+
+
 @runtime_checkable
 class SenderView(Protocol):
     """All a temporal policy may see: the sender's own measurements, its ACKs, its shadow of the twin.
@@ -344,6 +361,11 @@ class ReplayEnv:
         if self.t < self.n:
             self._prepare_slot()
         return res
+
+    def twin_state(self) -> TwinState:
+        """Copies of every twin's state after the last :meth:`step` (the initial state before the first)."""
+        tw = self.twin
+        return TwinState(tw.q.T.copy(), tw.v.T.copy(), tw.gripper_closed.copy(), tw.obj_pos.copy())
 
     # -- what the sender knows (read through the view) ----------------------------------------------------
 

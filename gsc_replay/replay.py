@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from gsc_replay.env import VARIANTS, ReplayConfig, ReplayEnv, TemporalPolicy, make_rows
+from gsc_replay.env import VARIANTS, ReplayConfig, ReplayEnv, RowSpec, StepResult, TemporalPolicy, TwinState, make_rows
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import Trajectory
 from gsc_replay.sim import features as F
@@ -24,7 +24,9 @@ __all__ = ["VARIANTS", "ReplayConfig", "replay"]
 def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable[int] = tuple(range(10)),
            cfg: ReplayConfig = ReplayConfig(), trace: bool = False,
            progress: Callable[[int, int], object] | None = None,
-           policies: dict[str, TemporalPolicy] | None = None) -> dict:
+           policies: dict[str, TemporalPolicy] | None = None,
+           on_slot: Callable[[StepResult, TwinState], object] | None = None,
+           on_start: Callable[[list[RowSpec]], object] | None = None) -> dict:
     """Replay ``traj`` through each variant under each channel seed.
 
     Args:
@@ -35,6 +37,9 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
         trace: also return per-slot arrays (for plots and ``--trace-out``).
         progress: called as ``progress(done_slots, total_slots)``.
         policies: temporal policies by variant name; each gates FS's messages.
+        on_slot: called after every slot with its :class:`~gsc_replay.env.StepResult` and the twins' state
+            (writing a replay MCAP, streaming it live); it sees the results, it cannot change them.
+        on_start: called once before the first slot with the env's rows (what the arrays' rows are).
 
     Returns:
         A dict with ``variants`` (per-variant summaries with ``per_seed`` lists),
@@ -60,6 +65,8 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
              for name in variants if name in policies}
     for name, prows in gated.items():
         policies[name].reset(view, prows)
+    if on_start is not None:
+        on_start(list(rows))
 
     sum_eq = np.zeros(R)
     sum_edq = np.zeros(R)
@@ -83,6 +90,8 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
             for name, prows in gated.items():
                 send[prows] = policies[name].decide(view, prows)
         res = env.step(send)
+        if on_slot is not None:
+            on_slot(res, env.twin_state())
         if fs_rows.size:
             ph = res.fs_phase[fs_rows]
             fs_phase_hist[fs_rows, ph] += 1

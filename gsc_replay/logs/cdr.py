@@ -157,6 +157,20 @@ def encode_bool(value: bool) -> Layout:
     return w.result()
 
 
+def encode_uint8(value: int) -> Layout:
+    """``std_msgs/msg/UInt8``."""
+    w = CdrWriter()
+    w.uint8(int(value), "data")
+    return w.result()
+
+
+def encode_uint32(value: int) -> Layout:
+    """``std_msgs/msg/UInt32``."""
+    w = CdrWriter()
+    w.uint32(int(value), "data")
+    return w.result()
+
+
 def encode_float64(value: float) -> Layout:
     """``std_msgs/msg/Float64``."""
     w = CdrWriter()

@@ -29,6 +29,8 @@ BOOL = "std_msgs/msg/Bool"
 FLOAT64 = "std_msgs/msg/Float64"
 STRING = "std_msgs/msg/String"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+UINT8 = "std_msgs/msg/UInt8"
+UINT32 = "std_msgs/msg/UInt32"
 
 TOPIC_TYPES: dict[str, str] = {
     TOPIC_JOINT_STATES: JOINT_STATE,
@@ -88,3 +90,62 @@ def qos_profile_yaml(transient_local: bool) -> str:
 
 
 LATCHED_TOPICS = frozenset({TOPIC_TF_STATIC, TOPIC_ROBOT_DESCRIPTION})
+
+
+# --- replay files (``gsc-replay replay --mcap-out``, ``gsc-replay serve``): one digital twin per variant ---------
+
+REPLAY_METADATA_NAME = "gsc_replay.replay"
+"""Name of the MCAP metadata record that describes a replay file (variants, seed, config, topics)."""
+TWIN_NAMESPACE = "/twin"
+"""Every topic of a variant's twin is ``/twin/<variant>/<suffix>``; its frames are ``<variant>/<URDF link>``."""
+
+TWIN_JOINT_STATES = "joint_states"
+TWIN_GRIPPER_CLOSED = "gripper/closed"
+TWIN_OBJECT_POSE = "object/pose"
+TWIN_SENT_BYTES = "sent/bytes"
+TWIN_SENT_FEATURES = "sent/features"
+TWIN_DELIVERED = "delivered"
+TWIN_ERROR_ANGLE = "error/angle"
+TWIN_ERROR_VELOCITY = "error/velocity"
+TWIN_ERROR_OBJECT = "error/object_m"
+TWIN_FS_PHASE = "phase"
+
+TWIN_TOPIC_TYPES: dict[str, str] = {
+    TWIN_JOINT_STATES: JOINT_STATE,
+    TWIN_GRIPPER_CLOSED: BOOL,
+    TWIN_OBJECT_POSE: POSE_STAMPED,
+    TWIN_SENT_BYTES: UINT32,
+    TWIN_SENT_FEATURES: UINT8,
+    TWIN_DELIVERED: BOOL,
+    TWIN_ERROR_ANGLE: FLOAT64,
+    TWIN_ERROR_VELOCITY: FLOAT64,
+    TWIN_ERROR_OBJECT: FLOAT64,
+    TWIN_FS_PHASE: STRING,
+}
+"""A twin's topics (suffixes under ``/twin/<variant>/``) with their ROS 2 types; every slot."""
+
+TWIN_TOPIC_DOCS: dict[str, str] = {
+    TWIN_JOINT_STATES: "the twin's 7 arm joints (position rad, velocity rad/s; no effort) and its 2 finger joints "
+    "as drawn (the log's fingers while the twin's gripper belief matches the command, else fully open / closed)",
+    TWIN_GRIPPER_CLOSED: "the gripper state the twin believes (the last one delivered)",
+    TWIN_OBJECT_POSE: "the twin's object position in world (orientation: the object's first logged one); only with "
+    "an object model",
+    TWIN_SENT_BYTES: "bytes sent in the slot, L_t (0: nothing sent)",
+    TWIN_SENT_FEATURES: "features sent, bit mask: 1 joint angles, 2 gripper state, 4 contact force",
+    TWIN_DELIVERED: "the slot's packet reached the twin",
+    TWIN_ERROR_ANGLE: "normalised mean absolute joint-angle error against the log after the slot (paper Eq. error)",
+    TWIN_ERROR_VELOCITY: "the same for joint velocities",
+    TWIN_ERROR_OBJECT: "distance of the twin's object from the logged one (m); only with an object model",
+    TWIN_FS_PHASE: "FS's phase (Alg. 1-3); only on variants that run FS",
+}
+
+
+def twin_topic(variant: str, suffix: str) -> str:
+    """``/twin/<variant>/<suffix>``."""
+    return f"{TWIN_NAMESPACE}/{variant}/{suffix}"
+
+
+def twin_frame(variant: str, link: str) -> str:
+    """The TF frame of a twin's link: ``<variant>/<link>`` (a Foxglove URDF layer with frame prefix
+    ``<variant>/`` draws the one ``/robot_description`` on these frames)."""
+    return f"{variant}/{link}"

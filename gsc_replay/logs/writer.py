@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from itertools import chain
 from pathlib import Path
 
@@ -189,6 +191,66 @@ def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
         tf_payloads = payloads[T.TOPIC_TF]
         _add_messages(w, chan[T.TOPIC_TF], t_ns[tf_slots[ks]], [tf_payloads[k] for k in ks], ks)
         w.flush()
+    w.finish()
+
+
+@dataclass
+class Stream:
+    """All messages of one topic for :func:`write_streams`: log times (increasing), payloads, sequences."""
+
+    topic: str
+    msgtype: str
+    """A standard ROS 2 type (``pkg/msg/Type``); its ``ros2msg`` definition is the channel's schema."""
+    log_time_ns: np.ndarray
+    payloads: list[bytes]
+    sequence: np.ndarray | None = None
+    """Per-message sequence numbers (None: 0, 1, 2, ...)."""
+    latched: bool = False
+    """Transient-local durability in ``offered_qos_profiles`` (as ``/tf_static`` and ``/robot_description``)."""
+
+    def __post_init__(self) -> None:
+        self.log_time_ns = np.asarray(self.log_time_ns, dtype=np.int64)
+        if len(self.payloads) != len(self.log_time_ns):
+            raise ValueError(f"{self.topic}: {len(self.payloads)} payloads for {len(self.log_time_ns)} times")
+        if np.any(np.diff(self.log_time_ns) < 0):
+            raise ValueError(f"{self.topic}: log times must not decrease")
+        if self.sequence is None:
+            self.sequence = np.arange(len(self.payloads), dtype=np.int64)
+
+
+def write_streams(f, streams: Sequence[Stream], metadata: Mapping[str, Mapping[str, str]],
+                  block_ns: int = BLOCK_SLOTS * 1_000_000) -> None:
+    """Write ``streams`` (one channel each, topics distinct) to the open binary file ``f`` as a ROS 2 MCAP.
+
+    The layout of :func:`write_episode`'s files: one channel per topic with its ``ros2msg`` schema and
+    ``offered_qos_profiles``, zstd chunks that hold one topic for one block of ``block_ns`` of log time.
+    """
+    topics = [s.topic for s in streams]
+    if len(set(topics)) != len(topics):
+        raise ValueError("write_streams needs one stream per topic")
+    w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+    w.start(profile="ros2", library=f"gsc-replay {__version__}")
+    schema_ids: dict[str, int] = {}
+    chan: list[int] = []
+    for s in streams:
+        if s.msgtype not in schema_ids:
+            schema_ids[s.msgtype] = w.register_schema(name=s.msgtype, encoding="ros2msg",
+                                                      data=ros2msg_definition(s.msgtype))
+        chan.append(w.register_channel(topic=s.topic, message_encoding="cdr", schema_id=schema_ids[s.msgtype],
+                                       metadata={"offered_qos_profiles": T.qos_profile_yaml(s.latched)}))
+    for name, record in metadata.items():
+        w.add_metadata(name, dict(record))
+    starts = [int(s.log_time_ns[0]) for s in streams if len(s.log_time_ns)]
+    ends = [int(s.log_time_ns[-1]) for s in streams if len(s.log_time_ns)]
+    if starts:
+        t0, t1 = min(starts), max(ends)
+        for b0 in range(t0, t1 + 1, block_ns):
+            for s, c in zip(streams, chan, strict=True):
+                k0, k1 = np.searchsorted(s.log_time_ns, [b0, b0 + block_ns])
+                if k1 > k0:
+                    assert s.sequence is not None  # set in __post_init__
+                    _add_messages(w, c, s.log_time_ns[k0:k1], s.payloads[k0:k1], s.sequence[k0:k1])
+                    w.flush()
     w.finish()
 
 

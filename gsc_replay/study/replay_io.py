@@ -13,11 +13,15 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write, check_outputs
+from gsc_replay.logs import topics as T
 from gsc_replay.logs.trajectory import TopicMap, Trajectory, load_trajectory
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import VARIANTS, ReplayConfig, replay
 from gsc_replay.sim.features import FS_PHASES
+from gsc_replay.sim.twin import object_from_metadata
+from gsc_replay.study import replay_mcap as RM
 from gsc_replay.study.tables import replay_table
 
 
@@ -66,11 +70,24 @@ def trace_frame(result: Mapping[str, Any], traj: Trajectory) -> pd.DataFrame:
 
 def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: Sequence[int], cfg: ReplayConfig,
                        joint_topic: str | None, json_out: str | Path | None, trace_out: str | Path | None,
-                       progress: Callable[..., Any] | None = None, policies: dict[str, Any] | None = None) -> str:
-    """Everything ``gsc-replay replay`` does; returns the text it prints."""
+                       progress: Callable[..., Any] | None = None, policies: dict[str, Any] | None = None,
+                       mcap_out: str | Path | None = None, mcap_seed: int | None = None,
+                       head: int | None = None) -> str:
+    """Everything ``gsc-replay replay`` does; returns the text it prints.
+
+    With ``mcap_out``, also writes the replay file of :mod:`gsc_replay.study.replay_mcap` for the twins of
+    channel seed ``mcap_seed`` (default: the first of ``seeds``, which must hold it); ``head`` keeps the
+    first slots of the log only.
+    """
     # before any work: an output must not destroy the log, nor another output, and must be writable
-    check_outputs([log], [json_out, trace_out])
-    traj = load_trajectory(log, TopicMap(joints=joint_topic))
+    check_outputs([log], [json_out, trace_out, mcap_out])
+    seeds = [int(x) for x in seeds]
+    if mcap_out is not None:
+        mcap_seed = seeds[0] if mcap_seed is None else int(mcap_seed)
+        if mcap_seed not in seeds:
+            raise GscError(f"--seed {mcap_seed} is not one of the replayed --seeds; add it to --seeds")
+    traj = load_trajectory(log, TopicMap(joints=joint_topic)).head(head)
+    log_topics, log_meta = RM.read_log_topics(log, int(traj.t_ns[-1])) if mcap_out is not None else (None, {})
     notes = []
     if variants is None:
         variants = list(VARIANTS)
@@ -78,7 +95,17 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
             variants.remove("fs")
             notes.append(f"FS needs {', '.join(traj.missing_for_fs())}, which this log lacks: ran Wired and "
                          f"Wireless on joint angles alone (28-byte messages).")
-    result = replay(traj, variants, seeds, cfg, trace=trace_out is not None, progress=progress, policies=policies)
+    hooks: dict[str, Any] = {}
+    collector = None
+    if mcap_out is not None:
+        assert mcap_seed is not None  # set above
+        obj = object_from_metadata(traj.metadata if not traj.missing_for_fs() else {})  # as ReplayEnv decides
+        have_obj = obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
+        collector = RM.McapCollector(traj, have_obj)
+        rec = RM.TwinRecorder(traj.n_slots, mcap_seed, traj.n_slots, collector.on_block)
+        hooks = {"on_start": rec.on_start, "on_slot": rec.on_slot}
+    result = replay(traj, variants, seeds, cfg, trace=trace_out is not None, progress=progress, policies=policies,
+                    **hooks)
     summary = {
         "log": str(log),
         "config": {**cfg.as_dict(), "variants": list(variants), "seeds": seeds},
@@ -99,6 +126,14 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         Path(trace_out).parent.mkdir(parents=True, exist_ok=True)
         df = trace_frame(result, traj)
         atomic_write(trace_out, lambda f: df.to_parquet(f, index=False))
+    if collector is not None and mcap_out is not None and log_topics is not None:
+        Path(mcap_out).parent.mkdir(parents=True, exist_ok=True)
+        meta = {**log_meta, T.REPLAY_METADATA_NAME: RM.replay_metadata(log, list(variants), int(mcap_seed or 0),
+                                                           summary["config"], traj.n_slots)}
+        collector.write(mcap_out, log_topics, meta)
+        return (render_replay(summary, notes, json_out, trace_out)
+                + f"\nwrote {mcap_out} (the log's topics and the twins of channel seed {mcap_seed}: "
+                  f"{', '.join(collector.variants)})")
     return render_replay(summary, notes, json_out, trace_out)
 
 

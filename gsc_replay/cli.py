@@ -219,9 +219,28 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
            json_out: Path | None, trace_out: Path | None, policy_specs: tuple[str, ...], config_file: Path | None,
            mcap_out: Path | None, mcap_seed: int | None, max_slots: int | None, force: bool, **_options: Any) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
-    from gsc_replay.policies.baselines import make_policy, parse_policy_spec
     from gsc_replay.replay import VARIANTS, ReplayConfig
     from gsc_replay.study.replay_io import run_replay_command
+
+    chosen, policies = _variants_and_policies(variants, policy_specs)
+    cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
+    for out in (json_out, trace_out, mcap_out):
+        if out is not None and out.exists() and not force:
+            raise GscError(f"{out} exists; pass --force to overwrite it")
+    if policies and chosen is None:
+        chosen = list(VARIANTS)
+    text = run_replay_command(log, (chosen or []) + list(policies) if policies else chosen,
+                              list(seeds), cfg, joint_topic,
+                              json_out, trace_out, progress=_Progress("replay"), policies=policies,
+                              mcap_out=mcap_out, mcap_seed=mcap_seed, head=max_slots)
+    click.echo(text)
+
+
+def _variants_and_policies(variants: str | None, policy_specs: tuple[str, ...]) -> tuple[list[str] | None, dict]:
+    """``--variant`` and ``--policy`` of replay and serve: the chosen baselines (None: the default) and the
+    policies by variant name; a usage error (exit 2) for an unknown name."""
+    from gsc_replay.policies.baselines import make_policy, parse_policy_spec
+    from gsc_replay.replay import VARIANTS
 
     chosen = None
     with usage_errors():
@@ -234,17 +253,84 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
         for spec in policy_specs:
             family, value = parse_policy_spec(spec)
             policies[f"fs_{family}@{value:g}"] = make_policy(family, value)
-    cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
-    for out in (json_out, trace_out, mcap_out):
-        if out is not None and out.exists() and not force:
-            raise GscError(f"{out} exists; pass --force to overwrite it")
+    return chosen, policies
+
+
+@main.command()
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("--variant", "variants", default=None,
+              help="Comma-separated: wired, wireless, fs [default: all the log's topics allow].")
+@click.option("--seed", type=int, default=0, show_default=True, help="Channel seed of every twin.")
+@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="Log seconds per wall second (1: real time); a warning says so when the machine cannot keep up.")
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to listen on (0.0.0.0: every one).")
+@click.option("--port", type=click.IntRange(0, 65535), default=8765, show_default=True, help="TCP port.")
+@click.option("--rate-hz", type=click.FloatRange(1, 1000), default=100.0, show_default=True,
+              help="Publication rate of the per-slot topics (the log's own rate is 1000 Hz).")
+@O.max_slots_option()
+@click.option("--joint-topic", default=None, help="JointState topic [default: /joint_states or the only one].")
+@O.channel_options
+@O.twin_options
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Threads for the twin's dynamics (a few twins: 1 is fastest).")
+@click.option("--policy", "policy_specs", multiple=True, metavar="FAMILY=VALUE",
+              help="Also stream a non-learning policy on top of FS (as replay --policy; repeatable).")
+@O.config_option("ReplayConfig (channel, fs, twin, threads, header_bytes)")
+@click.pass_context
+@handle_errors
+def serve(ctx: click.Context, log: Path, variants: str | None, seed: int, speed: float, host: str, port: int,
+          rate_hz: float, max_slots: int | None, joint_topic: str | None, policy_specs: tuple[str, ...],
+          config_file: Path | None, **_options: Any) -> None:
+    """Replay LOG live through the Foxglove WebSocket protocol (open ws://HOST:PORT in Foxglove); Ctrl-C stops."""
+    from gsc_replay.replay import VARIANTS, ReplayConfig
+    from gsc_replay.study.live import serve_replay
+
+    chosen, policies = _variants_and_policies(variants, policy_specs)
     if policies and chosen is None:
         chosen = list(VARIANTS)
-    text = run_replay_command(log, (chosen or []) + list(policies) if policies else chosen,
-                              list(seeds), cfg, joint_topic,
-                              json_out, trace_out, progress=_Progress("replay"), policies=policies,
-                              mcap_out=mcap_out, mcap_seed=mcap_seed, head=max_slots)
-    click.echo(text)
+    cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
+
+    def ready(bound: int) -> None:
+        click.echo(f"serving ws://{host}:{bound} (Foxglove: Open connection, Foxglove WebSocket; layout: "
+                   f"`gsc-replay foxglove-layout`); streaming starts when a client subscribes; Ctrl-C stops",
+                   err=True)
+
+    try:
+        stats = serve_replay(log, (chosen or []) + list(policies) if policies else chosen, seed, cfg, speed=speed,
+                             host=host, port=port, max_slots=max_slots, rate_hz=rate_hz, joint_topic=joint_topic,
+                             policies=policies, on_ready=ready, warn=lambda m: click.echo(f"warning: {m}", err=True))
+    except KeyboardInterrupt:
+        click.echo("stopped", err=True)
+        return
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("foxglove"):
+            raise GscError("serve needs foxglove-sdk: pip install 'gsc-replay[viz]'") from None
+        raise
+    click.echo(f"streamed {stats['slots']} slots ({stats['log_s']:.3f} s of log) in {stats['wall_s']:.3f} s: "
+               f"{stats['speed']:.2f}x real time, {stats['messages']} messages")
+
+
+@main.command("foxglove-layout")
+@click.option("--variant", "variants", default=None,
+              help="Comma-separated variants of the replay (e.g. wired,wireless,fs_periodic@4) [default: the "
+                   "shipped layout, for wired, wireless, fs]; building another needs the viz extra.")
+@handle_errors
+def foxglove_layout(variants: str | None) -> None:
+    """Print the Foxglove layout for replay files (--mcap-out) and `serve`: 3D arms, errors, load, phase."""
+    from gsc_replay.study.foxglove_layout import build_layout, shipped_layout
+
+    if variants is None:
+        click.echo(shipped_layout(), nl=False)
+        return
+    chosen = [v.strip() for v in variants.split(",") if v.strip()]
+    if not chosen:
+        raise GscError("--variant names no variant")
+    try:
+        click.echo(build_layout(chosen))
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("foxglove"):
+            raise GscError("building a layout needs foxglove-sdk: pip install 'gsc-replay[viz]'") from None
+        raise
 
 
 TRAIN_PATHS = {"constraint": "constraint", "dataset_dir": "dataset", "eval_seeds": "eval_seeds",

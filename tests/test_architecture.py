@@ -7,7 +7,8 @@ tests see the checkout's files, not whatever an environment happens to have inst
 Deferred imports (an ``import`` inside a function): no lazy import may hide a cycle. One is allowed only
 
 (a) for a heavy or optional third-party dependency (:data:`HEAVY_OPTIONAL`: torch, pybullet, gymnasium,
-    ray, stable_baselines3, matplotlib, pandas, pyarrow), marked ``# noqa: PLC0415 - <reason>``; or
+    ray, stable_baselines3, matplotlib, pandas, pyarrow, foxglove, websockets), marked
+    ``# noqa: PLC0415 - <reason>``; or
 (b) in the CLI layer (:data:`CLI_MODULES`: ``gsc_replay.cli``, ``gsc_replay.cliopts``), where each command
     loads its own library on demand so that ``gsc-replay --help`` and ``inspect`` stay cheap; ruff's
     PLC0415 is switched off for these files in pyproject.toml, and the graph above counts these imports
@@ -52,7 +53,7 @@ RECORDERS_MAY_IMPORT: tuple[str, ...] = (*BASE, "gsc_replay.robot", "gsc_replay.
 """The base modules (``gsc_replay`` itself for ``__version__``), robot, logs and the recorders' own modules."""
 RECORDERS_IMPORTED_BY: tuple[str, ...] = ("gsc_replay.cli", "gsc_replay.study")
 HEAVY_OPTIONAL: tuple[str, ...] = ("torch", "pybullet", "gymnasium", "ray", "stable_baselines3", "matplotlib", "pandas",
-                                   "pyarrow")
+                                   "pyarrow", "foxglove", "websockets")
 """Heavy or optional third-party dependencies: the imports any module may defer into a function (rule (a))."""
 CLI_MODULES: tuple[str, ...] = ("gsc_replay.cli", "gsc_replay.cliopts")
 """The CLI layer, which may also defer importing the library a command runs (rule (b))."""

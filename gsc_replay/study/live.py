@@ -1,0 +1,237 @@
+"""``gsc-replay serve``: a replay streamed live through the Foxglove WebSocket protocol (the official foxglove-sdk).
+
+The replay runs as ``replay --mcap-out`` runs it (:func:`gsc_replay.replay.replay` with a
+:class:`~gsc_replay.study.replay_mcap.TwinRecorder`), and every block of slots is published, paced to the
+log's clock times ``1 / speed``, as the messages a replay file holds (the log's topics and each twin's): a
+Foxglove app connected to ``ws://HOST:PORT`` with the shipped layout watches the twins move. Streaming starts
+when the first client subscribes. Latched topics (``/robot_description``, ``/tf_static``) are published again
+whenever a client subscribes to them. Mesh URIs ``package://example-robot-data/...`` of the URDF are served
+through the protocol's asset fetch.
+
+This module never writes a file; it raises :class:`~gsc_replay.errors.GscError` for what the user can fix.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+
+from gsc_replay import robot
+from gsc_replay.config import SLOT_NS
+from gsc_replay.env import VARIANTS, ReplayConfig, RowSpec, TemporalPolicy
+from gsc_replay.errors import GscError
+from gsc_replay.logs import cdr
+from gsc_replay.logs import topics as T
+from gsc_replay.logs.trajectory import TopicMap, load_trajectory
+from gsc_replay.logs.writer import ros2msg_definition
+from gsc_replay.replay import replay
+from gsc_replay.sim.twin import object_from_metadata
+from gsc_replay.study import replay_mcap as RM
+
+BLOCK_SLOTS = 20
+"""Slots replayed between two publications (20 ms of log time): the stream's added latency."""
+LAG_WARN_S = 0.25
+"""Warn once the stream is this far behind the log's clock (after at least one second of log time)."""
+
+
+class _Stopped(Exception):
+    """Raised from inside the replay's callback to end it when ``stop`` is set."""
+
+
+class _Listener:
+    """The foxglove-sdk server listener: which topics clients subscribed to (and that one did)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.subscribed = threading.Event()
+        self.new: set[str] = set()
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self.lock:
+            self.new.add(channel.topic)
+        self.subscribed.set()
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        return None
+
+    def take_new(self) -> set[str]:
+        with self.lock:
+            new, self.new = self.new, set()
+        return new
+
+
+def package_asset(uri: str) -> bytes | None:
+    """The bytes of a ``package://example-robot-data/...`` URI (the URDF's meshes), None for anything else."""
+    if not uri.startswith(robot.PACKAGE_PREFIX):
+        return None
+    root = robot.share_dir().resolve()
+    path = (root / uri[len(robot.PACKAGE_PREFIX):]).resolve()
+    if root not in path.parents or not path.is_file():
+        return None
+    return path.read_bytes()
+
+
+def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg: ReplayConfig, *,
+                 speed: float = 1.0, host: str = "127.0.0.1", port: int = 8765, max_slots: int | None = None,
+                 rate_hz: float = 100.0, joint_topic: str | None = None,
+                 policies: dict[str, TemporalPolicy] | None = None,
+                 on_ready: Callable[[int], object] | None = None, warn: Callable[[str], object] = lambda m: None,
+                 stop: threading.Event | None = None, wait_for_client: bool = True) -> dict[str, Any]:
+    """Serve one replay of ``log`` live (see the module docstring); returns once it has been streamed.
+
+    Args:
+        variants: the twins to stream (None: Wired, Wireless and FS where the log allows FS).
+        seed: the channel seed of every twin.
+        speed: log seconds per wall second.
+        port: TCP port (0: any free port; ``on_ready`` is told which).
+        rate_hz: publication rate of the per-slot topics (the log is 1 kHz; 100 Hz keeps a browser fluent).
+        on_ready: called with the port once the server listens, before waiting for a client.
+        warn: called with a one-line warning when the machine cannot keep up with ``speed``.
+        stop: set it to end the stream early (as Ctrl-C does).
+        wait_for_client: start when the first client subscribes (False: at once).
+
+    Returns:
+        ``slots``, ``log_s``, ``wall_s``, ``speed`` (achieved), ``messages`` (published), ``port``.
+
+    Raises:
+        GscError: the port cannot be bound, the log cannot be read, a variant is unknown.
+    """
+    import foxglove  # noqa: PLC0415 - optional (the viz extra); only serve needs it
+
+    if not speed > 0:
+        raise GscError(f"--speed must be > 0, got {speed}")
+    policies = dict(policies or {})
+    traj = load_trajectory(log, TopicMap(joints=joint_topic)).head(max_slots)
+    if variants is None:
+        variants = [v for v in VARIANTS if v != "fs" or not traj.missing_for_fs()]
+    variants = list(variants)
+    log_topics, _ = RM.read_log_topics(log, int(traj.t_ns[-1]))
+    obj = object_from_metadata(traj.metadata if not traj.missing_for_fs() else {})
+    have_obj = obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
+    scene = RM.TwinScene.of(traj, have_obj)
+    t0 = int(traj.t_ns[0])
+    decim = max(1, round(1000.0 / float(rate_hz)))
+
+    ctx = foxglove.Context()
+    channels: dict[str, Any] = {}
+
+    def channel(topic: str, msgtype: str) -> None:
+        channels[topic] = foxglove.Channel(topic, message_encoding="cdr", context=ctx, schema=foxglove.Schema(
+            name=msgtype, encoding="ros2msg", data=ros2msg_definition(msgtype)))
+
+    for lt in log_topics.values():
+        channel(lt.topic, lt.msgtype)
+    for topic, msgtype in ((T.TOPIC_TF, T.TF_MESSAGE), (T.TOPIC_TF_STATIC, T.TF_MESSAGE),
+                           (T.TOPIC_ROBOT_DESCRIPTION, T.STRING)):
+        if topic not in channels:
+            channel(topic, msgtype)
+    for v in variants:
+        runs_fs = v == "fs" or v in policies
+        for suffix, msgtype in T.TWIN_TOPIC_TYPES.items():
+            if suffix in (T.TWIN_OBJECT_POSE, T.TWIN_ERROR_OBJECT) and not have_obj:
+                continue
+            if suffix == T.TWIN_FS_PHASE and not runs_fs:
+                continue
+            channel(T.twin_topic(RM.variant_slug(v), suffix), msgtype)
+
+    latched: dict[str, list[bytes]] = {
+        lt.topic: list(lt.payloads) for lt in log_topics.values() if lt.latched}
+    latched.setdefault(T.TOPIC_ROBOT_DESCRIPTION, [cdr.encode_string(robot.urdf_text())])
+    latched.setdefault(T.TOPIC_TF_STATIC, []).append(RM.twin_static_tf(variants, t0))
+    # the log's per-slot topics, thinned to the publication rate (/tf is 100 Hz already)
+    physical = []
+    for lt in log_topics.values():
+        if lt.latched:
+            continue
+        t = lt.log_time_ns
+        keep = np.ones(len(t), bool) if lt.topic == T.TOPIC_TF else ((t - t0) // SLOT_NS) % decim == 0
+        idx = np.flatnonzero(keep)
+        physical.append((lt.topic, t[idx], [lt.payloads[i] for i in idx.tolist()]))
+    cursor = [0] * len(physical)
+
+    listener = _Listener()
+    try:
+        server = foxglove.start_server(name="gsc-replay", host=host, port=port, server_listener=cast(Any, listener),
+                                       context=ctx, capabilities=[foxglove.Capability.Time],
+                                       asset_handler=package_asset)
+    except RuntimeError as exc:
+        why = "is in use" if "in use" in str(exc) else f"cannot be bound ({exc})"
+        raise GscError(f"port {port} on {host} {why}; give another with --port") from None
+    stats: dict[str, Any] = {"port": server.port, "messages": 0, "slots": 0}
+    warned = False
+    clock: dict[str, float] = {}
+
+    def publish_latched(topics: set[str] | None = None) -> None:
+        for topic, payloads in latched.items():
+            if topics is None or topic in topics:
+                for p in payloads:
+                    channels[topic].log(p, log_time=t0)
+                    stats["messages"] += 1
+
+    def on_start(rows: list[RowSpec]) -> None:
+        rec.on_start(rows)
+        clock["wall0"] = time.perf_counter()
+
+    def on_block(blocks: dict[str, RM.TwinBlock]) -> None:
+        nonlocal warned
+        if stop is not None and stop.is_set():
+            raise _Stopped
+        first = next(iter(blocks.values()))
+        s_hi = int(first.slots[-1])
+        t_hi = int(scene.t_ns[s_hi])
+        out: list[tuple[int, str, bytes]] = []
+        for k, (topic, t, payloads) in enumerate(physical):
+            j = int(np.searchsorted(t, t_hi, side="right"))
+            out.extend(zip(t[cursor[k]:j].tolist(), [topic] * (j - cursor[k]), payloads[cursor[k]:j], strict=True))
+            cursor[k] = j
+        for block in blocks.values():
+            for topic, (t, payloads, _) in RM.encode_twin(block, scene).items():
+                slots = (t - t0) // SLOT_NS
+                for tt, p, s in zip(t.tolist(), payloads, slots.tolist(), strict=True):
+                    if topic == T.TOPIC_TF or s % decim == 0:
+                        out.append((tt, topic, p))
+        out.sort(key=lambda m: m[0])
+        log_s = (t_hi - t0) / 1e9
+        target = clock["wall0"] + log_s / speed
+        now = time.perf_counter()
+        if now < target:
+            time.sleep(target - now)
+        elif not warned and log_s >= 1.0 and now - target > LAG_WARN_S:
+            achieved = log_s / (now - clock["wall0"])
+            warn(f"this machine replays {len(variants)} twins of this log at about {achieved:.2f}x real time, "
+                 f"below --speed {speed:g}; the stream runs late (ask for --speed {achieved * 0.9:.2f} or less, "
+                 "or fewer variants)")
+            warned = True
+        new = listener.take_new()
+        if new:
+            publish_latched(new)
+        for tt, topic, p in out:
+            channels[topic].log(p, log_time=tt)
+        stats["messages"] += len(out)
+        stats["slots"] = s_hi + 1
+        server.broadcast_time(t_hi)
+
+    rec = RM.TwinRecorder(traj.n_slots, seed, BLOCK_SLOTS, on_block)
+    try:
+        if on_ready is not None:
+            on_ready(server.port)
+        while wait_for_client and not listener.subscribed.wait(0.1):
+            if stop is not None and stop.is_set():
+                return {**stats, "log_s": 0.0, "wall_s": 0.0, "speed": 0.0}
+        if wait_for_client:
+            time.sleep(0.3)  # a client subscribes to its topics one after another: let the rest arrive
+        listener.take_new()
+        publish_latched()
+        with contextlib.suppress(_Stopped):
+            replay(traj, variants, [seed], cfg, policies=policies, on_start=on_start, on_slot=rec.on_slot)
+        wall = time.perf_counter() - clock.get("wall0", time.perf_counter())
+        log_s = stats["slots"] * SLOT_NS / 1e9
+        return {**stats, "log_s": log_s, "wall_s": wall, "speed": log_s / wall if wall > 0 else float("inf")}
+    finally:
+        server.stop()

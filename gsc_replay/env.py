@@ -250,6 +250,7 @@ class ReplayEnv:
         self.have_obj = self.obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
         self.t = 0
         self._started = False
+        self._obs_base: np.ndarray | None = None
 
     # -- episode ------------------------------------------------------------------------------------------
 
@@ -334,10 +335,15 @@ class ReplayEnv:
             self.sender_twin.receive(t * self.dt, kq, traj.q[t], known & has_g, bool(self.closed[t]),
                                      known & has_f, float(self.fnorm[t]))
             self.sender_twin.step(t * self.dt)
-        e_q = (np.abs(traj.q[t][:, None] - twin.q) / self.q_rng[:, None]).mean(axis=0)
-        e_dq = (np.abs(traj.dq[t][:, None] - twin.v) / self.v_rng[:, None]).mean(axis=0)
+        # means over the 7 joints and the norm written out as the reductions numpy's mean and norm make (the
+        # same numbers, without their per-call overhead: this runs every slot)
+        e_q = np.add.reduce(np.abs(traj.q[t][:, None] - twin.q) / self.q_rng[:, None], axis=0) / 7.0
+        e_dq = np.add.reduce(np.abs(traj.dq[t][:, None] - twin.v) / self.v_rng[:, None], axis=0) / 7.0
         pos = traj.object_position  # not None when have_obj
-        obj_err = np.linalg.norm(twin.obj_pos - pos[t], axis=1) if self.have_obj and pos is not None else None
+        obj_err = None
+        if self.have_obj and pos is not None:
+            d = twin.obj_pos - pos[t]
+            obj_err = np.sqrt(np.add.reduce(d * d, axis=1))
         res = StepResult(t, feats, nbytes, sent, delivered, known, e_q, e_dq, obj_err, self._phase)
         self.t = t + 1
         self._obs_cache = None
@@ -355,13 +361,15 @@ class ReplayEnv:
         Once the log is done, the last slot's measurements stand in for the next state (the terminal state
         of training's last transition). Computed once per slot."""
         if self._obs_cache is None:
-            s = min(self.t, self.n - 1)
-            qn = (self.traj.q[s] - self.q_min) / self.q_rng
-            vn = (self.traj.dq[s] + self.v_max) / self.v_rng
-            base = np.concatenate([qn, vn])
-            stale = np.minimum(self.since_delivery / STALENESS_SCALE, 1.0)
-            self._obs_cache = np.hstack([np.tile(base, (self.R, 1)), self.last_delivered[:, None].astype(float),
-                                         stale[:, None]])
+            if self._obs_base is None:
+                # the normalised measurements of every slot, once per env (elementwise: the same numbers)
+                self._obs_base = np.hstack([(self.traj.q - self.q_min) / self.q_rng,
+                                            (self.traj.dq + self.v_max) / self.v_rng])
+            obs = np.empty((self.R, 16))
+            obs[:, :14] = self._obs_base[min(self.t, self.n - 1)]
+            obs[:, 14] = self.last_delivered
+            obs[:, 15] = np.minimum(self.since_delivery / STALENESS_SCALE, 1.0)
+            self._obs_cache = obs
         return self._obs_cache
 
     def predicted_errors(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

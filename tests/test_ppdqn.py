@@ -66,6 +66,39 @@ def test_td_target():
     assert torch.allclose(y, torch.tensor([-1.0 + 0.9 * 3.0, 0.9 * 3.0]))
 
 
+def test_training_step_is_torchs_bit_for_bit():
+    """The training loop's gradient step (functional forward, autograd.grad, our RMSprop) gives exactly the
+    weights of the module call, loss.backward() and torch.optim.RMSprop it replaces."""
+    torch.manual_seed(3)
+    a_net, b_net = P.make_network(P.PPDQNConfig()), P.make_network(P.PPDQNConfig())
+    b_net.load_state_dict(a_net.state_dict())
+    opt = torch.optim.RMSprop(a_net.parameters(), lr=1e-3)
+    params = list(b_net.parameters())
+    ours = P.RMSprop(params, lr=1e-3)
+    layers = [(m.weight, m.bias) for m in b_net if isinstance(m, torch.nn.Linear)]
+    g = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        s, a = torch.randn(64, 16, generator=g), torch.randint(0, 2, (64,), generator=g)
+        y = torch.randn(64, generator=g)
+        loss = torch.nn.functional.smooth_l1_loss(a_net(s).gather(1, a[:, None]).squeeze(1), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        loss_b = torch.nn.functional.smooth_l1_loss(P.forward(s, layers).gather(1, a[:, None]).squeeze(1), y)
+        ours.step(torch.autograd.grad(loss_b, params))
+        assert torch.equal(loss, loss_b)
+    assert all(torch.equal(x, y) for x, y in zip(a_net.state_dict().values(), b_net.state_dict().values(),
+                                                  strict=True))
+
+
+def test_memory_add_across_the_ring_end_matches_the_modular_index():
+    m = P.ReplayMemory(5, np.random.default_rng(0), dim=2)
+    m.add(np.ones((4, 2)), np.arange(4), np.arange(4.0), np.ones((4, 2)))  # slots 0-3 (a slice)
+    m.add(np.full((3, 2), 2.0), np.array([7, 8, 9]), np.zeros(3), np.full((3, 2), 2.0))  # 4, 0, 1 (wraps)
+    assert m.a.tolist() == [8, 9, 2, 3, 7] and m.pos == 2 and m.n == 5
+    assert m.s[:, 0].tolist() == [2.0, 2.0, 1.0, 1.0, 2.0]
+
+
 def test_network_matches_the_paper_layout():
     net = P.make_network(P.PPDQNConfig(state="paper"))
     shapes = [tuple(p.shape) for p in net.parameters()]

@@ -243,7 +243,9 @@ class ReplayMemory:
     def add(self, s, a, r, s2, costs=None, lam=None) -> None:
         """``r``: rewards (k,); ``costs``: (k, 2) or None; ``lam``: the multipliers in force (2,)."""
         k = len(a)
-        idx = (self.pos + np.arange(k)) % self.size
+        # a slice unless the ring wraps (the same rows as the modular index, without building it)
+        idx: slice | np.ndarray = (slice(self.pos, self.pos + k) if self.pos + k <= self.size
+                                   else (self.pos + np.arange(k)) % self.size)
         self.s[idx], self.a[idx], self.s2[idx] = s, a, s2
         self.r[idx, 0] = r
         self.r[idx, 1:] = 0.0 if costs is None else costs
@@ -270,6 +272,42 @@ def make_network(cfg: PPDQNConfig):
         width = h
     layers.append(torch.nn.Linear(width, 2))
     return torch.nn.Sequential(*layers)
+
+
+def forward(x, layers):
+    """The network's Q values for ``x`` from its ``(weight, bias)`` tensors: the same operations as calling the
+    ``torch.nn.Sequential`` (linear, ReLU, ..., linear) without the modules' per-call overhead."""
+    import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
+
+    last = len(layers) - 1
+    for k, (w, b) in enumerate(layers):
+        x = torch.nn.functional.linear(x, w, b)
+        if k < last:
+            x = torch.relu(x)
+    return x
+
+
+class RMSprop:
+    """RMSProp with torch's defaults (alpha 0.99, eps 1e-8; no momentum, not centred): the tensor operations
+    of ``torch.optim.RMSprop``'s single-tensor path in the same order, without the optimiser's per-step
+    machinery (about a fifth of a gradient step of this small network on one core). Gives torch's weights bit
+    for bit (``tests/test_ppdqn.py``)."""
+
+    def __init__(self, params, lr: float, alpha: float = 0.99, eps: float = 1e-8):
+        import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
+
+        self.params = list(params)
+        self.lr, self.alpha, self.eps = float(lr), float(alpha), float(eps)
+        self.square_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+
+    def step(self, grads) -> None:
+        """One update with the gradients of ``params`` (in their order)."""
+        import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
+
+        with torch.no_grad():
+            for p, g, sq in zip(self.params, grads, self.square_avg, strict=True):
+                sq.mul_(self.alpha).addcmul_(g, g, value=1 - self.alpha)
+                p.addcdiv_(g, sq.sqrt().add_(self.eps), value=-self.lr)
 
 
 def td_targets(r, s2, gamma: float, target_net):
@@ -310,23 +348,30 @@ class DQNPolicy(TemporalPolicy):
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs[:, :self.dim], dtype=np.float32)
+        last = len(self._layers) - 1
         for k, (w, b) in enumerate(self._layers):
-            x = x @ w.T + b
-            if k < len(self._layers) - 1:
-                x = np.maximum(x, 0.0)
+            x = x @ w.T
+            x += b
+            if k < last:
+                np.maximum(x, 0.0, out=x)
         return x
 
     def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
         obs = view.observation(rows)[:, :self.dim]
-        q = self.q_values(obs)
-        action = q.argmax(axis=1)
+        action = self.act(obs)
+        self.last_obs, self.last_action = obs, action
+        return action == 1
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (0: drop, 1: send), ``int (k,)``, for the states ``obs`` ``(k, >= dim)`` (training hands in
+        the state it already built for the replay memory; ``decide`` reads it from the view)."""
+        action = self.q_values(obs).argmax(axis=1)
         if self.epsilon > 0:
             # exploration: one uniform draw per row, then one random action per row (this draw order is
             # part of a training run's seed)
             explore = self.rng.random(len(action)) < self.epsilon
             action = np.where(explore, self.rng.integers(0, 2, len(action)), action)
-        self.last_obs, self.last_action = obs, action
-        return action == 1
+        return action
 
 
 @dataclass
@@ -363,7 +408,16 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
     rng = np.random.default_rng([cfg.seed, 0xD9])
     net, target = make_network(cfg), make_network(cfg)
     target.load_state_dict(net.state_dict())
-    opt = torch.optim.RMSprop(net.parameters(), lr=cfg.lr)
+    params = list(net.parameters())
+    opt = RMSprop(params, lr=cfg.lr)
+    layers = [(m.weight, m.bias) for m in net if isinstance(m, torch.nn.Linear)]
+    target_layers = [(m.weight, m.bias) for m in target if isinstance(m, torch.nn.Linear)]
+
+    def target_q(x):  # load_state_dict copies into these tensors, so they follow every target update
+        return forward(x, target_layers)
+
+    huber = cfg.loss == "huber"
+    batch_n = cfg.batch_size * cfg.update_every
     dim = STATE_DIMS[cfg.state]
     memory = ReplayMemory(cfg.memory, rng, dim)
     pid = PIDLagrangian(cfg)
@@ -392,14 +446,16 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
         send = np.ones(2 * P, dtype=bool)
         obs = view.observation(learners)[:, :dim].astype(np.float32)  # S_t (Sec. IV-B)
         for t in range(env.n):
-            send[:P] = policy.decide(view, learners)
-            action = policy.last_action
+            action = policy.act(obs)  # decide() on the state already built for the memory
+            send[:P] = action == 1
             step = env.step(send)
             nbytes, e_q, e_dq = step.nbytes, step.e_q, step.e_dq
             sum_e[:, 0] += e_q
             sum_e[:, 1] += e_dq
             reward = -nbytes[:P] / full  # -L_t / L^th (44 B, plus any header)
-            costs = np.stack([e_q[:P] / scale[0], e_dq[:P] / scale[1]], axis=1)  # errors in units of Delta
+            costs = np.empty((P, 2))
+            costs[:, 0] = e_q[:P] / scale[0]  # errors in units of Delta
+            costs[:, 1] = e_dq[:P] / scale[1]
             load += nbytes[:P]
             ret += reward - costs @ lam  # C_t = lambda1 e_q + lambda2 e_dq
             # S_{t+1}: the view is at slot t + 1 now (after the last slot, the log's last sample stands in)
@@ -408,17 +464,14 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
                 costs = np.minimum(costs, cfg.cost_clip)
             memory.add(obs, action, reward, nxt, costs, lam)
             obs = nxt
-            if t % cfg.update_every == 0 and memory.n >= cfg.batch_size * cfg.update_every:
-                batch = memory.sample(cfg.batch_size * cfg.update_every, lam if cfg.relabel_costs else None,
-                                      cfg.normalise_objective)
+            if t % cfg.update_every == 0 and memory.n >= batch_n:
+                batch = memory.sample(batch_n, lam if cfg.relabel_costs else None, cfg.normalise_objective)
                 s, a, r, s2 = (torch.as_tensor(x) for x in batch)
-                y = td_targets(r, s2, cfg.gamma, target)
-                q = net(s).gather(1, a[:, None]).squeeze(1)
-                loss = (torch.nn.functional.smooth_l1_loss(q, y) if cfg.loss == "huber"
+                y = td_targets(r, s2, cfg.gamma, target_q)
+                q = forward(s, layers).gather(1, a[:, None]).squeeze(1)
+                loss = (torch.nn.functional.smooth_l1_loss(q, y) if huber
                         else torch.nn.functional.mse_loss(q, y))
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
+                opt.step(torch.autograd.grad(loss, params))
                 steps += 1
                 if steps % cfg.target_period == 0:
                     target.load_state_dict(net.state_dict())

@@ -241,6 +241,9 @@ class TwinBatch:
         self.kx = np.zeros((n, 3, 7))
         self.kx[:, 0] = np.asarray(q0, float)
         self.kP = np.zeros((n, 3, 3))
+        self._kalman_prior = np.diag([1.0, KALMAN_PRIOR[0] ** 2, KALMAN_PRIOR[1] ** 2])
+        # 'kalman' with 'extrapolate' reads only the newest delivery's time: no history to shift
+        self._history = cfg.estimator != "kalman" or cfg.predictor == "hold"
         self.gripper_closed = np.zeros(n, dtype=bool)
         self.contact_known = np.zeros(n, dtype=bool)
         self.attached = np.zeros(n, dtype=bool)
@@ -255,43 +258,58 @@ class TwinBatch:
                 rows_f: np.ndarray, fnorm: float) -> None:
         """Take in the features the channel delivered in this slot (boolean row masks)."""
         if rows_q.any():
+            r = np.flatnonzero(rows_q)
             if self.cfg.estimator == "kalman":
-                self._kalman_update(t_s, rows_q, np.asarray(q, float))
-            shift = self._shift
-            self.h_t[rows_q] = self.h_t[rows_q][:, shift]
-            self.h_q[rows_q] = self.h_q[rows_q][:, shift]
-            self.h_t[rows_q, -1] = t_s
-            self.h_q[rows_q, -1] = q
+                self._kalman_update(t_s, r, np.asarray(q, float))
+            if self._history:
+                shift = self._shift
+                self.h_t[r] = self.h_t[r][:, shift]
+                self.h_q[r] = self.h_q[r][:, shift]
+                self.h_q[r, -1] = q
+            self.h_t[r, -1] = t_s
         if rows_g.any():
             self.gripper_closed[rows_g] = closed
         if rows_f.any():
             self.contact_known[rows_f] = fnorm > self.rho1
 
-    def _kalman_update(self, t_s: float, rows: np.ndarray, z: np.ndarray) -> None:
+    def _kalman_update(self, t_s: float, r: np.ndarray, z: np.ndarray) -> None:
         """Carry the rows' Kalman estimates from their last delivery to ``t_s`` and take in the angles ``z``.
 
         Constant-acceleration model per joint, x = (q, v, a), driven by white jerk of density ``kalman_jerk``,
         over the irregular time since the last delivery; a row without a delivery within ``fit_window_s``
-        starts again from ``z`` at rest with the wide prior :data:`KALMAN_PRIOR`.
+        starts again from ``z`` at rest with the wide prior :data:`KALMAN_PRIOR`. ``r``: the rows' indices.
         """
         cfg = self.cfg
-        r = np.flatnonzero(rows)
         d = t_s - self.h_t[r, -1]  # inf for a row's first delivery
         fresh = np.isfinite(d) & (d <= cfg.fit_window_s)
-        d = np.where(fresh, d, 0.0)
-        one, zero = np.ones_like(d), np.zeros_like(d)
-        Fm = np.stack([np.stack([one, d, d * d / 2], -1), np.stack([zero, one, d], -1),
-                       np.stack([zero, zero, one], -1)], -2)  # (k, 3, 3)
+        all_fresh = bool(fresh.all())
+        if not all_fresh:
+            d = np.where(fresh, d, 0.0)
+        # F (k, 3, 3) and Q (k, 3, 3) entry by entry (the same values as stacking them; this runs every slot)
+        k = len(r)
+        d2 = d**2
+        d3 = d**3
+        d4 = d**4
+        Fm = np.zeros((k, 3, 3))
+        Fm[:, 0, 0] = Fm[:, 1, 1] = Fm[:, 2, 2] = 1.0
+        Fm[:, 0, 1] = Fm[:, 1, 2] = d
+        Fm[:, 0, 2] = d * d / 2
         j = cfg.kalman_jerk
-        Qm = j * np.stack([np.stack([d**5 / 20, d**4 / 8, d**3 / 6], -1), np.stack([d**4 / 8, d**3 / 3, d**2 / 2], -1),
-                           np.stack([d**3 / 6, d**2 / 2, d], -1)], -2)
+        Qm = np.empty((k, 3, 3))
+        Qm[:, 0, 0] = j * (d**5 / 20)
+        Qm[:, 0, 1] = Qm[:, 1, 0] = j * (d4 / 8)
+        Qm[:, 0, 2] = Qm[:, 2, 0] = j * (d3 / 6)
+        Qm[:, 1, 1] = j * (d3 / 3)
+        Qm[:, 1, 2] = Qm[:, 2, 1] = j * (d2 / 2)
+        Qm[:, 2, 2] = j * d
         x = Fm @ self.kx[r]
         P = Fm @ self.kP[r] @ np.swapaxes(Fm, 1, 2) + Qm
         r2 = cfg.kalman_sigma_q**2
-        # a first delivery (or one after a long gap): at rest, with the wide prior
-        x[~fresh] = 0.0
-        x[~fresh, 0] = z
-        P[~fresh] = np.diag([1.0, KALMAN_PRIOR[0] ** 2, KALMAN_PRIOR[1] ** 2])  # the update pins the angle to z
+        if not all_fresh:
+            # a first delivery (or one after a long gap): at rest, with the wide prior
+            x[~fresh] = 0.0
+            x[~fresh, 0] = z
+            P[~fresh] = self._kalman_prior  # the update pins the angle to z
         K = P[:, :, 0] / (P[:, 0, 0] + r2)[:, None]  # (k, 3): gain of the angle measurement
         x = x + K[:, :, None] * (z[None, :] - x[:, 0])[:, None, :]
         P = P - K[:, :, None] * P[:, 0, None, :]

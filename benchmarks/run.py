@@ -5,6 +5,7 @@
     python -m benchmarks.run --only scale --minutes 60   # a one-hour log (about 10 minutes)
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
     python -m benchmarks.run --only fuzz     # 10 000 fuzzed logs through inspect and replay's reader (~15 min)
+    python -m benchmarks.run --only train    # one PPDQN policy's training on one core, beside the old loop's (~5 min)
 
 These machines are shared and noisy: compare the ratios and medians, not single timings.
 """
@@ -12,6 +13,7 @@ These machines are shared and noisy: compare the ratios and medians, not single 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -286,6 +288,131 @@ def _write_long_log(path: Path, n: int, motion) -> None:
         w.finish()
 
 
+TRAIN_REFERENCE_REVISION = "18b2a37"
+"""The training benchmark's reference: the package at this revision (the loop before the per-slot overheads
+were cut; the same numbers, same settings), unpacked from git into a temporary directory."""
+
+
+def _train_child(task: str, constraint: str, overrides: dict, package_dir: str | None = None) -> None:
+    """Train one policy as ``gsc-replay train`` does (torch on one thread, the twins' dynamics on one thread)
+    and print its wall and CPU time and the wall time of its parts as JSON. ``package_dir``: import
+    ``gsc_replay`` from there instead (the reference revision) and say so.
+
+    The parts are timed by wrappers around the functions that do them (a few microseconds a call, included
+    in the wall): the env's step (twins, channel, FS), the DQN's decisions (Q values and exploration), the
+    replay memory's adds, the gradient steps (sampling, forward passes, autograd, RMSProp; the loss and the
+    tensor conversions fall under the bookkeeping; at the reference revision the online network's forward
+    pass too) and the snapshot selection (its replays, with their env steps and decisions apart); the rest
+    is the training loop's own bookkeeping."""
+    if package_dir is not None:
+        # an editable install's finder would hand out this checkout's package: drop it for the reference's
+        sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in repr(f).lower()]
+        sys.path.insert(0, package_dir)
+    import torch
+
+    from gsc_replay import env as E
+    from gsc_replay.logs.trajectory import load_trajectory
+    from gsc_replay.policies import ppdqn as P
+    from gsc_replay.results import CONSTRAINTS
+    from gsc_replay.study.training import TRAIN_SEED_BASE, split_episodes
+
+    torch.set_num_threads(1)
+    parts: dict[str, float] = {}
+    where = ["train"]
+
+    def timed(owner, name: str, part: str) -> None:
+        f = getattr(owner, name)
+
+        def wrapper(*a, **k):
+            t = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                key = f"{where[0]}:{part}"
+                parts[key] = parts.get(key, 0.0) + time.perf_counter() - t
+        setattr(owner, name, wrapper)
+
+    timed(E.ReplayEnv, "step", "env_step")
+    timed(P.ReplayMemory, "add", "memory_add")
+    timed(P.ReplayMemory, "sample", "gradient_steps")
+    if hasattr(P, "RMSprop"):  # this checkout: decide() reads the view, then act()s
+        timed(P.DQNPolicy, "act", "dqn_decide")
+        for owner, name in ((P, "forward"), (torch.autograd, "grad"), (P.RMSprop, "step")):
+            timed(owner, name, "gradient_steps")
+    else:  # the reference revision: the module call, backward() and torch's optimiser
+        timed(P.DQNPolicy, "decide", "dqn_decide")
+        for owner, name in ((P, "td_targets"), (torch.Tensor, "backward"), (torch.optim.RMSprop, "step")):
+            timed(owner, name, "gradient_steps")
+    select = P._select_snapshot
+
+    def selection(*a, **k):
+        where[0] = "select"
+        t = time.perf_counter()
+        try:
+            return select(*a, **k)
+        finally:
+            parts["selection"] = time.perf_counter() - t
+    P._select_snapshot = selection
+    train_files, _ = split_episodes(DATASET, task)
+    trajs = [load_trajectory(f) for f in train_files]
+    cfg = P.PPDQNConfig(**overrides)
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = P.train(trajs, CONSTRAINTS[constraint], cfg, E.ReplayConfig(threads=1),
+                  channel_seeds=range(TRAIN_SEED_BASE, 10**9))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    sel = parts.pop("selection", 0.0)
+    train_parts = {k.split(":", 1)[1]: v for k, v in parts.items() if k.startswith("train:")}
+    train_parts["loop_bookkeeping"] = wall - sel - sum(train_parts.values())
+    # the selection's replays step the env and ask the snapshots too: those parts are reported apart
+    sel_parts = {"total": sel, **{k.split(":", 1)[1]: v for k, v in parts.items() if k.startswith("select:")}}
+    weights = b"".join(v.numpy().tobytes() for v in res.net.state_dict().values())
+    print(json.dumps({"code": TRAIN_REFERENCE_REVISION if package_dir else "this checkout", "config": overrides,
+                      "episodes_x_parallel": f"{cfg.episodes} x {cfg.parallel}", "select_last": cfg.select_last,
+                      "select_seeds": cfg.select_seeds, "wall_s": wall, "cpu_s": cpu, "training_parts_s": train_parts,
+                      "selection_parts_s": sel_parts, "gradient_steps": res.curves[-1]["gradient_steps"],
+                      "training_slots": sum(trajs[e % len(trajs)].n_slots for e in range(cfg.episodes)),
+                      "kept_episode": (res.selection or {}).get("kept_episode"),
+                      "weights_sha256": hashlib.sha256(weights).hexdigest()}))
+
+
+def bench_train(task: str = "pick_place", constraint: str = "strict", reference: bool = True,
+                overrides: dict | None = None) -> dict:
+    """One PPDQN policy's training (the sweep's unit of work) on one core with this checkout (default settings,
+    or ``overrides`` of :class:`~gsc_replay.policies.ppdqn.PPDQNConfig` fields), and the same training with the
+    package at :data:`TRAIN_REFERENCE_REVISION` in the same run (``reference=False`` skips it; about 2.5 of
+    the 4.5 minutes). The two kept networks' weights are compared (the cuts were to change no number).
+
+    Each run is a fresh single-threaded process (torch, Pinocchio and BLAS on one thread), on the default
+    dataset's training split. On a machine shared with other jobs the wall time also counts the waits for a
+    core; the CPU time (``cpu_s``) is the one-core cost. Goal: <= 60 s a policy (18 policies on 2 cores in
+    15 min)."""
+    import subprocess
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    overrides = dict(overrides or {})
+    out: dict = {"task": task, "constraint": constraint, "goal_wall_s": 60}
+    with tempfile.TemporaryDirectory() as tmp:
+        runs: dict[str, str | None] = {"this_checkout": None}
+        if reference:
+            archive = subprocess.run(["git", "archive", TRAIN_REFERENCE_REVISION, "gsc_replay"], cwd=REPO,
+                                     capture_output=True, check=True).stdout
+            subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+            runs["reference"] = tmp
+        for name, package_dir in runs.items():
+            child = (f"from benchmarks.run import _train_child; "
+                     f"_train_child({task!r}, {constraint!r}, {overrides!r}, {package_dir!r})")
+            res = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, cwd=REPO, env=env,
+                                 check=True)
+            out[name] = json.loads(res.stdout.strip().splitlines()[-1])
+    if reference:
+        out["speedup_wall"] = out["reference"]["wall_s"] / out["this_checkout"]["wall_s"]
+        out["speedup_cpu"] = out["reference"]["cpu_s"] / out["this_checkout"]["cpu_s"]
+        out["same_weights"] = out["reference"]["weights_sha256"] == out["this_checkout"]["weights_sha256"]
+    else:
+        out["reference"] = {"code": TRAIN_REFERENCE_REVISION, "note": "not measured in this run (--no-train-reference)"}
+    return out
+
+
 def bench_baselines(repeats: int, seeds: int = 20) -> dict:
     """Cost of each temporal policy in the replay: FS with the policy against FS with a send-all policy.
 
@@ -464,12 +591,18 @@ def bench_fuzz(cases: int, seed: int = 0, timeout_s: float = 20.0) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep", "gym",
-                                       "build", "fuzz"], action="append")
+                                       "build", "fuzz", "train"], action="append")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=100, help="channel seeds for the replay benchmark")
     ap.add_argument("--minutes", default="1,2,4", help="log lengths for the scale benchmark (60 = one hour)")
     ap.add_argument("--fuzz-cases", type=int, default=10_000, help="mutants for the fuzz benchmark")
     ap.add_argument("--fuzz-seed", type=int, default=0, help="seed of the fuzz benchmark's mutations")
+    ap.add_argument("--train-task", default="pick_place", help="task of the training benchmark")
+    ap.add_argument("--train-constraint", default="strict", help="constraint of the training benchmark")
+    ap.add_argument("--no-train-reference", action="store_true",
+                    help=f"training benchmark: skip the run of the package at {TRAIN_REFERENCE_REVISION}")
+    ap.add_argument("--train-config", default="{}",
+                    help="training benchmark: JSON overrides of PPDQNConfig fields for this checkout's run")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args(argv)
     groups = args.only or ["record", "read", "replay", "scale", "policy", "baselines", "gym"]
@@ -501,6 +634,9 @@ def main(argv=None) -> int:
         result["build"] = bench_build(args.repeats)
     if "fuzz" in groups:
         result["fuzz"] = bench_fuzz(args.fuzz_cases, args.fuzz_seed)
+    if "train" in groups:
+        result["train"] = bench_train(args.train_task, args.train_constraint, not args.no_train_reference,
+                                      json.loads(args.train_config))
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

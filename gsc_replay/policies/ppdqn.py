@@ -95,8 +95,10 @@ class PPDQNConfig:
 
     Why this value: docs/notebook.md, 'PPDQN: `update_every` = 4'."""
     episodes: int = 20
-    """Training episodes (each runs ``parallel`` twins under different channel seeds); 20 x 4 fits the
-    2-minute training budget on this 2-core machine (about 90 s)."""
+    """Training episodes (each runs ``parallel`` twins under different channel seeds, and ends with one PID
+    update); 20 x 4 trains in about 2 minutes on one core of this machine (``benchmarks.run --only train``).
+
+    Why this value (and ``parallel``): docs/notebook.md, 'PPDQN: `episodes` x `parallel` = 20 x 4 (not 10 x 8)'."""
     parallel: int = 4
     """Twins trained side by side in one episode."""
     lagrangian: str = "pid"

@@ -142,3 +142,32 @@ def test_find_gaps():
     t = np.array([0, 1, 2, 3, 10, 11, 12]) * 10**6
     med, gaps = find_gaps(t)
     assert med == 1.0 and gaps == [{"start_s": 0.003, "length_ms": 7.0}]
+
+
+
+def test_a_day_long_gap_is_refused_in_bounded_memory(tmp_path):
+    """One JointState stamp a day late would make an 86-million-slot grid (3.4 GB): refused, naming the gap,
+    before any slot is allocated (peak memory measured around the calls)."""
+    import tracemalloc
+
+    t = np.arange(0, 0.2, 0.001)
+    stamps = T0 + np.round(t * 1e9).astype(np.int64)
+    stamps[-1] += 86_400 * 10**9
+    path = write_mcap_joint_states(tmp_path / "late.mcap", stamps, FR3, smooth_motion(t))
+    tracemalloc.start()
+    try:
+        with pytest.raises(LogFormatError, match=r"^/joint_states has a gap of 86400\.001 s after message 198 "
+                                                 r"\(t = 0\.198 s to 86400\.199 s\); gaps longer than 10 s are not "
+                                                 r"bridged: split the log at the gap$"):
+            load_trajectory(path)
+        # a longer allowed gap still meets the bound on the whole grid
+        with pytest.raises(LogFormatError, match=r"^the log spans 86400\.199 s, 86400200 slots of 1 ms; at most "
+                                                 r"7200000 slots are replayed: cut the log into shorter ones$"):
+            load_trajectory(path, max_gap_s=1e6)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 50e6, peak
+    stamps[-1] -= 86_400 * 10**9 - 5 * 10**9  # a 5 s stall is bridged
+    tr = load_trajectory(write_mcap_joint_states(tmp_path / "stall.mcap", stamps, FR3, smooth_motion(t)))
+    assert tr.n_slots == 5200 and tr.source["gaps"][-1]["length_ms"] == pytest.approx(5001)

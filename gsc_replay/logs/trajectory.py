@@ -14,7 +14,11 @@ every signal on the 1 ms slot grid:
 - where a log has no joint velocities they are estimated from the resampled
   angles by central differences;
 - a step between samples longer than ``GAP_FACTOR`` times the median step is a
-  gap: it is reported (start, length) and bridged by the same interpolation.
+  gap: it is reported (start, length) and bridged by the same interpolation;
+- the grid is bounded: a gap longer than :data:`MAX_GAP_S` (one stamp a day
+  late would otherwise make 86 million slots) or a log longer than
+  :data:`MAX_SLOTS` slots is an error naming the gap or the span, raised before
+  any slot is allocated; split such a log at the gap (or pass ``max_gap_s``).
 
 Timestamps are the messages' ``header.stamp`` when every message has one,
 otherwise the log times. Duplicate timestamps are dropped (and counted);
@@ -39,6 +43,12 @@ from gsc_replay.logs import bags
 from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.mcap_reader import JointStates
+
+MAX_GAP_S = 10.0
+"""Longest step between two joint-state samples that is bridged by interpolation (longer: an error)."""
+MAX_SLOTS = 7_200_000
+"""Most slots of one trajectory: two hours at 1 ms (about 1.2 GB of resampled signals; a replay of it takes
+hours). A longer log is refused before its grid is built."""
 
 _ARM_RE = re.compile(r"^(?:.*[_/])?joint([1-7])$")
 _FINGER_RE = re.compile(r"^(?:.*[_/])?finger_joint([12])$")
@@ -134,9 +144,16 @@ class Trajectory:
 # --- resampling -----------------------------------------------------------------
 
 
-def slot_grid(t_src: np.ndarray, slot_ns: int = SLOT_NS) -> np.ndarray:
-    """The slot times from the first to the last sample."""
+def slot_grid(t_src: np.ndarray, slot_ns: int = SLOT_NS, max_slots: int = MAX_SLOTS) -> np.ndarray:
+    """The slot times from the first to the last sample.
+
+    Raises:
+        LogFormatError: the grid would have more than ``max_slots`` slots (checked before allocating).
+    """
     n = int((int(t_src[-1]) - int(t_src[0])) // slot_ns) + 1
+    if n > max_slots:
+        raise LogFormatError(f"the log spans {(n - 1) * slot_ns / 1e9:.3f} s, {n} slots of {slot_ns / 1e6:g} ms; "
+                             f"at most {max_slots} slots are replayed: cut the log into shorter ones")
     return int(t_src[0]) + np.arange(n, dtype=np.int64) * slot_ns
 
 
@@ -172,6 +189,24 @@ def find_gaps(t_src: np.ndarray, factor: float = GAP_FACTOR) -> tuple[float, lis
 
 
 # --- reading ----------------------------------------------------------------------
+
+
+def check_gaps(stamps: np.ndarray, topic: str, max_gap_s: float = MAX_GAP_S) -> None:
+    """Refuse a step between samples longer than ``max_gap_s``, naming where it is and how long.
+
+    Raises:
+        LogFormatError: the first such gap, with the message number and its time from the first sample.
+    """
+    steps = np.diff(np.asarray(stamps, dtype=np.int64))
+    long_ = np.flatnonzero(steps > max_gap_s * 1e9)
+    if long_.size:
+        k = int(long_[0])
+        t0 = int(stamps[0])
+        raise LogFormatError(
+            f"{topic} has a gap of {steps[k] / 1e9:.3f} s after message {k} (t = {(int(stamps[k]) - t0) / 1e9:.3f} s "
+            f"to {(int(stamps[k + 1]) - t0) / 1e9:.3f} s); gaps longer than {max_gap_s:g} s are not bridged: split the "
+            "log at the gap"
+        )
 
 
 def _kind(path: Path) -> str:
@@ -227,11 +262,16 @@ def match_joints(names) -> tuple[list[int], list[int]]:
     return [arm[k][0] for k in range(1, 8)], finger_cols if len(finger_cols) == 2 else []
 
 
-def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot_ns: int = SLOT_NS) -> Trajectory:
+def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot_ns: int = SLOT_NS,
+                    max_gap_s: float = MAX_GAP_S) -> Trajectory:
     """Read a log and put it on the slot grid (see the module docstring for the method).
 
+    Args:
+        max_gap_s: the longest step between joint-state samples bridged by interpolation.
+
     Raises:
-        LogFormatError: unreadable file, bad timestamps, NaN/inf values.
+        LogFormatError: unreadable file, bad timestamps, NaN/inf values, a gap longer than ``max_gap_s``, a
+            log longer than :data:`MAX_SLOTS` slots.
         TopicError: no or ambiguous joint topic; joints that do not match the Panda.
     """
     path = Path(path)
@@ -254,6 +294,7 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
             f"joint angle of {js.names[arm[int(np.argmax(bad[i]))]]} is {q_src[i][bad[i]][0]} in message {i} "
             f"of {joint_topic} (t = {(stamps[i] - stamps[0]) / 1e9:.4f} s); values must be finite"
         )
+    check_gaps(stamps, joint_topic, max_gap_s)
     grid = slot_grid(stamps, slot_ns)
     dt = slot_ns / 1e9
     q = resample_linear(stamps, q_src, grid)

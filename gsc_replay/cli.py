@@ -50,6 +50,8 @@ def handle_errors(fn: F) -> F:
             return fn(*args, **kwargs)
         except GscError as exc:
             _fail(str(exc))
+        except OSError as exc:  # an I/O error no check foresaw (a disk failing, a file removed underneath): one line
+            _fail(f"{exc.filename}: {exc.strerror}" if exc.filename and exc.strerror else " ".join(str(exc).split()))
         except ModuleNotFoundError as exc:
             if exc.name == "pybullet":
                 _fail("recording needs PyBullet: pip install 'gsc-replay[sim]'")

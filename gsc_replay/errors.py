@@ -23,3 +23,12 @@ class ConfigError(GscError):
 
 class OutputExistsError(GscError):
     """An output file exists and overwriting was not asked for."""
+
+
+class OutputWriteError(GscError):
+    """An output could not be written (a full disk, a read-only filesystem, no permission, a path under a file);
+    nothing is left under its name."""
+
+
+class LockedError(GscError):
+    """A directory is being written by another gsc-replay process."""

@@ -3,9 +3,11 @@ command that cannot write its outputs says so before it spends any time."""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -105,3 +107,43 @@ def test_a_policy_without_the_fs_variant_replays(tmp_path):
     assert r.exit_code == 0, r.output
     assert "FS: v_th" in r.output and "anomalies" not in r.output
     assert "fs_periodic@4" in r.output and "Wired" in r.output
+
+
+# --- outputs: checked before the work, I/O errors in one line, nothing partial under a final name ---------------
+
+def test_an_output_under_proc_is_refused_before_the_replay(tmp_path, monkeypatch):
+    """Root passes ``os.access`` on /proc (and on a read-only mount); creating a file there is the real test.
+    Before, the replay ran to its end and then failed with a FileNotFoundError traceback."""
+    ran = []
+    monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", lambda *a, **k: ran.append(1))
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--json", "/proc/out.json"])
+    assert r.exit_code == 1
+    assert re.fullmatch(r"error: cannot write /proc/out\.json: [A-Za-z ]+ in /proc\n", r.stderr), r.stderr
+    assert ran == []
+    r = CliRunner().invoke(main, ["record", "--task", "push_pull", "--out", "/proc/x.mcap"])
+    assert r.exit_code == 1 and re.fullmatch(r"error: cannot write /proc/x\.mcap: [A-Za-z ]+ in /proc\n", r.stderr)
+
+
+def _disk_full(monkeypatch):
+    """Every fsync fails as on a full disk (a tmpfs of a few kB does the same; mounting one needs root)."""
+    def fsync(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr("gsc_replay.fsutil.os.fsync", fsync)
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
+    _disk_full(monkeypatch)
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--variant", "wired", "--json", str(out)])
+    assert r.exit_code == 1
+    assert r.stderr == (f"error: cannot write {out}: No space left on device; nothing was written under that "
+                        "name\n")
+    assert list(tmp_path.iterdir()) == []  # no temporary file, nothing under the final name
+
+
+def test_any_other_os_error_is_one_line(tmp_path, monkeypatch):
+    def broken(*a, **k):
+        raise OSError(errno.EIO, os.strerror(errno.EIO), str(LOG))
+    monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", broken)
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0"])
+    assert r.exit_code == 1 and r.stderr == f"error: {LOG}: Input/output error\n"

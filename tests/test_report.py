@@ -294,3 +294,70 @@ def test_report_markdown_names_command_revision_and_machine(tiny_sweep):
     assert f"{v['load_reduction_pct']:.1f}" in row and "61.3" in row  # the paper's push_pull SC figure
     assert ", ".join(f"{s['mean']['load_reduction_pct']:.1f}" for s in v["train_seeds"]) in row
     assert "| FS&PPDQN(SC) |" in r.output  # and the per-task comparison table
+
+
+# --- paths and traces from a results file are not trusted --------------------------------------------------------
+
+def _store_dir(tmp_path, trace_file="stages/trace_pick_place.npz", logs=()):
+    run = tmp_path / "run"
+    (run / "stages").mkdir(parents=True)
+    task = TaskResult(variants=SUMMARIES, training={}, trace=TraceRef(trace_file, "e.mcap", 0), logs=list(logs),
+                      train_episodes=[], eval_episodes=[], disjoint_episodes=True)
+    store = ResultsStore(config={}, provenance={}, wall_s={}, tasks={"pick_place": task})
+    (run / "results.json").write_text(json.dumps(store.to_json()))
+    return run
+
+
+def test_a_trace_path_outside_the_run_directory_is_refused(tmp_path):
+    secret = tmp_path / "secret.npz"
+    np.savez(secret, t_s=np.zeros(3))
+    for file in ("../secret.npz", str(secret), "stages/../../secret.npz"):
+        run = _store_dir(tmp_path / file.replace("/", "_"), trace_file=file)
+        r = CliRunner().invoke(main, ["report", str(run), "--out", str(tmp_path / "rep")])
+        assert r.exit_code == 1, r.output
+        assert r.stderr == (f"error: {run / 'results.json'}: tasks.pick_place: trace.file {file!r} lies outside the "
+                            f"run directory {run}; a results store names its traces relative to it "
+                            "(stages/trace_TASK.npz)\n")
+        assert not (tmp_path / "rep" / "tables.md").exists()  # no tables left without their page
+
+
+def test_a_fifo_or_garbage_as_trace_is_refused_at_once(tmp_path):
+    import os  # noqa: PLC0415
+    import time  # noqa: PLC0415
+
+    run = _store_dir(tmp_path)
+    os.mkfifo(run / "stages" / "trace_pick_place.npz")
+    t0 = time.monotonic()
+    r = CliRunner().invoke(main, ["report", str(run), "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 1 and time.monotonic() - t0 < 10
+    assert r.stderr.endswith("trace.file 'stages/trace_pick_place.npz' is not a regular file\n")
+    (run / "stages" / "trace_pick_place.npz").unlink()
+    cases = {
+        b"garbage": "not a readable trace (",
+        None: "the trace has no array 'e_q'",
+    }
+    for content, message in cases.items():
+        f = run / "stages" / "trace_pick_place.npz"
+        if content is None:
+            np.savez(f, t_s=np.zeros(4), variants=np.array(["wired"]), bytes=np.zeros((1, 4)))
+        else:
+            f.write_bytes(content)
+        r = CliRunner().invoke(main, ["report", str(run), "--out", str(tmp_path / "rep")])
+        assert r.exit_code == 1 and len(r.stderr.splitlines()) == 1 and message in r.stderr, r.stderr
+        assert r.stderr.startswith(f"error: {f}: ")
+    np.savez(f, t_s=np.zeros(4), variants=np.array(["wired"]), bytes=np.zeros((1, 4)), e_q=np.zeros((2, 4)),
+             e_dq=np.zeros((1, 4)))
+    r = CliRunner().invoke(main, ["report", str(run), "--out", str(tmp_path / "rep")])
+    assert r.stderr == (f"error: {f}: array 'e_q' has shape (2, 4) (float64); expected (1, 4) numbers "
+                        "(variants x slots)\n")
+    assert not (tmp_path / "rep" / "tables.md").exists()
+
+
+def test_a_javascript_url_in_a_log_link_is_a_file_name(tmp_path, monkeypatch):
+    """Before: with the report in the working directory, href="javascript:alert(document.domain)"."""
+    monkeypatch.chdir(tmp_path)
+    run = _store_dir(tmp_path, logs=["javascript:alert(document.domain)", "data:text/html,<script>x</script>"])
+    index = write_report(run, tmp_path)
+    hrefs = re.findall(r'href="([^"]*)"', index.read_text())
+    assert hrefs and not [h for h in hrefs if re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*:", h)], hrefs
+    assert "javascript%3Aalert%28document.domain%29" in hrefs

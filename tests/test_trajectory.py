@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import tracemalloc
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -148,8 +150,6 @@ def test_find_gaps():
 def test_a_day_long_gap_is_refused_in_bounded_memory(tmp_path):
     """One JointState stamp a day late would make an 86-million-slot grid (3.4 GB): refused, naming the gap,
     before any slot is allocated (peak memory measured around the calls)."""
-    import tracemalloc
-
     t = np.arange(0, 0.2, 0.001)
     stamps = T0 + np.round(t * 1e9).astype(np.int64)
     stamps[-1] += 86_400 * 10**9

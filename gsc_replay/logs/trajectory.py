@@ -198,7 +198,7 @@ def check_gaps(stamps: np.ndarray, topic: str, max_gap_s: float = MAX_GAP_S) -> 
         LogFormatError: the first such gap, with the message number and its time from the first sample.
     """
     steps = np.diff(np.asarray(stamps, dtype=np.int64))
-    long_ = np.flatnonzero(steps > max_gap_s * 1e9)
+    long_ = np.flatnonzero(np.greater(steps, max_gap_s * 1e9))
     if long_.size:
         k = int(long_[0])
         t0 = int(stamps[0])

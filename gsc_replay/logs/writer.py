@@ -21,7 +21,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from gsc_replay import __version__
 from gsc_replay.errors import GscError, OutputExistsError
-from gsc_replay.fsutil import atomic_write
+from gsc_replay.fsutil import atomic_write, probe_writable
 from gsc_replay.logs import cdr
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.episode import EpisodeData
@@ -104,6 +104,8 @@ def check_output(path: Path, force: bool) -> None:
     """Refuse an existing file (unless ``force``) and an unwritable directory, before any work."""
     if path.exists() and not force:
         raise OutputExistsError(f"{path} exists; pass --force to overwrite it")
+    if path.is_dir():
+        raise GscError(f"{path} is a directory; give an .mcap file name")
     parent = path.parent if str(path.parent) else Path(".")
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -111,6 +113,7 @@ def check_output(path: Path, force: bool) -> None:
         raise GscError(f"cannot create output directory {parent}: {exc.strerror}") from None
     if not os.access(parent, os.W_OK):
         raise GscError(f"output directory {parent} is not writable")
+    probe_writable(parent, path)  # root passes os.access on /proc and read-only mounts; a file says the truth
 
 
 def write_episode(path: str | os.PathLike, ep: EpisodeData, force: bool = False) -> Path:

@@ -3,7 +3,12 @@
 The report reads ``results.json``, the per-slot traces (``stages/trace_*.npz``)
 and nothing else; it never replays or trains. Figures are matplotlib PNGs
 embedded as data URIs, so ``index.html`` opens from disk with no network and no
-server. Every string that comes from a log, a config or a file name is escaped.
+server. Every string that comes from a log, a config or a file name is escaped,
+and every link is a percent-encoded relative file path (a ``javascript:`` or
+other URL in a results file becomes a file name, never a scheme). The trace path
+in a results file must lie inside the run directory and be a regular ``.npz``
+with the arrays the figures need; anything else is a one-line error naming the
+file and the field, before anything is written.
 Next to ``index.html`` the tables are written as ``tables.md`` and ``tables.csv``.
 
 What it holds (the paper's Table "Overall performance comparison" and its
@@ -22,6 +27,9 @@ import csv
 import io
 import math
 import os
+import stat
+import urllib.parse
+import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from gsc_replay.errors import GscError
-from gsc_replay.fsutil import atomic_write
+from gsc_replay.fsutil import atomic_write, ensure_dir
 from gsc_replay.policies.baselines import FAMILIES
 from gsc_replay.results import (
     ConditionStudy,
@@ -420,10 +428,74 @@ def distance_figure(task: str, study: ConditionStudy) -> str | None:
 
 
 def _rel(path: str | Path, base: Path) -> str:
+    """An href for ``path``: relative to ``base`` and percent-encoded, so that no scheme (``javascript:``) survives
+    (a colon is encoded; a relative reference without one cannot start a URL scheme)."""
     try:
-        return os.path.relpath(Path(path).resolve(), base.resolve())
+        rel = os.path.relpath(Path(path).resolve(), base.resolve())
     except ValueError:
-        return str(Path(path).resolve())
+        rel = str(Path(path).resolve())
+    return urllib.parse.quote(rel, safe="/")
+
+
+TRACE_ARRAYS = ("t_s", "variants", "bytes", "e_q", "e_dq")
+"""The arrays a trace file must hold (with ``fs_phase`` and ``log_phase`` optional)."""
+
+
+def trace_path(run_dir: Path, file: str, where: str) -> Path:
+    """The trace file a results store names, confined to the run directory.
+
+    Raises:
+        GscError: the path leaves the run directory (``..``, an absolute path, a symlink out), or names a
+            FIFO, a device or a directory (which would hang or fail the reader).
+    """
+    root = Path(run_dir).resolve()
+    path = (root / file).resolve()
+    if root not in path.parents:
+        raise GscError(f"{where}: trace.file {file!r} lies outside the run directory {run_dir}; a results store "
+                       "names its traces relative to it (stages/trace_TASK.npz)")
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return path  # missing: the report says the plots are missing
+    if not stat.S_ISREG(mode):
+        raise GscError(f"{where}: trace.file {file!r} is not a regular file")
+    return path
+
+
+def load_trace(path: Path, n_max: int = 10**8) -> dict[str, np.ndarray]:
+    """A trace ``.npz`` with its arrays checked: names, shapes (variants x slots) and numeric types.
+
+    Raises:
+        GscError: not an npz (or a damaged one), an array missing or of the wrong shape, naming the file and array.
+    """
+    try:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise GscError(f"{path}: not a trace (.npz of arrays)")
+        with z:
+            if any(z.zip is not None and z.zip.getinfo(k + ".npy").file_size > n_max for k in z.files):
+                raise GscError(f"{path}: an array of the trace is larger than {n_max} bytes")
+            trace = {k: z[k] for k in z.files}
+    except GscError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise GscError(f"{path}: not a readable trace ({type(exc).__name__}: {' '.join(str(exc).split())})") from None
+    missing = [k for k in TRACE_ARRAYS if k not in trace]
+    if missing:
+        raise GscError(f"{path}: the trace has no array {missing[0]!r}")
+    t, names = trace["t_s"], trace["variants"]
+    if t.ndim != 1 or t.dtype.kind not in "fiu" or names.ndim != 1 or names.dtype.kind != "U":
+        raise GscError(f"{path}: array 't_s' must be a vector of numbers and 'variants' a vector of names")
+    for k in ("bytes", "e_q", "e_dq", "fs_phase"):
+        if k in trace and (trace[k].shape != (len(names), len(t)) or trace[k].dtype.kind not in "fiub"):
+            raise GscError(f"{path}: array {k!r} has shape {trace[k].shape} ({trace[k].dtype}); expected "
+                           f"{(len(names), len(t))} numbers (variants x slots)")
+    if "fs_phase" in trace and trace["fs_phase"].size and not (
+            int(trace["fs_phase"].min()) >= 0 and int(trace["fs_phase"].max()) < len(FS_PHASES)):
+        raise GscError(f"{path}: array 'fs_phase' holds phase numbers outside 0-{len(FS_PHASES) - 1}")
+    if "log_phase" in trace and trace["log_phase"].shape != t.shape:
+        raise GscError(f"{path}: array 'log_phase' has shape {trace['log_phase'].shape}; expected {t.shape}")
+    return trace
 
 
 def _summary(res: ResultsStore, run_dir: Path) -> str:
@@ -522,11 +594,8 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
         if name not in have:
             parts.append(f'<p class="missing">No evaluated policy for constraint {esc(name)} in this run.</p>')
     parts.append(paper_table_html(task))
-    path = run_dir / t.trace.file
-    trace = None
-    if path.exists():
-        with np.load(path, allow_pickle=False) as z:
-            trace = {k: z[k] for k in z.files}
+    path = trace_path(run_dir, t.trace.file, f"{run_dir / 'results.json'}: tasks.{task}")
+    trace = load_trace(path) if path.exists() else None
     if trace is not None:
         parts.append(f"<h3>Per-slot traces</h3><p>Held-out episode {esc(t.trace.episode)}, channel seed "
                      f"{esc(t.trace.seed)}.</p>")
@@ -626,10 +695,10 @@ def write_report(run_dir: Path, out_dir: Path | None = None) -> Path:
     run_dir = Path(run_dir)
     res = load_results(run_dir)
     out_dir = Path(out_dir) if out_dir is not None else Path("reports") / run_dir.resolve().name
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_dir)
     md, csv_text = markdown_and_csv(res)
+    page = render(res, run_dir, out_dir)  # first: a store that fails here leaves no tables without their page
     atomic_write(out_dir / "tables.md", lambda f: f.write(md), binary=False)
     atomic_write(out_dir / "tables.csv", lambda f: f.write(csv_text), binary=False)
-    page = render(res, run_dir, out_dir)
     atomic_write(out_dir / "index.html", lambda f: f.write(page), binary=False)
     return out_dir / "index.html"

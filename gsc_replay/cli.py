@@ -544,7 +544,7 @@ def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], for
                              progress=_Progress("recording"), jobs=jobs, joint_sensor=profile,
                              splits={k: list(v) for k, v in split_map.items()} if split_map else None,
                              bundled=list(bundled) if bundled is not None else None)
-    failed = [e["file"] for e in manifest["episodes"] if not e["success"]]
+    failed = [e["file"] for e in manifest["episodes"] if not e.get("success", True)]
     click.echo(f"wrote {out / 'manifest.json'} ({len(manifest['episodes'])} episodes)")
     if failed:
         _fail(f"these episodes did not succeed at their task: {', '.join(failed)}")

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from gsc_replay import __version__
 from gsc_replay.errors import GscError
+from gsc_replay.fsutil import lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import (
     MANIFEST,
     MANIFEST_VERSION,
@@ -112,6 +113,8 @@ def build_dataset(
 
     Raises:
         ConfigError: an unknown task or a bad seed (before anything is recorded).
+        LockedError: another build or completion is writing ``out_dir`` (its lock file names the pid).
+        OutputWriteError: ``out_dir`` cannot be made or written.
     """
     for task in tasks:
         for seed in seeds:
@@ -120,68 +123,70 @@ def build_dataset(
     if jobs is not None and jobs < 1:
         raise ValueError(f"jobs must be >= 1, not {jobs}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    old = {e["file"]: e for e in load_manifest(out)["episodes"]} if (out / MANIFEST).exists() else {}
-    order: list[Episode] = [(task, seed) for task in tasks for seed in seeds]
-    entries: dict[Episode, dict] = {}
-    todo: list[Episode] = []
-    for task, seed in order:
-        name = episode_filename(task, seed)
-        path = out / name
-        prev = old.get(name)
-        if (not force and prev and path.exists() and sha256_file(path) == prev["sha256"]
-                and prev.get("sensor_profile", "franka") == joint_sensor.name):
-            entries[task, seed] = prev
+    # one writer per dataset directory: a second build (or `dataset complete`) is refused, naming the holder
+    with lock_dir(out, "dataset build"):
+        remove_stale_temporaries(out)  # .NAME.*.tmp of a killed build
+        old = {e["file"]: e for e in load_manifest(out)["episodes"]} if (out / MANIFEST).exists() else {}
+        order: list[Episode] = [(task, seed) for task in tasks for seed in seeds]
+        entries: dict[Episode, dict] = {}
+        todo: list[Episode] = []
+        for task, seed in order:
+            name = episode_filename(task, seed)
+            path = out / name
+            prev = old.get(name)
+            if (not force and prev and path.exists() and sha256_file(path) == prev["sha256"]
+                    and prev.get("sensor_profile", "franka") == joint_sensor.name):
+                entries[task, seed] = prev
+                if on_episode:
+                    on_episode(task, seed, path, None)
+            else:
+                todo.append((task, seed))
+        n_jobs = default_jobs(len(todo)) if jobs is None else min(jobs, max(1, len(todo)))
+        # Episodes of an earlier build into this directory that this one does not cover stay in the manifest.
+        names = {episode_filename(t, s) for t, s in order}
+        kept = [e for name, e in old.items() if name not in names and (out / name).exists()]
+
+        def annotate(seed: int, entry: dict) -> dict:
+            entry = {k: v for k, v in entry.items() if k not in ("split", "bundled")}
+            if split_of:
+                entry["split"] = split_of[seed]
+            entry["bundled"] = bundled is None or seed in bundled
+            return entry
+
+        command = (f"gsc-replay dataset build --out {out} --tasks {','.join(tasks)} --seeds {format_seed_set(seeds)} "
+                   f"--sensor-profile {joint_sensor.name}")
+        for name, ss in (splits or {}).items():
+            command += f" --split {name}={format_seed_set(ss)}"
+        if bundled is not None:
+            command += f" --bundled {format_seed_set(bundled)}"
+
+        def manifest_now() -> dict:
+            return {
+                "manifest_version": MANIFEST_VERSION,
+                "description": "Episodes recorded by the gsc-replay PyBullet physical twin (1 kHz, ROS 2 MCAP, zstd).",
+                "made_by": {
+                    "gsc_replay": __version__,
+                    "git_revision": git_revision(),
+                    "packages": package_versions(),
+                    "command": command,
+                },
+                "episodes": [annotate(int(e["seed"]), e) for e in manifest_order(order, entries)] + kept,
+            }
+
+        def done(ep: Episode, entry: dict, outcome: object) -> None:
+            entries[ep] = entry
+            write_manifest(out, manifest_now())  # as each episode lands: a killed build resumes from here
             if on_episode:
-                on_episode(task, seed, path, None)
+                on_episode(ep[0], ep[1], out / entry["file"], outcome)
+
+        if n_jobs <= 1:
+            for ep in todo:
+                done(ep, *record_entry(ep[0], ep[1], str(out), progress, joint_sensor))
         else:
-            todo.append((task, seed))
-    n_jobs = default_jobs(len(todo)) if jobs is None else min(jobs, max(1, len(todo)))
-    # Episodes of an earlier build into this directory that this one does not cover stay in the manifest.
-    names = {episode_filename(t, s) for t, s in order}
-    kept = [e for name, e in old.items() if name not in names and (out / name).exists()]
-
-    def annotate(seed: int, entry: dict) -> dict:
-        entry = {k: v for k, v in entry.items() if k not in ("split", "bundled")}
-        if split_of:
-            entry["split"] = split_of[seed]
-        entry["bundled"] = bundled is None or seed in bundled
-        return entry
-
-    command = (f"gsc-replay dataset build --out {out} --tasks {','.join(tasks)} --seeds {format_seed_set(seeds)} "
-               f"--sensor-profile {joint_sensor.name}")
-    for name, ss in (splits or {}).items():
-        command += f" --split {name}={format_seed_set(ss)}"
-    if bundled is not None:
-        command += f" --bundled {format_seed_set(bundled)}"
-
-    def manifest_now() -> dict:
-        return {
-            "manifest_version": MANIFEST_VERSION,
-            "description": "Episodes recorded by the gsc-replay PyBullet physical twin (1 kHz, ROS 2 MCAP, zstd).",
-            "made_by": {
-                "gsc_replay": __version__,
-                "git_revision": git_revision(),
-                "packages": package_versions(),
-                "command": command,
-            },
-            "episodes": [annotate(int(e["seed"]), e) for e in manifest_order(order, entries)] + kept,
-        }
-
-    def done(ep: Episode, entry: dict, outcome: object) -> None:
-        entries[ep] = entry
-        write_manifest(out, manifest_now())  # as each episode lands: a killed build resumes from here
-        if on_episode:
-            on_episode(ep[0], ep[1], out / entry["file"], outcome)
-
-    if n_jobs <= 1:
-        for ep in todo:
-            done(ep, *record_entry(ep[0], ep[1], str(out), progress, joint_sensor))
-    else:
-        _record_parallel(todo, str(out), n_jobs, done, joint_sensor)
-    manifest = manifest_now()
-    write_manifest(out, manifest)
-    return manifest
+            _record_parallel(todo, str(out), n_jobs, done, joint_sensor)
+        manifest = manifest_now()
+        write_manifest(out, manifest)
+        return manifest
 
 
 def _split_of(seeds: list[int], splits: dict[str, list[int]] | None) -> dict[int, str]:
@@ -213,6 +218,14 @@ def complete_dataset(directory: str | os.PathLike, jobs: int | None = None,
     """
     out = Path(directory)
     manifest = load_manifest(out)
+    if not [e for e in manifest["episodes"] if not (out / e["file"]).exists()]:
+        return []
+    with lock_dir(out, "dataset complete"):
+        remove_stale_temporaries(out)
+        return _complete_locked(out, load_manifest(out), jobs, on_episode)
+
+
+def _complete_locked(out: Path, manifest: dict, jobs: int | None, on_episode: OnEpisode | None) -> list[dict]:
     todo = [e for e in manifest["episodes"] if not (out / e["file"]).exists()]
     for e in todo:
         if e.get("sensor_profile", "franka") not in PROFILES:

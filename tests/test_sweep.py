@@ -101,3 +101,78 @@ def test_a_killed_sweep_resumes_without_corrupt_files(tmp_path):
     assert r.output.count("trained policy reused") == 1 and r.output.count("training 2 episodes") == 1
     res = json.loads((out / "results.json").read_text())
     assert set(res["tasks"]["push_pull"]["variants"]) >= {"fs_ppdqn_sc", "fs_ppdqn_rc"}
+
+
+def test_damaged_stage_files_are_redone_with_a_log_line(tmp_path):
+    """Garbage in train.json, an eval file whose variants are a list and a checkpoint sidecar that is ``[]``:
+    each stage is treated as unfinished, named in one log line, and redone; the results are the same as the
+    first run's (before: tracebacks, or a task failed for good)."""
+    out = tmp_path / "sweep"
+    args = [*ARGS, "--constraints", "strict", "--max-slots", "600", "--jobs", "1", "--out", str(out)]
+    r = CliRunner().invoke(main, args)  # in this process, so that every stage's log line is in the output
+    assert r.exit_code == 0, r.output
+    first = json.loads((out / "results.json").read_text())["tasks"]["push_pull"]["variants"]
+    [stage] = (out / "stages").glob("train_*")
+    [ev] = (out / "stages").glob("eval_*.json")
+    (stage / "train.json").write_text("{not json")
+    ev.write_text(json.dumps({"variants": [], "wall_s": 1.0}))
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    assert [x for x in r.output.splitlines() if "is damaged" in x] == [
+        f"{stage / 'train.json'} is damaged (Expecting property name enclosed in double quotes: line 1 column 2 "
+        "(char 1)); redoing its stage",
+        f"{ev} is damaged (field {ev.name}/variants: expected an object of variant summaries); redoing its stage",
+    ], r.output
+    assert "training 1 episodes" in r.output and "evaluating on" in r.output
+    assert json.loads((out / "results.json").read_text())["tasks"]["push_pull"]["variants"] == first
+    (stage / "policy.pt.json").write_text("[]")
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    assert (f"{stage / 'policy.pt'} is damaged (checkpoint sidecar {stage / 'policy.pt.json'}: expected an "
+            "object with a 'config' object, found list); redoing its stage") in r.output.splitlines()
+    assert "training 1 episodes" in r.output
+
+
+def test_stage_file_shapes_are_checked(tmp_path):
+    from gsc_replay.results import CONSTRAINTS  # noqa: PLC0415 - only this test builds a config by hand
+    from gsc_replay.study import sweep as S  # noqa: PLC0415
+
+    logged: list[str] = []
+    f = tmp_path / "curves.json"
+    for text, why in (("{}", "field curves.json: expected a list of objects (one per training episode)"),
+                      ("[1, 2]", "field curves.json: expected a list of objects (one per training episode)"),
+                      (b"\xff\xfe", "'utf-8' codec can't decode byte 0xff in position 0: invalid start byte")):
+        f.write_bytes(text if isinstance(text, bytes) else text.encode())
+        assert S._stage_json(f, S._check_curves, logged.append) is None
+        assert logged.pop() == f"{f} is damaged ({why}); redoing its stage"
+    t = tmp_path / "train.json"
+    t.write_text(json.dumps({"wall_s": "fast", "final_lambdas": [], "train_episodes": [], "selection": None}))
+    assert S._stage_json(t, S._check_train_info, logged.append) is None
+    assert logged.pop() == (f"{t} is damaged (field train.json/wall_s: expected int or float, found str); "
+                            "redoing its stage")
+    cfg = S.SweepConfig(tasks=("push_pull",), constraints=(CONSTRAINTS["strict"],), dataset=BUNDLED_DATASET,
+                        baselines=("periodic",))
+    u = tmp_path / "tune.json"
+    u.write_text(json.dumps({"wall_s": 1.0, "periodic": {"strict": {"value": "4"}}}))
+    assert S._stage_json(u, S._tune_checker(cfg), logged.append) is None
+    assert logged.pop().startswith(f"{u} is damaged (field tune.json/periodic/strict/value: ")
+
+
+def test_a_second_sweep_into_a_locked_run_directory_is_refused(tmp_path):
+    """Two sweeps into one directory: before, both ran and the last one won; now the second is refused at once
+    with the holder's pid, and writes nothing."""
+    out = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom gsc_replay.fsutil import lock_dir\n"
+                               f"with lock_dir({str(out)!r}, 'sweep'):\n    print('locked', flush=True)\n"
+                               "    time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == "locked\n"
+        t0 = time.monotonic()
+        r = run(out)
+        assert r.exit_code == 1 and time.monotonic() - t0 < 30
+        assert r.stderr == (f"error: {out} is being written by pid {holder.pid} (sweep); wait for it to finish (or "
+                            "stop it) and run this sweep again\n")
+        assert sorted(p.name for p in out.iterdir()) == [".gsc-replay.lock"]
+    finally:
+        holder.kill()
+        holder.wait()

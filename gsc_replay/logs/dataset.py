@@ -63,11 +63,49 @@ def read_manifest(path: str | os.PathLike) -> dict:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise LogFormatError(f"{path} is not valid JSON (line {exc.lineno})") from None
+    except UnicodeDecodeError:
+        raise LogFormatError(f"{path} is not UTF-8 text") from None
     if (not isinstance(manifest, dict) or manifest.get("manifest_version") != MANIFEST_VERSION
             or not isinstance(manifest.get("episodes"), list)):
         version = manifest.get("manifest_version") if isinstance(manifest, dict) else None
         raise LogFormatError(f"{path}: unknown manifest version {version!r}")
+    for k, e in enumerate(manifest["episodes"]):
+        check_entry(e, f"{path}: episodes[{k}]")
     return manifest
+
+
+_ENTRY_FIELDS: dict[str, tuple[type, ...]] = {"file": (str,), "task": (str,), "seed": (int,), "sha256": (str,)}
+_OPTIONAL_FIELDS: dict[str, tuple[type, ...]] = {"success": (bool,), "split": (str,), "bundled": (bool,),
+                                                 "sensor_profile": (str,), "n_slots": (int,),
+                                                 "bytes": (int,), "duration_s": (int, float)}
+
+
+def check_entry(e: object, where: str) -> None:
+    """One manifest entry: an object whose ``file`` is an ``.mcap`` name in the dataset directory (or in a
+    sibling's, ``../OTHER/NAME.mcap``), with the task, seed and sha256 of its episode.
+
+    Raises:
+        LogFormatError: naming the entry and the field.
+    """
+    if not isinstance(e, dict):
+        raise LogFormatError(f"{where} is {type(e).__name__}, not an object with file, task, seed and sha256")
+    for key, types in {**_ENTRY_FIELDS, **_OPTIONAL_FIELDS}.items():
+        if key not in e:
+            if key in _ENTRY_FIELDS:
+                raise LogFormatError(f"{where} has no field {key!r}")
+            continue
+        v = e[key]
+        if not isinstance(v, types) or (isinstance(v, bool) and bool not in types):
+            raise LogFormatError(f"{where}: field {key!r} is {v!r}; expected {' or '.join(t.__name__ for t in types)}")
+    name = e["file"]
+    parts = Path(name).parts
+    # a file of the dataset, or of a sibling dataset (datasets/bundled lists ../default/NAME.mcap): no more
+    if (Path(name).is_absolute() or not name.endswith(".mcap") or "\\" in name
+            or ".." in parts[1:] or (parts[:1] == ("..",) and len(parts) != 3)):
+        raise LogFormatError(f"{where}: field 'file' is {name!r}; expected an .mcap file name in the dataset "
+                             "directory (or ../SIBLING/NAME.mcap)")
+    if e["seed"] < 0:
+        raise LogFormatError(f"{where}: field 'seed' is {e['seed']}; expected a seed >= 0")
 
 
 def write_manifest(directory: str | os.PathLike, manifest: dict) -> Path:

@@ -553,8 +553,11 @@ def load_checkpoint(path: str | Path, task: str | None = None, state: str | None
         raise GscError(f"checkpoint {path} or its sidecar {side_path.name} is missing")
     try:
         side = json.loads(side_path.read_text())
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, UnicodeDecodeError):
         raise GscError(f"checkpoint sidecar {side_path} is not valid JSON") from None
+    if not isinstance(side, dict) or not isinstance(side.get("config", {}), dict):
+        raise GscError(f"checkpoint sidecar {side_path}: expected an object with a 'config' object, found "
+                       f"{type(side).__name__}")
     layouts = {v: k for k, v in STATE_LAYOUTS.items()}
     if side.get("checkpoint_version") != CHECKPOINT_VERSION or side.get("state_layout") not in layouts:
         raise GscError(f"checkpoint {path.name} has state layout {side.get('state_layout')!r}; "
@@ -568,8 +571,20 @@ def load_checkpoint(path: str | Path, task: str | None = None, state: str | None
         state = torch.load(path, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many types for a damaged file
         raise GscError(f"checkpoint {path} cannot be read ({type(exc).__name__}); train it again") from None
-    cfg = PPDQNConfig(hidden=tuple(side.get("config", {}).get("hidden", (128, 128))),
-                      state=layouts[side["state_layout"]])
+    hidden = side.get("config", {}).get("hidden", [128, 128])
+    if (not isinstance(hidden, list) or not 1 <= len(hidden) <= 8
+            or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096 for h in hidden)):
+        raise GscError(f"checkpoint sidecar {side_path}: field config.hidden is {hidden!r}; expected 1 to 8 layer "
+                       "sizes, whole numbers from 1 to 4096")
+    # the weights' shapes must be the sidecar's before a network is built: no allocation the file does not hold
+    width = STATE_DIMS[layouts[side["state_layout"]]]
+    for k, h in enumerate([*hidden, 2]):
+        w = state.get(f"{2 * k}.weight") if isinstance(state, dict) else None
+        if getattr(w, "shape", None) != (h, width):
+            raise GscError(f"checkpoint {path} does not fit its sidecar's config.hidden {hidden} (layer {k + 1}: "
+                           f"weights {tuple(getattr(w, 'shape', ())) or 'missing'}, expected {(h, width)})")
+        width = h
+    cfg = PPDQNConfig(hidden=tuple(hidden), state=layouts[side["state_layout"]])
     net = make_network(cfg)
     try:
         net.load_state_dict(state)

@@ -15,7 +15,11 @@ and a killed run resumes at the first unfinished stage):
   (rendered by :mod:`gsc_replay.study.tables`).
 
 Every stage holds typed records (:mod:`gsc_replay.results`) and writes their
-``to_json()``; a reused stage is read back with ``from_json()``. ``results.json``
+``to_json()``; a reused stage is read back with ``from_json()``. A stage file
+that does not read back (not JSON, a wrong shape, a policy that does not load)
+is treated as unfinished: the sweep logs one line naming the file and the
+field, and redoes the stage. The run directory is locked while a sweep writes
+it (:func:`gsc_replay.fsutil.lock_dir`): a second sweep into it is refused. ``results.json``
 is what the report reads; the sweep never reads it back for computing.
 """
 
@@ -39,7 +43,7 @@ import numpy as np
 
 from gsc_replay import __version__
 from gsc_replay.errors import GscError
-from gsc_replay.fsutil import atomic_write
+from gsc_replay.fsutil import atomic_write, lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import load_manifest, sha256_file
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies.baselines import FAMILIES, tune
@@ -209,6 +213,12 @@ def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print, command: str 
     if cfg.test_dataset is not None:
         load_manifest(cfg.test_dataset)
     out = Path(out)
+    with lock_dir(out, "sweep"):  # one writer per run directory; a second sweep into it is refused
+        remove_stale_temporaries(out)  # .NAME.*.tmp of a killed sweep
+        return _run_sweep_locked(cfg, out, log, command)
+
+
+def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None) -> ResultsStore:
     (out / "stages").mkdir(parents=True, exist_ok=True)
     # the revision and versions the sweep starts with: the code it runs was loaded now, and the checkout may
     # move on while it runs
@@ -292,6 +302,81 @@ def _do_train(task: str, c: Constraint, cfg: SweepConfig, stage: Path, splits: S
     log(f"[{task}] {c.name} seed {j}: trained in {wall:.0f} s")
 
 
+_STAGE_ERRORS = (OSError, UnicodeDecodeError, ValueError, GscError, KeyError, TypeError)
+"""What reading back a damaged stage file raises (json.JSONDecodeError is a ValueError)."""
+
+
+def _stage_json(path: Path, check: Callable[[Any, str], Any], log: Log | None = None) -> Any | None:
+    """A finished stage file, read back and checked by ``check(data, where)`` (which raises on a wrong shape):
+    its value, or None when the file is missing or damaged (then the stage is unfinished and is redone; a
+    damaged one is logged in one line naming the file and what is wrong)."""
+    if not path.exists():
+        return None
+    try:
+        return check(json.loads(path.read_text()), path.name)
+    except _STAGE_ERRORS as exc:
+        if log is not None:
+            log(f"{path} is damaged ({' '.join(str(exc).split()) or type(exc).__name__}); redoing its stage")
+        return None
+
+
+def _check_train_info(d: Any, where: str) -> dict[str, Any]:
+    """train.json: the wall time, final multipliers, episodes and selection of a :class:`TrainingRecord`."""
+    if not isinstance(d, dict):
+        raise GscError(f"field {where}: expected an object, found {type(d).__name__}")
+    TrainingRecord.from_json({"constraint": "", "stage": "", "curves": [], **d}, where)
+    if not all(isinstance(x, (int, float)) for x in d["final_lambdas"]):
+        raise GscError(f"field {where}/final_lambdas: expected numbers")
+    return d
+
+
+def _check_curves(d: Any, where: str) -> list[dict[str, Any]]:
+    """curves.json: one object of numbers per training episode."""
+    if not isinstance(d, list) or not all(isinstance(x, dict) for x in d):
+        raise GscError(f"field {where}: expected a list of objects (one per training episode)")
+    return d
+
+
+def _check_eval(d: Any, where: str) -> tuple[dict[str, VariantSummary], float]:
+    """eval_*.json: every variant's summary and the wall time."""
+    if not isinstance(d, dict) or not isinstance(d.get("variants"), dict):
+        raise GscError(f"field {where}/variants: expected an object of variant summaries")
+    wall = d.get("wall_s")
+    if not isinstance(wall, (int, float)) or isinstance(wall, bool):
+        raise GscError(f"field {where}/wall_s: expected a number")
+    return {v: VariantSummary.from_json(x, f"{where}/variants/{v}") for v, x in d["variants"].items()}, float(wall)
+
+
+def _tune_checker(cfg: SweepConfig) -> Callable[[Any, str], dict[str, Any]]:
+    """tune_*.json: per family of the sweep, per constraint, a :class:`TunedParameter`; and the wall time."""
+    def check(d: Any, where: str) -> dict[str, Any]:
+        if not isinstance(d, dict) or not isinstance(d.get("wall_s"), (int, float)):
+            raise GscError(f"field {where}/wall_s: expected a number")
+        for family in cfg.baselines:
+            per_c = d.get(family)
+            if not isinstance(per_c, dict):
+                raise GscError(f"field {where}/{family}: expected an object of constraints")
+            for c in cfg.constraints:
+                TunedParameter.from_json({**(per_c.get(c.name) or {}), "family": family}, f"{where}/{family}/{c.name}")
+        return d
+    return check
+
+
+def _train_done(stage: Path, task: str, log: Log | None = None) -> bool:
+    """A training stage is finished when its train.json and curves.json read back and its policy loads."""
+    if _stage_json(stage / "train.json", _check_train_info, log) is None:
+        return False
+    if _stage_json(stage / "curves.json", _check_curves, log) is None:
+        return False
+    try:
+        load_checkpoint(stage / "policy.pt", task=task)
+    except GscError as exc:
+        if log is not None:
+            log(f"{stage / 'policy.pt'} is damaged ({exc}); redoing its stage")
+        return False
+    return True
+
+
 def _stderr_log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -331,11 +416,11 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
         inputs = _inputs(splits)
         if cfg.baselines:
             path = _tune_path(task, cfg, out, inputs)
-            if not path.exists():
+            if _stage_json(path, _tune_checker(cfg), log) is None:
                 pending.append(("tune", task, None, path, splits, 0))
         for c, j in _train_cells(cfg):
             stage = _train_stage(task, c, cfg, out, inputs, j)
-            if not (stage / "train.json").exists():
+            if not _train_done(stage, task, log):
                 pending.append(("train", task, c, stage, splits, j))
     tasks = [t for t in cfg.tasks if any(p[1] == t for p in pending)]
     if len(pending) + len(tasks) < 2:
@@ -416,13 +501,12 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
 
     def trained(c: Constraint, j: int) -> tuple[Any, Path, dict[str, Any]]:
         stage = _train_stage(task, c, cfg, out, inputs, j)
-        done = stage / "train.json"
-        if done.exists():
+        if _train_done(stage, task, log):
             log(f"[{task}] {c.name} seed {j}: trained policy reused ({stage.name})")
         else:
             _do_train(task, c, cfg, stage, splits, log, j)
         net, _ = load_checkpoint(stage / "policy.pt", task=task)
-        info = json.loads(done.read_text())
+        info = _check_train_info(json.loads((stage / "train.json").read_text()), "train.json")
         walls[f"train {task} {c.name} seed {j}"] = info["wall_s"]
         return net, stage, info
 
@@ -460,10 +544,9 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
                   "seeds": cfg.eval_seeds, "replay": _replay_key(cfg), "max_slots": cfg.max_slots,
                   "v": __version__})
     epath = out / "stages" / f"eval_{task}_{ekey}.json"
-    if epath.exists():
-        stored = json.loads(epath.read_text())
-        variants = {v: VariantSummary.from_json(x, f"{epath.name}/variants/{v}") for v, x in stored["variants"].items()}
-        eval_wall_s = stored["wall_s"]
+    stored = _stage_json(epath, _check_eval, log)
+    if stored is not None:
+        variants, eval_wall_s = stored
         log(f"[{task}] evaluation reused ({epath.name})")
     else:
         log(f"[{task}] evaluating on the test split ({', '.join(f.name for f in eval_files)}) x "
@@ -583,9 +666,10 @@ PARETO_GRID: dict[str, list[float]] = {
 def _cached(out: Path, name: str, key_obj: dict[str, Any], log: Log, record: type[R], compute: Callable[[], R]) -> R:
     """A study stage: reuse ``stages/<name>_<hash>.json`` or compute and write it atomically."""
     path = out / "stages" / f"{name}_{_hash({**key_obj, 'v': __version__})}.json"
-    if path.exists():
+    stored = _stage_json(path, record.from_json, log)
+    if stored is not None:
         log(f"{name}: reused ({path.name})")
-        return record.from_json(json.loads(path.read_text()), path.name)
+        return stored
     t0 = time.perf_counter()
     data = compute()
     data = replace(data, wall_s=time.perf_counter() - t0)
@@ -717,11 +801,12 @@ def _tune_stage(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[st
     """The tuned parameters of every baseline family (reused when the stage is done): the tune stage's JSON,
     ``family -> constraint name -> {"value", "met_fraction", ...}`` and ``wall_s``."""
     path = _tune_path(task, cfg, out, inputs)
-    if path.exists():
+    tuned = _stage_json(path, _tune_checker(cfg), log)
+    if tuned is not None:
         log(f"[{task}] baseline tuning reused ({path.name})")
     else:
         _do_tune(task, cfg, path, splits, log)
-    tuned = json.loads(path.read_text())
+        tuned = json.loads(path.read_text())
     walls[f"tune baselines {task}"] = tuned["wall_s"]
     return tuned
 

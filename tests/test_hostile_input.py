@@ -91,7 +91,8 @@ def test_sigterm_is_handled_as_an_interrupt(tmp_path):
     assert err.strip().splitlines() == ["error: interrupted; nothing was written under the output name"]
     names = sorted(p.name for p in out.iterdir())
     episodes = [n for n in names if n.endswith(".mcap")]
-    assert episodes and names == sorted([*episodes, "manifest.json"]), names  # no temporary file
+    # no temporary file; the lock file stays (removing it would race a second build)
+    assert episodes and names == sorted([*episodes, ".gsc-replay.lock", "manifest.json"]), names
     for n in episodes:
         assert read_joint_states(out / n).position.shape[1] == 9
     # the manifest, written as each episode landed, lists whole files only: a re-run resumes from it
@@ -147,3 +148,94 @@ def test_any_other_os_error_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", broken)
     r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0"])
     assert r.exit_code == 1 and r.stderr == f"error: {LOG}: Input/output error\n"
+
+
+# --- stored files: validated on load, one line naming the file and the field -----------------------------------
+
+def test_checkpoint_sidecars_of_the_wrong_shape_are_refused(tmp_path):
+    torch = pytest.importorskip("torch")
+    from gsc_replay.errors import GscError  # noqa: PLC0415
+    from gsc_replay.policies import ppdqn as P  # noqa: PLC0415
+
+    net = P.make_network(P.PPDQNConfig())
+    P.save_checkpoint(tmp_path / "p.pt", net, {"task": "pick_place", "config": P.PPDQNConfig().as_dict()})
+    side = tmp_path / "p.pt.json"
+    meta = json.loads(side.read_text())
+    cases = {
+        "[]": "expected an object with a 'config' object, found list",
+        json.dumps({**meta, "config": {"hidden": ["a", "b"]}}): "field config.hidden is ['a', 'b']; expected 1 to 8",
+        json.dumps({**meta, "config": {"hidden": [100000, 100000]}}): "field config.hidden is [100000, 100000]",
+        json.dumps({**meta, "config": {"hidden": [64, 64]}}): "does not fit its sidecar's config.hidden [64, 64] "
+                                                               "(layer 1: weights (128, 16), expected (64, 16))",
+    }
+    for text, message in cases.items():
+        side.write_text(text)
+        with pytest.raises(GscError, match=re.escape(message)):
+            P.load_checkpoint(tmp_path / "p.pt")
+    side.write_text(json.dumps(meta))
+    back, _ = P.load_checkpoint(tmp_path / "p.pt")
+    x = torch.randn(2, 16)
+    assert torch.equal(back(x), net(x))
+
+
+def test_manifest_entries_that_are_not_objects_are_refused(tmp_path):
+    good = json.loads((REPO / "datasets" / "default" / "manifest.json").read_text())
+    entry = good["episodes"][0]
+    cases = {
+        "[1, 2]": "episodes[0] is int, not an object with file, task, seed and sha256",
+        json.dumps([{**entry, "seed": "0"}]): "episodes[0]: field 'seed' is '0'; expected int",
+        json.dumps([{k: v for k, v in entry.items() if k != "sha256"}]): "episodes[0] has no field 'sha256'",
+        json.dumps([{**entry, "file": "/etc/passwd"}]): "episodes[0]: field 'file' is '/etc/passwd'; expected an "
+                                                         ".mcap file name in the dataset directory",
+        json.dumps([{**entry, "file": "../../x/y.mcap"}]): "field 'file' is '../../x/y.mcap'",
+    }
+    for episodes, message in cases.items():
+        (tmp_path / "manifest.json").write_text(f'{{"manifest_version": 1, "episodes": {episodes}}}')
+        for command in (["dataset", "verify", str(tmp_path)], ["dataset", "complete", str(tmp_path)],
+                        ["sweep", "--dataset", str(tmp_path), "--out", str(tmp_path / "run")]):
+            r = CliRunner().invoke(main, command)
+            assert r.exit_code == 1, (command, r.output)
+            assert r.stderr.startswith(f"error: {tmp_path / 'manifest.json'}: episodes[0]"), r.stderr
+            assert message in r.stderr and len(r.stderr.splitlines()) == 1
+
+
+# --- one writer per directory, and the left-overs of a killed one ----------------------------------------------
+
+def _hold_lock(directory, what):
+    holder = subprocess.Popen([sys.executable, "-c", "import time\nfrom gsc_replay.fsutil import lock_dir\n"
+                               f"with lock_dir({str(directory)!r}, {what!r}):\n    print('locked', flush=True)\n"
+                               "    time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout is not None and holder.stdout.readline() == "locked\n"
+    return holder
+
+
+def test_a_second_dataset_build_is_refused_naming_the_holder(tmp_path):
+    """Two builds into one dataset at once: before, both ran and the last manifest won."""
+    out = tmp_path / "ds"
+    holder = _hold_lock(out, "dataset build")
+    try:
+        r = CliRunner().invoke(main, ["dataset", "build", "--out", str(out), "--seeds", "0", "--tasks", "push_pull"])
+        assert r.exit_code == 1
+        assert r.stderr == (f"error: {out} is being written by pid {holder.pid} (dataset build); wait for it to "
+                            "finish (or stop it) and run this dataset build again\n")
+        assert sorted(p.name for p in out.iterdir()) == [".gsc-replay.lock"]
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_stale_temporary_files_are_removed_by_the_next_run(tmp_path):
+    from gsc_replay.fsutil import lock_dir, remove_stale_temporaries  # noqa: PLC0415
+
+    d = tmp_path / "run"
+    (d / "stages").mkdir(parents=True)
+    old = [d / ".results.json.k2j4h5g6.tmp", d / "stages" / ".policy.pt.a1b2c3d4.tmp"]
+    fresh = d / ".results.md.zzzzzzzz.tmp"  # a live writer's, seconds old
+    keep = d / "notes.tmp"  # not ours
+    for p in [*old, fresh, keep]:
+        p.write_text("partial")
+    for p in [*old, keep]:
+        os.utime(p, (time.time() - 3600, time.time() - 3600))
+    with lock_dir(d, "sweep"):
+        assert sorted(remove_stale_temporaries(d)) == sorted(old)
+    assert fresh.exists() and keep.exists() and not any(p.exists() for p in old)

@@ -239,3 +239,34 @@ def test_stale_temporary_files_are_removed_by_the_next_run(tmp_path):
     with lock_dir(d, "sweep"):
         assert sorted(remove_stale_temporaries(d)) == sorted(old)
     assert fresh.exists() and keep.exists() and not any(p.exists() for p in old)
+
+
+def test_a_valid_mcap_without_chunks_is_reported_as_such(tmp_path):
+    """Before: inspect printed 0 messages (exit 0) and replay said the topic has no messages."""
+    import numpy as np  # noqa: PLC0415
+    from mcap.reader import make_reader  # noqa: PLC0415
+    from mcap.writer import Writer  # noqa: PLC0415
+
+    from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states  # noqa: PLC0415
+
+    t = np.arange(0, 0.1, 0.001)
+    stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
+    chunked = write_mcap_joint_states(tmp_path / "chunked.mcap", stamps, [f"fr3_joint{i}" for i in range(1, 8)],
+                                      smooth_motion(t))
+    log = tmp_path / "flat.mcap"
+    with open(chunked, "rb") as f, open(log, "wb") as g:
+        w = Writer(g, use_chunking=False)
+        w.start(profile="ros2")
+        ids: dict[int, int] = {}
+        for sch, ch, m in make_reader(f).iter_messages():
+            if ch.id not in ids:
+                ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                w.register_schema(sch.name, sch.encoding, sch.data))
+            w.add_message(ids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    message = ("flat.mcap holds 100 messages outside chunks (an MCAP written without chunking); gsc-replay reads "
+               "chunked MCAP: rewrite it with chunks")
+    r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0"])
+    assert r.exit_code == 1 and r.stderr == f"error: {message}\n"
+    r = CliRunner().invoke(main, ["inspect", str(log)])
+    assert r.exit_code == 3 and f"WARNING: {message}" in r.output and "100 messages" in r.output

@@ -110,6 +110,10 @@ class LogIndex:
         return {c.topic: c for c in self.channels.values()}
 
 
+class UnchunkedLogError(LogFormatError):
+    """A complete, valid MCAP whose messages are not in chunks (so it has no message indexes to read by)."""
+
+
 def check_magic(path: Path) -> None:
     """Raise a clear error if ``path`` is missing, empty or not an MCAP file."""
     if not path.exists():
@@ -151,6 +155,10 @@ def read_index(path: str | os.PathLike) -> LogIndex:
         chunk_indexes = [r for r in records if isinstance(r, ChunkIndex)]
         metadata = dict(_read_metadata(f, size, [r for r in records if isinstance(r, MetadataIndex)]))
     _check_chunk_indexes(path, chunk_indexes, size)
+    if not chunk_indexes and stats and stats[-1].message_count > 0:
+        # a valid MCAP written without chunks: its messages have no index to read them by
+        raise UnchunkedLogError(f"{path.name} holds {stats[-1].message_count} messages outside chunks (an MCAP written "
+                             "without chunking); gsc-replay reads chunked MCAP: rewrite it with chunks")
     counts = stats[-1].channel_message_counts if stats else {}
     channels = {
         ch.id: ChannelInfo(

@@ -393,6 +393,8 @@ class _McapSource:
         self.truncated = False
         try:
             self.index = R.read_index(path)
+        except R.UnchunkedLogError:
+            raise  # complete and valid, not damaged: its own message says what to do
         except LogFormatError as exc:
             R.check_magic(path)
             raise LogFormatError(

@@ -270,3 +270,22 @@ def test_a_valid_mcap_without_chunks_is_reported_as_such(tmp_path):
     assert r.exit_code == 1 and r.stderr == f"error: {message}\n"
     r = CliRunner().invoke(main, ["inspect", str(log)])
     assert r.exit_code == 3 and f"WARNING: {message}" in r.output and "100 messages" in r.output
+
+
+def test_a_foreign_robots_description_is_warned_about(tmp_path):
+    """A 7-joint arm whose joints match by name but whose /robot_description is not a Panda: before, replayed
+    without a word."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    from gsc_replay.logs.writer import write_episode  # noqa: PLC0415
+    from tests.fixtures.episodes import make_episode  # noqa: PLC0415
+
+    ep = make_episode(n_slots=200, task="push_pull")
+    log = write_episode(tmp_path / "iiwa.mcap", replace(ep, robot_description='<robot name="lbr_iiwa_14"/>'))
+    r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--variant", "wired"])
+    assert r.exit_code == 0, r.output
+    assert ("the log's /robot_description is robot 'lbr_iiwa_14', not a Franka Panda: its joints were matched by "
+            "name and replayed through the Panda's dynamics, so the errors are not that robot's") in r.output
+    panda = write_episode(tmp_path / "panda.mcap", ep)
+    r = CliRunner().invoke(main, ["replay", str(panda), "--seeds", "0", "--variant", "wired"])
+    assert r.exit_code == 0 and "robot_description" not in r.output

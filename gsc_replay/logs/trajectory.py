@@ -332,6 +332,7 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
         "velocity": velocity_source,
         "missing_for_fs": traj.missing_for_fs(),
         "truncated": src.truncated,
+        "warnings": src.warnings,
     }
     return traj
 
@@ -403,6 +404,12 @@ class _McapSource:
             ) from None
         self.metadata = R.episode_metadata(self.index)
         self.topics = {c.topic: c.msgtype for c in self.index.channels.values()}
+        self.warnings: list[str] = []
+        if T.TOPIC_ROBOT_DESCRIPTION in self.topics:
+            _, urdfs = R.read_string_topic(self.index, T.TOPIC_ROBOT_DESCRIPTION)
+            note = foreign_robot(urdfs[0]) if urdfs else None
+            if note:
+                self.warnings.append(note)
 
     def joint_states(self, topic: str) -> JointStates:
         return self.R.read_joint_states(self.index, topic, columns=_joint_columns)
@@ -443,11 +450,31 @@ class _McapSource:
                     traj.phase_names = names
 
 
+_PANDA_RE = re.compile(r"panda|fr3|franka", re.I)
+
+
+def foreign_robot(urdf: str) -> str | None:
+    """A warning when a log's ``/robot_description`` is not a Franka Panda's (the robot the twin models), else
+    None. The joints were matched by name, so a foreign 7-joint arm would otherwise replay without a word."""
+    import xml.etree.ElementTree as ET  # noqa: PLC0415 - only a log with a robot description needs it
+
+    try:
+        root = ET.fromstring(urdf[: 10_000_000])
+    except ET.ParseError:
+        return "the log's /robot_description is not a readable URDF; replayed as a Franka Panda"
+    name = root.get("name", "")
+    if root.tag == "robot" and _PANDA_RE.search(name):
+        return None
+    return (f"the log's /robot_description is robot {name!r}, not a Franka Panda: its joints were matched by name "
+            "and replayed through the Panda's dynamics, so the errors are not that robot's")
+
+
 class _BagSource:
     def __init__(self, path: Path):
         self.bags = bags
         self.path = path
         self.topics = bags.bag_topics(path)
+        self.warnings: list[str] = []
         self.metadata: dict[str, str] = {}
         self.truncated = False
 

@@ -71,7 +71,7 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
     # before any work: an output must not destroy the log, nor another output, and must be writable
     check_outputs([log], [json_out, trace_out])
     traj = load_trajectory(log, TopicMap(joints=joint_topic))
-    notes = []
+    notes = list(traj.source.get("warnings", []))
     if variants is None:
         variants = list(VARIANTS)
         if traj.missing_for_fs():

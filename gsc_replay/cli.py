@@ -408,6 +408,10 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
     from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
 
     cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
+    from gsc_replay.fsutil import check_outputs
+
+    # the report is written after hours of sweeping: its directory must be writable before the first stage
+    check_outputs([], [(report_dir or Path("reports") / out.resolve().name) / "index.html"])
     _complete_if_needed(cfg.dataset)
     if cfg.test_dataset is not None:
         _complete_if_needed(cfg.test_dataset)

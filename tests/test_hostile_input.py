@@ -182,7 +182,7 @@ def test_manifest_entries_that_are_not_objects_are_refused(tmp_path):
     good = json.loads((REPO / "datasets" / "default" / "manifest.json").read_text())
     entry = good["episodes"][0]
     cases = {
-        "[1, 2]": "episodes[0] is int, not an object with file, task, seed and sha256",
+        "[1, 2]": "episodes[0] is int, not an object with (at least) file and sha256",
         json.dumps([{**entry, "seed": "0"}]): "episodes[0]: field 'seed' is '0'; expected int",
         json.dumps([{k: v for k, v in entry.items() if k != "sha256"}]): "episodes[0] has no field 'sha256'",
         json.dumps([{**entry, "file": "/etc/passwd"}]): "episodes[0]: field 'file' is '/etc/passwd'; expected an "
@@ -289,3 +289,14 @@ def test_a_foreign_robots_description_is_warned_about(tmp_path):
     panda = write_episode(tmp_path / "panda.mcap", ep)
     r = CliRunner().invoke(main, ["replay", str(panda), "--seeds", "0", "--variant", "wired"])
     assert r.exit_code == 0 and "robot_description" not in r.output
+
+
+def test_a_sweep_whose_report_cannot_be_written_is_refused_before_its_first_stage(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    out = tmp_path / "run"
+    r = CliRunner().invoke(main, ["sweep", "--tasks", "push_pull", "--out", str(out),
+                                  "--report-dir", str(blocker / "rep")])
+    assert r.exit_code == 1
+    assert r.stderr == f"error: cannot write {blocker / 'rep' / 'index.html'}: {blocker} is a file, not a directory\n"
+    assert not out.exists()

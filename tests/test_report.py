@@ -191,7 +191,8 @@ def test_report_escapes_and_says_what_is_missing(tiny_sweep, tmp_path):
     index = write_report(bad, tmp_path / "rep")
     page = index.read_text()
     assert "<script" not in page and "<b>" not in page
-    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page and "&lt;script&gt;x&lt;/script&gt;.mcap" in page
+    # text escaped; hrefs percent-encoded (the log's link was its escaped path)
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page and "/data/%3Cscript%3Ex%3C/script%3E.mcap" in page
     assert "No evaluated policy for constraint relaxed" in page
     assert "This task did not run: dataset has no episodes of task &#x27;&lt;b&gt;pick_toss&lt;/b&gt;&#x27;" in page
     assert "No per-slot trace in this results store" in page

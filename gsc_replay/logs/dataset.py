@@ -74,21 +74,23 @@ def read_manifest(path: str | os.PathLike) -> dict:
     return manifest
 
 
-_ENTRY_FIELDS: dict[str, tuple[type, ...]] = {"file": (str,), "task": (str,), "seed": (int,), "sha256": (str,)}
-_OPTIONAL_FIELDS: dict[str, tuple[type, ...]] = {"success": (bool,), "split": (str,), "bundled": (bool,),
+_ENTRY_FIELDS: dict[str, tuple[type, ...]] = {"file": (str,), "sha256": (str,)}
+_OPTIONAL_FIELDS: dict[str, tuple[type, ...]] = {"task": (str,), "seed": (int,), "success": (bool,),
+                                                 "split": (str,), "bundled": (bool,),
                                                  "sensor_profile": (str,), "n_slots": (int,),
                                                  "bytes": (int,), "duration_s": (int, float)}
 
 
 def check_entry(e: object, where: str) -> None:
     """One manifest entry: an object whose ``file`` is an ``.mcap`` name in the dataset directory (or in a
-    sibling's, ``../OTHER/NAME.mcap``), with the task, seed and sha256 of its episode.
+    sibling's, ``../OTHER/NAME.mcap``), with its sha256 (and the task and seed of its episode, where given,
+    of the right types).
 
     Raises:
         LogFormatError: naming the entry and the field.
     """
     if not isinstance(e, dict):
-        raise LogFormatError(f"{where} is {type(e).__name__}, not an object with file, task, seed and sha256")
+        raise LogFormatError(f"{where} is {type(e).__name__}, not an object with (at least) file and sha256")
     for key, types in {**_ENTRY_FIELDS, **_OPTIONAL_FIELDS}.items():
         if key not in e:
             if key in _ENTRY_FIELDS:
@@ -104,7 +106,7 @@ def check_entry(e: object, where: str) -> None:
             or ".." in parts[1:] or (parts[:1] == ("..",) and len(parts) != 3)):
         raise LogFormatError(f"{where}: field 'file' is {name!r}; expected an .mcap file name in the dataset "
                              "directory (or ../SIBLING/NAME.mcap)")
-    if e["seed"] < 0:
+    if e.get("seed", 0) < 0:
         raise LogFormatError(f"{where}: field 'seed' is {e['seed']}; expected a seed >= 0")
 
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import os
 import re
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -456,8 +457,6 @@ _PANDA_RE = re.compile(r"panda|fr3|franka", re.I)
 def foreign_robot(urdf: str) -> str | None:
     """A warning when a log's ``/robot_description`` is not a Franka Panda's (the robot the twin models), else
     None. The joints were matched by name, so a foreign 7-joint arm would otherwise replay without a word."""
-    import xml.etree.ElementTree as ET  # noqa: PLC0415 - only a log with a robot description needs it
-
     try:
         root = ET.fromstring(urdf[: 10_000_000])
     except ET.ParseError:

@@ -50,6 +50,8 @@ def handle_errors(fn: F) -> F:
             return fn(*args, **kwargs)
         except GscError as exc:
             _fail(str(exc))
+        except OSError as exc:  # an I/O error no check foresaw (a disk failing, a file removed underneath): one line
+            _fail(f"{exc.filename}: {exc.strerror}" if exc.filename and exc.strerror else " ".join(str(exc).split()))
         except ModuleNotFoundError as exc:
             if exc.name == "pybullet":
                 _fail("recording needs PyBullet: pip install 'gsc-replay[sim]'")
@@ -499,6 +501,10 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
     from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
 
     cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
+    from gsc_replay.fsutil import check_outputs
+
+    # the report is written after hours of sweeping: its directory must be writable before the first stage
+    check_outputs([], [(report_dir or Path("reports") / out.resolve().name) / "index.html"])
     _complete_if_needed(cfg.dataset)
     if cfg.test_dataset is not None:
         _complete_if_needed(cfg.test_dataset)
@@ -635,7 +641,7 @@ def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], for
                              progress=_Progress("recording"), jobs=jobs, joint_sensor=profile,
                              splits={k: list(v) for k, v in split_map.items()} if split_map else None,
                              bundled=list(bundled) if bundled is not None else None)
-    failed = [e["file"] for e in manifest["episodes"] if not e["success"]]
+    failed = [e["file"] for e in manifest["episodes"] if not e.get("success", True)]
     click.echo(f"wrote {out / 'manifest.json'} ({len(manifest['episodes'])} episodes)")
     if failed:
         _fail(f"these episodes did not succeed at their task: {', '.join(failed)}")

@@ -3,9 +3,11 @@ command that cannot write its outputs says so before it spends any time."""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -89,7 +91,8 @@ def test_sigterm_is_handled_as_an_interrupt(tmp_path):
     assert err.strip().splitlines() == ["error: interrupted; nothing was written under the output name"]
     names = sorted(p.name for p in out.iterdir())
     episodes = [n for n in names if n.endswith(".mcap")]
-    assert episodes and names == sorted([*episodes, "manifest.json"]), names  # no temporary file
+    # no temporary file; the lock file stays (removing it would race a second build)
+    assert episodes and names == sorted([*episodes, ".gsc-replay.lock", "manifest.json"]), names
     for n in episodes:
         assert read_joint_states(out / n).position.shape[1] == 9
     # the manifest, written as each episode landed, lists whole files only: a re-run resumes from it
@@ -105,3 +108,195 @@ def test_a_policy_without_the_fs_variant_replays(tmp_path):
     assert r.exit_code == 0, r.output
     assert "FS: v_th" in r.output and "anomalies" not in r.output
     assert "fs_periodic@4" in r.output and "Wired" in r.output
+
+
+# --- outputs: checked before the work, I/O errors in one line, nothing partial under a final name ---------------
+
+def test_an_output_under_proc_is_refused_before_the_replay(tmp_path, monkeypatch):
+    """Root passes ``os.access`` on /proc (and on a read-only mount); creating a file there is the real test.
+    Before, the replay ran to its end and then failed with a FileNotFoundError traceback."""
+    ran = []
+    monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", lambda *a, **k: ran.append(1))
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--json", "/proc/out.json"])
+    assert r.exit_code == 1
+    assert re.fullmatch(r"error: cannot write /proc/out\.json: [A-Za-z ]+ in /proc\n", r.stderr), r.stderr
+    assert ran == []
+    r = CliRunner().invoke(main, ["record", "--task", "push_pull", "--out", "/proc/x.mcap"])
+    assert r.exit_code == 1 and re.fullmatch(r"error: cannot write /proc/x\.mcap: [A-Za-z ]+ in /proc\n", r.stderr)
+
+
+def _disk_full(monkeypatch):
+    """Every fsync fails as on a full disk (a tmpfs of a few kB does the same; mounting one needs root)."""
+    def fsync(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr("gsc_replay.fsutil.os.fsync", fsync)
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
+    _disk_full(monkeypatch)
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--variant", "wired", "--json", str(out)])
+    assert r.exit_code == 1
+    assert r.stderr == (f"error: cannot write {out}: No space left on device; nothing was written under that "
+                        "name\n")
+    assert list(tmp_path.iterdir()) == []  # no temporary file, nothing under the final name
+
+
+def test_any_other_os_error_is_one_line(tmp_path, monkeypatch):
+    def broken(*a, **k):
+        raise OSError(errno.EIO, os.strerror(errno.EIO), str(LOG))
+    monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", broken)
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0"])
+    assert r.exit_code == 1 and r.stderr == f"error: {LOG}: Input/output error\n"
+
+
+# --- stored files: validated on load, one line naming the file and the field -----------------------------------
+
+def test_checkpoint_sidecars_of_the_wrong_shape_are_refused(tmp_path):
+    torch = pytest.importorskip("torch")
+    from gsc_replay.errors import GscError  # noqa: PLC0415
+    from gsc_replay.policies import ppdqn as P  # noqa: PLC0415
+
+    net = P.make_network(P.PPDQNConfig())
+    P.save_checkpoint(tmp_path / "p.pt", net, {"task": "pick_place", "config": P.PPDQNConfig().as_dict()})
+    side = tmp_path / "p.pt.json"
+    meta = json.loads(side.read_text())
+    cases = {
+        "[]": "expected an object with a 'config' object, found list",
+        json.dumps({**meta, "config": {"hidden": ["a", "b"]}}): "field config.hidden is ['a', 'b']; expected 1 to 8",
+        json.dumps({**meta, "config": {"hidden": [100000, 100000]}}): "field config.hidden is [100000, 100000]",
+        json.dumps({**meta, "config": {"hidden": [64, 64]}}): "does not fit its sidecar's config.hidden [64, 64] "
+                                                               "(layer 1: weights (128, 16), expected (64, 16))",
+    }
+    for text, message in cases.items():
+        side.write_text(text)
+        with pytest.raises(GscError, match=re.escape(message)):
+            P.load_checkpoint(tmp_path / "p.pt")
+    side.write_text(json.dumps(meta))
+    back, _ = P.load_checkpoint(tmp_path / "p.pt")
+    x = torch.randn(2, 16)
+    assert torch.equal(back(x), net(x))
+
+
+def test_manifest_entries_that_are_not_objects_are_refused(tmp_path):
+    good = json.loads((REPO / "datasets" / "default" / "manifest.json").read_text())
+    entry = good["episodes"][0]
+    cases = {
+        "[1, 2]": "episodes[0] is int, not an object with (at least) file and sha256",
+        json.dumps([{**entry, "seed": "0"}]): "episodes[0]: field 'seed' is '0'; expected int",
+        json.dumps([{k: v for k, v in entry.items() if k != "sha256"}]): "episodes[0] has no field 'sha256'",
+        json.dumps([{**entry, "file": "/etc/passwd"}]): "episodes[0]: field 'file' is '/etc/passwd'; expected an "
+                                                         ".mcap file name in the dataset directory",
+        json.dumps([{**entry, "file": "../../x/y.mcap"}]): "field 'file' is '../../x/y.mcap'",
+    }
+    for episodes, message in cases.items():
+        (tmp_path / "manifest.json").write_text(f'{{"manifest_version": 1, "episodes": {episodes}}}')
+        for command in (["dataset", "verify", str(tmp_path)], ["dataset", "complete", str(tmp_path)],
+                        ["sweep", "--dataset", str(tmp_path), "--out", str(tmp_path / "run")]):
+            r = CliRunner().invoke(main, command)
+            assert r.exit_code == 1, (command, r.output)
+            assert r.stderr.startswith(f"error: {tmp_path / 'manifest.json'}: episodes[0]"), r.stderr
+            assert message in r.stderr and len(r.stderr.splitlines()) == 1
+
+
+# --- one writer per directory, and the left-overs of a killed one ----------------------------------------------
+
+def _hold_lock(directory, what):
+    holder = subprocess.Popen([sys.executable, "-c", "import time\nfrom gsc_replay.fsutil import lock_dir\n"
+                               f"with lock_dir({str(directory)!r}, {what!r}):\n    print('locked', flush=True)\n"
+                               "    time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout is not None and holder.stdout.readline() == "locked\n"
+    return holder
+
+
+def test_a_second_dataset_build_is_refused_naming_the_holder(tmp_path):
+    """Two builds into one dataset at once: before, both ran and the last manifest won."""
+    out = tmp_path / "ds"
+    holder = _hold_lock(out, "dataset build")
+    try:
+        r = CliRunner().invoke(main, ["dataset", "build", "--out", str(out), "--seeds", "0", "--tasks", "push_pull"])
+        assert r.exit_code == 1
+        assert r.stderr == (f"error: {out} is being written by pid {holder.pid} (dataset build); wait for it to "
+                            "finish (or stop it) and run this dataset build again\n")
+        assert sorted(p.name for p in out.iterdir()) == [".gsc-replay.lock"]
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_stale_temporary_files_are_removed_by_the_next_run(tmp_path):
+    from gsc_replay.fsutil import lock_dir, remove_stale_temporaries  # noqa: PLC0415
+
+    d = tmp_path / "run"
+    (d / "stages").mkdir(parents=True)
+    old = [d / ".results.json.k2j4h5g6.tmp", d / "stages" / ".policy.pt.a1b2c3d4.tmp"]
+    fresh = d / ".results.md.zzzzzzzz.tmp"  # a live writer's, seconds old
+    keep = d / "notes.tmp"  # not ours
+    for p in [*old, fresh, keep]:
+        p.write_text("partial")
+    for p in [*old, keep]:
+        os.utime(p, (time.time() - 3600, time.time() - 3600))
+    with lock_dir(d, "sweep"):
+        assert sorted(remove_stale_temporaries(d)) == sorted(old)
+    assert fresh.exists() and keep.exists() and not any(p.exists() for p in old)
+
+
+def test_a_valid_mcap_without_chunks_is_reported_as_such(tmp_path):
+    """Before: inspect printed 0 messages (exit 0) and replay said the topic has no messages."""
+    import numpy as np  # noqa: PLC0415
+    from mcap.reader import make_reader  # noqa: PLC0415
+    from mcap.writer import Writer  # noqa: PLC0415
+
+    from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states  # noqa: PLC0415
+
+    t = np.arange(0, 0.1, 0.001)
+    stamps = 1_600_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
+    chunked = write_mcap_joint_states(tmp_path / "chunked.mcap", stamps, [f"fr3_joint{i}" for i in range(1, 8)],
+                                      smooth_motion(t))
+    log = tmp_path / "flat.mcap"
+    with open(chunked, "rb") as f, open(log, "wb") as g:
+        w = Writer(g, use_chunking=False)
+        w.start(profile="ros2")
+        ids: dict[int, int] = {}
+        for sch, ch, m in make_reader(f).iter_messages():
+            if ch.id not in ids:
+                ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                w.register_schema(sch.name, sch.encoding, sch.data))
+            w.add_message(ids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    message = ("flat.mcap holds 100 messages outside chunks (an MCAP written without chunking); gsc-replay reads "
+               "chunked MCAP: rewrite it with chunks")
+    r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0"])
+    assert r.exit_code == 1 and r.stderr == f"error: {message}\n"
+    r = CliRunner().invoke(main, ["inspect", str(log)])
+    assert r.exit_code == 3 and f"WARNING: {message}" in r.output and "100 messages" in r.output
+
+
+def test_a_foreign_robots_description_is_warned_about(tmp_path):
+    """A 7-joint arm whose joints match by name but whose /robot_description is not a Panda: before, replayed
+    without a word."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    from gsc_replay.logs.writer import write_episode  # noqa: PLC0415
+    from tests.fixtures.episodes import make_episode  # noqa: PLC0415
+
+    ep = make_episode(n_slots=200, task="push_pull")
+    log = write_episode(tmp_path / "iiwa.mcap", replace(ep, robot_description='<robot name="lbr_iiwa_14"/>'))
+    r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--variant", "wired"])
+    assert r.exit_code == 0, r.output
+    assert ("the log's /robot_description is robot 'lbr_iiwa_14', not a Franka Panda: its joints were matched by "
+            "name and replayed through the Panda's dynamics, so the errors are not that robot's") in r.output
+    panda = write_episode(tmp_path / "panda.mcap", ep)
+    r = CliRunner().invoke(main, ["replay", str(panda), "--seeds", "0", "--variant", "wired"])
+    assert r.exit_code == 0 and "robot_description" not in r.output
+
+
+def test_a_sweep_whose_report_cannot_be_written_is_refused_before_its_first_stage(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    out = tmp_path / "run"
+    r = CliRunner().invoke(main, ["sweep", "--tasks", "push_pull", "--out", str(out),
+                                  "--report-dir", str(blocker / "rep")])
+    assert r.exit_code == 1
+    assert r.stderr == f"error: cannot write {blocker / 'rep' / 'index.html'}: {blocker} is a file, not a directory\n"
+    assert not out.exists()

@@ -88,7 +88,7 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
             raise GscError(f"--seed {mcap_seed} is not one of the replayed --seeds; add it to --seeds")
     traj = load_trajectory(log, TopicMap(joints=joint_topic)).head(head)
     log_topics, log_meta = RM.read_log_topics(log, int(traj.t_ns[-1])) if mcap_out is not None else (None, {})
-    notes = []
+    notes = list(traj.source.get("warnings", []))
     if variants is None:
         variants = list(VARIANTS)
         if traj.missing_for_fs():

@@ -22,7 +22,15 @@ from gsc_replay.results import (
     TraceRef,
     VariantSummary,
 )
-from gsc_replay.study.report import _inc_txt, _load_txt, write_report
+from gsc_replay.study.report import (
+    FAMILY_LABELS,
+    _inc_txt,
+    _load_txt,
+    error_panels_fig,
+    headline_fig,
+    load_panels_fig,
+    write_report,
+)
 from gsc_replay.study.tables import breaches, store_tables, table_html
 from tests.conftest import BUNDLED_DATASET
 
@@ -138,8 +146,18 @@ def test_report_content_from_store(tiny_sweep):
     assert p.cells[("seeds-push_pull", "fs_ppdqn_sc", "load_reduction_pct")].startswith(
         f"{v['fs_ppdqn_sc']['paired']['mean']['load_reduction_pct']:+.2f}")
     assert v["fs_ppdqn_sc"]["paired"]["against"] == "fs_periodic_sc"
-    # load/time, two error plots, phases, training (two seeds), load-error, Pareto, distance: nine inline PNGs
+    # headline (load against error), load/time, two error plots, phases, training (two seeds), Pareto, distance:
+    # nine inline PNGs
     assert len(p.imgs) == 9 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
+    # the headline figure is the task section's first figure, above its comparison table
+    sec = page[page.index('<section id="task-push_pull">'):]
+    assert sec.index('<figure id="headline-push_pull">') == sec.index("<figure")
+    assert sec.index('<figure id="headline-push_pull">') < sec.index('id="table-push_pull"')
+    # the small multiples: one panel per policy family present (FS&PPDQN, the periodic baseline, FS), in that order
+    panels = "FS&amp;PPDQN | FS&amp;Periodic | FS (feature selection alone)"
+    for fid in ("load-push_pull", "angle-error-push_pull", "velocity-error-push_pull"):
+        assert f'<figure id="{fid}" data-panels="{panels}">' in sec
+    assert "Load against error</h3>" not in page  # the old bottom-of-section plot is the headline now
     t = res["tasks"]["push_pull"]
     assert [x["value"] for x in t["pareto"]["families"]["periodic"]] == [1, 2, 4, 8, 12, 16, 20, 24]
     # FS&PPDQN's curve: the sweep's strict policy and one trained under 3 x strict, evaluated on held-out data
@@ -174,6 +192,78 @@ def test_report_content_from_store(tiny_sweep):
     assert "The paper's published figures" in page and "61.3" in page  # the paper's push_pull SC, labelled
     assert "No evaluated policy for constraint" not in page
     assert (rep / "tables.md").read_text() == (run / "results.md").read_text()
+
+
+def _outside(fig, legend) -> bool:
+    """Whether ``legend`` overlaps none of ``fig``'s axes (drawn extents, pixels)."""
+    fig.canvas.draw()
+    box = legend.get_window_extent()
+    return not any(box.overlaps(ax.get_window_extent()) for ax in fig.axes)
+
+
+def test_headline_figure_draws_every_run_seeds_and_constraints(tiny_sweep):
+    run, _ = tiny_sweep
+    store = ResultsStore.load(run / "results.json")
+    variants = store.tasks["push_pull"].variants
+    fig = headline_fig(variants)
+    a_ax, v_ax = fig.axes
+    assert not a_ax.get_legend() and not v_ax.get_legend() and len(fig.legends) == 1 and _outside(fig, fig.legends[0])
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels[:5] == ["Wired", "Wireless", "FS", "FS&PPDQN(SC)", "FS&Periodic(SC)"]
+    seed_marks = {h.get_label(): h.get_marker() for h in fig.legends[0].legend_handles
+                  if h.get_label().startswith("training seed")}
+    assert list(seed_marks) == ["training seed 0", "training seed 1"] and len(set(seed_marks.values())) == 2
+    # every held-out run is a point: 2 runs per policy (FS&PPDQN: 2 runs x 2 training seeds), each seed its own set
+    runs = [c for c in a_ax.collections if c.get_offsets().shape[0] and c.get_sizes()[0] < 100]
+    assert sum(c.get_offsets().shape[0] for c in runs) == sum(len(s.per_seed) for s in variants.values())
+    ppdqn = variants["fs_ppdqn_sc"]
+    assert {r.train_seed for r in ppdqn.per_seed} == {0, 1}
+    shapes = {tuple(map(tuple, c.get_paths()[0].vertices.round(3))) for c in runs}
+    assert len(shapes) == 3  # circles (non-learning), and one marker per training seed
+    # the load reduction of FS&PPDQN's runs, and their increases in percent of the Wireless twin's on the same run
+    ys = sorted(y for c in runs for _, y in c.get_offsets())
+    assert ys == pytest.approx(sorted(r["load_reduction_pct"] for s in variants.values() for r in s.per_seed))
+    # the strict constraint (absolute), converted with the Wireless twin's mean error, dashed in both panels
+    wl = variants["wireless"].mean
+    for ax, pct, err in ((a_ax, 0.002, wl["mean_angle_error"]), (v_ax, 0.005, wl["mean_velocity_error"])):
+        dashed = [ln.get_xdata()[0] for ln in ax.get_lines() if ln.get_linestyle() == "--"]
+        assert dashed == pytest.approx([pct / err])
+        assert ax.get_xlim()[0] < pct / err < ax.get_xlim()[1]
+
+
+def test_small_multiples_one_panel_per_family_with_references(tiny_sweep):
+    run, _ = tiny_sweep
+    store = ResultsStore.load(run / "results.json")
+    t = store.tasks["push_pull"]
+    with np.load(run / t.trace.file) as z:
+        trace = {k: z[k] for k in z.files}
+    names = [str(v) for v in trace["variants"]]
+    want = [FAMILY_LABELS["ppdqn"], FAMILY_LABELS["periodic"], FAMILY_LABELS["fs"]]
+    fig = load_panels_fig(trace)
+    assert [ax.get_title(loc="left").split("\n")[0] for ax in fig.axes] == want
+    assert len(fig.legends) == 1 and _outside(fig, fig.legends[0]) and not any(ax.get_legend() for ax in fig.axes)
+    for ax in fig.axes:  # Wired and Wireless (every slot's 44 B) in every panel
+        refs = [ln for ln in ax.get_lines() if ln.get_color() in ("k", "#8c8c8c")]
+        assert len(refs) == 2 and all(np.allclose(ln.get_ydata(), 44.0) for ln in refs)
+    fs = fig.axes[2]
+    assert "580 packets" in fs.get_title(loc="left")
+    for key in ("e_q", "e_dq"):
+        fig = error_panels_fig(trace, key, t.variants)
+        assert len(fig.axes) == 2 * len(want)  # per family: the log-scale error and the linear increase below
+        tops, lows = fig.axes[0::2], fig.axes[1::2]
+        assert [ax.get_title(loc="left") for ax in tops] == want
+        assert all(ax.get_yscale() == "log" for ax in tops) and all(ax.get_yscale() == "linear" for ax in lows)
+        assert len(fig.legends) == 1 and _outside(fig, fig.legends[0])
+        for ax in tops:
+            colours = [ln.get_color() for ln in ax.get_lines()]
+            assert colours[:2] == ["k", "#8c8c8c"] and len(colours) == 3  # Wired, Wireless, the family's one
+        # the increase rows keep their own scale: FS's small increase is not flattened by FS&PPDQN's large one
+        e = trace[key]
+        wl = e[names.index("wireless")]
+        fs_inc = lows[2].get_lines()[-1].get_ydata()  # FS's rolling mean, in percent of Wireless's mean error
+        # (its average differs from the run's by the shorter windows at both ends: within 15 %)
+        assert fs_inc.mean() == pytest.approx(100 * (e[names.index("fs")] - wl).mean() / wl.mean(), rel=0.15)
+        assert lows[2].get_ylim()[1] < lows[0].get_ylim()[1]
 
 
 def test_report_escapes_and_says_what_is_missing(tiny_sweep, tmp_path):

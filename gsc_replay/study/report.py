@@ -9,10 +9,15 @@ Next to ``index.html`` the tables are written as ``tables.md`` and ``tables.csv`
 What it holds (the paper's Table "Overall performance comparison" and its
 Figs. "Comparison of instant communication load", "... angle error",
 "... velocity error", "Training performance ... with PID controller"):
-a summary, per task the comparison table with 95 % intervals and constraint
-marks beside the paper's published figures, load and error against time, the
-FS and ground-truth phase timelines, the training curves per constraint, a
-load-error plot with one point per evaluation run, and links to the files.
+a summary; per task first the headline figure (load reduction against error
+increase, one point per held-out run of every policy, a marker per training
+seed, the constraints drawn; increases in percent of the Wireless twin's own
+error), the comparison table with 95 % intervals and constraint marks beside
+the paper's published figures, load and errors against time as small multiples
+(one panel per policy family, Wired and Wireless in each, a rolling mean and a
+linear increase row where the log scale hides the difference), the FS and
+ground-truth phase timelines, the training curves per constraint, and links to
+the files.
 """
 
 from __future__ import annotations
@@ -33,9 +38,11 @@ from gsc_replay.fsutil import atomic_write
 from gsc_replay.policies.baselines import FAMILIES
 from gsc_replay.results import (
     ConditionStudy,
+    Constraint,
     FailedTask,
     ParetoStudy,
     ResultsStore,
+    RunRecord,
     TaskResult,
     TestStudy,
     TrainingRecord,
@@ -44,6 +51,7 @@ from gsc_replay.results import (
 from gsc_replay.sim.features import FS_PHASES
 from gsc_replay.study.paper import PAPER_COLUMNS, PAPER_TABLE
 from gsc_replay.study.tables import (
+    SUFFIXES,
     allowance_text,
     breaches,
     esc,
@@ -117,8 +125,10 @@ def _png(fig: Any) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
 
 
-def _figure(uri: str, alt: str, caption: str) -> str:
-    return f'<figure><img src="{uri}" alt="{esc(alt)}"><figcaption>{esc(caption)}</figcaption></figure>'
+def _figure(uri: str, alt: str, caption: str, fig_id: str | None = None, panels: str | None = None) -> str:
+    """``<figure>`` of an inline PNG; ``fig_id`` its id, ``panels`` (a data-panels attribute) its panels' titles."""
+    attrs = (f' id="{esc(fig_id)}"' if fig_id else "") + (f' data-panels="{esc(panels)}"' if panels else "")
+    return f'<figure{attrs}><img src="{uri}" alt="{esc(alt)}"><figcaption>{esc(caption)}</figcaption></figure>'
 
 
 def _plt() -> Any:
@@ -131,36 +141,233 @@ def _plt() -> Any:
     return plt
 
 
-def trace_figures(task: str, trace: Mapping[str, np.ndarray]) -> list[str]:
-    """Load against time (one panel per variant), errors against time, and the phase timelines."""
+REFERENCES: dict[str, dict[str, Any]] = {"wired": {"color": "k", "ls": ":", "lw": 1.0},
+                                         "wireless": {"color": "#8c8c8c", "ls": "-", "lw": 1.0}}
+"""The two references drawn in every panel of the small multiples: Wired (no loss) and Wireless (every slot sent)."""
+FAMILY_LABELS = {"ppdqn": "FS&PPDQN", **{k: f.label for k, f in FAMILIES.items()}, "fs": "FS (feature selection alone)"}
+"""Panel titles of the small multiples, in panel order: the learned policy, each baseline family, FS."""
+SEED_MARKERS = ("^", "s", "D", "v", "P", "X", "<", ">")
+"""Marker of training seed j's runs in the headline figure (a non-learning policy's runs: circles)."""
+ROLL_S = 0.1
+"""Window of the rolling means in the time plots (s)."""
+
+
+def family_of(v: str) -> str | None:
+    """The panel of a variant in the small multiples: ``ppdqn``, a baseline family, ``fs``, the variant itself for
+    an unknown one, or None for the references (Wired, Wireless)."""
+    if v in REFERENCES:
+        return None
+    if v == "fs":
+        return "fs"
+    for key in ("ppdqn", *FAMILIES):
+        if v.startswith(f"fs_{key}_"):
+            return key
+    return v
+
+
+def family_panels(names: Sequence[str]) -> dict[str, list[str]]:
+    """Family -> its variants (in ``names`` order), families in :data:`FAMILY_LABELS` order, unknown ones last."""
+    fams: dict[str, list[str]] = {}
+    for v in names:
+        f = family_of(v)
+        if f is not None:
+            fams.setdefault(f, []).append(v)
+    order = list(FAMILY_LABELS)
+    return dict(sorted(fams.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)))
+
+
+def _suffix(v: str) -> str:
+    """What tells a family's variants apart: the constraint suffix (``sc``, ``rc``, ...), or the variant itself."""
+    f = family_of(v)
+    return v[len(f"fs_{f}_"):] if f is not None and v.startswith(f"fs_{f}_") else v
+
+
+HUES = (("#1f77b4", "#aec7e8"), ("#ff7f0e", "#ffbb78"), ("#2ca02c", "#98df8a"), ("#d62728", "#ff9896"),
+        ("#9467bd", "#c5b0d5"), ("#8c564b", "#c49c94"), ("#e377c2", "#f7b6d2"), ("#bcbd22", "#dbdb8d"),
+        ("#17becf", "#9edae5"))
+"""matplotlib's tab20 without its greys (Wireless's): a hue per policy family, dark and light shades."""
+
+
+def policy_colours(names: Sequence[str]) -> dict[str, str]:
+    """A colour per variant, the same in every figure: Wired and Wireless their reference colours; a policy its
+    family's hue (:data:`FAMILY_LABELS` order), dark under the first constraint suffix present, light under the
+    next (SC dark, RC light)."""
+    order = list(FAMILY_LABELS)
+    sufs = list(dict.fromkeys(_suffix(v) for v in names if family_of(v) not in (None, "fs")))
+    unknown: list[str] = []
+    out = {}
+    for v in names:
+        f = family_of(v)
+        if f is None:
+            out[v] = REFERENCES[v]["color"]
+            continue
+        if f not in order and f not in unknown:
+            unknown.append(f)
+        hue = order.index(f) if f in order else len(order) + unknown.index(f)
+        shade = sufs.index(_suffix(v)) % 2 if _suffix(v) in sufs else 0
+        out[v] = HUES[hue % len(HUES)][shade]
+    return out
+
+
+def _rolling(x: np.ndarray, w: int) -> np.ndarray:
+    """Centred rolling mean over ``w`` slots (shorter windows at the ends)."""
+    k = np.ones(w)
+    return np.convolve(x, k, "same") / np.convolve(np.ones(len(x)), k, "same")
+
+
+def _window(t: np.ndarray) -> int:
+    dt = float(t[1] - t[0]) if len(t) > 1 else 1.0
+    return int(max(1, min(max(1, len(t) // 5), round(ROLL_S / dt))))
+
+
+def _constraint_rel(c: Constraint, which: str, wl_error: float | None) -> float | None:
+    """A constraint's allowed angle (``which="angle"``) or velocity increase in percent of the Wireless twin's
+    error: its own for a relative one; an absolute one (percentage points) divided by ``wl_error``."""
+    a = c.angle_pct if which == "angle" else c.velocity_pct
+    if c.relative:
+        return a
+    return a / wl_error if wl_error else None
+
+
+def _grid(fig: Any, n: int, ratios: Sequence[float], share_y: Sequence[bool]) -> tuple[list[list[Any]], int]:
+    """``n`` panels on a grid of at most 3 columns, each panel ``len(ratios)`` axes high (x shared by all; row j's
+    y by all panels where ``share_y[j]``)."""
+    rows_per = len(ratios)
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    gs = fig.add_gridspec(rows * rows_per, cols, height_ratios=list(ratios) * rows)
+    panels: list[list[Any]] = []
+    first: list[Any] = [None] * rows_per
+    for i in range(n):
+        r, c = divmod(i, cols)
+        axs = []
+        for j in range(rows_per):
+            ax = fig.add_subplot(gs[r * rows_per + j, c], sharex=first[0], sharey=first[j] if share_y[j] else None)
+            first[j] = first[j] or ax
+            axs.append(ax)
+        panels.append(axs)
+    return panels, cols
+
+
+def _shared_legend(fig: Any, names: Sequence[str], colours: Mapping[str, str], extra: Sequence[Any]) -> None:
+    """One legend for all panels, below them (outside the data): the references, every variant, ``extra``."""
+    plt = _plt()
+    handles = [plt.Line2D([], [], label=label(v), **REFERENCES[v]) for v in REFERENCES if v in names]
+    handles += [plt.Line2D([], [], color=colours[v], lw=1.5, label=label(v)) for v in names if v not in REFERENCES]
+    handles += extra
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(7, len(handles)), fontsize=8, frameon=False)
+
+
+def load_panels_fig(trace: Mapping[str, np.ndarray]) -> Any:
+    """Instantaneous load against time, one panel per policy family, Wired and Wireless as references in each:
+    a dot per packet sent (its bytes) and the rolling mean over :data:`ROLL_S` (bytes per slot, zeros counted)."""
     plt = _plt()
     t = trace["t_s"]
     names = [str(v) for v in trace["variants"]]
-    out = []
-    fig, axes = plt.subplots(len(names), 1, figsize=(11, 1.25 * len(names) + 0.6), sharex=True, squeeze=False)
-    for k, (ax, v) in enumerate(zip(axes[:, 0], names, strict=True)):
-        b = trace["bytes"][k]
-        sent = b > 0
-        ax.plot(t[sent], b[sent], ".", ms=1.5, color=COLOURS[k % len(COLOURS)])
-        ax.set_ylim(0, max(48, int(b.max()) + 4))
-        ax.set_ylabel("B", fontsize=8)
-        ax.set_title(f"{label(v)}: {int(sent.sum())} packets, {int(b.sum())} B", fontsize=9, loc="left")
-    axes[-1, 0].set_xlabel("time (s)")
-    fig.tight_layout()
-    out.append(_figure(_png(fig), f"instantaneous load, {task}",
-                       "Instantaneous communication load per slot, one panel per variant (no dot: nothing sent)."))
-    for key, what in (("e_q", "joint angle"), ("e_dq", "joint velocity")):
-        fig, ax = plt.subplots(figsize=(11, 3.2))
-        for k, v in enumerate(names):
-            e = np.maximum(trace[key][k], 1e-16)
-            ax.plot(t, e, lw=0.8, color=COLOURS[k % len(COLOURS)], label=label(v))
-        ax.set_yscale("log")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel(f"normalised {what} error")
-        ax.legend(fontsize=8, ncol=min(5, len(names)), loc="upper right")
-        fig.tight_layout()
-        out.append(_figure(_png(fig), f"{what} error, {task}",
-                           f"Normalised {what} error against time for every variant (log scale)."))
+    fams = family_panels(names)
+    colours = policy_colours(names)
+    w = _window(t)
+    fig = plt.figure(figsize=(11, 2.3 * math.ceil(len(fams) / 3) + 0.9), layout="constrained")
+    panels, cols = _grid(fig, len(fams), (1.0,), (True,))
+    ymax = max(48, int(trace["bytes"].max()) + 4)
+    for i, ((fam, vs), (ax,)) in enumerate(zip(fams.items(), panels, strict=True)):
+        for ref, st in REFERENCES.items():
+            if ref in names:
+                ax.plot(t, _rolling(trace["bytes"][names.index(ref)].astype(float), w), **st)
+        notes = []
+        for v in vs:
+            b = trace["bytes"][names.index(v)]
+            sent = b > 0
+            col = colours[v]
+            ax.plot(t[sent], b[sent], ".", ms=1.5, alpha=0.5, color=col)
+            ax.plot(t, _rolling(b.astype(float), w), color=col, lw=1.5)
+            notes.append(f"{SUFFIXES.get(_suffix(v), _suffix(v)) if fam != 'fs' else 'FS'}: {int(sent.sum())} "
+                         f"packets, {int(b.sum())} B")
+        ax.set_title(FAMILY_LABELS.get(fam, label(fam)) + "\n" + "; ".join(notes), fontsize=8, loc="left")
+        ax.set_ylim(0, ymax)
+        if i % cols == 0:
+            ax.set_ylabel("B per slot", fontsize=8)
+        if i >= len(fams) - cols:
+            ax.set_xlabel("time (s)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    _shared_legend(fig, names, colours, [plt.Line2D([], [], color="k", marker=".", ls="", label="a packet's bytes"),
+                                  plt.Line2D([], [], color="k", lw=1.5, label=f"rolling mean over {ROLL_S:g} s")])
+    return fig
+
+
+def error_panels_fig(trace: Mapping[str, np.ndarray], key: str,
+                     variants: Mapping[str, VariantSummary] | None = None) -> Any:
+    """A normalised error (``key``: ``e_q`` or ``e_dq``) against time, one panel per policy family, Wired and
+    Wireless as references in each: above, the error per slot (log scale); below, on a linear scale, the rolling
+    mean of the increase over Wireless's error in the same slot, in percent of Wireless's mean error over the run
+    (the unit of the relative constraints), with each variant's constraint dashed in its colour."""
+    plt = _plt()
+    t = trace["t_s"]
+    names = [str(v) for v in trace["variants"]]
+    fams = family_panels(names)
+    colours = policy_colours(names)
+    w = _window(t)
+    has_wl = "wireless" in names
+    e_wl = trace[key][names.index("wireless")] if has_wl else None
+    wl_mean = float(e_wl.mean()) if e_wl is not None else None
+    rows_per = 2 if has_wl else 1
+    fig = plt.figure(figsize=(11, (3.4 if has_wl else 2.2) * math.ceil(len(fams) / 3) + 0.9), layout="constrained")
+    panels, cols = _grid(fig, len(fams), (2.0, 1.3)[:rows_per], (True, False))
+    which = "angle" if key == "e_q" else "velocity"
+    for i, ((fam, vs), axs) in enumerate(zip(fams.items(), panels, strict=True)):
+        top = axs[0]
+        for ref, st in REFERENCES.items():
+            if ref in names:
+                top.plot(t, np.maximum(trace[key][names.index(ref)], 1e-16), **{**st, "lw": 0.8})
+        for v in vs:
+            top.plot(t, np.maximum(trace[key][names.index(v)], 1e-16), color=colours[v], lw=0.8)
+        top.set_yscale("log")
+        top.set_title(FAMILY_LABELS.get(fam, label(fam)), fontsize=9, loc="left")
+        top.tick_params(labelsize=7, labelbottom=not has_wl and i >= len(fams) - cols)
+        if i % cols == 0:
+            top.set_ylabel("error (log)", fontsize=8)
+        if e_wl is not None and wl_mean:
+            low = axs[1]
+            low.axhline(0.0, **REFERENCES["wireless"])
+            for v in ([r for r in ("wired",) if r in names] + vs):
+                inc = 100.0 * _rolling(trace[key][names.index(v)] - e_wl, w) / wl_mean
+                st = REFERENCES[v] if v in REFERENCES else {"color": colours[v], "lw": 1.2}
+                low.plot(t, inc, **st)
+                s = (variants or {}).get(v)
+                c = s.constraint if s is not None else None
+                x = _constraint_rel(c, which, wl_mean) if c is not None else None
+                if x is not None:
+                    low.axhline(x, color=st["color"], ls="--", lw=0.9)
+            low.tick_params(labelsize=7)
+            if i % cols == 0:
+                low.set_ylabel("increase\n(% of Wireless)", fontsize=8)
+        if i >= len(fams) - cols:
+            axs[-1].set_xlabel("time (s)", fontsize=8)
+    extra = [plt.Line2D([], [], color="k", ls="--", lw=0.9, label="its constraint (bounds the run's average)")]
+    _shared_legend(fig, names, colours, extra if has_wl else [])
+    return fig
+
+
+def trace_figures(task: str, trace: Mapping[str, np.ndarray],
+                  variants: Mapping[str, VariantSummary] | None = None) -> list[str]:
+    """Load against time and both errors against time (small multiples: one panel per policy family), and the
+    phase timelines."""
+    plt = _plt()
+    t = trace["t_s"]
+    names = [str(v) for v in trace["variants"]]
+    panels = " | ".join(FAMILY_LABELS.get(f, label(f)) for f in family_panels(names))
+    out = [_figure(_png(load_panels_fig(trace)), f"instantaneous load, {task}",
+                   f"Instantaneous communication load per slot, one panel per policy family (Wired and Wireless, "
+                   f"every slot's full message, in each): a dot per packet sent, the line its rolling mean over "
+                   f"{ROLL_S:g} s (slots sending nothing count as 0 B).", f"load-{task}", panels)]
+    for key, what in (("e_q", "angle"), ("e_dq", "velocity")):
+        out.append(_figure(
+            _png(error_panels_fig(trace, key, variants)), f"{what} error, {task}",
+            f"Normalised joint {what} error against time, one panel per policy family with Wired and Wireless as "
+            f"references: above, per slot on a log scale; below, on a linear scale, the increase over the "
+            f"Wireless twin's error in the same slot (rolling mean over {ROLL_S:g} s) in percent of the Wireless "
+            "twin's mean error over this run, with each policy's constraint dashed (absolute constraints converted "
+            "with that mean error).", f"{what}-error-{task}", panels))
     if "fs" in names and "fs_phase" in trace:
         rows = [("FS", [FS_PHASES[i] for i in trace["fs_phase"][names.index("fs")]])]
         if "log_phase" in trace:
@@ -213,44 +420,113 @@ def training_figure(task: str, variant: str, tr: TrainingRecord, constraint_pct:
                    "episode (dashed: the constraint).")
 
 
-def _increase_axes(axes: Any, cons: Mapping[str, Any], annotate: bool) -> None:
-    """Angle (left) and velocity (right) error increase on x, load reduction on y, constraints dashed."""
-    for ax, key, name in ((axes[0], "angle_pct", "angle error increase (%)"),
-                          (axes[1], "velocity_pct", "velocity error increase (%)")):
-        for c in cons.values():
-            ax.axvline(getattr(c, key), color="k", ls="--", lw=0.8)
-            if annotate:
-                ax.annotate(c.name, (getattr(c, key), 0), fontsize=7, rotation=90, va="bottom")
-        ax.set_xscale("symlog", linthresh=1e-4)
-        ax.set_xlabel(name)
-        ax.set_ylabel("load reduction (%)")
-
-
-def load_error_figure(task: str, variants: Mapping[str, VariantSummary]) -> str:
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.4))
-    cons = {}
-    for k, (v, s) in enumerate(variants.items()):
-        recs = [r for r in s.per_seed or () if "angle_error_increase_pct" in r]
-        if not recs:
-            continue
-        y = [r["load_reduction_pct"] for r in recs]
-        for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
-            ax.plot([r[key] for r in recs], y, "o", ms=3, alpha=0.7, color=COLOURS[k % len(COLOURS)], label=label(v))
-        if s.constraint is not None:
-            cons[s.constraint.name] = s.constraint
-    _increase_axes(axes, cons, annotate=True)
-    axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    return _figure(_png(fig), f"load against error, {task}",
-                   "Load reduction against error increase, one point per held-out run (dashed: constraints).")
-
-
 def _relative(s: VariantSummary, key: str) -> tuple[float, float]:
     """An increase (mean, interval) as percent of the Wireless twin's error on the same runs."""
     err = "mean_angle_error" if key.startswith("angle") else "mean_velocity_error"
     wl = s.mean[err] - s.mean[key] / 100.0
     return s.mean[key] / wl, (s.ci95.get(key) or 0.0) / wl
+
+
+def _rel_run(r: RunRecord, key: str) -> float:
+    """One run's increase in percent of the Wireless twin's error on the same run (NaN without that error)."""
+    err = "mean_angle_error" if key.startswith("angle") else "mean_velocity_error"
+    wl = r[err] - r[key] / 100.0
+    return r[key] / wl if wl > 0 else float("nan")
+
+
+def _label_means(ax: Any, means: Sequence[tuple[float, float, str]]) -> None:
+    """Name each mean beside its ring; means that fall on the same spot (symlog x) share one label."""
+    groups: list[tuple[float, float, list[str]]] = []
+    for x, y, name in means:
+        for gx, gy, names in groups:
+            if abs(math.asinh(x / 0.1) - math.asinh(gx / 0.1)) < 0.25 and abs(y - gy) < 2.5:
+                names.append(name)
+                break
+        else:
+            groups.append((x, y, [name]))
+    for x, y, names in groups:
+        ax.annotate(", ".join(names), (x, y), xytext=(9, 5), textcoords="offset points", fontsize=7, color="#333",
+                    zorder=5)
+
+
+def headline_fig(variants: Mapping[str, VariantSummary]) -> Any | None:
+    """Load reduction against angle (left) and velocity (right) error increase, one point per held-out run of every
+    variant (colour: the policy; marker: its training seed), a ring at each policy's mean, the constraints dashed
+    with the region beyond them shaded; increases in percent of the Wireless twin's own error on the same run.
+    None when no variant has per-run records."""
+    plt = _plt()
+    keyed = {v: [r for r in s.per_seed or () if "angle_error_increase_pct" in r and "load_reduction_pct" in r]
+             for v, s in variants.items()}
+    keyed = {v: recs for v, recs in keyed.items() if recs}
+    if not keyed:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), layout="constrained")
+    colour = policy_colours(list(keyed))
+    seeds = sorted({r.train_seed for recs in keyed.values() for r in recs if r.train_seed is not None})
+    marker = {sd: SEED_MARKERS[j % len(SEED_MARKERS)] for j, sd in enumerate(seeds)}
+    wl = variants.get("wireless")
+    wls = {"angle": wl.mean.get("mean_angle_error") if wl else None,
+           "velocity": wl.mean.get("mean_velocity_error") if wl else None}
+    cons = {s.constraint.name: s.constraint for v, s in variants.items() if v in keyed and s.constraint is not None}
+    for ax, key, which in ((axes[0], "angle_error_increase_pct", "angle"),
+                           (axes[1], "velocity_error_increase_pct", "velocity")):
+        means: list[tuple[float, float, str]] = []
+        for v, recs in keyed.items():
+            for sd in dict.fromkeys(r.train_seed for r in recs):
+                mine = [r for r in recs if r.train_seed == sd]
+                ax.scatter([_rel_run(r, key) for r in mine], [r["load_reduction_pct"] for r in mine], s=22,
+                           marker="o" if sd is None else marker[sd], color=colour[v], alpha=0.75, linewidths=0,
+                           zorder=3)
+            s = variants[v]
+            if key in s.mean and "mean_angle_error" in s.mean and "mean_velocity_error" in s.mean:
+                means.append((_relative(s, key)[0], s.mean["load_reduction_pct"], label(v)))
+                ax.scatter([means[-1][0]], [means[-1][1]], s=170, facecolors="none", edgecolors=colour[v],
+                           linewidths=1.8, zorder=4)
+        _label_means(ax, means)
+        xs = []
+        for c in cons.values():
+            x = _constraint_rel(c, which, wls[which])
+            if x is not None:
+                xs.append((x, c.name))
+                ax.plot([x], [0.0], alpha=0)  # inside the autoscaled limits
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.set_xlabel(f"{which} error increase (% of the Wireless twin's on the same run)", fontsize=9)
+        ax.set_ylabel("load reduction (%)", fontsize=9)
+        ax.set_title(f"{which}: up and to the left is better", fontsize=9, loc="left")
+        ax.autoscale_view()
+        lo, hi = ax.get_xlim()
+        for x, name in xs:
+            ax.axvline(x, color="k", ls="--", lw=1.0, zorder=2)
+            ax.axvspan(x, hi, color="#c44e52", alpha=0.06, lw=0, zorder=1)
+            ax.text(x, 0.98, f" {name} ", transform=ax.get_xaxis_transform(), rotation=90, va="top", ha="right",
+                    fontsize=7)
+        ax.set_xlim(lo, hi)
+        ax.grid(alpha=0.3, lw=0.5)
+        ax.tick_params(labelsize=8)
+    handles = [plt.Line2D([], [], ls="", marker="o", color=colour[v], label=label(v)) for v in keyed]
+    handles += [plt.Line2D([], [], ls="", marker=marker[sd], color="#555", label=f"training seed {sd}")
+                for sd in seeds]
+    if seeds:
+        handles.append(plt.Line2D([], [], ls="", marker="o", color="#555", label="a run of a non-learning policy"))
+    handles += [plt.Line2D([], [], ls="", marker="o", ms=11, mfc="none", mec="#555", mew=1.8,
+                           label="mean of its runs"),
+                plt.Line2D([], [], color="k", ls="--", lw=1.0, label="constraint"),
+                plt.Rectangle((0, 0), 1, 1, color="#c44e52", alpha=0.15, label="beyond it")]
+    fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
+    return fig
+
+
+def headline_figure(task: str, variants: Mapping[str, VariantSummary]) -> str:
+    """The headline of a task section: :func:`headline_fig` as a figure (or a note that there are no runs)."""
+    fig = headline_fig(variants)
+    if fig is None:
+        return '<p class="missing">No per-run records in this results store: the load-error figure is missing.</p>'
+    return _figure(_png(fig), f"load against error, {task}",
+                   "Who wins where: load reduction against error increase, one point per held-out run of every "
+                   "policy (colour: the policy; marker: its training seed; ring: the mean of its runs), the "
+                   "increases in percent of the Wireless twin's own error on the same run (symmetric log scale, "
+                   "linear within ±0.1 %); dashed: the constraints (absolute ones converted with the Wireless twin's "
+                   "mean error), shaded beyond them.", f"headline-{task}")
 
 
 def pareto_figure(task: str, pareto: ParetoStudy, variants: Mapping[str, VariantSummary]) -> str:
@@ -508,6 +784,8 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
                  + (" (disjoint episodes)" if t.disjoint_episodes else " (the same episodes: only one in the dataset)")
                  + "."
                  " Cells marked ✗ break their constraint on the mean.</p>")
+    parts.append("<h3>Who wins where</h3>")
+    parts.append(headline_figure(task, variants))
     parts.append(table_html(task, variants))
     if t.allowances:
         parts.append(f'<p class="allowances">{esc(allowance_text(t))}</p>')
@@ -530,7 +808,7 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
     if trace is not None:
         parts.append(f"<h3>Per-slot traces</h3><p>Held-out episode {esc(t.trace.episode)}, channel seed "
                      f"{esc(t.trace.seed)}.</p>")
-        parts.extend(trace_figures(task, trace))
+        parts.extend(trace_figures(task, trace, variants))
     else:
         parts.append('<p class="missing">No per-slot trace in this results store: the time plots are missing.</p>')
     parts.append("<h3>Training</h3>")
@@ -556,8 +834,6 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
         if info.curves:
             parts.append(training_figure(task, key, info, (c.angle_pct, c.velocity_pct) if c and not c.relative
                                          else None))
-    parts.append("<h3>Load against error</h3>")
-    parts.append(load_error_figure(task, variants))
     if t.test is not None:
         parts.append("<h3>Test episodes</h3>")
         parts.append(test_html(task, t.test))

@@ -497,7 +497,7 @@ def headline_fig(variants: Mapping[str, VariantSummary]) -> Any | None:
         lo, hi = ax.get_xlim()
         for x, name in xs:
             ax.axvline(x, color="k", ls="--", lw=1.0, zorder=2)
-            ax.axvspan(x, hi, color="#c44e52", alpha=0.06, lw=0, zorder=1)
+            ax.axvspan(x, hi, color="#c44e52", alpha=0.1, lw=0, zorder=1)
             ax.text(x, 0.98, f" {name} ", transform=ax.get_xaxis_transform(), rotation=90, va="top", ha="right",
                     fontsize=7)
         ax.set_xlim(lo, hi)

@@ -255,7 +255,7 @@ def _shared_legend(fig: Any, names: Sequence[str], colours: Mapping[str, str], e
     handles = [plt.Line2D([], [], label=label(v), **REFERENCES[v]) for v in REFERENCES if v in names]
     handles += [plt.Line2D([], [], color=colours[v], lw=1.5, label=label(v)) for v in names if v not in REFERENCES]
     handles += extra
-    fig.legend(handles=handles, loc="outside lower center", ncol=min(7, len(handles)), fontsize=8, frameon=False)
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(5, len(handles)), fontsize=8, frameon=False)
 
 
 def load_panels_fig(trace: Mapping[str, np.ndarray]) -> Any:
@@ -512,6 +512,7 @@ def headline_fig(variants: Mapping[str, VariantSummary]) -> Any | None:
                            label="mean of its runs"),
                 plt.Line2D([], [], color="k", ls="--", lw=1.0, label="constraint"),
                 plt.Rectangle((0, 0), 1, 1, color="#c44e52", alpha=0.15, label="beyond it")]
+    fig.set_figheight(max(4.2, 0.19 * len(handles) + 0.4))  # room for a one-column legend beside the panels
     fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
     return fig
 

@@ -176,3 +176,32 @@ def test_a_second_sweep_into_a_locked_run_directory_is_refused(tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_sigterm_stops_a_parallel_sweep_and_its_workers_at_once(tmp_path):
+    """Ctrl-C or SIGTERM ends a sweep whose stages run in worker processes now, not when the queue runs out."""
+    out = tmp_path / "term"
+    args = ["sweep", "--tasks", "push_pull,pick_place", "--constraints", "strict", "--episodes", "20",
+            "--parallel", "1", "--train-seeds", "2", "--eval-seeds", "2", "--max-slots", "3000", "--baselines",
+            "none", "--jobs", "2", "--dataset", str(BUNDLED_DATASET), "--out", str(out), "--report-dir",
+            str(tmp_path / "rep")]
+    proc = subprocess.Popen([sys.executable, "-c", "from gsc_replay.cli import main; main()", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    for line in proc.stdout:  # wait until the workers train
+        if "episode 1/20" in line:
+            break
+    kids = [int(x) for x in subprocess.run(["ps", "-o", "pid=", "--ppid", str(proc.pid)], check=False,
+                                           capture_output=True, text=True).stdout.split()]
+    assert len(kids) >= 2  # the two workers (and the pool's resource tracker)
+    proc.send_signal(signal.SIGTERM)
+    t = time.monotonic()
+    rest = proc.communicate(timeout=60)[0]
+    assert proc.returncode != 0 and time.monotonic() - t < 30
+    assert "Traceback" not in rest and "interrupted" in rest
+    # no worker of this sweep is left running, and no stage was finished by a worker after the signal
+    time.sleep(1)
+    alive = [k for k in kids if subprocess.run(["ps", "-p", str(k), "-o", "stat="], check=False,
+                                                  capture_output=True, text=True).stdout.strip() not in ("", "Z")]
+    assert alive == []
+    assert not list((out / "stages").glob("train_*/train.json"))

@@ -430,27 +430,43 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
     pending.sort(key=lambda p: p[0] != "train")
     total = len(pending) + len(tasks)
     log(f"running {len(pending)} training and tuning stages and {len(tasks)} evaluations in {cfg.jobs} processes")
+    ex = ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=get_context("spawn"))
+    try:
+        _drive(ex, pending, tasks, total, wcfg, out, log)
+    except BaseException:
+        # Ctrl-C or SIGTERM: stop the workers now instead of letting the queue run out (a stage is written
+        # atomically, so a killed one leaves nothing partial and is redone by the next run). The pool keeps its
+        # processes in a private mapping; terminating them is the only way to stop a running stage.
+        for proc in list(getattr(ex, "_processes", {}).values()):
+            proc.terminate()
+        ex.shutdown(wait=False, cancel_futures=True)
+        raise
+    ex.shutdown()
+
+
+def _drive(ex: ProcessPoolExecutor, pending: list[tuple[str, str, Constraint | None, Path, Splits, int]],
+           tasks: list[str], total: int, wcfg: SweepConfig, out: Path, log: Log) -> None:
+    """Submit the stages, each task's evaluation once its own stages are done, and report progress."""
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=get_context("spawn")) as ex:
-        futs = {ex.submit(_job, kind, task, c, wcfg, path, splits, j): (kind, task)
-                for kind, task, c, path, splits, j in pending}
-        left = {t: sum(p[1] == t for p in pending) for t in tasks}
-        done = 0
-        while futs:
-            f = next(as_completed(futs))
-            kind, task = futs.pop(f)
-            done += 1
-            try:
-                f.result()
-            except Exception as exc:  # noqa: BLE001 - the stage is redone in-process, where its error is reported
-                log(f"[{task}] {kind} stage failed in its worker ({type(exc).__name__}); redoing it here")
-            el = time.perf_counter() - t0
-            log(f"stages: {done}/{total} done, {len(futs)} running or queued, {el:.0f} s"
-                + (f", about {el / done * (total - done):.0f} s left" if done < total else ""))
-            if kind != "task":
-                left[task] -= 1
-                if left[task] == 0:
-                    futs[ex.submit(_task_job, task, wcfg, out)] = ("task", task)
+    futs = {ex.submit(_job, kind, task, c, wcfg, path, splits, j): (kind, task)
+            for kind, task, c, path, splits, j in pending}
+    left = {t: sum(p[1] == t for p in pending) for t in tasks}
+    done = 0
+    while futs:
+        f = next(as_completed(futs))
+        kind, task = futs.pop(f)
+        done += 1
+        try:
+            f.result()
+        except Exception as exc:  # noqa: BLE001 - the stage is redone in-process, where its error is reported
+            log(f"[{task}] {kind} stage failed in its worker ({type(exc).__name__}); redoing it here")
+        el = time.perf_counter() - t0
+        log(f"stages: {done}/{total} done, {len(futs)} running or queued, {el:.0f} s"
+            + (f", about {el / done * (total - done):.0f} s left" if done < total else ""))
+        if kind != "task":
+            left[task] -= 1
+            if left[task] == 0:
+                futs[ex.submit(_task_job, task, wcfg, out)] = ("task", task)
 
 
 def _task_job(task: str, cfg: SweepConfig, out: Path) -> None:

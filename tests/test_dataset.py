@@ -8,6 +8,7 @@ from click.testing import CliRunner
 from gsc_replay.cli import main
 from gsc_replay.config import TASKS
 from gsc_replay.errors import GscError
+from gsc_replay.fsutil import LOCK_NAME
 from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs.dataset import load_manifest, parse_seeds, sha256_file, verify_dataset
 from tests.conftest import DEFAULT_DATASET
@@ -80,7 +81,8 @@ def test_two_worker_build_gives_the_serial_builds_files_and_manifest(tmp_path):
 
         build_dataset(out, ["pick_place"], [0, 1], force=True, jobs=jobs, on_episode=note)
         assert sorted(finished) == [(0, True), (1, True)]
-        built[jobs] = {p.name: p.read_bytes() for p in sorted(out.iterdir())}
+        # the lock file of the writing command stays (removing it would race a second writer)
+        built[jobs] = {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.name != LOCK_NAME}
     assert sorted(built[1]) == ["manifest.json", "pick_place_seed0.mcap", "pick_place_seed1.mcap"]
     assert built[2] == built[1]
     bundled = {e["file"]: e["sha256"] for e in load_manifest(DEFAULT_DATASET)["episodes"]}

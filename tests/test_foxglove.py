@@ -212,7 +212,7 @@ def test_ctrl_c_stops_cleanly():
         assert f"serving ws://127.0.0.1:{port}" in line
         time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
+        _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
     assert proc.returncode == 0

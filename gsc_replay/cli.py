@@ -493,13 +493,16 @@ def _study_names(text: str) -> tuple[str, ...]:
 @O.channel_options
 @O.twin_options
 @O.config_option("SweepConfig (a sweep's results.json re-runs it)")
+@O.executor_options()
 @click.pass_context
 @handle_errors
-def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, **_options: Any) -> None:
+def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, executor: str,
+          address: str | None, **_options: Any) -> None:
     """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
     from gsc_replay.study.report import write_report
     from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
 
+    where = O.executor_config(executor, address)
     cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
     from gsc_replay.fsutil import check_outputs
 
@@ -508,7 +511,7 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
     _complete_if_needed(cfg.dataset)
     if cfg.test_dataset is not None:
         _complete_if_needed(cfg.test_dataset)
-    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True), command=_command_line(ctx))
+    results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True), command=_command_line(ctx), executor=where)
     click.echo(tables(results)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
                f"({results['wall_s']['total (this invocation)']:.0f} s)")
@@ -617,14 +620,17 @@ def dataset() -> None:
                    "(each entry of the manifest then names its split).")
 @click.option("--bundled", type=O.SeedSet(), default=None,
               help="Seeds whose files are kept with the dataset (the rest: `dataset complete` records them).")
+@O.executor_options()
 @handle_errors
 def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], force: bool,
-                  jobs: int | None, sensor_profile: str, splits: tuple, bundled: tuple[int, ...] | None) -> None:
+                  jobs: int | None, sensor_profile: str, splits: tuple, bundled: tuple[int, ...] | None,
+                  executor: str, address: str | None) -> None:
     """Record TASKS x SEEDS episodes into a directory and write its manifest.json."""
     from gsc_replay.recorders.build import build_dataset
     from gsc_replay.recorders.record import check_task_seed
     from gsc_replay.recorders.sensors import load_sensor_profile
 
+    where = O.executor_config(executor, address)
     with usage_errors():
         for s in seeds:
             check_task_seed(tasks[0], s)
@@ -640,7 +646,7 @@ def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], for
     manifest = build_dataset(out, list(tasks), list(seeds), force=force, on_episode=report,
                              progress=_Progress("recording"), jobs=jobs, joint_sensor=profile,
                              splits={k: list(v) for k, v in split_map.items()} if split_map else None,
-                             bundled=list(bundled) if bundled is not None else None)
+                             bundled=list(bundled) if bundled is not None else None, executor=where)
     failed = [e["file"] for e in manifest["episodes"] if not e.get("success", True)]
     click.echo(f"wrote {out / 'manifest.json'} ({len(manifest['episodes'])} episodes)")
     if failed:

@@ -33,6 +33,7 @@ from click.core import ParameterSource
 from gsc_replay.config import TASKS
 from gsc_replay.configio import from_dict, load_config_file, merge, set_path
 from gsc_replay.errors import GscError
+from gsc_replay.executors import EXECUTORS, ExecutorConfig
 from gsc_replay.policies.ppdqn import PPDQNConfig
 from gsc_replay.replay import ReplayConfig
 from gsc_replay.results import Constraint, parse_constraint
@@ -281,6 +282,26 @@ class SplitType(click.ParamType):
             return name.strip(), parse_seed_set(seeds)
         except GscError as exc:
             self.fail(f"{name}: {exc}", param, ctx)
+
+
+def executor_options() -> Decorator:
+    """``--executor local|ray`` and ``--address ADDR``: where the stages (``sweep``) or episodes (``dataset build``)
+    run; they change no result. Read with :func:`executor_config`."""
+    return _compose(
+        click.option("--executor", type=click.Choice(EXECUTORS), default="local", show_default=True,
+                     help="Where the stages run: local worker processes (--jobs), or tasks of one CPU each on a Ray "
+                          "cluster (needs the cluster extra: pip install 'gsc-replay[cluster]')."),
+        click.option("--address", default=None, metavar="ADDR",
+                     help="With --executor ray: the cluster to join, auto (the one `ray start` runs on this "
+                          "machine) or the head's HOST:PORT [default: start a local Ray with --jobs CPUs]."),
+    )
+
+
+def executor_config(executor: str, address: str | None) -> ExecutorConfig:
+    """The :class:`gsc_replay.executors.ExecutorConfig` of :func:`executor_options` (a usage error for
+    ``--address`` without ``--executor ray``)."""
+    with usage_errors():
+        return ExecutorConfig(executor, address)
 
 
 def count_option(name: str, default: int, what: str) -> Decorator:

@@ -7,7 +7,8 @@ the recorder. The recorded bytes and the manifest's layout are those the bundled
 Episodes are recorded in ``jobs`` processes (this one and ``jobs - 1`` workers of the spawn context, so
 that each worker starts its own PyBullet and nothing is inherited by fork). Each writes its file atomically
 and returns the file's manifest entry; the manifest lists the entries in ``tasks x seeds`` order whatever
-order they finish in, so a parallel build writes the same bytes as a serial one.
+order they finish in, so a parallel build writes the same bytes as a serial one. With ``--executor ray`` each
+episode is a Ray task of one CPU instead (:mod:`gsc_replay.executors`), recorded by the same function.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 
 from gsc_replay import __version__
 from gsc_replay.errors import GscError
+from gsc_replay.executors import ExecutorConfig, open_pool, unwrap
 from gsc_replay.fsutil import lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import (
     MANIFEST,
@@ -89,6 +91,7 @@ def build_dataset(
     joint_sensor: JointSensorProfile = PROFILES["franka"],
     splits: dict[str, list[int]] | None = None,
     bundled: list[int] | None = None,
+    executor: ExecutorConfig = ExecutorConfig(),
 ) -> dict:
     """Record ``tasks x seeds`` episodes into ``out_dir`` and write its manifest.
 
@@ -107,6 +110,8 @@ def build_dataset(
             entry then names its split (``"split"``), and a seed in none is an error.
         bundled: the seeds whose files are kept in the repository (``"bundled": true``); the others are
             recorded on demand by :func:`complete_dataset`. None: every entry is bundled.
+        executor: where the episodes are recorded (``ray``: one Ray task each; ``jobs`` is then the CPUs of a
+            Ray instance started here when no address is given); the bytes are the same.
 
     Returns:
         The manifest.
@@ -179,7 +184,10 @@ def build_dataset(
             if on_episode:
                 on_episode(ep[0], ep[1], out / entry["file"], outcome)
 
-        if n_jobs <= 1:
+        if executor.kind == "ray":
+            if todo:
+                _record_on_ray(todo, out, n_jobs, done, joint_sensor, executor)
+        elif n_jobs <= 1:
             for ep in todo:
                 done(ep, *record_entry(ep[0], ep[1], str(out), progress, joint_sensor))
         else:
@@ -263,6 +271,27 @@ def _complete_locked(out: Path, manifest: dict, jobs: int | None, on_episode: On
 def manifest_order(order: list[Episode], entries: dict[Episode, dict]) -> list[dict]:
     """The manifest's episode list: the entries so far in ``tasks x seeds`` order, whatever order they came in."""
     return [entries[ep] for ep in order if ep in entries]
+
+
+def _record_on_ray(todo: list[Episode], out: Path, n_jobs: int, done: Callable[[Episode, dict, object], None],
+                   joint_sensor: JointSensorProfile, executor: ExecutorConfig) -> None:
+    """Record ``todo`` as Ray tasks (one CPU each; a task whose worker dies is recorded again by Ray), calling
+    ``done`` as each finishes. The first error cancels the others and is raised as the recorder raised it."""
+    pool = open_pool(executor, n_jobs, out=out, modules=["gsc_replay.recorders.build"], extra="sim")
+    try:
+        running = {pool.submit(record_entry, t, s, str(out), None, joint_sensor, name=f"record {t} seed {s}"): (t, s)
+                   for t, s in todo}
+        while running:
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                ep = running.pop(fut)
+                try:
+                    entry, outcome = fut.result()
+                except Exception as exc:  # noqa: BLE001 - re-raised as the recorder's own exception
+                    raise unwrap(exc) from None
+                done(ep, entry, outcome)
+    finally:
+        pool.close()
 
 
 def _record_parallel(todo: list[Episode], out: str, n_jobs: int,

@@ -45,7 +45,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
 BASE: tuple[str, ...] = (
     # Importable by every module; they import only each other.
     "gsc_replay", "gsc_replay.errors", "gsc_replay.fsutil", "gsc_replay.config", "gsc_replay.provenance",
-    "gsc_replay.results", "gsc_replay.configio", "gsc_replay.seedset",
+    "gsc_replay.results", "gsc_replay.configio", "gsc_replay.seedset", "gsc_replay.executors",
 )
 RECORDERS = "gsc_replay.recorders"
 """The PyBullet physical twin (the folder ``recorders/``, installed as ``gsc_replay.recorders``); outside the line."""

@@ -32,10 +32,9 @@ import json
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field, replace
 from functools import partial
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -43,6 +42,7 @@ import numpy as np
 
 from gsc_replay import __version__
 from gsc_replay.errors import GscError
+from gsc_replay.executors import ExecutorConfig, Pool, error_text, open_pool
 from gsc_replay.fsutil import atomic_write, lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import load_manifest, sha256_file
 from gsc_replay.logs.trajectory import load_trajectory
@@ -197,14 +197,19 @@ def _files_digest(files: Sequence[Path]) -> list[tuple[str, str]]:
     return [(f.name, sha256_file(f)) for f in files]
 
 
-def run_sweep(cfg: SweepConfig, out: Path, log: Log = print, command: str | None = None) -> dict[str, Any]:
+def run_sweep(cfg: SweepConfig, out: Path, log: Log = print, command: str | None = None,
+              executor: ExecutorConfig = ExecutorConfig()) -> dict[str, Any]:
     """:func:`run_sweep_store`, returning the store as the JSON it wrote (for callers that index it)."""
-    return run_sweep_store(cfg, out, log, command).to_json()
+    return run_sweep_store(cfg, out, log, command, executor).to_json()
 
 
-def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print, command: str | None = None) -> ResultsStore:
+def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print, command: str | None = None,
+                    executor: ExecutorConfig = ExecutorConfig()) -> ResultsStore:
     """Run (or resume) the sweep into ``out``; write and return the results store (``command``: the command
-    line that runs it, recorded in its provenance)."""
+    line that runs it, recorded in its provenance).
+
+    ``executor`` says where the training, tuning and evaluation stages run (``cfg.jobs`` local processes, or
+    Ray tasks); it is not part of the config: the store is the same whichever runs them."""
     # torch is optional and heavy: imported by the commands that train, not at module level
     import torch  # noqa: PLC0415
 
@@ -215,10 +220,11 @@ def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print, command: str 
     out = Path(out)
     with lock_dir(out, "sweep"):  # one writer per run directory; a second sweep into it is refused
         remove_stale_temporaries(out)  # .NAME.*.tmp of a killed sweep
-        return _run_sweep_locked(cfg, out, log, command)
+        return _run_sweep_locked(cfg, out, log, command, executor)
 
 
-def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None) -> ResultsStore:
+def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None,
+                      executor: ExecutorConfig) -> ResultsStore:
     (out / "stages").mkdir(parents=True, exist_ok=True)
     # the revision and versions the sweep starts with: the code it runs was loaded now, and the checkout may
     # move on while it runs
@@ -227,8 +233,16 @@ def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None
     walls: dict[str, float] = {}
     tasks_out: dict[str, TaskResult | FailedTask] = {}
     failed: dict[str, str] = {}
-    if cfg.jobs > 1:
-        _run_pending_in_parallel(cfg, out, log)
+    if executor.kind == "ray":
+        # joined and checked (workers, run directory, dataset) before the first stage
+        pool = open_pool(executor, cfg.jobs, out=out / "stages", files=_dataset_manifests(cfg),
+                         modules=["gsc_replay.study.sweep", "torch"], extra="learn")
+        try:
+            _run_pending_in_parallel(cfg, out, log, pool)
+        finally:
+            pool.close()
+    elif cfg.jobs > 1:
+        _run_pending_in_parallel(cfg, out, log, None)
     for task in cfg.tasks:
         try:
             tasks_out[task] = _run_task(task, cfg, out, log, walls)
@@ -400,14 +414,18 @@ def _train_cells(cfg: SweepConfig) -> list[tuple[Constraint, int]]:
         (c, 0) for c in pareto_constraints(cfg)]
 
 
-def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
-    """Run every unfinished training and tuning stage in ``cfg.jobs`` worker processes.
+def _dataset_manifests(cfg: SweepConfig) -> list[Path]:
+    return [d / "manifest.json" for d in (cfg.dataset, cfg.test_dataset) if d is not None]
+
+
+def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log, pool: Pool | None) -> None:
+    """Run every unfinished training and tuning stage, and then each task's evaluation, in ``pool`` (None:
+    ``cfg.jobs`` local worker processes, made only when there are at least two stages to run).
 
     The stages write the same files as in-process runs, so the per-task loop then finds them done; a stage
     whose worker fails is left unfinished and redone (and its error reported) in-process.
     """
-    wcfg = replace(cfg, replay=replace(cfg.replay, threads=1))
-    pending: list[tuple[str, str, Constraint | None, Path, Splits, int]] = []
+    pending: Pending = []
     for task in cfg.tasks:
         try:
             splits = dataset_splits(cfg.dataset, task)
@@ -423,34 +441,57 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log) -> None:
             if not _train_done(stage, task, log):
                 pending.append(("train", task, c, stage, splits, j))
     tasks = [t for t in cfg.tasks if any(p[1] == t for p in pending)]
-    if len(pending) + len(tasks) < 2:
+    if not pending or (pool is None and len(pending) + len(tasks) < 2):
         return
+    if pool is None:
+        pool = open_pool(ExecutorConfig(), cfg.jobs)
+        try:
+            _run_stages(cfg, out, log, pool, pending, tasks)
+        finally:
+            pool.close()
+    else:
+        _run_stages(cfg, out, log, pool, pending, tasks)
+
+
+Pending = list[tuple[str, str, Constraint | None, Path, Splits, int]]
+
+
+def _run_stages(cfg: SweepConfig, out: Path, log: Log, pool: Pool, pending: Pending, tasks: list[str]) -> None:
+    """Submit the training and tuning stages, and each task's evaluation once its own stages are done; log a
+    progress line as each finishes (the same lines whichever executor runs them)."""
+    wcfg = replace(cfg, replay=replace(cfg.replay, threads=1))
     # Longest first: training stages, then tuning; each task's evaluation (and its studies) follows in a worker
     # as soon as that task's own stages are done, so that the tasks' evaluations overlap other tasks' training.
     pending.sort(key=lambda p: p[0] != "train")
     total = len(pending) + len(tasks)
-    log(f"running {len(pending)} training and tuning stages and {len(tasks)} evaluations in {cfg.jobs} processes")
+    log(f"running {len(pending)} training and tuning stages and {len(tasks)} evaluations in {pool.where}")
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=get_context("spawn")) as ex:
-        futs = {ex.submit(_job, kind, task, c, wcfg, path, splits, j): (kind, task)
-                for kind, task, c, path, splits, j in pending}
-        left = {t: sum(p[1] == t for p in pending) for t in tasks}
-        done = 0
-        while futs:
-            f = next(as_completed(futs))
-            kind, task = futs.pop(f)
-            done += 1
-            try:
-                f.result()
-            except Exception as exc:  # noqa: BLE001 - the stage is redone in-process, where its error is reported
-                log(f"[{task}] {kind} stage failed in its worker ({type(exc).__name__}); redoing it here")
-            el = time.perf_counter() - t0
-            log(f"stages: {done}/{total} done, {len(futs)} running or queued, {el:.0f} s"
-                + (f", about {el / done * (total - done):.0f} s left" if done < total else ""))
-            if kind != "task":
-                left[task] -= 1
-                if left[task] == 0:
-                    futs[ex.submit(_task_job, task, wcfg, out)] = ("task", task)
+    futs = {pool.submit(_job, kind, task, c, wcfg, path, splits, j, name=_stage_label(kind, task, c, j)): (kind, task)
+            for kind, task, c, path, splits, j in pending}
+    left = {t: sum(p[1] == t for p in pending) for t in tasks}
+    done = 0
+    while futs:
+        f = next(as_completed(futs))
+        kind, task = futs.pop(f)
+        done += 1
+        try:
+            f.result()
+        except Exception as exc:  # noqa: BLE001 - the stage is redone in-process, where its error is reported
+            log(f"[{task}] {kind} stage failed in its worker ({error_text(exc)}); redoing it here")
+        el = time.perf_counter() - t0
+        running = min(len(futs), pool.workers)
+        log(f"stages: {done}/{total} done, {running} running, {len(futs) - running} pending, {el:.0f} s"
+            + (f", about {el / done * (total - done):.0f} s left" if done < total else ""))
+        if kind != "task":
+            left[task] -= 1
+            if left[task] == 0:
+                futs[pool.submit(_task_job, task, wcfg, out, name=_stage_label("evaluate", task, None, 0))] = (
+                    "task", task)
+
+
+def _stage_label(kind: str, task: str, c: Constraint | None, j: int) -> str:
+    """A stage's name on the cluster (Ray's dashboard and state API): ``train push_pull strict s0``."""
+    return f"{kind} {task}" + ("" if c is None else f" {c.name} s{j}")
 
 
 def _task_job(task: str, cfg: SweepConfig, out: Path) -> None:

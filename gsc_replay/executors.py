@@ -181,7 +181,8 @@ def _init(ray: Any, address: str | None, jobs: int) -> None:
                            "there?") from None
     try:
         if address is None:
-            ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=True)
+            # "local": a new instance, never a cluster that happens to run on this machine (which no address would join)
+            ray.init(address="local", num_cpus=jobs, include_dashboard=False, log_to_driver=True)
         else:
             ray.init(address=address, log_to_driver=True)
     except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, RuntimeError, ValueError...: one line each

@@ -1,0 +1,58 @@
+"""Ray's overhead against the local executor on the same cores, and the speed-up of 1 -> 2 Ray workers.
+
+    python -m benchmarks.ray_overhead [SWEEP ARGS...]   # default: the reduced sweep below
+
+Runs the same sweep from scratch three times in the same session, each into a new temporary run directory:
+the local executor (``--jobs 2``), Ray started by the sweep with 2 CPUs (``--executor ray --jobs 2``) and with
+1 CPU (``--executor ray --jobs 1``), and prints JSON: each run's wall time (the whole ``gsc-replay`` process,
+Ray's start-up and the workers' imports included), Ray's overhead (ray 2 / local 2 - 1), the speed-up
+(ray 1 / ray 2), and whether the three ``results.json`` agree on every number
+(:func:`gsc_replay.study.compare.differences`).
+
+The default is a reduced sweep (one task, one constraint, two training seeds of 10 episodes on the first 2 000
+slots, one baseline family), so that the three runs take minutes rather than the default sweep's hour on two
+cores; its stages are shorter than the default sweep's, which makes the fixed costs (Ray's start-up, each
+worker's imports) weigh more than they would there.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from gsc_replay.study.compare import differences
+
+REDUCED = ["--tasks", "push_pull", "--constraints", "strict", "--train-seeds", "2", "--episodes", "10",
+           "--max-slots", "2000", "--baselines", "periodic", "--eval-seeds", "10"]
+RUNS = {"local_2": ["--jobs", "2"], "ray_2": ["--executor", "ray", "--jobs", "2"],
+        "ray_1": ["--executor", "ray", "--jobs", "1"]}
+
+
+def main(argv: list[str]) -> None:
+    args = argv or REDUCED
+    exe = Path(sys.executable).parent / "gsc-replay"
+    out: dict = {"sweep_args": args, "runs": {}}
+    stores = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, extra in RUNS.items():
+            run = Path(tmp) / name
+            t0 = time.perf_counter()
+            subprocess.run([str(exe), "sweep", *args, *extra, "--out", str(run), "--report-dir",
+                            str(Path(tmp) / f"{name}-report")], check=True, stdout=subprocess.DEVNULL)
+            wall = time.perf_counter() - t0
+            stores[name] = json.loads((run / "results.json").read_text())
+            out["runs"][name] = {"flags": extra, "wall_s": wall,
+                                 "sweep_total_s": stores[name]["wall_s"]["total (this invocation)"]}
+    r = out["runs"]
+    out["ray_overhead"] = r["ray_2"]["wall_s"] / r["local_2"]["wall_s"] - 1
+    out["ray_speedup_1_to_2"] = r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"]
+    out["identical_results"] = all(differences(stores["local_2"], stores[k]) == [] for k in ("ray_2", "ray_1"))
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -7,7 +7,7 @@ the local executor (``--jobs 2``), Ray started by the sweep with 2 CPUs (``--exe
 1 CPU (``--executor ray --jobs 1``), and prints JSON: each run's wall time (the whole ``gsc-replay`` process,
 Ray's start-up and the workers' imports included), Ray's overhead (ray 2 / local 2 - 1), the speed-up
 (ray 1 / ray 2), and whether the three ``results.json`` agree on every number
-(:func:`gsc_replay.study.compare.differences`).
+(:func:`gsc_replay.study.compare.differences`, ``config.jobs`` aside).
 
 The default is a reduced sweep (one task, one constraint, two training seeds of 10 episodes on the first 2 000
 slots, one baseline family), so that the three runs take minutes rather than the default sweep's hour on two
@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from gsc_replay.study.compare import differences
+from gsc_replay.study.compare import RERUN_KEYS, differences
 
 REDUCED = ["--tasks", "push_pull", "--constraints", "strict", "--train-seeds", "2", "--episodes", "10",
            "--max-slots", "2000", "--baselines", "periodic", "--eval-seeds", "10"]
@@ -50,7 +50,9 @@ def main(argv: list[str]) -> None:
     r = out["runs"]
     out["ray_overhead"] = r["ray_2"]["wall_s"] / r["local_2"]["wall_s"] - 1
     out["ray_speedup_1_to_2"] = r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"]
-    out["identical_results"] = all(differences(stores["local_2"], stores[k]) == [] for k in ("ray_2", "ray_1"))
+    # config.jobs is the one setting that differs between the runs (it says how many workers)
+    out["identical_results"] = all(differences(stores["local_2"], stores[k], RERUN_KEYS | {"jobs"}) == []
+                                   for k in ("ray_2", "ray_1"))
     print(json.dumps(out, indent=2))
 
 

@@ -24,7 +24,6 @@ import sys
 from pathlib import Path
 
 
-
 def _variants(constraints: int, seeds: int, families: int) -> int:
     return 3 + constraints * seeds + families * constraints
 

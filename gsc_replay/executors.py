@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib
 import os
 import secrets
 import socket
@@ -230,16 +231,13 @@ def _check_workers(ray: Any, out: Path | None, files: list[Path], modules: Seque
 
 def _probe_function() -> Callable[..., Any]:
     """The check each node runs. Defined inside a function so that it is shipped by value: it must run (and say
-    what is missing) on a worker that cannot import gsc_replay."""
+    what is missing) on a worker that cannot import gsc_replay (the standard modules it names are imported
+    there by name)."""
 
     def check(cwd: str, modules: list[str], expect: list[tuple[str, str]]) -> tuple[str, str] | None:
-        import hashlib as h  # noqa: PLC0415 - shipped by value to the worker
-        import importlib  # noqa: PLC0415 - shipped by value to the worker
-        import os as o  # noqa: PLC0415 - shipped by value to the worker
-
-        if not o.path.isdir(cwd):
+        if not os.path.isdir(cwd):
             return "dir", f"the working directory {cwd}"
-        o.chdir(cwd)
+        os.chdir(cwd)
         for m in modules:
             try:
                 importlib.import_module(m)
@@ -248,11 +246,11 @@ def _probe_function() -> Callable[..., Any]:
         for path, digest in expect:
             try:
                 with open(path, "rb") as f:
-                    if h.sha256(f.read()).hexdigest() == digest:
+                    if hashlib.sha256(f.read()).hexdigest() == digest:
                         continue
             except OSError:
                 pass
-            return "dir", o.path.dirname(path) or "."
+            return "dir", os.path.dirname(path) or "."
         return None
 
     return check

@@ -17,6 +17,7 @@ import contextlib
 import json
 import os
 import re
+import secrets
 import shutil
 import signal
 import socket
@@ -65,7 +66,7 @@ def _start_cluster(dashboard: bool, mounts: tuple[Path, ...] = ()) -> Cluster:
     temp = Path(tempfile.mkdtemp(prefix="gscray"))
     port = _free_port()
     cmd = [str(RAY_BIN), "start", "--head", "--num-cpus", "2", "--temp-dir", str(temp), "--port", str(port),
-           "--node-ip-address", "127.0.0.1", "--ray-client-server-port", str(_free_port()),
+           "--ray-client-server-port", str(_free_port()),
            "--dashboard-agent-listen-port", str(_free_port()), "--disable-usage-stats",
            "--include-dashboard", "true" if dashboard else "false"]
     if dashboard:
@@ -82,8 +83,10 @@ def _start_cluster(dashboard: bool, mounts: tuple[Path, ...] = ()) -> Cluster:
 
 
 def _stop_cluster(cluster: Cluster) -> None:
-    """SIGKILL the processes whose command line names the cluster's temporary directory, and their children
-    (the workers, whose command line Ray rewrites to ``ray::...``); no other Ray process on the machine."""
+    """SIGKILL the processes whose command line names the cluster's temporary directory or its GCS address (the
+    Ray client server), and their children (the workers, whose command line Ray rewrites to ``ray::...``); no
+    other Ray process on the machine."""
+    gcs = re.compile(re.escape(":" + cluster.address.rpartition(":")[2]) + r"(?!\d)")
     parent: dict[int, int] = {}
     ours: set[int] = set()
     for d in Path("/proc").iterdir():
@@ -94,7 +97,7 @@ def _stop_cluster(cluster: Cluster) -> None:
             parent[int(d.name)] = int((d / "stat").read_text().rpartition(")")[2].split()[1])
         except (OSError, ValueError, IndexError):
             continue
-        if str(cluster.temp_dir) in cmdline:
+        if str(cluster.temp_dir) in cmdline or ("ray" in cmdline and gcs.search(cmdline)):
             ours.add(int(d.name))
     grew = True
     while grew:
@@ -107,8 +110,21 @@ def _stop_cluster(cluster: Cluster) -> None:
     shutil.rmtree(cluster.temp_dir, ignore_errors=True)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def auth_token() -> Iterator[None]:
+    """The environment of this module's clusters, their drivers and the state API (the processes started here
+    inherit it): one token for Ray's token authentication (on by default since Ray 2.61), and every node on the
+    loopback address (one machine; Ray would otherwise put the head on this machine's network address)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
+        mp.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # Ray's switch for single-node, loopback clusters
+        # ... which this process read when it imported Ray: the state API resolves addresses with it
+        mp.setattr(ray._private.ray_constants, "ENABLE_RAY_CLUSTER", False)
+        yield
+
+
 @pytest.fixture(scope="module")
-def cluster() -> Iterator[Cluster]:
+def cluster(auth_token: None) -> Iterator[Cluster]:
     c = _start_cluster(dashboard=True)  # the dashboard serves the state API that finds a stage's worker
     try:
         yield c
@@ -150,30 +166,42 @@ def test_a_sweep_on_the_cluster_gives_the_local_results_and_progress(cluster: Cl
     assert "redoing it here" not in stderr
 
 
+def _running_stage(pid: int) -> str:
+    """The task a Ray worker process is running now, from its title (``ray::<task name>``; ``ray::IDLE``)."""
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes().split(b"\0")[0].decode().removeprefix("ray::")
+    except OSError:
+        return ""
+
+
 def test_a_worker_killed_mid_stage_is_survived(cluster: Cluster, local_run: tuple[dict, str], tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = _sweep(out, "--executor", "ray", "--address", cluster.address)
-    victim = None
+    killed = None
     deadline = time.monotonic() + 120
     try:
-        while victim is None and time.monotonic() < deadline and proc.poll() is None:
-            running = list_tasks(address=cluster.address, filters=[("name", "=", "train push_pull strict s0"),
-                                                                     ("state", "=", "RUNNING")], timeout=10)
-            victim = next((t.worker_pid for t in running if t.worker_pid), None)
-            if victim is None:
+        while killed is None and time.monotonic() < deadline and proc.poll() is None:
+            for t in list_tasks(address=cluster.address, filters=[("state", "=", "RUNNING")], timeout=10):
+                # a training stage, and its worker still in it (the state API lags the workers by about 1 s)
+                if t.name.startswith("train ") and t.worker_pid and _running_stage(t.worker_pid) == t.name:
+                    os.kill(t.worker_pid, signal.SIGKILL)
+                    killed = t.name
+                    break
+            else:
                 time.sleep(0.05)
-        assert victim is not None, "the training stage was never seen running"
-        os.kill(victim, signal.SIGKILL)
+        assert killed is not None, "no training stage was seen running"
         stderr = _finish(proc)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     assert differences(local_run[0], json.loads((out / "results.json").read_text())) == []
-    # Ray ran the stage again (a second attempt), and the sweep did not have to redo it itself
-    attempts = list_tasks(address=cluster.address, filters=[("name", "=", "train push_pull strict s0")],
+    # Ray ran the stage again (a second attempt of that task in this sweep's job); the sweep did not redo it itself
+    job = next(t.job_id for t in list_tasks(address=cluster.address, filters=[("name", "=", killed)], timeout=10,
+                                           limit=1000) if t.state == "FAILED")
+    attempts = list_tasks(address=cluster.address, filters=[("name", "=", killed), ("job_id", "=", job)],
                           timeout=10, limit=1000)
-    assert max(t.attempt_number for t in attempts) >= 1
+    assert sorted((t.attempt_number, t.state) for t in attempts) == [(0, "FAILED"), (1, "FINISHED")]
     assert "redoing it here" not in stderr
 
 
@@ -230,7 +258,7 @@ def test_an_address_that_does_not_answer_is_one_line_and_quick(monkeypatch: pyte
 
 
 @pytest.fixture(scope="module")
-def blind_clusters() -> Iterator[tuple[Cluster, Cluster, Path]]:
+def blind_clusters(auth_token: None) -> Iterator[tuple[Cluster, Cluster, Path]]:
     """Two clusters whose workers do not see what this process sees: one without the package (an empty tmpfs
     over its source), one without a directory (an empty tmpfs over it); and that directory."""
     hidden = Path(tempfile.mkdtemp(prefix="gschidden"))

@@ -22,7 +22,7 @@ import importlib
 import os
 import secrets
 import socket
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -70,7 +70,23 @@ class Pool(Protocol):
 
     def submit(self, fn: Callable[..., Any], *args: Any, name: str = "") -> Future[Any]: ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Wait for what was submitted, then release the workers."""
+
+    def abort(self) -> None:
+        """Stop now (Ctrl-C, SIGTERM, an error): running stages are killed, queued ones cancelled. A stage is
+        written atomically, so a killed one leaves nothing partial and the next run redoes it."""
+
+
+@contextlib.contextmanager
+def running(pool: Pool) -> Iterator[Pool]:
+    """``pool`` closed when the block ends, aborted when it raises (Ctrl-C included)."""
+    try:
+        yield pool
+    except BaseException:
+        pool.abort()
+        raise
+    pool.close()
 
 
 class LocalPool:
@@ -85,7 +101,14 @@ class LocalPool:
         return self._ex.submit(fn, *args)
 
     def close(self) -> None:
-        self._ex.shutdown(wait=True, cancel_futures=True)
+        self._ex.shutdown()
+
+    def abort(self) -> None:
+        # The pool keeps its processes in a private mapping; terminating them is the only way to stop a
+        # running stage (shutdown alone lets the queue run out).
+        for proc in list(getattr(self._ex, "_processes", {}).values()):
+            proc.terminate()
+        self._ex.shutdown(wait=False, cancel_futures=True)
 
 
 def run_in(cwd: str, fn: Callable[..., Any], *args: Any) -> Any:
@@ -113,12 +136,15 @@ class RayPool:
         return fut
 
     def close(self) -> None:
-        for ref in self._refs:  # stages still queued or running when the caller stopped (an error, Ctrl-C)
-            # finished already, or the cluster is gone: nothing to cancel
-            with contextlib.suppress(Exception):
-                self._ray.cancel(ref)
         if self._owns:
             self._ray.shutdown()
+
+    def abort(self) -> None:
+        for ref in self._refs:  # queued ones are dropped, running ones' workers killed (force)
+            # finished already, or the cluster is gone: nothing to cancel
+            with contextlib.suppress(Exception):
+                self._ray.cancel(ref, force=True)
+        self.close()
 
 
 def error_text(exc: BaseException) -> str:

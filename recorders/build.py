@@ -22,6 +22,7 @@ from pathlib import Path
 from gsc_replay import __version__
 from gsc_replay.errors import GscError
 from gsc_replay.executors import ExecutorConfig, open_pool, unwrap
+from gsc_replay.executors import running as running_pool
 from gsc_replay.fsutil import lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import (
     MANIFEST,
@@ -278,7 +279,7 @@ def _record_on_ray(todo: list[Episode], out: Path, n_jobs: int, done: Callable[[
     """Record ``todo`` as Ray tasks (one CPU each; a task whose worker dies is recorded again by Ray), calling
     ``done`` as each finishes. The first error cancels the others and is raised as the recorder raised it."""
     pool = open_pool(executor, n_jobs, out=out, modules=["gsc_replay.recorders.build"], extra="sim")
-    try:
+    with running_pool(pool):
         running = {pool.submit(record_entry, t, s, str(out), None, joint_sensor, name=f"record {t} seed {s}"): (t, s)
                    for t, s in todo}
         while running:
@@ -290,8 +291,6 @@ def _record_on_ray(todo: list[Episode], out: Path, n_jobs: int, done: Callable[[
                 except Exception as exc:  # noqa: BLE001 - re-raised as the recorder's own exception
                     raise unwrap(exc) from None
                 done(ep, entry, outcome)
-    finally:
-        pool.close()
 
 
 def _record_parallel(todo: list[Episode], out: str, n_jobs: int,

@@ -42,7 +42,7 @@ import numpy as np
 
 from gsc_replay import __version__
 from gsc_replay.errors import GscError
-from gsc_replay.executors import ExecutorConfig, Pool, error_text, open_pool
+from gsc_replay.executors import ExecutorConfig, Pool, error_text, open_pool, running
 from gsc_replay.fsutil import atomic_write, lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import load_manifest, sha256_file
 from gsc_replay.logs.trajectory import load_trajectory
@@ -237,10 +237,8 @@ def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None
         # joined and checked (workers, run directory, dataset) before the first stage
         pool = open_pool(executor, cfg.jobs, out=out / "stages", files=_dataset_manifests(cfg),
                          modules=["gsc_replay.study.sweep", "torch"], extra="learn")
-        try:
+        with running(pool):
             _run_pending_in_parallel(cfg, out, log, pool)
-        finally:
-            pool.close()
     elif cfg.jobs > 1:
         _run_pending_in_parallel(cfg, out, log, None)
     for task in cfg.tasks:
@@ -444,11 +442,8 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log, pool: Pool |
     if not pending or (pool is None and len(pending) + len(tasks) < 2):
         return
     if pool is None:
-        pool = open_pool(ExecutorConfig(), cfg.jobs)
-        try:
-            _run_stages(cfg, out, log, pool, pending, tasks)
-        finally:
-            pool.close()
+        with running(open_pool(ExecutorConfig(), cfg.jobs)) as local:
+            _run_stages(cfg, out, log, local, pending, tasks)
     else:
         _run_stages(cfg, out, log, pool, pending, tasks)
 

@@ -35,6 +35,9 @@ from click.testing import CliRunner
 from ray.util.state import list_tasks
 
 from gsc_replay.cli import main
+from gsc_replay.errors import GscError
+from gsc_replay.executors import ExecutorConfig, error_text, open_pool
+from gsc_replay.seedset import parse_seed_set
 from gsc_replay.study.compare import differences
 from tests.conftest import REPO
 
@@ -203,6 +206,29 @@ def test_a_worker_killed_mid_stage_is_survived(cluster: Cluster, local_run: tupl
                           timeout=10, limit=1000)
     assert sorted((t.attempt_number, t.state) for t in attempts) == [(0, "FAILED"), (1, "FINISHED")]
     assert "redoing it here" not in stderr
+
+
+def test_a_stage_that_raises_fails_once_with_its_own_error(cluster: Cluster, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bad input (a GscError) is not retried: one attempt, and the caller gets the stage's own error."""
+    monkeypatch.chdir(tmp_path)
+    pool = open_pool(ExecutorConfig("ray", cluster.address), 1, out=tmp_path)
+    try:
+        fut = pool.submit(parse_seed_set, "3-1", name="bad seed set")
+        with pytest.raises(GscError) as err:
+            fut.result(timeout=120)
+        assert error_text(err.value).startswith("ConfigError: bad seed set '3-1'")
+    finally:
+        pool.close()
+    assert not ray.is_initialized()
+    deadline = time.monotonic() + 30
+    while True:  # the state API lags the workers by about a second
+        attempts = [(t.attempt_number, t.state) for t in list_tasks(
+            address=cluster.address, filters=[("name", "=", "bad seed set")], timeout=10)]
+        if attempts == [(0, "FAILED")] or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert attempts == [(0, "FAILED")]
 
 
 def test_a_local_ray_started_by_the_sweep_gives_the_same_results(local_run: tuple[dict, str], tmp_path: Path) -> None:

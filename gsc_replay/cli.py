@@ -362,6 +362,9 @@ def train_cmd(ctx: click.Context, task: str, out: Path | None, config_file: Path
     _complete_if_needed(cfg.dataset)
     c = cfg.constraint
     out = out or Path("runs/train") / f"{task}_{c.name.replace(',', '_').replace('(', '').replace(')', '')}"
+    from gsc_replay.fsutil import ensure_dir
+
+    ensure_dir(out)  # an output that cannot be written is refused before minutes of training
 
     def show(rec: dict[str, Any]) -> None:
         click.echo(f"  episode {rec['episode'] + 1:3d}/{cfg.ppdqn.episodes}  eps {rec['epsilon']:.3f}  "
@@ -553,6 +556,12 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
     out = out if out is not None else Path("runs") / f"evaluate-{run_dir.resolve().name}"
     if out.resolve() == run_dir.resolve():
         raise GscError(f"--out {out} is the run directory itself; its results.json would be replaced: give another")
+    from gsc_replay.fsutil import ensure_dir
+
+    # the outputs proven writable before any replay (under a regular file, /proc, a read-only filesystem)
+    ensure_dir(out)
+    if report_dir is not None:
+        ensure_dir(report_dir)
     res = run_evaluate(run_dir, logs, out, replay_cfg, n, task, log=lambda m: click.echo(m, err=True),
                        max_slots=max_slots, command=_command_line(click.get_current_context()))
     click.echo(store_tables(res)[0])

@@ -103,3 +103,25 @@ def test_evaluate_bad_input_is_one_line_and_writes_nothing(run_dir: Path, tmp_pa
     assert not (out / "results.json").exists() or case == "out_is_run"
     assert sorted(p.name for p in run_dir.iterdir()) == before
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+@pytest.mark.parametrize("which", ["--out", "--report-dir"])
+def test_evaluate_refuses_an_unwritable_output_before_any_replay(run_dir: Path, tmp_path: Path, which: str) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    args = ["--out", str(tmp_path / "ev"), "--report-dir", str(tmp_path / "rep")]
+    args[args.index(which) + 1] = str(blocker / "below")  # a directory under a regular file
+    r = CliRunner().invoke(main, ["evaluate", str(run_dir), str(REPO / "datasets/default/push_pull_seed12.mcap"),
+                                  "--seeds", "1", *args])
+    assert r.exit_code != 0 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "below" in r.output and "evaluating" not in r.output  # refused before the replay started
+    assert not (tmp_path / "ev" / "results.json").exists()
+
+
+def test_train_refuses_an_unwritable_output_before_training(tmp_path: Path) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    r = CliRunner().invoke(main, ["train", "--task", "push_pull", "--dataset", str(BUNDLED_DATASET),
+                                  "--episodes", "1", "--out", str(blocker / "below")])
+    assert r.exit_code != 0 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "below" in r.output and "episode" not in r.output

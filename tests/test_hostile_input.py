@@ -300,3 +300,23 @@ def test_a_sweep_whose_report_cannot_be_written_is_refused_before_its_first_stag
     assert r.exit_code == 1
     assert r.stderr == f"error: cannot write {blocker / 'rep' / 'index.html'}: {blocker} is a file, not a directory\n"
     assert not out.exists()
+
+
+def test_inspect_checks_the_crc_of_chunks_no_other_part_reads(tmp_path):
+    """A flipped byte in a chunk of a topic that inspect's summary does not decode is still found."""
+    from gsc_replay.logs import mcap_reader as R  # noqa: PLC0415 - only this test reads chunk offsets
+
+    log = tmp_path / "flipped.mcap"
+    log.write_bytes((REPO / "datasets/default/pick_place_seed0.mcap").read_bytes())
+    idx = R.read_index(log)
+    ci = next(c for c in idx.chunk_indexes
+              if {idx.channels[k].topic for k in c.message_index_offsets} == {"/gripper/contact_force"})
+    data = bytearray(log.read_bytes())
+    data[ci.chunk_start_offset + ci.chunk_length // 2] ^= 0xFF
+    log.write_bytes(bytes(data))
+    r = CliRunner().invoke(main, ["inspect", str(log)])
+    assert r.exit_code == 1, r.output
+    line = r.output.strip()
+    assert len(line.splitlines()) == 1 and "/gripper/contact_force" in line and "CRC32" in line, line
+    # the intact file passes
+    assert CliRunner().invoke(main, ["inspect", str(REPO / "datasets/default/pick_place_seed0.mcap")]).exit_code == 0

@@ -116,6 +116,7 @@ def inspect_log(path: str | os.PathLike, joint_topic: str | None = None, sensor_
             why = "the log is truncated or damaged; sensor stats need a complete file"
             summary["sensor_stats"] = S.unavailable(why, {"joint_topic": summary["joint_topic"]}).to_dict()
         return summary
+    R.verify_chunks(index)  # every chunk's CRC, also of topics nothing below reads
     meta = R.episode_metadata(index)
     times = _channel_times(index)
     topics = {}

@@ -422,6 +422,26 @@ def _decompress_chunk(raw: bytes) -> bytes:
     return _decompress(_parse_chunk(raw))
 
 
+def verify_chunks(index: LogIndex) -> int:
+    """Decompress every chunk of the log once and check its CRC (one chunk held at a time), whichever topics
+    it holds: a command that reads some topics checks only their chunks, ``inspect`` checks them all.
+
+    Returns:
+        The number of chunks checked.
+
+    Raises:
+        LogFormatError: a chunk that is damaged or whose CRC does not match (naming it and its time range).
+    """
+    with open(index.path, "rb") as f:
+        for ci in index.chunk_indexes:
+            try:
+                f.seek(ci.chunk_start_offset)
+                _decompress(_parse_chunk(f.read(ci.chunk_length)))  # within the file: read_index checked it
+            except LogFormatError as exc:
+                raise LogFormatError(f"{describe_chunk(index, ci)} is corrupt: {exc}") from None
+    return len(index.chunk_indexes)
+
+
 def describe_chunk(index: LogIndex, ci) -> str:
     """How an error names a chunk: its place, byte offset, topics and time range.
 

@@ -320,3 +320,22 @@ def test_inspect_checks_the_crc_of_chunks_no_other_part_reads(tmp_path):
     assert len(line.splitlines()) == 1 and "/gripper/contact_force" in line and "CRC32" in line, line
     # the intact file passes
     assert CliRunner().invoke(main, ["inspect", str(REPO / "datasets/default/pick_place_seed0.mcap")]).exit_code == 0
+
+
+def test_a_real_full_tmpfs_is_one_line_and_leaves_nothing(tmp_path):
+    """The same as above on a real 64 kB tmpfs (needs root and CAP_SYS_ADMIN; skipped, saying so, elsewhere)."""
+    small = tmp_path / "small"
+    small.mkdir()
+    m = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(small)], capture_output=True,
+                       text=True, check=False)
+    if m.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({m.stderr.strip() or m.returncode})")
+    try:
+        out = small / "trace.parquet"
+        r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--variant", "wired", "--trace-out",
+                                      str(out)])
+        assert r.exit_code == 1
+        assert r.stderr == f"error: cannot write {out}: No space left on device; nothing was written under that name\n"
+        assert list(small.iterdir()) == []
+    finally:
+        subprocess.run(["umount", str(small)], check=False)

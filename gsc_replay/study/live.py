@@ -51,11 +51,27 @@ class _Listener:
         self.lock = threading.Lock()
         self.subscribed = threading.Event()
         self.new: set[str] = set()
+        self.count = 0
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
         with self.lock:
             self.new.add(channel.topic)
+            self.count += 1
         self.subscribed.set()
+
+    def settle(self, quiet_s: float = 0.5, limit_s: float = 3.0) -> None:
+        """Wait until no subscription has arrived for ``quiet_s`` (at most ``limit_s``): a client subscribes to
+        its topics one after another, and a stream that starts on the first would miss the others' first
+        messages."""
+        end = time.monotonic() + limit_s
+        seen = self.count
+        while time.monotonic() < end:
+            time.sleep(quiet_s)
+            with self.lock:
+                now = self.count
+            if now == seen:
+                return
+            seen = now
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
         return None
@@ -225,7 +241,7 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
             if stop is not None and stop.is_set():
                 return {**stats, "log_s": 0.0, "wall_s": 0.0, "speed": 0.0}
         if wait_for_client:
-            time.sleep(0.3)  # a client subscribes to its topics one after another: let the rest arrive
+            listener.settle()  # a client subscribes to its topics one after another: let the rest arrive
         listener.take_new()
         publish_latched()
         with contextlib.suppress(_Stopped):

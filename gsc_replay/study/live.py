@@ -40,6 +40,11 @@ LAG_WARN_S = 0.25
 """Warn once the stream is this far behind the log's clock (after at least one second of log time)."""
 
 
+BACKLOG = 1 << 16
+"""Outgoing messages buffered per client (the SDK's default is smaller): a client that reads slowly for a moment
+gets them late instead of not at all."""
+
+
 class _Stopped(Exception):
     """Raised from inside the replay's callback to end it when ``stop`` is set."""
 
@@ -175,7 +180,7 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
     try:
         server = foxglove.start_server(name="gsc-replay", host=host, port=port, server_listener=cast(Any, listener),
                                        context=ctx, capabilities=[foxglove.Capability.Time],
-                                       asset_handler=package_asset)
+                                       asset_handler=package_asset, message_backlog_size=BACKLOG)
     except RuntimeError as exc:
         why = "is in use" if "in use" in str(exc) else f"cannot be bound ({exc})"
         raise GscError(f"port {port} on {host} {why}; give another with --port") from None

@@ -14,8 +14,6 @@ gates the joint-state message alone, and the tables say so.
 
 from __future__ import annotations
 
-import csv
-import io
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -24,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 from gsc_replay.errors import GscError
-from gsc_replay.fsutil import atomic_write
 from gsc_replay.logs.dataset import load_manifest
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies.baselines import make_policy as make_baseline
@@ -39,8 +36,8 @@ from gsc_replay.study.sweep import (
     _with_paired,
     _write_trace,
     allowances,
+    write_store,
 )
-from gsc_replay.study.tables import store_tables
 from gsc_replay.study.training import SEED_TAG, evaluate_policies
 
 Log = Callable[[str], None]
@@ -201,20 +198,6 @@ def _order(variants: dict[str, VariantSummary]) -> dict[str, VariantSummary]:
     """Wired, Wireless, FS first, then the policies as evaluated."""
     head = [v for v in ("wired", "wireless", "fs") if v in variants]
     return {v: variants[v] for v in head + [v for v in variants if v not in head]}
-
-
-def write_store(res: ResultsStore, out: Path) -> None:
-    """``results.json``, ``results.md`` and ``results.csv`` of a store into ``out`` (each atomically)."""
-    text = res.dumps()
-    atomic_write(out / "results.json", lambda f: f.write(text), binary=False)
-    md, rows = store_tables(res)
-    notes = res.config.get("notes") or {}
-    if notes:
-        md += "\n" + "\n".join(f"- {k}: {v}" for k, v in notes.items()) + "\n"
-    atomic_write(out / "results.md", lambda f: f.write(md), binary=False)
-    buf = io.StringIO()
-    csv.writer(buf).writerows(rows)
-    atomic_write(out / "results.csv", lambda f: f.write(buf.getvalue()), binary=False)
 
 
 __all__ = ["Episode", "collect_episodes", "policies_of", "run_evaluate", "write_store"]

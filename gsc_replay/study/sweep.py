@@ -252,15 +252,23 @@ def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None
     results = ResultsStore(config=cfg.as_dict(), provenance=started, protocol=protocol(cfg),
                            wall_s={**walls, "total (this invocation)": time.perf_counter() - t_start},
                            tasks=tasks_out, failed=failed)
-    text = results.dumps()
+    write_store(results, out)
+    return results
+
+
+def write_store(res: ResultsStore, out: Path) -> None:
+    """``results.json``, ``results.md`` and ``results.csv`` of a store into ``out`` (each atomically); the
+    Markdown ends with the store's ``config["notes"]``, if any (``evaluate`` writes them)."""
+    text = res.dumps()
     atomic_write(out / "results.json", lambda f: f.write(text), binary=False)
-    md, rows = store_tables(results)
+    md, rows = store_tables(res)
+    notes = res.config.get("notes") or {}
+    if notes:
+        md += "\n" + "\n".join(f"- {k}: {v}" for k, v in notes.items()) + "\n"
     atomic_write(out / "results.md", lambda f: f.write(md), binary=False)
     buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerows(rows)
+    csv.writer(buf).writerows(rows)
     atomic_write(out / "results.csv", lambda f: f.write(buf.getvalue()), binary=False)
-    return results
 
 
 def _replay_key(cfg: SweepConfig) -> dict[str, Any]:

@@ -2,9 +2,10 @@
 ``websockets`` client), its pacing, warnings and bad input.
 
 The protocol is the one specified as ``foxglove.websocket.v1``; foxglove-sdk (0.30.3 here; foxglove_bridge 3.x alike)
-negotiate it under its new name ``foxglove.sdk.v1`` only and refuse a client that offers the old name alone
-(HTTP 400). So the client offers both names, as current Foxglove and Lichtblick clients do, and the test
-checks which one was agreed and that the old name alone is refused."""
+negotiates it under its new name ``foxglove.sdk.v1`` only. ``serve`` puts a relay in front of the SDK that renames
+the old name in the handshake, so the stream is tested with a client that offers only the old name (as older
+Foxglove apps, Lichtblick releases and roslibjs-foxglove do) and with one that offers only the new name, and the
+handshake with every offer: each client must see a name it offered."""
 
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.replay import replay
+from gsc_replay.study import ws_relay
 from gsc_replay.study.foxglove_layout import build_layout, shipped_layout
 from gsc_replay.study.live import package_asset, serve_replay
 
@@ -90,9 +92,11 @@ def test_shipped_layout_is_the_builders_and_names_real_topics(tmp_path):
     assert res.exit_code == 0 and "/twin/fs_periodic_4/error/angle.data" in res.output
 
 
-async def _client(port: int, topics: list[str], seen: dict) -> None:
-    async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None,
-                                  subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"]) as ws:
+OLD_NAME, NEW_NAME = "foxglove.websocket.v1", "foxglove.sdk.v1"
+
+
+async def _client(port: int, topics: list[str], seen: dict, offer: list[str]) -> None:
+    async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None, subprotocols=offer) as ws:
         seen["subprotocol"] = ws.subprotocol
         channels: dict[str, dict] = {}
         while not set(topics) <= set(channels):
@@ -115,7 +119,8 @@ async def _client(port: int, topics: list[str], seen: dict) -> None:
             return
 
 
-def test_serve_streams_the_log_and_the_twins():
+@pytest.mark.parametrize("offer", [[OLD_NAME], [NEW_NAME]], ids=["old-name-only", "new-name-only"])
+def test_serve_streams_the_log_and_the_twins(offer):
     ready: queue.Queue[int] = queue.Queue()
     result: dict = {}
 
@@ -130,17 +135,10 @@ def test_serve_streams_the_log_and_the_twins():
               T.twin_topic("fs", T.TWIN_ERROR_ANGLE), T.TOPIC_ROBOT_DESCRIPTION]
     seen: dict = {"ops": [], "data": defaultdict(list)}
 
-    async def old_name_only() -> str:
-        try:
-            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"]):
-                return "accepted"
-        except websockets.InvalidStatus as exc:
-            return str(exc.response.status_code)
-
-    assert asyncio.run(old_name_only()) == "400"
-    asyncio.run(_client(port, topics, seen))
+    asyncio.run(_client(port, topics, seen, offer))
     server.join(30)
-    assert seen["subprotocol"] == "foxglove.sdk.v1"
+    assert not server.is_alive()
+    assert seen["subprotocol"] == offer[0]  # the name the client offered, whichever
     assert seen["ops"][0] == "serverInfo" and "advertise" in seen["ops"]
     assert seen["server"]["name"] == "gsc-replay"
     ch = seen["channels"][T.twin_topic("wired", T.TWIN_JOINT_STATES)]
@@ -182,6 +180,66 @@ def test_serve_streams_the_log_and_the_twins():
     stats = result["stats"]
     assert stats["slots"] == N
     assert stats["speed"] < 1.1  # paced to the log's clock, not as fast as it can
+
+
+def test_handshake_names_what_the_client_offered():
+    """Every offer of the protocol is served under a name the client offered; a client that offers no
+    subprotocol is refused, as the SDK refuses it; a client that leaves within its request or sends no HTTP
+    does not disturb the server; serve leaves no relay thread behind."""
+    ready: queue.Queue[int] = queue.Queue()
+    stop = threading.Event()
+    result: dict = {}
+
+    def run() -> None:
+        result["stats"] = serve_replay(LOG, ["wired"], 0, ReplayConfig(threads=1), port=0, max_slots=20,
+                                       on_ready=ready.put, stop=stop)
+
+    server = threading.Thread(target=run, daemon=True)
+    server.start()
+    port = ready.get(timeout=30)
+
+    async def agreed(offer: list[str] | None) -> str:
+        try:
+            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=offer) as ws:
+                first = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                assert first["op"] == "serverInfo"
+                return str(ws.subprotocol)
+        except websockets.InvalidStatus as exc:
+            return str(exc.response.status_code)
+
+    try:
+        with socket.create_connection(("127.0.0.1", port)) as s:  # gone before its request ends
+            s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n")
+        with socket.create_connection(("127.0.0.1", port)) as s:  # no HTTP at all
+            s.sendall(b"\x00" * 100)
+        assert asyncio.run(agreed([OLD_NAME])) == OLD_NAME
+        assert asyncio.run(agreed([NEW_NAME])) == NEW_NAME
+        assert asyncio.run(agreed([OLD_NAME, NEW_NAME])) == NEW_NAME
+        assert asyncio.run(agreed([NEW_NAME, OLD_NAME])) == NEW_NAME
+        assert asyncio.run(agreed(["x.other", OLD_NAME])) == OLD_NAME
+        assert asyncio.run(agreed(None)) == "400"
+    finally:
+        stop.set()
+        server.join(30)
+    assert not server.is_alive() and result["stats"]["slots"] == 0
+    assert not [t for t in threading.enumerate() if t.name == "foxglove-relay"]
+
+
+def test_offer_rewrite():
+    head = (b"GET / HTTP/1.1\r\nHost: x\r\nsec-websocket-protocol: a\r\nUpgrade: websocket\r\n"
+            b"Sec-WebSocket-Protocol: foxglove.websocket.v1 , b\r\n\r\n")
+    out, renamed = ws_relay.rewrite_offer(head)
+    assert renamed
+    assert out == (b"GET / HTTP/1.1\r\nHost: x\r\nSec-WebSocket-Protocol: a, foxglove.websocket.v1, b, "
+                   b"foxglove.sdk.v1\r\nUpgrade: websocket\r\n\r\n")
+    both = b"GET / HTTP/1.1\r\nSec-WebSocket-Protocol: foxglove.websocket.v1, foxglove.sdk.v1\r\n\r\n"
+    assert ws_relay.rewrite_offer(both) == (both, False)
+    assert ws_relay.rewrite_offer(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")[1] is False
+    answer = b"HTTP/1.1 101 Switching Protocols\r\nsec-websocket-protocol: foxglove.sdk.v1\r\n\r\n"
+    assert ws_relay.rewrite_answer(answer) == (
+        b"HTTP/1.1 101 Switching Protocols\r\nsec-websocket-protocol: foxglove.websocket.v1\r\n\r\n")
+    refused = b"HTTP/1.1 400 Bad Request\r\nsec-websocket-protocol: foxglove.sdk.v1\r\n\r\n"
+    assert ws_relay.rewrite_answer(refused) == refused
 
 
 def test_serve_warns_when_the_machine_cannot_keep_up():

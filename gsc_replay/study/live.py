@@ -8,12 +8,18 @@ when the first client subscribes. Latched topics (``/robot_description``, ``/tf_
 whenever a client subscribes to them. Mesh URIs ``package://example-robot-data/...`` of the URDF are served
 through the protocol's asset fetch.
 
+Clients offering the protocol under either name, ``foxglove.sdk.v1`` or the old ``foxglove.websocket.v1``, are
+served: the SDK's server (which knows only the new name) listens on an ephemeral port of 127.0.0.1 behind a
+small relay on ``HOST:PORT`` that renames the old name in the WebSocket handshake
+(:mod:`gsc_replay.study.ws_relay`).
+
 This module never writes a file; it raises :class:`~gsc_replay.errors.GscError` for what the user can fix.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -33,6 +39,7 @@ from gsc_replay.logs.writer import ros2msg_definition
 from gsc_replay.replay import replay
 from gsc_replay.sim.twin import object_from_metadata
 from gsc_replay.study import replay_mcap as RM
+from gsc_replay.study.ws_relay import Relay
 
 BLOCK_SLOTS = 20
 """Slots replayed between two publications (20 ms of log time): the stream's added latency."""
@@ -177,14 +184,22 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
     cursor = [0] * len(physical)
 
     listener = _Listener()
+    # The SDK listens on loopback only; clients reach it through the relay on the user's address, which also
+    # admits those that offer only the protocol's old name (see gsc_replay.study.ws_relay).
     try:
-        server = foxglove.start_server(name="gsc-replay", host=host, port=port, server_listener=cast(Any, listener),
-                                       context=ctx, capabilities=[foxglove.Capability.Time],
-                                       asset_handler=package_asset, message_backlog_size=BACKLOG)
+        server = foxglove.start_server(name="gsc-replay", host="127.0.0.1", port=0,
+                                       server_listener=cast(Any, listener), context=ctx,
+                                       capabilities=[foxglove.Capability.Time], asset_handler=package_asset,
+                                       message_backlog_size=BACKLOG)
     except RuntimeError as exc:
-        why = "is in use" if "in use" in str(exc) else f"cannot be bound ({exc})"
+        raise GscError(f"the Foxglove server cannot start on 127.0.0.1 ({exc})") from None
+    try:
+        relay = Relay(host, port, server.port)
+    except OSError as exc:
+        server.stop()
+        why = "is in use" if exc.errno == errno.EADDRINUSE else f"cannot be bound ({exc.strerror or exc})"
         raise GscError(f"port {port} on {host} {why}; give another with --port") from None
-    stats: dict[str, Any] = {"port": server.port, "messages": 0, "slots": 0}
+    stats: dict[str, Any] = {"port": relay.port, "messages": 0, "slots": 0}
     warned = False
     clock: dict[str, float] = {}
 
@@ -241,7 +256,7 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
     rec = RM.TwinRecorder(traj.n_slots, seed, BLOCK_SLOTS, on_block)
     try:
         if on_ready is not None:
-            on_ready(server.port)
+            on_ready(relay.port)
         while wait_for_client and not listener.subscribed.wait(0.1):
             if stop is not None and stop.is_set():
                 return {**stats, "log_s": 0.0, "wall_s": 0.0, "speed": 0.0}
@@ -255,4 +270,7 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
         log_s = stats["slots"] * SLOT_NS / 1e9
         return {**stats, "log_s": log_s, "wall_s": wall, "speed": log_s / wall if wall > 0 else float("inf")}
     finally:
-        server.stop()
+        try:
+            server.stop()  # first: the relay then forwards what the SDK sent last and sees each connection close
+        finally:
+            relay.close()

@@ -7,7 +7,9 @@ message encoding are done afterwards, in bulk.
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Callable
+from contextlib import contextmanager
 from importlib import metadata
 from itertools import chain
 from operator import itemgetter
@@ -67,6 +69,29 @@ def record_episode(
         physics: the arm's friction, actuator limits and controller (:mod:`recorders.physics`).
     """
     check_task_seed(task, seed)
+    with paused_gc():
+        return _record(task, seed, sensor, progress, joint_sensor, physics)
+
+
+@contextmanager
+def paused_gc():
+    """Pause Python's cyclic garbage collector inside the block (and restore its state after).
+
+    An episode allocates a few hundred thousand small tuples (joint states, contact points) that
+    reference counting frees or keeps; the collector finds no cycles among them, but its passes over
+    every live object of the process cost a tenth of a recording. Nothing it would do changes a number.
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _record(task: str, seed: int, sensor: ForceSensorModel, progress: Callable[[int, int], None] | None,
+            joint_sensor: JointSensorProfile, physics: ArmPhysics) -> tuple[EpisodeData, Outcome]:
     client = p.connect(p.DIRECT)
     try:
         with S.new_workdir() as tmp:
@@ -134,13 +159,22 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     set_arm(rid, arm, p.VELOCITY_CONTROL, forces=[0.0] * 7, physicsClientId=client)
     torque_control = p.TORQUE_CONTROL
     ff = feed_forward(q_ref, dq_ref)
-    K, D = np.asarray(physics.stiffness), np.asarray(physics.damping)
+    # The controller runs on Python floats joint by joint: the same IEEE operations in the same order as
+    # the array expressions of recorders.physics (so the same numbers), without numpy's per-call cost on
+    # 7-element arrays. Only tanh stays numpy's, on the whole row.
+    K, D = list(physics.stiffness), list(physics.damping)
     tau_max = robot.arm_limits()["tau_max"]
+    hi_lim, lo_lim = tau_max.tolist(), (-tau_max).tolist()
     rate = physics.torque_rate_max * 1e-3
-    friction = physics.friction_torque
-    q_now, dq_now = plan.q0.astype(float).copy(), np.zeros(7)
-    tau_c = ff[0].copy()
-    applied = np.empty((n, 7))
+    with_friction = physics.friction
+    coulomb, viscous = list(physics.coulomb_nm), list(physics.viscous_nm_s)
+    stribeck = np.asarray(physics.stribeck_rad_s)
+    tanh, as_array = np.tanh, np.array
+    joints7 = range(7)
+    q_now, dq_now = plan.q0.astype(float).tolist(), [0.0] * 7
+    tau_c = ff[0].tolist()
+    ff_rows, q_rows, dq_rows = ff.tolist(), q_ref.tolist(), dq_ref.tolist()
+    applied: list = []
     position_control = p.POSITION_CONTROL
     report_every = max(1, n // 50)
     grip_list = grip.tolist()
@@ -149,11 +183,28 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     base_pose = p.getBasePositionAndOrientation
     toss = task == "pick_toss"
     for t in range(n):
-        want = ff[t] + K * (q_ref[t] - q_now) + D * (dq_ref[t] - dq_now)
-        tau_c = np.minimum(np.maximum(want, np.maximum(tau_c - rate, -tau_max)), np.minimum(tau_c + rate, tau_max))
-        tau = tau_c - friction(dq_now)
-        applied[t] = tau
-        set_arm(rid, arm, torque_control, forces=tau.tolist(), physicsClientId=client)
+        f_t, qr, dqr = ff_rows[t], q_rows[t], dq_rows[t]
+        if with_friction:
+            th = tanh(as_array(dq_now) / stribeck).tolist()
+        tau = []
+        for i in joints7:
+            # want = ff + K (q_ref - q) + D (dq_ref - dq), clipped to the torque rate and limits
+            w = f_t[i] + K[i] * (qr[i] - q_now[i]) + D[i] * (dqr[i] - dq_now[i])
+            c = tau_c[i]
+            lo = c - rate
+            m = lo_lim[i]
+            lo = lo if lo >= m else m
+            hi = c + rate
+            m = hi_lim[i]
+            hi = hi if hi <= m else m
+            w = w if w >= lo else lo
+            c = w if w <= hi else hi
+            tau_c[i] = c
+            if with_friction:  # less the joint friction Fc tanh(dq / v_s) + Fv dq (without: less 0.0, a no-op)
+                c = c - (coulomb[i] * th[i] + viscous[i] * dq_now[i])
+            tau.append(c)
+        applied.append(tau)
+        set_arm(rid, arm, torque_control, forces=tau, physicsClientId=client)
         if grip_list[t] != grip_now:  # PyBullet motors keep their settings until changed
             grip_now = grip_list[t]
             target = 0.0 if grip_now else FINGER_OPEN_M
@@ -164,8 +215,8 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
         step(physicsClientId=client)
         st = get_states(rid, movable, physicsClientId=client)
         states.append(st)
-        q_now = np.array([st[0][0], st[1][0], st[2][0], st[3][0], st[4][0], st[5][0], st[6][0]])
-        dq_now = np.array([st[0][1], st[1][1], st[2][1], st[3][1], st[4][1], st[5][1], st[6][1]])
+        q_now = [st[0][0], st[1][0], st[2][0], st[3][0], st[4][0], st[5][0], st[6][0]]
+        dq_now = [st[0][1], st[1][1], st[2][1], st[3][1], st[4][1], st[5][1], st[6][1]]
         touch = contacts(bodyA=rid, bodyB=obj, physicsClientId=client)
         if touch:
             touching.append((t, touch))
@@ -186,7 +237,7 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     flat = list(chain.from_iterable(states))
     pos, vel, eff = (np.fromiter(map(itemgetter(k), flat), dtype=float, count=len(flat)).reshape(n, len(movable))
                      for k in (0, 1, 3))
-    eff[:, :7] = applied  # the joint torque: the controller's less friction (PyBullet reports the command)
+    eff[:, :7] = np.array(applied)  # the joint torque: the controller's less friction (PyBullet reports the command)
     pose = np.array(obj_pose)
     obj_pos, obj_quat = pose[:, :3], pose[:, 3:]
     pad, wrench = _to_hand_frame(pos, contact_sums)

@@ -201,10 +201,9 @@ def matrix_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=float)
     shape = R.shape[:-2]
     R = R.reshape(-1, 3, 3)
-    out = np.empty((R.shape[0], 4))
-    for i, m in enumerate(R):
-        qv = pin.Quaternion(m).coeffs()
-        out[i] = qv if qv[3] >= 0 else -qv
+    out = np.array([pin.Quaternion(m).coeffs() for m in R], dtype=float).reshape(R.shape[0], 4)
+    flip = out[:, 3] < 0
+    out[flip] = -out[flip]
     return out.reshape(*shape, 4)
 
 

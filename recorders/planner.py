@@ -25,6 +25,16 @@ _DAMPING = 1e-6 * np.eye(6)
 """Damping of the least-squares IK step (J J^T + 1e-6 I)."""
 _EYE7 = np.eye(7)
 
+try:  # numpy.linalg.solve's own kernel (LAPACK gesv), without the checks of its Python wrapper, which cost
+    # more than the solve of a 6 x 6 system; the IK's systems (J J^T + 1e-6 I) are never singular.
+    from numpy.linalg import _umath_linalg
+
+    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return _umath_linalg.solve1(a, b, signature="dd->d") if b.ndim == 1 else \
+            _umath_linalg.solve(a, b, signature="dd->d")
+except (ImportError, AttributeError):  # a numpy without it
+    _solve = np.linalg.solve
+
 
 SPEED_SHARE = 0.8
 """A segment is lengthened (never shortened) until no joint exceeds this share of its URDF velocity limit:
@@ -142,11 +152,12 @@ class Plan:
         s, _ = min_jerk(n)
         start = self.fk(self.q_last)
         dp = target.translation - start.translation
-        dr = pin.log3(start.rotation.T @ target.rotation)
+        R0, p0 = start.rotation, start.translation  # each access of these makes a new array
+        dr = pin.log3(R0.T @ target.rotation)
         qs = np.empty((n, 7))
         q = self.q_last.copy()
-        for i in range(n):
-            goal = pin.SE3(start.rotation @ pin.exp3(s[i] * dr), start.translation + s[i] * dp)
+        for i, si in enumerate(s.tolist()):
+            goal = pin.SE3(R0 @ pin.exp3(si * dr), p0 + si * dp)
             q = self.ik(goal, q, iters=20, tol=1e-12, null_gain=0.0)
             qs[i] = q
         dq = np.gradient(np.vstack([self.q_last, qs]), DT_S, axis=0)[1:]
@@ -164,9 +175,9 @@ class Plan:
                 return q
             J = pin.computeFrameJacobian(self.model, self.data, q, self.ee, pin.LOCAL)
             JJt = J @ J.T + _DAMPING
-            step = J.T @ np.linalg.solve(JJt, err)
+            step = J.T @ _solve(JJt, err)
             if null_gain != 0.0:  # the Cartesian moves track without a null-space pull
-                null = _EYE7 - J.T @ np.linalg.solve(JJt, J)
+                null = _EYE7 - J.T @ _solve(JJt, J)
                 step += null @ (null_gain * (self.posture - q))
             q = np.minimum(np.maximum(q + step, q_lo), q_hi)  # np.clip without its Python wrapper
         pin.framesForwardKinematics(self.model, self.data, q)

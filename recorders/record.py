@@ -293,7 +293,7 @@ def _contact_sums(n: int, touching: list, fingers: set[int], left: int) -> np.nd
             for t, touch in touching for c in touch if c[3] in fingers]
     if not rows:
         return sums
-    a = np.array(rows)
+    a = np.fromiter(chain.from_iterable(rows), dtype=float, count=17 * len(rows)).reshape(len(rows), 17)
     slot, link = a[:, 0].astype(np.int64), a[:, 1]
     x, nrm, fn, f1, d1, f2, d2 = a[:, 2:5], a[:, 5:8], a[:, 8:9], a[:, 9:10], a[:, 10:13], a[:, 13:14], a[:, 14:17]
     # Force on the finger (body A) from the object (B): the normal points from B to A.

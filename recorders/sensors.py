@@ -211,11 +211,21 @@ def low_pass(x: np.ndarray, tau_s: float) -> np.ndarray:
     if tau_s == 0:
         return x
     a = 1.0 - math.exp(-SLOT_NS * 1e-9 / tau_s)
-    y = np.empty_like(x)
-    y[0] = x[0]
-    for k in range(1, len(x)):
-        y[k] = y[k - 1] + a * (x[k] - y[k - 1])
-    return y
+    x = np.asarray(x, dtype=float)
+    if len(x) == 0:
+        return np.empty_like(x)
+    # Column by column on Python floats: the same operations as on the rows, at a fraction of the cost.
+    cols = x.reshape(len(x), -1).T.tolist()
+    out = []
+    for col in cols:
+        y = col[0]
+        ys = [y]
+        append = ys.append
+        for v in col[1:]:
+            y = y + a * (v - y)
+            append(y)
+        out.append(ys)
+    return np.array(out, dtype=float).T.reshape(x.shape)
 
 
 PROFILES = {

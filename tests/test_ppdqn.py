@@ -66,29 +66,37 @@ def test_td_target():
     assert torch.allclose(y, torch.tensor([-1.0 + 0.9 * 3.0, 0.9 * 3.0]))
 
 
-def test_training_step_is_torchs_bit_for_bit():
-    """The training loop's gradient step (functional forward, autograd.grad, our RMSprop) gives exactly the
-    weights of the module call, loss.backward() and torch.optim.RMSprop it replaces."""
+@pytest.mark.parametrize("huber", [True, False])
+@pytest.mark.parametrize("batch", [64, 100])
+def test_training_step_is_torchs_bit_for_bit(huber, batch):
+    """The training loop's gradient step (td_gradients' written-out backward, our RMSprop) gives exactly the
+    weights of the module call, loss.backward() and torch.optim.RMSprop it replaces, for both losses, with
+    TD errors on both sides of the Huber loss's kink and a batch that is not a power of two."""
     torch.manual_seed(3)
     a_net, b_net = P.make_network(P.PPDQNConfig()), P.make_network(P.PPDQNConfig())
     b_net.load_state_dict(a_net.state_dict())
     opt = torch.optim.RMSprop(a_net.parameters(), lr=1e-3)
-    params = list(b_net.parameters())
-    ours = P.RMSprop(params, lr=1e-3)
+    ours = P.RMSprop(list(b_net.parameters()), lr=1e-3)
     layers = [(m.weight, m.bias) for m in b_net if isinstance(m, torch.nn.Linear)]
+    loss_fn = torch.nn.functional.smooth_l1_loss if huber else torch.nn.functional.mse_loss
     g = torch.Generator().manual_seed(0)
+    kinked = 0
     for _ in range(20):
-        s, a = torch.randn(64, 16, generator=g), torch.randint(0, 2, (64,), generator=g)
-        y = torch.randn(64, generator=g)
-        loss = torch.nn.functional.smooth_l1_loss(a_net(s).gather(1, a[:, None]).squeeze(1), y)
+        s, a = torch.randn(batch, 16, generator=g), torch.randint(0, 2, (batch,), generator=g)
+        y = 3 * torch.randn(batch, generator=g)
+        q = a_net(s).gather(1, a[:, None]).squeeze(1)
+        kinked += int(((q - y).abs() > 1).sum())
         opt.zero_grad()
-        loss.backward()
+        loss_fn(q, y).backward()
+        grads = P.td_gradients(s, a, y, layers, huber)
+        assert all(torch.equal(p.grad, gr) for p, gr in zip(a_net.parameters(), grads, strict=True))
         opt.step()
-        loss_b = torch.nn.functional.smooth_l1_loss(P.forward(s, layers).gather(1, a[:, None]).squeeze(1), y)
-        ours.step(torch.autograd.grad(loss_b, params))
-        assert torch.equal(loss, loss_b)
+        ours.step(grads)
+    assert kinked > 100  # the Huber loss's linear part was exercised
     assert all(torch.equal(x, y) for x, y in zip(a_net.state_dict().values(), b_net.state_dict().values(),
                                                   strict=True))
+    with pytest.raises(GscError, match="2 gradients for 6 parameters"):
+        ours.step(grads[:2])
 
 
 def test_memory_add_across_the_ring_end_matches_the_modular_index():

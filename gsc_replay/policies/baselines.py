@@ -201,42 +201,79 @@ def tune(family: str, trajs: Sequence[Trajectory], constraints: Sequence[Constra
         "training_load_reduction_pct", "evaluated": number of values tried}``;
         ``value`` None says no candidate met the constraint (down to the family's smallest value).
     """
-    fam = FAMILIES[family]
-    brackets = {c.name: (fam.lo, fam.hi) for c in constraints}
-    best: dict[str, float | None] = {c.name: None for c in constraints}
-    seen: dict[float, list[dict]] = {}
+    return tune_families((family,), trajs, constraints, seeds, replay_cfg, rounds, per_round, max_slots,
+                         margin)[family]
+
+
+class _Bisection:
+    """One family's state in :func:`tune_families`: the constraints' brackets, best values and the runs seen."""
+
+    def __init__(self, family: str, constraints: Sequence[Constraint]):
+        self.family, self.fam = family, FAMILIES[family]
+        self.brackets = {c.name: (self.fam.lo, self.fam.hi) for c in constraints}
+        self.best: dict[str, float | None] = {c.name: None for c in constraints}
+        self.seen: dict[float, list[dict]] = {}
+
+    def values(self, per_round: int) -> list[float]:
+        """This round's candidates: ``per_round`` values in every constraint's bracket, not replayed yet."""
+        return sorted({v for lo, hi in self.brackets.values() for v in candidates(self.fam, lo, hi, per_round)}
+                      - set(self.seen))
+
+    def narrow(self, constraints: Sequence[Constraint], margin: float) -> None:
+        for c in constraints:
+            tight = c.scaled(margin)
+            lo, hi = self.brackets[c.name]
+            grid = sorted(v for v in self.seen if lo <= v <= hi) or sorted(self.seen)
+            ok = [v for v in grid if all(constraint_met(x, tight) for x in self.seen[v])]
+            if not ok:
+                self.brackets[c.name] = (self.fam.lo, min(grid))
+                continue
+            b = max(ok)
+            prev = self.best[c.name]
+            self.best[c.name] = b if prev is None else max(prev, b)
+            above = [v for v in grid if v > b]
+            self.brackets[c.name] = (b, above[0] if above else b)
+
+    def result(self, constraints: Sequence[Constraint]) -> dict:
+        out = {}
+        for c in constraints:
+            kept = self.best[c.name]
+            runs = self.seen.get(kept, []) if kept is not None else []
+            out[c.name] = {
+                "value": kept,
+                "met_fraction": float(np.mean([constraint_met(x, c) for x in runs])) if runs else 0.0,
+                "training_load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs])) if runs
+                else None,
+                "evaluated": len(self.seen),
+            }
+        return out
+
+
+def tune_families(families: Sequence[str], trajs: Sequence[Trajectory], constraints: Sequence[Constraint],
+                  seeds: Sequence[int], replay_cfg: ReplayConfig, rounds: int = 3, per_round: int = 8,
+                  max_slots: int | None = None, margin: float = 1.0) -> dict[str, dict]:
+    """:func:`tune` for several families at once: family -> its :func:`tune` result, the same numbers.
+
+    Each round replays every family's candidates together, one replay per episode with one Wireless
+    reference, instead of one replay per family: the replay's cost per slot is mostly a fixed overhead
+    (its rows are vectorised, and each row's twin, channel and errors depend on that row alone), so this
+    costs little more than tuning one family. Each family's bisection sees only its own runs.
+    """
+    state = {f: _Bisection(f, constraints) for f in dict.fromkeys(families)}
     for _ in range(rounds):
-        vals = sorted({v for lo, hi in brackets.values() for v in candidates(fam, lo, hi, per_round)} - set(seen))
-        if vals:
-            pols: dict[str, TemporalPolicy] = {f"{family}@{v:.6g}": make_policy(family, v) for v in vals}
-            names = dict(zip(pols, vals, strict=True))  # one policy per distinct value
+        pols: dict[str, TemporalPolicy] = {}
+        names: dict[str, tuple[str, float]] = {}
+        for f, st in state.items():
+            for v in st.values(per_round):  # one policy per distinct (family, value)
+                pols[f"{f}@{v:.6g}"] = make_policy(f, v)
+                names[f"{f}@{v:.6g}"] = (f, v)
+        if pols:
             for i, traj in enumerate(trajs):
                 # every (episode, seed) pair its own channel realisation (see EPISODE_SEED_STRIDE)
                 r = replay(traj.head(max_slots), ("wireless", *pols),
                            [s + i * EPISODE_SEED_STRIDE for s in seeds], replay_cfg, policies=pols)
-                for name, v in names.items():
-                    seen.setdefault(v, []).extend(r["variants"][name]["per_seed"])
-        for c in constraints:
-            tight = c.scaled(margin)
-            lo, hi = brackets[c.name]
-            grid = sorted(v for v in seen if lo <= v <= hi) or sorted(seen)
-            ok = [v for v in grid if all(constraint_met(x, tight) for x in seen[v])]
-            if not ok:
-                brackets[c.name] = (fam.lo, min(grid))
-                continue
-            b = max(ok)
-            prev = best[c.name]
-            best[c.name] = b if prev is None else max(prev, b)
-            above = [v for v in grid if v > b]
-            brackets[c.name] = (b, above[0] if above else b)
-    out = {}
-    for c in constraints:
-        kept = best[c.name]
-        runs = seen.get(kept, []) if kept is not None else []
-        out[c.name] = {
-            "value": kept,
-            "met_fraction": float(np.mean([constraint_met(x, c) for x in runs])) if runs else 0.0,
-            "training_load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs])) if runs else None,
-            "evaluated": len(seen),
-        }
-    return out
+                for name, (f, v) in names.items():
+                    state[f].seen.setdefault(v, []).extend(r["variants"][name]["per_seed"])
+        for st in state.values():
+            st.narrow(constraints, margin)
+    return {f: st.result(constraints) for f, st in state.items()}

@@ -259,7 +259,8 @@ class ReplayMemory:
         """``(s, a, objective, s')`` for k random transitions; ``lam`` replaces the stored multipliers."""
         idx = self.rng.integers(0, self.n, k)
         lm = self.lam[idx] if lam is None else np.broadcast_to(np.asarray(lam, np.float32), (k, 2))
-        obj = self.r[idx, 0] - (lm * self.r[idx, 1:]).sum(axis=1)
+        rc = self.r[idx]  # reward and costs, one gather
+        obj = rc[:, 0] - (lm * rc[:, 1:]).sum(axis=1)
         if normalise:
             obj = obj / (1.0 + lm.sum(axis=1))
         return self.s[idx], self.a[idx], obj.astype(np.float32), self.s2[idx]
@@ -292,8 +293,8 @@ def forward(x, layers):
 class RMSprop:
     """RMSProp with torch's defaults (alpha 0.99, eps 1e-8; no momentum, not centred): the tensor operations
     of ``torch.optim.RMSprop``'s single-tensor path in the same order, without the optimiser's per-step
-    machinery (about a fifth of a gradient step of this small network on one core). Gives torch's weights bit
-    for bit (``tests/test_ppdqn.py``)."""
+    machinery (about a fifth of a gradient step of this small network on one core), each operation applied to
+    every tensor in one ``torch._foreach_*`` call. Gives torch's weights bit for bit (``tests/test_ppdqn.py``)."""
 
     def __init__(self, params, lr: float, alpha: float = 0.99, eps: float = 1e-8):
         import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
@@ -306,10 +307,52 @@ class RMSprop:
         """One update with the gradients of ``params`` (in their order)."""
         import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
 
+        grads = list(grads)
+        if len(grads) != len(self.params):
+            raise GscError(f"RMSprop.step got {len(grads)} gradients for {len(self.params)} parameters")
         with torch.no_grad():
-            for p, g, sq in zip(self.params, grads, self.square_avg, strict=True):
-                sq.mul_(self.alpha).addcmul_(g, g, value=1 - self.alpha)
-                p.addcdiv_(g, sq.sqrt().add_(self.eps), value=-self.lr)
+            # the single-tensor path's operations, each over all tensors in one call (the same arithmetic)
+            sq = self.square_avg
+            torch._foreach_mul_(sq, self.alpha)
+            torch._foreach_addcmul_(sq, grads, grads, value=1 - self.alpha)
+            denom = torch._foreach_sqrt(sq)
+            torch._foreach_add_(denom, self.eps)
+            torch._foreach_addcdiv_(self.params, grads, denom, value=-self.lr)
+
+
+def td_gradients(s, a, y, layers, huber: bool = True) -> list:
+    """Gradients of the TD loss mean(L(Q(s)[a] - y)) with respect to the network's ``(weight, bias)`` tensors
+    ``layers`` (linear, ReLU, ..., linear), in the order of ``net.parameters()``.
+
+    L is the Huber loss (smooth L1, beta 1) or the squared error. Written out as the operations torch's
+    autograd runs for this network (the loss's and ReLU's backward kernels, ``grad.t() @ input`` for a
+    weight, ``grad.sum(0)`` for a bias, ``grad @ weight`` for a layer's input), without building a graph:
+    the same gradients bit for bit (``tests/test_ppdqn.py``) at about two thirds of the cost.
+    """
+    import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
+
+    with torch.no_grad():
+        acts = [s]  # each layer's input, then the Q values
+        x = s
+        last = len(layers) - 1
+        for k, (w, b) in enumerate(layers):
+            x = torch.nn.functional.linear(x, w, b)
+            if k < last:
+                x = torch.relu(x)
+            acts.append(x)
+        idx = a[:, None]
+        d = x.gather(1, idx).squeeze(1) - y
+        n = d.numel()
+        # dL/dq of the mean: smooth L1's backward, clamp(d, -1, 1) / n, or the squared error's, 2 d / n
+        g_q = torch.clamp(d, -1.0, 1.0) * (1.0 / n) if huber else d * (2.0 / n)
+        g = torch.zeros_like(x).scatter_(1, idx, g_q[:, None])  # gather's backward
+        grads: list = []
+        for k in range(last, -1, -1):
+            w, _ = layers[k]
+            grads[:0] = [g.t().mm(acts[k]), g.sum(0)]
+            if k > 0:
+                g = torch.ops.aten.threshold_backward(g.mm(w), acts[k], 0.0)  # through linear, then ReLU
+        return grads
 
 
 def td_targets(r, s2, gamma: float, target_net):
@@ -483,10 +526,7 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
                 batch = memory.sample(batch_n, lam if cfg.relabel_costs else None, cfg.normalise_objective)
                 s, a, r, s2 = (torch.as_tensor(x) for x in batch)
                 y = td_targets(r, s2, cfg.gamma, target_q)
-                q = forward(s, layers).gather(1, a[:, None]).squeeze(1)
-                loss = (torch.nn.functional.smooth_l1_loss(q, y) if huber
-                        else torch.nn.functional.mse_loss(q, y))
-                opt.step(torch.autograd.grad(loss, params))
+                opt.step(td_gradients(s, a, y, layers, huber))  # autograd's gradients of the TD loss
                 steps += 1
                 if steps % cfg.target_period == 0:
                     target.load_state_dict(net.state_dict())

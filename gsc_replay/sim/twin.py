@@ -449,7 +449,9 @@ class TwinBatch:
         pos, vel, jac = self._tcp(cols)
         closed = self.gripper_closed[cols]
         was = self.attached[cols]
-        near = np.linalg.norm(pos - self.obj_pos[cols], axis=1) <= obj.attach_radius_m
+        gap = pos - self.obj_pos[cols]
+        # the norm as the reduction np.linalg.norm makes (the same numbers, without its per-call overhead)
+        near = np.sqrt(np.add.reduce(gap * gap, axis=1)) <= obj.attach_radius_m
         # Holding: the gripper believed closed around the object, or closed while a delivered
         # force says there is contact (then the object is taken to be in the hand).
         told = self.contact_known[cols]
@@ -469,7 +471,7 @@ class TwinBatch:
             self.obj_vel[cols[released]] = vel[released] if obj.kind == "cube" else 0.0
         F = np.zeros((len(cols), 3))
         if obj.kind == "cube":
-            F_model = np.tile(obj.mass_kg * GRAVITY, (len(cols), 1))
+            F_model = np.broadcast_to(obj.mass_kg * GRAVITY, (len(cols), 3))  # read only, never written
         else:
             s = vel @ obj.rail_axis
             mag = -(obj.rail_damping * s + obj.rail_friction_n * np.tanh(s / 1e-3))

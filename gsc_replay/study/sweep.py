@@ -46,7 +46,7 @@ from gsc_replay.executors import ExecutorConfig, Pool, error_text, open_pool, ru
 from gsc_replay.fsutil import atomic_write, lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import load_manifest, sha256_file
 from gsc_replay.logs.trajectory import load_trajectory
-from gsc_replay.policies.baselines import FAMILIES, tune
+from gsc_replay.policies.baselines import FAMILIES, tune_families
 from gsc_replay.policies.baselines import make_policy as make_baseline
 from gsc_replay.policies.ppdqn import SELECT_SEED_BASE, PPDQNConfig, TrainResult, load_checkpoint
 from gsc_replay.provenance import provenance
@@ -830,9 +830,10 @@ def _do_tune(task: str, cfg: SweepConfig, path: Path, splits: Splits, log: Log) 
     seeds = list(range(TUNE_SEED_BASE, TUNE_SEED_BASE + cfg.tune_seeds))
     tuned: dict[str, Any] = {}
     t0 = time.perf_counter()
+    # every family's bisection in the same replays (the same results as one family at a time, faster)
+    tuned.update(tune_families(cfg.baselines, trajs, cfg.constraints, seeds, cfg.replay, rounds=cfg.tune_rounds,
+                               max_slots=cfg.max_slots, margin=cfg.tune_margin))
     for family in cfg.baselines:
-        tuned[family] = tune(family, trajs, cfg.constraints, seeds, cfg.replay, rounds=cfg.tune_rounds,
-                             max_slots=cfg.max_slots, margin=cfg.tune_margin)
         log(f"[{task}] tuned {FAMILIES[family].label}: " + ", ".join(
             f"{c}: {FAMILIES[family].param} = {r['value'] if r['value'] is not None else 'none meets it'}"
             for c, r in tuned[family].items()))

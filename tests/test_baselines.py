@@ -188,6 +188,30 @@ def test_tune_finds_the_largest_feasible_period(short_log):
     assert tight["t"]["value"] is not None and tight["t"]["value"] <= k
 
 
+def test_tuning_families_together_gives_each_familys_own_result(short_log, monkeypatch):
+    """tune_families replays every family's candidates in the same replays: each family's result must be
+    exactly what tuning it alone gives (rows are independent), with fewer replays."""
+    log = short_log.head(600)
+    cons = [Constraint("t", 0.002, 0.005), CONSTRAINTS["relaxed"]]
+    fams = ("periodic", "shadow", "petc")
+    calls = []
+    real = B.replay
+
+    def counted(*a, **k):
+        calls.append(len(a[1]))
+        return real(*a, **k)
+
+    monkeypatch.setattr(B, "replay", counted)
+    together = B.tune_families(fams, [log], cons, [10_000, 10_001], ReplayConfig(), rounds=2, per_round=4,
+                               margin=0.8)
+    n_together = len(calls)
+    alone = {f: B.tune(f, [log], cons, [10_000, 10_001], ReplayConfig(), rounds=2, per_round=4, margin=0.8)
+             for f in fams}
+    assert together == alone
+    assert n_together == 2 and len(calls) - n_together == 6  # one replay per round instead of one per family
+    assert any(r["value"] is not None for f in fams for r in together[f].values())
+
+
 def test_unreachable_constraint_is_reported_not_raised(short_log, monkeypatch):
     # on noisy angles sending less can lower the error below Wireless's, so that no positive constraint is
     # unreachable by data alone: make every run break it

@@ -134,7 +134,7 @@ class PPDQNConfig:
     """State layout (:data:`STATE_LAYOUTS`): 'paper' (15 inputs, Sec. IV-B) or 'staleness' (those and the
     slots since the last decoded packet, which the sender knows from its ACKs; a departure from the paper).
 
-    Why this value (and relabel_costs, loss, cost_clip): docs/notebook.md,
+    Why this value (and relabel_costs, loss): docs/notebook.md,
     'PPDQN: `state` = "staleness", `relabel_costs` = true, `loss` = "huber", `cost_clip` = 10'."""
     relabel_costs: bool = True
     """Form r - lambda . C of remembered transitions with the current multipliers (True) instead of those
@@ -142,9 +142,11 @@ class PPDQNConfig:
     loss: str = "huber"
     """TD loss: 'huber' (smooth L1, as in Mnih et al., 2015) or 'mse' (the paper's squared error).
     Why this value: see ``state``."""
-    cost_clip: float = 10.0
+    cost_clip: float = 100.0
     """Bound on each slot's cost term e / Delta (in units of the allowed increase) before the multipliers
-    weigh it (the paper does not bound it; inf turns it off). Why this value: see ``state``."""
+    weigh it (the paper does not bound it; inf turns it off).
+
+    Why this value: docs/notebook.md, 'PPDQN: `cost_clip` = 100 (was 10)'."""
     select: str = "best_feasible"
     """Which network to keep: 'last' (the paper) or 'best_feasible' (of the networks at the end of the last
     ``select_last`` episodes, the one with the least load among those that meet the constraint on every

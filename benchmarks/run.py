@@ -339,6 +339,8 @@ def _train_child(task: str, constraint: str, overrides: dict, package_dir: str |
         timed(P.DQNPolicy, "act", "dqn_decide")
         for owner, name in ((P, "forward"), (torch.autograd, "grad"), (P.RMSprop, "step")):
             timed(owner, name, "gradient_steps")
+        if hasattr(P, "td_gradients"):  # the loss's gradients written out (autograd.grad no longer called)
+            timed(P, "td_gradients", "gradient_steps")
     else:  # the reference revision: the module call, backward() and torch's optimiser
         timed(P.DQNPolicy, "decide", "dqn_decide")
         for owner, name in ((P, "td_targets"), (torch.Tensor, "backward"), (torch.optim.RMSprop, "step")):

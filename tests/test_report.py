@@ -16,6 +16,7 @@ from click.testing import CliRunner
 
 from gsc_replay.cli import main
 from gsc_replay.results import (
+    CONSTRAINTS,
     FailedTask,
     ResultsStore,
     TaskResult,
@@ -31,8 +32,8 @@ from gsc_replay.study.report import (
     load_panels_fig,
     write_report,
 )
-from gsc_replay.study.tables import breaches, store_tables, table_html
-from tests.conftest import BUNDLED_DATASET
+from gsc_replay.study.tables import breaches, headline_table, store_tables, table_html
+from tests.conftest import BUNDLED_DATASET, REPO
 
 GOLDEN = Path(__file__).parent / "golden"
 
@@ -385,6 +386,31 @@ def test_report_markdown_names_command_revision_and_machine(tiny_sweep):
     assert f"{v['load_reduction_pct']:.1f}" in row and "61.3" in row  # the paper's push_pull SC figure
     assert ", ".join(f"{s['mean']['load_reduction_pct']:.1f}" for s in v["train_seeds"]) in row
     assert "| FS&PPDQN(SC) |" in r.output  # and the per-task comparison table
+
+
+def test_headline_says_where_fs_alone_already_breaks_the_constraint():
+    """The headline's FS-alone column and its notes, against the committed default store: the share of FS's
+    own test runs whose increases are within the allowance, counted here from the per-run records directly."""
+    path = REPO / "reports" / "sweep-default" / "results.json"
+    store = ResultsStore.load(path)
+    raw = json.loads(path.read_text())
+    text = headline_table(store)
+    for task, t in raw["tasks"].items():
+        recs = t["variants"]["fs"]["per_seed"]
+        for name in ("strict", "relaxed"):
+            c = CONSTRAINTS[name]
+            share = sum(r["angle_error_increase_pct"] <= c.angle_pct and
+                        r["velocity_error_increase_pct"] <= c.velocity_pct for r in recs) / len(recs)
+            row = next(x for x in text.splitlines() if x.startswith(f"| {task} | {name} |"))
+            assert row.split(" | ")[6] == f"{100 * share:.0f}"
+            seeds = t["variants"][f"fs_ppdqn_{'sc' if name == 'strict' else 'rc'}"]["train_seeds"]
+            short = sum(sd["constraint_met_fraction"] < 0.95 for sd in seeds)
+            note = next((x for x in text.splitlines() if x.startswith(f"- {task}, {name}:")), None)
+            assert (note is None) == (short == 0)
+            if note is not None:
+                assert note.startswith(f"- {task}, {name}: {short} of {len(seeds)} seeds below 95 %")
+                assert ("starts from a constraint already broken" in note) == (share < 0.95)
+    assert "- pick_place, strict:" in text and "90 %" in text  # the store's own case: FS alone meets 72 of 80
 
 
 # --- paths and traces from a results file are not trusted --------------------------------------------------------

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from gsc_replay.policies.baselines import FAMILIES
-from gsc_replay.results import METRICS, ResultsStore, TaskResult, VariantSummary
+from gsc_replay.results import MEET_SHARE, METRICS, Constraint, ResultsStore, TaskResult, VariantSummary, constraint_met
 from gsc_replay.study.paper import PAPER_TABLE
 
 COLUMNS = (
@@ -253,12 +253,15 @@ PAPER_CELL = {"strict": "FS&PPDQN(SC)", "strict-rel": "FS&PPDQN(SC)", "relaxed":
 
 def headline_table(store: ResultsStore) -> str:
     """Markdown: per task and constraint, FS&PPDQN's load reduction (mean ± across-seed interval, and each
-    training seed's), how many seeds meet the constraint, the best baseline (chosen on validation runs) and the
-    paired difference, beside the paper's figure for its analogous cell."""
+    training seed's), how many seeds meet the constraint, the share of runs on which FS alone meets it, the best
+    baseline (chosen on validation runs) and the paired difference, beside the paper's figure for its analogous
+    cell; then a line for every cell where some seed does not meet its constraint, saying whether FS alone
+    does (a policy that only removes FS's messages starts from FS's errors)."""
     head = ("Task", "Constraint", "Allowance / Wireless error (angle, velocity)", "FS&PPDQN load red. (%)",
-            "Per seed", "Seeds meeting", "Best baseline load red. (%)", "Met (%)", "FS&PPDQN − baseline (pts)",
-            "Paper FS&PPDQN (%)")
+            "Per seed", "Seeds meeting", "FS alone met (%)", "Best baseline load red. (%)", "Met (%)",
+            "FS&PPDQN − baseline (pts)", "Paper FS&PPDQN (%)")
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    notes: list[str] = []
     for task, t in store.tasks.items():
         if not isinstance(t, TaskResult):
             continue
@@ -281,13 +284,33 @@ def headline_table(store: ResultsStore) -> str:
             diff = "—" if s.paired is None else _pm(s.paired.mean.get("load_reduction_pct"),
                                                      s.paired.ci95.get("load_reduction_pct"), "{:+.1f}")
             paper = PAPER_TABLE.get(task, {}).get(PAPER_CELL.get(c.name, ""))
+            fs_met = _fs_met_share(t.variants.get("fs"), c)
             lines.append("| " + " | ".join([
                 task, c.name + (" (relative)" if c.relative else ""), allow,
                 _pm(s.mean.get("load_reduction_pct"), s.ci95.get("load_reduction_pct"), "{:.1f}")
                 + (f" (met {100 * s.constraint_met_fraction:.0f} %)" if s.constraint_met_fraction is not None
                    else ""),
-                per or "—", meeting, base, met, diff, "—" if paper is None else f"{paper[1]:.1f}"]) + " |")
-    return "\n".join(lines) + "\n"
+                per or "—", meeting, "—" if fs_met is None else f"{100 * fs_met:.0f}", base, met, diff,
+                "—" if paper is None else f"{paper[1]:.1f}"]) + " |")
+            n_seeds = len(s.train_seeds or ())
+            if s.seeds_meeting is not None and n_seeds and round(s.seeds_meeting * n_seeds) < n_seeds \
+                    and fs_met is not None:
+                short = n_seeds - round(s.seeds_meeting * n_seeds)
+                why = (f"FS alone meets it on only {100 * fs_met:.0f} % of the runs, below the "
+                       f"{100 * MEET_SHARE:.0f} % a seed needs, so a policy that only removes FS's messages starts "
+                       "from a constraint already broken" if fs_met < MEET_SHARE else
+                       f"FS alone meets it on {100 * fs_met:.0f} % of the runs, so the shortfall is the learned "
+                       "policies' own (they send too little on these episodes)")
+                notes.append(f"- {task}, {c.name}: {short} of {n_seeds} seeds below {100 * MEET_SHARE:.0f} % of "
+                             f"runs meeting the constraint; {why}.")
+    return "\n".join(lines) + "\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
+
+
+def _fs_met_share(fs: VariantSummary | None, c: Constraint) -> float | None:
+    """Share of FS alone's runs (its per-run records in the store) that meet ``c``; None without records."""
+    if fs is None or not fs.per_seed:
+        return None
+    return sum(constraint_met(r, c) for r in fs.per_seed) / len(fs.per_seed)
 
 
 def store_tables(store: ResultsStore | Mapping[str, Any]) -> tuple[str, list[list[Any]]]:

@@ -234,7 +234,8 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
     text = run_replay_command(log, (chosen or []) + list(policies) if policies else chosen,
                               list(seeds), cfg, joint_topic,
                               json_out, trace_out, progress=_Progress("replay"), policies=policies,
-                              mcap_out=mcap_out, mcap_seed=mcap_seed, head=max_slots)
+                              mcap_out=mcap_out, mcap_seed=mcap_seed, head=max_slots,
+                              warn=lambda m: click.echo(f"warning: {m}", err=True))
     click.echo(text)
 
 

@@ -3,16 +3,22 @@
 These formats have no chunk index that allows bulk decoding, so messages are
 deserialised one by one with rosbags; the result has the same shape as the
 MCAP reader's so that :mod:`gsc_replay.trajectory` treats every source alike.
+:func:`bag_as_ros2` gives every topic of a bag as ROS 2 CDR messages (for a replay file).
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.interfaces import ConnectionExtRosbag1, ConnectionExtRosbag2, Nodetype, QosDurability
 from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.store import Typestore
 
 from gsc_replay.errors import LogFormatError, TopicError
 from gsc_replay.logs.mcap_reader import JointStates
@@ -84,3 +90,123 @@ def joint_states_from_bag(path: str | os.PathLike, topic: str) -> JointStates:
             if len(vals) == len(cols):
                 arr[i, cols] = vals
     return JointStates(tuple(names), stamps, times, out["position"], out["velocity"], out["effort"])
+
+
+# --- a bag's topics as ROS 2 messages ----------------------------------------------------------------------
+
+ROS2_STORE = Stores.ROS2_HUMBLE
+"""The standard ROS 2 types a bag's topics are carried as (the store of our logs' schemas)."""
+RENAMED_TYPES = {"tf/msg/tfMessage": "tf2_msgs/msg/TFMessage"}
+"""ROS 1 types whose ROS 2 counterpart has another name (as ``rosbags-convert`` renames them)."""
+_HEADER = "std_msgs/msg/Header"
+
+
+@dataclass
+class BagTopic:
+    """One topic of a bag as ROS 2 messages: its ROS 2 type, whether it is latched, log times and CDR payloads."""
+
+    topic: str
+    msgtype: str
+    latched: bool
+    log_time_ns: np.ndarray
+    payloads: list[bytes]
+
+
+def _same_wire(src: Typestore, dst: Typestore, src_type: str, dst_type: str) -> bool:
+    """Whether ``src_type`` of the bag is laid out field for field as the standard ``dst_type``.
+
+    ``std_msgs/msg/Header`` matches its ROS 1 form (whose ``seq`` the conversion drops); field names may
+    differ (ROS 1's ``K`` is ROS 2's ``k``), types and array sizes may not.
+    """
+    if src_type == _HEADER and dst_type == _HEADER:
+        return True
+    try:
+        src_fields, dst_fields = src.fielddefs[src_type][1], dst.fielddefs[dst_type][1]
+    except KeyError:
+        return False
+    return len(src_fields) == len(dst_fields) and all(
+        _same_field(src, dst, a, b) for (_, a), (_, b) in zip(src_fields, dst_fields, strict=True))
+
+
+def _same_field(src: Typestore, dst: Typestore, a: Any, b: Any) -> bool:
+    """Two field descriptions ``(Nodetype, ...)`` of the same wire layout."""
+    if a[0] != b[0]:
+        return False
+    if a[0] in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+        return a[1][1] == b[1][1] and _same_field(src, dst, a[1][0], b[1][0])
+    if a[0] == Nodetype.NAME:
+        return RENAMED_TYPES.get(a[1], a[1]) == b[1] and _same_wire(src, dst, a[1], b[1])
+    return bool(a == b)
+
+
+def _latched(ext: object) -> bool:
+    if isinstance(ext, ConnectionExtRosbag1):
+        return bool(ext.latching)
+    if isinstance(ext, ConnectionExtRosbag2):
+        qos = ext.offered_qos_profiles
+        if isinstance(qos, str):
+            return "durability: 1" in qos or "transient_local" in qos
+        return any(getattr(q, "durability", None) == QosDurability.TRANSIENT_LOCAL for q in qos)
+    return False
+
+
+def bag_as_ros2(path: str | os.PathLike, end_ns: int | None = None, latched_topics: Collection[str] = ()
+                ) -> tuple[dict[str, BagTopic], dict[str, str]]:
+    """Every topic of a bag whose type has a standard ROS 2 form, as ROS 2 CDR messages in log-time order.
+
+    A ROS 2 bag's CDR messages are kept byte for byte; a ROS 1 bag's are converted with rosbags
+    (``ros1_to_cdr``: the same fields, ``Header.seq`` dropped). A topic is carried when its type, under its
+    ROS 2 name, is one of the standard store's with the same layout as the bag's. Topics up to log time
+    ``end_ns`` (inclusive); latched ones (and ``latched_topics``) whole. A bag that breaks off part-way (as
+    :func:`read_bag_topic` reads it) gives the messages before the break.
+
+    Returns:
+        topic -> :class:`BagTopic`, and topic -> bag type of the topics left out.
+
+    Raises:
+        LogFormatError: the bag cannot be read.
+    """
+    path = Path(path)
+    dst = get_typestore(ROS2_STORE)
+    kept: dict[str, BagTopic] = {}
+    skipped: dict[str, str] = {}
+    times: dict[str, list[int]] = {}
+    try:
+        with _open(path) as r:
+            by_topic: dict[str, list] = {}
+            for c in r.connections:
+                by_topic.setdefault(c.topic, []).append(c)
+            conns: dict[str, list] = {}
+            for topic, cs in by_topic.items():
+                types = {c.msgtype for c in cs}
+                msgtype = RENAMED_TYPES.get(cs[0].msgtype, cs[0].msgtype)
+                cdr_ok = all(not isinstance(c.ext, ConnectionExtRosbag2) or c.ext.serialization_format == "cdr"
+                             for c in cs)
+                if (len(types) != 1 or not cdr_ok or msgtype not in dst.fielddefs
+                        or not _same_wire(r.typestore, dst, cs[0].msgtype, msgtype)):
+                    skipped[topic] = " | ".join(sorted(types))
+                    continue
+                latched = topic in latched_topics or any(_latched(c.ext) for c in cs)
+                kept[topic] = BagTopic(topic, msgtype, latched, np.zeros(0, np.int64), [])
+                conns[topic] = cs
+            times = {t: [] for t in kept}
+            stop = None if end_ns is None else int(end_ns) + 1
+            for latched in (False, True):
+                chosen = [c for t, cs in conns.items() if kept[t].latched == latched for c in cs]
+                if not chosen:
+                    continue
+                for conn, t, raw in r.messages(connections=chosen, stop=None if latched else stop):
+                    bt = kept[conn.topic]
+                    if r.is2:
+                        bt.payloads.append(bytes(raw))
+                    else:
+                        bt.payloads.append(bytes(dst.ros1_to_cdr(raw, bt.msgtype)))
+                    times[conn.topic].append(t)
+    except LogFormatError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several types; a damaged bag keeps what was read
+        if not any(times.values()):
+            raise LogFormatError(f"{path} could not be read: {exc}") from None
+    for topic, bt in kept.items():
+        bt.log_time_ns = np.array(times.get(topic, []), dtype=np.int64)
+    return kept, skipped

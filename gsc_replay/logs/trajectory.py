@@ -210,6 +210,15 @@ def check_gaps(stamps: np.ndarray, topic: str, max_gap_s: float = MAX_GAP_S) -> 
         )
 
 
+def log_kind(path: str | os.PathLike) -> str:
+    """``"mcap"``, ``"rosbag2"`` (a ``.db3`` or bag directory) or ``"ros1"`` (a ``.bag``), as the loader reads it.
+
+    Raises:
+        LogFormatError: not a log of these kinds.
+    """
+    return _kind(Path(path))
+
+
 def _kind(path: Path) -> str:
     require_log_path(path)
     if path.is_dir():

@@ -120,7 +120,8 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
         port: TCP port (0: any free port; ``on_ready`` is told which).
         rate_hz: publication rate of the per-slot topics (the log is 1 kHz; 100 Hz keeps a browser fluent).
         on_ready: called with the port once the server listens, before waiting for a client.
-        warn: called with a one-line warning when the machine cannot keep up with ``speed``.
+        warn: called with a one-line warning when the machine cannot keep up with ``speed`` and when the log
+            has topics whose types have no standard ROS 2 form (left out).
         stop: set it to end the stream early (as Ctrl-C does).
         wait_for_client: start when the first client subscribes (False: at once).
 
@@ -139,7 +140,9 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
     if variants is None:
         variants = [v for v in VARIANTS if v != "fs" or not traj.missing_for_fs()]
     variants = list(variants)
-    log_topics, _ = RM.read_log_topics(log, int(traj.t_ns[-1]))
+    log_topics, _, skipped = RM.read_log_topics(log, int(traj.t_ns[-1]))
+    if skipped:
+        warn(RM.skipped_note(skipped))
     obj = object_from_metadata(traj.metadata if not traj.missing_for_fs() else {})
     have_obj = obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
     scene = RM.TwinScene.of(traj, have_obj)

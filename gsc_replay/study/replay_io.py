@@ -72,12 +72,12 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
                        joint_topic: str | None, json_out: str | Path | None, trace_out: str | Path | None,
                        progress: Callable[..., Any] | None = None, policies: dict[str, Any] | None = None,
                        mcap_out: str | Path | None = None, mcap_seed: int | None = None,
-                       head: int | None = None) -> str:
+                       head: int | None = None, warn: Callable[[str], Any] | None = None) -> str:
     """Everything ``gsc-replay replay`` does; returns the text it prints.
 
     With ``mcap_out``, also writes the replay file of :mod:`gsc_replay.study.replay_mcap` for the twins of
     channel seed ``mcap_seed`` (default: the first of ``seeds``, which must hold it); ``head`` keeps the
-    first slots of the log only.
+    first slots of the log only; ``warn`` is told (one line) of the log's topics the replay file leaves out.
     """
     # before any work: an output must not destroy the log, nor another output, and must be writable
     check_outputs([log], [json_out, trace_out, mcap_out])
@@ -87,7 +87,8 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         if mcap_seed not in seeds:
             raise GscError(f"--seed {mcap_seed} is not one of the replayed --seeds; add it to --seeds")
     traj = load_trajectory(log, TopicMap(joints=joint_topic)).head(head)
-    log_topics, log_meta = RM.read_log_topics(log, int(traj.t_ns[-1])) if mcap_out is not None else (None, {})
+    log_topics, log_meta, skipped = (RM.read_log_topics(log, int(traj.t_ns[-1])) if mcap_out is not None
+                                     else (None, {}, {}))
     notes = list(traj.source.get("warnings", []))
     if variants is None:
         variants = list(VARIANTS)
@@ -131,6 +132,8 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         meta = {**log_meta, T.REPLAY_METADATA_NAME: RM.replay_metadata(log, list(variants), int(mcap_seed or 0),
                                                            summary["config"], traj.n_slots)}
         collector.write(mcap_out, log_topics, meta)
+        if skipped and warn is not None:
+            warn(RM.skipped_note(skipped))
         return (render_replay(summary, notes, json_out, trace_out)
                 + f"\nwrote {mcap_out} (the log's topics and the twins of channel seed {mcap_seed}: "
                   f"{', '.join(collector.variants)})")

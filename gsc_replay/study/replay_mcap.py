@@ -1,11 +1,12 @@
 """A replay as ROS 2 messages: the log's own topics and, per variant, its digital twin (for Foxglove).
 
 What a replay file holds (``gsc-replay replay LOG --mcap-out OUT.mcap``; ``gsc-replay serve`` streams the same
-messages live): every topic of the log, copied message for message; per variant ``v`` the topics
-``/twin/v/...`` of :data:`gsc_replay.logs.topics.TWIN_TOPIC_TYPES` (its joint states, the gripper state it
+messages live): every topic of the log whose type has a standard ROS 2 form, message for message (an MCAP log's
+copied, a ROS 1 or ROS 2 bag's carried as ROS 2 CDR under the same topics and log times); per variant ``v`` the
+topics ``/twin/v/...`` of :data:`gsc_replay.logs.topics.TWIN_TOPIC_TYPES` (its joint states, the gripper state it
 believes, its object, what was sent and delivered, its errors, FS's phase); its links on ``/tf`` as the frames
-``v/panda_link0`` ... under ``world``; a metadata record ``gsc_replay.replay``. Every message is a standard
-ROS 2 type in the profile of our logs.
+``v/panda_link0`` ... under ``world``; a metadata record ``gsc_replay.replay``. Every message is a standard ROS 2
+type in the profile of our logs.
 
 The messages are built from :func:`gsc_replay.replay.replay`'s per-slot callbacks (:class:`TwinRecorder`); this
 module runs no slot loop of its own and changes no number of the replay. It writes files only through
@@ -26,10 +27,10 @@ from gsc_replay import __version__, robot
 from gsc_replay.env import RowSpec, StepResult, TwinState
 from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write
-from gsc_replay.logs import cdr
+from gsc_replay.logs import bags, cdr
 from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import topics as T
-from gsc_replay.logs.trajectory import Trajectory
+from gsc_replay.logs.trajectory import Trajectory, log_kind
 from gsc_replay.logs.writer import Stream, ros2msg_definition, write_streams
 from gsc_replay.sim.features import FS_PHASES
 
@@ -251,23 +252,33 @@ class LogTopic:
 
 
 def read_log_topics(log: str | Path, end_ns: int | None = None
-                    ) -> tuple[dict[str, LogTopic], dict[str, dict[str, str]]]:
-    """Every topic of an MCAP log whose type is a standard ROS 2 one, up to ``end_ns`` (latched ones whole),
-    and the log's metadata records.
+                    ) -> tuple[dict[str, LogTopic], dict[str, dict[str, str]], dict[str, str]]:
+    """Every topic of a log whose type is a standard ROS 2 one, up to ``end_ns`` (latched ones whole), the
+    log's metadata records, and the topics left out (topic -> type).
 
-    Raises:
-        GscError: the log is not an MCAP file (a ``.bag``/``.db3`` bag: convert it first).
+    An MCAP log's messages are copied as they are. A bag's (ROS 1 ``.bag``, ROS 2 ``.db3`` or bag directory)
+    are carried as ROS 2 CDR messages under their ROS 2 type names, with the bag's log times
+    (:func:`gsc_replay.logs.bags.bag_as_ros2`); a bag has no metadata records.
     """
     path = Path(log)
-    if path.is_dir() or path.suffix in (".bag", ".db3"):
-        raise GscError(f"{path}: a replay file copies the log's topics from an MCAP log; this is a bag "
-                       "(convert it with `rosbags-convert` first)")
-    index = R.read_index(path)
     out = {}
+    skipped: dict[str, str] = {}
+    if log_kind(path) != "mcap":
+        topics, skipped = bags.bag_as_ros2(path, end_ns, T.LATCHED_TOPICS)
+        for bt in topics.values():
+            try:
+                ros2msg_definition(bt.msgtype)
+            except Exception:  # noqa: BLE001 - a type without a definition text is left out, not fatal
+                skipped[bt.topic] = bt.msgtype
+                continue
+            out[bt.topic] = LogTopic(bt.topic, bt.msgtype, bt.latched, bt.log_time_ns, bt.payloads)
+        return out, {}, skipped
+    index = R.read_index(path)
     for ch in sorted(index.channels.values(), key=lambda c: c.id):
         try:
             ros2msg_definition(ch.msgtype)
         except Exception:  # noqa: BLE001 - a type the standard store lacks is left out, not fatal
+            skipped[ch.topic] = ch.msgtype
             continue
         raw = R.read_topic(index, ch.topic)
         latched = ch.topic in T.LATCHED_TOPICS or "durability: 1" in ch.metadata.get("offered_qos_profiles", "")
@@ -275,7 +286,13 @@ def read_log_topics(log: str | Path, end_ns: int | None = None
                                                                                           side="right")))
         out[ch.topic] = LogTopic(ch.topic, ch.msgtype, latched, raw.log_time_ns[keep].copy(),
                                  raw.all_payloads()[keep])
-    return out, {k: dict(v) for k, v in index.metadata.items()}
+    return out, {k: dict(v) for k, v in index.metadata.items()}, skipped
+
+
+def skipped_note(skipped: Mapping[str, str]) -> str:
+    """One line naming the log's topics a replay file leaves out."""
+    names = ", ".join(f"{topic} ({msgtype})" for topic, msgtype in sorted(skipped.items()))
+    return f"left out of the replay file, their types have no standard ROS 2 form: {names}"
 
 
 def replay_metadata(log: str | Path, variants: Sequence[str], seed: int, config: Mapping, n_slots: int,

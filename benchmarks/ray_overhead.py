@@ -1,6 +1,7 @@
 """Ray's overhead against the local executor on the same cores, and the speed-up of 1 -> 2 Ray workers.
 
     python -m benchmarks.ray_overhead [SWEEP ARGS...]   # default: the reduced sweep below
+    python -m benchmarks.ray_overhead --runs local_2,ray_2 --constraints strict,relaxed   # the default sweep, no 1-CPU run
 
 Runs the same sweep from scratch three times in the same session, each into a new temporary run directory:
 the local executor (``--jobs 2``), Ray started by the sweep with 2 CPUs (``--executor ray --jobs 2``) and with
@@ -37,12 +38,19 @@ RUNS = {"local_2": ["--jobs", "2"], "ray_2": ["--executor", "ray", "--jobs", "2"
 
 
 def main(argv: list[str]) -> None:
+    names = list(RUNS)
+    if argv[:1] == ["--runs"]:  # a subset of the runs (e.g. the default sweep without its hour-long 1-CPU run)
+        names = argv[1].split(",")
+        if not names or any(n not in RUNS for n in names) or "local_2" not in names:
+            sys.exit(f"--runs takes a comma-separated subset of {', '.join(RUNS)} that holds local_2")
+        argv = argv[2:]
     args = argv or REDUCED
     exe = Path(sys.executable).parent / "gsc-replay"
     out: dict = {"sweep_args": args, "runs": {}}
     stores = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, extra in RUNS.items():
+        for name in names:
+            extra = RUNS[name]
             run = Path(tmp) / name
             t0 = time.perf_counter()
             r = subprocess.run([str(exe), "sweep", *args, *extra, "--out", str(run), "--report-dir",
@@ -59,14 +67,18 @@ def main(argv: list[str]) -> None:
                                  "stage_work_s": sum(v for k, v in walls.items() if k.split()[0] in
                                                      ("train", "tune", "evaluate"))}
     r = out["runs"]
-    out["ray_overhead"] = r["ray_2"]["wall_s"] / r["local_2"]["wall_s"] - 1
-    out["ray_speedup_1_to_2"] = r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"]
-    if all(x["stages_phase_s"] for x in r.values()):  # the part the executor changes
-        out["ray_overhead_stages_phase"] = r["ray_2"]["stages_phase_s"] / r["local_2"]["stages_phase_s"] - 1
-        out["ray_speedup_1_to_2_stages_phase"] = r["ray_1"]["stages_phase_s"] / r["ray_2"]["stages_phase_s"]
+    phases = all(x["stages_phase_s"] for x in r.values())  # the part the executor changes
+    if "ray_2" in r:
+        out["ray_overhead"] = r["ray_2"]["wall_s"] / r["local_2"]["wall_s"] - 1
+        if phases:
+            out["ray_overhead_stages_phase"] = r["ray_2"]["stages_phase_s"] / r["local_2"]["stages_phase_s"] - 1
+    if "ray_1" in r and "ray_2" in r:
+        out["ray_speedup_1_to_2"] = r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"]
+        if phases:
+            out["ray_speedup_1_to_2_stages_phase"] = r["ray_1"]["stages_phase_s"] / r["ray_2"]["stages_phase_s"]
     # config.jobs is the one setting that differs between the runs (it says how many workers)
     out["identical_results"] = all(differences(stores["local_2"], stores[k], RERUN_KEYS | {"jobs"}) == []
-                                   for k in ("ray_2", "ray_1"))
+                                   for k in names if k != "local_2")
     print(json.dumps(out, indent=2))
 
 

@@ -1,7 +1,7 @@
 """Ray's overhead against the local executor on the same cores, and the speed-up of 1 -> 2 Ray workers.
 
     python -m benchmarks.ray_overhead [SWEEP ARGS...]   # default: the reduced sweep below
-    python -m benchmarks.ray_overhead --runs local_2,ray_2 --constraints strict,relaxed   # the default sweep, no 1-CPU run
+    python -m benchmarks.ray_overhead --runs local_2,ray_2 --constraints strict,relaxed   # default sweep, no 1-CPU run
 
 Runs the same sweep from scratch three times in the same session, each into a new temporary run directory:
 the local executor (``--jobs 2``), Ray started by the sweep with 2 CPUs (``--executor ray --jobs 2``) and with

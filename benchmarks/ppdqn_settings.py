@@ -8,6 +8,9 @@ wrong types are one-line errors naming the key); the sweep runs without baseline
 seeds (the comparisons behind the multiplier settings' docstrings). The same sweep from the command line:
 ``gsc-replay sweep --config FILE --baselines none --eval-seeds 10 --out OUT`` with the overrides in FILE's
 ``[ppdqn]`` table.
+
+Its figures are the sweep's, on the test split: what a setting gives, not a way to choose one. Settings are
+compared on the validation split with :mod:`benchmarks.ppdqn_validation` (docs/notebook.md, the protocol).
 """
 
 from __future__ import annotations

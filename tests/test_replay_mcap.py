@@ -175,22 +175,29 @@ def test_twin_frames(written):
             np.testing.assert_allclose([a.x, a.y, a.z, a.w], [b.x, b.y, b.z, b.w], atol=1e-4)
 
 
-def test_mcap_ros2_decoder_agrees(written):
-    out, _, expect, msgs = written
+def _decode_with_mcap(out, picks):
+    """Read a replay file with the mcap ROS 2 decoder (checking profile and encodings): per-topic message counts
+    and, for each topic of ``picks`` (topic -> function of the decoded message), the picked values in order."""
     counts: dict[str, int] = defaultdict(int)
-    angle: list[float] = []
-    positions: list[list[float]] = []
+    values: dict[str, list] = {topic: [] for topic in picks}
     with open(out, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         assert reader.get_header().profile == "ros2"
         for schema, ch, _, dec in reader.iter_decoded_messages():
             assert schema.encoding == "ros2msg" and ch.message_encoding == "cdr"
             counts[ch.topic] += 1
-            if ch.topic == T.twin_topic("wireless", T.TWIN_ERROR_ANGLE):
-                angle.append(dec.data)
-            if ch.topic == T.twin_topic("fs", T.TWIN_JOINT_STATES):
-                positions.append(list(dec.position[:7]))
-    assert dict(counts) == {topic: len(items) for topic, items in msgs.items()}
+            if ch.topic in picks:
+                values[ch.topic].append(picks[ch.topic](dec))
+    return dict(counts), values
+
+
+def test_mcap_ros2_decoder_agrees(written):
+    out, _, expect, msgs = written
+    angle_topic, fs_topic = T.twin_topic("wireless", T.TWIN_ERROR_ANGLE), T.twin_topic("fs", T.TWIN_JOINT_STATES)
+    counts, values = _decode_with_mcap(out, {angle_topic: lambda m: m.data,
+                                             fs_topic: lambda m: list(m.position[:7])})
+    angle, positions = values[angle_topic], values[fs_topic]
+    assert counts == {topic: len(items) for topic, items in msgs.items()}
     np.testing.assert_array_equal(angle, expect["wireless"]["e_q"])
     np.testing.assert_array_equal(positions, expect["fs"]["q"])
 
@@ -362,17 +369,9 @@ def test_bag_topics_carried_as_ros2(bag_written):
 def test_bag_twin_values_and_mcap_decoder(bag_written):
     bag, out, _, traj, expect, msgs = bag_written
     _check_twin_values(traj, expect, msgs, with_object=False)
-    counts: dict[str, int] = defaultdict(int)
-    positions: list[list[float]] = []
-    with open(out, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        assert reader.get_header().profile == "ros2"
-        for schema, ch, _, dec in reader.iter_decoded_messages():
-            assert schema.encoding == "ros2msg" and ch.message_encoding == "cdr"
-            counts[ch.topic] += 1
-            if ch.topic == T.TOPIC_JOINT_STATES:
-                positions.append(list(dec.position))
-    assert dict(counts) == {topic: len(items) for topic, items in msgs.items()}
+    counts, values = _decode_with_mcap(out, {T.TOPIC_JOINT_STATES: lambda m: list(m.position)})
+    positions = values[T.TOPIC_JOINT_STATES]
+    assert counts == {topic: len(items) for topic, items in msgs.items()}
     src = _bag_messages(bag, int(traj.t_ns[-1]))
     assert positions == [m["position"] for _, m in src[T.TOPIC_JOINT_STATES]]
 

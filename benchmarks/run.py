@@ -396,6 +396,11 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
     with tempfile.TemporaryDirectory() as tmp:
         runs: dict[str, str | None] = {"this_checkout": None}
         if reference:
+            # the reference revision's default cost_clip was 10; both runs use this checkout's (the same settings,
+            # so that the two kept networks can be compared weight for weight)
+            from gsc_replay.policies.ppdqn import PPDQNConfig
+
+            overrides.setdefault("cost_clip", PPDQNConfig().cost_clip)
             archive = subprocess.run(["git", "archive", TRAIN_REFERENCE_REVISION, "gsc_replay"], cwd=REPO,
                                      capture_output=True, check=True).stdout
             subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)

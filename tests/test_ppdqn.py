@@ -99,6 +99,35 @@ def test_training_step_is_torchs_bit_for_bit(huber, batch):
         ours.step(grads[:2])
 
 
+@pytest.mark.parametrize("state", ["staleness", "paper"])
+@pytest.mark.parametrize("seeds", [1, 2])
+def test_a_dqn_bank_decides_as_one_policy_per_network(state, seeds):
+    """DQNBank's batched forward pass (the snapshot selection's) gives each network's DQNPolicy's replay exactly."""
+    from gsc_replay.replay import replay  # noqa: PLC0415 - only this test replays
+
+    tr = load_trajectory(DEFAULT_DATASET / "pick_place_seed0.mcap").head(600)
+    torch.manual_seed(3)
+    nets = [P.make_network(P.PPDQNConfig(state=state)) for _ in range(3)]
+    with torch.no_grad():  # small random weights, and a path that sends after a lost slot and drops after a delivery
+        for k, n in enumerate(nets):
+            for m in (n[0], n[2], n[4]):
+                m.weight.mul_(0.1)
+                m.bias.mul_(0.1)
+            n[0].weight[0, 14], n[0].bias[0] = 2.0, 0.0  # column 14: the previous slot's packet was delivered
+            n[2].weight[0, 0], n[2].bias[0] = 2.0, 0.0
+            n[4].weight[1, 0], n[4].bias[1] = -1.0, 1.0 + 0.5 * k
+    names = ("wireless", "a", "b", "c")
+    bank = P.DQNBank(nets, state)
+    one = replay(tr, names, range(seeds), policies=dict(zip(names[1:], bank.members, strict=True)))
+    apart = replay(tr, names, range(seeds), policies={k: P.DQNPolicy(n, state=state)
+                                                      for k, n in zip(names[1:], nets, strict=True)})
+    assert one["variants"] == apart["variants"]
+    sent = [one["variants"][k]["packets_sent"] for k in names[1:]]
+    assert min(sent) > 0 and max(sent) < tr.n_slots / 2 + 10  # the policies do decide
+    with pytest.raises(GscError, match="one architecture"):
+        P.DQNBank([nets[0], P.make_network(P.PPDQNConfig(hidden=(64, 64), state=state))], state)
+
+
 def test_memory_add_across_the_ring_end_matches_the_modular_index():
     m = P.ReplayMemory(5, np.random.default_rng(0), dim=2)
     m.add(np.ones((4, 2)), np.arange(4), np.arange(4.0), np.ones((4, 2)))  # slots 0-3 (a slice)

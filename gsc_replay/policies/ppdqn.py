@@ -421,6 +421,78 @@ class DQNPolicy(TemporalPolicy):
         return action
 
 
+class DQNBank:
+    """Several networks of one architecture run greedily side by side in one replay, each on its own rows: the
+    members (:attr:`members`, one :class:`~gsc_replay.env.TemporalPolicy` a network, in order) share one forward
+    pass per slot over the stacked weights.
+
+    ``np.matmul`` over ``(networks, rows, width)`` stacks makes, for each network, the BLAS call that
+    :meth:`DQNPolicy.q_values` makes for its rows (the same shapes, strides and transposition), and the bias
+    and ReLU are elementwise: the decisions are those of a :class:`DQNPolicy` per network, bit for bit
+    (``tests/test_ppdqn.py``), for one forward pass a slot instead of one per network. The weights are copied
+    when the bank is made (later changes to the networks do not reach it). All members run in the same
+    replays: each is reset before the first slot, and the bank's pass covers the rows every member was last
+    reset with.
+    """
+
+    def __init__(self, nets: Sequence[Any], state: str | None = None):
+        pols = [DQNPolicy(n, state=state) for n in nets]
+        if not pols:
+            raise GscError("a DQN bank needs at least one network")
+        shapes = [[w.shape for w, _ in p._layers] for p in pols]
+        if any(sh != shapes[0] for sh in shapes) or any(p.dim != pols[0].dim for p in pols):
+            raise GscError("the networks of a DQN bank must have one architecture and state layout")
+        self.dim = pols[0].dim
+        n_layers = len(pols[0]._layers)
+        # (networks, out, in) stacks, read transposed: each network's slice has the strides of its ``w.T``
+        self._wt = [np.stack([p._layers[k][0] for p in pols]).transpose(0, 2, 1) for k in range(n_layers)]
+        self._b = [np.stack([p._layers[k][1] for p in pols])[:, None, :] for k in range(n_layers)]
+        self._single = pols  # for members whose row counts differ (no common stack)
+        self._rows: list[np.ndarray] = [np.zeros(0, np.intp) for _ in pols]
+        self._t: int | None = None
+        self._actions: list[np.ndarray] = []
+        self.members: list[TemporalPolicy] = [_BankMember(self, i) for i in range(len(pols))]
+
+    def _reset(self, i: int, rows: np.ndarray) -> None:
+        self._rows[i] = np.asarray(rows)
+        self._t = None
+
+    def _decide(self, view: SenderView, i: int) -> np.ndarray:
+        if self._t != view.t:
+            rows = self._rows
+            k = len(rows[0])
+            if all(len(r) == k for r in rows):
+                obs = view.observation(np.concatenate(rows))[:, :self.dim]
+                x = np.asarray(obs, dtype=np.float32).reshape(len(rows), k, self.dim)
+                last = len(self._wt) - 1
+                for j, (wt, b) in enumerate(zip(self._wt, self._b, strict=True)):
+                    x = np.matmul(x, wt)
+                    x += b
+                    if j < last:
+                        np.maximum(x, 0.0, out=x)
+                self._actions = list(x.argmax(axis=2) == 1)
+            else:
+                self._actions = [p.q_values(view.observation(r)).argmax(axis=1) == 1
+                                 for p, r in zip(self._single, rows, strict=True)]
+            self._t = view.t
+        return self._actions[i]
+
+
+class _BankMember(TemporalPolicy):
+    """One network of a :class:`DQNBank`: a greedy temporal policy whose decisions the bank makes."""
+
+    name = "ppdqn"
+
+    def __init__(self, bank: DQNBank, index: int):
+        self.bank, self.index = bank, index
+
+    def reset(self, view: SenderView, rows: np.ndarray) -> None:
+        self.bank._reset(self.index, rows)
+
+    def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray:
+        return self.bank._decide(view, self.index)
+
+
 @dataclass
 class TrainResult:
     net: Any
@@ -590,11 +662,14 @@ def _select_snapshot(net: Any, snapshots: list[tuple[int, dict]], trajs: Sequenc
     Loads ``net`` with the kept weights.
     """
     seeds = list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + cfg.select_seeds))
-    pols: dict[str, TemporalPolicy] = {}
-    for ep, state in snapshots:
+    nets = []
+    for _, state in snapshots:
         n = copy.deepcopy(net)
         n.load_state_dict(state)
-        pols[f"ep{ep}"] = DQNPolicy(n, state=cfg.state)
+        nets.append(n)
+    # one forward pass a slot for all snapshots (the decisions of one DQNPolicy each, bit for bit)
+    bank = DQNBank(nets, cfg.state)
+    pols: dict[str, TemporalPolicy] = {f"ep{ep}": m for (ep, _), m in zip(snapshots, bank.members, strict=True)}
     runs: dict[str, list[dict]] = {k: [] for k in pols}
     for i, traj in enumerate(trajs):
         r = replay(traj, ("wireless", *pols), [s + i * EPISODE_SEED_STRIDE for s in seeds], replay_cfg,

@@ -209,6 +209,10 @@ class TemporalPolicy(Protocol):
     def decide(self, view: SenderView, rows: np.ndarray) -> np.ndarray: ...
 
 
+_HAS_Q, _HAS_G, _HAS_F = ((np.arange(8) & bit) != 0 for bit in (F.FEAT_Q, F.FEAT_G, F.FEAT_F))
+"""Whether a feature mask (0..7, the index) holds the joint angles, the gripper state, the contact force."""
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     """A read-only copy (a copy has no ``base`` through which the env's own array could be reached)."""
     c = np.array(a, copy=True)
@@ -265,6 +269,9 @@ class ReplayEnv:
         self.ack_rows = np.where(wired[:, None], True, simulate_acks(cfg.channel, self.n, self.seeds)[
             [r.seed_index for r in rows]])
         self.have_obj = self.obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
+        # per-slot constants: the message before FS, the error scales as columns
+        self._full_message = np.full(self.R, self.full_bits, dtype=np.int8)
+        self._q_rng_col, self._v_rng_col = self.q_rng[:, None], self.v_rng[:, None]
         self.t = 0
         self._started = False
         self._obs_base: np.ndarray | None = None
@@ -306,7 +313,7 @@ class ReplayEnv:
     def _prepare_slot(self) -> None:
         """FS's message of every row in slot t (Alg. 1-3 with the ACK'd gripper state) and its phase."""
         t = self.t
-        feats = np.full(self.R, self.full_bits, dtype=np.int8)
+        feats = self._full_message.copy()
         phase = np.zeros(self.R, dtype=np.int8)
         if self.tables is not None and self.fs_rows.size:
             mismatch = (self.ack_gripper[self.fs_rows] != self.closed[t]).astype(np.intp)
@@ -330,32 +337,33 @@ class ReplayEnv:
         if not self._started or self.t >= self.n:
             raise GscError("step() needs reset() first, and the log has no slot after the last")
         t, traj, twin = self.t, self.traj, self.twin
+        q_t, dq_t, closed_t, t_s = traj.q[t], traj.dq[t], bool(self.closed[t]), t * self.dt
         feats = self._message
         if send_mask is not None and self.gated_rows.size:
             feats = np.where(self.gated & ~np.asarray(send_mask, dtype=bool), 0, feats).astype(np.int8)
         sent = feats != 0
         delivered = sent & self.chan_rows[:, t]
         known = delivered & self.ack_rows[:, t]  # delivered, and the sender heard so
-        nbytes = F.FEATURE_BYTES[feats] + self.header_bytes * sent
-        has_q, has_g, has_f = ((feats & F.FEAT_Q) != 0), ((feats & F.FEAT_G) != 0), ((feats & F.FEAT_F) != 0)
+        nbytes = F.FEATURE_BYTES[feats]
+        if self.header_bytes:
+            nbytes = nbytes + self.header_bytes * sent
+        has_q, has_g, has_f = _HAS_Q[feats], _HAS_G[feats], _HAS_F[feats]
         kq = known & has_q
-        self.delivered_q[kq] = traj.q[t]
-        self.delivered_dq[kq] = traj.dq[t]
-        self.ack_gripper[known & has_g] = self.closed[t]
+        self.delivered_q[kq] = q_t
+        self.delivered_dq[kq] = dq_t
+        self.ack_gripper[known & has_g] = closed_t
         self.last_delivered = known
         self.since_delivery = np.where(known, 0.0, self.since_delivery + 1.0)
         got_g = delivered & has_g
-        twin.receive(t * self.dt, delivered & has_q, traj.q[t], got_g, bool(self.closed[t]),
-                     delivered & has_f, float(self.fnorm[t]))
-        twin.step(t * self.dt)
+        twin.receive(t_s, delivered & has_q, q_t, got_g, closed_t, delivered & has_f, float(self.fnorm[t]))
+        twin.step(t_s)
         if self.sender_twin is not None:
-            self.sender_twin.receive(t * self.dt, kq, traj.q[t], known & has_g, bool(self.closed[t]),
-                                     known & has_f, float(self.fnorm[t]))
-            self.sender_twin.step(t * self.dt)
+            self.sender_twin.receive(t_s, kq, q_t, known & has_g, closed_t, known & has_f, float(self.fnorm[t]))
+            self.sender_twin.step(t_s)
         # means over the 7 joints and the norm written out as the reductions numpy's mean and norm make (the
         # same numbers, without their per-call overhead: this runs every slot)
-        e_q = np.add.reduce(np.abs(traj.q[t][:, None] - twin.q) / self.q_rng[:, None], axis=0) / 7.0
-        e_dq = np.add.reduce(np.abs(traj.dq[t][:, None] - twin.v) / self.v_rng[:, None], axis=0) / 7.0
+        e_q = np.add.reduce(np.abs(q_t[:, None] - twin.q) / self._q_rng_col, axis=0) / 7.0
+        e_dq = np.add.reduce(np.abs(dq_t[:, None] - twin.v) / self._v_rng_col, axis=0) / 7.0
         pos = traj.object_position  # not None when have_obj
         obj_err = None
         if self.have_obj and pos is not None:

@@ -240,7 +240,8 @@ class BatchKinematics:
         """Returns ``pos (R, 3)`` m and ``J (R, 3, 7)`` (d pos / d q) in the base frame."""
         q = np.atleast_2d(q)
         r = q.shape[0]
-        R = np.tile(np.eye(3), (r, 1, 1))
+        R = np.zeros((r, 3, 3))  # identities (the values np.tile(np.eye(3), ...) gives)
+        R[:, 0, 0] = R[:, 1, 1] = R[:, 2, 2] = 1.0
         p = np.zeros((r, 3))
         z = np.empty((r, N_JOINTS, 3))
         o = np.empty((r, N_JOINTS, 3))
@@ -248,14 +249,20 @@ class BatchKinematics:
             p = p + R @ xyz
             R = R @ R0
             if c is not None:
-                # every arm joint of the Panda turns about its local z axis: R <- R Rz(q)
+                # every arm joint of the Panda turns about its local z axis: R <- R Rz(q), its columns written
+                # into a new array (the array np.stack(..., axis=2) of them would make)
                 cs, sn = np.cos(q[:, c])[:, None], np.sin(q[:, c])[:, None]
-                c0, c1 = R[:, :, 0].copy(), R[:, :, 1]
+                c0, c1 = R[:, :, 0], R[:, :, 1]
                 z[:, c] = R[:, :, 2]
                 o[:, c] = p
-                R = np.stack([cs * c0 + sn * c1, cs * c1 - sn * c0, R[:, :, 2]], axis=2)
+                Rz = np.empty((r, 3, 3))
+                Rz[:, :, 0] = cs * c0 + sn * c1
+                Rz[:, :, 1] = cs * c1 - sn * c0
+                Rz[:, :, 2] = R[:, :, 2]
+                R = Rz
         d = p[:, None, :] - o
-        J = np.stack([z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1],
-                      z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2],
-                      z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]], axis=1)
+        J = np.empty((r, 3, N_JOINTS))  # z x d, row by row (what np.stack(..., axis=1) of the rows makes)
+        J[:, 0] = z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1]
+        J[:, 1] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
+        J[:, 2] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
         return p, J

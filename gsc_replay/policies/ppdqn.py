@@ -412,13 +412,16 @@ class DQNPolicy(TemporalPolicy):
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Actions (0: drop, 1: send), ``int (k,)``, for the states ``obs`` ``(k, >= dim)`` (training hands in
         the state it already built for the replay memory; ``decide`` reads it from the view)."""
-        action = self.q_values(obs).argmax(axis=1)
         if self.epsilon > 0:
             # exploration: one uniform draw per row, then one random action per row (this draw order is
             # part of a training run's seed)
-            explore = self.rng.random(len(action)) < self.epsilon
-            action = np.where(explore, self.rng.integers(0, 2, len(action)), action)
-        return action
+            k = len(obs)
+            explore = self.rng.random(k) < self.epsilon
+            random = self.rng.integers(0, 2, k)
+            if np.count_nonzero(explore) == k:  # every row explores: no greedy action is taken
+                return random
+            return np.where(explore, random, self.q_values(obs).argmax(axis=1))
+        return self.q_values(obs).argmax(axis=1)
 
 
 class DQNBank:
@@ -576,7 +579,10 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
         ret = np.zeros(P)
         full = env.full_bytes + env.header_bytes
         send = np.ones(2 * P, dtype=bool)
-        obs = view.observation(learners)[:, :dim].astype(np.float32)  # S_t (Sec. IV-B)
+        scale_q, scale_dq = float(scale[0]), float(scale[1])
+        # S_t (Sec. IV-B): the learners are the env's first P rows; the env's own observation (what the view
+        # hands out as copies) is read directly, since the loop drives the env
+        obs = env.observation()[:P, :dim].astype(np.float32)
         for t in range(env.n):
             action = policy.act(obs)  # decide() on the state already built for the memory
             send[:P] = action == 1
@@ -586,12 +592,12 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
             sum_e[:, 1] += e_dq
             reward = -nbytes[:P] / full  # -L_t / L^th (44 B, plus any header)
             costs = np.empty((P, 2))
-            costs[:, 0] = e_q[:P] / scale[0]  # errors in units of Delta
-            costs[:, 1] = e_dq[:P] / scale[1]
+            costs[:, 0] = e_q[:P] / scale_q  # errors in units of Delta
+            costs[:, 1] = e_dq[:P] / scale_dq
             load += nbytes[:P]
             ret += reward - costs @ lam  # C_t = lambda1 e_q + lambda2 e_dq
             # S_{t+1}: the view is at slot t + 1 now (after the last slot, the log's last sample stands in)
-            nxt = view.observation(learners)[:, :dim].astype(np.float32)
+            nxt = env.observation()[:P, :dim].astype(np.float32)
             if cfg.cost_clip < float("inf"):
                 costs = np.minimum(costs, cfg.cost_clip)
             memory.add(obs, action, reward, nxt, costs, lam)

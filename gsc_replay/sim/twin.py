@@ -227,6 +227,8 @@ class TwinBatch:
         self._kin_jac = np.zeros((n, 3, 7))
         self._kin_q = np.zeros((n, 7))
         self.cfg, self.obj, self.rho1, self.dt = cfg, obj, rho1_n, dt_s
+        self._kp, self._kd = cfg.kp, cfg.kd  # the gains, read every slot
+        self._weight = obj.mass_kg * GRAVITY  # the cube's weight (N), the load of a lifted cube
         self.n = n
         self.q = np.tile(np.asarray(q0, float)[:, None], (1, n))
         self.v = np.tile(np.asarray(v0, float)[:, None], (1, n))
@@ -242,6 +244,8 @@ class TwinBatch:
         self.kx[:, 0] = np.asarray(q0, float)
         self.kP = np.zeros((n, 3, 3))
         self._kalman_prior = np.diag([1.0, KALMAN_PRIOR[0] ** 2, KALMAN_PRIOR[1] ** 2])
+        self._kalman_buffers: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._all_delivered = False  # every row has had a delivery (then it stays so: h_t only gets later times)
         # 'kalman' with 'extrapolate' reads only the newest delivery's time: no history to shift
         self._history = cfg.estimator != "kalman" or cfg.predictor == "hold"
         self.gripper_closed = np.zeros(n, dtype=bool)
@@ -257,8 +261,9 @@ class TwinBatch:
     def receive(self, t_s: float, rows_q: np.ndarray, q: np.ndarray, rows_g: np.ndarray, closed: bool,
                 rows_f: np.ndarray, fnorm: float) -> None:
         """Take in the features the channel delivered in this slot (boolean row masks)."""
-        if rows_q.any():
-            r = np.flatnonzero(rows_q)
+        # (np.count_nonzero and .nonzero() for .any() and np.flatnonzero: the same answers for less call overhead)
+        r = rows_q.nonzero()[0]
+        if r.size:
             if self.cfg.estimator == "kalman":
                 self._kalman_update(t_s, r, np.asarray(q, float))
             if self._history:
@@ -267,9 +272,9 @@ class TwinBatch:
                 self.h_q[r] = self.h_q[r][:, shift]
                 self.h_q[r, -1] = q
             self.h_t[r, -1] = t_s
-        if rows_g.any():
+        if np.count_nonzero(rows_g):
             self.gripper_closed[rows_g] = closed
-        if rows_f.any():
+        if np.count_nonzero(rows_f):
             self.contact_known[rows_f] = fnorm > self.rho1
 
     def _kalman_update(self, t_s: float, r: np.ndarray, z: np.ndarray) -> None:
@@ -282,20 +287,19 @@ class TwinBatch:
         cfg = self.cfg
         d = t_s - self.h_t[r, -1]  # inf for a row's first delivery
         fresh = np.isfinite(d) & (d <= cfg.fit_window_s)
-        all_fresh = bool(fresh.all())
+        k = len(r)
+        all_fresh = np.count_nonzero(fresh) == k
         if not all_fresh:
             d = np.where(fresh, d, 0.0)
-        # F (k, 3, 3) and Q (k, 3, 3) entry by entry (the same values as stacking them; this runs every slot)
-        k = len(r)
+        # F (k, 3, 3) and Q (k, 3, 3) entry by entry (the same values as stacking them; this runs every slot), in
+        # buffers kept per row count: F's ones and zeros stay, every other entry is written here
         d2 = d**2
         d3 = d**3
         d4 = d**4
-        Fm = np.zeros((k, 3, 3))
-        Fm[:, 0, 0] = Fm[:, 1, 1] = Fm[:, 2, 2] = 1.0
+        Fm, FmT, Qm = self._kalman_buffers.get(k) or self._new_kalman_buffers(k)
         Fm[:, 0, 1] = Fm[:, 1, 2] = d
         Fm[:, 0, 2] = d * d / 2
         j = cfg.kalman_jerk
-        Qm = np.empty((k, 3, 3))
         Qm[:, 0, 0] = j * (d**5 / 20)
         Qm[:, 0, 1] = Qm[:, 1, 0] = j * (d4 / 8)
         Qm[:, 0, 2] = Qm[:, 2, 0] = j * (d3 / 6)
@@ -303,7 +307,7 @@ class TwinBatch:
         Qm[:, 1, 2] = Qm[:, 2, 1] = j * (d2 / 2)
         Qm[:, 2, 2] = j * d
         x = Fm @ self.kx[r]
-        P = Fm @ self.kP[r] @ np.swapaxes(Fm, 1, 2) + Qm
+        P = Fm @ self.kP[r] @ FmT + Qm
         r2 = cfg.kalman_sigma_q**2
         if not all_fresh:
             # a first delivery (or one after a long gap): at rest, with the wide prior
@@ -311,9 +315,22 @@ class TwinBatch:
             x[~fresh, 0] = z
             P[~fresh] = self._kalman_prior  # the update pins the angle to z
         K = P[:, :, 0] / (P[:, 0, 0] + r2)[:, None]  # (k, 3): gain of the angle measurement
-        x = x + K[:, :, None] * (z[None, :] - x[:, 0])[:, None, :]
+        x += K[:, :, None] * (z[None, :] - x[:, 0])[:, None, :]
         P = P - K[:, :, None] * P[:, 0, None, :]
-        self.kx[r], self.kP[r] = x, 0.5 * (P + np.swapaxes(P, 1, 2))
+        self.kx[r], self.kP[r] = x, 0.5 * (P + P.transpose(0, 2, 1))
+
+    def _new_kalman_buffers(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F (its ones and zeros set), F transposed (a view) and Q for ``k`` rows, kept for the next update."""
+        Fm = np.zeros((k, 3, 3))
+        Fm[:, 0, 0] = Fm[:, 1, 1] = Fm[:, 2, 2] = 1.0
+        out = self._kalman_buffers[k] = (Fm, Fm.transpose(0, 2, 1), np.empty((k, 3, 3)))
+        return out
+
+    def _every_row_delivered(self) -> bool:
+        """Every row has had a delivery (its newest delivery time is finite); once so, always so."""
+        if not self._all_delivered:
+            self._all_delivered = bool(np.isfinite(self.h_t[:, -1]).all())
+        return self._all_delivered
 
     def estimate(self):
         """The angle, velocity and acceleration at the newest delivery, each ``(n, 7)``, and its time ``(n,)``.
@@ -329,6 +346,8 @@ class TwinBatch:
         if cfg.estimator == "kalman":
             t2 = self.h_t[:, -1]
             x = self.kx
+            if self._every_row_delivered():  # the np.where below would keep every value
+                return t2, x[:, 0].copy(), x[:, 1] - x[:, 2] * (self.dt / 2), x[:, 2].copy()
             order = np.isfinite(t2)[:, None]
             v = np.where(order, x[:, 1] - x[:, 2] * (self.dt / 2), 0.0)
             return t2, x[:, 0].copy(), v, np.where(order, x[:, 2], 0.0)
@@ -401,16 +420,16 @@ class TwinBatch:
             zeros = np.zeros_like(q2)
             return q2.T, zeros.T, zeros.T
         t2, q2, v21, acc = self.estimate()
-        fin2 = np.isfinite(t2)
         t_state = t_s - dt
-        age = np.where(fin2, t_state - t2, np.inf)
+        age = t_state - t2 if self._every_row_delivered() else np.where(np.isfinite(t2), t_state - t2, np.inf)
         # Follow the estimate for at most horizon_s, and per joint only until its
         # velocity would change sign (a decelerating joint stops, it does not turn back).
         k_stop = np.where(v21 * acc < 0, -v21 / (acc * dt), np.inf)
         k_max = np.minimum(cfg.horizon_s / dt, k_stop)
-        k = np.minimum((age / dt)[:, None], k_max)
+        age_k = (age / dt)[:, None]
+        k = np.minimum(age_k, k_max)
         q_fb = q2 + v21 * k * dt + acc * dt * dt * k * (k + 1) / 2
-        fresh = (age / dt)[:, None] <= k_max
+        fresh = age_k <= k_max
         v_fb = np.where(fresh, v21 + acc * k * dt, 0.0)
         a_ff = np.where(fresh, acc, 0.0)
         return q_fb.T, v_fb.T, a_ff.T
@@ -443,7 +462,7 @@ class TwinBatch:
         if not self.cfg.object_model or obj.kind == "none":
             return tau_load, tau_comp
         want = self.gripper_closed | self.attached | self.contact_known
-        cols = np.flatnonzero(want)
+        cols = want.nonzero()[0]
         if cols.size == 0:
             return tau_load, tau_comp
         pos, vel, jac = self._tcp(cols)
@@ -459,7 +478,7 @@ class TwinBatch:
         # couples to the hand only once the fingers touch its handle (a delivered force says so).
         now = closed & (was | told | (near if obj.kind == "cube" else False))
         new = now & ~was
-        if new.any():
+        if np.count_nonzero(new):
             off = self.obj_pos[cols[new]] - pos[new]
             off[~near[new]] = 0.0
             self.attach_offset[cols[new]] = off
@@ -467,11 +486,12 @@ class TwinBatch:
             self.tcp_ref[cols[new]] = pos[new]
         released = was & ~now
         self.attached[cols] = now
-        if released.any():
+        if np.count_nonzero(released):
             self.obj_vel[cols[released]] = vel[released] if obj.kind == "cube" else 0.0
         F = np.zeros((len(cols), 3))
+        F_model: np.ndarray
         if obj.kind == "cube":
-            F_model = np.broadcast_to(obj.mass_kg * GRAVITY, (len(cols), 3))  # read only, never written
+            F_model = self._weight  # (3,): broadcast over the rows below
         else:
             s = vel @ obj.rail_axis
             mag = -(obj.rail_damping * s + obj.rail_friction_n * np.tanh(s / 1e-3))
@@ -479,12 +499,12 @@ class TwinBatch:
         if obj.kind == "cube":
             # the cube loads the tool only once it is off the floor
             lifted = self.obj_pos[cols, 2] > obj.half_size_m + 1e-3
-            F[now & lifted] = F_model[now & lifted]
+            F[now & lifted] = F_model
             knows = self.contact_known[cols] & closed & lifted
         else:
             F[now] = F_model[now]
             knows = self.contact_known[cols] & closed
-        F_hat = np.where(knows[:, None], F_model, 0.0)
+        F_hat = np.where(knows[:, None], F_model, 0.0)  # (len(cols), 3) for either object
         tau_load[:, cols] = np.einsum("kij,ki->jk", jac, F)
         tau_comp[:, cols] = np.einsum("kij,ki->jk", jac, F_hat)
         # object pose follows the tool while attached
@@ -503,7 +523,7 @@ class TwinBatch:
         free = ~self.attached
         floor = self.obj.half_size_m
         flying = free & ((self.obj_pos[:, 2] > floor + 1e-6) | (self.obj_vel[:, 2] > 0))
-        if flying.any():
+        if np.count_nonzero(flying):
             self.obj_vel[flying] += GRAVITY * self.dt
             self.obj_pos[flying] += self.obj_vel[flying] * self.dt
             landed = flying & (self.obj_pos[:, 2] <= floor)
@@ -516,7 +536,7 @@ class TwinBatch:
         pin = self.pin
         with np.errstate(invalid="ignore", divide="ignore"):  # inf - inf only in rows masked out
             q_fb, v_fb, a_ff = self.reference(t_s)
-        a_des = a_ff + self.cfg.kp * (q_fb - self.q) + self.cfg.kd * (v_fb - self.v)
+        a_des = a_ff + self._kp * (q_fb - self.q) + self._kd * (v_fb - self.v)
         tau_load, tau_comp = self._object_forces()
         cfg = self.cfg
         if cfg.viscous_friction or cfg.coulomb_friction:

@@ -6,6 +6,7 @@
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
     python -m benchmarks.run --only fuzz     # 10 000 fuzzed logs through inspect and replay's reader (~15 min)
     python -m benchmarks.run --only train    # one PPDQN policy's training on one core, beside the old loop's (~5 min)
+    python -m benchmarks.run --only train --train-reference main --train-repeats 3   # against main, alternating
 
 These machines are shared and noisy: compare the ratios and medians, not single timings.
 """
@@ -293,10 +294,11 @@ TRAIN_REFERENCE_REVISION = "18b2a37"
 were cut; the same numbers, same settings), unpacked from git into a temporary directory."""
 
 
-def _train_child(task: str, constraint: str, overrides: dict, package_dir: str | None = None) -> None:
+def _train_child(task: str, constraint: str, overrides: dict, package_dir: str | None = None,
+                 code: str = TRAIN_REFERENCE_REVISION) -> None:
     """Train one policy as ``gsc-replay train`` does (torch on one thread, the twins' dynamics on one thread)
     and print its wall and CPU time and the wall time of its parts as JSON. ``package_dir``: import
-    ``gsc_replay`` from there instead (the reference revision) and say so.
+    ``gsc_replay`` from there instead (the reference revision ``code``) and say so.
 
     The parts are timed by wrappers around the functions that do them (a few microseconds a call, included
     in the wall): the env's step (twins, channel, FS), the DQN's decisions (Q values and exploration), the
@@ -341,6 +343,8 @@ def _train_child(task: str, constraint: str, overrides: dict, package_dir: str |
             timed(owner, name, "gradient_steps")
         if hasattr(P, "td_gradients"):  # the loss's gradients written out (autograd.grad no longer called)
             timed(P, "td_gradients", "gradient_steps")
+        if hasattr(P, "DQNBank"):  # the selection's snapshots decide together, not through act()
+            timed(P.DQNBank, "_decide", "dqn_decide")
     else:  # the reference revision: the module call, backward() and torch's optimiser
         timed(P.DQNPolicy, "decide", "dqn_decide")
         for owner, name in ((P, "td_targets"), (torch.Tensor, "backward"), (torch.optim.RMSprop, "step")):
@@ -368,7 +372,7 @@ def _train_child(task: str, constraint: str, overrides: dict, package_dir: str |
     # the selection's replays step the env and ask the snapshots too: those parts are reported apart
     sel_parts = {"total": sel, **{k.split(":", 1)[1]: v for k, v in parts.items() if k.startswith("select:")}}
     weights = b"".join(v.numpy().tobytes() for v in res.net.state_dict().values())
-    print(json.dumps({"code": TRAIN_REFERENCE_REVISION if package_dir else "this checkout", "config": overrides,
+    print(json.dumps({"code": code if package_dir else "this checkout", "config": overrides,
                       "episodes_x_parallel": f"{cfg.episodes} x {cfg.parallel}", "select_last": cfg.select_last,
                       "select_seeds": cfg.select_seeds, "wall_s": wall, "cpu_s": cpu, "training_parts_s": train_parts,
                       "selection_parts_s": sel_parts, "gradient_steps": res.curves[-1]["gradient_steps"],
@@ -378,11 +382,14 @@ def _train_child(task: str, constraint: str, overrides: dict, package_dir: str |
 
 
 def bench_train(task: str = "pick_place", constraint: str = "strict", reference: bool = True,
-                overrides: dict | None = None) -> dict:
+                overrides: dict | None = None, reference_revision: str = TRAIN_REFERENCE_REVISION,
+                repeats: int = 1) -> dict:
     """One PPDQN policy's training (the sweep's unit of work) on one core with this checkout (default settings,
     or ``overrides`` of :class:`~gsc_replay.policies.ppdqn.PPDQNConfig` fields), and the same training with the
-    package at :data:`TRAIN_REFERENCE_REVISION` in the same run (``reference=False`` skips it; about 2.5 of
-    the 4.5 minutes). The two kept networks' weights are compared (the cuts were to change no number).
+    package at ``reference_revision`` (default :data:`TRAIN_REFERENCE_REVISION`) in the same run
+    (``reference=False`` skips it; about 2.5 of the 4.5 minutes). The two kept networks' weights are compared
+    (the cuts were to change no number). With ``repeats`` > 1 the two alternate, ``repeats`` runs each, and the
+    times are the medians (every run's are listed).
 
     Each run is a fresh single-threaded process (torch, Pinocchio and BLAS on one thread), on the default
     dataset's training split. On a machine shared with other jobs the wall time also counts the waits for a
@@ -401,22 +408,32 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
             from gsc_replay.policies.ppdqn import PPDQNConfig
 
             overrides.setdefault("cost_clip", PPDQNConfig().cost_clip)
-            archive = subprocess.run(["git", "archive", TRAIN_REFERENCE_REVISION, "gsc_replay"], cwd=REPO,
+            archive = subprocess.run(["git", "archive", reference_revision, "gsc_replay"], cwd=REPO,
                                      capture_output=True, check=True).stdout
             subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
             runs["reference"] = tmp
-        for name, package_dir in runs.items():
-            child = (f"from benchmarks.run import _train_child; "
-                     f"_train_child({task!r}, {constraint!r}, {overrides!r}, {package_dir!r})")
-            res = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, cwd=REPO, env=env,
-                                 check=True)
-            out[name] = json.loads(res.stdout.strip().splitlines()[-1])
+        recs: dict[str, list[dict]] = {name: [] for name in runs}
+        for _ in range(max(1, repeats)):
+            for name, package_dir in runs.items():
+                child = (f"from benchmarks.run import _train_child; _train_child({task!r}, {constraint!r}, "
+                         f"{overrides!r}, {package_dir!r}, {reference_revision!r})")
+                res = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, cwd=REPO,
+                                     env=env, check=True)
+                recs[name].append(json.loads(res.stdout.strip().splitlines()[-1]))
+    for name, rs in recs.items():
+        out[name] = {**rs[-1], "wall_s": statistics.median(r["wall_s"] for r in rs),
+                     "cpu_s": statistics.median(r["cpu_s"] for r in rs)}
+        if len(rs) > 1:
+            out[name]["wall_s_runs"] = [r["wall_s"] for r in rs]
+            out[name]["cpu_s_runs"] = [r["cpu_s"] for r in rs]
+            out[name]["note"] = "wall_s and cpu_s: medians of the runs; the parts are the last run's"
+    shas = {r["weights_sha256"] for rs in recs.values() for r in rs}
     if reference:
         out["speedup_wall"] = out["reference"]["wall_s"] / out["this_checkout"]["wall_s"]
         out["speedup_cpu"] = out["reference"]["cpu_s"] / out["this_checkout"]["cpu_s"]
-        out["same_weights"] = out["reference"]["weights_sha256"] == out["this_checkout"]["weights_sha256"]
+        out["same_weights"] = len(shas) == 1
     else:
-        out["reference"] = {"code": TRAIN_REFERENCE_REVISION, "note": "not measured in this run (--no-train-reference)"}
+        out["reference"] = {"code": reference_revision, "note": "not measured in this run (--no-train-reference)"}
     return out
 
 
@@ -607,7 +624,11 @@ def main(argv=None) -> int:
     ap.add_argument("--train-task", default="pick_place", help="task of the training benchmark")
     ap.add_argument("--train-constraint", default="strict", help="constraint of the training benchmark")
     ap.add_argument("--no-train-reference", action="store_true",
-                    help=f"training benchmark: skip the run of the package at {TRAIN_REFERENCE_REVISION}")
+                    help="training benchmark: skip the run of the package at the reference revision")
+    ap.add_argument("--train-reference", default=TRAIN_REFERENCE_REVISION, metavar="REV",
+                    help=f"training benchmark: the git revision to compare with (default {TRAIN_REFERENCE_REVISION})")
+    ap.add_argument("--train-repeats", type=int, default=1,
+                    help="training benchmark: runs of each, alternating (medians are reported)")
     ap.add_argument("--train-config", default="{}",
                     help="training benchmark: JSON overrides of PPDQNConfig fields for this checkout's run")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
@@ -643,7 +664,7 @@ def main(argv=None) -> int:
         result["fuzz"] = bench_fuzz(args.fuzz_cases, args.fuzz_seed)
     if "train" in groups:
         result["train"] = bench_train(args.train_task, args.train_constraint, not args.no_train_reference,
-                                      json.loads(args.train_config))
+                                      json.loads(args.train_config), args.train_reference, args.train_repeats)
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

@@ -84,11 +84,12 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
     report_every = max(1, n // 100)
     anomaly = F.FS_PHASES.index("anomaly")
     send = np.ones(R, dtype=bool) if gated else None
+    deciders = [(policies[name].decide, prows) for name, prows in gated.items()]  # looked up once
 
     for t in range(n):
         if send is not None:
-            for name, prows in gated.items():
-                send[prows] = policies[name].decide(view, prows)
+            for decide, prows in deciders:
+                send[prows] = decide(view, prows)
         res = env.step(send)
         if on_slot is not None:
             on_slot(res, env.twin_state())

@@ -452,12 +452,14 @@ class DQNBank:
         self._b = [np.stack([p._layers[k][1] for p in pols])[:, None, :] for k in range(n_layers)]
         self._single = pols  # for members whose row counts differ (no common stack)
         self._rows: list[np.ndarray] = [np.zeros(0, np.intp) for _ in pols]
+        self._all_rows = np.zeros(0, np.intp)
         self._t: int | None = None
         self._actions: list[np.ndarray] = []
         self.members: list[TemporalPolicy] = [_BankMember(self, i) for i in range(len(pols))]
 
     def _reset(self, i: int, rows: np.ndarray) -> None:
         self._rows[i] = np.asarray(rows)
+        self._all_rows = np.concatenate(self._rows)
         self._t = None
 
     def _decide(self, view: SenderView, i: int) -> np.ndarray:
@@ -465,7 +467,7 @@ class DQNBank:
             rows = self._rows
             k = len(rows[0])
             if all(len(r) == k for r in rows):
-                obs = view.observation(np.concatenate(rows))[:, :self.dim]
+                obs = view.observation(self._all_rows)[:, :self.dim]
                 x = np.asarray(obs, dtype=np.float32).reshape(len(rows), k, self.dim)
                 last = len(self._wt) - 1
                 for j, (wt, b) in enumerate(zip(self._wt, self._b, strict=True)):
@@ -604,7 +606,7 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
             obs = nxt
             if t % cfg.update_every == 0 and memory.n >= batch_n:
                 batch = memory.sample(batch_n, lam if cfg.relabel_costs else None, cfg.normalise_objective)
-                s, a, r, s2 = (torch.as_tensor(x) for x in batch)
+                s, a, r, s2 = (torch.from_numpy(x) for x in batch)  # as_tensor's tensors (shared memory)
                 y = td_targets(r, s2, cfg.gamma, target_q)
                 opt.step(td_gradients(s, a, y, layers, huber))  # autograd's gradients of the TD loss
                 steps += 1

@@ -297,6 +297,7 @@ class ReplayEnv:
         self.t = 0
         self._ref_cache: tuple | None = None
         self._obs_cache: np.ndarray | None = None
+        self._twin_offset: int | None = None  # this env's first column in a twin batch shared with other envs
         self._started = True
         self._prepare_slot()
         return _View(self)
@@ -336,7 +337,22 @@ class ReplayEnv:
         """
         if not self._started or self.t >= self.n:
             raise GscError("step() needs reset() first, and the log has no slot after the last")
-        t, traj, twin = self.t, self.traj, self.twin
+        if self._twin_offset is not None:
+            raise GscError("this env's twins are stepped with other episodes' (replay_episodes); it has no step()")
+        rx = self._send(send_mask)
+        t_s, delivered, known, has_q, has_g, has_f, kq, q_t, closed_t, fnorm_t = rx[1:11]
+        twin = self.twin
+        twin.receive(t_s, delivered & has_q, q_t, delivered & has_g, closed_t, delivered & has_f, fnorm_t)
+        twin.step(t_s)
+        if self.sender_twin is not None:
+            self.sender_twin.receive(t_s, kq, q_t, known & has_g, closed_t, known & has_f, fnorm_t)
+            self.sender_twin.step(t_s)
+        return self._finish(rx, twin.q, twin.v, twin.obj_pos)
+
+    def _send(self, send_mask: np.ndarray | None) -> tuple:
+        """Slot t's sender side: gate FS's messages, draw the channel and the ACKs, update what the sender knows.
+        Returns what the twins receive and :meth:`_finish` needs (see :meth:`step`)."""
+        t, traj = self.t, self.traj
         q_t, dq_t, closed_t, t_s = traj.q[t], traj.dq[t], bool(self.closed[t]), t * self.dt
         feats = self._message
         if send_mask is not None and self.gated_rows.size:
@@ -354,20 +370,24 @@ class ReplayEnv:
         self.ack_gripper[known & has_g] = closed_t
         self.last_delivered = known
         self.since_delivery = np.where(known, 0.0, self.since_delivery + 1.0)
-        got_g = delivered & has_g
-        twin.receive(t_s, delivered & has_q, q_t, got_g, closed_t, delivered & has_f, float(self.fnorm[t]))
-        twin.step(t_s)
-        if self.sender_twin is not None:
-            self.sender_twin.receive(t_s, kq, q_t, known & has_g, closed_t, known & has_f, float(self.fnorm[t]))
-            self.sender_twin.step(t_s)
+        return (t, t_s, delivered, known, has_q, has_g, has_f, kq, q_t, closed_t, float(self.fnorm[t]), feats, nbytes,
+                sent)
+
+    def _finish(self, rx: tuple, twin_q: np.ndarray, twin_v: np.ndarray, twin_obj_pos: np.ndarray) -> StepResult:
+        """Slot t's errors against the log from the twins' state after the slot (``(7, R)``, ``(7, R)``, ``(R, 3)``:
+        this env's twins), then on to slot t + 1."""
+        t, delivered, known = rx[0], rx[2], rx[3]
+        q_t, feats, nbytes, sent = rx[8], rx[11], rx[12], rx[13]
+        traj = self.traj
+        dq_t = traj.dq[t]
         # means over the 7 joints and the norm written out as the reductions numpy's mean and norm make (the
         # same numbers, without their per-call overhead: this runs every slot)
-        e_q = np.add.reduce(np.abs(q_t[:, None] - twin.q) / self._q_rng_col, axis=0) / 7.0
-        e_dq = np.add.reduce(np.abs(dq_t[:, None] - twin.v) / self._v_rng_col, axis=0) / 7.0
+        e_q = np.add.reduce(np.abs(q_t[:, None] - twin_q) / self._q_rng_col, axis=0) / 7.0
+        e_dq = np.add.reduce(np.abs(dq_t[:, None] - twin_v) / self._v_rng_col, axis=0) / 7.0
         pos = traj.object_position  # not None when have_obj
         obj_err = None
         if self.have_obj and pos is not None:
-            d = twin.obj_pos - pos[t]
+            d = twin_obj_pos - pos[t]
             obj_err = np.sqrt(np.add.reduce(d * d, axis=1))
         res = StepResult(t, feats, nbytes, sent, delivered, known, e_q, e_dq, obj_err, self._phase)
         self.t = t + 1
@@ -376,9 +396,19 @@ class ReplayEnv:
             self._prepare_slot()
         return res
 
+    def _share_twin(self, twin: TwinBatch, offset: int) -> None:
+        """Take columns ``offset`` .. ``offset + R - 1`` of ``twin`` (a :meth:`TwinBatch.stack` of the twins of
+        several episodes, this env's own among them) as this env's twins, stepped by the driver of all."""
+        self.twin, self._twin_offset = twin, offset
+        self._ref_cache = None
+
     def twin_state(self) -> TwinState:
         """Copies of every twin's state after the last :meth:`step` (the initial state before the first)."""
-        tw = self.twin
+        tw, a = self.twin, self._twin_offset
+        if a is not None:
+            b = a + self.R
+            return TwinState(tw.q[:, a:b].T.copy(), tw.v[:, a:b].T.copy(), tw.gripper_closed[a:b].copy(),
+                             tw.obj_pos[a:b].copy())
         return TwinState(tw.q.T.copy(), tw.v.T.copy(), tw.gripper_closed.copy(), tw.obj_pos.copy())
 
     # -- what the sender knows (read through the view) ----------------------------------------------------
@@ -414,7 +444,7 @@ class ReplayEnv:
             with np.errstate(invalid="ignore", divide="ignore"):
                 self._ref_cache = (t, *tw.reference(t * self.dt))
         _, q_fb, v_fb, a_ff = self._ref_cache
-        c = rows
+        c = rows if self._twin_offset is None else rows + self._twin_offset  # columns of a shared batch
         a = a_ff[:, c] + tw.cfg.kp * (q_fb[:, c] - tw.q[:, c]) + tw.cfg.kd * (v_fb[:, c] - tw.v[:, c])
         v = tw.v[:, c] + a * self.dt
         q = tw.q[:, c] + v * self.dt

@@ -8,17 +8,66 @@ interval). It holds no slot logic of its own; the env does (see its module docst
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from gsc_replay.env import VARIANTS, ReplayConfig, ReplayEnv, RowSpec, StepResult, TemporalPolicy, TwinState, make_rows
+from gsc_replay.env import (
+    VARIANTS,
+    ReplayConfig,
+    ReplayEnv,
+    RowSpec,
+    SenderView,
+    StepResult,
+    TemporalPolicy,
+    TwinState,
+    make_rows,
+)
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import Trajectory
 from gsc_replay.sim import features as F
 from gsc_replay.sim.metrics import mean_ci95
+from gsc_replay.sim.twin import TwinBatch
 
-__all__ = ["VARIANTS", "ReplayConfig", "replay"]
+__all__ = ["VARIANTS", "ReplayConfig", "replay", "replay_episodes"]
+
+
+def _per_seed_records(env: ReplayEnv, rows: list[RowSpec], variants: tuple[str, ...], seeds: list[int],
+                      bytes_sent: np.ndarray, sent_count: np.ndarray, deliv_count: np.ndarray, sum_eq: np.ndarray,
+                      sum_edq: np.ndarray, sum_obj: np.ndarray, anomalies: np.ndarray) -> dict[str, list[dict]]:
+    """Each variant's per-seed records (``replay()``'s ``per_seed``) from the per-row sums over the env's slots."""
+    n = env.n
+    per_row = {
+        "cumulative_load_bytes": bytes_sent.astype(float),
+        "packets_sent": sent_count.astype(float),
+        "packets_delivered": deliv_count.astype(float),
+        "mean_angle_error": sum_eq / n,
+        "mean_velocity_error": sum_edq / n,
+    }
+    if env.have_obj:
+        per_row["mean_object_error_m"] = sum_obj / n
+    wireless_full = (env.full_bytes + env.header_bytes) * n
+    row_variant = [r.variant for r in rows]
+    wl = {r.seed: k for k, r in enumerate(rows) if r.variant == "wireless"}
+    out = {}
+    for var in variants:
+        idx = [k for k, v in enumerate(row_variant) if v == var]
+        per_seed = []
+        for s in seeds:
+            k = idx[0] if var == "wired" else idx[seeds.index(s)]
+            rec = {"seed": s, **{m: float(a[k]) for m, a in per_row.items()}}
+            rec["load_reduction_pct"] = 100.0 * (1 - rec["cumulative_load_bytes"] / wireless_full)
+            if s in wl:
+                w = wl[s]
+                rec["angle_error_increase_pct"] = 100.0 * (rec["mean_angle_error"] - per_row["mean_angle_error"][w])
+                rec["velocity_error_increase_pct"] = 100.0 * (rec["mean_velocity_error"]
+                                                              - per_row["mean_velocity_error"][w])
+            if rows[k].kind == "fs":
+                rec["fs_anomalies"] = int(anomalies[k])
+            per_seed.append(rec)
+        out[var] = per_seed
+    return out
 
 
 def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable[int] = tuple(range(10)),
@@ -115,33 +164,12 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
         if progress is not None and (t % report_every == 0 or t == n - 1):
             progress(t + 1, n)
 
-    per_row = {
-        "cumulative_load_bytes": bytes_sent.astype(float),
-        "packets_sent": sent_count.astype(float),
-        "packets_delivered": deliv_count.astype(float),
-        "mean_angle_error": sum_eq / n,
-        "mean_velocity_error": sum_edq / n,
-    }
-    if env.have_obj:
-        per_row["mean_object_error_m"] = sum_obj / n
-    wireless_full = (env.full_bytes + env.header_bytes) * n
+    records = _per_seed_records(env, rows, variants, seeds, bytes_sent, sent_count, deliv_count, sum_eq, sum_edq,
+                                sum_obj, anomalies)
     out_variants = {}
-    wl = {r.seed: k for k, r in enumerate(rows) if r.variant == "wireless"}
     for var in variants:
         idx = [k for k, v in enumerate(row_variant) if v == var]
-        per_seed = []
-        for s in seeds:
-            k = idx[0] if var == "wired" else idx[seeds.index(s)]
-            rec = {"seed": s, **{m: float(a[k]) for m, a in per_row.items()}}
-            rec["load_reduction_pct"] = 100.0 * (1 - rec["cumulative_load_bytes"] / wireless_full)
-            if s in wl:
-                w = wl[s]
-                rec["angle_error_increase_pct"] = 100.0 * (rec["mean_angle_error"] - per_row["mean_angle_error"][w])
-                rec["velocity_error_increase_pct"] = 100.0 * (rec["mean_velocity_error"]
-                                                              - per_row["mean_velocity_error"][w])
-            if rows[k].kind == "fs":
-                rec["fs_anomalies"] = int(anomalies[k])
-            per_seed.append(rec)
+        per_seed = records[var]
         summary = {}
         for m in per_seed[0]:
             if m == "seed":
@@ -186,3 +214,103 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
                            "t_s": (traj.t_ns - traj.t_ns[0]) / 1e9,
                            "log_phase": traj.phase_labels() if traj.phase is not None else None}
     return result
+
+
+@dataclass
+class _Episode:
+    """One episode of :func:`replay_episodes`: its env, view, rows, policies' deciders and per-row sums."""
+
+    env: ReplayEnv
+    view: SenderView
+    rows: list[RowSpec]
+    seeds: list[int]
+    deciders: list[tuple[Callable[[SenderView, np.ndarray], np.ndarray], np.ndarray]]
+    send: np.ndarray | None
+    sums: list[np.ndarray]
+    """bytes sent, packets sent, packets delivered, angle and velocity errors, object errors, FS anomalies."""
+
+
+def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds: Sequence[Sequence[int]],
+                    cfg: ReplayConfig, policies: Sequence[dict[str, TemporalPolicy]]) -> list[dict[str, list[dict]]]:
+    """The per-seed records of ``replay(trajs[i], variants, seeds[i], cfg, policies=policies[i])`` for every
+    episode i (``["variants"][variant]["per_seed"]`` of each), the same numbers, with the episodes run side by
+    side: one :class:`~gsc_replay.sim.twin.TwinBatch` steps the twins of all of them in each slot (every
+    computation of a slot is per twin), so the per-slot cost of the twins is paid once for all the episodes.
+
+    An episode that ends before the longest leaves its twins in the batch without deliveries (their state is
+    no longer read). With a lossy downlink (the sender's copies of the twins), or one episode, the episodes run
+    one by one through :func:`replay`.
+    """
+    variants = tuple(dict.fromkeys(variants))
+    if len(trajs) != len(seeds) or len(trajs) != len(policies):
+        raise ConfigError("replay_episodes needs one seed list and one policy dict per episode")
+    if cfg.channel.ack_loss > 0 or len(trajs) < 2:
+        return [{v: x["per_seed"] for v, x in replay(t, variants, s, cfg, policies=p)["variants"].items()}
+                for t, s, p in zip(trajs, seeds, policies, strict=True)]
+    eps: list[_Episode] = []
+    for traj, seeds_in, pols in zip(trajs, seeds, policies, strict=True):
+        unknown = [v for v in variants if v not in VARIANTS and v not in pols]
+        if unknown:
+            raise ConfigError(f"unknown variant {unknown[0]!r}; variants: {', '.join(VARIANTS + tuple(pols))}")
+        ss = [int(x) for x in seeds_in]
+        if not ss:
+            raise ConfigError("no channel seeds given; give at least one")
+        rows = make_rows(variants, ss, pols)
+        env = ReplayEnv(traj, rows, ss, cfg)
+        view = env.reset()
+        gated = {name: np.array([k for k, r in enumerate(rows) if r.variant == name])
+                 for name in variants if name in pols}
+        for name, prows in gated.items():
+            pols[name].reset(view, prows)
+        R = env.R
+        eps.append(_Episode(env, view, rows, ss, [(pols[name].decide, prows) for name, prows in gated.items()],
+                            np.ones(R, dtype=bool) if gated else None,
+                            [np.zeros(R, dtype=np.int64), np.zeros(R, dtype=np.int64), np.zeros(R, dtype=np.int64),
+                             np.zeros(R), np.zeros(R), np.zeros(R), np.zeros(R, dtype=np.int64)]))
+    twin = TwinBatch.stack([e.env.twin for e in eps])
+    bounds = [0]
+    for e in eps:
+        e.env._share_twin(twin, bounds[-1])  # the policies that read the twins (predicted errors) read these
+        bounds.append(bounds[-1] + e.env.R)
+    n_all = bounds[-1]
+    anomaly = F.FS_PHASES.index("anomaly")
+    no_rows = np.zeros(n_all, dtype=bool)
+    dt = eps[0].env.dt
+    for t in range(max(e.env.n for e in eps)):
+        live = [(k, e) for k, e in enumerate(eps) if t < e.env.n]
+        # what every twin receives in the slot (an ended episode's twins: nothing)
+        rows_q, rows_g, rows_f, closed_all = no_rows.copy(), no_rows.copy(), no_rows.copy(), no_rows.copy()
+        q_all = np.zeros((n_all, 7))
+        fnorm_all = np.zeros(n_all)
+        rxs = []
+        for k, e in live:
+            if e.send is not None:
+                for decide, prows in e.deciders:
+                    e.send[prows] = decide(e.view, prows)
+            rx = e.env._send(e.send)
+            rxs.append(rx)
+            a, b = bounds[k], bounds[k + 1]
+            delivered, has_q, has_g, has_f = rx[2], rx[4], rx[5], rx[6]
+            rows_q[a:b] = delivered & has_q
+            rows_g[a:b] = delivered & has_g
+            rows_f[a:b] = delivered & has_f
+            q_all[a:b] = rx[8]
+            closed_all[a:b] = rx[9]
+            fnorm_all[a:b] = rx[10]
+        twin.receive(t * dt, rows_q, q_all, rows_g, closed_all, rows_f, fnorm_all)
+        twin.step(t * dt)
+        for (k, e), rx in zip(live, rxs, strict=True):
+            a, b = bounds[k], bounds[k + 1]
+            res = e.env._finish(rx, twin.q[:, a:b], twin.v[:, a:b], twin.obj_pos[a:b])
+            bytes_sent, sent_count, deliv_count, sum_eq, sum_edq, sum_obj, anomalies = e.sums
+            fs_rows = e.env.fs_rows
+            if fs_rows.size:
+                anomalies[fs_rows] += res.fs_phase[fs_rows] == anomaly
+            bytes_sent += res.nbytes
+            sent_count += res.sent
+            deliv_count += res.delivered
+            sum_eq += res.e_q
+            sum_edq += res.e_dq
+            if res.obj_err is not None:
+                sum_obj += res.obj_err
+    return [_per_seed_records(e.env, e.rows, variants, e.seeds, *e.sums) for e in eps]

@@ -14,7 +14,7 @@ from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies.baselines import make_policy
 from gsc_replay.policies.ppdqn import PPDQNConfig, train
-from gsc_replay.replay import replay
+from gsc_replay.replay import ReplayConfig, replay, replay_episodes
 from gsc_replay.results import CONSTRAINTS
 from tests.conftest import DEFAULT_DATASET
 from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states
@@ -69,6 +69,25 @@ def test_trace_matches_summary():
         assert t["bytes"][k].sum() == rec["cumulative_load_bytes"]
         assert t["delivered"][k].sum() == rec["packets_delivered"]
         assert t["e_q"][k].mean() == pytest.approx(rec["mean_angle_error"], rel=1e-12)
+
+
+@pytest.mark.parametrize("task", ["pick_place", "push_pull"])
+def test_episodes_side_by_side_give_each_replays_records(task):
+    """replay_episodes (one twin batch for several episodes of different lengths) makes the per-seed records of
+    one replay() per episode exactly, with temporal policies (their own per episode) beside FS and Wireless."""
+    trajs = [load_trajectory(DEFAULT_DATASET / f"{task}_seed{k}.mcap").head(n)
+             for k, n in ((0, 700), (1, 450), (2, 600))]
+    variants = ("wired", "wireless", "fs", "periodic", "delta", "shadow")
+    seeds = [[3, 4], [5], [6, 7]]
+
+    def pols():  # shadow reads the twins (their predicted errors)
+        return {"periodic": make_policy("periodic", 3), "delta": make_policy("delta", 2e-3),
+                "shadow": make_policy("shadow", 2.0)}
+
+    side = replay_episodes(trajs, variants, seeds, ReplayConfig(), [pols() for _ in trajs])
+    for tr, ss, got in zip(trajs, seeds, side, strict=True):
+        one = replay(tr, variants, ss, policies=pols())
+        assert got == {v: one["variants"][v]["per_seed"] for v in variants}
 
 
 def test_joints_only_log(tmp_path):

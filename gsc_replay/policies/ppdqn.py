@@ -47,7 +47,7 @@ from gsc_replay.env import ReplayConfig, ReplayEnv, RowSpec, SenderView, Tempora
 from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.fsutil import atomic_write
 from gsc_replay.logs.trajectory import Trajectory
-from gsc_replay.replay import replay
+from gsc_replay.replay import replay, replay_episodes
 from gsc_replay.results import EPISODE_SEED_STRIDE, Constraint, worst_share
 
 # torch is an optional, heavy dependency (the ``learn`` extra): it is imported inside the functions that
@@ -675,17 +675,16 @@ def _select_snapshot(net: Any, snapshots: list[tuple[int, dict]], trajs: Sequenc
         n = copy.deepcopy(net)
         n.load_state_dict(state)
         nets.append(n)
-    # one forward pass a slot for all snapshots (the decisions of one DQNPolicy each, bit for bit)
-    bank = DQNBank(nets, cfg.state)
-    pols: dict[str, TemporalPolicy] = {f"ep{ep}": m for (ep, _), m in zip(snapshots, bank.members, strict=True)}
-    runs: dict[str, list[dict]] = {k: [] for k in pols}
-    for i, traj in enumerate(trajs):
-        r = replay(traj, ("wireless", *pols), [s + i * EPISODE_SEED_STRIDE for s in seeds], replay_cfg,
-                   policies=pols)
-        for k in pols:
-            runs[k].extend(r["variants"][k]["per_seed"])
+    names = [f"ep{ep}" for ep, _ in snapshots]
+    # per episode, one forward pass a slot for all snapshots (the decisions of one DQNPolicy each, bit for bit);
+    # the episodes side by side, one twin batch for all (the records of one replay() each)
+    pols: list[dict[str, TemporalPolicy]] = [dict(zip(names, DQNBank(nets, cfg.state).members, strict=True))
+                                             for _ in trajs]
+    recs = replay_episodes(trajs, ("wireless", *names),
+                           [[s + i * EPISODE_SEED_STRIDE for s in seeds] for i in range(len(trajs))], replay_cfg, pols)
+    runs: dict[str, list[dict]] = {k: [x for r in recs for x in r[k]] for k in names}
     rows: list[dict[str, Any]] = []
-    for (ep, _), k in zip(snapshots, pols, strict=True):  # one policy per snapshot
+    for (ep, _), k in zip(snapshots, names, strict=True):  # one policy per snapshot
         worst = max(worst_share(x, constraint) for x in runs[k])
         rows.append({"episode": ep, "load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs[k]])),
                      "worst_increase_over_allowed": float(worst), "feasible": bool(worst <= cfg.select_margin)})

@@ -226,7 +226,8 @@ class TwinBatch:
         self._kin_pos = np.zeros((n, 3))
         self._kin_jac = np.zeros((n, 3, 7))
         self._kin_q = np.zeros((n, 7))
-        self.cfg, self.obj, self.rho1, self.dt = cfg, obj, rho1_n, dt_s
+        self.cfg, self.obj, self.dt = cfg, obj, dt_s
+        self.rho1: float | np.ndarray = rho1_n  # an array over the twins of several episodes (see stack)
         self._kp, self._kd = cfg.kp, cfg.kd  # the gains, read every slot
         self._weight = obj.mass_kg * GRAVITY  # the cube's weight (N), the load of a lifted cube
         self.n = n
@@ -256,33 +257,72 @@ class TwinBatch:
         self.attach_offset = np.zeros((n, 3))
         self.handle_ref = np.zeros((n, 3))
         self.tcp_ref = np.zeros((n, 3))
+        self._obj_start: np.ndarray | None = None  # per-row object start positions (stacked twins), else obj's
+
+    _ROW_STATE = ("_kin_age", "_kin_pos", "_kin_jac", "_kin_q", "h_t", "h_q", "kx", "kP", "gripper_closed",
+                  "contact_known", "attached", "obj_pos", "obj_vel", "attach_offset", "handle_ref", "tcp_ref")
+    """The per-twin state, twin by twin along axis 0 (q, v and a are (7, n): twin by twin along axis 1)."""
+
+    @classmethod
+    def stack(cls, twins: list[TwinBatch]) -> TwinBatch:
+        """One batch of the twins of several fresh batches (the same settings and object, but for its start), in
+        order: each keeps its state, object start and contact threshold, and steps as it would alone (every
+        computation of a slot is per twin: Pinocchio's per column, numpy's elementwise or per twin). Its
+        ``receive`` then takes each twin's own angles, gripper state and force norm (arrays over the twins)."""
+        first = twins[0]
+        obj0 = {k: v for k, v in first.obj.__dict__.items() if k != "start_m"}
+        for tw in twins:
+            same_obj = {k: v for k, v in tw.obj.__dict__.items() if k != "start_m"}
+            if (tw.cfg != first.cfg or tw.dt != first.dt or tw.threads != first.threads or tw._obj_start is not None
+                    or any(not np.array_equal(same_obj[k], obj0[k]) for k in obj0)):
+                raise ConfigError("stacked twins need one twin configuration and one object (its start aside)")
+        new = cls.__new__(cls)
+        new.__dict__.update(first.__dict__)
+        new.n = sum(tw.n for tw in twins)
+        for name in ("q", "v", "a"):
+            setattr(new, name, np.concatenate([getattr(tw, name) for tw in twins], axis=1))
+        for name in cls._ROW_STATE:
+            setattr(new, name, np.concatenate([getattr(tw, name) for tw in twins], axis=0))
+        new._obj_start = np.concatenate([np.tile(tw.obj.start_m, (tw.n, 1)) for tw in twins])
+        rho = np.concatenate([np.full(tw.n, float(tw.rho1)) for tw in twins])
+        new.rho1 = float(rho[0]) if np.all(rho == rho[0]) else rho
+        new._kalman_buffers = {}
+        new._all_delivered = False
+        return new
 
     # -- messages ------------------------------------------------------------
-    def receive(self, t_s: float, rows_q: np.ndarray, q: np.ndarray, rows_g: np.ndarray, closed: bool,
-                rows_f: np.ndarray, fnorm: float) -> None:
-        """Take in the features the channel delivered in this slot (boolean row masks)."""
+    def receive(self, t_s: float, rows_q: np.ndarray, q: np.ndarray, rows_g: np.ndarray, closed: bool | np.ndarray,
+                rows_f: np.ndarray, fnorm: float | np.ndarray) -> None:
+        """Take in the features the channel delivered in this slot (boolean row masks).
+
+        ``q`` ``(7,)``, ``closed`` and ``fnorm`` are the robot's, for every twin; or, for twins of several
+        episodes (:meth:`stack`), each twin's own: ``(n, 7)``, ``bool (n,)`` and ``(n,)``."""
         # (np.count_nonzero and .nonzero() for .any() and np.flatnonzero: the same answers for less call overhead)
+        per_twin = np.ndim(q) == 2
         r = rows_q.nonzero()[0]
         if r.size:
+            z = np.asarray(q, float)
             if self.cfg.estimator == "kalman":
-                self._kalman_update(t_s, r, np.asarray(q, float))
+                self._kalman_update(t_s, r, z[r] if per_twin else z)
             if self._history:
                 shift = self._shift
                 self.h_t[r] = self.h_t[r][:, shift]
                 self.h_q[r] = self.h_q[r][:, shift]
-                self.h_q[r, -1] = q
+                self.h_q[r, -1] = z[r] if per_twin else q
             self.h_t[r, -1] = t_s
         if np.count_nonzero(rows_g):
-            self.gripper_closed[rows_g] = closed
+            self.gripper_closed[rows_g] = np.asarray(closed)[rows_g] if per_twin else closed
         if np.count_nonzero(rows_f):
-            self.contact_known[rows_f] = fnorm > self.rho1
+            contact = np.asarray(fnorm) > self.rho1
+            self.contact_known[rows_f] = contact[rows_f] if per_twin else contact
 
     def _kalman_update(self, t_s: float, r: np.ndarray, z: np.ndarray) -> None:
         """Carry the rows' Kalman estimates from their last delivery to ``t_s`` and take in the angles ``z``.
 
         Constant-acceleration model per joint, x = (q, v, a), driven by white jerk of density ``kalman_jerk``,
         over the irregular time since the last delivery; a row without a delivery within ``fit_window_s``
-        starts again from ``z`` at rest with the wide prior :data:`KALMAN_PRIOR`. ``r``: the rows' indices.
+        starts again from ``z`` at rest with the wide prior :data:`KALMAN_PRIOR`. ``r``: the rows' indices;
+        ``z``: ``(7,)``, or ``(len(r), 7)``, each row's own angles.
         """
         cfg = self.cfg
         d = t_s - self.h_t[r, -1]  # inf for a row's first delivery
@@ -312,10 +352,10 @@ class TwinBatch:
         if not all_fresh:
             # a first delivery (or one after a long gap): at rest, with the wide prior
             x[~fresh] = 0.0
-            x[~fresh, 0] = z
+            x[~fresh, 0] = z if z.ndim == 1 else z[~fresh]
             P[~fresh] = self._kalman_prior  # the update pins the angle to z
         K = P[:, :, 0] / (P[:, 0, 0] + r2)[:, None]  # (k, 3): gain of the angle measurement
-        x += K[:, :, None] * (z[None, :] - x[:, 0])[:, None, :]
+        x += K[:, :, None] * ((z[None, :] if z.ndim == 1 else z) - x[:, 0])[:, None, :]
         P = P - K[:, :, None] * P[:, 0, None, :]
         self.kx[r], self.kP[r] = x, 0.5 * (P + P.transpose(0, 2, 1))
 
@@ -512,9 +552,10 @@ class TwinBatch:
             self.obj_pos[cols[now]] = pos[now] + self.attach_offset[cols[now]]
         else:
             d = (pos[now] - self.tcp_ref[cols[now]]) @ obj.rail_axis
-            start_open = (self.handle_ref[cols[now]] - obj.start_m) @ obj.rail_axis
+            start = obj.start_m if self._obj_start is None else self._obj_start[cols[now]]
+            start_open = (self.handle_ref[cols[now]] - start) @ obj.rail_axis
             opening = np.clip(start_open + d, 0.0, obj.rail_travel_m)
-            self.obj_pos[cols[now]] = obj.start_m + opening[:, None] * obj.rail_axis
+            self.obj_pos[cols[now]] = start + opening[:, None] * obj.rail_axis
         return tau_load, tau_comp
 
     def _free_objects(self) -> None:

@@ -410,6 +410,16 @@ def test_headline_says_where_fs_alone_already_breaks_the_constraint():
             if note is not None:
                 assert note.startswith(f"- {task}, {name}: {short} of {len(seeds)} seeds below 95 %")
                 assert ("starts from a constraint already broken" in note) == (share < 0.95)
+                if share >= 0.95:  # the policies' own shortfall: what each short seed's selection saw
+                    by_stage = {r["stage"]: r["selection"] for r in t["training"].values()}
+                    for sd in seeds:
+                        said = f"seed {sd['train_seed']} (met on {100 * sd['constraint_met_fraction']:.0f} % of test"
+                        assert (said in note) == (sd["constraint_met_fraction"] < 0.95)
+                        if said in note:
+                            part = note.split(said, 1)[1].split("; seed ", 1)[0]
+                            sel = by_stage[sd["stage"]]
+                            assert ("no snapshot passed" in part) == (not sel["any_feasible"])
+    assert "- push_pull, relaxed:" in text and "seed 0 (met on 70 % of test runs): no snapshot passed" in text
     assert "- pick_place, strict:" in text and "90 %" in text  # the store's own case: FS alone meets 72 of 80
 
 

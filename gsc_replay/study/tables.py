@@ -300,10 +300,31 @@ def headline_table(store: ResultsStore) -> str:
                        f"{100 * MEET_SHARE:.0f} % a seed needs, so a policy that only removes FS's messages starts "
                        "from a constraint already broken" if fs_met < MEET_SHARE else
                        f"FS alone meets it on {100 * fs_met:.0f} % of the runs, so the shortfall is the learned "
-                       "policies' own (they send too little on these episodes)")
+                       "policies' own (they send too little on these episodes)" + _selection_text(t, s))
                 notes.append(f"- {task}, {c.name}: {short} of {n_seeds} seeds below {100 * MEET_SHARE:.0f} % of "
                              f"runs meeting the constraint; {why}.")
     return "\n".join(lines) + "\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
+
+
+def _selection_text(t: TaskResult, s: VariantSummary) -> str:
+    """What each short seed's snapshot selection saw on the validation runs (its training record's
+    ``selection``): whether any snapshot passed the selection's margin on every run, and how close the kept
+    one came to the allowance there."""
+    by_stage = {r.stage: r for r in t.training.values()}
+    parts = []
+    for sd in s.train_seeds or ():
+        sel = getattr(by_stage.get(sd.stage), "selection", None)
+        if sd.meets or not sel or "any_feasible" not in sel:
+            continue
+        kept = next((c for c in sel.get("candidates", ()) if c.get("episode") == sel.get("kept_episode")), None)
+        worst = "" if kept is None else \
+            f", its worst validation run at {kept['worst_increase_over_allowed']:.2f} of the allowance"
+        parts.append(f"seed {sd.train_seed} (met on {100 * sd.constraint_met_fraction:.0f} % of test runs): "
+                     + ("a snapshot passed the selection margin on every validation run, so these test "
+                        "episodes ask more than validation did" if sel["any_feasible"] else
+                        "no snapshot passed the selection margin on every validation run, so the least-breaking "
+                        "one was kept") + worst)
+    return "; " + "; ".join(parts) if parts else ""
 
 
 def _fs_met_share(fs: VariantSummary | None, c: Constraint) -> float | None:

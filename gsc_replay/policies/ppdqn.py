@@ -150,7 +150,8 @@ class PPDQNConfig:
     select: str = "best_feasible"
     """Which network to keep: 'last' (the paper) or 'best_feasible' (of the networks at the end of the last
     ``select_last`` episodes, the one with the least load among those that meet the constraint on every
-    selection run, replayed greedily on the training episodes under channel seeds of their own).
+    selection run, replayed greedily on the selection episodes, the validation split in a sweep, under
+    channel seeds of their own).
 
     Why this value: docs/notebook.md, 'PPDQN: `select` = "best_feasible"'."""
     select_last: int = 8

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.replay import ReplayConfig, replay
-from gsc_replay.sim.channel import ChannelConfig, gammainc, jakes_gain, simulate_channel
+from gsc_replay.sim.channel import ChannelConfig, gammainc, jakes_gain, simulate_acks, simulate_channel
 from tests.conftest import REPO
 
 
@@ -136,6 +136,21 @@ def test_jakes_loss_fade_duration_and_correlation():
 def test_bad_channel_models(kw, msg):
     with pytest.raises(ConfigError, match=msg):
         ChannelConfig(**kw)
+
+
+def test_lost_acks_leave_the_data_channel_as_it_is():
+    """The ACK losses come from a random stream of their own: with or without them every data packet meets the same
+    channel, so a replay with lost ACKs is paired with the one without them, seed by seed."""
+    seeds, n = [0, 1, 2], 20_000
+    for model in ("nakagami", "gilbert_elliott", "jakes"):
+        assert np.array_equal(simulate_channel(ChannelConfig(model=model), n, seeds),
+                              simulate_channel(ChannelConfig(model=model, ack_loss=0.1), n, seeds))
+    chan = simulate_channel(ChannelConfig(), n, seeds)
+    acks = simulate_acks(ChannelConfig(ack_loss=0.1), n, seeds)
+    assert simulate_acks(ChannelConfig(), n, seeds).all()
+    assert abs((~acks).mean() - 0.1) < 0.005
+    # and unrelated to the packets' fate: an ACK is lost as often after a lost packet as after a delivered one
+    assert abs((~acks[~chan]).mean() - (~acks[chan]).mean()) < 0.03
 
 
 def test_lost_acks_change_what_the_sender_knows_not_what_the_twin_gets():

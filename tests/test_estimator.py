@@ -92,24 +92,55 @@ FACTOR_NOISE = 4.0
 """Measured (seed 0, every slot delivered): last3 7.66e-3 rad/s RMS, lsq 1.46e-3 (5.2x)."""
 
 
-def test_lost_acks_barely_cost_an_ack_timed_sender():
-    """With 10 % of ACKs lost PETC (k = 4) resends after the lost ones (824 against 765 packets, mean of 5 channel
-    seeds); with the default Kalman estimate its velocity-error increase grows by 1.1 % (0.0530 % -> 0.0536 %):
-    close to, not within, the aim of no cost at all (last3 on the noise-free dataset: 0.0047 % -> 0.0103 %)."""
+def _ack_cost(twin: TwinConfig) -> dict:
+    """PETC (k = 4) on push_pull_seed3's first 3000 slots, channel seeds 0-4, with ideal and with 10 % lost ACKs:
+    (velocity-error increase %, mean packets sent) for each."""
     log = load_trajectory(REPO / "datasets" / "default" / "push_pull_seed3.mcap").head(3000)
     inc = {}
     for ack_loss in (0.0, 0.1):
-        cfg = ReplayConfig(channel=ChannelConfig(ack_loss=ack_loss))
+        # one thread: the lossy run steps a second twin batch (the sender's copy), and two batches on two threads
+        # each run far slower on a busy machine (the results are the same)
+        cfg = ReplayConfig(channel=ChannelConfig(ack_loss=ack_loss), twin=twin, threads=1)
         r = replay(log, ("wireless", "petc"), range(5), cfg, policies={"petc": B.make_policy("petc", 4)})["variants"]
         inc[ack_loss] = (r["petc"]["velocity_error_increase_pct"], r["petc"]["packets_sent"])
-    assert inc[0.1][1] > inc[0.0][1]  # the resends
-    assert inc[0.1][0] <= 1.05 * inc[0.0][0]
-    for k, (pct, sent) in PINNED_ACK.items():
-        assert inc[k][0] == pytest.approx(pct, rel=1e-6) and inc[k][1] == sent
+    return inc
+
+
+def test_lost_acks_cost_an_ack_timed_sender_through_its_trust_in_the_resend():
+    """With 10 % of ACKs lost PETC (k = 4) sends again in the slot after each lost one (824 against 765 packets,
+    mean of 5 channel seeds), so the twin gets a second delivery one slot after the first. The data packets'
+    channel is the same in both runs (the ACKs have their own random stream), so the comparison is paired.
+
+    Default twin (kalman, jerk 1e4 rad^2/s^5): here 0.05302 % -> 0.05361 % (+1.1 %), within this episode's noise
+    (channel seeds 0-39: +0.5 % +- 1.1 %), but on the validation split a cost on every episode: 12 episodes x
+    channel seeds 0-39, +0.00070 +- 0.00018 points (+1.5 % of 0.0460 %; per episode +0.6 to +2.7 %). The cause:
+    each delivery moves the twin's reference by the filter's correction, and at a resend one slot after a
+    delivery that correction is mostly the resend's fresh angle noise (1.3e-5 rad), taken in with a large gain
+    because jerk 1e4 lets the motion change much within 1 ms; the tracking loop turns the extra jump into velocity
+    error. pick_place_seed8 against its true state (the episode recorded with the ideal sensor profile), 10
+    channel seeds: the filter's velocity at a resend is 5 % closer to the truth than at a regular delivery, but the
+    twin's velocity error 1-3 slots later is 11-22 % above that after a regular delivery. The same episode, 20
+    seeds: giving the resend 3x the angle noise turns the cost into -2.3 %; ignoring the resend makes it +4.7 %.
+
+    With kalman_jerk = 3e3 lost ACKs cost nothing: here 0.04121 % -> 0.04030 % (-2.2 %); validation split,
+    channel seeds 0-19, lower on 12 of 12 episodes (-0.6 to -3.8 %), and PETC's increase with ideal ACKs falls
+    from 0.046 % to 0.035 %. It is not the default: it changes every stored result, and it lowers the Wired
+    twin's velocity error by 12 % but raises its angle error by 6 % (Wireless then 3.8 % above Wired in angle,
+    against 8.5 %; validation seeds 8-9, channel seeds 0-1).
+    Commands: ``python -m benchmarks.ack_cost datasets/default 40`` and ``... 20 --twin kalman_jerk=3e3``."""
+    inc = {"default": _ack_cost(TwinConfig()), "jerk3e3": _ack_cost(TwinConfig(kalman_jerk=3e3))}
+    for name, pinned in (("default", PINNED_ACK), ("jerk3e3", PINNED_ACK_JERK_3E3)):
+        assert inc[name][0.1][1] > inc[name][0.0][1]  # the resends
+        for k, (pct, sent) in pinned.items():
+            assert inc[name][k][0] == pytest.approx(pct, rel=1e-6) and inc[name][k][1] == sent
+    assert inc["default"][0.1][0] <= 1.05 * inc["default"][0.0][0]
+    assert inc["jerk3e3"][0.1][0] <= inc["jerk3e3"][0.0][0]  # the criterion, met with jerk 3e3
 
 
 PINNED_ACK = {0.0: (0.05302381962813255, 765.4), 0.1: (0.053608293425306, 823.8)}
-"""Measured: petc k = 4, push_pull_seed3 head 3000, channel seeds 0-4, default twin (kalman)."""
+"""Measured: petc k = 4, push_pull_seed3 head 3000, channel seeds 0-4, default twin (kalman, jerk 1e4)."""
+PINNED_ACK_JERK_3E3 = {0.0: (0.04120942044438219, 765.4), 0.1: (0.04030454658275547, 823.8)}
+"""The same with kalman_jerk = 3e3."""
 
 
 def test_default_estimator_keeps_the_stored_config():

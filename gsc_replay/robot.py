@@ -197,11 +197,43 @@ def joint_transforms(joint: dict, values: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def matrix_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``(..., 3, 3)`` to unit quaternions ``(..., 4)`` as x, y, z, w (w >= 0)."""
+    """Rotation matrices ``(..., 3, 3)`` to unit quaternions ``(..., 4)`` as x, y, z, w (w >= 0).
+
+    Eigen's conversion (``pin.Quaternion(R)``) for all matrices at once: the same operations in the same
+    order on each matrix, the trace summed as Eigen's unrolled reduction sums three terms, ``R00 + (R11 +
+    R22)``; no product is followed by a sum that a compiler could fuse. So the numbers are those of
+    ``pin.Quaternion(m).coeffs()`` per matrix, which ``tests/test_robot.py`` checks bit for bit.
+    """
     R = np.asarray(R, dtype=float)
     shape = R.shape[:-2]
-    R = R.reshape(-1, 3, 3)
-    out = np.array([pin.Quaternion(m).coeffs() for m in R], dtype=float).reshape(R.shape[0], 4)
+    m = R.reshape(-1, 3, 3)
+    out = np.empty((m.shape[0], 4))
+    trace = m[:, 0, 0] + (m[:, 1, 1] + m[:, 2, 2])
+    pos = trace > 0
+    if pos.any():  # t = sqrt(trace + 1); w = t / 2; (x, y, z) = (R21 - R12, R02 - R20, R10 - R01) * (0.5 / t)
+        a = m[pos]
+        t = np.sqrt(trace[pos] + 1.0)
+        out[pos, 3] = 0.5 * t
+        t = 0.5 / t
+        out[pos, 0] = (a[:, 2, 1] - a[:, 1, 2]) * t
+        out[pos, 1] = (a[:, 0, 2] - a[:, 2, 0]) * t
+        out[pos, 2] = (a[:, 1, 0] - a[:, 0, 1]) * t
+    rest = ~pos  # (a NaN trace too, as in Eigen)
+    if rest.any():  # from the largest diagonal element i (the first of equal ones), j = i + 1, k = j + 1 mod 3
+        b = m[rest]
+        r = np.arange(b.shape[0])
+        i = np.where(b[:, 1, 1] > b[:, 0, 0], 1, 0)
+        i = np.where(b[:, 2, 2] > b[r, i, i], 2, i)
+        j = (i + 1) % 3
+        k = (j + 1) % 3
+        q = np.empty((b.shape[0], 4))
+        t = np.sqrt(((b[r, i, i] - b[r, j, j]) - b[r, k, k]) + 1.0)
+        q[r, i] = 0.5 * t
+        t = 0.5 / t
+        q[:, 3] = (b[r, k, j] - b[r, j, k]) * t
+        q[r, j] = (b[r, j, i] + b[r, i, j]) * t
+        q[r, k] = (b[r, k, i] + b[r, i, k]) * t
+        out[rest] = q
     flip = out[:, 3] < 0
     out[flip] = -out[flip]
     return out.reshape(*shape, 4)

@@ -154,11 +154,14 @@ class Plan:
         dp = target.translation - start.translation
         R0, p0 = start.rotation, start.translation  # each access of these makes a new array
         dr = pin.log3(R0.T @ target.rotation)
+        # The goals of all slots at once: the same elementwise products and sums as per slot, and one stacked
+        # matmul, which runs the same 3 x 3 product per slot as ``R0 @ exp3`` would (so the same numbers).
+        turns = np.matmul(R0, np.array([pin.exp3(v) for v in s[:, None] * dr]))
+        places = p0 + s[:, None] * dp
         qs = np.empty((n, 7))
         q = self.q_last.copy()
-        for i, si in enumerate(s.tolist()):
-            goal = pin.SE3(R0 @ pin.exp3(si * dr), p0 + si * dp)
-            q = self.ik(goal, q, iters=20, tol=1e-12, null_gain=0.0)
+        for i in range(n):
+            q = self.ik(pin.SE3(turns[i], places[i]), q, iters=20, tol=1e-12, null_gain=0.0)
             qs[i] = q
         dq = np.gradient(np.vstack([self.q_last, qs]), DT_S, axis=0)[1:]
         return qs, dq
@@ -168,12 +171,15 @@ class Plan:
         """Damped least-squares IK of the tool frame, pulled towards the preferred posture in the null space."""
         q = q_init.copy()
         q_lo, q_hi = self._ik_bounds
+        model, data, ee = self.model, self.data, self.ee
         for _ in range(iters):
-            pin.framesForwardKinematics(self.model, self.data, q)
-            err = pin.log6(self.data.oMf[self.ee].actInv(goal)).vector
+            # The joints' placements and the tool frame's only (framesForwardKinematics places every frame, the
+            # tool's by the same product).
+            pin.forwardKinematics(model, data, q)
+            err = pin.log6(pin.updateFramePlacement(model, data, ee).actInv(goal)).vector
             if err @ err < tol:
                 return q
-            J = pin.computeFrameJacobian(self.model, self.data, q, self.ee, pin.LOCAL)
+            J = pin.computeFrameJacobian(model, data, q, ee, pin.LOCAL)
             JJt = J @ J.T + _DAMPING
             step = J.T @ _solve(JJt, err)
             if null_gain != 0.0:  # the Cartesian moves track without a null-space pull

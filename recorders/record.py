@@ -12,7 +12,6 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from importlib import metadata
 from itertools import chain
-from operator import itemgetter
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +129,11 @@ def feed_forward(q_ref: np.ndarray, dq_ref: np.ndarray) -> np.ndarray:
     model = robot.load_model(with_fingers=False)
     data = model.createData()
     ddq = np.gradient(dq_ref, 1e-3, axis=0)
-    return np.array([pin.rnea(model, data, q_ref[t], dq_ref[t], ddq[t]).copy() for t in range(len(q_ref))])
+    out = np.empty((len(q_ref), model.nv))
+    rnea = pin.rnea
+    for t, (q, dq, a) in enumerate(zip(q_ref, dq_ref, ddq, strict=True)):
+        out[t] = rnea(model, data, q, dq, a)  # a view of data.tau, copied into the row
+    return out
 
 
 def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: ArmPhysics):
@@ -143,8 +146,11 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     for j in fingers:
         p.resetJointState(rid, j, FINGER_OPEN_M, physicsClientId=client)
 
-    states: list = []
-    touching: list = []  # (slot, contact points between the robot and the object), slots with any
+    # The contact points between the fingers and the object, one row per point (slot, finger link, position
+    # on the finger, normal on the object, normal force, friction forces and directions): taken from
+    # PyBullet's tuples as they come, so that those (about 30 objects a point) are freed at once.
+    finger_contacts: list = []
+    fingers_set = {info.left_finger, info.right_finger}
     obj_pose: list = []
     drawer = np.zeros(n)
     landing = None
@@ -171,9 +177,15 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     stribeck = np.asarray(physics.stribeck_rad_s)
     tanh, as_array = np.tanh, np.array
     joints7 = range(7)
-    q_now, dq_now = plan.q0.astype(float).tolist(), [0.0] * 7
+    q_now, dq_now = tuple(plan.q0.astype(float).tolist()), (0.0,) * 7
     tau_c = ff[0].tolist()
     ff_rows, q_rows, dq_rows = ff.tolist(), q_ref.tolist(), dq_ref.tolist()
+    # Per slot, the joint angles, velocities and applied torques (9 each) and the controller's 7 torques. Only
+    # these tuples are kept: a joint state's reaction wrench (and the tuples around it) is freed at once, so
+    # the loop reuses the same memory instead of growing it by ~100 objects a slot.
+    positions: list = []
+    velocities: list = []
+    efforts: list = []
     applied: list = []
     position_control = p.POSITION_CONTROL
     report_every = max(1, n // 50)
@@ -185,7 +197,7 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     for t in range(n):
         f_t, qr, dqr = ff_rows[t], q_rows[t], dq_rows[t]
         if with_friction:
-            th = tanh(as_array(dq_now) / stribeck).tolist()
+            th = tanh(as_array(dq_now[:7]) / stribeck).tolist()
         tau = []
         for i in joints7:
             # want = ff + K (q_ref - q) + D (dq_ref - dq), clipped to the torque rate and limits
@@ -212,16 +224,20 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
                 p.setJointMotorControl2(rid, j, position_control, targetPosition=target,
                                         force=GRIP_FORCE_N, maxVelocity=FINGER_SPEED_M_S,
                                         physicsClientId=client)
-        step(physicsClientId=client)
-        st = get_states(rid, movable, physicsClientId=client)
-        states.append(st)
-        q_now = [st[0][0], st[1][0], st[2][0], st[3][0], st[4][0], st[5][0], st[6][0]]
-        dq_now = [st[0][1], st[1][1], st[2][1], st[3][1], st[4][1], st[5][1], st[6][1]]
-        touch = contacts(bodyA=rid, bodyB=obj, physicsClientId=client)
+        # Positional arguments: PyBullet parses keywords at a cost comparable to a small query's.
+        step(client)
+        # A joint state is (q, dq, reaction wrench, applied torque): 9-tuples of the angles, velocities and
+        # applied torques of the 9 joints (the arm's are the first 7, which the controller indexes).
+        q_now, dq_now, _, eff_now = zip(*get_states(rid, movable, client), strict=True)
+        positions.append(q_now)
+        velocities.append(dq_now)
+        efforts.append(eff_now)
+        touch = contacts(rid, obj, -2, -2, client)  # bodyA, bodyB, any link of either
         if touch:
-            touching.append((t, touch))
+            finger_contacts.extend([(t, c[3], *c[5], *c[7], c[9], c[10], *c[11], c[12], *c[13])
+                                    for c in touch if c[3] in fingers_set])
         if on_base:
-            bp, bq = base_pose(obj, physicsClientId=client)
+            bp, bq = base_pose(obj, client)
         else:
             ls = p.getLinkState(obj, info.object_link, physicsClientId=client)
             bp, bq = ls[4], ls[5]
@@ -232,13 +248,10 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
             landing = np.array(bp)
         if progress is not None and (t % report_every == 0 or t == n - 1):
             progress(t + 1, n)
-    contact_sums = _contact_sums(n, touching, {info.left_finger, info.right_finger}, info.left_finger)
-    # A joint state is (q, dq, reaction wrench, applied torque): take columns 0, 1 and 3 in bulk.
-    flat = list(chain.from_iterable(states))
-    pos, vel, eff = (np.fromiter(map(itemgetter(k), flat), dtype=float, count=len(flat)).reshape(n, len(movable))
-                     for k in (0, 1, 3))
-    eff[:, :7] = np.array(applied)  # the joint torque: the controller's less friction (PyBullet reports the command)
-    pose = np.array(obj_pose)
+    contact_sums = _contact_sums(n, finger_contacts, info.left_finger)
+    pos, vel, eff = (_rows(rows, len(movable)) for rows in (positions, velocities, efforts))
+    eff[:, :7] = _rows(applied, 7)  # the joint torque: the controller's less friction (PyBullet reports the command)
+    pose = _rows(obj_pose, 7)
     obj_pos, obj_quat = pose[:, :3], pose[:, 3:]
     pad, wrench = _to_hand_frame(pos, contact_sums)
     extra = {}
@@ -253,6 +266,12 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     return trace, extra
 
 
+def _rows(rows: list, width: int) -> np.ndarray:
+    """Equal-length rows of floats as a ``(len(rows), width)`` array (np.fromiter: a fraction of np.array's
+    cost on nested sequences)."""
+    return np.fromiter(chain.from_iterable(rows), dtype=float, count=len(rows) * width).reshape(len(rows), width)
+
+
 def _to_hand_frame(pos: np.ndarray, sums: np.ndarray):
     """World-frame contact sums -> pad force and net wrench (torque about the TCP) in the hand frame."""
     model = robot.load_model(with_fingers=True)
@@ -261,27 +280,33 @@ def _to_hand_frame(pos: np.ndarray, sums: np.ndarray):
     pad = np.zeros((len(pos), 3))
     wrench = np.zeros((len(pos), 6))
     slots = np.flatnonzero(np.any(sums != 0, axis=1))
+    R = np.empty((len(slots), 3, 3))  # hand orientation in the world
     c = np.empty((len(slots), 3))  # TCP position in the world (m)
-    Rts = []
-    for k, t in enumerate(slots.tolist()):
-        pin.framesForwardKinematics(model, data, pos[t])
-        Rts.append(data.oMf[hand].rotation.T.copy())  # oMf returns views into data
-        c[k] = data.oMf[tcp].translation
+    # The joints' placements, then only the two frames used (framesForwardKinematics would place every frame
+    # of the model, each by the same product oMi[parent] * placement that updateFramePlacement computes).
+    fk, place = pin.forwardKinematics, pin.updateFramePlacement
+    for k, q in enumerate(pos[slots]):
+        fk(model, data, q)
+        R[k] = place(model, data, hand).rotation
+        c[k] = place(model, data, tcp).translation
     # The torque about the TCP, for all slots at once (np.cross is elementwise: same numbers per row).
     tau_tcp = sums[slots, 6:9] - np.cross(c, sums[slots, 3:6])
-    for k, t in enumerate(slots.tolist()):
-        Rt = Rts[k]
-        pad[t] = Rt @ sums[t, :3]
-        wrench[t, :3] = Rt @ sums[t, 3:6]
-        wrench[t, 3:] = Rt @ tau_tcp[k]
+    # R^T v for every slot: one stacked matmul runs the same matrix-vector product per slot as a loop of
+    # ``Rt @ v`` would (C-contiguous R^T, contiguous v), so the same numbers.
+    Rt = np.ascontiguousarray(R.transpose(0, 2, 1))
+    for out, v in ((pad, sums[slots, :3]), (wrench[:, :3], sums[slots, 3:6]), (wrench[:, 3:], tau_tcp)):
+        out[slots] = np.matmul(Rt, v[:, :, None])[:, :, 0]
     return pad, wrench
 
 
-def _contact_sums(n: int, touching: list, fingers: set[int], left: int) -> np.ndarray:
+def _contact_sums(n: int, rows: list, left: int) -> np.ndarray:
     """Per-slot sums of the contact forces between the fingers and the object, world frame.
 
     Args:
-        touching: ``(slot, getContactPoints(robot, object))`` for the slots with any contact.
+        rows: one 17-tuple per contact point between a finger and the object, in slot order and PyBullet's
+            order within a slot: ``(slot, finger link, *positionOnA, *contactNormalOnB, normalForce,
+            lateralFriction1, *lateralFrictionDir1, lateralFriction2, *lateralFrictionDir2)``.
+        left: the left finger's link.
 
     Returns:
         ``(n, 9)``: force on the left finger, net force on both fingers (N), and the sum of
@@ -289,8 +314,6 @@ def _contact_sums(n: int, touching: list, fingers: set[int], left: int) -> np.nd
         (``np.add.at`` adds repeated rows one after the other), as a per-slot loop would.
     """
     sums = np.zeros((n, 9))
-    rows = [(t, c[3], *c[5], *c[7], c[9], c[10], *c[11], c[12], *c[13])
-            for t, touch in touching for c in touch if c[3] in fingers]
     if not rows:
         return sums
     a = np.fromiter(chain.from_iterable(rows), dtype=float, count=17 * len(rows)).reshape(len(rows), 17)

@@ -129,14 +129,14 @@ class JointSensorProfile:
         v_rep = low_pass(dq, self.velocity_filter_s) + self.velocity_noise_rad_s * v_noise
         tau_rep = tau + self.effort_noise_nm * t_noise
         keep = np.ones(n, dtype=bool)
+        # Slot 0 and the last slot are always logged. A slot k that draws a long step skips run[k] samples and
+        # the slot after them; the next slot that can draw one is the first at or after that.
         k = 1
-        while k < n - 1:  # slot 0 and the last slot are always logged
-            if long_step[k] < self.missing_step_share:
-                stop = min(k + int(run[k]), n - 1)
-                keep[k:stop] = False
+        for c in (np.flatnonzero(long_step[1 : n - 1] < self.missing_step_share) + 1).tolist():
+            if c >= k:
+                stop = min(c + int(run[c]), n - 1)
+                keep[c:stop] = False
                 k = stop + 1
-            else:
-                k += 1
         return q_rep, v_rep, tau_rep, np.flatnonzero(keep)
 
     def as_metadata(self) -> dict[str, str]:

@@ -96,3 +96,24 @@ def test_urdf_joint_transforms_match_pinocchio():
         assert np.allclose(t, oM.translation, atol=1e-12) and np.allclose(R, oM.rotation, atol=1e-12)
     quat = robot.matrix_to_quaternion_xyzw(world[robot.EE_FRAME][1][None])[0]
     assert np.isclose(np.linalg.norm(quat), 1) and quat[3] >= 0
+
+
+def test_matrix_to_quaternion_gives_pinocchios_numbers_bit_for_bit():
+    """The vectorised conversion equals ``pin.Quaternion(m).coeffs()`` (w >= 0) in every bit: rotations of
+    every angle, the half turns and ties on the diagonal (the branch without a positive trace), and
+    matrices that are not rotations at all."""
+    rng = np.random.default_rng(7)
+    mats = [np.array([pin.exp3(rng.normal(size=3) * s) for s in rng.uniform(0, 4, 3000)])]
+    for axis in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, 1, 1]):
+        a = np.asarray(axis, float) / np.linalg.norm(axis)
+        mats.append(np.array([pin.exp3(a * th) for th in np.linspace(-np.pi, np.pi, 201)]))
+    mats.append(np.array([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]))
+    mats.append(rng.normal(size=(2000, 3, 3)))
+    mats.append(np.round(rng.normal(size=(2000, 3, 3)), 1))
+    R = np.concatenate(mats)
+    want = np.array([pin.Quaternion(m).coeffs() for m in R])
+    want[want[:, 3] < 0] *= -1
+    with np.errstate(invalid="ignore"):  # a few of the non-rotations have no real quaternion (NaN either way)
+        got = robot.matrix_to_quaternion_xyzw(R)
+    assert np.array_equal(got.view(np.uint64), want.view(np.uint64))
+    assert robot.matrix_to_quaternion_xyzw(R[:6].reshape(2, 3, 3, 3)).shape == (2, 3, 4)

@@ -47,8 +47,14 @@ def _rows_to_list(rows: np.ndarray) -> list[bytes]:
     return [blob[i : i + width] for i in range(0, len(blob), width)]
 
 
-def encode_topics(ep: EpisodeData) -> dict[str, list[bytes]]:
-    """Encode every per-slot topic of an episode in bulk: topic -> one payload per message."""
+Payloads = np.ndarray | list[bytes]
+"""One payload per message: the rows of a ``uint8`` array ``(N, width)`` where every message has the same
+length, else a list of bytes."""
+
+
+def encode_topics(ep: EpisodeData) -> dict[str, Payloads]:
+    """Encode every per-slot topic of an episode in bulk: topic -> one payload per message (the rows of
+    one ``uint8`` array for the fixed-length messages, a list of bytes for /phase)."""
     n = ep.n_slots
     stamps = cdr.split_stamps(ep.t_ns)
     js = cdr.encode_joint_state(0, "", ep.joint_names, np.zeros(9), np.zeros(9), np.zeros(9))
@@ -74,7 +80,7 @@ def encode_topics(ep: EpisodeData) -> dict[str, list[bytes]]:
     out[T.TOPIC_OBJECT_POSE] = cdr.bulk_encode(
         ps, {**stamps, "position": ep.object_position, "orientation": ep.object_orientation}
     )
-    payloads = {k: _rows_to_list(v) for k, v in out.items()}
+    payloads: dict[str, Payloads] = dict(out)
     phase_bytes = [cdr.encode_string(p) for p in ep.phase_names]
     payloads[T.TOPIC_PHASE] = [phase_bytes[i] for i in ep.phase]
     tf = cdr.encode_tf_message(
@@ -88,7 +94,7 @@ def encode_topics(ep: EpisodeData) -> dict[str, list[bytes]]:
             "rotation": ep.tf_rotation,
         },
     )
-    payloads[T.TOPIC_TF] = _rows_to_list(tf_rows)
+    payloads[T.TOPIC_TF] = tf_rows
     return payloads
 
 
@@ -140,7 +146,7 @@ def write_episode(path: str | os.PathLike, ep: EpisodeData, force: bool = False)
     return path
 
 
-def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
+def _write_mcap(f, ep: EpisodeData, payloads: dict[str, Payloads]) -> None:
     w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
     w.start(profile="ros2", library=f"gsc-replay {__version__}")
     schema_ids: dict[str, int] = {}
@@ -179,11 +185,13 @@ def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
     seq = np.arange(n, dtype=np.int64)
     tf_slots = np.asarray(ep.tf_slots, dtype=np.int64)
     js_slots = joint_state_slots(ep)
+    tf_rows = payloads[T.TOPIC_TF]
+    assert isinstance(tf_rows, np.ndarray)  # encode_topics: /tf messages are of one length
     for b0 in range(0, n, BLOCK_SLOTS):
         b1 = min(b0 + BLOCK_SLOTS, n)
         for topic in per_slot:
             if topic == T.TOPIC_JOINT_STATES:  # a subset of the slots, in order; sequence = slot
-                k0, k1 = np.searchsorted(js_slots, [b0, b1])
+                k0, k1 = np.searchsorted(js_slots, [b0, b1]).tolist()
                 ks = js_slots[k0:k1]
                 _add_messages(w, chan[topic], t_ns[ks], payloads[topic][k0:k1], ks)
             else:
@@ -191,8 +199,7 @@ def _write_mcap(f, ep: EpisodeData, payloads: dict[str, list[bytes]]) -> None:
             w.flush()
         ks = np.flatnonzero((tf_slots >= b0) & (tf_slots < b1))
         ks = ks[np.argsort(tf_slots[ks], kind="stable")]  # in slot order
-        tf_payloads = payloads[T.TOPIC_TF]
-        _add_messages(w, chan[T.TOPIC_TF], t_ns[tf_slots[ks]], [tf_payloads[k] for k in ks], ks)
+        _add_messages(w, chan[T.TOPIC_TF], t_ns[tf_slots[ks]], tf_rows[ks], ks)
         w.flush()
     w.finish()
 
@@ -264,6 +271,12 @@ _MESSAGE_HEADER = np.dtype([
 """An MCAP Message record before its data (31 bytes, packed)."""
 
 
+@functools.cache
+def _record_dtype(width: int) -> np.dtype:
+    """An MCAP Message record with a payload of ``width`` bytes (packed)."""
+    return np.dtype([*_MESSAGE_HEADER.descr, ("data", f"V{width}")])
+
+
 class _BulkMessageIndex(MessageIndex):
     """A MessageIndex whose entries are numpy arrays, written in one piece (same bytes)."""
 
@@ -281,35 +294,43 @@ class _BulkMessageIndex(MessageIndex):
         stream.finish_record()
 
 
-def _add_messages(w: Writer, channel_id: int, log_time: np.ndarray, data: list[bytes], seq: np.ndarray) -> None:
+def _add_messages(w: Writer, channel_id: int, log_time: np.ndarray, data: Payloads, seq: np.ndarray) -> None:
     """``w.add_message(channel_id, t, d, t, s)`` for every message of one channel, in bulk.
 
     Writes the bytes the mcap library's per-message path writes (records, message index,
     statistics), which a test checks; it falls back to that path where it would finish a
     chunk part-way (a block larger than the chunk size) or the channel already has messages
-    in the open chunk.
+    in the open chunk. ``data``: a list of payloads, or a ``uint8`` array whose rows are the
+    payloads (the records are then laid out in one array, header and payload side by side).
     """
     k = len(data)
     if k == 0:
         return
     builder = w._Writer__chunk_builder  # type: ignore[attr-defined]
     stats = w._Writer__statistics  # type: ignore[attr-defined]
-    sizes = np.fromiter(map(len, data), dtype=np.int64, count=k)
+    if isinstance(data, np.ndarray):
+        sizes = np.full(k, data.shape[1], dtype=np.int64)
+    else:
+        sizes = np.fromiter(map(len, data), dtype=np.int64, count=k)
     ends = (builder.count if builder else 0) + np.cumsum(sizes + _MESSAGE_HEADER.itemsize)
     if not builder or (k > 1 and ends[-2] > CHUNK_SIZE) or channel_id in builder.message_indices:
-        for t, d, s in zip(log_time.tolist(), data, seq.tolist(), strict=True):
+        messages = _rows_to_list(data) if isinstance(data, np.ndarray) else data
+        for t, d, s in zip(log_time.tolist(), messages, seq.tolist(), strict=True):
             w.add_message(channel_id, t, d, t, s)
         return
-    head = np.empty(k, dtype=_MESSAGE_HEADER)
+    step = _MESSAGE_HEADER.itemsize
+    if isinstance(data, np.ndarray):
+        width = data.shape[1]
+        head = np.empty(k, dtype=_record_dtype(width))
+        head["data"] = np.ascontiguousarray(data).view(f"V{width}")[:, 0]
+    else:
+        head = np.empty(k, dtype=_MESSAGE_HEADER)
     head["opcode"] = Opcode.MESSAGE
     head["length"] = sizes + (_MESSAGE_HEADER.itemsize - 9)
     head["channel_id"] = channel_id
     head["sequence"] = seq
     head["log_time"] = log_time
     head["publish_time"] = log_time
-    raw = head.tobytes()
-    step = _MESSAGE_HEADER.itemsize
-    heads = [raw[i : i + step] for i in range(0, len(raw), step)]
     offsets = ends - sizes - step
     t_min, t_max = int(log_time.min()), int(log_time.max())
     if stats.message_count == 0:
@@ -326,5 +347,10 @@ def _add_messages(w: Writer, channel_id: int, log_time: np.ndarray, data: list[b
     builder.message_end_time = max(builder.message_end_time, t_max)
     builder.message_indices[channel_id] = _BulkMessageIndex(channel_id, log_time, offsets)
     builder.num_messages += k
-    builder.record_writer.write(b"".join(chain.from_iterable(zip(heads, data, strict=True))))
+    raw = head.tobytes()
+    if isinstance(data, np.ndarray):
+        builder.record_writer.write(raw)
+    else:
+        heads = [raw[i : i + step] for i in range(0, len(raw), step)]
+        builder.record_writer.write(b"".join(chain.from_iterable(zip(heads, data, strict=True))))
     w._Writer__maybe_finalize_chunk()  # type: ignore[attr-defined]

@@ -149,9 +149,9 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     # The contact points between the fingers and the object, one row per point (slot, finger link, position
     # on the finger, normal on the object, normal force, friction forces and directions): taken from
     # PyBullet's tuples as they come, so that those (about 30 objects a point) are freed at once.
-    finger_contacts: list = []
+    contact_rows = _Rows(None, 17)
+    finger_contacts = contact_rows.rows
     fingers_set = {info.left_finger, info.right_finger}
-    obj_pose: list = []
     drawer = np.zeros(n)
     landing = None
     release_slot = plan.events.get("gripper_open", n)
@@ -180,13 +180,14 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     q_now, dq_now = tuple(plan.q0.astype(float).tolist()), (0.0,) * 7
     tau_c = ff[0].tolist()
     ff_rows, q_rows, dq_rows = ff.tolist(), q_ref.tolist(), dq_ref.tolist()
-    # Per slot, the joint angles, velocities and applied torques (9 each) and the controller's 7 torques. Only
-    # these tuples are kept: a joint state's reaction wrench (and the tuples around it) is freed at once, so
-    # the loop reuses the same memory instead of growing it by ~100 objects a slot.
-    positions: list = []
-    velocities: list = []
-    efforts: list = []
-    applied: list = []
+    # Per slot, the joint angles and velocities (9 each), the fingers' applied torques, the controller's 7
+    # torques and the object's pose. Only these tuples are kept, and only until the next flush into arrays:
+    # a joint state's reaction wrench (and the tuples around it) is freed at once, so the loop reuses the
+    # same memory instead of growing it by ~100 objects a slot.
+    n_fingers = len(fingers)
+    buffers = pos_rows, vel_rows, finger_eff_rows, applied_rows, pose_rows = (
+        _Rows(n, len(movable)), _Rows(n, len(movable)), _Rows(n, n_fingers), _Rows(n, 7), _Rows(n, 7))
+    positions, velocities, efforts, applied, obj_pose = (b.rows for b in buffers)
     position_control = p.POSITION_CONTROL
     report_every = max(1, n // 50)
     grip_list = grip.tolist()
@@ -231,7 +232,7 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
         q_now, dq_now, _, eff_now = zip(*get_states(rid, movable, client), strict=True)
         positions.append(q_now)
         velocities.append(dq_now)
-        efforts.append(eff_now)
+        efforts.append(eff_now[7:])
         touch = contacts(rid, obj, -2, -2, client)  # bodyA, bodyB, any link of either
         if touch:
             finger_contacts.extend([(t, c[3], *c[5], *c[7], c[9], c[10], *c[11], c[12], *c[13])
@@ -248,10 +249,16 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
             landing = np.array(bp)
         if progress is not None and (t % report_every == 0 or t == n - 1):
             progress(t + 1, n)
-    contact_sums = _contact_sums(n, finger_contacts, info.left_finger)
-    pos, vel, eff = (_rows(rows, len(movable)) for rows in (positions, velocities, efforts))
-    eff[:, :7] = _rows(applied, 7)  # the joint torque: the controller's less friction (PyBullet reports the command)
-    pose = _rows(obj_pose, 7)
+        if t % FLUSH_SLOTS == FLUSH_SLOTS - 1:
+            for b in (*buffers, contact_rows):
+                b.flush()
+    for b in (*buffers, contact_rows):
+        b.flush()
+    contact_sums = _contact_sums(n, contact_rows.array, info.left_finger)
+    pos, vel, pose = pos_rows.array, vel_rows.array, pose_rows.array
+    # The joint torque: the controller's less friction for the arm (PyBullet reports the command), the motors'
+    # applied force for the fingers.
+    eff = np.concatenate([applied_rows.array, finger_eff_rows.array], axis=1)
     obj_pos, obj_quat = pose[:, :3], pose[:, 3:]
     pad, wrench = _to_hand_frame(pos, contact_sums)
     extra = {}
@@ -266,10 +273,44 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     return trace, extra
 
 
-def _rows(rows: list, width: int) -> np.ndarray:
-    """Equal-length rows of floats as a ``(len(rows), width)`` array (np.fromiter: a fraction of np.array's
-    cost on nested sequences)."""
-    return np.fromiter(chain.from_iterable(rows), dtype=float, count=len(rows) * width).reshape(len(rows), width)
+FLUSH_SLOTS = 256
+"""The step loop moves its rows into arrays every this many slots: the floats and tuples are read while still
+in the cache and freed, and the next slots reuse their memory."""
+
+
+class _Rows:
+    """Rows of ``width`` floats appended to :attr:`rows`, moved into :attr:`array` by :meth:`flush`.
+
+    ``n``: the number of rows in all (a preallocated array), or None for a number not known in advance.
+    """
+
+    def __init__(self, n: int | None, width: int) -> None:
+        self.width = width
+        self.rows: list = []
+        self._array = np.empty((n if n is not None else 0, width))
+        self._parts: list[np.ndarray] | None = None if n is not None else []
+        self._done = 0
+
+    def flush(self) -> None:
+        k = len(self.rows)
+        if not k:
+            return
+        # np.fromiter over the flattened rows: a fraction of np.array's cost on nested sequences
+        block = np.fromiter(chain.from_iterable(self.rows), dtype=float, count=k * self.width).reshape(k, self.width)
+        if self._parts is None:
+            self._array[self._done : self._done + k] = block
+        else:
+            self._parts.append(block)
+        self._done += k
+        self.rows.clear()
+
+    @property
+    def array(self) -> np.ndarray:
+        """The rows flushed so far, ``(rows, width)``."""
+        if self._parts is not None:
+            self._array = np.concatenate([self._array, *self._parts])
+            self._parts.clear()
+        return self._array[: self._done]
 
 
 def _to_hand_frame(pos: np.ndarray, sums: np.ndarray):
@@ -299,12 +340,12 @@ def _to_hand_frame(pos: np.ndarray, sums: np.ndarray):
     return pad, wrench
 
 
-def _contact_sums(n: int, rows: list, left: int) -> np.ndarray:
+def _contact_sums(n: int, a: np.ndarray, left: int) -> np.ndarray:
     """Per-slot sums of the contact forces between the fingers and the object, world frame.
 
     Args:
-        rows: one 17-tuple per contact point between a finger and the object, in slot order and PyBullet's
-            order within a slot: ``(slot, finger link, *positionOnA, *contactNormalOnB, normalForce,
+        a: ``(points, 17)``, one row per contact point between a finger and the object, in slot order and
+            PyBullet's order within a slot: ``(slot, finger link, *positionOnA, *contactNormalOnB, normalForce,
             lateralFriction1, *lateralFrictionDir1, lateralFriction2, *lateralFrictionDir2)``.
         left: the left finger's link.
 
@@ -314,9 +355,8 @@ def _contact_sums(n: int, rows: list, left: int) -> np.ndarray:
         (``np.add.at`` adds repeated rows one after the other), as a per-slot loop would.
     """
     sums = np.zeros((n, 9))
-    if not rows:
+    if not len(a):
         return sums
-    a = np.fromiter(chain.from_iterable(rows), dtype=float, count=17 * len(rows)).reshape(len(rows), 17)
     slot, link = a[:, 0].astype(np.int64), a[:, 1]
     x, nrm, fn, f1, d1, f2, d2 = a[:, 2:5], a[:, 5:8], a[:, 8:9], a[:, 9:10], a[:, 10:13], a[:, 13:14], a[:, 14:17]
     # Force on the finger (body A) from the object (B): the normal points from B to A.

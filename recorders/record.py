@@ -193,7 +193,7 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     grip_list = grip.tolist()
     grip_now = None
     on_base = info.object_link < 0
-    base_pose = p.getBasePositionAndOrientation
+    base_pose, link_state, joint_state = p.getBasePositionAndOrientation, p.getLinkState, p.getJointState
     toss = task == "pick_toss"
     for t in range(n):
         f_t, qr, dqr = ff_rows[t], q_rows[t], dq_rows[t]
@@ -240,12 +240,11 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
         if on_base:
             bp, bq = base_pose(obj, client)
         else:
-            ls = p.getLinkState(obj, info.object_link, physicsClientId=client)
+            ls = link_state(obj, info.object_link, 0, 0, client)  # no velocities, no new forward kinematics
             bp, bq = ls[4], ls[5]
-            drawer[t] = p.getJointState(obj, 0, physicsClientId=client)[0]
+            drawer[t] = joint_state(obj, 0, client)[0]
         obj_pose.append(bp + bq)
-        if (toss and landing is None and t > release_slot
-                and p.getContactPoints(bodyA=obj, bodyB=0, physicsClientId=client)):
+        if toss and landing is None and t > release_slot and contacts(obj, 0, -2, -2, client):  # the floor
             landing = np.array(bp)
         if progress is not None and (t % report_every == 0 or t == n - 1):
             progress(t + 1, n)

@@ -6,6 +6,7 @@
     python -m benchmarks.run --repeats 5     # more repeats (medians are reported)
     python -m benchmarks.run --only fuzz     # 10 000 fuzzed logs through inspect and replay's reader (~15 min)
     python -m benchmarks.run --only train    # one PPDQN policy's training on one core, beside the old loop's (~5 min)
+    python -m benchmarks.run --only record --record-reference main --repeats 10   # beside another revision's recorder
 
 These machines are shared and noisy: compare the ratios and medians, not single timings.
 """
@@ -38,11 +39,14 @@ def _median_time(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), out
 
 
-def bench_record(repeats: int) -> dict:
+def bench_record(repeats: int, reference: str | None = None) -> dict:
     """Recording speed: simulated seconds per wall second, MCAP writing included.
 
-    Reference: real time (1.0); the goal is >= 10x on one core.
+    Reference: real time (1.0); the goal is >= 10x on one core. ``reference``: a git revision whose recorder
+    runs in the same run (:func:`bench_record_ab`) instead of real time.
     """
+    if reference is not None:
+        return bench_record_ab(repeats, reference)
     from gsc_replay.config import TASKS
     from gsc_replay.logs.writer import write_episode
     from gsc_replay.recorders.record import record_episode
@@ -71,6 +75,94 @@ def bench_record(repeats: int) -> dict:
                 "reference_x_real_time": 1.0,
                 "goal_x_real_time": 10.0,
             }
+    return out
+
+
+def _record_child(package_dir: str | None = None) -> None:
+    """Record and write the episodes named on standard input (``task seed`` lines), one JSON line each: wall and
+    CPU seconds of ``record_episode`` + ``write_episode``, the slots and the file's sha256. ``package_dir``:
+    import ``gsc_replay`` and its recorders from there (a reference revision) instead."""
+    if package_dir is not None:
+        # an editable install's finder would hand out this checkout's package: drop it for the reference's
+        sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in repr(f).lower()]
+        sys.path.insert(0, package_dir)
+        import gsc_replay
+
+        gsc_replay.__path__.append(package_dir)  # gsc_replay.recorders is the revision's recorders/ folder
+    from gsc_replay.logs.writer import write_episode
+    from gsc_replay.recorders.record import record_episode
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "episode.mcap"
+        print(json.dumps({"ready": True}), flush=True)
+        for line in sys.stdin:
+            task, seed = line.split()
+            t, c = time.perf_counter(), time.process_time()
+            ep, _ = record_episode(task, int(seed))
+            write_episode(out, ep, force=True)
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
+            print(json.dumps({"wall_s": wall, "cpu_s": cpu, "n_slots": ep.n_slots,
+                              "sha256": hashlib.sha256(out.read_bytes()).hexdigest()}), flush=True)
+
+
+def bench_record_ab(repeats: int, reference: str) -> dict:
+    """Recording speed of this checkout beside the recorder at git revision ``reference``, in the same run.
+
+    Two processes, one per version (the reference's ``gsc_replay`` and ``recorders`` unpacked from git), record
+    the same episode (seed 0 of each task) in turn, ``repeats`` times each after one unmeasured episode, the
+    order alternating; the figures are medians, and the speed-ups the medians of the paired ratios. On a machine
+    shared with other jobs the wall time also counts the waits for a core; the CPU time is the one-core cost.
+    ``same_bytes``: every file of both versions had the same sha256.
+    """
+    import subprocess
+
+    from gsc_replay.config import TASKS
+
+    def start(package_dir: str | None) -> subprocess.Popen:
+        child = f"from benchmarks.run import _record_child; _record_child({package_dir!r})"
+        proc = subprocess.Popen([sys.executable, "-c", child], cwd=REPO, stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        assert proc.stdin is not None and proc.stdout is not None
+        json.loads(proc.stdout.readline())  # ready
+        return proc
+
+    def record(proc: subprocess.Popen, task: str) -> dict:
+        assert proc.stdin is not None and proc.stdout is not None
+        proc.stdin.write(f"{task} 0\n")
+        proc.stdin.flush()
+        return json.loads(proc.stdout.readline())
+
+    out: dict = {"reference_code": reference, "repeats": repeats, "goal_x_real_time": 10.0}
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(["git", "archive", reference, "gsc_replay", "recorders"], cwd=REPO,
+                                 capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        procs = {"this_checkout": start(None), "reference": start(tmp)}
+        try:
+            for task in TASKS:
+                runs: dict[str, list[dict]] = {name: [] for name in procs}
+                for proc in procs.values():
+                    record(proc, task)  # imports, caches
+                for k in range(repeats):
+                    for name in (list(procs) if k % 2 == 0 else list(procs)[::-1]):
+                        runs[name].append(record(procs[name], task))
+                sim_s = runs["this_checkout"][0]["n_slots"] / 1000.0
+                row: dict = {"simulated_s": sim_s}
+                for name, rs in runs.items():
+                    wall = statistics.median(r["wall_s"] for r in rs)
+                    cpu = statistics.median(r["cpu_s"] for r in rs)
+                    row[name] = {"wall_s_median": wall, "cpu_s_median": cpu, "x_real_time": sim_s / wall,
+                                 "x_real_time_cpu": sim_s / cpu}
+                pairs = list(zip(runs["reference"], runs["this_checkout"], strict=True))
+                row["speedup_wall"] = statistics.median(a["wall_s"] / b["wall_s"] for a, b in pairs)
+                row["speedup_cpu"] = statistics.median(a["cpu_s"] / b["cpu_s"] for a, b in pairs)
+                row["same_bytes"] = len({r["sha256"] for rs in runs.values() for r in rs}) == 1
+                out[task] = row
+        finally:
+            for proc in procs.values():
+                assert proc.stdin is not None
+                proc.stdin.close()
+                proc.wait()
     return out
 
 
@@ -610,6 +702,8 @@ def main(argv=None) -> int:
                     help=f"training benchmark: skip the run of the package at {TRAIN_REFERENCE_REVISION}")
     ap.add_argument("--train-config", default="{}",
                     help="training benchmark: JSON overrides of PPDQNConfig fields for this checkout's run")
+    ap.add_argument("--record-reference", metavar="REV",
+                    help="recording benchmark: run the recorder at this git revision beside this checkout's")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args(argv)
     groups = args.only or ["record", "read", "replay", "scale", "policy", "baselines", "gym"]
@@ -622,7 +716,7 @@ def main(argv=None) -> int:
         "repeats": args.repeats,
     }
     if "record" in groups:
-        result["record"] = bench_record(args.repeats)
+        result["record"] = bench_record(args.repeats, args.record_reference)
     if "read" in groups:
         result["read_joint_states"] = bench_read(args.repeats)
     if "replay" in groups:

@@ -2,6 +2,7 @@
 
     python -m benchmarks.ray_overhead [SWEEP ARGS...]   # default: the reduced sweep below
     python -m benchmarks.ray_overhead --runs local_2,ray_2 --constraints strict,relaxed   # default sweep, no 1-CPU run
+    python -m benchmarks.ray_overhead [--runs ...] --keep DIR [SWEEP ARGS...]   # and keep DIR/NAME.json of each run
 
 Runs the same sweep from scratch three times in the same session, each into a new temporary run directory:
 the local executor (``--jobs 2``), Ray started by the sweep with 2 CPUs (``--executor ray --jobs 2``) and with
@@ -44,6 +45,11 @@ def main(argv: list[str]) -> None:
         if not names or any(n not in RUNS for n in names) or "local_2" not in names:
             sys.exit(f"--runs takes a comma-separated subset of {', '.join(RUNS)} that holds local_2")
         argv = argv[2:]
+    keep = None
+    if argv[:1] == ["--keep"]:  # keep each run's results.json as DIR/NAME.json (e.g. to compare with a store)
+        keep = Path(argv[1])
+        keep.mkdir(parents=True, exist_ok=True)
+        argv = argv[2:]
     args = argv or REDUCED
     exe = Path(sys.executable).parent / "gsc-replay"
     out: dict = {"sweep_args": args, "runs": {}}
@@ -58,6 +64,8 @@ def main(argv: list[str]) -> None:
                                stderr=subprocess.PIPE, text=True)
             wall = time.perf_counter() - t0
             stores[name] = json.loads((run / "results.json").read_text())
+            if keep is not None:
+                (keep / f"{name}.json").write_text((run / "results.json").read_text())
             # the stages' phase: from the first submission to the last stage's progress line (whole seconds)
             last = [m for m in PROGRESS.findall(r.stderr) if m[0] == m[1]]
             walls = stores[name]["wall_s"]

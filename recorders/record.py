@@ -12,7 +12,6 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from importlib import metadata
 from itertools import chain
-from operator import itemgetter
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +129,11 @@ def feed_forward(q_ref: np.ndarray, dq_ref: np.ndarray) -> np.ndarray:
     model = robot.load_model(with_fingers=False)
     data = model.createData()
     ddq = np.gradient(dq_ref, 1e-3, axis=0)
-    return np.array([pin.rnea(model, data, q_ref[t], dq_ref[t], ddq[t]).copy() for t in range(len(q_ref))])
+    out = np.empty((len(q_ref), model.nv))
+    rnea = pin.rnea
+    for t, (q, dq, a) in enumerate(zip(q_ref, dq_ref, ddq, strict=True)):
+        out[t] = rnea(model, data, q, dq, a)  # a view of data.tau, copied into the row
+    return out
 
 
 def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: ArmPhysics):
@@ -143,9 +146,12 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     for j in fingers:
         p.resetJointState(rid, j, FINGER_OPEN_M, physicsClientId=client)
 
-    states: list = []
-    touching: list = []  # (slot, contact points between the robot and the object), slots with any
-    obj_pose: list = []
+    # The contact points between the fingers and the object, one row per point (slot, finger link, position
+    # on the finger, normal on the object, normal force, friction forces and directions): taken from
+    # PyBullet's tuples as they come, so that those (about 30 objects a point) are freed at once.
+    contact_rows = _Rows(None, 17)
+    finger_contacts = contact_rows.rows
+    fingers_set = {info.left_finger, info.right_finger}
     drawer = np.zeros(n)
     landing = None
     release_slot = plan.events.get("gripper_open", n)
@@ -171,21 +177,28 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     stribeck = np.asarray(physics.stribeck_rad_s)
     tanh, as_array = np.tanh, np.array
     joints7 = range(7)
-    q_now, dq_now = plan.q0.astype(float).tolist(), [0.0] * 7
+    q_now, dq_now = tuple(plan.q0.astype(float).tolist()), (0.0,) * 7
     tau_c = ff[0].tolist()
     ff_rows, q_rows, dq_rows = ff.tolist(), q_ref.tolist(), dq_ref.tolist()
-    applied: list = []
+    # Per slot, the joint angles and velocities (9 each), the fingers' applied torques, the controller's 7
+    # torques and the object's pose. Only these tuples are kept, and only until the next flush into arrays:
+    # a joint state's reaction wrench (and the tuples around it) is freed at once, so the loop reuses the
+    # same memory instead of growing it by ~100 objects a slot.
+    n_fingers = len(fingers)
+    buffers = pos_rows, vel_rows, finger_eff_rows, applied_rows, pose_rows = (
+        _Rows(n, len(movable)), _Rows(n, len(movable)), _Rows(n, n_fingers), _Rows(n, 7), _Rows(n, 7))
+    positions, velocities, efforts, applied, obj_pose = (b.rows for b in buffers)
     position_control = p.POSITION_CONTROL
     report_every = max(1, n // 50)
     grip_list = grip.tolist()
     grip_now = None
     on_base = info.object_link < 0
-    base_pose = p.getBasePositionAndOrientation
+    base_pose, link_state, joint_state = p.getBasePositionAndOrientation, p.getLinkState, p.getJointState
     toss = task == "pick_toss"
     for t in range(n):
         f_t, qr, dqr = ff_rows[t], q_rows[t], dq_rows[t]
         if with_friction:
-            th = tanh(as_array(dq_now) / stribeck).tolist()
+            th = tanh(as_array(dq_now[:7]) / stribeck).tolist()
         tau = []
         for i in joints7:
             # want = ff + K (q_ref - q) + D (dq_ref - dq), clipped to the torque rate and limits
@@ -212,33 +225,39 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
                 p.setJointMotorControl2(rid, j, position_control, targetPosition=target,
                                         force=GRIP_FORCE_N, maxVelocity=FINGER_SPEED_M_S,
                                         physicsClientId=client)
-        step(physicsClientId=client)
-        st = get_states(rid, movable, physicsClientId=client)
-        states.append(st)
-        q_now = [st[0][0], st[1][0], st[2][0], st[3][0], st[4][0], st[5][0], st[6][0]]
-        dq_now = [st[0][1], st[1][1], st[2][1], st[3][1], st[4][1], st[5][1], st[6][1]]
-        touch = contacts(bodyA=rid, bodyB=obj, physicsClientId=client)
+        # Positional arguments: PyBullet parses keywords at a cost comparable to a small query's.
+        step(client)
+        # A joint state is (q, dq, reaction wrench, applied torque): 9-tuples of the angles, velocities and
+        # applied torques of the 9 joints (the arm's are the first 7, which the controller indexes).
+        q_now, dq_now, _, eff_now = zip(*get_states(rid, movable, client), strict=True)
+        positions.append(q_now)
+        velocities.append(dq_now)
+        efforts.append(eff_now[7:])
+        touch = contacts(rid, obj, -2, -2, client)  # bodyA, bodyB, any link of either
         if touch:
-            touching.append((t, touch))
+            finger_contacts.extend([(t, c[3], *c[5], *c[7], c[9], c[10], *c[11], c[12], *c[13])
+                                    for c in touch if c[3] in fingers_set])
         if on_base:
-            bp, bq = base_pose(obj, physicsClientId=client)
+            bp, bq = base_pose(obj, client)
         else:
-            ls = p.getLinkState(obj, info.object_link, physicsClientId=client)
+            ls = link_state(obj, info.object_link, 0, 0, client)  # no velocities, no new forward kinematics
             bp, bq = ls[4], ls[5]
-            drawer[t] = p.getJointState(obj, 0, physicsClientId=client)[0]
+            drawer[t] = joint_state(obj, 0, client)[0]
         obj_pose.append(bp + bq)
-        if (toss and landing is None and t > release_slot
-                and p.getContactPoints(bodyA=obj, bodyB=0, physicsClientId=client)):
+        if toss and landing is None and t > release_slot and contacts(obj, 0, -2, -2, client):  # the floor
             landing = np.array(bp)
         if progress is not None and (t % report_every == 0 or t == n - 1):
             progress(t + 1, n)
-    contact_sums = _contact_sums(n, touching, {info.left_finger, info.right_finger}, info.left_finger)
-    # A joint state is (q, dq, reaction wrench, applied torque): take columns 0, 1 and 3 in bulk.
-    flat = list(chain.from_iterable(states))
-    pos, vel, eff = (np.fromiter(map(itemgetter(k), flat), dtype=float, count=len(flat)).reshape(n, len(movable))
-                     for k in (0, 1, 3))
-    eff[:, :7] = np.array(applied)  # the joint torque: the controller's less friction (PyBullet reports the command)
-    pose = np.array(obj_pose)
+        if t % FLUSH_SLOTS == FLUSH_SLOTS - 1:
+            for b in (*buffers, contact_rows):
+                b.flush()
+    for b in (*buffers, contact_rows):
+        b.flush()
+    contact_sums = _contact_sums(n, contact_rows.array, info.left_finger)
+    pos, vel, pose = pos_rows.array, vel_rows.array, pose_rows.array
+    # The joint torque: the controller's less friction for the arm (PyBullet reports the command), the motors'
+    # applied force for the fingers.
+    eff = np.concatenate([applied_rows.array, finger_eff_rows.array], axis=1)
     obj_pos, obj_quat = pose[:, :3], pose[:, 3:]
     pad, wrench = _to_hand_frame(pos, contact_sums)
     extra = {}
@@ -253,6 +272,46 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     return trace, extra
 
 
+FLUSH_SLOTS = 256
+"""The step loop moves its rows into arrays every this many slots: the floats and tuples are read while still
+in the cache and freed, and the next slots reuse their memory."""
+
+
+class _Rows:
+    """Rows of ``width`` floats appended to :attr:`rows`, moved into :attr:`array` by :meth:`flush`.
+
+    ``n``: the number of rows in all (a preallocated array), or None for a number not known in advance.
+    """
+
+    def __init__(self, n: int | None, width: int) -> None:
+        self.width = width
+        self.rows: list = []
+        self._array = np.empty((n if n is not None else 0, width))
+        self._parts: list[np.ndarray] | None = None if n is not None else []
+        self._done = 0
+
+    def flush(self) -> None:
+        k = len(self.rows)
+        if not k:
+            return
+        # np.fromiter over the flattened rows: a fraction of np.array's cost on nested sequences
+        block = np.fromiter(chain.from_iterable(self.rows), dtype=float, count=k * self.width).reshape(k, self.width)
+        if self._parts is None:
+            self._array[self._done : self._done + k] = block
+        else:
+            self._parts.append(block)
+        self._done += k
+        self.rows.clear()
+
+    @property
+    def array(self) -> np.ndarray:
+        """The rows flushed so far, ``(rows, width)``."""
+        if self._parts is not None:
+            self._array = np.concatenate([self._array, *self._parts])
+            self._parts.clear()
+        return self._array[: self._done]
+
+
 def _to_hand_frame(pos: np.ndarray, sums: np.ndarray):
     """World-frame contact sums -> pad force and net wrench (torque about the TCP) in the hand frame."""
     model = robot.load_model(with_fingers=True)
@@ -261,27 +320,33 @@ def _to_hand_frame(pos: np.ndarray, sums: np.ndarray):
     pad = np.zeros((len(pos), 3))
     wrench = np.zeros((len(pos), 6))
     slots = np.flatnonzero(np.any(sums != 0, axis=1))
+    R = np.empty((len(slots), 3, 3))  # hand orientation in the world
     c = np.empty((len(slots), 3))  # TCP position in the world (m)
-    Rts = []
-    for k, t in enumerate(slots.tolist()):
-        pin.framesForwardKinematics(model, data, pos[t])
-        Rts.append(data.oMf[hand].rotation.T.copy())  # oMf returns views into data
-        c[k] = data.oMf[tcp].translation
+    # The joints' placements, then only the two frames used (framesForwardKinematics would place every frame
+    # of the model, each by the same product oMi[parent] * placement that updateFramePlacement computes).
+    fk, place = pin.forwardKinematics, pin.updateFramePlacement
+    for k, q in enumerate(pos[slots]):
+        fk(model, data, q)
+        R[k] = place(model, data, hand).rotation
+        c[k] = place(model, data, tcp).translation
     # The torque about the TCP, for all slots at once (np.cross is elementwise: same numbers per row).
     tau_tcp = sums[slots, 6:9] - np.cross(c, sums[slots, 3:6])
-    for k, t in enumerate(slots.tolist()):
-        Rt = Rts[k]
-        pad[t] = Rt @ sums[t, :3]
-        wrench[t, :3] = Rt @ sums[t, 3:6]
-        wrench[t, 3:] = Rt @ tau_tcp[k]
+    # R^T v for every slot: one stacked matmul runs the same matrix-vector product per slot as a loop of
+    # ``Rt @ v`` would (C-contiguous R^T, contiguous v), so the same numbers.
+    Rt = np.ascontiguousarray(R.transpose(0, 2, 1))
+    for out, v in ((pad, sums[slots, :3]), (wrench[:, :3], sums[slots, 3:6]), (wrench[:, 3:], tau_tcp)):
+        out[slots] = np.matmul(Rt, v[:, :, None])[:, :, 0]
     return pad, wrench
 
 
-def _contact_sums(n: int, touching: list, fingers: set[int], left: int) -> np.ndarray:
+def _contact_sums(n: int, a: np.ndarray, left: int) -> np.ndarray:
     """Per-slot sums of the contact forces between the fingers and the object, world frame.
 
     Args:
-        touching: ``(slot, getContactPoints(robot, object))`` for the slots with any contact.
+        a: ``(points, 17)``, one row per contact point between a finger and the object, in slot order and
+            PyBullet's order within a slot: ``(slot, finger link, *positionOnA, *contactNormalOnB, normalForce,
+            lateralFriction1, *lateralFrictionDir1, lateralFriction2, *lateralFrictionDir2)``.
+        left: the left finger's link.
 
     Returns:
         ``(n, 9)``: force on the left finger, net force on both fingers (N), and the sum of
@@ -289,11 +354,8 @@ def _contact_sums(n: int, touching: list, fingers: set[int], left: int) -> np.nd
         (``np.add.at`` adds repeated rows one after the other), as a per-slot loop would.
     """
     sums = np.zeros((n, 9))
-    rows = [(t, c[3], *c[5], *c[7], c[9], c[10], *c[11], c[12], *c[13])
-            for t, touch in touching for c in touch if c[3] in fingers]
-    if not rows:
+    if not len(a):
         return sums
-    a = np.fromiter(chain.from_iterable(rows), dtype=float, count=17 * len(rows)).reshape(len(rows), 17)
     slot, link = a[:, 0].astype(np.int64), a[:, 1]
     x, nrm, fn, f1, d1, f2, d2 = a[:, 2:5], a[:, 5:8], a[:, 8:9], a[:, 9:10], a[:, 10:13], a[:, 13:14], a[:, 14:17]
     # Force on the finger (body A) from the object (B): the normal points from B to A.

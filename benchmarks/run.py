@@ -414,19 +414,31 @@ def _train_child(task: str, constraint: str, overrides: dict, package_dir: str |
     parts: dict[str, float] = {}
     where = ["train"]
 
-    def timed(owner, name: str, part: str) -> None:
+    inside: list[str] = []  # the parts being timed (a call within a timed call of the same part is not timed again)
+
+    def timed(owner, name: str, part: str, only: str | None = None) -> None:
         f = getattr(owner, name)
 
         def wrapper(*a, **k):
+            if (only is not None and where[0] != only) or part in inside:
+                return f(*a, **k)
             t = time.perf_counter()
+            inside.append(part)
             try:
                 return f(*a, **k)
             finally:
+                inside.pop()
                 key = f"{where[0]}:{part}"
                 parts[key] = parts.get(key, 0.0) + time.perf_counter() - t
         setattr(owner, name, wrapper)
 
     timed(E.ReplayEnv, "step", "env_step")
+    if hasattr(E.ReplayEnv, "_send"):  # the selection's episodes side by side: the env's step in its parts
+        from gsc_replay.sim.twin import TwinBatch
+
+        for owner, name in ((E.ReplayEnv, "_send"), (E.ReplayEnv, "_finish"), (TwinBatch, "receive"),
+                            (TwinBatch, "step")):
+            timed(owner, name, "env_step", only="select")
     timed(P.ReplayMemory, "add", "memory_add")
     timed(P.ReplayMemory, "sample", "gradient_steps")
     if hasattr(P, "RMSprop"):  # this checkout: decide() reads the view, then act()s

@@ -195,13 +195,13 @@ def test_tuning_families_together_gives_each_familys_own_result(short_log, monke
     cons = [Constraint("t", 0.002, 0.005), CONSTRAINTS["relaxed"]]
     fams = ("periodic", "shadow", "petc")
     calls = []
-    real = B.replay
+    real = B.replay_episodes
 
     def counted(*a, **k):
         calls.append(len(a[1]))
         return real(*a, **k)
 
-    monkeypatch.setattr(B, "replay", counted)
+    monkeypatch.setattr(B, "replay_episodes", counted)
     together = B.tune_families(fams, [log], cons, [10_000, 10_001], ReplayConfig(), rounds=2, per_round=4,
                                margin=0.8)
     n_together = len(calls)

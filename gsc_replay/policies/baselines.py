@@ -45,7 +45,7 @@ import numpy as np
 from gsc_replay.env import ReplayConfig, SenderView, TemporalPolicy
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import Trajectory
-from gsc_replay.replay import replay
+from gsc_replay.replay import replay_episodes
 from gsc_replay.results import EPISODE_SEED_STRIDE, Constraint, constraint_met
 
 SHADOW_UNITS = (2e-5, 5e-5)
@@ -268,12 +268,15 @@ def tune_families(families: Sequence[str], trajs: Sequence[Trajectory], constrai
                 pols[f"{f}@{v:.6g}"] = make_policy(f, v)
                 names[f"{f}@{v:.6g}"] = (f, v)
         if pols:
-            for i, traj in enumerate(trajs):
-                # every (episode, seed) pair its own channel realisation (see EPISODE_SEED_STRIDE)
-                r = replay(traj.head(max_slots), ("wireless", *pols),
-                           [s + i * EPISODE_SEED_STRIDE for s in seeds], replay_cfg, policies=pols)
+            # the episodes side by side (one twin batch for all: replay()'s records, see replay_episodes), each
+            # with policies of its own; every (episode, seed) pair its own channel realisation (EPISODE_SEED_STRIDE)
+            per_episode = [pols] + [{name: make_policy(f, v) for name, (f, v) in names.items()} for _ in trajs[1:]]
+            recs = replay_episodes([t.head(max_slots) for t in trajs], ("wireless", *pols),
+                                   [[s + i * EPISODE_SEED_STRIDE for s in seeds] for i in range(len(trajs))],
+                                   replay_cfg, per_episode)
+            for r in recs:
                 for name, (f, v) in names.items():
-                    state[f].seen.setdefault(v, []).extend(r["variants"][name]["per_seed"])
+                    state[f].seen.setdefault(v, []).extend(r[name])
         for st in state.values():
             st.narrow(constraints, margin)
     return {f: st.result(constraints) for f, st in state.items()}

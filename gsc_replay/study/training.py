@@ -30,7 +30,7 @@ from gsc_replay.policies.ppdqn import (
     train,
 )
 from gsc_replay.provenance import provenance
-from gsc_replay.replay import ReplayConfig, replay
+from gsc_replay.replay import ReplayConfig, replay, replay_episodes
 from gsc_replay.results import (
     EPISODE_SEED_STRIDE,
     MEET_SHARE,
@@ -140,18 +140,22 @@ def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, 
     variants = ("wired", "wireless", "fs", *nets)
     runs: dict[str, list[RunRecord]] = {v: [] for v in variants}
     seeds = list(seeds)
-    for k, f in enumerate(eval_files):
-        traj = load_trajectory(f).head(max_slots)
-        # a log without FS's inputs: no FS row, and the policies gate the joint-angle message alone
-        these = tuple(v for v in variants if v != "fs" or not traj.missing_for_fs())
-        off = k * EPISODE_SEED_STRIDE if episode_offsets else 0
-        r = replay(traj, these, [s + off for s in seeds], replay_cfg,
-                   policies={v: make_policy(x) for v, (x, _) in nets.items()})
+    trajs = [load_trajectory(f).head(max_slots) for f in eval_files]
+    # a log without FS's inputs: no FS row, and the policies gate the joint-angle message alone
+    these_of = [tuple(v for v in variants if v != "fs" or not traj.missing_for_fs()) for traj in trajs]
+    seeds_of = [[s + (k * EPISODE_SEED_STRIDE if episode_offsets else 0) for s in seeds] for k in range(len(trajs))]
+    pols = [{v: make_policy(x) for v, (x, _) in nets.items()} for _ in trajs]
+    if len(set(these_of)) == 1:  # the episodes side by side (replay()'s records, one twin batch for all)
+        per_episode = replay_episodes(trajs, these_of[0], seeds_of, replay_cfg, pols)
+    else:
+        per_episode = [{v: x["per_seed"] for v, x in replay(traj, th, ss, replay_cfg, policies=p)["variants"].items()}
+                for traj, th, ss, p in zip(trajs, these_of, seeds_of, pols, strict=True)]
+    for f, these, rec_of in zip(eval_files, these_of, per_episode, strict=True):
         for v in these:
             base, _, j = v.partition(SEED_TAG)
             runs[v].extend(RunRecord(seed=rec["seed"], metrics={m: x for m, x in rec.items() if m != "seed"},
                                      episode=f.name, train_seed=int(j) if j else None)
-                           for rec in r["variants"][v]["per_seed"])
+                           for rec in rec_of[v])
     groups: dict[str, list[str]] = {}
     for v in variants:
         groups.setdefault(v.partition(SEED_TAG)[0], []).append(v)

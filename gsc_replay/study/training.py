@@ -119,6 +119,10 @@ def make_policy(x: Any) -> Any:
     return DQNPolicy(x) if isinstance(x, torch.nn.Module) else x()
 
 
+EVAL_EPISODES_TOGETHER = 8
+"""Held-out episodes :func:`evaluate_policies` replays side by side at most (their logs and envs in memory at once)."""
+
+
 def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, Constraint | None]],
                       seeds: Iterable[int], replay_cfg: ReplayConfig,
                       max_slots: int | None = None, stages: Mapping[str, str] | None = None,
@@ -140,22 +144,25 @@ def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, 
     variants = ("wired", "wireless", "fs", *nets)
     runs: dict[str, list[RunRecord]] = {v: [] for v in variants}
     seeds = list(seeds)
-    trajs = [load_trajectory(f).head(max_slots) for f in eval_files]
-    # a log without FS's inputs: no FS row, and the policies gate the joint-angle message alone
-    these_of = [tuple(v for v in variants if v != "fs" or not traj.missing_for_fs()) for traj in trajs]
-    seeds_of = [[s + (k * EPISODE_SEED_STRIDE if episode_offsets else 0) for s in seeds] for k in range(len(trajs))]
-    pols = [{v: make_policy(x) for v, (x, _) in nets.items()} for _ in trajs]
-    if len(set(these_of)) == 1:  # the episodes side by side (replay()'s records, one twin batch for all)
-        per_episode = replay_episodes(trajs, these_of[0], seeds_of, replay_cfg, pols)
-    else:
-        per_episode = [{v: x["per_seed"] for v, x in replay(traj, th, ss, replay_cfg, policies=p)["variants"].items()}
-                for traj, th, ss, p in zip(trajs, these_of, seeds_of, pols, strict=True)]
-    for f, these, rec_of in zip(eval_files, these_of, per_episode, strict=True):
-        for v in these:
-            base, _, j = v.partition(SEED_TAG)
-            runs[v].extend(RunRecord(seed=rec["seed"], metrics={m: x for m, x in rec.items() if m != "seed"},
-                                     episode=f.name, train_seed=int(j) if j else None)
-                           for rec in rec_of[v])
+    for k0 in range(0, len(eval_files), EVAL_EPISODES_TOGETHER):
+        files = eval_files[k0:k0 + EVAL_EPISODES_TOGETHER]
+        trajs = [load_trajectory(f).head(max_slots) for f in files]
+        # a log without FS's inputs: no FS row, and the policies gate the joint-angle message alone
+        these_of = [tuple(v for v in variants if v != "fs" or not traj.missing_for_fs()) for traj in trajs]
+        seeds_of = [[s + (k * EPISODE_SEED_STRIDE if episode_offsets else 0) for s in seeds]
+                    for k in range(k0, k0 + len(trajs))]
+        pols = [{v: make_policy(x) for v, (x, _) in nets.items()} for _ in trajs]
+        if len(set(these_of)) == 1:  # the episodes side by side (replay()'s records, one twin batch for all)
+            per_episode = replay_episodes(trajs, these_of[0], seeds_of, replay_cfg, pols)
+        else:
+            per_episode = [{v: x["per_seed"] for v, x in replay(t, th, ss, replay_cfg, policies=p)["variants"].items()}
+                           for t, th, ss, p in zip(trajs, these_of, seeds_of, pols, strict=True)]
+        for f, these, rec_of in zip(files, these_of, per_episode, strict=True):
+            for v in these:
+                base, _, j = v.partition(SEED_TAG)
+                runs[v].extend(RunRecord(seed=rec["seed"], metrics={m: x for m, x in rec.items() if m != "seed"},
+                                         episode=f.name, train_seed=int(j) if j else None)
+                               for rec in rec_of[v])
     groups: dict[str, list[str]] = {}
     for v in variants:
         groups.setdefault(v.partition(SEED_TAG)[0], []).append(v)

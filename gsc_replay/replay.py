@@ -216,6 +216,10 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
     return result
 
 
+EPISODES_TOGETHER = 8
+"""Episodes :func:`replay_episodes` runs side by side at most (more run in groups of this many)."""
+
+
 @dataclass
 class _Episode:
     """One episode of :func:`replay_episodes`: its env, view, rows, policies' deciders and per-row sums."""
@@ -244,6 +248,10 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
     variants = tuple(dict.fromkeys(variants))
     if len(trajs) != len(seeds) or len(trajs) != len(policies):
         raise ConfigError("replay_episodes needs one seed list and one policy dict per episode")
+    if len(trajs) > EPISODES_TOGETHER:  # in groups: every episode's env is in memory while its group runs
+        return [rec for k in range(0, len(trajs), EPISODES_TOGETHER)
+                for rec in replay_episodes(trajs[k:k + EPISODES_TOGETHER], variants, seeds[k:k + EPISODES_TOGETHER],
+                                           cfg, policies[k:k + EPISODES_TOGETHER])]
     if cfg.channel.ack_loss > 0 or len(trajs) < 2:
         return [{v: x["per_seed"] for v, x in replay(t, variants, s, cfg, policies=p)["variants"].items()}
                 for t, s, p in zip(trajs, seeds, policies, strict=True)]

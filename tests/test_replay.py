@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
+from gsc_replay import replay as replay_module
 from gsc_replay.cli import main
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import load_trajectory
@@ -71,10 +72,12 @@ def test_trace_matches_summary():
         assert t["e_q"][k].mean() == pytest.approx(rec["mean_angle_error"], rel=1e-12)
 
 
-@pytest.mark.parametrize("task", ["pick_place", "push_pull"])
-def test_episodes_side_by_side_give_each_replays_records(task):
-    """replay_episodes (one twin batch for several episodes of different lengths) makes the per-seed records of
-    one replay() per episode exactly, with temporal policies (their own per episode) beside FS and Wireless."""
+@pytest.mark.parametrize(("task", "together"), [("pick_place", 8), ("push_pull", 8), ("pick_toss", 2)])
+def test_episodes_side_by_side_give_each_replays_records(task, together, monkeypatch):
+    """replay_episodes (one twin batch for several episodes of different lengths; in groups of ``together``)
+    makes the per-seed records of one replay() per episode exactly, with temporal policies (their own per
+    episode) beside FS and Wireless."""
+    monkeypatch.setattr(replay_module, "EPISODES_TOGETHER", together)
     trajs = [load_trajectory(DEFAULT_DATASET / f"{task}_seed{k}.mcap").head(n)
              for k, n in ((0, 700), (1, 450), (2, 600))]
     variants = ("wired", "wireless", "fs", "periodic", "delta", "shadow")

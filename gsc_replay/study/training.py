@@ -30,7 +30,7 @@ from gsc_replay.policies.ppdqn import (
     train,
 )
 from gsc_replay.provenance import provenance
-from gsc_replay.replay import ReplayConfig, replay, replay_episodes
+from gsc_replay.replay import EPISODES_TOGETHER, ReplayConfig, replay, replay_episodes
 from gsc_replay.results import (
     EPISODE_SEED_STRIDE,
     MEET_SHARE,
@@ -119,8 +119,9 @@ def make_policy(x: Any) -> Any:
     return DQNPolicy(x) if isinstance(x, torch.nn.Module) else x()
 
 
-EVAL_EPISODES_TOGETHER = 8
-"""Held-out episodes :func:`evaluate_policies` replays side by side at most (their logs and envs in memory at once)."""
+EVAL_EPISODES_TOGETHER = EPISODES_TOGETHER
+"""Held-out episodes :func:`evaluate_policies` loads and replays side by side at most (their logs and envs in memory
+at once)."""
 
 
 def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, Constraint | None]],

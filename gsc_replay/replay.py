@@ -242,8 +242,8 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
     computation of a slot is per twin), so the per-slot cost of the twins is paid once for all the episodes.
 
     An episode that ends before the longest leaves its twins in the batch without deliveries (their state is
-    no longer read). With a lossy downlink (the sender's copies of the twins), or one episode, the episodes run
-    one by one through :func:`replay`.
+    no longer read). With a lossy downlink (the sender's copies of the twins), one episode, or an episode of one
+    row, the episodes run one by one through :func:`replay`.
     """
     variants = tuple(dict.fromkeys(variants))
     if len(trajs) != len(seeds) or len(trajs) != len(policies):
@@ -252,7 +252,9 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
         return [rec for k in range(0, len(trajs), EPISODES_TOGETHER)
                 for rec in replay_episodes(trajs[k:k + EPISODES_TOGETHER], variants, seeds[k:k + EPISODES_TOGETHER],
                                            cfg, policies[k:k + EPISODES_TOGETHER])]
-    if cfg.channel.ack_loss > 0 or len(trajs) < 2:
+    # one row alone steps by Pinocchio's serial calls (see TwinBatch.step): such an episode runs on its own too
+    lone = any(len(make_rows(variants, [int(x) for x in ss], p)) == 1 for ss, p in zip(seeds, policies, strict=True))
+    if cfg.channel.ack_loss > 0 or len(trajs) < 2 or lone:
         return [{v: x["per_seed"] for v, x in replay(t, variants, s, cfg, policies=p)["variants"].items()}
                 for t, s, p in zip(trajs, seeds, policies, strict=True)]
     eps: list[_Episode] = []

@@ -4,7 +4,7 @@
 
 Replays the first 3 000 slots of a default-dataset episode (Wireless and FS, 5 channel seeds) with
 ``ReplayConfig(threads=1)`` and ``threads=2``, each in a fresh process under ``OMP_WAIT_POLICY=active``
-(OpenMP's spinning default) and ``passive`` (what ``gsc_replay`` sets unless the user did), alternately,
+(OpenMP's spinning default) and ``passive`` (idle threads sleep), alternately,
 ``--repeats`` times. With ``--busy N``, N busy-loop processes run meanwhile, as other work on a shared machine
 does. Prints JSON: each setting's median wall seconds (the replay alone, imports excluded) and the ratios.
 """

@@ -70,6 +70,27 @@ def _per_seed_records(env: ReplayEnv, rows: list[RowSpec], variants: tuple[str, 
     return out
 
 
+def _start(traj: Trajectory, variants: tuple[str, ...], seeds: Iterable[int], cfg: ReplayConfig,
+           policies: dict[str, TemporalPolicy]) -> tuple[list[int], list[RowSpec], ReplayEnv, SenderView,
+                                                         dict[str, np.ndarray]]:
+    """Check the variants and seeds, build the env's rows and reset it and the policies: the seeds as ints, the
+    rows, the env, its first view and each policy's rows."""
+    unknown = [v for v in variants if v not in VARIANTS and v not in policies]
+    if unknown:
+        raise ConfigError(f"unknown variant {unknown[0]!r}; variants: {', '.join(VARIANTS + tuple(policies))}")
+    ss = [int(s) for s in seeds]
+    if not ss:
+        raise ConfigError("no channel seeds given; give at least one")
+    rows = make_rows(variants, ss, policies)
+    env = ReplayEnv(traj, rows, ss, cfg)
+    view = env.reset()
+    gated = {name: np.array([k for k, r in enumerate(rows) if r.variant == name])
+             for name in variants if name in policies}
+    for name, prows in gated.items():
+        policies[name].reset(view, prows)
+    return ss, rows, env, view, gated
+
+
 def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable[int] = tuple(range(10)),
            cfg: ReplayConfig = ReplayConfig(), trace: bool = False,
            progress: Callable[[int, int], object] | None = None,
@@ -99,21 +120,9 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
     """
     policies = dict(policies or {})
     variants = tuple(dict.fromkeys(variants))
-    unknown = [v for v in variants if v not in VARIANTS and v not in policies]
-    if unknown:
-        raise ConfigError(f"unknown variant {unknown[0]!r}; variants: {', '.join(VARIANTS + tuple(policies))}")
-    seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise ConfigError("no channel seeds given; give at least one")
-    rows = make_rows(variants, seeds, policies)
-    env = ReplayEnv(traj, rows, seeds, cfg)
-    view = env.reset()
+    seeds, rows, env, view, gated = _start(traj, variants, seeds, cfg, policies)
     R, n = env.R, env.n
     row_variant = [r.variant for r in rows]
-    gated = {name: np.array([k for k, v in enumerate(row_variant) if v == name])
-             for name in variants if name in policies}
-    for name, prows in gated.items():
-        policies[name].reset(view, prows)
     if on_start is not None:
         on_start(list(rows))
 
@@ -259,19 +268,7 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
                 for t, s, p in zip(trajs, seeds, policies, strict=True)]
     eps: list[_Episode] = []
     for traj, seeds_in, pols in zip(trajs, seeds, policies, strict=True):
-        unknown = [v for v in variants if v not in VARIANTS and v not in pols]
-        if unknown:
-            raise ConfigError(f"unknown variant {unknown[0]!r}; variants: {', '.join(VARIANTS + tuple(pols))}")
-        ss = [int(x) for x in seeds_in]
-        if not ss:
-            raise ConfigError("no channel seeds given; give at least one")
-        rows = make_rows(variants, ss, pols)
-        env = ReplayEnv(traj, rows, ss, cfg)
-        view = env.reset()
-        gated = {name: np.array([k for k, r in enumerate(rows) if r.variant == name])
-                 for name in variants if name in pols}
-        for name, prows in gated.items():
-            pols[name].reset(view, prows)
+        ss, rows, env, view, gated = _start(traj, variants, seeds_in, cfg, pols)
         R = env.R
         eps.append(_Episode(env, view, rows, ss, [(pols[name].decide, prows) for name, prows in gated.items()],
                             np.ones(R, dtype=bool) if gated else None,

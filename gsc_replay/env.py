@@ -295,7 +295,6 @@ class ReplayEnv:
         self.delivered_q = np.tile(traj.q[0], (R, 1))
         self.delivered_dq = np.tile(traj.dq[0], (R, 1))
         self.t = 0
-        self._ref_cache: tuple | None = None
         self._obs_cache: np.ndarray | None = None
         self._twin_offset: int | None = None  # this env's first column in a twin batch shared with other envs
         self._started = True
@@ -400,7 +399,6 @@ class ReplayEnv:
         """Take columns ``offset`` .. ``offset + R - 1`` of ``twin`` (a :meth:`TwinBatch.stack` of the twins of
         several episodes, this env's own among them) as this env's twins, stepped by the driver of all."""
         self.twin, self._twin_offset = twin, offset
-        self._ref_cache = None
 
     def twin_state(self) -> TwinState:
         """Copies of every twin's state after the last :meth:`step` (the initial state before the first)."""
@@ -439,11 +437,8 @@ class ReplayEnv:
         lossy downlink this is the sender's copy of the twin, fed with the deliveries it knows of."""
         t = self.t
         tw = self.twin if self.sender_twin is None else self.sender_twin
-        if self._ref_cache is None or self._ref_cache[0] != t:
-            # one reference for every row per slot, however many policies ask for it
-            with np.errstate(invalid="ignore", divide="ignore"):
-                self._ref_cache = (t, *tw.reference(t * self.dt))
-        _, q_fb, v_fb, a_ff = self._ref_cache
+        # one reference for every twin of the batch per slot, however many policies and envs ask for it
+        q_fb, v_fb, a_ff = tw.reference_memo(t * self.dt)
         c = rows if self._twin_offset is None else rows + self._twin_offset  # columns of a shared batch
         a = a_ff[:, c] + tw.cfg.kp * (q_fb[:, c] - tw.q[:, c]) + tw.cfg.kd * (v_fb[:, c] - tw.v[:, c])
         v = tw.v[:, c] + a * self.dt

@@ -250,9 +250,9 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
     side: one :class:`~gsc_replay.sim.twin.TwinBatch` steps the twins of all of them in each slot (every
     computation of a slot is per twin), so the per-slot cost of the twins is paid once for all the episodes.
 
-    An episode that ends before the longest leaves its twins in the batch without deliveries (their state is
-    no longer read). With a lossy downlink (the sender's copies of the twins), one episode, or an episode of one
-    row, the episodes run one by one through :func:`replay`.
+    The longest episode's twins come first in the batch; once an episode has ended, its twins (the batch's
+    last) are dropped from it and no longer stepped. With a lossy downlink (the sender's copies of the twins),
+    one episode, or an episode of one row, the episodes run one by one through :func:`replay`.
     """
     variants = tuple(dict.fromkeys(variants))
     if len(trajs) != len(seeds) or len(trajs) != len(policies):
@@ -274,19 +274,26 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
                             np.ones(R, dtype=bool) if gated else None,
                             [np.zeros(R, dtype=np.int64), np.zeros(R, dtype=np.int64), np.zeros(R, dtype=np.int64),
                              np.zeros(R), np.zeros(R), np.zeros(R), np.zeros(R, dtype=np.int64)]))
-    twin = TwinBatch.stack([e.env.twin for e in eps])
+    # the longest episode first: those that end are the batch's last twins, which then stop being stepped
+    run = sorted(eps, key=lambda e: -e.env.n)
+    twin = TwinBatch.stack([e.env.twin for e in run])
     bounds = [0]
-    for e in eps:
+    for e in run:
         e.env._share_twin(twin, bounds[-1])  # the policies that read the twins (predicted errors) read these
         bounds.append(bounds[-1] + e.env.R)
-    n_all = bounds[-1]
     anomaly = F.FS_PHASES.index("anomaly")
-    no_rows = np.zeros(n_all, dtype=bool)
-    dt = eps[0].env.dt
-    for t in range(max(e.env.n for e in eps)):
-        live = [(k, e) for k, e in enumerate(eps) if t < e.env.n]
-        # what every twin receives in the slot (an ended episode's twins: nothing)
-        rows_q, rows_g, rows_f, closed_all = no_rows.copy(), no_rows.copy(), no_rows.copy(), no_rows.copy()
+    dt = run[0].env.dt
+    n_live = len(run)
+    for t in range(run[0].env.n):
+        while t >= run[n_live - 1].env.n:
+            n_live -= 1
+        n_all = bounds[n_live]
+        if twin.n > n_all:
+            twin.keep_first(n_all)
+        live = list(enumerate(run[:n_live]))
+        # what every twin receives in the slot
+        no_rows = np.zeros(n_all, dtype=bool)
+        rows_q, rows_g, rows_f, closed_all = no_rows, no_rows.copy(), no_rows.copy(), no_rows.copy()
         q_all = np.zeros((n_all, 7))
         fnorm_all = np.zeros(n_all)
         rxs = []

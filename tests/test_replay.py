@@ -17,6 +17,7 @@ from gsc_replay.policies.baselines import make_policy
 from gsc_replay.policies.ppdqn import PPDQNConfig, train
 from gsc_replay.replay import ReplayConfig, replay, replay_episodes
 from gsc_replay.results import CONSTRAINTS
+from gsc_replay.sim.twin import TwinBatch
 from tests.conftest import DEFAULT_DATASET
 from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states
 
@@ -87,10 +88,15 @@ def test_episodes_side_by_side_give_each_replays_records(task, together, monkeyp
         return {"periodic": make_policy("periodic", 3), "delta": make_policy("delta", 2e-3),
                 "shadow": make_policy("shadow", 2.0)}
 
+    kept: list[int] = []  # the batch's sizes as episodes end (longest first: the ended ones are its last twins)
+    keep_first = TwinBatch.keep_first
+    monkeypatch.setattr(TwinBatch, "keep_first", lambda self, m: (kept.append(m), keep_first(self, m))[1])
     side = replay_episodes(trajs, variants, seeds, ReplayConfig(), [pols() for _ in trajs])
     for tr, ss, got in zip(trajs, seeds, side, strict=True):
         one = replay(tr, variants, ss, policies=pols())
         assert got == {v: one["variants"][v]["per_seed"] for v in variants}
+    # Wired once, the other 5 variants per seed: 11, 6 and 11 twins; 700 and 600 slots go on after 450 ends
+    assert kept == ([22, 11] if together == 8 else [11])  # in pairs: (700, 450) together, then 600 alone
 
 
 def test_joints_only_log(tmp_path):

@@ -258,6 +258,7 @@ class TwinBatch:
         self.handle_ref = np.zeros((n, 3))
         self.tcp_ref = np.zeros((n, 3))
         self._obj_start: np.ndarray | None = None  # per-row object start positions (stacked twins), else obj's
+        self._ref_memo: tuple | None = None  # (t_s, reference(t_s)) until angles are next delivered
 
     _ROW_STATE = ("_kin_age", "_kin_pos", "_kin_jac", "_kin_q", "h_t", "h_q", "kx", "kP", "gripper_closed",
                   "contact_known", "attached", "obj_pos", "obj_vel", "attach_offset", "handle_ref", "tcp_ref")
@@ -288,7 +289,26 @@ class TwinBatch:
         new.rho1 = float(rho[0]) if np.all(rho == rho[0]) else rho
         new._kalman_buffers = {}
         new._all_delivered = False
+        new._ref_memo = None
         return new
+
+    def keep_first(self, m: int) -> None:
+        """Keep only the first ``m`` twins (the others are no longer stepped nor read): each kept twin's state is
+        unchanged, and it steps on as it did (every computation of a slot is per twin, see :meth:`stack`)."""
+        if not 1 <= m <= self.n:
+            raise ValueError(f"keep_first({m}) on a batch of {self.n} twins")
+        if m == self.n:
+            return
+        for name in ("q", "v", "a"):
+            setattr(self, name, getattr(self, name)[:, :m].copy())
+        for name in self._ROW_STATE:
+            setattr(self, name, getattr(self, name)[:m].copy())
+        if self._obj_start is not None:
+            self._obj_start = self._obj_start[:m].copy()
+        if isinstance(self.rho1, np.ndarray):
+            self.rho1 = self.rho1[:m].copy()
+        self.n = m
+        self._ref_memo = None
 
     # -- messages ------------------------------------------------------------
     def receive(self, t_s: float, rows_q: np.ndarray, q: np.ndarray, rows_g: np.ndarray, closed: bool | np.ndarray,
@@ -301,6 +321,7 @@ class TwinBatch:
         per_twin = np.ndim(q) == 2
         r = rows_q.nonzero()[0]
         if r.size:
+            self._ref_memo = None  # the reference follows the delivered angles only
             z = np.asarray(q, float)
             if self.cfg.estimator == "kalman":
                 self._kalman_update(t_s, r, z[r] if per_twin else z)
@@ -441,6 +462,16 @@ class TwinBatch:
         return t2, c[:, 0], v, acc
 
     # -- reference ---------------------------------------------------------------
+    def reference_memo(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`reference` at ``t_s``, computed once until angles are next delivered (it reads only the
+        deliveries and ``t_s``): the envs of a shared batch and the step ask for it in the same slot. The
+        arrays are shared; callers must not change them."""
+        memo = self._ref_memo
+        if memo is None or memo[0] != t_s:
+            with np.errstate(invalid="ignore", divide="ignore"):  # inf - inf only in rows masked out
+                memo = self._ref_memo = (t_s, *self.reference(t_s))
+        return memo[1], memo[2], memo[3]
+
     def reference(self, t_s: float):
         """Feedback reference at the state's time ``t_s - dt`` and feed-forward acceleration, ``(7, n)`` each.
 
@@ -575,8 +606,7 @@ class TwinBatch:
     def step(self, t_s: float) -> None:
         """Advance every twin by one slot to time ``t_s``."""
         pin = self.pin
-        with np.errstate(invalid="ignore", divide="ignore"):  # inf - inf only in rows masked out
-            q_fb, v_fb, a_ff = self.reference(t_s)
+        q_fb, v_fb, a_ff = self.reference_memo(t_s)
         a_des = a_ff + self._kp * (q_fb - self.q) + self._kd * (v_fb - self.v)
         tau_load, tau_comp = self._object_forces()
         cfg = self.cfg

@@ -225,6 +225,39 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
     return result
 
 
+def _bound(policy: TemporalPolicy, rows: np.ndarray) -> Callable[[SenderView], np.ndarray]:
+    """``policy.decide`` for its rows."""
+    decide = policy.decide
+
+    def call(view: SenderView) -> np.ndarray:
+        return decide(view, rows)
+    return call
+
+
+def _deciders(policies: dict[str, TemporalPolicy], gated: dict[str, np.ndarray]
+              ) -> list[tuple[Callable[[SenderView], np.ndarray], np.ndarray]]:
+    """Each policy's decision call in a slot and the rows it decides for, in order; the members of one shared
+    decider (a policy's ``shared_decider``, e.g. the networks of a DQN bank, with its ``decide_all`` and
+    ``all_rows``) as one call for all their rows, when every member is here with the rows it was reset with."""
+    out: list[tuple[Callable[[SenderView], np.ndarray], np.ndarray]] = []
+    shared: dict[int, list] = {}
+    for name, prows in gated.items():
+        owner = getattr(policies[name], "shared_decider", None)
+        if owner is None:
+            out.append((_bound(policies[name], prows), prows))
+            continue
+        shared.setdefault(id(owner), [owner, []])[1].append((name, prows))
+    for owner, members in shared.values():
+        rows_of = dict(members)
+        whole = len(members) == len(owner.members) and np.array_equal(
+            np.concatenate([rows_of[n] for n in rows_of]), owner.all_rows)
+        if whole:
+            out.append((owner.decide_all, owner.all_rows))
+        else:
+            out.extend((_bound(policies[n], r), r) for n, r in members)
+    return out
+
+
 EPISODES_TOGETHER = 8
 """Episodes :func:`replay_episodes` runs side by side at most (more run in groups of this many)."""
 
@@ -237,7 +270,7 @@ class _Episode:
     view: SenderView
     rows: list[RowSpec]
     seeds: list[int]
-    deciders: list[tuple[Callable[[SenderView, np.ndarray], np.ndarray], np.ndarray]]
+    deciders: list[tuple[Callable[[SenderView], np.ndarray], np.ndarray]]
     send: np.ndarray | None
     sums: list[np.ndarray]
     """bytes sent, packets sent, packets delivered, angle and velocity errors, object errors, FS anomalies."""
@@ -270,7 +303,7 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
     for traj, seeds_in, pols in zip(trajs, seeds, policies, strict=True):
         ss, rows, env, view, gated = _start(traj, variants, seeds_in, cfg, pols)
         R = env.R
-        eps.append(_Episode(env, view, rows, ss, [(pols[name].decide, prows) for name, prows in gated.items()],
+        eps.append(_Episode(env, view, rows, ss, _deciders(pols, gated),
                             np.ones(R, dtype=bool) if gated else None,
                             [np.zeros(R, dtype=np.int64), np.zeros(R, dtype=np.int64), np.zeros(R, dtype=np.int64),
                              np.zeros(R), np.zeros(R), np.zeros(R), np.zeros(R, dtype=np.int64)]))
@@ -300,7 +333,7 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
         for k, e in live:
             if e.send is not None:
                 for decide, prows in e.deciders:
-                    e.send[prows] = decide(e.view, prows)
+                    e.send[prows] = decide(e.view)
             rx = e.env._send(e.send)
             rxs.append(rx)
             a, b = bounds[k], bounds[k + 1]

@@ -128,6 +128,44 @@ def test_a_dqn_bank_decides_as_one_policy_per_network(state, seeds):
         P.DQNBank([nets[0], P.make_network(P.PPDQNConfig(hidden=(64, 64), state=state))], state)
 
 
+def test_a_dqn_bank_decides_in_one_call_when_episodes_run_side_by_side(monkeypatch):
+    """In replay_episodes a bank's members decide in one call a slot (DQNBank.decide_all, not one decide per
+    member), and each episode's records are those of one DQNPolicy per network replayed alone."""
+    from gsc_replay.replay import ReplayConfig, replay, replay_episodes  # noqa: PLC0415 - only this test replays
+
+    trajs = [load_trajectory(DEFAULT_DATASET / f"pick_place_seed{k}.mcap").head(n) for k, n in ((0, 500), (1, 350))]
+    torch.manual_seed(5)
+    nets = [P.make_network(P.PPDQNConfig()) for _ in range(3)]
+    with torch.no_grad():  # as above: a path that sends after a lost slot and drops after a delivery
+        for k, n in enumerate(nets):
+            for m in (n[0], n[2], n[4]):
+                m.weight.mul_(0.1)
+                m.bias.mul_(0.1)
+            n[0].weight[0, 14], n[0].bias[0] = 2.0, 0.0
+            n[2].weight[0, 0], n[2].bias[0] = 2.0, 0.0
+            n[4].weight[1, 0], n[4].bias[1] = -1.0, 1.0 + 0.5 * k
+    names = ("wireless", "a", "b", "c")
+    calls = {"all": 0, "member": 0}
+    decide_all, member_decide = P.DQNBank.decide_all, P._BankMember.decide
+
+    def count(key, f):
+        def wrapped(*a, **k):
+            calls[key] += 1
+            return f(*a, **k)
+        return wrapped
+    monkeypatch.setattr(P.DQNBank, "decide_all", count("all", decide_all))
+    monkeypatch.setattr(P._BankMember, "decide", count("member", member_decide))
+    seeds = [[0, 1], [2, 3]]
+    side = replay_episodes(trajs, names, seeds, ReplayConfig(),
+                           [dict(zip(names[1:], P.DQNBank(nets).members, strict=True)) for _ in trajs])
+    assert calls == {"all": 500 + 350, "member": 0}  # one call per episode and slot
+    for tr, ss, got in zip(trajs, seeds, side, strict=True):
+        apart = replay(tr, names, ss, policies={k: P.DQNPolicy(n) for k, n in zip(names[1:], nets, strict=True)})
+        assert got == {v: apart["variants"][v]["per_seed"] for v in names}
+    sent = [r["packets_sent"] for k in names[1:] for r in side[0][k]]
+    assert min(sent) > 0 and max(sent) < 500 / 2 + 10  # the policies do decide
+
+
 def test_memory_add_across_the_ring_end_matches_the_modular_index():
     m = P.ReplayMemory(5, np.random.default_rng(0), dim=2)
     m.add(np.ones((4, 2)), np.arange(4), np.arange(4.0), np.ones((4, 2)))  # slots 0-3 (a slice)

@@ -456,12 +456,28 @@ class DQNBank:
         self._all_rows = np.zeros(0, np.intp)
         self._t: int | None = None
         self._actions: list[np.ndarray] = []
+        self._flat: np.ndarray = np.zeros(0, dtype=bool)
+        self._flat_t: int | None = None
         self.members: list[TemporalPolicy] = [_BankMember(self, i) for i in range(len(pols))]
 
     def _reset(self, i: int, rows: np.ndarray) -> None:
         self._rows[i] = np.asarray(rows)
         self._all_rows = np.concatenate(self._rows)
-        self._t = None
+        self._t = self._flat_t = None
+
+    @property
+    def all_rows(self) -> np.ndarray:
+        """The rows the members were last reset with, member after member: those of :meth:`decide_all`."""
+        return self._all_rows
+
+    def decide_all(self, view: SenderView) -> np.ndarray:
+        """Every member's decisions in this slot, member after member (for :attr:`all_rows`): one call in
+        place of one ``decide`` per member (see :func:`gsc_replay.replay.replay_episodes`)."""
+        self._decide(view, 0)
+        if self._flat_t != self._t:
+            self._flat = np.concatenate(self._actions)
+            self._flat_t = self._t
+        return self._flat
 
     def _decide(self, view: SenderView, i: int) -> np.ndarray:
         if self._t != view.t:
@@ -491,6 +507,11 @@ class _BankMember(TemporalPolicy):
 
     def __init__(self, bank: DQNBank, index: int):
         self.bank, self.index = bank, index
+
+    @property
+    def shared_decider(self) -> DQNBank:
+        """The bank that decides for all its members at once (:meth:`DQNBank.decide_all`)."""
+        return self.bank
 
     def reset(self, view: SenderView, rows: np.ndarray) -> None:
         self.bank._reset(self.index, rows)

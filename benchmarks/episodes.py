@@ -27,9 +27,9 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
+from benchmarks.revision import REPO, import_from, unpack
+
 DATASET = REPO / "datasets" / "default"
 REFERENCE_REVISION = "788ccc1"
 MODES = ("side_by_side", "one_by_one", "reference")
@@ -38,9 +38,7 @@ MODES = ("side_by_side", "one_by_one", "reference")
 def _child(mode: str, task: str, split: str, seeds: int, package_dir: str | None) -> None:
     """Replay one task's split in this process (``mode``) and print wall, CPU and the records' hash."""
     if package_dir is not None:
-        # an editable install's finder would hand out this checkout's package: drop it for the reference's
-        sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in repr(f).lower()]
-        sys.path.insert(0, package_dir)
+        import_from(package_dir)
     from gsc_replay.logs.trajectory import load_trajectory
     from gsc_replay.policies.baselines import make_policy
     from gsc_replay.replay import ReplayConfig, replay, replay_episodes
@@ -86,9 +84,7 @@ def main(argv: list[str]) -> None:
     out: dict = {"split": args.split, "seeds": args.seeds, "repeats": args.repeats, "reference": args.reference,
                  "tasks": {}}
     with tempfile.TemporaryDirectory() as tmp:
-        archive = subprocess.run(["git", "archive", args.reference, "gsc_replay"], cwd=REPO, capture_output=True,
-                                 check=True).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        unpack(args.reference, tmp, "gsc_replay")
         for task in args.tasks.split(","):
             runs: dict[str, list[dict]] = {m: [] for m in MODES}
             for _ in range(max(1, args.repeats)):

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.revision import import_from, unpack
+
 REPO = Path(__file__).resolve().parent.parent
 DATASET = REPO / "datasets" / "default"
 
@@ -84,9 +86,7 @@ def _record_child(package_dir: str | None = None) -> None:
     CPU seconds of ``record_episode`` + ``write_episode``, the slots and the file's sha256. ``package_dir``:
     import ``gsc_replay`` and its recorders from there (a reference revision) instead."""
     if package_dir is not None:
-        # an editable install's finder would hand out this checkout's package: drop it for the reference's
-        sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in repr(f).lower()]
-        sys.path.insert(0, package_dir)
+        import_from(package_dir)
         import gsc_replay
 
         gsc_replay.__path__.append(package_dir)  # gsc_replay.recorders is the revision's recorders/ folder
@@ -135,9 +135,7 @@ def bench_record_ab(repeats: int, reference: str) -> dict:
 
     out: dict = {"reference_code": reference, "repeats": repeats, "goal_x_real_time": 10.0}
     with tempfile.TemporaryDirectory() as tmp:
-        archive = subprocess.run(["git", "archive", reference, "gsc_replay", "recorders"], cwd=REPO,
-                                 capture_output=True, check=True).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        unpack(reference, tmp, "gsc_replay", "recorders")
         procs = {"this_checkout": start(None), "reference": start(tmp)}
         try:
             for task in TASKS:
@@ -399,9 +397,7 @@ def _train_child(task: str, constraint: str, overrides: dict, package_dir: str |
     pass too) and the snapshot selection (its replays, with their env steps and decisions apart); the rest
     is the training loop's own bookkeeping."""
     if package_dir is not None:
-        # an editable install's finder would hand out this checkout's package: drop it for the reference's
-        sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in repr(f).lower()]
-        sys.path.insert(0, package_dir)
+        import_from(package_dir)
     import torch
 
     from gsc_replay import env as E
@@ -512,9 +508,7 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
             from gsc_replay.policies.ppdqn import PPDQNConfig
 
             overrides.setdefault("cost_clip", PPDQNConfig().cost_clip)
-            archive = subprocess.run(["git", "archive", reference_revision, "gsc_replay"], cwd=REPO,
-                                     capture_output=True, check=True).stdout
-            subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+            unpack(reference_revision, tmp, "gsc_replay")
             runs["reference"] = tmp
         recs: dict[str, list[dict]] = {name: [] for name in runs}
         for _ in range(max(1, repeats)):

@@ -248,10 +248,8 @@ def _deciders(policies: dict[str, TemporalPolicy], gated: dict[str, np.ndarray]
             continue
         shared.setdefault(id(owner), [owner, []])[1].append((name, prows))
     for owner, members in shared.values():
-        rows_of = dict(members)
-        whole = len(members) == len(owner.members) and np.array_equal(
-            np.concatenate([rows_of[n] for n in rows_of]), owner.all_rows)
-        if whole:
+        if len(members) == len(owner.members) and np.array_equal(np.concatenate([r for _, r in members]),
+                                                                  owner.all_rows):
             out.append((owner.decide_all, owner.all_rows))
         else:
             out.extend((_bound(policies[n], r), r) for n, r in members)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
+from benchmarks.replay_table import table
 from gsc_replay.config import TASKS
 from gsc_replay.logs import topics as T
 from gsc_replay.study.report import load_results, markdown_from_store
@@ -35,3 +37,14 @@ def test_readme_results_are_the_stores_own_tables():
     for run in runs:
         text = markdown_from_store(load_results(REPO / run), Path(run))
         assert text in README, f"the README's block for {run} differs from `gsc-replay report {run} --markdown`"
+
+
+def test_readme_replay_table_is_the_stored_runs_own():
+    """The Replay section's table is `python -m benchmarks.replay_table --from reports/replay-table.json`, verbatim,
+    and that file holds a replay of today's dataset: each variant's figures with the command and revision."""
+    doc = json.loads((REPO / "reports" / "replay-table.json").read_text())
+    assert set(doc["rows"]) == set(TASKS)
+    for by_twin in doc["rows"].values():
+        wired, wireless = (by_twin["default"]["variants"][v] for v in ("wired", "wireless"))
+        assert wired["mean_angle_error"] < wireless["mean_angle_error"]  # Wired stays the best variant
+    assert table(doc) in README

@@ -18,6 +18,7 @@ from typing import Any, SupportsFloat
 import gymnasium
 import numpy as np
 from stable_baselines3 import DQN
+from stable_baselines3.common.logger import Logger
 
 import gsc_replay.gym  # noqa: F401 - registers gsc_replay/TemporalSelection-v0
 from gsc_replay.logs.trajectory import load_trajectory
@@ -52,6 +53,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     env.reset(seed=10_000)  # training channel seeds 10 000, 10 001, ...
     model = DQN("MlpPolicy", LagrangianReward(env, args.lam), learning_starts=200, buffer_size=50_000,
                 exploration_fraction=0.3, train_freq=4, gamma=0.9, seed=args.seed, verbose=0)
+    # a logger without outputs: SB3's default one makes an empty SB3-<time> directory in the temporary folder
+    # on every learn(), even with verbose=0
+    model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=args.steps)
 
     obs, _ = env.reset(seed=0)  # evaluation: channel seed 0, greedy

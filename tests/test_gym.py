@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import warnings
@@ -187,10 +188,14 @@ def test_max_slots_truncates_and_the_vector_env_autoresets_next_step(log_1000):
     np.testing.assert_array_equal(info["channel_seed"], [8, 9, 10])
 
 
-def test_sb3_example_runs_with_a_tiny_budget():
+def test_sb3_example_runs_with_a_tiny_budget(tmp_path):
     pytest.importorskip("stable_baselines3", reason="the SB3 example needs the `rl` extra (stable-baselines3)")
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
     run = subprocess.run([sys.executable, str(REPO / "examples" / "sb3_dqn.py"), "--steps", "300", "--slots", "200"],
-                         cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
+                         cwd=REPO, capture_output=True, text=True, timeout=600, check=False,
+                         env={**os.environ, "TMPDIR": str(tmp)})
     assert run.returncode == 0, run.stderr
     assert "load reduction" in run.stdout
     assert "constraint met" in run.stdout
+    assert not [p.name for p in tmp.iterdir() if p.name.startswith("SB3-")]  # no logger directory left behind

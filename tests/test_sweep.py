@@ -23,10 +23,23 @@ def run(out):
     return CliRunner().invoke(main, [*ARGS, "--out", str(out)])  # .output holds stdout and stderr
 
 
-def test_sweep_store_tables_and_resume(tmp_path):
+def test_sweep_store_tables_and_resume(tmp_path, monkeypatch):
+    from gsc_replay.env import ReplayEnv  # noqa: PLC0415 - only this test watches the envs
+
+    threads: list[int] = []
+    init = ReplayEnv.__init__
+
+    def watched(self, traj, rows, seeds, cfg):
+        threads.append(cfg.threads)
+        init(self, traj, rows, seeds, cfg)
+
+    monkeypatch.setattr(ReplayEnv, "__init__", watched)
     out = tmp_path / "sweep"
     r = run(out)
     assert r.exit_code == 0, r.output
+    # --jobs 1 runs the stages in the sweep's own process, with the twins on one thread as in a worker
+    assert threads and set(threads) == {1}
+    monkeypatch.undo()
     res = json.loads((out / "results.json").read_text())
     assert res["format_version"] == 1 and res["provenance"]["packages"]["torch"]
     t = res["tasks"]["push_pull"]

@@ -241,9 +241,10 @@ def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None
             _run_pending_in_parallel(cfg, out, log, pool)
     elif cfg.jobs > 1:
         _run_pending_in_parallel(cfg, out, log, None)
+    stage_cfg = _one_thread(cfg)
     for task in cfg.tasks:
         try:
-            tasks_out[task] = _run_task(task, cfg, out, log, walls)
+            tasks_out[task] = _run_task(task, stage_cfg, out, log, walls)
         except GscError as exc:
             # A failed task is recorded and the others go on; the report says what is missing.
             log(f"[{task}] FAILED: {exc}")
@@ -420,6 +421,15 @@ def _train_cells(cfg: SweepConfig) -> list[tuple[Constraint, int]]:
         (c, 0) for c in pareto_constraints(cfg)]
 
 
+def _one_thread(cfg: SweepConfig) -> SweepConfig:
+    """The config a sweep's stages run with, in worker processes and in the sweep's own (``--jobs 1``, a stage
+    redone after its worker failed): the twins' dynamics on one thread. A stage's replays are small batches, which
+    a second thread does not speed up, and on a busy machine OpenMP's spinning second thread makes a replay about 10x
+    slower (docs/notebook.md, 'Replay: OpenMP's waiting policy'); the numbers do not depend on it (``threads`` is not
+    part of any stage's key)."""
+    return replace(cfg, replay=replace(cfg.replay, threads=1))
+
+
 def _dataset_manifests(cfg: SweepConfig) -> list[Path]:
     return [d / "manifest.json" for d in (cfg.dataset, cfg.test_dataset) if d is not None]
 
@@ -462,7 +472,7 @@ Pending = list[tuple[str, str, Constraint | None, Path, Splits, int]]
 def _run_stages(cfg: SweepConfig, out: Path, log: Log, pool: Pool, pending: Pending, tasks: list[str]) -> None:
     """Submit the training and tuning stages, and each task's evaluation once its own stages are done; log a
     progress line as each finishes (the same lines whichever executor runs them)."""
-    wcfg = replace(cfg, replay=replace(cfg.replay, threads=1))
+    wcfg = _one_thread(cfg)
     # Longest first: training stages, then tuning; each task's evaluation (and its studies) follows in a worker
     # as soon as that task's own stages are done, so that the tasks' evaluations overlap other tasks' training.
     pending.sort(key=lambda p: p[0] != "train")

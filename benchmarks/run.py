@@ -503,11 +503,12 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
     with tempfile.TemporaryDirectory() as tmp:
         runs: dict[str, str | None] = {"this_checkout": None}
         if reference:
-            # the reference revision's default cost_clip was 10; both runs use this checkout's (the same settings,
-            # so that the two kept networks can be compared weight for weight)
+            # the reference revision's defaults were cost_clip 10 and ki 0.02; both runs use this checkout's (the
+            # same settings, so that the two kept networks can be compared weight for weight)
             from gsc_replay.policies.ppdqn import PPDQNConfig
 
             overrides.setdefault("cost_clip", PPDQNConfig().cost_clip)
+            overrides.setdefault("ki", PPDQNConfig().ki)
             unpack(reference_revision, tmp, "gsc_replay")
             runs["reference"] = tmp
         recs: dict[str, list[dict]] = {name: [] for name in runs}

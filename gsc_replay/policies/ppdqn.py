@@ -21,7 +21,7 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
 - The constraint per episode is the Wireless twin's average error under the
   same channel realisation plus Delta (Sec. V-A "Baselines"); the replay runs
   a Wireless twin beside each learning twin for it.
-- K_P, K_I, K_D are not given in the paper: defaults 0.2, 0.02, 0.1 (in units of
+- K_P, K_I, K_D are not given in the paper: defaults 0.2, 0.05, 0.1 (in units of
   e / Delta; why: docs/notebook.md, "PPDQN: PID gains").
 - N_theta (target copy period) is not given: 1000 gradient steps.
 - One gradient step every ``update_every`` = 4 slots on a mini-batch of
@@ -104,11 +104,12 @@ class PPDQNConfig:
     lagrangian: str = "pid"
     """'pid' (Eq. PID) or 'integral' (the classical rule)."""
     kp: float = 0.2
-    ki: float = 0.02
+    ki: float = 0.05
     kd: float = 0.1
     """PID gains K_P, K_I, K_D of Eq. PID (errors in units of the allowed increase; not given by the paper).
 
-    Why this value: docs/notebook.md, 'PPDQN: PID gains `kp, ki, kd` = 0.2, 0.02, 0.1'."""
+    Why this value: docs/notebook.md, 'PPDQN: `ki` = 0.05 (was 0.02)' and 'PPDQN: PID gains `kp, ki, kd` =
+    0.2, 0.02, 0.1'."""
     lambda_init: float = 0.0
     violation_clip: float = 3.0
     """Bound on the per-episode violation e_bar - C_bar (and the derivative term) before the PID sees it, in

@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
                 runs += r["variants"]["p"]["per_seed"]
             print(json.dumps({
                 "task": task, "policy": f"{fam}={val:g}", "split": args.split, "constraint": c.name,
-                "runs": len(runs), "within": sum(constraint_met(x, c) for x in runs),
+                "runs": len(runs), "within": int(sum(bool(constraint_met(x, c)) for x in runs)),
                 "load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs])),
                 "angle_increase_pct": float(np.mean([x["angle_error_increase_pct"] for x in runs])),
                 "velocity_increase_pct": float(np.mean([x["velocity_error_increase_pct"] for x in runs])),

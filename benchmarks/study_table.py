@@ -66,8 +66,8 @@ def table(doc: dict) -> str:
             for fam in FAMILIES:
                 ok = [x for x in t["pareto"]["families"].get(fam, []) if x["velocity_error_increase_pct"] <= cap]
                 best = max(ok, key=lambda x: x["load_reduction_pct"], default=None)
-                cells.append("none" if best is None else
-                             f"{best['load_reduction_pct']:.1f} % ({best['value']:g}; {best['velocity_error_increase_pct']:.4f})")
+                cells.append("none" if best is None else f"{best['load_reduction_pct']:.1f} % ({best['value']:g}; "
+                             f"{best['velocity_error_increase_pct']:.4f})")
             lines.append(f"| {task} | {b:g}x strict ({cap:.3f}) | {pp} | " + " | ".join(cells) + " |")
     lines += ["", "| task | condition | " + " | ".join(RELAXED_NAMES) + " |",
               "| --- | --- | " + " | ".join("---" for _ in RELAXED) + " |"]
@@ -81,7 +81,8 @@ def table(doc: dict) -> str:
     lines += ["", f"*`{prov.get('command', '?')}`; revision {prov['git_revision'][:12]}"
                   f"{'+dirty' if prov['git_revision'].endswith('+dirty') else ''}, {prov.get('when', '?')}; Pareto: "
                   f"{len(first['pareto']['episodes'])} test episodes x {first['pareto']['seeds']} channel seeds; "
-                  f"conditions: {first['study']['episode']} x {first['study']['seeds']} channel seeds.*"]
+                  f"conditions: {', '.join(t['study']['episode'] for t in doc['tasks'].values())} x "
+                  f"{first['study']['seeds']} channel seeds.*"]
     return "\n".join(lines)
 
 

@@ -48,3 +48,17 @@ def test_readme_replay_table_is_the_stored_runs_own():
         wired, wireless = (by_twin["default"]["variants"][v] for v in ("wired", "wireless"))
         assert wired["mean_angle_error"] < wireless["mean_angle_error"]  # Wired stays the best variant
     assert table(doc) in README
+
+
+def test_readme_study_tables_are_the_stored_studys_own():
+    """Beyond the paper's Pareto and condition tables are `python -m benchmarks.study_table --from
+    reports/sweep-study.json`, verbatim, and that file holds every task's two studies with the store's provenance."""
+    from benchmarks.study_table import table as study_table  # noqa: PLC0415 - this test's own reader
+
+    doc = json.loads((REPO / "reports" / "sweep-study.json").read_text())
+    assert set(doc["tasks"]) == set(TASKS)
+    for t in doc["tasks"].values():
+        assert [p["scale"] for p in t["pareto"]["ppdqn"]] == [0.5, 1.0, 3.0, 10.0, 30.0]
+        assert len(t["study"]["conditions"]) == 11
+    assert doc["provenance"]["git_revision"].startswith("6834a39")
+    assert study_table(doc) in README

@@ -192,9 +192,13 @@ def tune(family: str, trajs: Sequence[Trajectory], constraints: Sequence[Constra
     A batched bisection: each round replays ``per_round`` candidate values at
     once (geometrically spaced between the current bracket) on every training
     episode and channel seed, then narrows each constraint's bracket to the
-    two neighbouring candidates around its last feasible one. Load falls and
-    error grows with the parameter for every family here, so this converges
-    like bisection, with ``per_round`` - 1 subintervals per round instead of 2.
+    two neighbouring candidates around its largest feasible one. Load falls with
+    the parameter for every family here; where the error also grows with it,
+    this converges like bisection, with ``per_round`` - 1 subintervals per round
+    instead of 2. The error need not grow: on the default dataset periodic's and
+    PETC's velocity increase peaks near k = 8 and falls again at k = 12-20 (the
+    README's Pareto table), and a feasible value beyond an infeasible candidate
+    is then found only if it is itself a candidate.
 
     Returns:
         constraint name -> ``{"value": best or None, "met_fraction": on training runs,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import html
 import json
 import re
@@ -419,8 +420,21 @@ def test_headline_says_where_fs_alone_already_breaks_the_constraint():
                             part = note.split(said, 1)[1].split("; seed ", 1)[0]
                             sel = by_stage[sd["stage"]]
                             assert ("no snapshot passed" in part) == (not sel["any_feasible"])
-    assert "- push_pull, relaxed:" in text and "seed 0 (met on 70 % of test runs): no snapshot passed" in text
     assert "- pick_place, strict:" in text and "90 %" in text  # the store's own case: FS alone meets 72 of 80
+    assert "- push_pull, relaxed:" not in text  # every seed within it (K_I 0.05; at 0f28547 seeds 0 and 1 were not)
+    # the policies' own shortfall, on a copy of the store in which push_pull relaxed seed 0 met its constraint on
+    # 70 % of the test runs and its selection found no snapshot within the margin (the store of 0f28547's case)
+    raw2 = copy.deepcopy(raw)
+    rc = raw2["tasks"]["push_pull"]["variants"]["fs_ppdqn_rc"]
+    rc["seeds_meeting"] = 2 / 3
+    sd0 = rc["train_seeds"][0]
+    sd0["constraint_met_fraction"], sd0["meets"] = 0.7, False
+    for r in raw2["tasks"]["push_pull"]["training"].values():
+        if r["stage"] == sd0["stage"]:
+            r["selection"]["any_feasible"] = False
+    text2 = headline_table(ResultsStore.from_json(raw2))
+    assert "- push_pull, relaxed: 1 of 3 seeds below 95 %" in text2
+    assert "seed 0 (met on 70 % of test runs): no snapshot passed" in text2
 
 
 # --- paths and traces from a results file are not trusted --------------------------------------------------------

@@ -89,7 +89,7 @@ def _stop_cluster(cluster: Cluster) -> None:
     """SIGKILL the processes whose command line names the cluster's temporary directory or its GCS address (the
     Ray client server), and their children (the workers, whose command line Ray rewrites to ``ray::...``); no
     other Ray process on the machine."""
-    gcs = re.compile(re.escape(":" + cluster.address.rpartition(":")[2]) + r"(?!\d)")
+    gcs = re.compile(re.escape(":" + cluster.address.rpartition(":")[2]) + r"(?!\d)") if cluster.address else None
     parent: dict[int, int] = {}
     ours: set[int] = set()
     for d in Path("/proc").iterdir():
@@ -100,7 +100,7 @@ def _stop_cluster(cluster: Cluster) -> None:
             parent[int(d.name)] = int((d / "stat").read_text().rpartition(")")[2].split()[1])
         except (OSError, ValueError, IndexError):
             continue
-        if str(cluster.temp_dir) in cmdline or ("ray" in cmdline and gcs.search(cmdline)):
+        if str(cluster.temp_dir) in cmdline or (gcs is not None and "ray" in cmdline and gcs.search(cmdline)):
             ours.add(int(d.name))
     grew = True
     while grew:
@@ -135,11 +135,13 @@ def cluster(auth_token: None) -> Iterator[Cluster]:
         _stop_cluster(c)
 
 
-def _sweep(out: Path, *extra: str) -> subprocess.Popen[str]:
-    """``gsc-replay sweep`` of :data:`SWEEP_ARGS` into ``out`` as a process of its own, from the repository."""
+def _sweep(out: Path, *extra: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+    """``gsc-replay sweep`` of :data:`SWEEP_ARGS` into ``out`` as a process of its own, from the repository
+    (``env``: more environment variables)."""
     return subprocess.Popen([sys.executable, "-c", "from gsc_replay.cli import main; main()", *SWEEP_ARGS,
                              "--out", str(out), "--report-dir", str(out.parent / f"{out.name}-report"), *extra],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, **(env or {})})
 
 
 def _finish(proc: subprocess.Popen[str], timeout_s: float = 300) -> str:
@@ -233,7 +235,13 @@ def test_a_stage_that_raises_fails_once_with_its_own_error(cluster: Cluster, tmp
 
 def test_a_local_ray_started_by_the_sweep_gives_the_same_results(local_run: tuple[dict, str], tmp_path: Path) -> None:
     out = tmp_path / "run"
-    stderr = _finish(_sweep(out, "--executor", "ray"))
+    # the instance's session in a short directory of its own (Ray's RAY_TMPDIR), not the machine's /tmp/ray
+    temp = Path(tempfile.mkdtemp(prefix="gscray"))
+    try:
+        stderr = _finish(_sweep(out, "--executor", "ray", env={"RAY_TMPDIR": str(temp)}))
+        assert list((temp / "ray").glob("session_*"))  # Ray put its session there
+    finally:
+        _stop_cluster(Cluster("", temp))  # anything left that names the directory, and the directory
     assert "in a Ray cluster of 2 CPUs" in stderr  # --jobs 2
     assert differences(local_run[0], json.loads((out / "results.json").read_text())) == []
 

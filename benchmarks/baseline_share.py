@@ -48,20 +48,26 @@ def main(argv: list[str] | None = None) -> int:
         eps = [e for e in man["episodes"] if e["task"] == task and e.get("split") == args.split]
         if not eps:
             ap.error(f"no {args.split} episodes of {task} in {args.dataset}")
-        for fam, val in specs:
-            runs = []
-            for i, e in enumerate(eps):
-                seeds = [s + i * EPISODE_SEED_STRIDE for s in range(args.seeds)]
-                r = replay(load_trajectory(args.dataset / e["file"]), ("wireless", "p"), seeds,
-                           ReplayConfig(threads=1), policies={"p": B.make_policy(fam, val)})
-                runs += r["variants"]["p"]["per_seed"]
+        names = [f"{fam}={val:g}" for fam, val in specs]
+        runs: dict[str, list[dict]] = {n: [] for n in names}
+        for i, e in enumerate(eps):
+            # every policy in one replay of the episode (its rows are independent: the same records as one
+            # replay per policy), beside one Wireless reference
+            seeds = [s + i * EPISODE_SEED_STRIDE for s in range(args.seeds)]
+            pols = {n: B.make_policy(fam, val) for n, (fam, val) in zip(names, specs, strict=True)}
+            r = replay(load_trajectory(args.dataset / e["file"]), ("wireless", *names), seeds,
+                       ReplayConfig(threads=1), policies=pols)
+            for n in names:
+                runs[n] += r["variants"][n]["per_seed"]
+        for n in names:
+            rs = runs[n]
             print(json.dumps({
-                "task": task, "policy": f"{fam}={val:g}", "split": args.split, "constraint": c.name,
-                "runs": len(runs), "within": int(sum(bool(constraint_met(x, c)) for x in runs)),
-                "load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs])),
-                "angle_increase_pct": float(np.mean([x["angle_error_increase_pct"] for x in runs])),
-                "velocity_increase_pct": float(np.mean([x["velocity_error_increase_pct"] for x in runs])),
-                "velocity_increase_max_pct": float(np.max([x["velocity_error_increase_pct"] for x in runs]))}),
+                "task": task, "policy": n, "split": args.split, "constraint": c.name,
+                "runs": len(rs), "within": int(sum(bool(constraint_met(x, c)) for x in rs)),
+                "load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in rs])),
+                "angle_increase_pct": float(np.mean([x["angle_error_increase_pct"] for x in rs])),
+                "velocity_increase_pct": float(np.mean([x["velocity_error_increase_pct"] for x in rs])),
+                "velocity_increase_max_pct": float(np.max([x["velocity_error_increase_pct"] for x in rs]))}),
                 flush=True)
     return 0
 

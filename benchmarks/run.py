@@ -483,13 +483,15 @@ def _train_child(task: str, constraint: str, overrides: dict, package_dir: str |
 
 def bench_train(task: str = "pick_place", constraint: str = "strict", reference: bool = True,
                 overrides: dict | None = None, reference_revision: str = TRAIN_REFERENCE_REVISION,
-                repeats: int = 1) -> dict:
+                repeats: int = 1, reference_defaults: bool = False) -> dict:
     """One PPDQN policy's training (the sweep's unit of work) on one core with this checkout (default settings,
     or ``overrides`` of :class:`~gsc_replay.policies.ppdqn.PPDQNConfig` fields), and the same training with the
     package at ``reference_revision`` (default :data:`TRAIN_REFERENCE_REVISION`) in the same run
     (``reference=False`` skips it; about 2.5 of the 4.5 minutes). The two kept networks' weights are compared
-    (the cuts were to change no number). With ``repeats`` > 1 the two alternate, ``repeats`` runs each, and the
-    times are the medians (every run's are listed).
+    (the cuts were to change no number). ``reference_defaults``: the reference trains with its own revision's
+    default settings instead of this checkout's (the cost of a change of the defaults, such as the training
+    budget; the weights then differ, and ``overrides`` apply to this checkout's run only). With ``repeats`` > 1
+    the two alternate, ``repeats`` runs each, and the times are the medians (every run's are listed).
 
     Each run is a fresh single-threaded process (torch, Pinocchio and BLAS on one thread), on the default
     dataset's training split. On a machine shared with other jobs the wall time also counts the waits for a
@@ -502,20 +504,22 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
     out: dict = {"task": task, "constraint": constraint, "goal_wall_s": 60}
     with tempfile.TemporaryDirectory() as tmp:
         runs: dict[str, str | None] = {"this_checkout": None}
-        if reference:
-            # the reference revision's defaults were cost_clip 10 and ki 0.02; both runs use this checkout's (the
-            # same settings, so that the two kept networks can be compared weight for weight)
+        if reference and not reference_defaults:
+            # the reference revision's defaults differ (cost_clip 10, ki 0.02, 20 episodes, select_last 8 at
+            # 18b2a37); both runs use this checkout's, so that the two kept networks compare weight for weight
             from gsc_replay.policies.ppdqn import PPDQNConfig
 
-            overrides.setdefault("cost_clip", PPDQNConfig().cost_clip)
-            overrides.setdefault("ki", PPDQNConfig().ki)
+            for name in ("cost_clip", "ki", "episodes", "select_last"):
+                overrides.setdefault(name, getattr(PPDQNConfig(), name))
+        settings = {"this_checkout": overrides, "reference": {} if reference_defaults else overrides}
+        if reference:
             unpack(reference_revision, tmp, "gsc_replay")
             runs["reference"] = tmp
         recs: dict[str, list[dict]] = {name: [] for name in runs}
         for _ in range(max(1, repeats)):
             for name, package_dir in runs.items():
                 child = (f"from benchmarks.run import _train_child; _train_child({task!r}, {constraint!r}, "
-                         f"{overrides!r}, {package_dir!r}, {reference_revision!r})")
+                         f"{settings[name]!r}, {package_dir!r}, {reference_revision!r})")
                 res = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, cwd=REPO,
                                      env=env, check=True)
                 recs[name].append(json.loads(res.stdout.strip().splitlines()[-1]))
@@ -531,6 +535,8 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
         out["speedup_wall"] = out["reference"]["wall_s"] / out["this_checkout"]["wall_s"]
         out["speedup_cpu"] = out["reference"]["cpu_s"] / out["this_checkout"]["cpu_s"]
         out["same_weights"] = len(shas) == 1
+        if reference_defaults:
+            out["reference"]["settings"] = "the reference revision's own defaults"
     else:
         out["reference"] = {"code": reference_revision, "note": "not measured in this run (--no-train-reference)"}
     return out
@@ -728,6 +734,9 @@ def main(argv=None) -> int:
                     help=f"training benchmark: the git revision to compare with (default {TRAIN_REFERENCE_REVISION})")
     ap.add_argument("--train-repeats", type=int, default=1,
                     help="training benchmark: runs of each, alternating (medians are reported)")
+    ap.add_argument("--train-reference-defaults", action="store_true",
+                    help="training benchmark: the reference trains with its own revision's defaults (a change of "
+                         "the defaults), not this checkout's settings")
     ap.add_argument("--train-config", default="{}",
                     help="training benchmark: JSON overrides of PPDQNConfig fields for this checkout's run")
     ap.add_argument("--record-reference", metavar="REV",
@@ -765,7 +774,8 @@ def main(argv=None) -> int:
         result["fuzz"] = bench_fuzz(args.fuzz_cases, args.fuzz_seed)
     if "train" in groups:
         result["train"] = bench_train(args.train_task, args.train_constraint, not args.no_train_reference,
-                                      json.loads(args.train_config), args.train_reference, args.train_repeats)
+                                      json.loads(args.train_config), args.train_reference, args.train_repeats,
+                                      args.train_reference_defaults)
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

@@ -21,8 +21,8 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
 - The constraint per episode is the Wireless twin's average error under the
   same channel realisation plus Delta (Sec. V-A "Baselines"); the replay runs
   a Wireless twin beside each learning twin for it.
-- K_P, K_I, K_D are not given in the paper: defaults 0.2, 0.05, 0.1 (in units of
-  e / Delta; why: docs/notebook.md, "PPDQN: PID gains").
+- K_P, K_I, K_D are not given in the paper: defaults 0.2, 0.1, 0.1 (in units of
+  e / Delta; why: docs/notebook.md, "PPDQN: PID gains" and the entries on K_I).
 - N_theta (target copy period) is not given: 1000 gradient steps.
 - One gradient step every ``update_every`` = 4 slots on a mini-batch of
   4 x 32 samples: the same samples per slot as one step of 32 per slot, for a
@@ -94,23 +94,23 @@ class PPDQNConfig:
     """Slots between gradient steps, each on update_every x batch_size samples.
 
     Why this value: docs/notebook.md, 'PPDQN: `update_every` = 4'."""
-    episodes: int = 20
+    episodes: int = 14
     """Training episodes (each runs ``parallel`` twins under different channel seeds, and ends with one PID
     update); the time of one training: ``benchmarks.run --only train``.
 
-    Why this value (and ``parallel``): docs/notebook.md, 'PPDQN: `episodes` x `parallel` = 20 x 4 (not 10 x 8)' and
-    'PPDQN: a 14-episode budget (measured; withdrawn)'."""
+    Why this value (and ``parallel``): docs/notebook.md, 'PPDQN: a 14-episode budget with `target_margin` 0.6',
+    'PPDQN: a 14-episode budget (measured; withdrawn)' and 'PPDQN: `episodes` x `parallel` = 20 x 4 (not 10 x 8)'."""
     parallel: int = 4
     """Twins trained side by side in one episode."""
     lagrangian: str = "pid"
     """'pid' (Eq. PID) or 'integral' (the classical rule)."""
     kp: float = 0.2
-    ki: float = 0.05
+    ki: float = 0.1
     kd: float = 0.1
     """PID gains K_P, K_I, K_D of Eq. PID (errors in units of the allowed increase; not given by the paper).
 
-    Why this value: docs/notebook.md, 'PPDQN: `ki` = 0.05 (was 0.02)' and 'PPDQN: PID gains `kp, ki, kd` =
-    0.2, 0.02, 0.1'."""
+    Why this value: docs/notebook.md, 'PPDQN: a 14-episode budget with `target_margin` 0.6', 'PPDQN: `ki` = 0.05
+    (was 0.02)' and 'PPDQN: PID gains `kp, ki, kd` = 0.2, 0.02, 0.1'."""
     lambda_init: float = 0.0
     violation_clip: float = 3.0
     """Bound on the per-episode violation e_bar - C_bar (and the derivative term) before the PID sees it, in
@@ -119,11 +119,12 @@ class PPDQNConfig:
     Why this value: docs/notebook.md, 'PPDQN: `violation_clip` = 3'."""
     integral_max: float = float("inf")
     """Anti-windup bound on the PID's integral term I_j (the paper clips it at 0 only)."""
-    target_margin: float = 0.7
+    target_margin: float = 0.6
     """The multipliers aim at this share of the allowed increase (1: the constraint itself, the paper), leaving
     room for episodes and channel seeds the training did not see, as the baselines' ``tune_margin`` does.
 
-    Why this value: docs/notebook.md, 'PPDQN: `target_margin` = 0.7'."""
+    Why this value: docs/notebook.md, 'PPDQN: a 14-episode budget with `target_margin` 0.6' and 'PPDQN:
+    `target_margin` = 0.7'."""
     p_smoothing: float = 0.5
     """Weight of the newest episode in an exponential moving average of the (bounded) violation that the P
     term sees, as PID Lagrangian methods smooth it (Stooke et al., 2020); 1: no smoothing (the paper).
@@ -156,8 +157,9 @@ class PPDQNConfig:
     channel seeds of their own).
 
     Why this value: docs/notebook.md, 'PPDQN: `select` = "best_feasible"'."""
-    select_last: int = 8
-    """The snapshots the selection tries: the networks at the end of the last this many episodes."""
+    select_last: int = 6
+    """The snapshots the selection tries: the networks at the end of the last this many episodes (why: see
+    ``episodes``)."""
     select_seeds: int = 2
     select_margin: float = 0.8
     """A snapshot counts as meeting the constraint when its worst selection run's increase is at most this

@@ -52,7 +52,8 @@ def test_readme_replay_table_is_the_stored_runs_own():
 
 def test_readme_study_tables_are_the_stored_studys_own():
     """Beyond the paper's Pareto and condition tables are `python -m benchmarks.study_table --from
-    reports/sweep-study.json`, verbatim, and that file holds every task's two studies with the store's provenance."""
+    reports/sweep-study.json`, verbatim, and that file holds every task's two studies with the store's provenance,
+    made at the default store's revision."""
     from benchmarks.study_table import table as study_table  # noqa: PLC0415 - this test's own reader
 
     doc = json.loads((REPO / "reports" / "sweep-study.json").read_text())
@@ -60,5 +61,7 @@ def test_readme_study_tables_are_the_stored_studys_own():
     for t in doc["tasks"].values():
         assert [p["scale"] for p in t["pareto"]["ppdqn"]] == [0.5, 1.0, 3.0, 10.0, 30.0]
         assert len(t["study"]["conditions"]) == 11
-    assert doc["provenance"]["git_revision"].startswith("6834a39")
+    # made on a copy of the default sweep's run directory: the same revision as the README's default store
+    default = json.loads((REPO / "reports" / "sweep-default" / "results.json").read_text())
+    assert doc["provenance"]["git_revision"] == default["provenance"]["git_revision"]
     assert study_table(doc) in README

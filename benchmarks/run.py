@@ -505,11 +505,12 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
     with tempfile.TemporaryDirectory() as tmp:
         runs: dict[str, str | None] = {"this_checkout": None}
         if reference and not reference_defaults:
-            # the reference revision's defaults differ (cost_clip 10, ki 0.02, 20 episodes, select_last 8 at
-            # 18b2a37); both runs use this checkout's, so that the two kept networks compare weight for weight
+            # the reference revision's defaults differ (cost_clip 10, ki 0.02, 20 episodes, target_margin 0.7,
+            # select_last 8 at 18b2a37); both runs use this checkout's, so that the two kept networks compare
+            # weight for weight
             from gsc_replay.policies.ppdqn import PPDQNConfig
 
-            for name in ("cost_clip", "ki", "episodes", "select_last"):
+            for name in ("cost_clip", "ki", "episodes", "target_margin", "select_last"):
                 overrides.setdefault(name, getattr(PPDQNConfig(), name))
         settings = {"this_checkout": overrides, "reference": {} if reference_defaults else overrides}
         if reference:

@@ -275,7 +275,7 @@ def test_ctrl_c_stops_cleanly():
         _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
-    assert proc.returncode == 0
+    assert proc.returncode == 0, err  # what serve said, when it did not stop cleanly
     assert err.strip() == "stopped"
 
 

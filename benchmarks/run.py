@@ -382,6 +382,8 @@ def _write_long_log(path: Path, n: int, motion) -> None:
 TRAIN_REFERENCE_REVISION = "18b2a37"
 """The training benchmark's reference: the package at this revision (the loop before the per-slot overheads
 were cut; the same numbers, same settings), unpacked from git into a temporary directory."""
+SETTINGS_NEWER_THAN_REFERENCE = {"weight_average": 0.0}
+"""PPDQNConfig fields that :data:`TRAIN_REFERENCE_REVISION` lacks, with the value that turns each off."""
 
 
 def _train_child(task: str, constraint: str, overrides: dict, package_dir: str | None = None,
@@ -512,7 +514,12 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
 
             for name in ("cost_clip", "ki", "episodes", "target_margin", "select_last"):
                 overrides.setdefault(name, getattr(PPDQNConfig(), name))
-        settings = {"this_checkout": overrides, "reference": {} if reference_defaults else overrides}
+            # settings the reference revision does not have: off in this checkout's run, so that the weights
+            # still compare (the averaging's lerp per gradient step, about 10 us, is then not in its time)
+            for name, off in SETTINGS_NEWER_THAN_REFERENCE.items():
+                overrides.setdefault(name, off)
+        settings = {"this_checkout": overrides, "reference": {} if reference_defaults else {
+            k: v for k, v in overrides.items() if k not in SETTINGS_NEWER_THAN_REFERENCE}}
         if reference:
             unpack(reference_revision, tmp, "gsc_replay")
             runs["reference"] = tmp

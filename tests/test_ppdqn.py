@@ -270,6 +270,40 @@ def test_target_margin_lowers_the_pids_bound(monkeypatch):
     assert np.allclose(b1 - b2, 0.3)
 
 
+def test_weight_average_is_the_moving_average_of_the_online_weights(monkeypatch):
+    tr = load_trajectory(DEFAULT_DATASET / "pick_place_seed0.mcap").head(400)
+    base = {"episodes": 2, "parallel": 2, "memory": 1000, "select": "last"}
+    after_steps: list[list[torch.Tensor]] = []
+    real = P.RMSprop.step
+
+    def spy(self, grads):
+        real(self, grads)
+        after_steps.append([x.detach().clone() for x in self.params])
+
+    monkeypatch.setattr(P.RMSprop, "step", spy)
+    off = P.train([tr], R.CONSTRAINTS["strict"], P.PPDQNConfig(**base, weight_average=0.0),
+                  channel_seeds=iter(range(100, 200)))
+    online = [x.detach().clone() for x in off.net.parameters()]
+    n_off = len(after_steps)
+    after_steps.clear()
+    on = P.train([tr], R.CONSTRAINTS["strict"], P.PPDQNConfig(**base, weight_average=0.9),
+                 channel_seeds=iter(range(100, 200)))
+    # the average changes no decision and no gradient step of the online network
+    assert [c["return"] for c in on.curves] == [c["return"] for c in off.curves]
+    assert len(after_steps) == n_off > 10
+    assert all(torch.equal(a, b) for a, b in zip(after_steps[-1], online, strict=True))
+    # the kept network is the average by hand: from the initial weights, 0.9 old + 0.1 new after every step
+    torch.manual_seed(0)
+    avg = [x.detach().double() for x in P.make_network(P.PPDQNConfig()).parameters()]
+    for weights in after_steps:
+        avg = [0.9 * a + 0.1 * w.double() for a, w in zip(avg, weights, strict=True)]
+    kept = [x.detach().double() for x in on.net.parameters()]
+    assert all(torch.allclose(k, a, rtol=0, atol=1e-6) for k, a in zip(kept, avg, strict=True))
+    assert not all(torch.allclose(k, o.double(), rtol=0, atol=1e-4) for k, o in zip(kept, online, strict=True))
+    with pytest.raises(ConfigError, match="weight_average"):
+        P.PPDQNConfig(weight_average=1.0)
+
+
 def test_bad_config():
     with pytest.raises(ConfigError, match="lagrangian"):
         P.PPDQNConfig(lagrangian="fuzzy")

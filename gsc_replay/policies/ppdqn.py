@@ -166,6 +166,13 @@ class PPDQNConfig:
     share of the allowed one.
 
     Why this value: docs/notebook.md, 'PPDQN: `select_margin` = 0.8'."""
+    weight_average: float = 0.999
+    """Keep an exponential moving average of the online network's weights, updated after every gradient step
+    with this weight on the old average (0: off, the paper); the snapshots (and the kept network) are then the
+    average's, not the online network's, which still acts and learns (a departure from the paper: Polyak
+    averaging of the evaluated weights).
+
+    Why this value: docs/notebook.md, 'PPDQN: `weight_average` = 0.999 (was off)'."""
     seed: int = 0
     """Seeds the network initialisation, exploration and replay sampling."""
 
@@ -182,6 +189,8 @@ class PPDQNConfig:
             raise ConfigError("cost_clip must be > 0")
         if self.select not in ("last", "best_feasible"):
             raise ConfigError(f"select must be 'last' or 'best_feasible', got {self.select!r}")
+        if not 0 <= self.weight_average < 1:
+            raise ConfigError(f"weight_average must be in [0, 1), got {self.weight_average!r}")
         if self.select_last < 1 or self.select_seeds < 1:
             raise ConfigError("select_last and select_seeds must be >= 1")
         if self.state not in STATE_LAYOUTS:
@@ -568,6 +577,7 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
     target.load_state_dict(net.state_dict())
     params = list(net.parameters())
     opt = RMSprop(params, lr=cfg.lr)
+    averaged = [x.detach().clone() for x in params] if cfg.weight_average > 0 else None
     layers = [(m.weight, m.bias) for m in net if isinstance(m, torch.nn.Linear)]
     target_layers = [(m.weight, m.bias) for m in target if isinstance(m, torch.nn.Linear)]
 
@@ -636,6 +646,9 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
                 s, a, r, s2 = (torch.from_numpy(x) for x in batch)  # as_tensor's tensors (shared memory)
                 y = td_targets(r, s2, cfg.gamma, target_q)
                 opt.step(td_gradients(s, a, y, layers, huber))  # autograd's gradients of the TD loss
+                if averaged is not None:
+                    with torch.no_grad():
+                        torch._foreach_lerp_(averaged, params, 1.0 - cfg.weight_average)
                 steps += 1
                 if steps % cfg.target_period == 0:
                     target.load_state_dict(net.state_dict())
@@ -668,11 +681,23 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
         if progress is not None:
             progress(rec)
         if cfg.select == "best_feasible" and ep >= cfg.episodes - cfg.select_last:
-            snapshots.append((ep, {k: v.detach().clone() for k, v in net.state_dict().items()}))
+            snapshots.append((ep, _weights(net, averaged)))
     result.lambdas = pid.lam.copy()
+    if averaged is not None:
+        net.load_state_dict(_weights(net, averaged))  # the kept network is the average's (selection may pick another)
     if cfg.select == "best_feasible" and snapshots:
         result.selection = _select_snapshot(net, snapshots, select_trajs or trajs, constraint, cfg, replay_cfg)
     return result
+
+
+def _weights(net: Any, averaged: list | None) -> dict:
+    """A copy of ``net``'s state dict, or of the averaged weights in its layout (the parameters in their order)."""
+    state = net.state_dict()
+    if averaged is None:
+        return {k: v.detach().clone() for k, v in state.items()}
+    if len(state) != len(averaged):
+        raise GscError(f"weight average: {len(averaged)} tensors for a network of {len(state)}")
+    return {k: a.clone() for k, a in zip(state, averaged, strict=True)}
 
 
 def _wireless_errors(traj: Trajectory, seed: int, replay_cfg: ReplayConfig) -> np.ndarray:

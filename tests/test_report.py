@@ -173,7 +173,8 @@ def test_report_content_from_store(tiny_sweep):
     for x in learned:
         assert f"<td>−{x['load_reduction_pct']:.2f} %</td>" in page
     # the "test" study of the default dataset covers every episode but the training ones (validation and
-    # test splits); on the test split's episodes its runs are the evaluation's
+    # test splits); on the test split's episodes its runs are the evaluation's of training seed 0 (the studies'
+    # policy of each learned cell)
     assert t["test"]["episodes"] == ["push_pull_seed12.mcap"]  # the test split (validation is neither)
     pe = t["test"]["variants"]["fs_ppdqn_sc"]["per_episode"]
     assert set(pe) == set(t["test"]["episodes"])
@@ -181,7 +182,8 @@ def test_report_content_from_store(tiny_sweep):
     for ep, got in pe.items():
         if ep not in t["eval_episodes"]:
             continue
-        mine = [x["velocity_error_increase_pct"] for x in recs if x["episode"] == ep]
+        mine = [x["velocity_error_increase_pct"] for x in recs if x["episode"] == ep and x["train_seed"] == 0]
+        assert len(mine) == 2  # the 2 evaluation seeds
         assert got["velocity_error_increase_pct"] == pytest.approx(sum(mine) / len(mine))
     assert 'id="test-push_pull"' in page
     conds = [c["condition"] for c in t["study"]["conditions"]]
@@ -265,7 +267,11 @@ def test_small_multiples_one_panel_per_family_with_references(tiny_sweep):
         fs_inc = lows[2].get_lines()[-1].get_ydata()  # FS's rolling mean, in percent of Wireless's mean error
         # (its average differs from the run's by the shorter windows at both ends: within 15 %)
         assert fs_inc.mean() == pytest.approx(100 * (e[names.index("fs")] - wl).mean() / wl.mean(), rel=0.15)
-        assert lows[2].get_ylim()[1] < lows[0].get_ylim()[1]
+        # not one scale for every family: FS's panel is not joined to FS&PPDQN's, and its top is its own data's
+        assert not lows[2].get_shared_y_axes().joined(lows[2], lows[0])
+        own = max(float(np.max(ln.get_ydata())) for ln in lows[2].get_lines())
+        low_end = min(float(np.min(ln.get_ydata())) for ln in lows[2].get_lines())
+        assert own <= lows[2].get_ylim()[1] <= own + 0.06 * (own - low_end)  # matplotlib's 5 % margin
 
 
 def test_report_escapes_and_says_what_is_missing(tiny_sweep, tmp_path):

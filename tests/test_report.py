@@ -188,6 +188,9 @@ def test_report_content_from_store(tiny_sweep):
     assert 'id="test-push_pull"' in page
     conds = [c["condition"] for c in t["study"]["conditions"]]
     assert conds == ["d = 80 m", "d = 140 m", "10% of ACKs lost", "30% of ACKs lost"]
+    for c in t["study"]["conditions"]:  # every training seed's policy, each on 1 test episode x 2 study seeds
+        assert c["variants"]["fs_ppdqn_sc"]["runs"] == c["variants"]["fs_ppdqn_sc#s1"]["runs"] == 2
+    assert "<th>FS&amp;PPDQN(SC) seed 1</th>" in page
     far = t["study"]["conditions"][1]["variants"]["wireless"]
     near = t["study"]["conditions"][0]["variants"]["wireless"]
     assert far["packets_delivered"] < near["packets_delivered"]  # 140 m loses more than 80 m

@@ -14,8 +14,9 @@ the strict, 3x and relaxed cells), FS&PPDQN trained under that constraint (its l
 increase and share of runs within its constraint) beside each baseline family's best point of its parameter grid
 whose *mean* velocity increase is within the budget (a grid point is not tuned, so no share of runs is given).
 Conditions table: per task and condition, each relaxed-cell policy's load reduction and share of runs within the
-relaxed constraint (the studies replay only the first test episode); FS&PPDQN(RC)'s is the mean over the training
-seeds' policies the study replayed (every seed's since 2026-12-14; seed 0's alone in older stores).
+relaxed constraint (the studies replay only the first test episode); FS&PPDQN(RC)'s is the mean across the
+training seeds' policies and the share of all their runs (every seed's since 2026-12-14; seed 0's in older
+stores).
 """
 
 from __future__ import annotations
@@ -51,17 +52,6 @@ def _cell(load: float, met: float | None = None) -> str:
     return f"{load:.1f}" + ("" if met is None else f" ({100 * met:.0f} %)")
 
 
-def _seeds_cell(variants: dict, v: str) -> str:
-    """A conditions-table cell: ``v``'s load reduction and share of runs within, averaged over the training seeds'
-    policies the study replayed (``v`` is seed 0's, ``v#s<j>`` seed j's; each seed has the same runs)."""
-    runs = [x for k, x in variants.items() if k == v or k.startswith(v + "#s")]
-    if not runs:
-        return "—"
-    met = [x.get("constraint_met_fraction") for x in runs]
-    load = sum(x["load_reduction_pct"] for x in runs) / len(runs)
-    return _cell(load, None if None in met else sum(met) / len(met))
-
-
 def table(doc: dict) -> str:
     """The Markdown tables and provenance line of a ``--json`` document."""
     lines = ["| task | budget (velocity increase) | FS&PPDQN trained under it: load red. %, increase, runs within "
@@ -85,7 +75,8 @@ def table(doc: dict) -> str:
               "| --- | --- | " + " | ".join("---" for _ in RELAXED) + " |"]
     for task, t in doc["tasks"].items():
         for c in t["study"]["conditions"]:
-            cells = [_seeds_cell(c["variants"], v) for v in RELAXED]
+            cells = [_cell(c["variants"][v]["load_reduction_pct"], c["variants"][v].get("constraint_met_fraction"))
+                     if v in c["variants"] else "—" for v in RELAXED]
             lines.append(f"| {task} | {c['condition']} | " + " | ".join(cells) + " |")
     prov = doc["provenance"]
     first = next(iter(doc["tasks"].values()))

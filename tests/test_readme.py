@@ -66,17 +66,3 @@ def test_readme_study_tables_are_the_stored_studys_own():
     assert doc["provenance"]["git_revision"] == default["provenance"]["git_revision"]
     assert study_table(doc) in README
 
-
-def test_study_table_averages_the_training_seeds_policies():
-    """A conditions cell is the mean over the training seeds' policies the study replayed (seed 0's ``v``, seed j's
-    ``v#s<j>``), shares of runs within averaged as the seeds have the same runs; another cell's policy is not
-    counted in, and a store whose study holds seed 0 alone gives that seed's figures."""
-    from benchmarks.study_table import _seeds_cell  # noqa: PLC0415 - this test's own reader
-
-    variants = {"fs_ppdqn_rc": {"load_reduction_pct": 70.0, "constraint_met_fraction": 1.0},
-                "fs_ppdqn_rc#s1": {"load_reduction_pct": 73.0, "constraint_met_fraction": 0.9},
-                "fs_ppdqn_rc#s2": {"load_reduction_pct": 76.3, "constraint_met_fraction": 0.8},
-                "fs_ppdqn_rc_rel": {"load_reduction_pct": 10.0, "constraint_met_fraction": 0.0}}
-    assert _seeds_cell(variants, "fs_ppdqn_rc") == "73.1 (90 %)"
-    assert _seeds_cell({"fs_ppdqn_rc": variants["fs_ppdqn_rc"]}, "fs_ppdqn_rc") == "70.0 (100 %)"
-    assert _seeds_cell(variants, "fs_petc_rc") == "—"

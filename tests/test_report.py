@@ -188,9 +188,18 @@ def test_report_content_from_store(tiny_sweep):
     assert 'id="test-push_pull"' in page
     conds = [c["condition"] for c in t["study"]["conditions"]]
     assert conds == ["d = 80 m", "d = 140 m", "10% of ACKs lost", "30% of ACKs lost"]
-    for c in t["study"]["conditions"]:  # every training seed's policy, each on 1 test episode x 2 study seeds
-        assert c["variants"]["fs_ppdqn_sc"]["runs"] == c["variants"]["fs_ppdqn_sc#s1"]["runs"] == 2
-    assert "<th>FS&amp;PPDQN(SC) seed 1</th>" in page
+    for c in t["study"]["conditions"]:  # both training seeds' policies, each on 1 test episode x 2 study seeds
+        s = c["variants"]["fs_ppdqn_sc"]
+        assert s["runs"] == 4 and [x["train_seed"] for x in s["train_seeds"]] == [0, 1]
+        assert s["interval"] == "across 2 training seeds (t with 1 dof)"
+        means = [x["mean"]["load_reduction_pct"] for x in s["train_seeds"]]
+        assert s["load_reduction_pct"] == pytest.approx(sum(means) / 2)
+    # each seed's study figures are that seed's policy's: one that sent nothing in the evaluation sends nothing under
+    # any condition, one that sent does
+    silent = {x["train_seed"]: x["mean"]["cumulative_load_bytes"] == 0 for x in v["fs_ppdqn_sc"]["train_seeds"]}
+    for c in t["study"]["conditions"]:
+        assert {x["train_seed"]: x["mean"]["cumulative_load_bytes"] == 0
+                for x in c["variants"]["fs_ppdqn_sc"]["train_seeds"]} == silent
     far = t["study"]["conditions"][1]["variants"]["wireless"]
     near = t["study"]["conditions"][0]["variants"]["wireless"]
     assert far["packets_delivered"] < near["packets_delivered"]  # 140 m loses more than 80 m

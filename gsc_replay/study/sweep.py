@@ -652,8 +652,10 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
                        lambda: _test(test_files, nets, cfg, log, task))
     conds = study_conditions(cfg)
     if conds:
-        # the conditions replay every training seed's learned policy (``<variant>#s<j>`` beside seed 0's)
-        study_nets: Nets = {**nets, **{k: x for k, x in seeded.items() if not k.endswith(f"{SEED_TAG}0")}}
+        # the conditions replay every training seed's learned policy (``<variant>#s<j>``): each learned variant's
+        # figures are then the mean across the seeds, with each seed's beside them, as in the evaluation
+        learned = {variant_name(c) for c in cfg.constraints}
+        study_nets: Nets = {**{k: x for k, x in nets.items() if k not in learned}, **seeded}
         study = _cached(out, f"study_{task}", {"ekey": ekey, "conds": [c[0] for c in conds],
                                                "study_seeds": cfg.study_seeds, "train_seeds": cfg.train_seeds},
                         log, ConditionStudy, lambda: _study(eval_files, study_nets, conds, cfg, log, task))

@@ -17,7 +17,6 @@ from typing import Any, Literal
 from gsc_replay.policies.baselines import FAMILIES
 from gsc_replay.results import MEET_SHARE, METRICS, Constraint, ResultsStore, TaskResult, VariantSummary, constraint_met
 from gsc_replay.study.paper import PAPER_TABLE
-from gsc_replay.study.training import SEED_TAG
 
 COLUMNS = (
     ("cumulative_load_bytes", "Cumulative load (B)", "{:.0f}"),
@@ -46,11 +45,7 @@ def esc(x: object) -> str:
 
 
 def label(v: str) -> str:
-    """Display name of a variant: ``fs_ppdqn_sc`` -> FS&PPDQN(SC), ``fs_periodic_rc`` -> FS&Periodic(RC), a training
-    seed's policy ``fs_ppdqn_rc#s1`` -> FS&PPDQN(RC) seed 1."""
-    base, tag, seed = v.partition(SEED_TAG)
-    if tag:
-        return f"{label(base)} seed {seed}"
+    """Display name of a variant: ``fs_ppdqn_sc`` -> FS&PPDQN(SC), ``fs_periodic_rc`` -> FS&Periodic(RC)."""
     if v in LABELS:
         return LABELS[v]
     names = {"ppdqn": "FS&PPDQN", **{k: f.label for k, f in FAMILIES.items()}}

@@ -515,7 +515,8 @@ def bench_train(task: str = "pick_place", constraint: str = "strict", reference:
             for name in ("cost_clip", "ki", "episodes", "target_margin", "select_last"):
                 overrides.setdefault(name, getattr(PPDQNConfig(), name))
             # settings the reference revision does not have: off in this checkout's run, so that the weights
-            # still compare (the averaging's lerp per gradient step, about 10 us, is then not in its time)
+            # still compare (the averaging's lerp after each gradient step, about 0.7 s of a pick_place training,
+            # is then not in its time)
             for name, off in SETTINGS_NEWER_THAN_REFERENCE.items():
                 overrides.setdefault(name, off)
         settings = {"this_checkout": overrides, "reference": {} if reference_defaults else {

@@ -696,9 +696,7 @@ def _weights(net: Any, averaged: list | None) -> dict:
     state = net.state_dict()
     if averaged is None:
         return {k: v.detach().clone() for k, v in state.items()}
-    if len(state) != len(averaged):
-        raise GscError(f"weight average: {len(averaged)} tensors for a network of {len(state)}")
-    return {k: a.clone() for k, a in zip(state, averaged, strict=True)}
+    return {k: a.clone() for k, a in zip(state, averaged, strict=True)}  # strict: one tensor per entry
 
 
 def _wireless_errors(traj: Trajectory, seed: int, replay_cfg: ReplayConfig) -> np.ndarray:

@@ -106,41 +106,34 @@ def _ack_cost(twin: TwinConfig) -> dict:
     return inc
 
 
-def test_lost_acks_cost_an_ack_timed_sender_through_its_trust_in_the_resend():
-    """With 10 % of ACKs lost PETC (k = 4) sends again in the slot after each lost one (824 against 765 packets,
-    mean of 5 channel seeds), so the twin gets a second delivery one slot after the first. The data packets'
-    channel is the same in both runs (the ACKs have their own random stream), so the comparison is paired.
+def test_lost_acks_cost_an_ack_timed_sender_nothing():
+    """Issue 11's criterion: with 10 % of ACKs lost PETC (k = 4) sends again in the slot after each lost one (824
+    against 765 packets, mean of 5 channel seeds), so the twin gets a second delivery one slot after the first, and
+    its velocity-error increase must be no worse than with ideal ACKs. The data packets' channel is the same in
+    both runs (the ACKs have their own random stream), so the comparison is paired.
 
-    Default twin (kalman, jerk 1e4 rad^2/s^5): here 0.05302 % -> 0.05361 % (+1.1 %), within this episode's noise
-    (channel seeds 0-39: +0.5 % +- 1.1 %), but on the validation split a cost on every episode: 12 episodes x
-    channel seeds 0-39, +0.00070 +- 0.00018 points (+1.5 % of 0.0460 %; per episode +0.6 to +2.7 %). The cause:
-    each delivery moves the twin's reference by the filter's correction, and at a resend one slot after a
-    delivery that correction is mostly the resend's fresh angle noise (1.3e-5 rad), taken in with a large gain
-    because jerk 1e4 lets the motion change much within 1 ms; the tracking loop turns the extra jump into velocity
-    error. pick_place_seed8 against its true state (the episode recorded with the ideal sensor profile), 10
-    channel seeds: the filter's velocity at a resend is 5 % closer to the truth than at a regular delivery, but the
-    twin's velocity error 1-3 slots later is 11-22 % above that after a regular delivery. The same episode, 20
-    seeds: giving the resend 3x the angle noise turns the cost into -2.3 %; ignoring the resend makes it +4.7 %.
-
-    With kalman_jerk = 3e3 lost ACKs cost nothing: here 0.04121 % -> 0.04030 % (-2.2 %); validation split,
-    channel seeds 0-19, lower on 12 of 12 episodes (-0.6 to -3.8 %), and PETC's increase with ideal ACKs falls
-    from 0.046 % to 0.035 %. It is not the default: it changes every stored result, and it lowers the Wired
-    twin's velocity error by 12 % but raises its angle error by 6 % (Wireless then 3.8 % above Wired in angle,
-    against 8.5 %; validation seeds 8-9, channel seeds 0-1).
-    Commands: ``python -m benchmarks.ack_cost datasets/default 40`` and ``... 20 --twin kalman_jerk=3e3``."""
-    inc = {"default": _ack_cost(TwinConfig()), "jerk3e3": _ack_cost(TwinConfig(kalman_jerk=3e3))}
-    for name, pinned in (("default", PINNED_ACK), ("jerk3e3", PINNED_ACK_JERK_3E3)):
+    Default twin (kalman, jerk 5e3 rad^2/s^5): here 0.04612 % -> 0.04553 % (-1.3 %); on the validation split,
+    channel seeds 0-19, pooled -0.00040 +- 0.00021 points (-1.0 %; lower on 10 of 12 episodes, the other two
+    within their noise). With the earlier default jerk 1e4 the resend cost: here 0.05302 % -> 0.05361 % (+1.1 %),
+    on the validation split +0.00070 +- 0.00018 points (+1.5 %, higher on all 12 episodes). The cause: each
+    delivery moves the twin's reference by the filter's correction, and at a resend one slot after a delivery
+    that correction is mostly the resend's fresh angle noise (1.3e-5 rad), taken in with a gain that grows with
+    the jerk density; the tracking loop turns the extra jump into velocity error (docs/notebook.md, 'Twin:
+    `TwinConfig.kalman_jerk` = 5e3 (was 1e4)').
+    Commands: ``python -m benchmarks.ack_cost datasets/default 20`` and ``... 20 --twin kalman_jerk=1e4``."""
+    inc = {"default": _ack_cost(TwinConfig()), "jerk1e4": _ack_cost(TwinConfig(kalman_jerk=1e4))}
+    for name, pinned in (("default", PINNED_ACK), ("jerk1e4", PINNED_ACK_JERK_1E4)):
         assert inc[name][0.1][1] > inc[name][0.0][1]  # the resends
         for k, (pct, sent) in pinned.items():
             assert inc[name][k][0] == pytest.approx(pct, rel=1e-6) and inc[name][k][1] == sent
-    assert inc["default"][0.1][0] <= 1.05 * inc["default"][0.0][0]
-    assert inc["jerk3e3"][0.1][0] <= inc["jerk3e3"][0.0][0]  # the criterion, met with jerk 3e3
+    assert inc["default"][0.1][0] <= inc["default"][0.0][0]  # the criterion, met by the default
+    assert inc["jerk1e4"][0.1][0] > inc["jerk1e4"][0.0][0]  # and missed with the earlier jerk 1e4
 
 
-PINNED_ACK = {0.0: (0.05302381962813255, 765.4), 0.1: (0.053608293425306, 823.8)}
-"""Measured: petc k = 4, push_pull_seed3 head 3000, channel seeds 0-4, default twin (kalman, jerk 1e4)."""
-PINNED_ACK_JERK_3E3 = {0.0: (0.04120942044438219, 765.4), 0.1: (0.04030454658275547, 823.8)}
-"""The same with kalman_jerk = 3e3."""
+PINNED_ACK = {0.0: (0.046121779653021375, 765.4), 0.1: (0.04552560991966868, 823.8)}
+"""Measured: petc k = 4, push_pull_seed3 head 3000, channel seeds 0-4, default twin (kalman, jerk 5e3)."""
+PINNED_ACK_JERK_1E4 = {0.0: (0.05302381962813255, 765.4), 0.1: (0.053608293425306, 823.8)}
+"""The same with kalman_jerk = 1e4 (the default before 2026-12-14)."""
 
 
 def test_default_estimator_keeps_the_stored_config():

@@ -89,7 +89,7 @@ class TwinConfig:
     polynomial of degree ``fit_points - 1`` over the deliveries within ``lsq_window_s``) or
     'kalman' (a constant-acceleration Kalman filter per joint over the deliveries, reset after a gap longer
     than ``fit_window_s``). The default since the dataset's sensors are a real Franka's: 'kalman' (why:
-    docs/notebook.md, 'Twin estimator on the noisy dataset')."""
+    docs/notebook.md, 'Twin: `TwinConfig.estimator` = "kalman", `kalman_jerk` = 1e4 (was "last3", 1e3)')."""
     lsq_points: int = 32
     """'lsq': the most recent deliveries the fit may use (3..64)."""
     lsq_window_s: float = 0.024
@@ -99,8 +99,10 @@ class TwinConfig:
     samples over the same span (less noise, the same curvature bias): Wired stays the best variant."""
     lsq_halflife_s: float = 0.0
     """'lsq': a delivery's weight halves every this many seconds of age (0: equal weights)."""
-    kalman_jerk: float = 1e4
-    """'kalman': spectral density of the white jerk driving the model (rad^2/s^5)."""
+    kalman_jerk: float = 5e3
+    """'kalman': spectral density of the white jerk driving the model (rad^2/s^5).
+
+    Why this value: docs/notebook.md, 'Twin: `TwinConfig.kalman_jerk` = 5e3 (was 1e4)'."""
     kalman_sigma_q: float = 1.3e-5
     """'kalman': standard deviation of the delivered angles' noise (rad; a Franka in motion, as the franka sensor
     profile: ~1.3e-5; at rest ~5.5e-6)."""

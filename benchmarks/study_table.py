@@ -11,8 +11,10 @@ prints the tables of such a file (``tests/test_readme.py`` checks that the READM
 
 Pareto table: for each task and budget (a velocity-error increase of 1, 3 and 10 times the strict constraint's,
 the strict, 3x and relaxed cells), FS&PPDQN trained under that constraint (its load reduction, mean velocity
-increase and share of runs within its constraint) beside each baseline family's best point of its parameter grid
-whose *mean* velocity increase is within the budget (a grid point is not tuned, so no share of runs is given).
+increase and share of runs within its constraint; the mean across the training seeds, each seed's load
+reduction and the seeds meeting it beside, in stores since 2026-12-14) beside each baseline family's best point
+of its parameter grid whose *mean* velocity increase is within the budget (a grid point is not tuned, so no share
+of runs is given).
 Conditions table: per task and condition, each relaxed-cell policy's load reduction and share of runs within the
 relaxed constraint (the studies replay only the first test episode); FS&PPDQN(RC)'s is the mean across the
 training seeds' policies and the share of all their runs (every seed's since 2026-12-14; seed 0's in older
@@ -52,6 +54,16 @@ def _cell(load: float, met: float | None = None) -> str:
     return f"{load:.1f}" + ("" if met is None else f" ({100 * met:.0f} %)")
 
 
+def _seeds_txt(point: dict) -> str:
+    """A Pareto point's training seeds (stores since 2026-12-14 train every Pareto cell under every seed): each
+    seed's load reduction and how many seeds' policies meet the constraint on >= 95 % of their runs."""
+    seeds = point.get("train_seeds") or []
+    if len(seeds) < 2:
+        return ""
+    loads = " / ".join(f"{s['mean']['load_reduction_pct']:.1f}" for s in seeds)
+    return f"; seeds {loads}, {sum(bool(s['meets']) for s in seeds)}/{len(seeds)} meet"
+
+
 def table(doc: dict) -> str:
     """The Markdown tables and provenance line of a ``--json`` document."""
     lines = ["| task | budget (velocity increase) | FS&PPDQN trained under it: load red. %, increase, runs within "
@@ -63,7 +75,7 @@ def table(doc: dict) -> str:
             cap = b * STRICT_VELOCITY_PCT
             p = learned.get(b)
             pp = ("—" if p is None else f"{p['load_reduction_pct']:.1f} %, {p['velocity_error_increase_pct']:.4f}, "
-                  f"{100 * p['constraint_met_fraction']:.0f} %")
+                  f"{100 * p['constraint_met_fraction']:.0f} %" + _seeds_txt(p))
             cells = []
             for fam in FAMILIES:
                 ok = [x for x in t["pareto"]["families"].get(fam, []) if x["velocity_error_increase_pct"] <= cap]

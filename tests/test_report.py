@@ -162,16 +162,26 @@ def test_report_content_from_store(tiny_sweep):
     assert "Load against error</h3>" not in page  # the old bottom-of-section plot is the headline now
     t = res["tasks"]["push_pull"]
     assert [x["value"] for x in t["pareto"]["families"]["periodic"]] == [1, 2, 4, 8, 12, 16, 20, 24]
-    # FS&PPDQN's curve: the sweep's strict policy and one trained under 3 x strict, evaluated on held-out data
+    # FS&PPDQN's curve: the sweep's strict policies and ones trained under 3 x strict, every training seed's,
+    # evaluated on held-out data; each point the mean across the seeds
     learned = t["pareto"]["ppdqn"]
     assert [(x["variant"], x["scale"]) for x in learned] == [("fs_ppdqn_sc", 1.0), ("fs_ppdqn_strict_x3", 3.0)]
     c3 = learned[1]["constraint"]
     assert c3["name"] == "strict_x3" and (c3["angle_pct"], c3["velocity_pct"]) == pytest.approx((0.006, 0.015))
-    assert learned[1]["runs"] == 1 * 2  # 1 test episode x 2 study seeds
-    assert len(list((run / "stages").glob("train_push_pull_fs_ppdqn_strict_x3_*"))) == 1
+    assert learned[1]["runs"] == 2 * 1 * 2  # 2 training seeds x 1 test episode x 2 study seeds
+    assert len(list((run / "stages").glob("train_push_pull_fs_ppdqn_strict_x3_*"))) == 2
     assert 'id="pareto-ppdqn-push_pull"' in page
     for x in learned:
+        assert [s["train_seed"] for s in x["train_seeds"]] == [0, 1]
+        means = [s["mean"]["load_reduction_pct"] for s in x["train_seeds"]]
+        assert x["load_reduction_pct"] == pytest.approx(sum(means) / 2)
         assert f"<td>−{x['load_reduction_pct']:.2f} %</td>" in page
+        assert f"<td>{means[0]:.1f}, {means[1]:.1f}</td>" in page
+    # the sweep's own strict point is its evaluation's policies on the Pareto's runs: each seed's figures are its
+    # own policy's (a seed that sent nothing in the evaluation sends nothing here either)
+    for s in learned[0]["train_seeds"]:
+        ev = next(x for x in v["fs_ppdqn_sc"]["train_seeds"] if x["train_seed"] == s["train_seed"])
+        assert (s["mean"]["cumulative_load_bytes"] == 0) == (ev["mean"]["cumulative_load_bytes"] == 0)
     # the "test" study of the default dataset covers every episode but the training ones (validation and
     # test splits); on the test split's episodes its runs are the evaluation's of training seed 0 (the studies'
     # policy of each learned cell)

@@ -589,7 +589,8 @@ def pareto_figure(task: str, pareto: ParetoStudy, variants: Mapping[str, Variant
                    f"Load reduction against error increase, in percent of the Wireless twin's own error on the same "
                    f"runs, along each baseline's parameter ({pareto.seeds} seeds per test episode, 95 % intervals) "
                    "and of FS&PPDQN trained under each constraint (stars, labelled with the constraint as a multiple "
-                   "of the strict one; without a Pareto run of it, its test points); dashed: the constraints, the "
+                   "of the strict one, the mean across its training seeds with the interval across them; without a "
+                   "Pareto run of it, its test points); dashed: the constraints, the "
                    "absolute ones converted with the Wireless twin's mean error.")
 
 
@@ -631,7 +632,8 @@ def test_html(task: str, test: TestStudy) -> str:
 
 
 def pareto_ppdqn_html(task: str, pareto: ParetoStudy) -> str:
-    """FS&PPDQN's points of the Pareto study: one row per constraint it was trained under."""
+    """FS&PPDQN's points of the Pareto study: one row per constraint it was trained under (with several training
+    seeds: the mean across them, each seed's load reduction and the share of seeds meeting it)."""
     if not pareto.ppdqn:
         return ""
     rows = []
@@ -639,15 +641,21 @@ def pareto_ppdqn_html(task: str, pareto: ParetoStudy) -> str:
     for p in pareto.ppdqn:
         c, m = p.summary.constraint, p.summary.mean
         frac = p.summary.constraint_met_fraction
+        seeds = p.summary.train_seeds or ()
+        per_seed = ", ".join(f"{s.mean['load_reduction_pct']:.1f}" for s in seeds)
+        meeting = "" if not seeds else f"{sum(s.meets for s in seeds)}/{len(seeds)}"
         rows.append(f"<tr><td>{p.scale:g} x strict ({c.angle_pct if c else nan:g} % / "
                     f"{c.velocity_pct if c else nan:g} %)</td><td>{_load_txt(m['load_reduction_pct'])}</td>"
                     f"<td>{_inc_txt(m['angle_error_increase_pct'])}</td><td>{_inc_txt(m['velocity_error_increase_pct'])}</td>"
-                    f"<td>{100 * (nan if frac is None else frac):.0f} %</td></tr>")
+                    f"<td>{100 * (nan if frac is None else frac):.0f} %</td><td>{esc(per_seed)}</td>"
+                    f"<td>{meeting}</td></tr>")
     return (f'<table class="results" id="pareto-ppdqn-{esc(task)}"><caption>FS&amp;PPDQN trained under each '
             f"constraint of the Pareto study, evaluated on the held-out episodes x {esc(pareto.seeds)} "
-            "seeds: load reduction against Wireless, error increases, share of runs within the constraint it "
-            "was trained for</caption>\n<tr><th>Constraint (angle / velocity)</th><th>Load</th><th>Angle</th>"
-            "<th>Velocity</th><th>Met</th></tr>\n" + "\n".join(rows) + "\n</table>")
+            "seeds: load reduction against Wireless, error increases (the mean across the training seeds), "
+            "share of all runs within the constraint it was trained for, each training seed's load reduction (%) "
+            "and the seeds whose policy meets it on at least 95 % of its runs</caption>\n<tr><th>Constraint "
+            "(angle / velocity)</th><th>Load</th><th>Angle</th><th>Velocity</th><th>Met</th><th>Per seed</th>"
+            "<th>Seeds meeting</th></tr>\n" + "\n".join(rows) + "\n</table>")
 
 
 def study_html(task: str, study: ConditionStudy) -> str:

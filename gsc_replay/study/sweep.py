@@ -415,10 +415,9 @@ def _job(kind: str, task: str, c: Constraint | None, cfg: SweepConfig, path: Pat
 
 
 def _train_cells(cfg: SweepConfig) -> list[tuple[Constraint, int]]:
-    """(constraint, training seed) of every policy a task trains: each sweep constraint x every training seed,
-    and each Pareto constraint under seed 0."""
-    return [(c, j) for c in cfg.constraints for j in range(cfg.train_seeds)] + [
-        (c, 0) for c in pareto_constraints(cfg)]
+    """(constraint, training seed) of every policy a task trains: each sweep constraint and each Pareto
+    constraint x every training seed."""
+    return [(c, j) for c in (*cfg.constraints, *pareto_constraints(cfg)) for j in range(cfg.train_seeds)]
 
 
 def _one_thread(cfg: SweepConfig) -> SweepConfig:
@@ -631,13 +630,16 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         _write_trace(tpath, eval_files[0], nets, cfg)
     pareto = test = study = None
     if cfg.pareto:
-        # FS&PPDQN under every constraint: the sweep's own and the Pareto study's extra ones (seed 0)
-        ppdqn = {v: nets[v] for v in (variant_name(c) for c in cfg.constraints)}
-        stages = [stage_names[f"{v}{SEED_TAG}0"] for v in ppdqn]
+        # FS&PPDQN under every constraint, the sweep's own and the Pareto study's extra ones, each training
+        # seed's policy (``<variant>#s<j>``): each point is the mean across the seeds, each seed's beside it
+        ppdqn = {k: seeded[k] for c in cfg.constraints for k in
+                 (f"{variant_name(c)}{SEED_TAG}{j}" for j in range(cfg.train_seeds))}
+        stages = [stage_names[k] for k in ppdqn]
         for c in pareto_constraints(cfg):
-            net, stage, _ = trained(c, 0)
-            ppdqn[variant_name(c)] = (net, c)
-            stages.append(stage.name)
+            for j in range(cfg.train_seeds):
+                net, stage, _ = trained(c, j)
+                ppdqn[f"{variant_name(c)}{SEED_TAG}{j}"] = (net, c)
+                stages.append(stage.name)
         pkey = {"ekey": ekey, "study_seeds": cfg.study_seeds, "grid": {f: PARETO_GRID[f] for f in cfg.baselines},
                 "ppdqn": stages}
         pareto = _cached(out, f"pareto_{task}", pkey, log, ParetoStudy,
@@ -743,10 +745,12 @@ def _slim(summary: VariantSummary) -> VariantSummary:
 def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str,
             ppdqn: Nets | None = None) -> ParetoStudy:
     """Load and error of every baseline family over its parameter grid and of FS&PPDQN under each of its
-    constraints (``variant -> (net, constraint)``), on the held-out episodes."""
+    constraints (``variant -> (net, constraint)``; ``<variant>#s<j>`` for training seed j, whose figures are
+    then the mean across the seeds with each seed's beside them), on the held-out episodes."""
     ppdqn = ppdqn or {}
+    constraints = {v.partition(SEED_TAG)[0]: c for v, (_, c) in ppdqn.items()}
     log(f"[{task}] Pareto study: {', '.join(cfg.baselines) or 'no baselines'}, FS&PPDQN under "
-        f"{len(ppdqn)} constraints x {cfg.study_seeds} seeds")
+        f"{len(constraints)} constraints ({len(ppdqn)} policies) x {cfg.study_seeds} seeds")
     pols: dict[str, tuple[Any, Constraint | None]] = {
         f"{fam}@{v:g}": (partial(make_baseline, fam, v), None) for fam in cfg.baselines for v in PARETO_GRID[fam]}
     pols.update(ppdqn)
@@ -758,7 +762,7 @@ def _pareto(eval_files: Sequence[Path], cfg: SweepConfig, log: Log, task: str,
             families[fam].append(ParetoPoint(float(v), _slim(s)))
     strict = CONSTRAINTS["strict"]
     learned = sorted((LearnedPoint(v, c.velocity_pct / strict.velocity_pct, _slim(ev[v]))
-                      for v, (_, c) in ppdqn.items()), key=lambda p: p.scale)
+                      for v, c in constraints.items()), key=lambda p: p.scale)
     return ParetoStudy(families=families, ppdqn=learned, seeds=cfg.study_seeds, episodes=[f.name for f in eval_files])
 
 

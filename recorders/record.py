@@ -272,9 +272,10 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
     return trace, extra
 
 
-FLUSH_SLOTS = 256
+FLUSH_SLOTS = 32
 """The step loop moves its rows into arrays every this many slots: the floats and tuples are read while still
-in the cache and freed, and the next slots reuse their memory."""
+in the cache and freed, and the next slots reuse their memory. Why this value: docs/notebook.md, 'Recorder:
+`FLUSH_SLOTS` = 32 (was 256)'."""
 
 
 class _Rows:

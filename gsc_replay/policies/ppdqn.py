@@ -166,14 +166,14 @@ class PPDQNConfig:
     share of the allowed one.
 
     Why this value: docs/notebook.md, 'PPDQN: `select_margin` = 0.8'."""
-    weight_average: float = 0.999
+    weight_average: float = 0.9995
     """Keep an exponential moving average of the online network's weights, updated after every gradient step
     with this weight on the old average (0: off, the paper); the snapshots (and the kept network) are then the
     average's, not the online network's, which still acts and learns (a departure from the paper: Polyak
-    averaging of the evaluated weights). The average starts at the initial weights: with 0.999, a training of
-    fewer than a few thousand gradient steps (a test's tiny budget) keeps a network close to them; use 0 there.
+    averaging of the evaluated weights). The average starts at the initial weights: with 0.9995, a training of
+    fewer than several thousand gradient steps (a test's tiny budget) keeps a network close to them; use 0 there.
 
-    Why this value: docs/notebook.md, 'PPDQN: `weight_average` = 0.999 (was off)'."""
+    Why this value: docs/notebook.md, 'PPDQN: `weight_average` = 0.9995 (was 0.999)'."""
     seed: int = 0
     """Seeds the network initialisation, exploration and replay sampling."""
 

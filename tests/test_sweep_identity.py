@@ -1,8 +1,9 @@
 """The sweep's numbers are pinned: a small sweep must write the golden results.json exactly.
 
 ``golden/sweep_ci_results.json`` is the ``results.json`` of this command on the bundled part of the noisy
-default dataset (franka sensor profile, train/test splits, the Kalman twin estimate), 2026-12-13; before that
-it pinned the noise-free dataset's results (aea900e). Only wall times, provenance and the git revision may
+default dataset (franka sensor profile, train/test splits, the Kalman twin estimate), 2026-12-13, re-pinned
+2026-12-14 at 6a4eb85 (the twin's jerk density 5e3, the weight average 0.9995); before that it pinned the
+noise-free dataset's results (aea900e). Only wall times, provenance and the git revision may
 differ; every other key and every number must be the same (and in the same order).
 """
 

@@ -106,6 +106,28 @@ def _terminate_as_interrupt() -> None:
         signal.signal(signal.SIGTERM, _interrupt)
 
 
+def _stop_on_signals(stop: threading.Event) -> Callable[[], None]:
+    """Until the returned function is called, Ctrl-C and SIGTERM set ``stop`` (the stream ends at its next check)
+    instead of raising KeyboardInterrupt wherever the main thread happens to be: raised inside a lock's release
+    (``threading.Event.wait``), it leaves the lock half-released and surfaces as a RuntimeError with a traceback.
+    A second signal raises KeyboardInterrupt, for a stream that does not stop."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum: int, frame: Any) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+    return restore
+
+
 @main.command()
 @O.task_option("Task to perform.")
 @click.option("--seed", default=0, show_default=True, type=int,
@@ -298,17 +320,25 @@ def serve(ctx: click.Context, log: Path, variants: str | None, seed: int, speed:
                    f"`gsc-replay foxglove-layout`); streaming starts when a client subscribes; Ctrl-C stops",
                    err=True)
 
+    stop = threading.Event()
+    restore = _stop_on_signals(stop)
     try:
         stats = serve_replay(log, (chosen or []) + list(policies) if policies else chosen, seed, cfg, speed=speed,
                              host=host, port=port, max_slots=max_slots, rate_hz=rate_hz, joint_topic=joint_topic,
-                             policies=policies, on_ready=ready, warn=lambda m: click.echo(f"warning: {m}", err=True))
-    except KeyboardInterrupt:
+                             policies=policies, on_ready=ready, warn=lambda m: click.echo(f"warning: {m}", err=True),
+                             stop=stop)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the handlers were set
         click.echo("stopped", err=True)
         return
     except ModuleNotFoundError as exc:
         if exc.name and exc.name.startswith("foxglove"):
             raise GscError("serve needs foxglove-sdk: pip install 'gsc-replay[viz]'") from None
         raise
+    finally:
+        restore()
+    if stop.is_set():
+        click.echo("stopped", err=True)
+        return
     click.echo(f"streamed {stats['slots']} slots ({stats['log_s']:.3f} s of log) in {stats['wall_s']:.3f} s: "
                f"{stats['speed']:.2f}x real time, {stats['messages']} messages")
 

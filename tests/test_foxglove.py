@@ -279,6 +279,35 @@ def test_ctrl_c_stops_cleanly():
     assert err.strip() == "stopped"
 
 
+def test_a_signal_during_serve_sets_the_stop_flag_and_raises_nothing():
+    """serve's Ctrl-C and SIGTERM only set the stream's stop flag (so no KeyboardInterrupt can land inside a lock's
+    release in the main thread's waits, which surfaced as 'RuntimeError: release unlocked lock' with a traceback);
+    a second signal raises KeyboardInterrupt; the handlers before are restored afterwards."""
+    import os  # noqa: PLC0415 - this test alone signals its own process
+
+    from gsc_replay.cli import _stop_on_signals  # noqa: PLC0415 - serve's helper
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    stop = threading.Event()
+    restore = _stop_on_signals(stop)
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        deadline = time.monotonic() + 5
+        while not stop.is_set() and time.monotonic() < deadline:
+            threading.Event().wait(0.01)  # the wait serve's loop makes: the signal arrives during it
+        assert stop.is_set()
+
+        def second_signal() -> None:
+            os.kill(os.getpid(), signal.SIGTERM)
+            threading.Event().wait(1)
+
+        with pytest.raises(KeyboardInterrupt):
+            second_signal()
+    finally:
+        restore()
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
 def test_package_assets():
     assert package_asset("package://example-robot-data/robots/panda_description/urdf/panda.urdf")[:5] == b"<?xml"
     assert package_asset("package://example-robot-data/../../../etc/passwd") is None

@@ -65,4 +65,3 @@ def test_readme_study_tables_are_the_stored_studys_own():
     default = json.loads((REPO / "reports" / "sweep-default" / "results.json").read_text())
     assert doc["provenance"]["git_revision"] == default["provenance"]["git_revision"]
     assert study_table(doc) in README
-

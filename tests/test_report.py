@@ -183,7 +183,7 @@ def test_report_content_from_store(tiny_sweep):
         ev = next(x for x in v["fs_ppdqn_sc"]["train_seeds"] if x["train_seed"] == s["train_seed"])
         assert (s["mean"]["cumulative_load_bytes"] == 0) == (ev["mean"]["cumulative_load_bytes"] == 0)
     # the "test" study of the default dataset covers every episode but the training ones (validation and
-    # test splits); on the test split's episodes its runs are the evaluation's of training seed 0 (the studies'
+    # test splits); on the test split's episodes its runs are the evaluation's of training seed 0 (the test study's
     # policy of each learned cell)
     assert t["test"]["episodes"] == ["push_pull_seed12.mcap"]  # the test split (validation is neither)
     pe = t["test"]["variants"]["fs_ppdqn_sc"]["per_episode"]

@@ -622,7 +622,8 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
                 variants[vname] = replace(variants[vname], tuned=TunedParameter(
                     family=family, parameter=FAMILIES[family].param, **per_c[c.name]))
     variants.update(unmet)
-    # the studies and the trace use every learned cell's training seed 0
+    # the trace and the test study use every learned cell's training seed 0 (the Pareto and condition studies use
+    # every seed's)
     nets: Nets = {variant_name(c): seeded[f"{variant_name(c)}{SEED_TAG}0"] for c in cfg.constraints}
     nets.update(baselines)
     tpath = out / "stages" / f"trace_{task}_{ekey}.npz"
@@ -632,8 +633,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
     if cfg.pareto:
         # FS&PPDQN under every constraint, the sweep's own and the Pareto study's extra ones, each training
         # seed's policy (``<variant>#s<j>``): each point is the mean across the seeds, each seed's beside it
-        ppdqn = {k: seeded[k] for c in cfg.constraints for k in
-                 (f"{variant_name(c)}{SEED_TAG}{j}" for j in range(cfg.train_seeds))}
+        ppdqn = dict(seeded)
         stages = [stage_names[k] for k in ppdqn]
         for c in pareto_constraints(cfg):
             for j in range(cfg.train_seeds):

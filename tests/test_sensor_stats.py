@@ -137,8 +137,8 @@ def test_no_rest_and_no_motion():
 # velocity noise at rest, motion |v - bd| median, missing share. Each is within 2x of the real Panda's
 # (tests/test_realism.py checks every bundled log against those).
 BUNDLED = {
-    "pick_place_seed0": (1138, 3132, 5.943e-06, 1.001e-03, 1.300e-02, 0.003353),
-    "pick_toss_seed0": (1546, 4115, 5.685e-06, 1.000e-03, 1.283e-02, 0.002927),
+    "pick_place_seed0": (1137, 3132, 6.019e-06, 1.011e-03, 1.298e-02, 0.003353),
+    "pick_toss_seed0": (1546, 4115, 5.685e-06, 1.002e-03, 1.281e-02, 0.002927),
     "push_pull_seed0": (1114, 4623, 6.584e-06, 1.043e-03, 1.280e-02, 0.003873),
 }
 

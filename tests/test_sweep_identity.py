@@ -2,7 +2,8 @@
 
 ``golden/sweep_ci_results.json`` is the ``results.json`` of this command on the bundled part of the noisy
 default dataset (franka sensor profile, train/test splits, the Kalman twin estimate), 2026-12-13, re-pinned
-2026-12-14 at 6a4eb85 (the twin's jerk density 5e3, the weight average 0.9995); before that it pinned the
+2026-12-14 at 6a4eb85 (the twin's jerk density 5e3, the weight average 0.9995) and again the same day for
+``update_every`` 8, ``target_period`` 500, ``weight_average`` 0.999; before that it pinned the
 noise-free dataset's results (aea900e). Only wall times, provenance and the git revision may
 differ; every other key and every number must be the same (and in the same order).
 """

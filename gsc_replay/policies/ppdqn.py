@@ -23,10 +23,10 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
   a Wireless twin beside each learning twin for it.
 - K_P, K_I, K_D are not given in the paper: defaults 0.2, 0.1, 0.1 (in units of
   e / Delta; why: docs/notebook.md, "PPDQN: PID gains" and the entries on K_I).
-- N_theta (target copy period) is not given: 1000 gradient steps.
-- One gradient step every ``update_every`` = 4 slots on a mini-batch of
-  4 x 32 samples: the same samples per slot as one step of 32 per slot, for a
-  quarter of the steps (why: docs/notebook.md, "PPDQN: `update_every` = 4").
+- N_theta (target copy period) is not given: 500 gradient steps (4 000 slots).
+- One gradient step every ``update_every`` = 8 slots on a mini-batch of
+  8 x 32 samples: the same samples per slot as one step of 32 per slot, for an
+  eighth of the steps (why: docs/notebook.md, "PPDQN: `update_every` = 8 (was 4)").
 - epsilon decays linearly from 0.99 to 0.001 over ``eps_decay_fraction`` of the
   episodes, then stays.
 """
@@ -88,12 +88,14 @@ class PPDQNConfig:
     end points, not the schedule).
 
     Why this value: docs/notebook.md, 'PPDQN: `eps_decay_fraction` = 0.4'."""
-    target_period: int = 1000
-    """N_theta: gradient steps between copies into the target network (not given by the paper)."""
-    update_every: int = 4
+    target_period: int = 500
+    """N_theta: gradient steps between copies into the target network (not given by the paper).
+
+    Why this value (and ``weight_average``): see ``update_every``."""
+    update_every: int = 8
     """Slots between gradient steps, each on update_every x batch_size samples.
 
-    Why this value: docs/notebook.md, 'PPDQN: `update_every` = 4'."""
+    Why this value: docs/notebook.md, 'PPDQN: `update_every` = 8 (was 4)' and 'PPDQN: `update_every` = 4'."""
     episodes: int = 14
     """Training episodes (each runs ``parallel`` twins under different channel seeds, and ends with one PID
     update); the time of one training: ``benchmarks.run --only train``.
@@ -166,14 +168,15 @@ class PPDQNConfig:
     share of the allowed one.
 
     Why this value: docs/notebook.md, 'PPDQN: `select_margin` = 0.8'."""
-    weight_average: float = 0.9995
+    weight_average: float = 0.999
     """Keep an exponential moving average of the online network's weights, updated after every gradient step
     with this weight on the old average (0: off, the paper); the snapshots (and the kept network) are then the
     average's, not the online network's, which still acts and learns (a departure from the paper: Polyak
-    averaging of the evaluated weights). The average starts at the initial weights: with 0.9995, a training of
-    fewer than several thousand gradient steps (a test's tiny budget) keeps a network close to them; use 0 there.
+    averaging of the evaluated weights). The average starts at the initial weights: with 0.999, a training of
+    fewer than a few thousand gradient steps (a test's tiny budget) keeps a network close to them; use 0 there.
 
-    Why this value: docs/notebook.md, 'PPDQN: `weight_average` = 0.9995 (was 0.999)'."""
+    Why this value: docs/notebook.md, 'PPDQN: `update_every` = 8 (was 4)' and 'PPDQN: `weight_average` = 0.9995
+    (was 0.999)' (the same time constant in slots: 1 000 steps of 8 slots, 2 000 of 4)."""
     seed: int = 0
     """Seeds the network initialisation, exploration and replay sampling."""
 

@@ -589,7 +589,8 @@ def bench_baselines(repeats: int, seeds: int = 20) -> dict:
 
 def bench_sweep() -> dict:
     """The default sweep (3 tasks x strict, relaxed, all baselines, 20 evaluation seeds) in a fresh directory:
-    wall time per stage and in all, and training steps per second (goal: <= 2 min a policy, <= 15 min in all)."""
+    wall time per stage and in all, and training steps per second (goal: <= 60 s a policy on one core, <= 15 min in
+    all)."""
     from gsc_replay.results import CONSTRAINTS
     from gsc_replay.study.sweep import SweepConfig, run_sweep
 
@@ -606,7 +607,7 @@ def bench_sweep() -> dict:
             steps[f"{task} {v}"] = {"wall_s": info["wall_s"], "gradient_steps": n,
                                     "gradient_steps_per_s": n / info["wall_s"]}
     return {"wall_s": wall, "goal_wall_s": 900, "stages_wall_s": res["wall_s"], "training": steps,
-            "goal_train_wall_s": 120}
+            "goal_train_wall_s": 60}
 
 
 def bench_gym(repeats: int, rows: int = 64) -> dict:

@@ -163,10 +163,8 @@ def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> Scene
         orn = p.getQuaternionFromEuler([0.0, 0.0, cube_yaw(seed)])
         obj = p.createMultiBody(CUBE_MASS_KG, col, vis, basePosition=start.tolist(), baseOrientation=orn,
                                 physicsClientId=client)
-        # Lateral friction only: a box on a face, or between two pads, touches at several points whose
-        # lateral friction already resists its rolling and twisting; PyBullet's rolling and spinning
-        # friction (a round body's point contact) added two solver rows a contact and a fifth of the
-        # recording's time. Why: docs/notebook.md, 'Recorder: no rolling or spinning friction on the cube'.
+        # Lateral friction only (no rolling or spinning friction). Why: docs/notebook.md, 'Recorder: no rolling
+        # or spinning friction on the cube'.
         p.changeDynamics(obj, -1, lateralFriction=0.8, physicsClientId=client)
         return SceneInfo(rid, obj, -1, movable, links[robot.LEFT_FINGER_LINK],
                          links[robot.RIGHT_FINGER_LINK], links[robot.HAND_FRAME], links[robot.EE_FRAME],

@@ -747,3 +747,12 @@ def dataset_verify(directory: Path, manifest: Path | None) -> None:
     if bad:
         _fail(f"{len(bad)} of {len(results)} files do not match the manifest")
     click.echo(f"all {len(results)} files match {manifest or directory / 'manifest.json'}")
+
+
+def entry() -> None:
+    """The console script: starts itself again under the portable numerics' switches when it was not started
+    under them (:func:`gsc_replay.numerics.reexec_if_needed`), then runs :func:`main`."""
+    from gsc_replay import numerics
+
+    numerics.reexec_if_needed()
+    main()

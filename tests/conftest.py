@@ -4,8 +4,13 @@ from pathlib import Path
 
 import pytest
 
+from gsc_replay import numerics
 from gsc_replay.logs.writer import write_episode
 from tests.fixtures.episodes import make_episode
+
+# The suite runs as the gsc-replay command does: started under the portable numerics' switches (pytest starts
+# itself again here when it was not), so that the recorded episodes match the manifest on any x86-64 CPU.
+numerics.reexec_if_needed()
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_DATASET = REPO / "datasets" / "default"

@@ -113,7 +113,7 @@ class Relay:
                 for p in pipes:
                     p.cancel()
                 await asyncio.gather(*pipes, return_exceptions=True)
-        except (OSError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, asyncio.TimeoutError):
+        except (TimeoutError, OSError, asyncio.IncompleteReadError, asyncio.LimitOverrunError):
             pass  # a client that goes away, or a request that is no HTTP head: drop the connection
         finally:
             for w in (c_writer, u_writer):

@@ -8,6 +8,7 @@
     python -m benchmarks.run --only train    # one PPDQN policy's training on one core, beside the old loop's (~5 min)
     python -m benchmarks.run --only train --train-reference main --train-repeats 3   # against main, alternating
     python -m benchmarks.run --only record --record-reference main --repeats 10   # beside another revision's recorder
+    python -m benchmarks.run --only numerics --repeats 5 --train-repeats 3  # portable against native numerics
 
 These machines are shared and noisy: compare the ratios and medians, not single timings.
 """
@@ -162,6 +163,89 @@ def bench_record_ab(repeats: int, reference: str) -> dict:
                 assert proc.stdin is not None
                 proc.stdin.close()
                 proc.wait()
+    return out
+
+
+def _numerics_envs() -> dict[str, dict[str, str]]:
+    """The environments of a process under the portable numerics' switches and of one under each library's own
+    CPU dispatch (``GSC_REPLAY_NUMERICS=native``, none of the switches)."""
+    from gsc_replay import numerics
+
+    fresh = {k: v for k, v in os.environ.items()
+             if k not in numerics.portable_env() and not k.startswith("GSC_REPLAY_NUMERICS")}
+    threads = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return {"portable": {**fresh, **threads, **numerics.portable_env(fresh)},
+            "native": {**fresh, **threads, "GSC_REPLAY_NUMERICS": "native"}}
+
+
+def bench_numerics(repeats: int, train_repeats: int = 1, task: str = "pick_place", constraint: str = "strict") -> dict:
+    """What portable numerics cost: recording (seed 0 of each task, ``repeats`` times) and one policy's training
+    (``train_repeats`` times) in processes started under the portable switches and in processes with each
+    library's own CPU dispatch, alternating, in the same run. Figures are medians; ``slowdown`` is the median of
+    the paired ratios portable / native (1.10 = 10 % slower). ``portable_matches_manifest``: the portable
+    recordings have the default dataset's sha256 (the native ones hold only on the CPU that made them)."""
+    import subprocess
+
+    from gsc_replay.config import TASKS
+    from gsc_replay.logs.dataset import load_manifest
+
+    envs = _numerics_envs()
+    manifest = {e["file"]: e["sha256"] for e in load_manifest(DATASET)["episodes"]}
+    out: dict = {"repeats": repeats, "train_repeats": train_repeats, "goal_slowdown_at_most": 1.10}
+
+    def start(env: dict[str, str]) -> subprocess.Popen:
+        child = "from benchmarks.run import _record_child; _record_child(None)"
+        proc = subprocess.Popen([sys.executable, "-c", child], cwd=REPO, stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True, env=env)
+        assert proc.stdin is not None and proc.stdout is not None
+        json.loads(proc.stdout.readline())  # ready
+        return proc
+
+    def record(proc: subprocess.Popen, task: str) -> dict:
+        assert proc.stdin is not None and proc.stdout is not None
+        proc.stdin.write(f"{task} 0\n")
+        proc.stdin.flush()
+        return json.loads(proc.stdout.readline())
+
+    procs = {name: start(env) for name, env in envs.items()}
+    try:
+        for t in TASKS:
+            runs: dict[str, list[dict]] = {name: [] for name in procs}
+            for proc in procs.values():
+                record(proc, t)  # imports, caches
+            for k in range(repeats):
+                for name in (list(procs) if k % 2 == 0 else list(procs)[::-1]):
+                    runs[name].append(record(procs[name], t))
+            row: dict = {name: {"cpu_s_median": statistics.median(r["cpu_s"] for r in rs),
+                                "wall_s_median": statistics.median(r["wall_s"] for r in rs)}
+                         for name, rs in runs.items()}
+            pairs = list(zip(runs["portable"], runs["native"], strict=True))
+            row["slowdown_cpu"] = statistics.median(a["cpu_s"] / b["cpu_s"] for a, b in pairs)
+            row["slowdown_wall"] = statistics.median(a["wall_s"] / b["wall_s"] for a, b in pairs)
+            row["portable_matches_manifest"] = all(r["sha256"] == manifest[f"{t}_seed0.mcap"] for r in runs["portable"])
+            row["native_matches_manifest"] = all(r["sha256"] == manifest[f"{t}_seed0.mcap"] for r in runs["native"])
+            out[f"record_{t}"] = row
+    finally:
+        for proc in procs.values():
+            assert proc.stdin is not None
+            proc.stdin.close()
+            proc.wait()
+    recs: dict[str, list[dict]] = {name: [] for name in envs}
+    for k in range(max(1, train_repeats)):
+        for name in (list(envs) if k % 2 == 0 else list(envs)[::-1]):
+            child = f"from benchmarks.run import _train_child; _train_child({task!r}, {constraint!r}, {{}}, None)"
+            res = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, cwd=REPO,
+                                 env=envs[name], check=True)
+            recs[name].append(json.loads(res.stdout.strip().splitlines()[-1]))
+    train: dict = {"task": task, "constraint": constraint}
+    for name, rs in recs.items():
+        train[name] = {"wall_s_median": statistics.median(r["wall_s"] for r in rs),
+                       "cpu_s_median": statistics.median(r["cpu_s"] for r in rs),
+                       "cpu_s_runs": [r["cpu_s"] for r in rs], "weights_sha256": rs[0]["weights_sha256"]}
+    pairs_t = list(zip(recs["portable"], recs["native"], strict=True))
+    train["slowdown_cpu"] = statistics.median(a["cpu_s"] / b["cpu_s"] for a, b in pairs_t)
+    train["slowdown_wall"] = statistics.median(a["wall_s"] / b["wall_s"] for a, b in pairs_t)
+    out["train"] = train
     return out
 
 
@@ -730,7 +814,7 @@ def bench_fuzz(cases: int, seed: int = 0, timeout_s: float = 20.0) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep", "gym",
-                                       "build", "fuzz", "train"], action="append")
+                                       "build", "fuzz", "train", "numerics"], action="append")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=100, help="channel seeds for the replay benchmark")
     ap.add_argument("--minutes", default="1,2,4", help="log lengths for the scale benchmark (60 = one hour)")
@@ -782,6 +866,8 @@ def main(argv=None) -> int:
         result["build"] = bench_build(args.repeats)
     if "fuzz" in groups:
         result["fuzz"] = bench_fuzz(args.fuzz_cases, args.fuzz_seed)
+    if "numerics" in groups:
+        result["numerics"] = bench_numerics(args.repeats, args.train_repeats, args.train_task, args.train_constraint)
     if "train" in groups:
         result["train"] = bench_train(args.train_task, args.train_constraint, not args.no_train_reference,
                                       json.loads(args.train_config), args.train_reference, args.train_repeats,

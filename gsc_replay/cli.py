@@ -641,6 +641,17 @@ def report(run_dir: Path, report_dir: Path | None, markdown: bool) -> None:
     click.echo(f"report: {write_report(run_dir, report_dir)}")
 
 
+@main.command("numerics")
+def numerics_command() -> None:
+    """Whether this command computes with portable numerics (the same bytes and numbers on any x86-64 CPU), and
+    the shell lines that start other processes so (a Ray node, a notebook server, a script)."""
+    from gsc_replay import numerics
+
+    click.echo(f"# {numerics.status().describe()}")
+    for line in numerics.shell_lines():
+        click.echo(line)
+
+
 @main.group()
 def dataset() -> None:
     """Build or verify a dataset directory of recorded episodes."""
@@ -693,6 +704,19 @@ def dataset_build(out: Path, tasks: tuple[str, ...], seeds: tuple[int, ...], for
         _fail(f"these episodes did not succeed at their task: {', '.join(failed)}")
 
 
+@dataset.command("bundle")
+@click.argument("source", type=click.Path(file_okay=False, exists=True, path_type=Path), default=DEFAULT_DATASET)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("datasets/bundled"),
+              show_default=True, help="Directory of the bundled part's manifest.")
+@handle_errors
+def dataset_bundle(source: Path, out: Path) -> None:
+    """Write a manifest of SOURCE's bundled episodes (files named relative to --out): the bundled part as a
+    dataset of its own, without copies."""
+    from gsc_replay.logs.dataset import write_bundled_manifest
+
+    click.echo(f"wrote {write_bundled_manifest(source, out)}")
+
+
 @dataset.command("complete")
 @click.argument("directory", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET)
 @click.option("--jobs", type=click.IntRange(min=1), default=None,
@@ -735,12 +759,17 @@ def _complete(directory: Path, jobs: int | None = None) -> None:
 @click.argument("directory", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_DATASET)
 @click.option("--manifest", "manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Check against this manifest file (any name) instead of DIRECTORY's own manifest.json.")
+@click.option("--against", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
+              help="Copies that match the manifest, to say where a differing file differs [default: the "
+                   "manifest's directory].")
 @handle_errors
-def dataset_verify(directory: Path, manifest: Path | None) -> None:
-    """Check every file of DIRECTORY against the sha256 in its manifest (or another one)."""
+def dataset_verify(directory: Path, manifest: Path | None, against: Path | None) -> None:
+    """Check every file of DIRECTORY against the sha256 in its manifest (or another one); for a file that
+    differs, where it first differs from a matching copy and whether that looks like floating-point drift
+    (another CPU or numeric stack) or damage."""
     from gsc_replay.logs.dataset import verify_dataset
 
-    results = verify_dataset(directory, manifest)
+    results = verify_dataset(directory, manifest, against)
     for r in results:
         click.echo(f"  {'ok ' if r['ok'] else 'BAD'} {r['file']} {r['why']}")
     bad = [r["file"] for r in results if not r["ok"]]

@@ -29,6 +29,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
 
+from gsc_replay import numerics
 from gsc_replay.errors import ConfigError, GscError
 
 EXECUTORS = ("local", "ray")
@@ -206,12 +207,15 @@ def _init(ray: Any, address: str | None, jobs: int) -> None:
         except OSError as exc:
             raise GscError(f"cannot reach {where} ({exc.strerror or exc}); is `ray start --head` running "
                            "there?") from None
+    # Every worker is started under the portable numerics' switches, as this process is (gsc_replay.numerics).
+    runtime_env = {"env_vars": numerics.portable_env()} if numerics.mode() == "portable" else None
     try:
         if address is None:
             # "local": a new instance, never a cluster that happens to run on this machine (which no address would join)
-            ray.init(address="local", num_cpus=jobs, include_dashboard=False, log_to_driver=True)
+            ray.init(address="local", num_cpus=jobs, include_dashboard=False, log_to_driver=True,
+                     runtime_env=runtime_env)
         else:
-            ray.init(address=address, log_to_driver=True)
+            ray.init(address=address, log_to_driver=True, runtime_env=runtime_env)
     except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, RuntimeError, ValueError...: one line each
         what = "start a local Ray instance" if address is None else f"join {where}"
         raise GscError(f"cannot {what}: {' '.join(str(exc).split())[:300]}") from None
@@ -251,6 +255,10 @@ def _check_workers(ray: Any, out: Path | None, files: list[Path], modules: Seque
         if kind == "import":
             raise GscError(f"the Ray workers on {host} cannot import the package ({detail}): install it on every "
                            f"node ({install}, the same version as here)")
+        if kind == "numerics":
+            raise GscError(f"the Ray workers on {host} do not compute with portable numerics ({detail}), so their "
+                           "results would hold only on their CPU: start that node's `ray start` from a shell with "
+                           "the environment `gsc-replay numerics` prints")
         raise GscError(f"the Ray workers on {host} do not see {detail} as this machine does: put the run directory "
                        "and the dataset on a filesystem every node mounts at the same path")
 
@@ -269,6 +277,14 @@ def _probe_function() -> Callable[..., Any]:
                 importlib.import_module(m)
             except Exception as exc:  # noqa: BLE001 - any import failure is the answer
                 return "import", f"{m}: {type(exc).__name__}: {exc}"
+        try:
+            portable = importlib.import_module("gsc_replay.numerics")
+        except Exception:  # noqa: BLE001 - a worker without the package was answered above when it needs it
+            portable = None
+        if portable is not None and portable.mode() == "portable":
+            state = portable.status()
+            if not state.portable:
+                return "numerics", "; ".join(state.problems)
         for path, digest in expect:
             try:
                 with open(path, "rb") as f:

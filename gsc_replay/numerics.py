@@ -128,10 +128,16 @@ def started_portable() -> bool:
     return all(env.get(k) == v for k, v in want.items())
 
 
+def needs_reexec() -> bool:
+    """Whether :func:`reexec_if_needed` would start this process again."""
+    return not (mode() == "native" or os.environ.get(_REEXEC_MARK) or started_portable()
+                or not getattr(sys, "orig_argv", None))
+
+
 def reexec_if_needed() -> None:
     """Start this process again, with the same command line, under the switches, unless it already runs
     under them (or in native mode, or where it cannot: no ``/proc``, or once already)."""
-    if mode() == "native" or os.environ.get(_REEXEC_MARK) or started_portable():
+    if not needs_reexec():
         return
     argv = list(getattr(sys, "orig_argv", []) or [])
     if not argv:
@@ -196,7 +202,7 @@ def status() -> NumericsStatus:
     if not started_portable():
         problems.append("the process was not started with GLIBC_TUNABLES and the other switches set (start it "
                         "through the gsc-replay command, or import gsc_replay before numpy in a fresh process "
-                        "started with the environment of `gsc_replay.numerics.portable_env()`)")
+                        "started with the environment of `gsc-replay numerics` prints)")
     try:
         umath = importlib.import_module("numpy._core._multiarray_umath")
     except ImportError:
@@ -216,3 +222,12 @@ def status() -> NumericsStatus:
             problems.append(f"torch runs its {cap} kernels (torch was loaded before gsc_replay set "
                             "ATEN_CPU_CAPABILITY)")
     return NumericsStatus("portable", tuple(problems))
+
+
+
+def shell_lines() -> list[str]:
+    """Shell lines that start processes under the switches (a Ray node's ``ray start``, a notebook server, a
+    script that imports numpy before gsc_replay)."""
+    import shlex  # noqa: PLC0415 - only here
+
+    return [f"export {k}={shlex.quote(v)}" for k, v in portable_env(_initial_environ() or dict(os.environ)).items()]

@@ -12,7 +12,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from gsc_replay import __version__
+from gsc_replay import __version__, numerics
 
 PACKAGES = (
     "gsc-replay", "numpy", "pandas", "mcap", "mcap-ros2-support", "rosbags", "pin",
@@ -64,13 +64,15 @@ def machine() -> dict[str, Any]:
 
 
 def provenance(when: bool = False, command: str | None = None) -> dict[str, Any]:
-    """What every writer records beside its results: ``gsc_replay`` version, ``git_revision``, ``packages``.
+    """What every writer records beside its results: ``gsc_replay`` version, ``git_revision``, ``packages`` and
+    ``numerics`` (whether the process computed with portable numerics, :mod:`gsc_replay.numerics`).
 
     Args:
         when: also record ``when``, the UTC time of the call (ISO 8601, seconds), and the ``machine``.
         command: the command line that made the results, recorded as ``command``.
     """
-    out: dict[str, Any] = {"gsc_replay": __version__, "git_revision": git_revision(), "packages": package_versions()}
+    out: dict[str, Any] = {"gsc_replay": __version__, "git_revision": git_revision(), "packages": package_versions(),
+                           "numerics": numerics.status().describe()}
     if when:
         out["when"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         out["machine"] = machine()

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
 
-from gsc_replay import __version__
+from gsc_replay import __version__, numerics
 from gsc_replay.errors import GscError
 from gsc_replay.executors import ExecutorConfig, open_pool, unwrap
 from gsc_replay.executors import running as running_pool
@@ -174,6 +174,7 @@ def build_dataset(
                     "gsc_replay": __version__,
                     "git_revision": git_revision(),
                     "packages": package_versions(),
+                    "numerics": numerics.status().describe(),
                     "command": command,
                 },
                 "episodes": [annotate(int(e["seed"]), e) for e in manifest_order(order, entries)] + kept,
@@ -264,9 +265,31 @@ def _complete_locked(out: Path, manifest: dict, jobs: int | None, on_episode: On
         else:
             _record_parallel(eps, str(out), n_jobs, done, PROFILES[name])
     if bad:
-        raise GscError(f"{len(bad)} recorded episode(s) differ from the manifest's sha256 (another build of the "
-                       f"recorder's dependencies?): {', '.join(sorted(bad))}")
+        raise GscError(mismatch_message(out, sorted(bad), manifest.get("made_by", {}).get("numerics")))
     return recorded
+
+
+def mismatch_message(out: Path, bad: list[str], made_with: str | None = None) -> str:
+    """One line for episodes recorded here that differ from their manifest: the likely cause, and what to do.
+
+    Args:
+        made_with: the manifest's ``made_by.numerics`` (None: a manifest older than portable numerics).
+    """
+    state = numerics.status()
+    if made_with != "portable numerics":
+        cause = (f"the manifest was made with {made_with}" if made_with else
+                 "the manifest does not say it was made with portable numerics (an older build)")
+        cause += ", so its bytes hold only on the CPU that made it"
+    elif not state.portable:
+        cause = f"this process computes with {state.describe()}, so its recordings hold only on this kind of CPU"
+    else:
+        cause = ("this process computes with portable numerics, so the manifest was made by another build "
+                 "(another revision, package versions other than constraints.txt's, or native numerics)")
+    shown = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+    return (f"{len(bad)} recorded episode(s) of {out} differ from the manifest's sha256 ({shown}); {cause}. "
+            f"`gsc-replay dataset verify {out}` says where each differs; nothing was overwritten, and the "
+            f"episodes stay for a look. To use this machine's recordings instead, re-make the manifest with the "
+            f"command in its made_by.command and --force")
 
 
 def manifest_order(order: list[Episode], entries: dict[Episode, dict]) -> list[dict]:

@@ -8,9 +8,17 @@ from gsc_replay import numerics
 from gsc_replay.logs.writer import write_episode
 from tests.fixtures.episodes import make_episode
 
-# The suite runs as the gsc-replay command does: started under the portable numerics' switches (pytest starts
-# itself again here when it was not), so that the recorded episodes match the manifest on any x86-64 CPU.
-numerics.reexec_if_needed()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The suite runs as the gsc-replay command does: under the portable numerics' switches, so that the recorded
+    episodes match the manifest on any x86-64 CPU. Started without them, pytest starts itself again here, with
+    its output capture stopped first (the new process writes to the terminal, not to this one's capture files)."""
+    if numerics.needs_reexec():
+        capture = config.pluginmanager.getplugin("capturemanager")
+        if capture is not None:
+            capture.stop_global_capturing()
+        numerics.reexec_if_needed()
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_DATASET = REPO / "datasets" / "default"

@@ -117,29 +117,73 @@ def write_manifest(directory: str | os.PathLike, manifest: dict) -> Path:
     return path
 
 
-def verify_dataset(directory: str | os.PathLike, manifest: str | os.PathLike | None = None) -> list[dict]:
+def verify_dataset(directory: str | os.PathLike, manifest: str | os.PathLike | None = None,
+                   against: str | os.PathLike | None = None) -> list[dict]:
     """Check every file of a dataset against the sha256 in a manifest.
 
     Args:
         directory: the dataset's files.
         manifest: the manifest file to check against (default: ``directory``'s own ``manifest.json``);
             pointing it at the bundled dataset's checks that a fresh recording reproduces it byte for byte.
+        against: a directory holding copies that match the manifest (default: the manifest's own directory);
+            a differing file is compared with its copy there, when that copy matches the manifest, and the
+            ``why`` names the first topic and message that differ, the largest difference and whether it looks
+            like floating-point drift or damage (:func:`gsc_replay.logs.compare.compare_logs`).
 
     Returns:
         One ``{"file", "ok", "why"}`` per episode of the manifest.
     """
     directory = Path(directory)
     out = []
+    manifest_path = directory / MANIFEST if manifest is None else Path(manifest)
     episodes = (load_manifest(directory) if manifest is None else read_manifest(manifest))["episodes"]
+    reference_dir = Path(against) if against is not None else manifest_path.parent
     for e in episodes:
         path = directory / e["file"]
         if not path.exists():
             out.append({"file": e["file"], "ok": False, "why": "missing"})
         elif sha256_file(path) != e["sha256"]:
-            out.append({"file": e["file"], "ok": False, "why": "sha256 differs from the manifest"})
+            out.append({"file": e["file"], "ok": False, "why": _why_differs(path, reference_dir / e["file"], e)})
         else:
             out.append({"file": e["file"], "ok": True, "why": ""})
     return out
+
+
+def _why_differs(path: Path, reference: Path, entry: dict) -> str:
+    """Why ``path`` differs from its manifest entry, as far as a matching copy (``reference``) tells."""
+    why = "sha256 differs from the manifest"
+    try:
+        same = reference.resolve() == path.resolve()
+    except OSError:
+        same = False
+    if same or not reference.is_file() or sha256_file(reference) != entry["sha256"]:
+        return f"{why} (no copy matching the manifest to compare with; give one with --against DIR)"
+    from gsc_replay.logs.compare import compare_logs  # noqa: PLC0415 - only for a differing file
+
+    return f"{why}: {compare_logs(reference, path).describe()}"
+
+
+def write_bundled_manifest(source: str | os.PathLike, out_dir: str | os.PathLike) -> Path:
+    """Write ``out_dir/manifest.json``: the entries of ``source``'s manifest marked ``"bundled": true``, each file
+    named relative to ``out_dir``, so that ``out_dir`` is the bundled part of ``source`` (for quick runs and the
+    test suite) without a copy of its files."""
+    source, out_dir = Path(source), Path(out_dir)
+    manifest = load_manifest(source)
+    rel = Path(os.path.relpath(source, out_dir))
+    episodes = [{**e, "file": (rel / e["file"]).as_posix()} for e in manifest["episodes"] if e.get("bundled")]
+    if not episodes:
+        raise GscError(f"{source / MANIFEST} marks no episode as bundled")
+    seeds = sorted({int(e["seed"]) for e in episodes if "seed" in e})
+    made_by = dict(manifest.get("made_by", {}))
+    made_by["command"] = f"gsc-replay dataset bundle {source} --out {out_dir}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return write_manifest(out_dir, {
+        "manifest_version": MANIFEST_VERSION,
+        "description": f"The bundled part of {source.as_posix()} (seeds {', '.join(map(str, seeds))} of each task), "
+                       "for quick runs and the test suite: every file is one of its files, named relative to here.",
+        "made_by": made_by,
+        "episodes": episodes,
+    })
 
 
 def parse_seeds(spec: str) -> list[int]:

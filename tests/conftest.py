@@ -9,7 +9,6 @@ from gsc_replay.logs.writer import write_episode
 from tests.fixtures.episodes import make_episode
 
 
-
 def pytest_configure(config: pytest.Config) -> None:
     """The suite runs as the gsc-replay command does: under the portable numerics' switches, so that the recorded
     episodes match the manifest on any x86-64 CPU. Started without them, pytest starts itself again here, with

@@ -32,3 +32,8 @@ class OutputWriteError(GscError):
 
 class LockedError(GscError):
     """A directory is being written by another gsc-replay process."""
+
+
+class InfeasibleSeedError(GscError):
+    """No draw of a recording seed gives an episode the arm can perform (every waypoint reachable, every segment
+    within the joint limits)."""

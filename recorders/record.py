@@ -27,7 +27,7 @@ from gsc_replay.recorders import scene as S
 from gsc_replay.recorders._pybullet import p
 from gsc_replay.recorders.physics import ArmPhysics
 from gsc_replay.recorders.sensors import PROFILES, ForceSensorModel, JointSensorProfile
-from gsc_replay.recorders.tasks import Outcome, judge, plan_task, variation
+from gsc_replay.recorders.tasks import Outcome, judge, plan_episode
 
 T0_NS = 1_700_000_000 * 1_000_000_000
 """Log time of slot 0. Fixed, so that a seed always gives the same bytes."""
@@ -61,11 +61,19 @@ def record_episode(
         task: ``pick_place``, ``pick_toss`` or ``push_pull``.
         seed: moves (and turns) the object's start (:func:`recorders.scene.object_offset`,
             :func:`recorders.scene.cube_yaw`), changes the script (:func:`recorders.tasks.variation`) and
-            seeds the sensor noise; the same seed gives the same episode.
+            seeds the sensor noise; the same seed gives the same episode. A draw the arm cannot perform is
+            drawn again from the seed (:func:`recorders.tasks.plan_episode`; metadata ``variation_attempt``).
         sensor: the force-sensor model.
         progress: called as ``progress(done_slots, total_slots)`` now and then.
         joint_sensor: what the arm's joint sensors report (:mod:`recorders.sensors`; default ``franka``).
         physics: the arm's friction, actuator limits and controller (:mod:`recorders.physics`).
+
+    Returns:
+        ``(episode, outcome)``.
+
+    Raises:
+        ConfigError: an unknown task or a bad seed.
+        InfeasibleSeedError: no draw of the seed is feasible for the arm (:func:`recorders.tasks.plan_episode`).
     """
     check_task_seed(task, seed)
     with paused_gc():
@@ -91,13 +99,12 @@ def paused_gc():
 
 def _record(task: str, seed: int, sensor: ForceSensorModel, progress: Callable[[int, int], None] | None,
             joint_sensor: JointSensorProfile, physics: ArmPhysics) -> tuple[EpisodeData, Outcome]:
+    drawn = plan_episode(task, seed)  # before PyBullet starts: an infeasible seed costs no simulation
+    plan, var, yaw = drawn.plan, drawn.variation, drawn.yaw
     client = p.connect(p.DIRECT)
     try:
         with S.new_workdir() as tmp:
-            info = S.build_scene(client, task, seed, tmp)
-            var = variation(task, seed)
-            yaw = S.cube_yaw(seed) if task != "push_pull" else 0.0
-            plan = plan_task(task, info.object_start_m, var, yaw)
+            info = S.build_scene(client, task, seed, tmp, attempt=drawn.attempt)
             trace, extra = _simulate(client, info, plan, task, progress, physics)
     finally:
         p.disconnect(client)
@@ -113,6 +120,8 @@ def _record(task: str, seed: int, sensor: ForceSensorModel, progress: Callable[[
         trace[key][:, :7] = rep
     ep = _episode(task, seed, info, plan, trace, contact, sensor, outcome, extra)
     ep.metadata.update(var.as_metadata())
+    if drawn.attempt:  # only on a redraw, so that the episodes of the seeds' own draws keep their bytes
+        ep.metadata["variation_attempt"] = str(drawn.attempt)
     if task != "push_pull":
         ep.metadata["cube_yaw_rad"] = f"{yaw:.6f}"
     ep.metadata.update(joint_sensor.as_metadata())

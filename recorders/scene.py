@@ -115,20 +115,74 @@ def _drawer_urdf(front_x: float, y: float) -> str:
 """
 
 
-def object_offset(seed: int) -> np.ndarray:
-    """The seed's start offset of the object (x, y) in metres, uniform in ±OBJECT_RANGE_M."""
-    rng = np.random.default_rng([seed, 0x5CE])
+def object_offset(seed: int, attempt: int = 0) -> np.ndarray:
+    """The seed's start offset of the object (x, y) in metres, uniform in ±OBJECT_RANGE_M.
+
+    Args:
+        seed: the episode's seed.
+        attempt: which draw of the seed (:func:`recorders.tasks.plan_episode`): 0 is the seed's own draw; a
+            redraw (1, 2, ...) comes from a generator of its own, seeded from the seed and the attempt.
+
+    Returns:
+        ``(2,)``: the offset in x and y (m).
+    """
+    rng = np.random.default_rng([seed, 0x5CE] if attempt == 0 else [seed, 0x5CE, attempt])
     return rng.uniform(-OBJECT_RANGE_M, OBJECT_RANGE_M, size=2)
 
 
-def cube_yaw(seed: int) -> float:
-    """The seed's turn of the cube about the vertical (rad): a level of CUBE_YAW_LEVELS_RAD plus jitter."""
-    rng = np.random.default_rng([seed, 0xCB])
+def cube_yaw(seed: int, attempt: int = 0) -> float:
+    """The seed's turn of the cube about the vertical (rad): a level of CUBE_YAW_LEVELS_RAD plus jitter.
+
+    Args:
+        seed: the episode's seed; it alone sets the level.
+        attempt: which draw of the seed (as in :func:`object_offset`); a redraw draws the jitter again.
+
+    Returns:
+        The yaw (rad).
+    """
+    rng = np.random.default_rng([seed, 0xCB] if attempt == 0 else [seed, 0xCB, attempt])
     return CUBE_YAW_LEVELS_RAD[(seed // 4) % 4] + float(rng.uniform(-0.05, 0.05))
 
 
-def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> SceneInfo:
-    """Load the floor, the Panda and the task's object into a connected PyBullet client."""
+def object_start(task: str, seed: int, attempt: int = 0) -> np.ndarray:
+    """Where the task's object starts: the cube's centre (pick tasks) or the middle of the drawer's handle
+    (push_pull), moved by :func:`object_offset`.
+
+    Args:
+        task: ``pick_place``, ``pick_toss`` or ``push_pull``.
+        seed: the episode's seed.
+        attempt: which draw of the seed (as in :func:`object_offset`).
+
+    Returns:
+        ``(3,)``: the position in the world (m).
+
+    Raises:
+        ValueError: an unknown task.
+    """
+    offset = object_offset(seed, attempt)
+    if task in ("pick_place", "pick_toss"):
+        return CUBE_A_M + np.r_[offset, 0.0]
+    if task == "push_pull":
+        return np.array([DRAWER_FRONT_X_M + offset[0] - HANDLE_STANDOFF_M, offset[1], HANDLE_Z_M])
+    raise ValueError(task)
+
+
+def build_scene(client: int, task: str, seed: int, workdir: str | Path, attempt: int = 0) -> SceneInfo:
+    """Load the floor, the Panda and the task's object into a connected PyBullet client.
+
+    Args:
+        client: the PyBullet client.
+        task: ``pick_place``, ``pick_toss`` or ``push_pull``.
+        seed: the episode's seed.
+        workdir: a directory for the URDF files written on the way.
+        attempt: which draw of the seed places the object (:func:`object_offset`, :func:`cube_yaw`).
+
+    Returns:
+        The handles of the scene's bodies.
+
+    Raises:
+        ValueError: an unknown task.
+    """
     p.resetSimulation(physicsClientId=client)
     p.setGravity(0, 0, -9.81, physicsClientId=client)
     p.setTimeStep(1e-3, physicsClientId=client)
@@ -153,14 +207,13 @@ def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> Scene
     for f in (links[robot.LEFT_FINGER_LINK], links[robot.RIGHT_FINGER_LINK]):
         p.changeDynamics(rid, f, lateralFriction=1.2, spinningFriction=0.002, frictionAnchor=1,
                          physicsClientId=client)
-    offset = object_offset(seed)
+    start = object_start(task, seed, attempt)
     if task in ("pick_place", "pick_toss"):
-        start = CUBE_A_M + np.r_[offset, 0.0]
         half = CUBE_SIZE_M / 2
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[half] * 3, physicsClientId=client)
         vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[half] * 3, rgbaColor=[0.72, 0.53, 0.34, 1],
                                   physicsClientId=client)
-        orn = p.getQuaternionFromEuler([0.0, 0.0, cube_yaw(seed)])
+        orn = p.getQuaternionFromEuler([0.0, 0.0, cube_yaw(seed, attempt)])
         obj = p.createMultiBody(CUBE_MASS_KG, col, vis, basePosition=start.tolist(), baseOrientation=orn,
                                 physicsClientId=client)
         # Lateral friction only (no rolling or spinning friction). Why: docs/notebook.md, 'Recorder: no rolling
@@ -170,6 +223,7 @@ def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> Scene
                          links[robot.RIGHT_FINGER_LINK], links[robot.HAND_FRAME], links[robot.EE_FRAME],
                          start, "cube")
     if task == "push_pull":
+        offset = object_offset(seed, attempt)
         front_x = DRAWER_FRONT_X_M + offset[0]
         path = Path(workdir) / "drawer.urdf"
         path.write_text(_drawer_urdf(front_x, offset[1]))
@@ -178,10 +232,9 @@ def build_scene(client: int, task: str, seed: int, workdir: str | Path) -> Scene
         p.setJointMotorControl2(obj, 0, p.VELOCITY_CONTROL, targetVelocity=0, force=DRAWER_FRICTION_N,
                                 physicsClientId=client)
         p.changeDynamics(obj, 1, lateralFriction=1.0, physicsClientId=client)
-        handle = np.array([front_x - HANDLE_STANDOFF_M, offset[1], HANDLE_Z_M])
         return SceneInfo(rid, obj, 1, movable, links[robot.LEFT_FINGER_LINK],
                          links[robot.RIGHT_FINGER_LINK], links[robot.HAND_FRAME], links[robot.EE_FRAME],
-                         handle, "handle")
+                         start, "handle")
     raise ValueError(task)
 
 

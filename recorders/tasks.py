@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from gsc_replay.config import TASKS
+from gsc_replay.errors import InfeasibleSeedError
 from gsc_replay.recorders import scene as S
-from gsc_replay.recorders.planner import Q_READY, Plan, down_pose
+from gsc_replay.recorders.planner import Q_READY, Plan, PlanError, down_pose
 
 GRASP_Z_M = S.CUBE_SIZE_M / 2 + 0.002
 HOVER_Z_M = 0.15
@@ -78,9 +79,20 @@ class Variation:
 N_SEGMENTS_MAX = 16
 
 
-def variation(task: str, seed: int) -> Variation:
-    """The script changes of ``seed`` (the same seed, the same variation)."""
-    rng = np.random.default_rng([seed, 0x7A5, list(TASKS).index(task)])
+def variation(task: str, seed: int, attempt: int = 0) -> Variation:
+    """The script changes of ``seed`` (the same seed, the same variation).
+
+    Args:
+        task: ``pick_place``, ``pick_toss`` or ``push_pull``.
+        seed: the episode's seed; it alone sets the discrete levels (elbow, hand flip, via side).
+        attempt: which draw of the seed (:func:`plan_episode`): 0 is the seed's own draw; a redraw (1, 2, ...)
+            draws the continuous factors again from a generator of its own, seeded from the seed and the attempt.
+
+    Returns:
+        The variation.
+    """
+    stream = [seed, 0x7A5, list(TASKS).index(task)]
+    rng = np.random.default_rng(stream if attempt == 0 else [*stream, attempt])
     scale = rng.uniform(0.7, 1.3, size=N_SEGMENTS_MAX)
     hover = float(rng.uniform(0.10, 0.22))
     via = (float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.15, 0.15)), float(rng.uniform(0.05, 0.20)))
@@ -160,6 +172,71 @@ def plan_task(task: str, start_m: np.ndarray, var: Variation | None = None, yaw:
 
 PULL_M = 0.20
 """How far the controller pulls the drawer out (m)."""
+
+MAX_ATTEMPTS = 64
+"""Draws of one seed tried before it is given up (:func:`plan_episode`). Of seeds 0-999, the own draw is
+infeasible for 114 push_pull seeds (a via point out of reach, or a pull too close to the base) and 2 pick_toss
+seeds, and no seed needs more than 5 draws; the bound only limits the planning time spent on a seed with none."""
+
+
+@dataclass
+class EpisodePlan:
+    """A seed's feasible draw and the reference trajectory planned from it."""
+
+    attempt: int
+    """Which draw of the seed (0: its own; more: a redraw, because the earlier ones were infeasible)."""
+    start_m: np.ndarray
+    """The object's start (:func:`recorders.scene.object_start`)."""
+    yaw: float
+    """The cube's yaw (:func:`recorders.scene.cube_yaw`; 0 for push_pull)."""
+    variation: Variation
+    plan: Plan
+
+
+def draw_episode(task: str, seed: int, attempt: int = 0) -> tuple[np.ndarray, float, Variation]:
+    """One draw of a seed's episode: the object's start, the cube's yaw and the script's variation.
+
+    Args:
+        task: ``pick_place``, ``pick_toss`` or ``push_pull``.
+        seed: the episode's seed.
+        attempt: which draw (0: the seed's own).
+
+    Returns:
+        ``(start_m, yaw, variation)``.
+    """
+    yaw = S.cube_yaw(seed, attempt) if task != "push_pull" else 0.0
+    return S.object_start(task, seed, attempt), yaw, variation(task, seed, attempt)
+
+
+def plan_episode(task: str, seed: int) -> EpisodePlan:
+    """The plan of the seed's first feasible draw, found before anything is simulated.
+
+    Draw 0 is the seed's own; when its plan is infeasible (:class:`recorders.planner.PlanError`: a waypoint
+    the IK cannot reach, a segment over a velocity limit or out of the joint range), the seed is drawn again
+    (:func:`draw_episode` with attempt 1, 2, ...), up to :data:`MAX_ATTEMPTS` draws. A seed whose own draw is
+    feasible keeps it, and so the episode it always had.
+
+    Args:
+        task: ``pick_place``, ``pick_toss`` or ``push_pull``.
+        seed: the episode's seed.
+
+    Returns:
+        The draw used and its plan.
+
+    Raises:
+        InfeasibleSeedError: none of the :data:`MAX_ATTEMPTS` draws has a feasible plan.
+    """
+    reason = ""
+    for attempt in range(MAX_ATTEMPTS):
+        start, yaw, var = draw_episode(task, seed, attempt)
+        try:
+            plan = plan_task(task, start, var, yaw)
+        except PlanError as exc:
+            reason = str(exc)
+            continue
+        return EpisodePlan(attempt, start, yaw, var, plan)
+    raise InfeasibleSeedError(f"{task} seed {seed}: none of {MAX_ATTEMPTS} draws of the episode is feasible "
+                              f"for the arm (the last: {reason})")
 
 
 def _grasp_cube(plan: Plan, start_m: np.ndarray, var: Variation, yaw: float, d) -> None:

@@ -31,10 +31,13 @@ docs/decisions/0001-portable-numerics.md. This module imports neither numpy nor 
 
 from __future__ import annotations
 
+import ctypes
 import importlib
 import os
+import shlex
 import sys
 from dataclasses import dataclass, field
+from importlib.metadata import version
 from pathlib import Path
 
 MODE_VAR = "GSC_REPLAY_NUMERICS"
@@ -54,8 +57,6 @@ round differently from the SSE2 ones)."""
 def _numpy_dispatch_targets() -> str:
     """numpy's run-time dispatch targets above its baseline (without importing numpy)."""
     try:
-        from importlib.metadata import version  # noqa: PLC0415 - only when the switches are set
-
         major, minor = (int(x) for x in version("numpy").split(".")[:2])
     except Exception:  # noqa: BLE001 - no numpy metadata: the current names
         major, minor = 2, 4
@@ -176,9 +177,7 @@ class NumericsStatus:
 
 def _openblas_core() -> str | None:
     """The kernel set numpy's OpenBLAS runs, or None when it cannot be asked."""
-    import ctypes  # noqa: PLC0415 - only when asked
-
-    import numpy as np  # noqa: PLC0415 - only when asked
+    import numpy as np  # noqa: PLC0415 - loaded only after apply() has set its switch
 
     libs = Path(np.__file__).parent.with_name("numpy.libs")
     for path in sorted(libs.glob("*openblas*.so*")) if libs.is_dir() else []:
@@ -228,6 +227,4 @@ def status() -> NumericsStatus:
 def shell_lines() -> list[str]:
     """Shell lines that start processes under the switches (a Ray node's ``ray start``, a notebook server, a
     script that imports numpy before gsc_replay)."""
-    import shlex  # noqa: PLC0415 - only here
-
     return [f"export {k}={shlex.quote(v)}" for k, v in portable_env(_initial_environ() or dict(os.environ)).items()]

@@ -9,6 +9,8 @@ Deferred imports (an ``import`` inside a function): no lazy import may hide a cy
 (a) for a heavy or optional third-party dependency (:data:`HEAVY_OPTIONAL`: torch, pybullet, gymnasium,
     ray, stable_baselines3, matplotlib, pandas, pyarrow, foxglove, websockets), marked
     ``# noqa: PLC0415 - <reason>``; or
+(c) of numpy in a module that runs before numpy is loaded (:data:`BEFORE_NUMPY`: ``gsc_replay.numerics``, which
+    fixes numpy's CPU dispatch at ``import gsc_replay``); or
 (b) in the CLI layer (:data:`CLI_MODULES`: ``gsc_replay.cli``, ``gsc_replay.cliopts``), where each command
     loads its own library on demand so that ``gsc-replay --help`` and ``inspect`` stay cheap; ruff's
     PLC0415 is switched off for these files in pyproject.toml, and the graph above counts these imports
@@ -40,12 +42,13 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("env", ("gsc_replay.env", "gsc_replay.replay", "gsc_replay.gym")),  # gsc_replay.gym: the Gymnasium adapter
     ("policies", ("gsc_replay.policies",)),
     ("study", ("gsc_replay.study",)),
-    ("cli", ("gsc_replay.cli", "gsc_replay.cliopts")),
+    ("cli", ("gsc_replay.cli", "gsc_replay.cliopts", "gsc_replay.__main__")),
 )
 BASE: tuple[str, ...] = (
     # Importable by every module; they import only each other.
     "gsc_replay", "gsc_replay.errors", "gsc_replay.fsutil", "gsc_replay.config", "gsc_replay.provenance",
     "gsc_replay.results", "gsc_replay.configio", "gsc_replay.seedset", "gsc_replay.executors",
+    "gsc_replay.numerics",
 )
 RECORDERS = "gsc_replay.recorders"
 """The PyBullet physical twin (the folder ``recorders/``, installed as ``gsc_replay.recorders``); outside the line."""
@@ -55,6 +58,9 @@ RECORDERS_IMPORTED_BY: tuple[str, ...] = ("gsc_replay.cli", "gsc_replay.study")
 HEAVY_OPTIONAL: tuple[str, ...] = ("torch", "pybullet", "gymnasium", "ray", "stable_baselines3", "matplotlib", "pandas",
                                    "pyarrow", "foxglove", "websockets")
 """Heavy or optional third-party dependencies: the imports any module may defer into a function (rule (a))."""
+BEFORE_NUMPY: tuple[str, ...] = ("gsc_replay.numerics",)
+"""Modules that run at ``import gsc_replay`` before numpy is loaded (they fix its CPU dispatch): they import numpy
+only inside the functions that need it (rule (c))."""
 CLI_MODULES: tuple[str, ...] = ("gsc_replay.cli", "gsc_replay.cliopts")
 """The CLI layer, which may also defer importing the library a command runs (rule (b))."""
 
@@ -252,8 +258,9 @@ def _deferred_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
     return sorted(out, key=lambda n: n.lineno)
 
 
-def _heavy_optional(stmt: ast.Import | ast.ImportFrom) -> bool:
-    return all(m.split(".")[0] in HEAVY_OPTIONAL for m in _imported_names(stmt))
+def _heavy_optional(stmt: ast.Import | ast.ImportFrom, name: str = "") -> bool:
+    allowed = HEAVY_OPTIONAL + (("numpy",) if name in BEFORE_NUMPY else ())
+    return all(m.split(".")[0] in allowed for m in _imported_names(stmt))
 
 
 def test_deferred_imports_follow_the_rule():
@@ -263,7 +270,7 @@ def test_deferred_imports_follow_the_rule():
         if name in CLI_MODULES:
             continue
         for stmt in _deferred_imports(ast.parse(path.read_text())):
-            if not _heavy_optional(stmt):
+            if not _heavy_optional(stmt, name):
                 bad.append(f"  {_where(name, stmt.lineno)}: {ast.unparse(stmt)}")
     assert not bad, ("deferred imports of modules that are not heavy or optional dependencies "
                      f"({', '.join(HEAVY_OPTIONAL)}) outside the CLI layer; import them at the top:\n"
@@ -282,7 +289,7 @@ def test_noqa_plc0415_marks_a_heavy_optional_import():
             stmt = next((n for n in imports if n.lineno <= line <= (n.end_lineno or n.lineno)), None)
             if stmt is None:
                 bad.append(f"  {_where(name, line)}: noqa PLC0415 on a line without an import")
-            elif not _heavy_optional(stmt):
+            elif not _heavy_optional(stmt, name):
                 bad.append(f"  {_where(name, line)}: {ast.unparse(stmt)}")
     assert not bad, ("# noqa: PLC0415 on imports that are not heavy or optional dependencies "
                      f"({', '.join(HEAVY_OPTIONAL)}):\n" + "\n".join(bad))

@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
 from gsc_replay.errors import GscError
 from gsc_replay.logs.mcap_reader import LogIndex, RawTopic, read_index, read_topic
@@ -82,9 +84,6 @@ def _flatten(x: Any, path: str = "") -> Iterator[tuple[str, Any]]:
 
 def _decoded(path: Path, topic: str) -> list[list[tuple[str, Any]]]:
     """Every message of ``topic`` as flattened fields, through the mcap library's ROS 2 decoder."""
-    from mcap.reader import make_reader  # noqa: PLC0415 - only for a differing log
-    from mcap_ros2.decoder import DecoderFactory  # noqa: PLC0415
-
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         return [list(_flatten(msg)) for _, _, _, msg in reader.iter_decoded_messages(topics=[topic])]

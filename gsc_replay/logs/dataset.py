@@ -14,6 +14,7 @@ from pathlib import Path
 
 from gsc_replay.errors import GscError, LogFormatError
 from gsc_replay.fsutil import atomic_write
+from gsc_replay.logs.compare import compare_logs
 from gsc_replay.seedset import parse_seed_set
 
 MANIFEST = "manifest.json"
@@ -158,8 +159,6 @@ def _why_differs(path: Path, reference: Path, entry: dict) -> str:
         same = False
     if same or not reference.is_file() or sha256_file(reference) != entry["sha256"]:
         return f"{why} (no copy matching the manifest to compare with; give one with --against DIR)"
-    from gsc_replay.logs.compare import compare_logs  # noqa: PLC0415 - only for a differing file
-
     return f"{why}: {compare_logs(reference, path).describe()}"
 
 

@@ -40,7 +40,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from gsc_replay import __version__
+from gsc_replay import __version__, numerics
 from gsc_replay.errors import GscError
 from gsc_replay.executors import ExecutorConfig, Pool, error_text, open_pool, running
 from gsc_replay.fsutil import atomic_write, lock_dir, remove_stale_temporaries
@@ -273,9 +273,11 @@ def write_store(res: ResultsStore, out: Path) -> None:
 
 
 def _replay_key(cfg: SweepConfig) -> dict[str, Any]:
-    """The replay settings a stage's results depend on (the thread count does not change them)."""
+    """The replay settings a stage's results depend on (the thread count does not change them), and the numerics
+    mode (a stage computed with another mode's floats is not reused)."""
     d = cfg.replay.as_dict()
     d.pop("threads", None)
+    d["numerics"] = numerics.mode()
     return d
 
 

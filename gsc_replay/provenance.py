@@ -33,12 +33,15 @@ def package_versions() -> dict[str, str | None]:
 
 @functools.lru_cache(maxsize=1)
 def git_revision() -> str | None:
-    """``git describe``-style revision of the checkout this package runs from, ``+dirty`` if modified."""
+    """``git describe``-style revision of the checkout this package runs from, ``+dirty`` if its code is modified
+    (files under ``datasets/`` and ``reports/``, which runs write, aside)."""
     root = Path(__file__).resolve().parent.parent
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                              timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+        # the code's state: the data the code writes into the checkout (datasets/, reports/) does not count
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!datasets",
+                                ":!reports"], cwd=root,
                                capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None

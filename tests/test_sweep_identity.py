@@ -1,11 +1,10 @@
 """The sweep's numbers are pinned: a small sweep must write the golden results.json exactly.
 
-``golden/sweep_ci_results.json`` is the ``results.json`` of this command on the bundled part of the noisy
-default dataset (franka sensor profile, train/test splits, the Kalman twin estimate), 2026-12-13, re-pinned
-2026-12-14 at 6a4eb85 (the twin's jerk density 5e3, the weight average 0.9995) and again the same day for
-``update_every`` 8, ``target_period`` 500, ``weight_average`` 0.999; before that it pinned the
-noise-free dataset's results (aea900e). Only wall times, provenance and the git revision may
-differ; every other key and every number must be the same (and in the same order).
+``golden/sweep_ci_results.json`` is the ``results.json`` of :data:`SWEEP_ARGS` on the bundled part of the
+default dataset (franka sensor profile, train/test splits, the Kalman twin estimate), computed with portable
+numerics (gsc_replay.numerics), so it holds on any x86-64 CPU. Only wall times, provenance and the git revision
+may differ; every other key and every number must be the same (and in the same order). A change of a default
+that moves a number re-pins it: run the command with ``--out`` and copy its ``results.json`` here.
 """
 
 from __future__ import annotations

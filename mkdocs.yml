@@ -51,7 +51,7 @@ nav:
       - CLI reference: cli.md
       - The log format: log-format.md
       - Robustness and exit codes: robustness.md
-      - Layout and the environment step: architecture.md
+      - Layout and the environment step: layout.md
   - The pipeline:
       - The physical twin and the dataset: physical-twin.md
       - Replay: replay.md

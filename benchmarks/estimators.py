@@ -1,5 +1,6 @@
 """Wired / Wireless / FS errors of the twin's estimators on a dataset's validation split (the figures behind the
-estimator default; docs/notebook.md). Settings are chosen on the validation split, never on the test split.
+estimator default; decision record 0005 (docs/decisions/)). Settings are chosen on the validation split, never on the
+test split.
 
     python -m benchmarks.estimators DATASET EST[:key=value...],... N_SEEDS TASKS [EPISODES [SPLIT]]
 

@@ -10,7 +10,7 @@ seeds (the comparisons behind the multiplier settings' docstrings). The same swe
 ``[ppdqn]`` table.
 
 Its figures are the sweep's, on the test split: what a setting gives, not a way to choose one. Settings are
-compared on the validation split with :mod:`benchmarks.ppdqn_validation` (docs/notebook.md, the protocol).
+compared on the validation split with :mod:`benchmarks.ppdqn_validation` (docs/decisions/index.md, the protocol).
 """
 
 from __future__ import annotations

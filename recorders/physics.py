@@ -42,12 +42,13 @@ class ArmPhysics:
     """v_s per joint (rad/s): the velocity scale of the Coulomb term's tanh (2 / alpha)."""
     viscous_nm_s: tuple[float, ...] = (0.1,) * 7
     """Fv per joint (N m s/rad). Gaz et al.'s model has no separate viscous term; 0.1 is the order of the
-    viscous coefficients other Panda identifications report (see docs/notebook.md)."""
+    viscous coefficients other Panda identifications report (see decision record 0011 (docs/decisions/))."""
     stiffness: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
     """K (N m/rad): libfranka's joint impedance example."""
     damping: tuple[float, ...] = (50.0, 50.0, 50.0, 50.0, 10.0, 10.0, 2.0)
     """D (N m s/rad): libfranka's joint impedance example for joints 1-4; lower for the wrist, whose links are
-    light enough (no motor inertia in PyBullet) that 30, 25, 15 oscillate at the 1 ms step (docs/notebook.md)."""
+    light enough (no motor inertia in PyBullet) that 30, 25, 15 oscillate at the 1 ms step (decision record 0011
+    (docs/decisions/))."""
     torque_rate_max: float = 1000.0
     """Largest change of the commanded torque per second (N m/s), the Panda's limit."""
     friction: bool = True

@@ -283,8 +283,8 @@ def _simulate(client, info: S.SceneInfo, plan, task: str, progress, physics: Arm
 
 FLUSH_SLOTS = 32
 """The step loop moves its rows into arrays every this many slots: the floats and tuples are read while still
-in the cache and freed, and the next slots reuse their memory. Why this value: docs/notebook.md, 'Recorder:
-`FLUSH_SLOTS` = 32 (was 256)'."""
+in the cache and freed, and the next slots reuse their memory. Why this value: decision record 0009
+(docs/decisions/)."""
 
 
 class _Rows:

@@ -216,8 +216,7 @@ def build_scene(client: int, task: str, seed: int, workdir: str | Path, attempt:
         orn = p.getQuaternionFromEuler([0.0, 0.0, cube_yaw(seed, attempt)])
         obj = p.createMultiBody(CUBE_MASS_KG, col, vis, basePosition=start.tolist(), baseOrientation=orn,
                                 physicsClientId=client)
-        # Lateral friction only (no rolling or spinning friction). Why: docs/notebook.md, 'Recorder: no rolling
-        # or spinning friction on the cube'.
+        # Lateral friction only (no rolling or spinning friction). Why: decision record 0008 (docs/decisions/).
         p.changeDynamics(obj, -1, lateralFriction=0.8, physicsClientId=client)
         return SceneInfo(rid, obj, -1, movable, links[robot.LEFT_FINGER_LINK],
                          links[robot.RIGHT_FINGER_LINK], links[robot.HAND_FRAME], links[robot.EE_FRAME],

@@ -76,7 +76,7 @@ class JointSensorProfile:
     The default values (the ``franka`` profile) reproduce the statistics measured on public 1 kHz
     libfranka logs of a real Panda with :mod:`gsc_replay.logs.sensor_stats`'s definitions (rest noise of
     the angles 5.5e-6 rad and of the velocities 1.0e-3 rad/s, median |v - backward difference| in motion
-    1.3e-2 rad/s, 0.28 % long steps of 2-5 ms); ``docs/notebook.md`` has the fit and its command. The
+    1.3e-2 rad/s, 0.28 % long steps of 2-5 ms); decision record 0010 (docs/decisions/) has the fit and its command. The
     arm joints only: the finger joints are reported as simulated.
 
     - angle: ``round((q + N(0, sigma_q)) / angle_resolution_rad) * angle_resolution_rad`` with

@@ -118,8 +118,8 @@ def test_lost_acks_cost_an_ack_timed_sender_nothing():
     on the validation split +0.00070 +- 0.00018 points (+1.5 %, higher on all 12 episodes). The cause: each
     delivery moves the twin's reference by the filter's correction, and at a resend one slot after a delivery
     that correction is mostly the resend's fresh angle noise (1.3e-5 rad), taken in with a gain that grows with
-    the jerk density; the tracking loop turns the extra jump into velocity error (docs/notebook.md, 'Twin:
-    `TwinConfig.kalman_jerk` = 5e3 (was 1e4)').
+    the jerk density; the tracking loop turns the extra jump into velocity error (decision record 0003
+    (docs/decisions/)).
     Commands: ``python -m benchmarks.ack_cost datasets/default 20`` and ``... 20 --twin kalman_jerk=1e4``."""
     inc = {"default": _ack_cost(TwinConfig()), "jerk1e4": _ack_cost(TwinConfig(kalman_jerk=1e4))}
     for name, pinned in (("default", PINNED_ACK), ("jerk1e4", PINNED_ACK_JERK_1E4)):

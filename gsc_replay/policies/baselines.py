@@ -54,7 +54,7 @@ WEBER_FLOOR = 1e-3
 PETC_IDLE = 0.1
 """The PETC policy skips a due send while the predicted errors stay below this many strict units.
 
-Why this value: docs/notebook.md, 'Baselines: `PETC_IDLE` = 0.1 strict units'."""
+Why this value: decision record 0014 (docs/decisions/)."""
 
 
 @dataclass(frozen=True)

@@ -22,11 +22,11 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
   same channel realisation plus Delta (Sec. V-A "Baselines"); the replay runs
   a Wireless twin beside each learning twin for it.
 - K_P, K_I, K_D are not given in the paper: defaults 0.2, 0.1, 0.1 (in units of
-  e / Delta; why: docs/notebook.md, "PPDQN: PID gains" and the entries on K_I).
+  e / Delta; why: decision records 0021 and 0020, docs/decisions/).
 - N_theta (target copy period) is not given: 500 gradient steps (4 000 slots).
 - One gradient step every ``update_every`` = 8 slots on a mini-batch of
   8 x 32 samples: the same samples per slot as one step of 32 per slot, for an
-  eighth of the steps (why: docs/notebook.md, "PPDQN: `update_every` = 8 (was 4)").
+  eighth of the steps (why: decision record 0015 (docs/decisions/)).
 - epsilon decays linearly from 0.99 to 0.001 over ``eps_decay_fraction`` of the
   episodes, then stays.
 """
@@ -80,14 +80,14 @@ class PPDQNConfig:
     lr: float = 1e-4
     """RMSProp learning rate (the paper: 1e-5).
 
-    Why this value: docs/notebook.md, 'PPDQN: `lr` = 1e-4'."""
+    Why this value: decision record 0022 (docs/decisions/)."""
     eps_start: float = 0.99
     eps_end: float = 0.001
     eps_decay_fraction: float = 0.4
     """Share of the episodes over which epsilon falls linearly from eps_start to eps_end (the paper gives the
     end points, not the schedule).
 
-    Why this value: docs/notebook.md, 'PPDQN: `eps_decay_fraction` = 0.4'."""
+    Why this value: decision record 0023 (docs/decisions/)."""
     target_period: int = 500
     """N_theta: gradient steps between copies into the target network (not given by the paper).
 
@@ -95,13 +95,13 @@ class PPDQNConfig:
     update_every: int = 8
     """Slots between gradient steps, each on update_every x batch_size samples.
 
-    Why this value: docs/notebook.md, 'PPDQN: `update_every` = 8 (was 4)' and 'PPDQN: `update_every` = 4'."""
+    Why this value: decision records 0015 and 0024 (docs/decisions/)."""
     episodes: int = 14
     """Training episodes (each runs ``parallel`` twins under different channel seeds, and ends with one PID
     update); the time of one training: ``benchmarks.run --only train``.
 
-    Why this value (and ``parallel``): docs/notebook.md, 'PPDQN: a 14-episode budget with `target_margin` 0.6',
-    'PPDQN: a 14-episode budget (measured; withdrawn)' and 'PPDQN: `episodes` x `parallel` = 20 x 4 (not 10 x 8)'."""
+    Why this value (and ``parallel``): decision record 0018 (docs/decisions/),
+    decision records 0019 and 0025 (docs/decisions/)."""
     parallel: int = 4
     """Twins trained side by side in one episode."""
     lagrangian: str = "pid"
@@ -111,27 +111,25 @@ class PPDQNConfig:
     kd: float = 0.1
     """PID gains K_P, K_I, K_D of Eq. PID (errors in units of the allowed increase; not given by the paper).
 
-    Why this value: docs/notebook.md, 'PPDQN: a 14-episode budget with `target_margin` 0.6', 'PPDQN: `ki` = 0.05
-    (was 0.02)' and 'PPDQN: PID gains `kp, ki, kd` = 0.2, 0.02, 0.1'."""
+    Why this value: decision records 0018, 0020 and 0021 (docs/decisions/)."""
     lambda_init: float = 0.0
     violation_clip: float = 3.0
     """Bound on the per-episode violation e_bar - C_bar (and the derivative term) before the PID sees it, in
     units of the allowed increase (the paper does not bound it; inf turns it off).
 
-    Why this value: docs/notebook.md, 'PPDQN: `violation_clip` = 3'."""
+    Why this value: decision record 0026 (docs/decisions/)."""
     integral_max: float = float("inf")
     """Anti-windup bound on the PID's integral term I_j (the paper clips it at 0 only)."""
     target_margin: float = 0.6
     """The multipliers aim at this share of the allowed increase (1: the constraint itself, the paper), leaving
     room for episodes and channel seeds the training did not see, as the baselines' ``tune_margin`` does.
 
-    Why this value: docs/notebook.md, 'PPDQN: a 14-episode budget with `target_margin` 0.6' and 'PPDQN:
-    `target_margin` = 0.7'."""
+    Why this value: decision records 0018 and 0028 (docs/decisions/)."""
     p_smoothing: float = 0.5
     """Weight of the newest episode in an exponential moving average of the (bounded) violation that the P
     term sees, as PID Lagrangian methods smooth it (Stooke et al., 2020); 1: no smoothing (the paper).
 
-    Why this value: docs/notebook.md, 'PPDQN: `p_smoothing` = 0.5'."""
+    Why this value: decision record 0029 (docs/decisions/)."""
     normalise_objective: bool = True
     """Scale r - C by 1 / (1 + lambda1 + lambda2), as PID-Lagrangian methods do (Stooke et al., 2020), so that
     the Q targets keep one scale while the multipliers grow; the paper does not say."""
@@ -139,8 +137,7 @@ class PPDQNConfig:
     """State layout (:data:`STATE_LAYOUTS`): 'paper' (15 inputs, Sec. IV-B) or 'staleness' (those and the
     slots since the last decoded packet, which the sender knows from its ACKs; a departure from the paper).
 
-    Why this value (and relabel_costs, loss): docs/notebook.md,
-    'PPDQN: `state` = "staleness", `relabel_costs` = true, `loss` = "huber", `cost_clip` = 10'."""
+    Why this value (and relabel_costs, loss): decision record 0033 (docs/decisions/)."""
     relabel_costs: bool = True
     """Form r - lambda . C of remembered transitions with the current multipliers (True) instead of those
     in force when they were stored (False, the paper's reading). Why this value: see ``state``."""
@@ -151,14 +148,14 @@ class PPDQNConfig:
     """Bound on each slot's cost term e / Delta (in units of the allowed increase) before the multipliers
     weigh it (the paper does not bound it; inf turns it off).
 
-    Why this value: docs/notebook.md, 'PPDQN: `cost_clip` = 100 (was 10)'."""
+    Why this value: decision record 0032 (docs/decisions/)."""
     select: str = "best_feasible"
     """Which network to keep: 'last' (the paper) or 'best_feasible' (of the networks at the end of the last
     ``select_last`` episodes, the one with the least load among those that meet the constraint on every
     selection run, replayed greedily on the selection episodes, the validation split in a sweep, under
     channel seeds of their own).
 
-    Why this value: docs/notebook.md, 'PPDQN: `select` = "best_feasible"'."""
+    Why this value: decision record 0031 (docs/decisions/)."""
     select_last: int = 6
     """The snapshots the selection tries: the networks at the end of the last this many episodes (why: see
     ``episodes``)."""
@@ -167,7 +164,7 @@ class PPDQNConfig:
     """A snapshot counts as meeting the constraint when its worst selection run's increase is at most this
     share of the allowed one.
 
-    Why this value: docs/notebook.md, 'PPDQN: `select_margin` = 0.8'."""
+    Why this value: decision record 0030 (docs/decisions/)."""
     weight_average: float = 0.999
     """Keep an exponential moving average of the online network's weights, updated after every gradient step
     with this weight on the old average (0: off, the paper); the snapshots (and the kept network) are then the
@@ -175,8 +172,8 @@ class PPDQNConfig:
     averaging of the evaluated weights). The average starts at the initial weights: with 0.999, a training of
     fewer than a few thousand gradient steps (a test's tiny budget) keeps a network close to them; use 0 there.
 
-    Why this value: docs/notebook.md, 'PPDQN: `update_every` = 8 (was 4)' and 'PPDQN: `weight_average` = 0.9995
-    (was 0.999)' (the same time constant in slots: 1 000 steps of 8 slots, 2 000 of 4)."""
+    Why this value: decision records 0015 and 0016 (docs/decisions/): the same time constant in slots
+    (1 000 steps of 8 slots, 2 000 of 4)."""
     seed: int = 0
     """Seeds the network initialisation, exploration and replay sampling."""
 

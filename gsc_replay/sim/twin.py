@@ -70,7 +70,7 @@ class TwinConfig:
     fit_window_s: float = 0.05
     """Deliveries older than this (relative to the newest) are not used for the estimate (s; ``--fit-window-s``).
 
-    Why this value: docs/notebook.md, 'Twin: `TwinConfig.fit_window_s` = 0.05 s (was 0.02 s)'."""
+    Why this value: decision record 0012 (docs/decisions/)."""
     horizon_s: float = 0.05
     """How long 'extrapolate' follows the estimate before holding (s)."""
     object_model: bool = True
@@ -89,7 +89,7 @@ class TwinConfig:
     polynomial of degree ``fit_points - 1`` over the deliveries within ``lsq_window_s``) or
     'kalman' (a constant-acceleration Kalman filter per joint over the deliveries, reset after a gap longer
     than ``fit_window_s``). The default since the dataset's sensors are a real Franka's: 'kalman' (why:
-    docs/notebook.md, 'Twin: `TwinConfig.estimator` = "kalman", `kalman_jerk` = 1e4 (was "last3", 1e3)')."""
+    decision record 0007 (docs/decisions/))."""
     lsq_points: int = 32
     """'lsq': the most recent deliveries the fit may use (3..64)."""
     lsq_window_s: float = 0.024
@@ -102,7 +102,7 @@ class TwinConfig:
     kalman_jerk: float = 5e3
     """'kalman': spectral density of the white jerk driving the model (rad^2/s^5).
 
-    Why this value: docs/notebook.md, 'Twin: `TwinConfig.kalman_jerk` = 5e3 (was 1e4)'."""
+    Why this value: decision record 0003 (docs/decisions/)."""
     kalman_sigma_q: float = 1.3e-5
     """'kalman': standard deviation of the delivered angles' noise (rad; a Franka in motion, as the franka sensor
     profile: ~1.3e-5; at rest ~5.5e-6)."""

@@ -100,3 +100,25 @@ def test_tiny_sweep_is_the_same_under_restricted_dispatch(tmp_path: Path) -> Non
         stores[name] = json.loads((tmp_path / name / "results.json").read_text())
     assert differences(stores["default"], stores["restricted"]) == []
     assert stores["default"]["provenance"]["numerics"] == "portable numerics"
+
+
+def test_a_mismatch_says_why_and_what_to_do(tmp_path: Path) -> None:
+    """A manifest made without portable numerics (no made_by.numerics): completing the dataset records the
+    episode, keeps it for a look, and says in one line what differs and what to run."""
+    pytest.importorskip("pybullet")
+    from gsc_replay.errors import GscError  # noqa: PLC0415 - with the recorder only
+    from gsc_replay.recorders.build import complete_dataset  # noqa: PLC0415 - optional: the sim extra
+
+    entry = {"file": "pick_toss_seed0.mcap", "task": "pick_toss", "seed": 0, "sha256": "0" * 64,
+             "sensor_profile": "franka"}
+    (tmp_path / "manifest.json").write_text(json.dumps({"manifest_version": 1, "made_by": {"command": "x"},
+                                                        "episodes": [entry]}))
+    with pytest.raises(GscError) as err:
+        complete_dataset(tmp_path, jobs=1)
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert "pick_toss_seed0.mcap" in msg and "does not say it was made with portable numerics" in msg
+    assert f"gsc-replay dataset verify {tmp_path}" in msg and "made_by.command" in msg
+    assert (tmp_path / "pick_toss_seed0.mcap").is_file()  # kept, not removed or overwritten
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["episodes"] == [entry]  # the manifest is untouched

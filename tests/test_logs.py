@@ -11,7 +11,7 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from gsc_replay.errors import LogFormatError, OutputExistsError, TopicError
-from gsc_replay.logs import cdr
+from gsc_replay.logs import cdr, mcap_adapter
 from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import topics as T
 from gsc_replay.logs import writer as W
@@ -189,3 +189,22 @@ def test_missing_topic_lists_topics(synthetic_log):
     path, _ = synthetic_log
     with pytest.raises(TopicError, match=r"no topic /nope; topics: .*/joint_states"):
         R.read_joint_states(path, topic="/nope")
+
+
+def test_the_installed_mcap_is_one_the_writer_adapter_knows():
+    """The bulk writer reaches into mcap.Writer's private state only on the releases it was checked against: a
+    new mcap release fails here, loudly, until the bulk path is checked against it (and CHECKED_VERSIONS and the
+    upper bound in pyproject.toml move)."""
+    assert mcap_adapter.supported(), (
+        f"mcap {'.'.join(map(str, mcap_adapter.mcap_version()))} is outside the releases the writer's bulk path "
+        f"was checked against ({mcap_adapter.CHECKED_VERSIONS}): check gsc_replay/logs/mcap_adapter.py")
+
+
+def test_the_public_add_message_path_writes_the_same_bytes(tmp_path, monkeypatch):
+    """Without the adapter's internals (an unknown mcap release) the writer uses Writer.add_message for every
+    message, and the file is byte for byte the bulk path's."""
+    ep = make_episode(n_slots=1500, seed=4)
+    bulk = W.write_episode(tmp_path / "bulk.mcap", ep).read_bytes()
+    monkeypatch.setattr(W, "writer_internals", lambda w: None)
+    public = W.write_episode(tmp_path / "public.mcap", ep).read_bytes()
+    assert public == bulk

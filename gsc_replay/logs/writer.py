@@ -27,6 +27,7 @@ from gsc_replay.fsutil import atomic_write, probe_writable
 from gsc_replay.logs import cdr
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.episode import EpisodeData
+from gsc_replay.logs.mcap_adapter import writer_internals
 from gsc_replay.robot import HAND_FRAME
 
 CHUNK_SIZE = 1 << 20
@@ -299,25 +300,27 @@ def _add_messages(w: Writer, channel_id: int, log_time: np.ndarray, data: Payloa
 
     Writes the bytes the mcap library's per-message path writes (records, message index,
     statistics), which a test checks; it falls back to that path where it would finish a
-    chunk part-way (a block larger than the chunk size) or the channel already has messages
-    in the open chunk. ``data``: a list of payloads, or a ``uint8`` array whose rows are the
-    payloads (the records are then laid out in one array, header and payload side by side).
+    chunk part-way (a block larger than the chunk size), where the channel already has messages
+    in the open chunk, and on an mcap release :mod:`gsc_replay.logs.mcap_adapter` was not checked against.
+    ``data``: a list of payloads, or a ``uint8`` array whose rows are the payloads (the records are then laid
+    out in one array, header and payload side by side).
     """
     k = len(data)
     if k == 0:
         return
-    builder = w._Writer__chunk_builder  # type: ignore[attr-defined]
-    stats = w._Writer__statistics  # type: ignore[attr-defined]
+    internals = writer_internals(w)
+    builder = internals.chunk_builder if internals else None
     if isinstance(data, np.ndarray):
         sizes = np.full(k, data.shape[1], dtype=np.int64)
     else:
         sizes = np.fromiter(map(len, data), dtype=np.int64, count=k)
     ends = (builder.count if builder else 0) + np.cumsum(sizes + _MESSAGE_HEADER.itemsize)
-    if not builder or (k > 1 and ends[-2] > CHUNK_SIZE) or channel_id in builder.message_indices:
+    if internals is None or not builder or (k > 1 and ends[-2] > CHUNK_SIZE) or channel_id in builder.message_indices:
         messages = _rows_to_list(data) if isinstance(data, np.ndarray) else data
         for t, d, s in zip(log_time.tolist(), messages, seq.tolist(), strict=True):
             w.add_message(channel_id, t, d, t, s)
         return
+    stats = internals.statistics
     step = _MESSAGE_HEADER.itemsize
     if isinstance(data, np.ndarray):
         width = data.shape[1]
@@ -353,4 +356,4 @@ def _add_messages(w: Writer, channel_id: int, log_time: np.ndarray, data: Payloa
     else:
         heads = [raw[i : i + step] for i in range(0, len(raw), step)]
         builder.record_writer.write(b"".join(chain.from_iterable(zip(heads, data, strict=True))))
-    w._Writer__maybe_finalize_chunk()  # type: ignore[attr-defined]
+    internals.finish_chunk_if_full()

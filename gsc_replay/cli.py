@@ -26,6 +26,7 @@ from gsc_replay import __version__
 from gsc_replay import cliopts as O
 from gsc_replay.cliopts import EXIT_FAILED, Cli, usage_errors
 from gsc_replay.config import TASKS
+from gsc_replay.env import MAX_THREADS
 from gsc_replay.errors import GscError
 from gsc_replay.policies.baselines import FAMILIES
 
@@ -224,7 +225,7 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
               help="Write the per-slot trace (Parquet) here.")
 @O.channel_options
 @O.twin_options
-@click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True,
+@click.option("--threads", type=click.IntRange(min=1, max=MAX_THREADS), default=2, show_default=True,
               help="Threads for the twin's dynamics.")
 @click.option("--policy", "policy_specs", multiple=True, metavar="FAMILY=VALUE",
               help="Also replay a non-learning policy on top of FS: periodic=K, delta=RAD, weber=K, shadow=THETA, "
@@ -296,7 +297,7 @@ def _variants_and_policies(variants: str | None, policy_specs: tuple[str, ...]) 
 @click.option("--joint-topic", default=None, help="JointState topic [default: /joint_states or the only one].")
 @O.channel_options
 @O.twin_options
-@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+@click.option("--threads", type=click.IntRange(min=1, max=MAX_THREADS), default=1, show_default=True,
               help="Threads for the twin's dynamics (a few twins: 1 is fastest).")
 @click.option("--policy", "policy_specs", multiple=True, metavar="FAMILY=VALUE",
               help="Also stream a non-learning policy on top of FS (as replay --policy; repeatable).")

@@ -2,7 +2,7 @@
 
 Generic: it knows dataclasses and the field types our configs use (``int``, ``float``, ``str``, ``bool``,
 ``Path``, ``X | None``, ``tuple[X, ...]`` and nested dataclasses), not any particular config class, so it
-imports nothing of gsc-replay but its errors. A class's quirks come in as hooks: ``parsers`` turn a string
+imports nothing of gsc-replay but its errors and loaders. A class's quirks come in as hooks: ``parsers`` turn a string
 into an instance (a constraint written ``"strict"``), ``readers`` turn a stored field form into the field's
 value (a sweep stores ``eval_seeds`` as the list of seeds, the config holds their count), and ``derived``
 names keys that a class's ``as_dict`` writes but that follow from its fields (a twin's ``kp``): accepted
@@ -12,9 +12,7 @@ when they agree with what the fields give, an error otherwise. Every error is on
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import tomllib
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -22,6 +20,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from gsc_replay.errors import ConfigError
+from gsc_replay.loaders import load_json, load_toml
 
 T = TypeVar("T")
 
@@ -31,22 +30,15 @@ Derived = Mapping[type, Mapping[str, Callable[[Any], Any]]]
 
 
 def load_config_file(path: str | Path) -> dict[str, Any]:
-    """Read a TOML (``.toml``) or JSON (anything else) file holding one table/object.
+    """Read a TOML (``.toml``) or JSON (anything else) file holding one table/object, through the guarded
+    loaders (:mod:`gsc_replay.loaders`: a regular file, bounded in size and nesting, UTF-8).
 
     Raises:
-        ConfigError: the file is missing, not valid TOML/JSON, or not a table.
+        ConfigError: the file is missing, not a regular file, not valid TOML/JSON, or not a table.
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(f"cannot read config file {p}: {exc.strerror or exc}") from None
-    try:
-        data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p} is not valid TOML: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{p} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    data = load_toml(p, "config file", error=ConfigError) if p.suffix == ".toml" else \
+        load_json(p, "config file", error=ConfigError)
     if not isinstance(data, dict):
         raise ConfigError(f"{p} must hold one table (a JSON object), not {type(data).__name__}")
     return data

@@ -44,6 +44,11 @@ FS_TASKS = ("pick_place", "pick_toss", "push_pull")
 """The tasks FS has phase rules for (Algorithms 1-3)."""
 
 
+MAX_THREADS = 256
+"""The most threads a replay's twin dynamics take: more than any machine here has cores (each thread holds a
+copy of the model, so a larger number costs memory and start-up time for nothing)."""
+
+
 @dataclass(frozen=True)
 class ReplayConfig:
     """Everything a replay depends on besides the log and the seeds."""
@@ -57,6 +62,9 @@ class ReplayConfig:
     """Per-packet overhead added to every transmission (0: the paper's accounting, payload only)."""
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.threads, int) and not isinstance(self.threads, bool)
+                and 1 <= self.threads <= MAX_THREADS):
+            raise ConfigError(f"threads must be an integer in 1..{MAX_THREADS}, got {self.threads!r}")
         if not (isinstance(self.header_bytes, int) and 0 <= self.header_bytes <= 65_535):
             raise ConfigError(f"header bytes must be an integer in 0..65535, got {self.header_bytes!r}")
 

@@ -21,6 +21,11 @@ class ConfigError(GscError):
     """A setting is out of range or unknown."""
 
 
+class InputFileError(GscError):
+    """An input that is not a log (a config, a results store, a manifest, a stage file, a trace) cannot be read
+    as one: a special file, too large, not UTF-8, nested too deep, a number too long, or not valid JSON/TOML/npz."""
+
+
 class OutputExistsError(GscError):
     """An output file exists and overwriting was not asked for."""
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from gsc_replay.errors import ConfigError, GscError
+from gsc_replay.loaders import load_json
 
 METRICS = ("cumulative_load_bytes", "load_reduction_pct", "mean_angle_error", "angle_error_increase_pct",
            "mean_velocity_error", "velocity_error_increase_pct", "packets_sent", "packets_delivered")
@@ -774,18 +775,12 @@ class ResultsStore:
         """Read ``path`` (a ``results.json``).
 
         Raises:
-            GscError: a missing or unreadable file, not JSON, another format version or a wrong shape, in one
-            line naming the file (and the field).
+            GscError: a missing, special or unreadable file, not JSON (or too large or too deeply nested: the
+            guarded loader's limits), another format version or a wrong shape, in one line naming the file (and
+            the field).
         """
         path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise GscError(f"{path} cannot be read ({exc.strerror})") from None
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise GscError(f"{path} is not valid JSON (line {exc.lineno}); run the sweep again to rewrite it") from None
+        d = load_json(path, "results store")
         try:
             return cls.from_json(d)
         except RecordError as exc:

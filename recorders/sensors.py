@@ -15,7 +15,6 @@ plus rounding), so the norm's error is at most ``sqrt(3)`` times that, and
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ import numpy as np
 
 from gsc_replay.config import SLOT_NS
 from gsc_replay.errors import ConfigError
+from gsc_replay.loaders import load_json
 
 
 @dataclass(frozen=True)
@@ -183,13 +183,10 @@ def load_sensor_profile(spec: str) -> JointSensorProfile:
     if spec in PROFILES:
         return PROFILES[spec]
     path = Path(spec)
-    if not path.is_file():
+    if not path.exists():
         raise ConfigError(f"sensor profile {spec!r} is neither a built-in ({', '.join(PROFILES)}) nor a "
                           "readable JSON file")
-    try:
-        raw = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise ConfigError(f"sensor profile {path}: not a JSON file ({exc})") from None
+    raw = load_json(path, "sensor profile", error=ConfigError)
     if not isinstance(raw, dict):
         raise ConfigError(f"sensor profile {path}: must be a JSON object of parameters")
     unknown = sorted(set(raw) - set(PROFILE_NUMBERS) - {"name"})

@@ -48,7 +48,7 @@ BASE: tuple[str, ...] = (
     # Importable by every module; they import only each other.
     "gsc_replay", "gsc_replay.errors", "gsc_replay.fsutil", "gsc_replay.config", "gsc_replay.provenance",
     "gsc_replay.results", "gsc_replay.configio", "gsc_replay.seedset", "gsc_replay.executors",
-    "gsc_replay.numerics",
+    "gsc_replay.numerics", "gsc_replay.loaders",
 )
 RECORDERS = "gsc_replay.recorders"
 """The PyBullet physical twin (the folder ``recorders/``, installed as ``gsc_replay.recorders``); outside the line."""

@@ -339,3 +339,215 @@ def test_a_real_full_tmpfs_is_one_line_and_leaves_nothing(tmp_path):
         assert list(small.iterdir()) == []
     finally:
         subprocess.run(["umount", str(small)], check=False)
+
+
+# --- one guarded loader for every input that is not a log (gsc_replay.loaders) ---------------------------------
+
+DEEP_JSON = '{"a": ' * 100_000 + "1" + "}" * 100_000
+"""Nesting that makes json raise RecursionError."""
+HOSTILE_TEXTS = {
+    "deep": (DEEP_JSON.encode(), "nests lists or tables deeper than 64 levels"),
+    "not-utf8": (b'{"a": "\xff"}', "is not UTF-8 text (byte 0xff at offset 7)"),
+    "long-int": (b'{"a": ' + b"1" * 5000 + b"}", "holds an integer of more than 4300 digits"),
+}
+
+
+def _run_cli(*args, timeout=60):
+    """A fresh interpreter with a timeout: a reader that opened a FIFO or /dev/zero would block here."""
+    return subprocess.run([sys.executable, "-c", "from gsc_replay.cli import main; main()", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, check=False)
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_TEXTS))
+def test_a_hostile_config_file_is_one_line(tmp_path, case):
+    content, message = HOSTILE_TEXTS[case]
+    for name in ("c.json", "c.toml"):
+        f = tmp_path / name
+        f.write_bytes(content if name.endswith(".json") or case != "deep"
+                      else b"a = " + b"[" * 100_000 + b"]" * 100_000)
+        if name.endswith(".toml") and case == "long-int":
+            f.write_bytes(b"a = " + b"1" * 5000)
+        if name.endswith(".toml") and case == "not-utf8":
+            f.write_bytes(b'a = "\xff"')
+        r = CliRunner().invoke(main, ["sweep", "--config", str(f), "--out", str(tmp_path / "run")])
+        assert r.exit_code == 2, (name, r.output, r.exception)
+        assert r.stderr.startswith(f"error: config file {f} ") and len(r.stderr.splitlines()) == 1, r.stderr
+        want = "is not UTF-8 text (byte 0xff at offset 5)" if name.endswith(".toml") and case == "not-utf8" \
+            else message
+        assert want in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_TEXTS))
+def test_a_hostile_results_store_or_manifest_is_one_line(tmp_path, case):
+    content, message = HOSTILE_TEXTS[case]
+    (tmp_path / "results.json").write_bytes(content)
+    r = CliRunner().invoke(main, ["report", str(tmp_path), "--markdown"])
+    assert r.exit_code == 1, (r.output, r.exception)
+    assert r.stderr == f"error: results store {tmp_path / 'results.json'} {message}\n"
+    (tmp_path / "manifest.json").write_bytes(content)
+    r = CliRunner().invoke(main, ["dataset", "verify", str(tmp_path)])
+    assert r.exit_code == 1, (r.output, r.exception)
+    assert r.stderr == f"error: manifest {tmp_path / 'manifest.json'} {message}\n"
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_TEXTS))
+def test_a_hostile_stage_file_or_sensor_profile_is_one_line(tmp_path, case):
+    from gsc_replay.errors import ConfigError  # noqa: PLC0415
+    from gsc_replay.recorders.sensors import load_sensor_profile  # noqa: PLC0415
+    from gsc_replay.study import sweep as S  # noqa: PLC0415
+
+    content, message = HOSTILE_TEXTS[case]
+    f = tmp_path / "curves.json"
+    f.write_bytes(content)
+    logged: list[str] = []
+    assert S._stage_json(f, S._check_curves, logged.append) is None
+    assert logged == [f"{f} is damaged (curves.json {message}); redoing its stage"]
+    with pytest.raises(ConfigError) as exc:
+        load_sensor_profile(str(f))
+    assert str(exc.value) == f"sensor profile {f} {message}"
+
+
+def test_fifos_and_devices_as_inputs_are_refused_at_once(tmp_path):
+    """A FIFO or /dev/zero as a config, a results store, a manifest: before, each blocked or read forever."""
+    fifo = tmp_path / "fifo.json"
+    os.mkfifo(fifo)
+    zero = tmp_path / "zero.json"
+    zero.symlink_to("/dev/zero")
+    for special, kind in ((fifo, "a FIFO"), (zero, "a device")):
+        r = _run_cli("sweep", "--config", special, "--out", tmp_path / "run")
+        assert (r.returncode, r.stderr) == (2, f"error: config file {special} is {kind}, not a regular file\n")
+        run = tmp_path / f"run-{kind[2:]}"
+        run.mkdir()
+        (run / "results.json").symlink_to(special)
+        r = _run_cli("report", run, "--markdown")
+        assert (r.returncode, r.stderr) == (1, f"error: results store {run / 'results.json'} is {kind}, not a "
+                                               "regular file\n")
+        (run / "manifest.json").symlink_to(special)
+        r = _run_cli("dataset", "verify", run)
+        assert (r.returncode, r.stderr) == (1, f"error: manifest {run / 'manifest.json'} is {kind}, not a "
+                                               "regular file\n")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_fifo_or_dev_zero_as_a_dataset_episode_fails_that_file(tmp_path):
+    """``dataset verify`` hashed /dev/zero forever and blocked on a FIFO; now those files fail, the rest pass."""
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    (ds / "a.mcap").write_bytes(LOG.read_bytes())
+    os.mkfifo(ds / "b.mcap")
+    (ds / "c.mcap").symlink_to("/dev/zero")
+    entries = [{"file": n, "sha256": _sha(LOG)} for n in ("a.mcap", "b.mcap", "c.mcap")]
+    (ds / "manifest.json").write_text(json.dumps({"manifest_version": 1, "episodes": entries}))
+    r = _run_cli("dataset", "verify", ds)
+    assert r.returncode == 1, r.stderr
+    assert r.stdout.splitlines() == [
+        "  ok  a.mcap ",
+        f"  BAD b.mcap episode {ds / 'b.mcap'} is a FIFO, not a regular file",
+        f"  BAD c.mcap episode {ds / 'c.mcap'} is a device, not a regular file"]
+    assert r.stderr == "error: 2 of 3 files do not match the manifest\n"
+
+
+def test_a_fifo_as_a_checkpoint_or_its_sidecar_is_refused_at_once(tmp_path):
+    pytest.importorskip("torch")
+    code = ("import sys\nfrom gsc_replay.errors import GscError\nfrom gsc_replay.policies import ppdqn as P\n"
+            "try:\n    P.load_checkpoint(sys.argv[1])\nexcept GscError as exc:\n    print(exc)\n")
+    net_code = ("import sys\nfrom gsc_replay.policies import ppdqn as P\n"
+                "P.save_checkpoint(sys.argv[1], P.make_network(P.PPDQNConfig()), {'config': {}})\n")
+    pt = tmp_path / "p.pt"
+    subprocess.run([sys.executable, "-c", net_code, str(pt)], check=True, timeout=120)
+    for target in (pt, pt.with_suffix(".pt.json")):
+        keep = target.with_suffix(target.suffix + ".keep")
+        target.rename(keep)
+        os.mkfifo(target)
+        r = subprocess.run([sys.executable, "-c", code, str(pt)], capture_output=True, text=True, timeout=60,
+                           check=False)
+        what = "checkpoint sidecar" if target.suffix == ".json" else "checkpoint"
+        assert r.stdout == f"{what} {target} is a FIFO, not a regular file\n", r.stderr
+        target.unlink()
+        keep.rename(target)
+
+
+def test_malformed_episode_metadata_is_one_line(tmp_path):
+    """``object_start_m: x,y,z``: before, a ValueError traceback from the twin's object model."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    from gsc_replay.logs.writer import write_episode  # noqa: PLC0415
+    from tests.fixtures.episodes import make_episode  # noqa: PLC0415
+
+    ep = make_episode(n_slots=200, task="push_pull")
+    cases = {("object_start_m", "x,y,z"): "a position x,y,z of three numbers in metres",
+             ("object_start_m", "0.5,0.1"): "a position x,y,z of three numbers in metres",
+             ("object_start_m", "nan,0,0"): "a position x,y,z of three numbers in metres",
+             ("object_start_m", "1e300,0,0"): "each within 10 m of the robot's base",
+             ("force_rho1_n", "-1"): "expected a positive number",
+             ("force_rho2_n_per_slot", "fast"): "expected a positive number"}
+    for (key, value), message in cases.items():
+        log = write_episode(tmp_path / "m.mcap", replace(ep, metadata={**ep.metadata, key: value}), force=True)
+        r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--variant", "wired,fs"])
+        assert r.exit_code == 1, (key, value, r.output, r.exception)
+        assert r.stderr.startswith(f"error: m.mcap: episode metadata field {key} is {value!r}; expected "), r.stderr
+        assert message in r.stderr and len(r.stderr.splitlines()) == 1
+    ok = write_episode(tmp_path / "ok.mcap", replace(ep, metadata={**ep.metadata, "object_start_m": "0.5,0.1,0.2"}))
+    assert CliRunner().invoke(main, ["replay", str(ok), "--seeds", "0", "--variant", "wired"]).exit_code == 0
+
+
+def test_threads_beyond_the_maximum_are_a_usage_error(tmp_path, monkeypatch):
+    """``--threads 100000``: before, 100000 copies of the model were made (minutes and gigabytes) before any
+    work."""
+    ran = []
+    monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", lambda *a, **k: ran.append(1))
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--threads", "100000"])
+    assert r.exit_code == 2 and len(r.stderr.splitlines()) == 1, r.output
+    assert "--threads" in r.stderr and "100000 is not in the range 1<=x<=256" in r.stderr
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("threads = 100000\n")
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--config", str(cfg)])
+    assert r.exit_code == 2 and r.stderr == f"error: {cfg}: threads must be an integer in 1..256, got 100000\n"
+    assert ran == []
+
+
+def test_a_trace_header_declaring_64_gib_is_refused_before_allocating(tmp_path):
+    """An .npy header in a trace that declares 8 Gi float64s in 64 bytes: before, np.load allocated 64 GiB
+    (MemoryError, or the machine's memory taken)."""
+    import io  # noqa: PLC0415
+    import zipfile  # noqa: PLC0415
+
+    import numpy as np  # noqa: PLC0415
+
+    from gsc_replay.errors import GscError  # noqa: PLC0415
+    from gsc_replay.study.report import load_trace  # noqa: PLC0415
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "<f8", "fortran_order": False, "shape": (8 * 2**30,)})
+    buf.write(b"\0" * 64)
+    f = tmp_path / "trace.npz"
+    with zipfile.ZipFile(f, "w") as z:
+        z.writestr("t_s.npy", buf.getvalue())
+    with pytest.raises(GscError) as exc:
+        load_trace(f)
+    assert str(exc.value) == (f"{f}: array 't_s' declares shape (8589934592,) of float64 (64 GiB), more than the "
+                              "64 bytes its file holds")
+
+
+def test_log_times_after_2038_are_refused_before_a_replay_file(tmp_path):
+    """A log whose times run past 2038 (int32 seconds of a ROS 2 stamp): before, ``--mcap-out`` replayed it and
+    then failed with a ValueError traceback."""
+    import numpy as np  # noqa: PLC0415
+
+    from tests.fixtures.robot_logs import smooth_motion, write_mcap_joint_states  # noqa: PLC0415
+
+    t = np.arange(0, 0.2, 0.001)
+    times = 2_200_000_000 * 10**9 + np.round(t * 1e9).astype(np.int64)
+    log = write_mcap_joint_states(tmp_path / "late.mcap", np.zeros_like(times),  # no header stamps: log times
+                                  [f"fr3_joint{i}" for i in range(1, 8)], smooth_motion(t), log_times_ns=times)
+    out = tmp_path / "replay.mcap"
+    r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--variant", "wired", "--mcap-out", str(out)])
+    assert r.exit_code == 1, (r.output, r.exception)
+    assert r.stderr == ("error: late.mcap runs to 2039-09-18T23:06:40 UTC (2200000000199000000 ns), after "
+                        "2038-01-19 03:14:07 UTC, the last time a ROS 2 header.stamp (int32 seconds) holds; the "
+                        "twins' messages of a replay file or a live stream carry the log's times: replay it without "
+                        "--mcap-out (it cannot be written as a replay file nor served)\n")
+    assert list(tmp_path.iterdir()) == [log]
+    r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--variant", "wired"])
+    assert r.exit_code == 0, r.output

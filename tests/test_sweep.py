@@ -132,8 +132,8 @@ def test_damaged_stage_files_are_redone_with_a_log_line(tmp_path):
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     assert [x for x in r.output.splitlines() if "is damaged" in x] == [
-        f"{stage / 'train.json'} is damaged (Expecting property name enclosed in double quotes: line 1 column 2 "
-        "(char 1)); redoing its stage",
+        f"{stage / 'train.json'} is damaged (train.json is not valid JSON (line 1 column 2: Expecting property name "
+        "enclosed in double quotes)); redoing its stage",
         f"{ev} is damaged (field {ev.name}/variants: expected an object of variant summaries); redoing its stage",
     ], r.output
     assert "training 1 episodes" in r.output and "evaluating on" in r.output
@@ -154,7 +154,7 @@ def test_stage_file_shapes_are_checked(tmp_path):
     f = tmp_path / "curves.json"
     for text, why in (("{}", "field curves.json: expected a list of objects (one per training episode)"),
                       ("[1, 2]", "field curves.json: expected a list of objects (one per training episode)"),
-                      (b"\xff\xfe", "'utf-8' codec can't decode byte 0xff in position 0: invalid start byte")):
+                      (b"\xff\xfe", "curves.json is not UTF-8 text (byte 0xff at offset 0)")):
         f.write_bytes(text if isinstance(text, bytes) else text.encode())
         assert S._stage_json(f, S._check_curves, logged.append) is None
         assert logged.pop() == f"{f} is damaged ({why}); redoing its stage"

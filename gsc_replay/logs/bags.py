@@ -21,10 +21,14 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from gsc_replay.errors import LogFormatError, TopicError
+from gsc_replay.loaders import check_regular_file
 from gsc_replay.logs.mcap_reader import JointStates
 
 
 def _open(path: Path):
+    if path.is_dir():  # rosbags would block on a FIFO in place of the bag's metadata or storage files
+        for part in [path / "metadata.yaml", *sorted(path.glob("*.db3")), *sorted(path.glob("*.mcap"))]:
+            check_regular_file(part, "bag file", error=LogFormatError)
     store = Stores.ROS1_NOETIC if path.suffix == ".bag" else Stores.ROS2_HUMBLE
     try:
         return AnyReader([path], default_typestore=get_typestore(store))

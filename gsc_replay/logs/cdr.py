@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gsc_replay.errors import LogFormatError
+from gsc_replay.errors import GscError, LogFormatError
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 """Encapsulation header: CDR, little endian."""
@@ -107,6 +107,7 @@ class CdrWriter:
         self.buf += data + b"\x00"
 
     def header(self, stamp_ns: int, frame_id: str) -> None:
+        check_stamps(int(stamp_ns), "a message")
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         self.int32(sec, "sec")
         self.uint32(nsec, "nanosec")
@@ -205,12 +206,40 @@ def encode_tf_message(stamp_ns, transforms) -> Layout:
 # --- bulk ----------------------------------------------------------------------
 
 
+STAMP_MIN_NS = -(2**31) * 1_000_000_000
+"""The earliest time a ``builtin_interfaces/Time`` holds (int32 seconds: 1901-12-13 20:45:52 UTC)."""
+STAMP_MAX_NS = (2**31 - 1) * 1_000_000_000 + 999_999_999
+"""The latest time a ``builtin_interfaces/Time`` holds (int32 seconds: 2038-01-19 03:14:07.999999999 UTC)."""
+
+
+class StampRangeError(GscError):
+    """A time (int64 ns) that a ROS 2 ``header.stamp`` cannot hold."""
+
+
+def check_stamps(stamps_ns: np.ndarray | int, what: str) -> None:
+    """Refuse times outside what a ROS 2 ``builtin_interfaces/Time`` holds (int32 seconds).
+
+    Raises:
+        StampRangeError: one line naming ``what``, the first such time and the limit.
+    """
+    t = np.atleast_1d(np.asarray(stamps_ns, dtype=np.int64))
+    bad = np.flatnonzero((t < STAMP_MIN_NS) | (t > STAMP_MAX_NS))
+    if bad.size:
+        v = int(t[bad[0]])
+        when = np.datetime64(v, "ns").astype("datetime64[s]")
+        raise StampRangeError(f"{what}: the time {v} ns ({when} UTC) is outside what a ROS 2 header.stamp (int32 "
+                              "seconds) holds, 1901-12-13 20:45:52 to 2038-01-19 03:14:07 UTC")
+
+
 def split_stamps(stamps_ns: np.ndarray) -> dict[str, np.ndarray]:
-    """Integer nanoseconds -> the ``sec``/``nanosec`` fields of a ``builtin_interfaces/Time``."""
+    """Integer nanoseconds -> the ``sec``/``nanosec`` fields of a ``builtin_interfaces/Time``.
+
+    Raises:
+        StampRangeError: a time outside the int32 seconds of ``builtin_interfaces/Time``.
+    """
     stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+    check_stamps(stamps_ns, "a message")
     sec, nsec = np.divmod(stamps_ns, 1_000_000_000)
-    if sec.size and (sec.min() < -(2**31) or sec.max() >= 2**31):
-        raise ValueError("a stamp is outside the int32 seconds of builtin_interfaces/Time")
     return {"sec": sec.astype("<i4"), "nanosec": nsec.astype("<u4")}
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from gsc_replay.errors import GscError, LogFormatError
 from gsc_replay.fsutil import atomic_write
+from gsc_replay.loaders import load_json, open_regular
 from gsc_replay.logs.compare import compare_logs
 from gsc_replay.seedset import parse_seed_set
 
@@ -22,8 +23,14 @@ MANIFEST_VERSION = 1
 
 
 def sha256_file(path: str | os.PathLike) -> str:
+    """The sha256 of a regular file's bytes (hex).
+
+    Raises:
+        LogFormatError: the path is a FIFO, a device (``/dev/zero`` would be hashed forever), a socket or a
+            directory, or cannot be opened.
+    """
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular(path, "episode", error=LogFormatError) as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
@@ -55,17 +62,11 @@ def read_manifest(path: str | os.PathLike) -> dict:
     """Read one manifest file (whatever its name).
 
     Raises:
-        GscError: the file is missing or not a valid manifest.
+        LogFormatError: the file is missing, a special file, or not a valid manifest (the guarded loader's
+            limits: :func:`gsc_replay.loaders.load_json`).
     """
     path = Path(path)
-    if not path.is_file():
-        raise GscError(f"manifest {path} does not exist")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise LogFormatError(f"{path} is not valid JSON (line {exc.lineno})") from None
-    except UnicodeDecodeError:
-        raise LogFormatError(f"{path} is not UTF-8 text") from None
+    manifest = load_json(path, "manifest", error=LogFormatError)
     if (not isinstance(manifest, dict) or manifest.get("manifest_version") != MANIFEST_VERSION
             or not isinstance(manifest.get("episodes"), list)):
         version = manifest.get("manifest_version") if isinstance(manifest, dict) else None
@@ -143,7 +144,13 @@ def verify_dataset(directory: str | os.PathLike, manifest: str | os.PathLike | N
         path = directory / e["file"]
         if not path.exists():
             out.append({"file": e["file"], "ok": False, "why": "missing"})
-        elif sha256_file(path) != e["sha256"]:
+            continue
+        try:
+            digest = sha256_file(path)
+        except LogFormatError as exc:  # a FIFO or a device in place of an episode: that file fails, the rest go on
+            out.append({"file": e["file"], "ok": False, "why": str(exc)})
+            continue
+        if digest != e["sha256"]:
             out.append({"file": e["file"], "ok": False, "why": _why_differs(path, reference_dir / e["file"], e)})
         else:
             out.append({"file": e["file"], "ok": True, "why": ""})

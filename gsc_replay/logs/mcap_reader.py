@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import io
+import math
 import os
 import struct
 import zlib
@@ -320,20 +321,58 @@ def episode_metadata(index: LogIndex | dict) -> dict[str, str]:
     Returns an empty dict for a log gsc-replay did not write (a robot's bag).
 
     Raises:
-        LogFormatError: the episode format version is not this reader's.
+        LogFormatError: the episode format version is not this reader's, or a field a replay reads as numbers
+            (:data:`METADATA_POSITIONS`, :data:`METADATA_THRESHOLDS`) does not hold them.
     """
     records = index if isinstance(index, dict) else index.metadata
     meta = records.get(T.METADATA_NAME)
     if meta is None:
         return {}
     version = meta.get("format_version", "?")
+    name = "this log" if isinstance(index, dict) else index.path.name
     if version != str(T.FORMAT_VERSION):
-        name = "this log" if isinstance(index, dict) else index.path.name
         raise LogFormatError(
             f"{name} uses episode format version {version}; this gsc-replay reads "
             f"version {T.FORMAT_VERSION} (use the gsc-replay release that wrote it)"
         )
+    for key in METADATA_POSITIONS:
+        if key in meta:
+            _check_position(meta[key], key, name)
+    for key in METADATA_THRESHOLDS:
+        if key in meta:
+            _check_threshold(meta[key], key, name)
     return meta
+
+
+METADATA_POSITIONS = ("object_start_m", "cube_goal_m")
+"""Episode metadata fields holding a position ``x,y,z`` in metres (the twin places the object at the first)."""
+METADATA_THRESHOLDS = ("force_rho1_n", "force_rho2_n_per_slot")
+"""Episode metadata fields holding FS's force thresholds (positive numbers), which a replay uses where its
+config leaves them open."""
+MAX_METADATA_POSITION_M = 10.0
+"""A position in the metadata farther than this from the robot's base is not a tabletop object's."""
+
+
+def _number(text: str) -> float | None:
+    try:
+        v = float(text)
+    except ValueError:
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _check_position(text: str, key: str, name: str) -> None:
+    values = [_number(v) for v in text.split(",")]
+    if len(values) != 3 or any(v is None or abs(v) > MAX_METADATA_POSITION_M for v in values):
+        raise LogFormatError(f"{name}: episode metadata field {key} is {text[:80]!r}; expected a position x,y,z "
+                             f"of three numbers in metres, each within {MAX_METADATA_POSITION_M:g} m of the "
+                             "robot's base")
+
+
+def _check_threshold(text: str, key: str, name: str) -> None:
+    v = _number(text)
+    if v is None or not v > 0:
+        raise LogFormatError(f"{name}: episode metadata field {key} is {text[:80]!r}; expected a positive number")
 
 
 @dataclass

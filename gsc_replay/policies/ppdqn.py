@@ -46,6 +46,7 @@ import numpy as np
 from gsc_replay.env import ReplayConfig, ReplayEnv, RowSpec, SenderView, TemporalPolicy
 from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.fsutil import atomic_write
+from gsc_replay.loaders import check_regular_file, load_json
 from gsc_replay.logs.trajectory import Trajectory
 from gsc_replay.replay import replay, replay_episodes
 from gsc_replay.results import EPISODE_SEED_STRIDE, Constraint, worst_share
@@ -781,10 +782,8 @@ def load_checkpoint(path: str | Path, task: str | None = None, state: str | None
     side_path = path.with_suffix(path.suffix + ".json")
     if not path.exists() or not side_path.exists():
         raise GscError(f"checkpoint {path} or its sidecar {side_path.name} is missing")
-    try:
-        side = json.loads(side_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise GscError(f"checkpoint sidecar {side_path} is not valid JSON") from None
+    side = load_json(side_path, "checkpoint sidecar", error=GscError)
+    check_regular_file(path, "checkpoint", error=GscError)  # torch.load would block on a FIFO
     if not isinstance(side, dict) or not isinstance(side.get("config", {}), dict):
         raise GscError(f"checkpoint sidecar {side_path}: expected an object with a 'config' object, found "
                        f"{type(side).__name__}")

@@ -259,8 +259,19 @@ def read_log_topics(log: str | Path, end_ns: int | None = None
     An MCAP log's messages are copied as they are. A bag's (ROS 1 ``.bag``, ROS 2 ``.db3`` or bag directory)
     are carried as ROS 2 CDR messages under their ROS 2 type names, with the bag's log times
     (:func:`gsc_replay.logs.bags.bag_as_ros2`); a bag has no metadata records.
+
+    Raises:
+        StampRangeError: ``end_ns`` is later than a ROS 2 ``header.stamp`` holds (the twins' messages carry the
+            log's times), before anything is read.
+        LogFormatError: the log cannot be read.
     """
     path = Path(log)
+    if end_ns is not None and int(end_ns) > cdr.STAMP_MAX_NS:
+        when = np.datetime64(int(end_ns), "ns").astype("datetime64[s]")
+        raise cdr.StampRangeError(
+            f"{path.name} runs to {when} UTC ({int(end_ns)} ns), after 2038-01-19 03:14:07 UTC, the last time a ROS 2 "
+            "header.stamp (int32 seconds) holds; the twins' messages of a replay file or a live stream carry the "
+            "log's times: replay it without --mcap-out (it cannot be written as a replay file nor served)")
     out = {}
     skipped: dict[str, str] = {}
     if log_kind(path) != "mcap":

@@ -34,7 +34,6 @@ import math
 import os
 import stat
 import urllib.parse
-import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -43,6 +42,7 @@ import numpy as np
 
 from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write, ensure_dir
+from gsc_replay.loaders import load_npz
 from gsc_replay.policies.baselines import FAMILIES
 from gsc_replay.results import (
     ConditionStudy,
@@ -747,24 +747,17 @@ def trace_path(run_dir: Path, file: str, where: str) -> Path:
     return path
 
 
-def load_trace(path: Path, n_max: int = 10**8) -> dict[str, np.ndarray]:
+def load_trace(path: Path) -> dict[str, np.ndarray]:
     """A trace ``.npz`` with its arrays checked: names, shapes (variants x slots) and numeric types.
 
+    The file is read by the guarded loader (:func:`gsc_replay.loaders.load_npz`): every array's header is checked
+    against the bytes its member holds before anything is allocated.
+
     Raises:
-        GscError: not an npz (or a damaged one), an array missing or of the wrong shape, naming the file and array.
+        GscError: not an npz (or a damaged one), an array header that declares more than the file holds, an array
+            missing or of the wrong shape, naming the file and array.
     """
-    try:
-        z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise GscError(f"{path}: not a trace (.npz of arrays)")
-        with z:
-            if any(z.zip is not None and z.zip.getinfo(k + ".npy").file_size > n_max for k in z.files):
-                raise GscError(f"{path}: an array of the trace is larger than {n_max} bytes")
-            trace = {k: z[k] for k in z.files}
-    except GscError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-        raise GscError(f"{path}: not a readable trace ({type(exc).__name__}: {' '.join(str(exc).split())})") from None
+    trace = load_npz(path, "trace", error=GscError, where=str(path))
     missing = [k for k in TRACE_ARRAYS if k not in trace]
     if missing:
         raise GscError(f"{path}: the trace has no array {missing[0]!r}")

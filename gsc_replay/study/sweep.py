@@ -44,6 +44,7 @@ from gsc_replay import __version__, numerics
 from gsc_replay.errors import GscError
 from gsc_replay.executors import ExecutorConfig, Pool, error_text, open_pool, running
 from gsc_replay.fsutil import atomic_write, lock_dir, remove_stale_temporaries
+from gsc_replay.loaders import load_json
 from gsc_replay.logs.dataset import load_manifest, sha256_file
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies.baselines import FAMILIES, tune_families
@@ -325,8 +326,9 @@ def _do_train(task: str, c: Constraint, cfg: SweepConfig, stage: Path, splits: S
     log(f"[{task}] {c.name} seed {j}: trained in {wall:.0f} s")
 
 
-_STAGE_ERRORS = (OSError, UnicodeDecodeError, ValueError, GscError, KeyError, TypeError)
-"""What reading back a damaged stage file raises (json.JSONDecodeError is a ValueError)."""
+_STAGE_ERRORS = (OSError, ValueError, GscError, KeyError, TypeError)
+"""What reading back a damaged stage file raises (the guarded loader's refusals are GscErrors; a checker's own
+KeyError or TypeError on a shape it did not foresee)."""
 
 
 def _stage_json(path: Path, check: Callable[[Any, str], Any], log: Log | None = None) -> Any | None:
@@ -336,7 +338,7 @@ def _stage_json(path: Path, check: Callable[[Any, str], Any], log: Log | None = 
     if not path.exists():
         return None
     try:
-        return check(json.loads(path.read_text()), path.name)
+        return check(load_json(path, "stage file", where=path.name), path.name)
     except _STAGE_ERRORS as exc:
         if log is not None:
             log(f"{path} is damaged ({' '.join(str(exc).split()) or type(exc).__name__}); redoing its stage")
@@ -561,7 +563,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         else:
             _do_train(task, c, cfg, stage, splits, log, j)
         net, _ = load_checkpoint(stage / "policy.pt", task=task)
-        info = _check_train_info(json.loads((stage / "train.json").read_text()), "train.json")
+        info = _check_train_info(load_json(stage / "train.json", "stage file"), "train.json")
         walls[f"train {task} {c.name} seed {j}"] = info["wall_s"]
         return net, stage, info
 
@@ -571,7 +573,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
             key = f"{variant_name(c)}{SEED_TAG}{j}"
             seeded[key] = (net, c)
             stage_names[key] = stage.name
-            curves = json.loads((stage / "curves.json").read_text())
+            curves = load_json(stage / "curves.json", "stage file")
             training[variant_name(c) if j == 0 else key] = TrainingRecord(
                 constraint=c.name, stage=stage.name, curves=curves, train_seed=j, variant=variant_name(c),
                 validation_episodes=[f.name for f in splits.validation], **info)
@@ -871,7 +873,7 @@ def _tune_stage(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[st
         log(f"[{task}] baseline tuning reused ({path.name})")
     else:
         _do_tune(task, cfg, path, splits, log)
-        tuned = json.loads(path.read_text())
+        tuned = load_json(path, "stage file")
     walls[f"tune baselines {task}"] = tuned["wall_s"]
     return tuned
 

@@ -135,7 +135,8 @@ def _stop_on_signals(stop: threading.Event) -> Callable[[], None]:
               help="Recording seed (one episode): object start and sensor noise.")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Output .mcap file [default: datasets/recorded/TASK_seedSEED.mcap].")
-@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file (a regular file: a symlink, FIFO or "
+                                           "device is never replaced).")
 @O.sensor_profile_option()
 @handle_errors
 def record(task: str, seed: int, out: Path | None, force: bool, sensor_profile: str) -> None:
@@ -237,19 +238,23 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
 @click.option("--seed", "mcap_seed", type=int, default=None,
               help="Channel seed of the twins in --mcap-out; one of --seeds [default: the first].")
 @O.max_slots_option()
-@click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out / --mcap-out files.")
+@click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out / --mcap-out files (regular "
+                                           "files: a symlink, FIFO or device is never replaced).")
 @click.pass_context
 @handle_errors
 def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int, ...], joint_topic: str | None,
            json_out: Path | None, trace_out: Path | None, policy_specs: tuple[str, ...], config_file: Path | None,
            mcap_out: Path | None, mcap_seed: int | None, max_slots: int | None, force: bool, **_options: Any) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
+    from gsc_replay.fsutil import check_output_target
     from gsc_replay.replay import VARIANTS, ReplayConfig
     from gsc_replay.study.replay_io import run_replay_command
 
     chosen, policies = _variants_and_policies(variants, policy_specs)
     cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
     for out in (json_out, trace_out, mcap_out):
+        if out is not None:
+            check_output_target(out)  # a link or a device: --force would not help
         if out is not None and out.exists() and not force:
             raise GscError(f"{out} exists; pass --force to overwrite it")
     if policies and chosen is None:
@@ -570,13 +575,14 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
               help="Where the HTML report goes [default: reports/OUT-NAME].")
 @click.option("--max-slots", type=click.IntRange(min=10), default=None,
               help="Use only the first N slots of every log (smoke tests) [default: whole logs].")
+@click.option("--force", is_flag=True, help="Replace the results store --out already holds (another evaluation's).")
 @handle_errors
 def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str | None, out: Path | None,
-             report_dir: Path | None, max_slots: int | None) -> None:
+             report_dir: Path | None, max_slots: int | None, force: bool) -> None:
     """Every policy a sweep trained or tuned in RUN_DIR, with Wired, Wireless and FS, on LOGS (log files or
     dataset directories; robot bags of joint states alone too): the same tables, JSON and report."""
     from gsc_replay.results import ResultsStore
-    from gsc_replay.study.evaluate import run_evaluate
+    from gsc_replay.study.evaluate import check_store_outputs, run_evaluate
     from gsc_replay.study.report import write_report
     from gsc_replay.study.tables import store_tables
 
@@ -588,6 +594,7 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
     out = out if out is not None else Path("runs") / f"evaluate-{run_dir.resolve().name}"
     if out.resolve() == run_dir.resolve():
         raise GscError(f"--out {out} is the run directory itself; its results.json would be replaced: give another")
+    check_store_outputs(out, force)
     from gsc_replay.fsutil import ensure_dir
 
     # the outputs proven writable before any replay (under a regular file, /proc, a read-only filesystem)
@@ -595,7 +602,7 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
     if report_dir is not None:
         ensure_dir(report_dir)
     res = run_evaluate(run_dir, logs, out, replay_cfg, n, task, log=lambda m: click.echo(m, err=True),
-                       max_slots=max_slots, command=_command_line(click.get_current_context()))
+                       max_slots=max_slots, command=_command_line(click.get_current_context()), force=force)
     click.echo(store_tables(res)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'}")
     click.echo(f"report: {write_report(out, report_dir)}")

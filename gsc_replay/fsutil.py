@@ -2,9 +2,19 @@
 
 A reader never sees a half-written file under the final name, and an
 interrupted write leaves nothing behind (a killed one leaves ``.NAME.*.tmp``,
-which :func:`remove_stale_temporaries` removes on the next run). Also the
-checks every command makes before it works: logs are regular files, outputs
-are writable and never an input, and one writer per directory (:func:`lock_dir`).
+which the next write of that name, or :func:`remove_stale_temporaries` over a
+directory, removes). Also the checks every command makes before it works: logs
+are regular files, outputs are writable and never an input, and one writer per
+directory (:func:`lock_dir`).
+
+An output is a regular file or a new name. Because it is renamed into place, an
+output that is a symlink, a FIFO, a device or a socket would be replaced by a
+regular file (``--json /dev/null --force`` as root would replace /dev/null), so
+:func:`check_output_target` refuses each of them, ``--force`` or not: there is no
+writing through a link or into a device (write to a file and copy it). A
+directory an output goes under, given on the command line, may be a symlink;
+one a run directory holds (``stages/``) may not (:func:`ensure_subdir`), and a
+path read from a stored file must stay inside its directory (:func:`inside`).
 """
 
 from __future__ import annotations
@@ -17,7 +27,7 @@ import re
 import stat
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from gsc_replay.errors import GscError, LockedError, LogFormatError, OutputWriteError
@@ -34,9 +44,87 @@ def _umask() -> int:
     return mask
 
 
-def atomic_write(path: str | os.PathLike, write: Callable, binary: bool = True) -> Path:
-    """Call ``write(f)`` on a temporary file beside ``path``, fsync it and rename it to ``path``."""
-    path = Path(path)
+def _kind(mode: int) -> str:
+    if stat.S_ISLNK(mode):
+        return "a symlink"
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    return "a special file"
+
+
+def check_output_target(path: str | os.PathLike) -> None:
+    """Refuse an output path that exists as anything but a regular file: a symlink, a FIFO, a device, a socket
+    or a directory (``os.lstat``: a link is not followed). Outputs are renamed into place, so each of these would
+    be replaced by a regular file; ``--force`` replaces regular files only.
+
+    Raises:
+        OutputWriteError: one line naming the path, what it is and what to give instead.
+    """
+    try:
+        mode = os.lstat(path).st_mode
+    except OSError:
+        return  # missing (the usual case), or unreadable: the write itself reports it
+    if stat.S_ISREG(mode):
+        return
+    what = _kind(mode)
+    if stat.S_ISLNK(mode):
+        with contextlib.suppress(OSError):
+            what += f" (to {os.readlink(os.fspath(path))})"
+    raise OutputWriteError(f"cannot write {path}: it is {what}, and an output replaces what it names; give the "
+                           "path of a regular file or a new one")
+
+
+def _stale_temporaries_of(path: Path, max_age_s: float) -> list[Path]:
+    """The ``.NAME.XXXXXXXX.tmp`` files of ``path``'s name beside it, at least ``max_age_s`` old."""
+    prefix, out = f".{path.name}.", []
+    now = time.time()
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return []
+    for e in entries:
+        n = e.name
+        if not (n.startswith(prefix) and n.endswith(".tmp") and len(n) == len(prefix) + 12
+                and _TMP_RE.match(n)):
+            continue
+        try:
+            if e.is_file(follow_symlinks=False) and now - e.stat(follow_symlinks=False).st_mtime >= max_age_s:
+                out.append(Path(e.path))
+        except OSError:
+            continue
+    return out
+
+
+def remove_stale_temporaries_of(path: str | os.PathLike, max_age_s: float = STALE_TMP_S) -> list[Path]:
+    """Remove the temporary files a killed writer of ``path`` left beside it (``.NAME.XXXXXXXX.tmp``, at least
+    ``max_age_s`` old: a live writer writes or renames sooner). :func:`atomic_write` calls it on every write, so
+    an output written outside a locked directory (``--mcap-out``, ``--json``) loses its left-overs on the next run.
+
+    Returns:
+        The files removed.
+    """
+    removed = []
+    for p in _stale_temporaries_of(Path(path), max_age_s):
+        with contextlib.suppress(OSError):
+            p.unlink()
+            removed.append(p)
+    return removed
+
+
+def _write_temporary(path: Path, write: Callable, binary: bool) -> str:
+    """``write(f)`` into a new temporary file beside ``path``, flushed and fsync'ed; its name.
+
+    Raises:
+        OutputWriteError: the temporary file cannot be made or written (it is removed).
+    """
+    check_output_target(path)
+    remove_stale_temporaries_of(path)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
@@ -47,7 +135,6 @@ def atomic_write(path: str | os.PathLike, write: Callable, binary: bool = True) 
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
-        os.replace(tmp, path)
     except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
@@ -55,6 +142,112 @@ def atomic_write(path: str | os.PathLike, write: Callable, binary: bool = True) 
             raise OutputWriteError(f"cannot write {path}: {_reason(exc)}; nothing was written under that name") \
                 from None
         raise
+    return tmp
+
+
+def _rename_into_place(tmp: str, path: Path) -> None:
+    try:
+        check_output_target(path)  # made a link or a device while the file was written
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise OutputWriteError(f"cannot write {path}: {_reason(exc)}; nothing was written under that name") \
+                from None
+        raise
+
+
+def atomic_write(path: str | os.PathLike, write: Callable, binary: bool = True) -> Path:
+    """Call ``write(f)`` on a temporary file beside ``path``, fsync it and rename it to ``path``.
+
+    Stale temporaries of ``path``'s name are removed first (:func:`remove_stale_temporaries_of`).
+
+    Raises:
+        OutputWriteError: ``path`` is a symlink, FIFO, device, socket or directory (:func:`check_output_target`),
+            or it cannot be written (nothing is left under its name).
+    """
+    path = Path(path)
+    _rename_into_place(_write_temporary(path, write, binary), path)
+    return path
+
+
+def atomic_write_all(files: Sequence[tuple[str | os.PathLike, Callable, bool]]) -> list[Path]:
+    """Write several files as one: every ``(path, write, binary)`` into its temporary file first, then all renamed
+    into place in the order given (the last one last: a report's ``index.html``). When any write fails (a full
+    disk), every temporary file is removed and nothing is renamed, so the old files all stay.
+
+    Returns:
+        The paths written.
+
+    Raises:
+        OutputWriteError: as :func:`atomic_write`, for the first file that fails.
+    """
+    done: list[tuple[str, Path]] = []
+    try:
+        for path, write, binary in files:
+            p = Path(path)
+            done.append((_write_temporary(p, write, binary), p))
+    except BaseException:
+        for tmp, _ in done:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        raise
+    for k, (tmp, p) in enumerate(done):
+        try:
+            _rename_into_place(tmp, p)
+        except BaseException:
+            for rest, _ in done[k + 1:]:
+                with contextlib.suppress(OSError):
+                    os.unlink(rest)
+            raise
+    return [p for _, p in done]
+
+
+def ensure_subdir(parent: str | os.PathLike, name: str) -> Path:
+    """``parent/name`` as a directory inside ``parent`` (made if missing): a symlink there (``stages/`` linked
+    elsewhere) is refused, so that a run never writes outside its directory.
+
+    Raises:
+        OutputWriteError: ``parent/name`` is a symlink or not a directory, or cannot be made.
+    """
+    d = Path(parent) / name
+    try:
+        mode = os.lstat(d).st_mode
+    except FileNotFoundError:
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputWriteError(f"cannot create the directory {d}: {_reason(exc)}") from None
+        mode = os.lstat(d).st_mode
+    except OSError as exc:
+        raise OutputWriteError(f"cannot write {d}: {_reason(exc)}") from None
+    if stat.S_ISLNK(mode):
+        target = ""
+        with contextlib.suppress(OSError):
+            target = f" (to {os.readlink(d)})"
+        raise OutputWriteError(f"{d} is a symlink{target}; a run's {name}/ must be a directory inside {parent}, so "
+                               "that nothing is written outside it: remove the link (or move what it points to "
+                               "there)")
+    if not stat.S_ISDIR(mode):
+        raise OutputWriteError(f"cannot write {d}: it is {_kind(mode)}, not a directory")
+    return d
+
+
+def inside(root: str | os.PathLike, rel: str, what: str) -> Path:
+    """``root/rel`` for a relative path read from a stored file, refused unless it resolves inside ``root`` (no
+    ``..`` out, no absolute path, no symlink out).
+
+    Raises:
+        GscError: one line naming the stored value and the directory.
+    """
+    base = Path(root).resolve()
+    if not isinstance(rel, str) or not rel or "\x00" in rel:
+        raise GscError(f"{what} {rel!r} is not a path inside {root}")
+    path = (base / rel).resolve()
+    if base != path and base not in path.parents:
+        raise GscError(f"{what} {rel!r} lies outside {root}; a stored file names its paths relative to its run "
+                       "directory")
     return path
 
 
@@ -133,7 +326,8 @@ def lock_dir(directory: str | os.PathLike, what: str) -> Iterator[Path]:
     d = ensure_dir(directory)
     lock = d / LOCK_NAME
     try:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+        # O_NOFOLLOW: a lock file linked elsewhere would be truncated and written through the link
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o666)
     except OSError as exc:
         raise OutputWriteError(f"cannot write {lock}: {_reason(exc)}") from None
     try:
@@ -190,6 +384,7 @@ def check_outputs(inputs: list[str | os.PathLike], outputs: list[str | os.PathLi
         if o in seen:
             raise GscError(f"two outputs go to {out}; give each output its own path")
         seen[o] = Path(out)
+        check_output_target(out)
         anc = o.parent
         while not anc.exists():
             anc = anc.parent

@@ -23,7 +23,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from gsc_replay import __version__
 from gsc_replay.errors import GscError, OutputExistsError
-from gsc_replay.fsutil import atomic_write, probe_writable
+from gsc_replay.fsutil import atomic_write, check_output_target, probe_writable
 from gsc_replay.logs import cdr
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.episode import EpisodeData
@@ -110,7 +110,10 @@ def joint_state_slots(ep: EpisodeData) -> np.ndarray:
 
 
 def check_output(path: Path, force: bool) -> None:
-    """Refuse an existing file (unless ``force``) and an unwritable directory, before any work."""
+    """Refuse an existing file (unless ``force``), a symlink, FIFO or device (``force`` or not: the output would
+    replace it; :func:`gsc_replay.fsutil.check_output_target`) and an unwritable directory, before any work."""
+    if not path.is_dir():
+        check_output_target(path)
     if path.exists() and not force:
         raise OutputExistsError(f"{path} exists; pass --force to overwrite it")
     if path.is_dir():

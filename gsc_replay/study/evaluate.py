@@ -21,7 +21,8 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from gsc_replay.errors import GscError
+from gsc_replay.errors import GscError, OutputExistsError
+from gsc_replay.fsutil import check_output_target, ensure_subdir, inside, lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import load_manifest
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies.baselines import make_policy as make_baseline
@@ -94,7 +95,8 @@ def policies_of(run_dir: Path, t: TaskResult, task: str) -> tuple[Nets, dict[str
     comparison's choice of the best baseline).
 
     Raises:
-        GscError: the run has no trained or tuned policy for the task, or a checkpoint is missing or damaged.
+        GscError: the run has no trained or tuned policy for the task, a stage the store names lies outside the
+            run's ``stages/`` (``../``, a symlink out), or a checkpoint is missing or damaged.
     """
     nets: Nets = {}
     stages: dict[str, str] = {}
@@ -103,7 +105,8 @@ def policies_of(run_dir: Path, t: TaskResult, task: str) -> tuple[Nets, dict[str
         s = t.variants.get(v)
         if s is None or s.constraint is None:
             continue
-        net, _ = load_checkpoint(run_dir / "stages" / rec.stage / "policy.pt", task=task)
+        stage = inside(run_dir / "stages", rec.stage, f"{run_dir / 'results.json'}: training stage")
+        net, _ = load_checkpoint(stage / "policy.pt", task=task)
         name = f"{v}{SEED_TAG}{rec.train_seed}"
         nets[name] = (net, s.constraint)
         stages[name] = rec.stage
@@ -124,8 +127,45 @@ def policies_of(run_dir: Path, t: TaskResult, task: str) -> tuple[Nets, dict[str
 
 def run_evaluate(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: ReplayConfig, seeds: int,
                  task: str | None = None, log: Log = print, max_slots: int | None = None,
-                 command: str | None = None) -> ResultsStore:
-    """Evaluate every policy of ``run_dir`` on ``inputs``; write a results store (and its tables) into ``out``."""
+                 command: str | None = None, force: bool = False) -> ResultsStore:
+    """Evaluate every policy of ``run_dir`` on ``inputs``; write a results store (and its tables) into ``out``,
+    holding its lock (:func:`gsc_replay.fsutil.lock_dir`).
+
+    Raises:
+        OutputExistsError: ``out`` already holds a results store (``results.json``, ``.md`` or ``.csv``) and
+            ``force`` is false.
+        LockedError: another process writes ``out``.
+        GscError: as :func:`collect_episodes` and :func:`policies_of`.
+    """
+    check_store_outputs(out, force)
+    with lock_dir(out, "evaluate"):
+        ensure_subdir(out, "stages")
+        remove_stale_temporaries(out)
+        return _run_evaluate_locked(run_dir, inputs, out, replay_cfg, seeds, task, log, max_slots, command)
+
+
+STORE_FILES = ("results.json", "results.md", "results.csv")
+"""The files of a results store in its directory."""
+
+
+def check_store_outputs(out: Path, force: bool) -> None:
+    """Refuse, unless ``force``, an ``out`` that already holds a results store (another run's, which it would
+    replace); refuse a link or a device in place of one of its files (``force`` or not).
+
+    Raises:
+        OutputExistsError: naming the first file that exists.
+        OutputWriteError: one of the files is a symlink, FIFO or device.
+    """
+    for name in STORE_FILES:
+        check_output_target(Path(out) / name)
+    existing = [n for n in STORE_FILES if (Path(out) / n).exists()]
+    if existing and not force:
+        raise OutputExistsError(f"{out} already holds a results store ({Path(out) / existing[0]}); pass --force to "
+                                "replace it, or give another --out")
+
+
+def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: ReplayConfig, seeds: int,
+                         task: str | None, log: Log, max_slots: int | None, command: str | None) -> ResultsStore:
     # torch is optional and heavy: imported by the commands that run networks
     import torch  # noqa: PLC0415
 
@@ -144,7 +184,6 @@ def run_evaluate(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: R
         src = store.tasks[tname]
         assert isinstance(src, TaskResult)
         loaded[tname] = (src, policies_of(run_dir, src, tname))
-    (out / "stages").mkdir(parents=True, exist_ok=True)
     for tname, (src, (nets, stages, tuned)) in loaded.items():
         files = [e.path for e in episodes if e.task == tname]
         constraints = list(dict.fromkeys(c for _, c in nets.values()))
@@ -200,4 +239,5 @@ def _order(variants: dict[str, VariantSummary]) -> dict[str, VariantSummary]:
     return {v: variants[v] for v in head + [v for v in variants if v not in head]}
 
 
-__all__ = ["Episode", "collect_episodes", "policies_of", "run_evaluate", "write_store"]
+__all__ = ["STORE_FILES", "Episode", "check_store_outputs", "collect_episodes", "policies_of", "run_evaluate",
+           "write_store"]

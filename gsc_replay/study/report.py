@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from gsc_replay.errors import GscError
-from gsc_replay.fsutil import atomic_write, ensure_dir
+from gsc_replay.fsutil import atomic_write_all, ensure_dir
 from gsc_replay.loaders import load_npz
 from gsc_replay.policies.baselines import FAMILIES
 from gsc_replay.results import (
@@ -976,7 +976,8 @@ def write_report(run_dir: Path, out_dir: Path | None = None) -> Path:
     ensure_dir(out_dir)
     md, csv_text = markdown_and_csv(res)
     page = render(res, run_dir, out_dir)  # first: a store that fails here leaves no tables without their page
-    atomic_write(out_dir / "tables.md", lambda f: f.write(md), binary=False)
-    atomic_write(out_dir / "tables.csv", lambda f: f.write(csv_text), binary=False)
-    atomic_write(out_dir / "index.html", lambda f: f.write(page), binary=False)
+    # written as one: on a full disk the old report stays whole (or there is none), never tables without a page
+    atomic_write_all([(out_dir / "tables.md", lambda f: f.write(md), False),
+                      (out_dir / "tables.csv", lambda f: f.write(csv_text), False),
+                      (out_dir / "index.html", lambda f: f.write(page), False)])
     return out_dir / "index.html"

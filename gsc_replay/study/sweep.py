@@ -43,7 +43,7 @@ import numpy as np
 from gsc_replay import __version__, numerics
 from gsc_replay.errors import GscError
 from gsc_replay.executors import ExecutorConfig, Pool, error_text, open_pool, running
-from gsc_replay.fsutil import atomic_write, lock_dir, remove_stale_temporaries
+from gsc_replay.fsutil import atomic_write, atomic_write_all, ensure_subdir, lock_dir, remove_stale_temporaries
 from gsc_replay.loaders import load_json
 from gsc_replay.logs.dataset import load_manifest, sha256_file
 from gsc_replay.logs.trajectory import load_trajectory
@@ -220,13 +220,13 @@ def run_sweep_store(cfg: SweepConfig, out: Path, log: Log = print, command: str 
         load_manifest(cfg.test_dataset)
     out = Path(out)
     with lock_dir(out, "sweep"):  # one writer per run directory; a second sweep into it is refused
+        ensure_subdir(out, "stages")  # a symlinked stages/ would take the stages' files elsewhere: refused
         remove_stale_temporaries(out)  # .NAME.*.tmp of a killed sweep
         return _run_sweep_locked(cfg, out, log, command, executor)
 
 
 def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None,
                       executor: ExecutorConfig) -> ResultsStore:
-    (out / "stages").mkdir(parents=True, exist_ok=True)
     # the revision and versions the sweep starts with: the code it runs was loaded now, and the checkout may
     # move on while it runs
     started = provenance(when=True, command=command)
@@ -259,18 +259,19 @@ def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None
 
 
 def write_store(res: ResultsStore, out: Path) -> None:
-    """``results.json``, ``results.md`` and ``results.csv`` of a store into ``out`` (each atomically); the
-    Markdown ends with the store's ``config["notes"]``, if any (``evaluate`` writes them)."""
+    """``results.json``, ``results.md`` and ``results.csv`` of a store into ``out``, as one
+    (:func:`gsc_replay.fsutil.atomic_write_all`: a failure leaves the old three or none); the Markdown ends with
+    the store's ``config["notes"]``, if any (``evaluate`` writes them)."""
     text = res.dumps()
-    atomic_write(out / "results.json", lambda f: f.write(text), binary=False)
     md, rows = store_tables(res)
     notes = res.config.get("notes") or {}
     if notes:
         md += "\n" + "\n".join(f"- {k}: {v}" for k, v in notes.items()) + "\n"
-    atomic_write(out / "results.md", lambda f: f.write(md), binary=False)
     buf = io.StringIO()
     csv.writer(buf).writerows(rows)
-    atomic_write(out / "results.csv", lambda f: f.write(buf.getvalue()), binary=False)
+    atomic_write_all([(out / "results.md", lambda f: f.write(md), False),
+                      (out / "results.csv", lambda f: f.write(buf.getvalue()), False),
+                      (out / "results.json", lambda f: f.write(text), False)])
 
 
 def _replay_key(cfg: SweepConfig) -> dict[str, Any]:

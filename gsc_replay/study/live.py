@@ -5,13 +5,16 @@ The replay runs as ``replay --mcap-out`` runs it (:func:`gsc_replay.replay.repla
 log's clock times ``1 / speed``, as the messages a replay file holds (the log's topics and each twin's): a
 Foxglove app connected to ``ws://HOST:PORT`` with the shipped layout watches the twins move. Streaming starts
 when the first client subscribes. Latched topics (``/robot_description``, ``/tf_static``) are published again
-whenever a client subscribes to them. Mesh URIs ``package://example-robot-data/...`` of the URDF are served
-through the protocol's asset fetch.
+when a client subscribes to one for the first time (a client that subscribes again gets nothing more: re-sent to
+every subscriber, a re-subscribing client would fill the others' queues). Mesh URIs
+``package://example-robot-data/...`` of the URDF are served through the protocol's asset fetch.
 
 Clients offering the protocol under either name, ``foxglove.sdk.v1`` or the old ``foxglove.websocket.v1``, are
 served: the SDK's server (which knows only the new name) listens on an ephemeral port of 127.0.0.1 behind a
 small relay on ``HOST:PORT`` that renames the old name in the WebSocket handshake
-(:mod:`gsc_replay.study.ws_relay`).
+(:mod:`gsc_replay.study.ws_relay`), which also disconnects a client that leaves more than
+:data:`~gsc_replay.study.ws_relay.CLIENT_BUFFER` bytes of its stream unread: a stalled client costs a bounded
+amount of memory and cannot hold up the server's stop, which takes at most a few seconds whatever the clients do.
 
 This module never writes a file; it raises :class:`~gsc_replay.errors.GscError` for what the user can fix.
 """
@@ -22,7 +25,8 @@ import contextlib
 import errno
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import Any, cast
 
@@ -47,9 +51,14 @@ LAG_WARN_S = 0.25
 """Warn once the stream is this far behind the log's clock (after at least one second of log time)."""
 
 
-BACKLOG = 1 << 16
-"""Outgoing messages buffered per client (the SDK's default is smaller): a client that reads slowly for a moment
-gets them late instead of not at all."""
+BACKLOG = 4096
+"""Outgoing messages the SDK buffers per connection (it drops the oldest beyond). The relay reads every connection
+as fast as the SDK writes, so this holds only a burst (a 20-slot block of every topic at 1 kHz is under 1000
+messages); a slow client's backlog waits in the relay, bounded in bytes (see :mod:`gsc_replay.study.ws_relay`)."""
+SERVED_CLIENTS = 4096
+"""Clients remembered as having received the latched topics (the oldest are forgotten: one more latched send)."""
+STOP_WAIT_S = 1.0
+"""Time the SDK's server gets to stop by itself before the relay cuts the connections it may be waiting for."""
 
 
 class _Stopped(Exception):
@@ -57,18 +66,29 @@ class _Stopped(Exception):
 
 
 class _Listener:
-    """The foxglove-sdk server listener: which topics clients subscribed to (and that one did)."""
+    """The foxglove-sdk server listener: whether a client subscribed, and which latched topics a client subscribed
+    to that it has not been sent yet.
 
-    def __init__(self) -> None:
+    Args:
+        latched: the latched topics.
+    """
+
+    def __init__(self, latched: Collection[str]) -> None:
         self.lock = threading.Lock()
         self.subscribed = threading.Event()
-        self.new: set[str] = set()
+        self.latched = frozenset(latched)
+        self.waiting: dict[str, set[int]] = {}
+        """Latched topic -> clients subscribed to it that have not been sent it."""
+        self.served: OrderedDict[int, set[str]] = OrderedDict()
+        """Client id -> the latched topics it has been sent (the :data:`SERVED_CLIENTS` most recent clients)."""
         self.count = 0
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
         with self.lock:
-            self.new.add(channel.topic)
             self.count += 1
+            topic = channel.topic
+            if topic in self.latched and topic not in self.served.get(client.id, ()):
+                self.waiting.setdefault(topic, set()).add(client.id)
         self.subscribed.set()
 
     def settle(self, quiet_s: float = 0.5, limit_s: float = 3.0) -> None:
@@ -86,11 +106,21 @@ class _Listener:
             seen = now
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
-        return None
+        with self.lock:
+            self.waiting.get(channel.topic, set()).discard(client.id)
 
     def take_new(self) -> set[str]:
+        """The latched topics to publish now (a client waits for each), its clients marked as served."""
         with self.lock:
-            new, self.new = self.new, set()
+            waiting, self.waiting = self.waiting, {}
+            new = set()
+            for topic, clients in waiting.items():
+                for c in clients:
+                    self.served.setdefault(c, set()).add(topic)
+                    self.served.move_to_end(c)
+                new |= {topic} if clients else set()
+            while len(self.served) > SERVED_CLIENTS:
+                self.served.popitem(last=False)
         return new
 
 
@@ -186,7 +216,7 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
         physical.append((lt.topic, t[idx], [lt.payloads[i] for i in idx.tolist()]))
     cursor = [0] * len(physical)
 
-    listener = _Listener()
+    listener = _Listener(latched)
     # The SDK listens on loopback only; clients reach it through the relay on the user's address, which also
     # admits those that offer only the protocol's old name (see gsc_replay.study.ws_relay).
     try:
@@ -240,7 +270,10 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
         target = clock["wall0"] + log_s / speed
         now = time.perf_counter()
         if now < target:
-            time.sleep(target - now)
+            if stop is None:
+                time.sleep(target - now)
+            elif stop.wait(target - now):  # a slow --speed paces long waits: Ctrl-C ends them
+                raise _Stopped
         elif not warned and log_s >= 1.0 and now - target > LAG_WARN_S:
             achieved = log_s / (now - clock["wall0"])
             warn(f"this machine replays {len(variants)} twins of this log at about {achieved:.2f}x real time, "
@@ -273,7 +306,22 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
         log_s = stats["slots"] * SLOT_NS / 1e9
         return {**stats, "log_s": log_s, "wall_s": wall, "speed": log_s / wall if wall > 0 else float("inf")}
     finally:
-        try:
-            server.stop()  # first: the relay then forwards what the SDK sent last and sees each connection close
-        finally:
-            relay.close()
+        _shut_down(server, relay)
+
+
+def _shut_down(server: Any, relay: Relay) -> None:
+    """Stop the SDK's server, then the relay, in a bounded time whatever the clients do.
+
+    The server first: the relay then forwards what the SDK sent last and sees each connection close. The SDK's
+    ``stop`` waits until it has handed every connection what it holds for it, and cannot be interrupted (no
+    signal handler runs in this thread meanwhile), so it runs in a thread of its own; the relay reads every
+    connection as fast as the SDK writes, but should the SDK still wait after :data:`STOP_WAIT_S`, closing the
+    relay cuts the connections it waits for, and its thread is left to end by itself.
+    """
+    stopper = threading.Thread(target=server.stop, name="foxglove-stop", daemon=True)
+    stopper.start()
+    try:
+        stopper.join(STOP_WAIT_S)
+    finally:
+        relay.close()
+    stopper.join(STOP_WAIT_S)

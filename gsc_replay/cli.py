@@ -10,7 +10,6 @@ ran and what it checked failed (``record``: the task; ``inspect``: the log is in
 from __future__ import annotations
 
 import functools
-import json
 import math
 import shlex
 import signal
@@ -176,7 +175,9 @@ def inspect(log: Path, joint_topic: str | None, as_json: bool, sensor_stats: boo
     if summary["complete"] and stats is not None and all(f["value"] is None for f in stats["figures"].values()):
         _fail(f"sensor stats: nothing could be measured: {stats['not_computed']}")
     if as_json:
-        click.echo(json.dumps(summary, indent=2))
+        from gsc_replay.loaders import json_text
+
+        click.echo(json_text(summary))  # standard JSON: a figure not measured (NaN) is null
     else:
         click.echo(render_inspect(summary) + ("" if stats is None else "\n" + render_sensor_stats(stats)))
     if not summary["complete"]:

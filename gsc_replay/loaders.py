@@ -6,7 +6,8 @@ that are not UTF-8, nesting thousands of levels deep (``RecursionError``), an in
 (``ValueError``), an array header that declares more bytes than the file holds (``MemoryError``). Each is
 refused here in one line naming the file, before it costs time or memory, as the caller's own error class (a
 :class:`~gsc_replay.errors.GscError`; :class:`~gsc_replay.errors.InputFileError` by default). Logs have their
-own reader (:mod:`gsc_replay.logs`).
+own reader (:mod:`gsc_replay.logs`). The writing side of JSON is here too: :func:`json_text` writes standard JSON
+(a NaN or an infinity as ``null``), which any strict reader takes.
 """
 
 from __future__ import annotations
@@ -244,6 +245,34 @@ def load_toml(path: str | os.PathLike, what: str, max_bytes: int = MAX_TEXT_BYTE
     return _check_depth(data, where, max_depth, error)
 
 
+def finite_or_none(x: Any) -> Any:
+    """``x`` with every NaN or infinite float (NumPy's too) replaced by None, at any depth; tuples become lists,
+    NumPy scalars and arrays Python values."""
+    if isinstance(x, dict):
+        return {k: finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_or_none(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return finite_or_none(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def json_text(obj: Any, indent: int | None = 2) -> str:
+    """Standard JSON (RFC 8259) of ``obj``: a NaN or an infinity, which JSON has no token for, is written as
+    ``null`` (no value), never as the bare ``NaN`` or ``Infinity`` a strict reader refuses.
+
+    Raises:
+        TypeError: ``obj`` holds a value JSON cannot hold (as ``json.dumps``).
+    """
+    return json.dumps(finite_or_none(obj), indent=indent, allow_nan=False)
+
+
 _NPZ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error)
 
 
@@ -305,6 +334,6 @@ def _check_npy_member(z: zipfile.ZipFile, info: zipfile.ZipInfo, where: str, err
                     f"more than the {_size(max(0, info.file_size - header))} its file holds")
 
 
-__all__ = ["MAX_DEPTH", "MAX_NPZ_BYTES", "MAX_TEXT_BYTES", "check_regular_file",
+__all__ = ["MAX_DEPTH", "MAX_NPZ_BYTES", "MAX_TEXT_BYTES", "check_regular_file", "finite_or_none", "json_text",
            "load_json", "load_npz", "load_toml", "nesting_depth", "open_regular", "parse_json", "read_bytes",
            "read_text"]

@@ -551,3 +551,144 @@ def test_log_times_after_2038_are_refused_before_a_replay_file(tmp_path):
     assert list(tmp_path.iterdir()) == [log]
     r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--variant", "wired"])
     assert r.exit_code == 0, r.output
+
+
+# --- timestamps and values checked before work ------------------------------------------------------------------
+
+def _restamp(src, dst, stamp_of):
+    """A copy of the MCAP ``src`` whose /joint_states header stamps are ``stamp_of(log_time_ns)`` (the log times
+    and every other topic kept), as a robot whose driver stamps on another clock than the recorder's."""
+    import struct  # noqa: PLC0415
+
+    from mcap.reader import make_reader  # noqa: PLC0415
+    from mcap.writer import Writer  # noqa: PLC0415
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        w = Writer(g)
+        w.start(profile="ros2")
+        ids: dict[int, int] = {}
+        for sch, ch, m in make_reader(f).iter_messages(log_time_order=True):
+            if ch.id not in ids:
+                ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                w.register_schema(sch.name, sch.encoding, sch.data), ch.metadata)
+            data = m.data
+            if ch.topic == "/joint_states":  # CDR: 4-byte encapsulation header, then stamp sec (int32), nanosec
+                data = data[:4] + struct.pack("<iI", *divmod(int(stamp_of(m.log_time)), 10**9)) + data[12:]
+            w.add_message(ids[ch.id], m.log_time, data, m.publish_time, m.sequence)
+        f.seek(0)
+        for md in make_reader(f).iter_metadata():
+            w.add_metadata(md.name, md.metadata)
+        w.finish()
+    return dst
+
+
+def test_header_stamps_on_another_clock_than_the_log_times_are_refused(tmp_path):
+    """Stamps of a simulation's clock (100 s behind) or of a clock 1 % fast: before, the replay ran with the
+    joint states and the other topics out of step (exit 0, another load reduction)."""
+    from gsc_replay.logs.mcap_reader import read_joint_states  # noqa: PLC0415
+
+    t0 = int(read_joint_states(LOG).log_time_ns[0])
+    cases = {"behind": (lambda t: t - 100 * 10**9, "goes from -100.000 s to -100.000 s"),
+             "fast": (lambda t: t0 + (t - t0) * 101 // 100, "goes from +0.000 s to +0.070 s")}
+    for name, (stamp_of, span) in cases.items():
+        log = _restamp(LOG, tmp_path / f"{name}.mcap", stamp_of)
+        r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--variant", "fs", "--max-slots", "300"])
+        assert r.exit_code == 1, (name, r.output)
+        assert r.stderr == (f"error: /joint_states: header.stamp and log time run on different clocks (stamp - log "
+                            f"time {span}; they may differ by 1 s and vary by 50 ms at most), so the joint states, "
+                            "placed by header.stamp, and the other topics, placed by log time, would be out of step; a "
+                            "repair would stamp every message with its log time, the clock every topic has\n")
+    same = _restamp(LOG, tmp_path / "same.mcap", lambda t: t + 3_000_000)  # 3 ms of latency: one clock
+    r = CliRunner().invoke(main, ["replay", str(same), "--seeds", "0", "--variant", "fs", "--max-slots", "300"])
+    assert r.exit_code == 0, r.output
+
+
+def _damaged_bag(path, n=400):
+    """A ROS 2 .db3 bag of ``n`` joint states whose middle message is garbage (2 bytes)."""
+    import sqlite3  # noqa: PLC0415
+
+    import numpy as np  # noqa: PLC0415
+
+    from tests.fixtures.robot_logs import smooth_motion, write_rosbag2  # noqa: PLC0415
+
+    t = np.arange(n) * 1e-3
+    write_rosbag2(path, 1_700_000_000 * 10**9 + np.arange(n, dtype=np.int64) * 10**6,
+                  [f"panda_joint{i}" for i in range(1, 8)], smooth_motion(t))
+    con = sqlite3.connect(next(path.glob("*.db3")))
+    ids = [r[0] for r in con.execute("SELECT id FROM messages ORDER BY timestamp")]
+    con.execute("UPDATE messages SET data = ? WHERE id = ?", (b"\x00\x01", ids[n // 2]))
+    con.commit()
+    con.close()
+    return path
+
+
+def test_a_bag_with_a_damaged_message_is_refused_not_cut_short(tmp_path):
+    """Before: the replay ran on the 200 messages before the damaged one, with exit 0."""
+    bag = _damaged_bag(tmp_path / "bag")
+    r = CliRunner().invoke(main, ["replay", str(bag), "--seeds", "0", "--variant", "wired"])
+    assert r.exit_code == 1, r.output
+    assert r.stderr.startswith(f"error: {bag}: message 200 of /joint_states (after log time 1700000000199000000 ns) "
+                               "cannot be read ("), r.stderr
+    assert r.stderr.endswith("); the bag is damaged there, and a replay of the 200 messages before it would be "
+                             "silently shorter: repair or re-record the bag\n") and len(r.stderr.splitlines()) == 1
+
+
+def test_values_beyond_physics_are_refused_naming_topic_field_and_message(tmp_path):
+    """1e308 joint values, a NaN object pose: before, NaN results with exit 0 (and bare NaN in the JSON)."""
+    import numpy as np  # noqa: PLC0415
+
+    from gsc_replay.logs.writer import write_episode  # noqa: PLC0415
+    from tests.fixtures.episodes import make_episode  # noqa: PLC0415
+
+    def damaged(field, index, value):
+        ep = make_episode(n_slots=200, task="push_pull")
+        getattr(ep, field)[index] = value
+        return write_episode(tmp_path / f"{field}.mcap", ep, force=True)
+
+    cases = {
+        ("position", (50, 2), 1e308): "joint angle of panda_joint3 is 1e+308 in message 50 of /joint_states "
+                                      "(t = 0.0500 s); values must be finite and within ±100 rad",
+        ("velocity", (60, 1), 1e308): "/joint_states: field velocity (panda_joint2) is 1e+308 in message 60 "
+                                      "(t = 0.0600 s); values must be finite and within ±1000 rad/s",
+        ("effort", (70, 0), -np.inf): "/joint_states: field effort (panda_joint1) is -inf in message 70 "
+                                      "(t = 0.0700 s); values must be finite and within ±100000 N m",
+        ("object_position", (30, 1), np.nan): "/object/pose: field position[1] is nan in message 30 (t = 0.0300 s); "
+                                              "values must be finite and within ±100 m",
+        ("contact_force", (40, 0), 1e9): "/gripper/contact_force: field force[0] is 1000000000.0 in message 40 "
+                                         "(t = 0.0400 s); values must be finite and within ±1e+06 N",
+    }
+    for (field, index, value), message in cases.items():
+        log = damaged(field, index, value)
+        out = tmp_path / f"{field}.json"
+        r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--json", str(out)])
+        assert (r.exit_code, r.stderr) == (1, f"error: {message}\n"), (field, r.output)
+        assert not out.exists()
+
+
+def test_json_outputs_are_standard_json(tmp_path, monkeypatch):
+    """A NaN that means "no value" (here a metric the replay could not measure) is written as null: before, as a
+    bare NaN, which a strict JSON reader refuses."""
+    import math  # noqa: PLC0415
+
+    from gsc_replay.study import replay_io  # noqa: PLC0415
+
+    real = replay_io.replay
+
+    def with_a_nan(*a, **k):
+        res = real(*a, **k)
+        res["variants"]["wired"]["mean_object_error_m"] = math.nan
+        return res
+    monkeypatch.setattr(replay_io, "replay", with_a_nan)
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--variant", "wired", "--max-slots", "100",
+                                  "--json", str(out)])
+    assert r.exit_code == 0, r.output
+
+    def refuse(token):
+        raise ValueError(f"not standard JSON: {token}")
+    summary = json.loads(out.read_text(), parse_constant=refuse)
+    assert summary["variants"]["wired"]["mean_object_error_m"] is None
+    from gsc_replay.loaders import json_text  # noqa: PLC0415
+
+    assert json_text({"a": [math.inf, -math.inf, 1.5], "b": (float("nan"),)}, indent=None) == \
+        '{"a": [null, null, 1.5], "b": [null]}'

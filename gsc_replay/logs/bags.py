@@ -47,10 +47,28 @@ def bag_topics(path: str | os.PathLike) -> dict[str, str]:
         raise LogFormatError(f"{path} is not a readable bag: {exc}") from None
 
 
+def _damaged(path: Path, topic: str, times: list[int], exc: Exception) -> LogFormatError:
+    """The refusal of a bag that breaks off at one message: a replay of the messages before it would be a
+    silently shorter one."""
+    why = " ".join(str(exc).split())[:200] or type(exc).__name__
+    if not times:
+        return LogFormatError(f"{path} could not be read: {why}")
+    return LogFormatError(f"{path}: message {len(times)} of {topic} (after log time {times[-1]} ns) cannot be read "
+                          f"({why}); the bag is damaged there, and a replay of the {len(times)} messages before "
+                          "it would be silently shorter: repair or re-record the bag")
+
+
 def read_bag_topic(path: str | os.PathLike, topic: str) -> tuple[np.ndarray, list]:
-    """Log times (ns) and deserialised messages of one topic."""
+    """Log times (ns) and deserialised messages of one topic.
+
+    Raises:
+        TopicError: the bag has no such topic.
+        LogFormatError: the bag cannot be read, or one of the topic's messages cannot (naming it): every
+            message is read, or none.
+    """
     path = Path(path)
-    times, msgs = [], []
+    times: list[int] = []
+    msgs: list = []
     try:
         with _open(path) as r:
             conns = [c for c in r.connections if c.topic == topic]
@@ -58,13 +76,12 @@ def read_bag_topic(path: str | os.PathLike, topic: str) -> tuple[np.ndarray, lis
                 have = ", ".join(sorted({c.topic for c in r.connections})) or "none"
                 raise TopicError(f"{path.name} has no topic {topic}; topics: {have}")
             for conn, t, raw in r.messages(connections=conns):
-                times.append(t)
                 msgs.append(r.deserialize(raw, conn.msgtype))
-    except TopicError:
+                times.append(t)
+    except (TopicError, LogFormatError):
         raise
-    except Exception as exc:  # noqa: BLE001 - a damaged bag
-        if not msgs:
-            raise LogFormatError(f"{path} could not be read: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - rosbags raises many types for a damaged bag or message
+        raise _damaged(path, topic, times, exc) from None
     return np.array(times, dtype=np.int64), msgs
 
 
@@ -161,14 +178,14 @@ def bag_as_ros2(path: str | os.PathLike, end_ns: int | None = None, latched_topi
     A ROS 2 bag's CDR messages are kept byte for byte; a ROS 1 bag's are converted with rosbags
     (``ros1_to_cdr``: the same fields, ``Header.seq`` dropped). A topic is carried when its type, under its
     ROS 2 name, is one of the standard store's with the same layout as the bag's. Topics up to log time
-    ``end_ns`` (inclusive); latched ones (and ``latched_topics``) whole. A bag that breaks off part-way (as
-    :func:`read_bag_topic` reads it) gives the messages before the break.
+    ``end_ns`` (inclusive); latched ones (and ``latched_topics``) whole. A bag that breaks off part-way is
+    refused, as :func:`read_bag_topic` refuses it.
 
     Returns:
         topic -> :class:`BagTopic`, and topic -> bag type of the topics left out.
 
     Raises:
-        LogFormatError: the bag cannot be read.
+        LogFormatError: the bag, or one of its messages, cannot be read (naming it).
     """
     path = Path(path)
     dst = get_typestore(ROS2_STORE)
@@ -208,9 +225,9 @@ def bag_as_ros2(path: str | os.PathLike, end_ns: int | None = None, latched_topi
                     times[conn.topic].append(t)
     except LogFormatError:
         raise
-    except Exception as exc:  # noqa: BLE001 - rosbags raises several types; a damaged bag keeps what was read
-        if not any(times.values()):
-            raise LogFormatError(f"{path} could not be read: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several types for a damaged bag or message
+        done = [t for ts in times.values() for t in ts]
+        raise _damaged(path, "its topics", sorted(done), exc) from None
     for topic, bt in kept.items():
         bt.log_time_ns = np.array(times.get(topic, []), dtype=np.int64)
     return kept, skipped

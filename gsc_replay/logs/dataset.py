@@ -8,13 +8,12 @@ through :func:`write_manifest` here, so ``logs/`` imports nothing above it.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from pathlib import Path
 
 from gsc_replay.errors import GscError, LogFormatError
 from gsc_replay.fsutil import atomic_write
-from gsc_replay.loaders import load_json, open_regular
+from gsc_replay.loaders import json_text, load_json, open_regular
 from gsc_replay.logs.compare import compare_logs
 from gsc_replay.seedset import parse_seed_set
 
@@ -42,8 +41,8 @@ def episode_filename(task: str, seed: int) -> str:
 
 
 def write_json_atomic(path: Path, obj: object) -> None:
-    """Write JSON atomically (temporary name, then rename)."""
-    atomic_write(path, lambda f: f.write(json.dumps(obj, indent=2) + "\n"), binary=False)
+    """Write standard JSON atomically (temporary name, then rename; a NaN or an infinity as null)."""
+    atomic_write(path, lambda f: f.write(json_text(obj) + "\n"), binary=False)
 
 
 def load_manifest(directory: str | os.PathLike) -> dict:

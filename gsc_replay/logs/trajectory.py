@@ -22,8 +22,13 @@ every signal on the 1 ms slot grid:
 
 Timestamps are the messages' ``header.stamp`` when every message has one,
 otherwise the log times. Duplicate timestamps are dropped (and counted);
-timestamps that go backwards, and NaN or infinite joint values, are errors that
-name the message.
+timestamps that go backwards are errors that name the message. The other topics
+are placed by their log times, so a log whose joint-state stamps run on another
+clock than its log times (:func:`check_clocks`) is refused: its topics would be
+out of step. Values are checked before any work: a NaN, an infinity or a value
+outside a physical range (:data:`LIMITS`) in a joint angle, velocity or torque,
+the gripper width, the contact force or the object position is an error naming
+the topic, the field and the message.
 """
 
 from __future__ import annotations
@@ -50,6 +55,24 @@ MAX_GAP_S = 10.0
 MAX_SLOTS = 7_200_000
 """Most slots of one trajectory: two hours at 1 ms (about 1.2 GB of resampled signals; a replay of it takes
 hours). A longer log is refused before its grid is built."""
+
+CLOCK_OFFSET_MAX_S = 1.0
+"""The most a message's ``header.stamp`` may differ from its log time: more is another clock (a simulation's
+time, an unsynchronised computer)."""
+CLOCK_JITTER_MAX_S = 0.05
+"""How much ``header.stamp - log time`` may vary over a log: the log time is when the recorder received the
+message, so it lags the stamp by the transport's latency, tens of ms on a loaded machine; more is a clock that
+runs at another rate or jumps."""
+LIMITS = {
+    "position": (100.0, "rad"),
+    "velocity": (1000.0, "rad/s"),
+    "effort": (1e5, "N m"),
+    "gripper_width": (10.0, "m"),
+    "force": (1e6, "N"),
+    "object_position": (100.0, "m"),
+}
+"""Field -> the largest magnitude a value may have, and its unit: far beyond any arm's (a Panda's joints stay
+within 3 rad, 2.6 rad/s and 87 N m), so a larger one is damage or a unit error, not motion."""
 
 _ARM_RE = re.compile(r"^(?:.*[_/])?joint([1-7])$")
 _FINGER_RE = re.compile(r"^(?:.*[_/])?finger_joint([12])$")
@@ -293,16 +316,21 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
         raise TopicError(f"topic {joint_topic} has no messages")
     arm, fingers = match_joints(js.names)
 
-    stamps = js.stamp_ns if np.all(js.stamp_ns > 0) else js.log_time_ns
+    use_stamps = bool(np.all(js.stamp_ns > 0))
+    if use_stamps:
+        check_clocks(js.stamp_ns, js.log_time_ns, joint_topic)
+    stamps = js.stamp_ns if use_stamps else js.log_time_ns
     stamps, keep, dropped = _clean_times(stamps, joint_topic)
     pos = _rows(js.position, keep)
     q_src = _cols(pos, arm)
-    bad = ~np.isfinite(q_src)
+    limit, unit = LIMITS["position"]
+    bad = ~(np.abs(q_src) <= limit)  # NaN compares False: bad too
     if bad.any():
         i = int(np.argmax(bad.any(axis=1)))
         raise LogFormatError(
             f"joint angle of {js.names[arm[int(np.argmax(bad[i]))]]} is {q_src[i][bad[i]][0]} in message {i} "
-            f"of {joint_topic} (t = {(stamps[i] - stamps[0]) / 1e9:.4f} s); values must be finite"
+            f"of {joint_topic} (t = {(stamps[i] - stamps[0]) / 1e9:.4f} s); values must be finite and within "
+            f"±{limit:g} {unit}"
         )
     check_gaps(stamps, joint_topic, max_gap_s)
     grid = slot_grid(stamps, slot_ns)
@@ -310,17 +338,24 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     q = resample_linear(stamps, q_src, grid)
     vel = _cols(_rows(js.velocity, keep), arm)
     velocity_source = "log"
+    # NaN marks a value the log lacks (the velocities are then estimated, the torques left out); an infinity or
+    # a value beyond the limits is damage
+    check_values(stamps, np.nan_to_num(vel, nan=0.0, posinf=np.inf, neginf=-np.inf), joint_topic, "velocity",
+                 [js.names[c] for c in arm])
     if np.all(np.isfinite(vel)):
         dq = resample_linear(stamps, vel, grid)
     else:
         dq = np.gradient(q, dt, axis=0) if len(grid) > 1 else np.zeros_like(q)
         velocity_source = "central differences of the resampled angles"
     eff = _cols(_rows(js.effort, keep), arm)
+    check_values(stamps, np.nan_to_num(eff, nan=0.0, posinf=np.inf, neginf=-np.inf), joint_topic, "effort",
+                 [js.names[c] for c in arm])
     tau = resample_linear(stamps, eff, grid) if np.all(np.isfinite(eff)) else None
     width = None
     if fingers:
         fw = pos[:, fingers].sum(axis=1)
         if np.all(np.isfinite(fw)):
+            check_values(stamps, fw, joint_topic, "gripper_width", ["finger positions (their sum)"])
             width = resample_linear(stamps, fw, grid)
     med_ms, gaps = find_gaps(stamps)
     traj = Trajectory(t_ns=grid, q=q, dq=dq, tau=tau, gripper_width=width, metadata=src.metadata)
@@ -362,6 +397,62 @@ def _joint_columns(names) -> list[int]:
     """Arm joints in order, then the fingers: what a trajectory keeps of a JointState topic."""
     arm, fingers = match_joints(names)
     return arm + fingers
+
+
+def check_clocks(stamp_ns: np.ndarray, log_time_ns: np.ndarray, topic: str) -> None:
+    """Refuse joint states whose ``header.stamp`` and log time run on different clocks: farther apart than
+    :data:`CLOCK_OFFSET_MAX_S`, or an offset that varies by more than :data:`CLOCK_JITTER_MAX_S`.
+
+    The joint states are placed by their stamps and every other topic by its log time (a Bool or a Float64 has
+    no stamp), so two clocks would put them out of step (FS would see the gripper and the force at other slots
+    than the arm's motion) and would stretch the replay file's time line.
+
+    Raises:
+        LogFormatError: one line giving the offset's range, both clocks and what a repair would use.
+    """
+    if not len(stamp_ns):
+        return
+    d = np.asarray(stamp_ns, dtype=np.int64) - np.asarray(log_time_ns, dtype=np.int64)
+    lo, hi = int(d.min()), int(d.max())
+    if max(abs(lo), abs(hi)) <= CLOCK_OFFSET_MAX_S * 1e9 and hi - lo <= CLOCK_JITTER_MAX_S * 1e9:
+        return
+    raise LogFormatError(
+        f"{topic}: header.stamp and log time run on different clocks (stamp - log time goes from {lo / 1e9:+.3f} s "
+        f"to {hi / 1e9:+.3f} s; they may differ by {CLOCK_OFFSET_MAX_S:g} s and vary by "
+        f"{CLOCK_JITTER_MAX_S * 1e3:.0f} ms at most), so the joint states, placed by header.stamp, and the other "
+        "topics, placed by log time, would be out of step; a repair would stamp every message with its log time, "
+        "the clock every topic has")
+
+
+def check_values(t_ns: np.ndarray, values: np.ndarray, topic: str, field: str, names: list[str] | None = None,
+                 kind: str | None = None) -> None:
+    """Refuse a NaN, an infinity or a magnitude beyond :data:`LIMITS` ``[kind]`` in one topic's values
+    (``(N,)`` or ``(N, k)``, message by message).
+
+    Args:
+        t_ns: the messages' times.
+        values: the field's values.
+        topic: the topic, for the message.
+        field: the message field, for the message (and the limit's key unless ``kind`` is given).
+        names: what each column is (joint names).
+        kind: the key of :data:`LIMITS` (default ``field``).
+
+    Raises:
+        LogFormatError: naming the topic, the field (and column), the message and its time.
+    """
+    limit, unit = LIMITS[kind or field]
+    v = np.asarray(values, dtype=float)
+    v2 = v.reshape(len(v), -1)
+    bad = ~(np.abs(v2) <= limit)
+    if not bad.any():
+        return
+    i = int(np.argmax(bad.any(axis=1)))
+    col = int(np.argmax(bad[i]))
+    which = f" ({names[col]})" if names and col < len(names) else f"[{col}]" if v2.shape[1] > 1 else ""
+    t = np.asarray(t_ns, dtype=np.int64)
+    raise LogFormatError(
+        f"{topic}: field {field}{which} is {float(v2[i, col])!r} in message {i} (t = {(t[i] - t[0]) / 1e9:.4f} s); "
+        f"values must be finite and within ±{limit:g} {unit}")
 
 
 def _clean_times(stamps: np.ndarray, topic: str):
@@ -445,6 +536,8 @@ class _McapSource:
             values = d[key]
             if key == "data":
                 values = values.ravel()
+            if how == "linear":
+                check_values(t, values, topic, key, kind=attr)
             if how == "hold":
                 setattr(traj, attr, resample_hold(t, values != 0, grid))
             else:
@@ -495,6 +588,7 @@ class _BagSource:
             t, msgs = b.read_bag_topic(self.path, topics.contact_force)
             if len(t):
                 f = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in msgs])
+                check_values(t, f, topics.contact_force, "force")
                 traj.force = resample_linear(t, f, grid)
         if topics.gripper_closed in self.topics:
             t, msgs = b.read_bag_topic(self.path, topics.gripper_closed)
@@ -503,4 +597,6 @@ class _BagSource:
         if topics.gripper_width in self.topics:
             t, msgs = b.read_bag_topic(self.path, topics.gripper_width)
             if len(t):
-                traj.gripper_width = resample_linear(t, np.array([float(m.data) for m in msgs]), grid)
+                w = np.array([float(m.data) for m in msgs])
+                check_values(t, w, topics.gripper_width, "gripper_width")
+                traj.gripper_width = resample_linear(t, w, grid)

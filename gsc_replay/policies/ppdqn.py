@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import copy
 import io
-import json
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -46,7 +45,7 @@ import numpy as np
 from gsc_replay.env import ReplayConfig, ReplayEnv, RowSpec, SenderView, TemporalPolicy
 from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.fsutil import atomic_write
-from gsc_replay.loaders import check_regular_file, load_json
+from gsc_replay.loaders import check_regular_file, json_text, load_json
 from gsc_replay.logs.trajectory import Trajectory
 from gsc_replay.replay import replay, replay_episodes
 from gsc_replay.results import EPISODE_SEED_STRIDE, Constraint, worst_share
@@ -761,7 +760,8 @@ def save_checkpoint(path: str | Path, net, meta: dict) -> None:
     state = meta.get("config", {}).get("state", "paper")
     side = {"checkpoint_version": CHECKPOINT_VERSION, "state_layout": STATE_LAYOUTS[state],
             "state_dim": STATE_DIMS[state], **meta}
-    atomic_write(path.with_suffix(path.suffix + ".json"), lambda f: f.write(json.dumps(side, indent=2) + "\n"),
+    # standard JSON: the config's unbounded integral_max (inf) is null
+    atomic_write(path.with_suffix(path.suffix + ".json"), lambda f: f.write(json_text(side) + "\n"),
                  binary=False)
 
 

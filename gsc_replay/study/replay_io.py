@@ -5,7 +5,6 @@ Files are written atomically (temporary name, then rename).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ import pandas as pd
 
 from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write, check_outputs
+from gsc_replay.loaders import json_text
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.trajectory import TopicMap, Trajectory, load_trajectory
 from gsc_replay.provenance import provenance
@@ -121,7 +121,7 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
     }
     if json_out is not None:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(_jsonable(summary), indent=2)
+        text = json_text(_jsonable(summary))  # standard JSON: a NaN (no value) is null
         atomic_write(json_out, lambda f: f.write(text + "\n"), binary=False)
     if trace_out is not None:
         Path(trace_out).parent.mkdir(parents=True, exist_ok=True)

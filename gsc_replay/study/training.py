@@ -20,6 +20,7 @@ import numpy as np
 
 from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write
+from gsc_replay.loaders import json_text
 from gsc_replay.logs.dataset import load_manifest
 from gsc_replay.logs.trajectory import load_trajectory
 from gsc_replay.policies.ppdqn import (
@@ -335,6 +336,6 @@ def run_train(task: str, constraint: Constraint, dataset: Path, out: Path, cfg: 
               "disjoint_episodes": set(train_files).isdisjoint(eval_files),
               "train_wall_s": train_s, "eval_wall_s": time.perf_counter() - t1,
               "evaluation": {v: s.to_json() for v, s in evaluation.items()}}
-    atomic_write(out / "result.json", lambda f: f.write(json.dumps(result, indent=2, default=float) + "\n"),
+    atomic_write(out / "result.json", lambda f: f.write(json_text(result) + "\n"),
                  binary=False)
     return result

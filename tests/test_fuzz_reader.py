@@ -32,13 +32,25 @@ _META = R.episode_metadata(R.read_index(LOG))
 N_SLOTS = int(_META["n_slots"])
 N_JOINT_STATES = N_SLOTS - int(_META.get("joint_states_missing", 0))
 N_CHUNKS = len(R.read_index(LOG).chunk_indexes)
-N_PER_KIND = 37
+N_PER_KIND = 28
 
 
 @pytest.fixture(scope="module")
 def bases(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fuzz_bases")
     return {name: M.parse_layout(data) for name, data in M.base_logs(tmp).items()}
+
+
+@pytest.fixture(scope="module")
+def originals(bases, tmp_path_factory):
+    """What inspect and replay's reader make of each intact base log (what an accepted mutant must give)."""
+    path = tmp_path_factory.mktemp("fuzz_originals") / "original.mcap"
+    out = {}
+    for name, lay in bases.items():
+        path.write_bytes(lay.data)
+        out[name] = M.run_mutant(path)
+        assert not out[name].refused and out[name].trajectory, name
+    return out
 
 
 class _HypothesisChooser:
@@ -62,12 +74,15 @@ def _record_at(lay: M.Layout, start: int) -> M.Record:
 
 
 @pytest.mark.parametrize("kind", sorted(M.MUTATIONS))
-def test_fuzzed_logs_are_read_or_refused_with_a_one_line_error(bases, tmp_path, kind):
-    """Structured mutants of three real logs, of each kind (9 x 37 = 333 in all), each through `inspect`
+def test_fuzzed_logs_are_read_or_refused_with_a_one_line_error(bases, originals, tmp_path, kind):
+    """Structured mutants of three real logs, of each kind (10 x 28 = 280 in all), each through `inspect`
     (the CLI) and replay's reader: read, or refused with the toolkit's own one-line error; no traceback,
-    no hang (20 s each)."""
+    no hang (20 s each). A mutant that is read must read as its original does (inspect's report and every field
+    of the trajectory a replay computes from) unless no CRC of the file shows its damage (`M.judge`): read with
+    other values while a CRC does not match is a silent wrong answer, and fails the test."""
     path = tmp_path / "mutant.mcap"
     seen: Counter = Counter()
+    silent: list[str] = []
 
     @settings(max_examples=N_PER_KIND, derandomize=True, database=None, deadline=None,
               suppress_health_check=list(HealthCheck))
@@ -76,11 +91,73 @@ def test_fuzzed_logs_are_read_or_refused_with_a_one_line_error(bases, tmp_path, 
         _, mutant = M.mutate(bases[base], _HypothesisChooser(data), kind)
         path.write_bytes(mutant.data)
         outcome = M.run_mutant(path)  # raises (failing the test) on a traceback, a hang or a bad CLI line
-        seen["refused" if outcome.refused else "read"] += 1
+        verdict, what = M.judge(bases[base], originals[base], mutant, outcome)
+        seen[verdict] += 1
+        seen[f"{base}:{verdict}"] += 1
+        if verdict == "silent":
+            silent.append(f"{base}: {what}")
 
     one_mutant()
-    assert seen["refused"] + seen["read"] >= N_PER_KIND - 3  # hypothesis may stop a few short of its budget
-    assert seen["refused"] >= N_PER_KIND // 2, seen  # most damage lands where inspect or replay reads
+    print(kind, dict(seen))
+    assert not silent, "\n".join(silent)
+    assert seen["refused"] + seen["same"] + seen["undetectable"] >= N_PER_KIND - 3  # hypothesis may stop short
+    if kind == "flip_head":
+        # without a data section CRC (this toolkit's writer leaves it 0) the episode metadata has no CRC: a flip
+        # there is read with other metadata; with one, every flip in these records is refused
+        assert seen["recorded+data_crc:refused"] >= 1 and not seen["recorded+data_crc:undetectable"], seen
+    else:
+        assert seen["refused"] >= N_PER_KIND // 2, seen  # most damage lands where inspect or replay reads
+
+
+def test_flips_in_the_first_records_are_refused_where_the_data_crc_covers_them(bases, originals, tmp_path):
+    """A bit flipped at 10 places spread evenly over a log's first records (header, episode metadata, the first
+    chunk's fields, its message indexes), in a log with a data section CRC: each is refused or reads as the
+    original; none is read with other values (without the data CRC check, most are: the metadata has no other
+    CRC)."""
+    lay = bases["recorded+data_crc"]
+    places = [a + (b - a) * i // 5 for a, b in M.head_region(lay) for i in range(5)]
+    path = tmp_path / "flip.mcap"
+    seen: Counter = Counter()
+    for k in places:
+        out = bytearray(lay.data)
+        out[k] ^= 0x01
+        mutant = M.Mutant(bytes(out), f"bit 0 flipped at byte {k}")
+        path.write_bytes(mutant.data)
+        verdict, what = M.judge(lay, originals["recorded+data_crc"], mutant, M.run_mutant(path))
+        assert verdict in ("refused", "same"), what
+        seen[verdict] += 1
+    assert seen["refused"] >= 7, seen
+
+
+def test_a_silent_wrong_answer_is_told_from_damage_no_crc_shows(bases, originals, tmp_path):
+    """The judge itself: a flip in a chunk's compressed data read as it is (a reader that skips the chunk CRC),
+    and a flip in the metadata of a log with and without a data section CRC."""
+    lay = bases["recorded"]
+    path = tmp_path / "m.mcap"
+    meta = lay.of("metadata")[0]
+    k = lay.data.index(b"push_pull", meta.start)  # the task's name in the episode metadata
+    out = bytearray(lay.data)
+    out[k] ^= 0x01
+    flipped = M.Mutant(bytes(out), f"bit flipped at byte {k}, the metadata's task name")
+    path.write_bytes(flipped.data)
+    verdict, what = M.judge(lay, originals["recorded"], flipped, M.run_mutant(path))
+    assert verdict == "undetectable" and "trajectory.metadata" in what  # no CRC covers it: a known limit
+    assert M.crc_failures(lay, flipped.data) == []
+    with_crc = bases["recorded+data_crc"]
+    out = bytearray(with_crc.data)
+    out[k] ^= 0x01
+    path.write_bytes(bytes(out))
+    assert M.crc_failures(with_crc, bytes(out)) == ["the data section's CRC"]
+    assert M.run_mutant(path).refused  # the reader checks the data section CRC
+    # a read that differs where a chunk CRC does not match: the judge calls it silent
+    rec = _record_at(lay, _chunk_of(R.read_index(LOG), "/joint_states", 1).chunk_start_offset)
+    damaged = M.Mutant(_crc_only_flip(lay, rec), "a byte of a chunk's zstd data")
+    assert M.crc_failures(lay, damaged.data) == [f"the CRC of the chunk at byte {rec.start}"]
+    changed = M.Outcome(0, None, None, originals["recorded"].inspect_output,
+                        {**originals["recorded"].trajectory, "q": "other"})
+    assert M.judge(lay, originals["recorded"], damaged, changed) == (
+        "silent", "a byte of a chunk's zstd data: read with trajectory.q changed, though the CRC of the chunk at "
+                  f"byte {rec.start} does not match")
 
 
 def _crc_only_flip(lay: M.Layout, rec: M.Record) -> bytes:

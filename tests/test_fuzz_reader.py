@@ -1,5 +1,7 @@
-"""The reader under hostile input: fuzzed logs are read or refused in one line, CRCs are verified, declared
-sizes and decompression are bounded, and invalid UTF-8 in a message is a one-line error.
+"""The reader under hostile input: fuzzed logs are read or refused in one line (and, when read, read as their
+original unless no CRC shows the damage), CRCs are verified, declared sizes and decompression are bounded, a log
+repeating a large /robot_description is read in bounded memory, and invalid UTF-8 in a message is a one-line
+error.
 
 The harness (mutations of real logs, and what each mutant must pass) is :mod:`tests.fixtures.mcap_mutants`;
 ``python -m benchmarks.run --only fuzz`` runs 10 000 of its mutants.
@@ -23,6 +25,7 @@ from gsc_replay.cli import main
 from gsc_replay.errors import LogFormatError
 from gsc_replay.logs import cdr
 from gsc_replay.logs import mcap_reader as R
+from gsc_replay.logs import topics as T
 from gsc_replay.logs.trajectory import load_trajectory
 from tests.conftest import REPO
 from tests.fixtures import mcap_mutants as M
@@ -338,6 +341,81 @@ def test_bombs_stay_in_bounded_memory():
     assert fig["refused"] == fig["cases"]
     assert fig["peak_rss_kb"] < 1_000_000, fig  # kB: under 1 GB with 255 MiB chunks decompressed
     assert fig["peak_rss_kb"] - fig["rss_before_kb"] < 2 * R.MAX_CHUNK_BYTES // 1024 + 200_000, fig
+
+
+def with_robot_descriptions(src, dst, payload: bytes, count: int) -> None:
+    """``src`` (an MCAP log) written again by the mcap library's writer with ``count`` more ``/robot_description``
+    messages carrying ``payload``, each in a chunk of its own (they are larger than the writer's chunks)."""
+    from mcap.reader import make_reader  # noqa: PLC0415 - only this helper copies a log
+    from mcap.writer import CompressionType, Writer  # noqa: PLC0415
+
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        reader = make_reader(f_in)
+        w = Writer(f_out, compression=CompressionType.ZSTD)
+        w.start(profile="ros2", library="test")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        first: dict[str, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if schema is not None and schema.id not in schema_ids:
+                schema_ids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channel_ids:
+                channel_ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                             schema_ids.get(channel.schema_id, 0), channel.metadata)
+            first.setdefault(channel.topic, channel_ids[channel.id])
+            w.add_message(channel_ids[channel.id], message.log_time, message.data, message.publish_time,
+                          message.sequence)
+            if channel.topic == T.TOPIC_ROBOT_DESCRIPTION:
+                for k in range(count):
+                    w.add_message(first[channel.topic], message.log_time + k + 1, payload, message.log_time, k + 1)
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, dict(m.metadata))
+        w.finish()
+
+
+_ROBOT_DESCRIPTION_CHILD = """
+import sys
+from pathlib import Path
+from click.testing import CliRunner
+from gsc_replay.cli import main
+
+def hwm_mb():
+    fields = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines())
+    return int(fields["VmHWM"].split()[0]) / 1024
+
+def run(log):
+    for args in (["inspect", log], ["replay", log, "--seeds", "0", "--variant", "wired", "--max-slots", "200",
+                                    "--threads", "1"]):
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 0, (args, r.output)
+
+run(sys.argv[1])  # the intact log: the imports and the replay's own peak
+before = hwm_mb()
+Path("/proc/self/clear_refs").write_text("5")  # the peak from here on
+run(sys.argv[2])
+print(before, hwm_mb())
+"""
+
+
+def test_many_large_robot_descriptions_are_not_all_decoded(tmp_path):
+    """The recorded log with 64 more /robot_description messages of 8 MiB each (512 MiB in all, a zstd chunk
+    each, the file still 3 MB): inspect and replay read it, and replay decodes only the first URDF, so the peak
+    stays near the intact log's (replay decoded every one: gigabytes, a MemoryError on a smaller machine)."""
+    from gsc_replay import robot  # noqa: PLC0415 - the Panda's URDF, padded below
+
+    urdf = robot.urdf_text()
+    pad = "<!--" + "x" * (8 * 2**20 - len(urdf) - 7) + "-->"
+    big = cdr.encode_string(urdf.replace("<robot", pad + "<robot", 1))
+    log = tmp_path / "urdfs.mcap"
+    with_robot_descriptions(LOG, log, big, 64)
+    assert log.stat().st_size < 4_000_000
+    r = subprocess.run([sys.executable, "-c", _ROBOT_DESCRIPTION_CHILD, str(LOG), str(log)], capture_output=True,
+                       text=True, timeout=600, cwd=REPO, check=False)
+    assert r.returncode == 0, r.stderr
+    before_mb, peak_mb = map(float, r.stdout.split())
+    print(f"log {log.stat().st_size / 1e6:.2f} MB; peak RSS {before_mb:.0f} MB on the intact log, {peak_mb:.0f} MB "
+          "on this one")
+    assert peak_mb < before_mb + 200, (before_mb, peak_mb)
 
 
 def test_invalid_utf8_in_a_cdr_string_is_a_one_line_error(tmp_path):

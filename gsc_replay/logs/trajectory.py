@@ -45,7 +45,7 @@ import numpy as np
 from gsc_replay.config import GAP_FACTOR, SLOT_NS
 from gsc_replay.errors import LogFormatError, TopicError
 from gsc_replay.fsutil import require_log_path
-from gsc_replay.logs import bags
+from gsc_replay.logs import bags, cdr
 from gsc_replay.logs import mcap_reader as R
 from gsc_replay.logs import topics as T
 from gsc_replay.logs.mcap_reader import JointStates
@@ -507,8 +507,8 @@ class _McapSource:
         self.topics = {c.topic: c.msgtype for c in self.index.channels.values()}
         self.warnings: list[str] = []
         if T.TOPIC_ROBOT_DESCRIPTION in self.topics:
-            _, urdfs = R.read_string_topic(self.index, T.TOPIC_ROBOT_DESCRIPTION)
-            note = foreign_robot(urdfs[0]) if urdfs else None
+            urdf = first_string(self.index, T.TOPIC_ROBOT_DESCRIPTION)
+            note = foreign_robot(urdf) if urdf is not None else None
             if note:
                 self.warnings.append(note)
 
@@ -551,6 +551,31 @@ class _McapSource:
                 if np.all(codes >= 0):
                     traj.phase = resample_hold(t, codes, grid)
                     traj.phase_names = names
+
+
+def first_string(index: R.LogIndex, topic: str) -> str | None:
+    """The first message of a ``std_msgs/msg/String`` topic, decoding only the chunk that holds it: a log may
+    carry a latched topic's message any number of times (thousands of copies of a large URDF take a few MB of
+    zstd), and only the first is used.
+
+    Returns:
+        The string; None when the topic has no message.
+
+    Raises:
+        LogFormatError: the chunk is damaged, or the message is not a string of valid UTF-8 (naming it).
+    """
+    parts = R.iter_topic(index, topic, batch=1)
+    try:
+        part = next(parts, None)
+    finally:
+        parts.close()
+    if part is None or not len(part):
+        return None
+    try:
+        return cdr.decode_string(part.payload(0))
+    except LogFormatError as exc:
+        raise LogFormatError(f"{index.path.name}: message 0 of {topic} (log time {int(part.log_time_ns[0])} ns): "
+                             f"{exc}") from None
 
 
 _PANDA_RE = re.compile(r"panda|fr3|franka", re.I)

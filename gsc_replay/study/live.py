@@ -201,8 +201,11 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
                 continue
             channel(T.twin_topic(RM.variant_slug(v), suffix), msgtype)
 
+    # the log's first /robot_description only (replay reads that one; a log may repeat a large URDF thousands of
+    # times, every copy sent to every new subscriber), every /tf_static (each can hold other frames)
     latched: dict[str, list[bytes]] = {
-        lt.topic: list(lt.payloads) for lt in log_topics.values() if lt.latched}
+        lt.topic: list(lt.payloads[:1] if lt.topic == T.TOPIC_ROBOT_DESCRIPTION else lt.payloads)
+        for lt in log_topics.values() if lt.latched}
     latched.setdefault(T.TOPIC_ROBOT_DESCRIPTION, [cdr.encode_string(robot.urdf_text())])
     latched.setdefault(T.TOPIC_TF_STATIC, []).append(RM.twin_static_tf(variants, t0))
     # the log's per-slot topics, thinned to the publication rate (/tf is 100 Hz already)

@@ -10,6 +10,10 @@ retried, its error goes back to the caller. Before the first stage, :func:`open_
 otherwise fail hours later, each as a one-line :class:`~gsc_replay.errors.GscError`: Ray not installed, an
 address that does not answer, workers that cannot import the package, directories the workers cannot see.
 
+Local workers die with the process that started them (:func:`die_with_parent`: a SIGKILLed sweep leaves no
+worker writing its stages), and are named in the lock file of the directory it writes
+(:func:`gsc_replay.fsutil.note_workers`), which a later run does not take while one of them lives.
+
 A base module: it imports nothing of the study or the recorders (both use it), and Ray only inside functions
 (the optional ``cluster`` extra).
 """
@@ -17,11 +21,15 @@ A base module: it imports nothing of the study or the recorders (both use it), a
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import hashlib
 import importlib
 import os
 import secrets
+import signal
 import socket
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
@@ -31,6 +39,7 @@ from typing import Any, Protocol
 
 from gsc_replay import numerics
 from gsc_replay.errors import ConfigError, GscError
+from gsc_replay.fsutil import note_workers
 
 EXECUTORS = ("local", "ray")
 """``local``: spawned worker processes on this machine (no Ray needed); ``ray``: tasks on a Ray cluster."""
@@ -90,11 +99,61 @@ def running(pool: Pool) -> Iterator[Pool]:
     pool.close()
 
 
+PR_SET_PDEATHSIG = 1
+"""Linux ``prctl`` option: the signal a process gets when its parent ends (``<linux/prctl.h>``)."""
+PARENT_POLL_S = 0.5
+"""How often a worker checks that its parent still runs (where the kernel cannot tell it)."""
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """A worker's initializer: end this process when ``parent_pid`` (the sweep or build that started it) ends.
+
+    A SIGKILLed sweep runs no cleanup, and its workers would go on writing its stages beside a resumed sweep
+    that took the freed lock. On Linux the kernel sends SIGKILL when the parent ends (``prctl(PR_SET_PDEATHSIG)``;
+    the signal is tied to the thread that started the worker, and the pools here are started and used by the
+    caller's thread, which outlives them); a parent that ended before that call is caught by comparing
+    ``os.getppid()`` with ``parent_pid``, and a daemon thread keeps comparing them where ``prctl`` is not there.
+    """
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        libc = ctypes.CDLL(None, use_errno=True)  # this process's own symbols, the C library's among them
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent ended before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="gsc-replay parent watch", daemon=True).start()
+
+
+class WorkerPool(ProcessPoolExecutor):
+    """A ``ProcessPoolExecutor`` of ``max_workers`` spawned processes (nothing inherited by fork: each worker
+    imports what it needs) that die with this process (:func:`die_with_parent`) and are named in every lock file
+    this process holds (:func:`gsc_replay.fsutil.note_workers`): a run started after this one was killed refuses
+    the directory while one of them lives."""
+
+    def __init__(self, max_workers: int) -> None:
+        super().__init__(max_workers=max_workers, mp_context=get_context("spawn"), initializer=die_with_parent,
+                         initargs=(os.getpid(),))
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        fut = super().submit(fn, *args, **kwargs)
+        # the spawn context starts workers as stages are submitted; their pids are in the pool's private mapping
+        note_workers(list(getattr(self, "_processes", None) or {}))
+        return fut
+
+    def worker_pids(self) -> list[int]:
+        """The pids of the workers started so far."""
+        return list(getattr(self, "_processes", None) or {})
+
+
 class LocalPool:
-    """``jobs`` spawned processes (nothing inherited by fork: each worker imports what it needs)."""
+    """``jobs`` spawned processes that die with this one (:class:`WorkerPool`)."""
 
     def __init__(self, jobs: int) -> None:
-        self._ex = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"))
+        self._ex = WorkerPool(jobs)
         self.workers = jobs
         self.where = f"{jobs} processes"
 

@@ -314,13 +314,78 @@ def remove_stale_temporaries(directory: str | os.PathLike, max_age_s: float = ST
     return removed
 
 
+_HELD: dict[int, tuple[str, set[str]]] = {}
+"""The lock files this process holds: descriptor -> (the command, the worker processes it named, ``pid:start``)."""
+
+
+def _proc_stat(pid: int) -> list[str] | None:
+    """The fields of ``/proc/PID/stat`` after the command name (state first), or None (no such process, no /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            text = f.read().decode("utf-8", "replace")
+    except OSError:
+        return None
+    return text.rpartition(")")[2].split()
+
+
+def process_id(pid: int) -> str:
+    """``PID:START``: the pid and the process's start time (``/proc``), which tell it from a later process that
+    gets the same pid; ``PID:`` where there is no ``/proc``."""
+    fields = _proc_stat(pid)
+    return f"{pid}:{fields[19] if fields and len(fields) > 19 else ''}"
+
+
+def _alive(ident: str) -> bool:
+    """Whether the process ``PID:START`` (:func:`process_id`) still runs (a zombie does not)."""
+    pid_text, _, start = ident.partition(":")
+    try:
+        pid = int(pid_text)
+        os.kill(pid, 0)
+    except (ValueError, ProcessLookupError, OverflowError):
+        return False
+    except PermissionError:
+        pass  # another user's process: it exists
+    fields = _proc_stat(pid)
+    if fields is None:
+        return not os.path.isdir("/proc")  # no /proc here: kill(pid, 0) is all there is
+    if fields[0] in ("Z", "X"):
+        return False
+    return not start or (len(fields) > 19 and fields[19] == start)
+
+
+def note_workers(pids: Sequence[int]) -> None:
+    """Name worker processes in every lock file this process holds (their pids and start times), so that a run
+    started after this one was killed refuses the directory while they live: they could still be writing it.
+
+    :mod:`gsc_replay.executors`' workers die with their parent within moments; this covers the moments (and a
+    system where they cannot be made to).
+    """
+    for fd, (what, workers) in _HELD.items():
+        workers.update(process_id(p) for p in pids)
+        text = f"pid {os.getpid()} ({what})\nworkers {' '.join(sorted(workers))}\n"
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, text.encode(), 0)
+
+
+def _live_workers(text: str) -> list[str]:
+    """The worker processes a lock file names (``workers PID:START ...``) that still run."""
+    for line in text.splitlines():
+        if line.startswith("workers "):
+            return [w for w in line.split()[1:] if _alive(w)]
+    return []
+
+
 @contextlib.contextmanager
 def lock_dir(directory: str | os.PathLike, what: str) -> Iterator[Path]:
     """Hold an exclusive lock on ``directory`` (made if missing) while writing it: ``fcntl.flock`` on its
-    :data:`LOCK_NAME` file, which names the holder. The lock goes with the process (a killed holder frees it).
+    :data:`LOCK_NAME` file, which names the holder (and its worker processes, :func:`note_workers`). The lock goes
+    with the process (a killed holder frees it); the workers a killed holder named keep the directory locked
+    while any of them lives.
 
     Raises:
-        LockedError: another process holds it (the message names its pid and command).
+        LockedError: another process holds it, or the workers of a killed holder still run (the message names
+            the pids and the command).
         OutputWriteError: the directory cannot be made or written.
     """
     d = ensure_dir(directory)
@@ -336,13 +401,24 @@ def lock_dir(directory: str | os.PathLike, what: str) -> Iterator[Path]:
         except OSError as exc:
             if exc.errno not in (errno.EWOULDBLOCK, errno.EACCES):
                 raise OutputWriteError(f"cannot lock {lock}: {_reason(exc)}") from None
-            holder = os.pread(fd, 512, 0).decode("utf-8", "replace").strip() or "another process"
+            text = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+            holder = (text.splitlines() or [""])[0].strip() or "another process"
             raise LockedError(f"{d} is being written by {holder}; wait for it to finish (or stop it) and run "
                               f"this {what} again") from None
+        before = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+        alive = _live_workers(before)
+        if alive:
+            holder = (before.splitlines() or [""])[0].strip()
+            pids = " ".join(w.partition(":")[0] for w in alive)
+            raise LockedError(f"{d} is still being written by worker processes {pids} of {holder}, which was "
+                              f"stopped; wait for them to end (or stop them: kill {pids}) and run this {what} "
+                              "again")
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"pid {os.getpid()} ({what})\n".encode(), 0)
+        _HELD[fd] = (what, set())
         yield d
     finally:
+        _HELD.pop(fd, None)
         os.close(fd)  # releases the lock; the file stays (removing it would race a second writer)
 
 

@@ -13,15 +13,14 @@ episode is a Ray task of one CPU instead (:mod:`gsc_replay.executors`), recorded
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from pathlib import Path
 
 from gsc_replay import __version__, numerics
 from gsc_replay.errors import GscError
-from gsc_replay.executors import ExecutorConfig, open_pool, unwrap
+from gsc_replay.executors import ExecutorConfig, WorkerPool, open_pool, unwrap
 from gsc_replay.executors import running as running_pool
 from gsc_replay.fsutil import lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import (
@@ -327,8 +326,7 @@ def _record_parallel(todo: list[Episode], out: str, n_jobs: int,
     episodes not started and is raised here once the running ones end (their files are
     complete: each is written atomically).
     """
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=n_jobs - 1, mp_context=ctx) as pool:
+    with WorkerPool(n_jobs - 1) as pool:  # spawned workers that die with this process
         queued = [(pool.submit(record_entry, t, s, out, None, joint_sensor), (t, s)) for t, s in todo]
         running: dict[Future, Episode] = dict(queued)
         try:

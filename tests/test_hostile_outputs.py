@@ -8,7 +8,10 @@ import errno
 import json
 import os
 import stat
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -197,3 +200,94 @@ def test_a_report_on_a_full_disk_leaves_the_old_report_or_none(tmp_path, monkeyp
     r = CliRunner().invoke(main, ["report", str(run), "--out", str(rep)])
     assert r.exit_code == 1
     assert {p.name: p.read_bytes() for p in rep.iterdir()} == before  # the old report, whole
+
+
+# --- a sweep's workers die with it, and a killed sweep's live workers keep its directory locked ----------------
+
+def _workers_of(pid):
+    """The pool workers (spawned ``multiprocessing.spawn`` interpreters) among ``pid``'s children (from /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            ppid = int((d / "stat").read_text().rpartition(")")[2].split()[1])
+            if ppid == pid and b"spawn_main" in (d / "cmdline").read_bytes():
+                out.append(int(d.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def _running(pid):
+    state = subprocess.run(["ps", "-p", str(pid), "-o", "stat="], capture_output=True, text=True, check=False)
+    return state.stdout.strip() not in ("", "Z")
+
+
+def test_a_sigkilled_sweeps_workers_die_with_it(tmp_path):
+    """Before: the workers of a SIGKILLed sweep went on training (and writing stages) without the lock, beside a
+    resumed sweep that took it."""
+    out = tmp_path / "run"
+    args = ["sweep", "--tasks", "push_pull,pick_place", "--constraints", "strict", "--episodes", "20",
+            "--parallel", "1", "--train-seeds", "2", "--eval-seeds", "1", "--max-slots", "3000", "--baselines",
+            "none", "--jobs", "2", "--dataset", str(BUNDLED_DATASET), "--out", str(out), "--report-dir",
+            str(tmp_path / "rep")]
+    proc = subprocess.Popen([sys.executable, "-c", "from gsc_replay.cli import main; main()", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    for line in proc.stdout:  # the workers train
+        if "episode 1/20" in line:
+            break
+    workers = _workers_of(proc.pid)
+    assert len(workers) == 2, workers
+    proc.kill()
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + 5
+    while any(_running(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert [w for w in workers if _running(w)] == []
+    assert not list((out / "stages").glob("train_*/train.json"))  # no stage finished after the kill
+
+
+def test_a_lock_naming_live_workers_of_a_killed_holder_is_refused(tmp_path):
+    """A lock file whose holder is gone but names a worker that still runs (the workers of a SIGKILLed sweep, in
+    the moment before they end, or where they cannot be made to): before, a new sweep took the lock."""
+    from gsc_replay.errors import LockedError  # noqa: PLC0415
+    from gsc_replay.fsutil import LOCK_NAME, lock_dir  # noqa: PLC0415
+
+    def process_id(pid):  # pid:start time, as the lock file names a worker
+        return f"{pid}:{Path(f'/proc/{pid}/stat').read_text().rpartition(')')[2].split()[19]}"
+
+    d = tmp_path / "run"
+    d.mkdir()
+    worker = subprocess.Popen(["sleep", "60"])
+    try:
+        (d / LOCK_NAME).write_text(f"pid 4194000 (sweep)\nworkers {process_id(worker.pid)}\n")
+        with pytest.raises(LockedError) as exc, lock_dir(d, "sweep"):
+            pass
+        assert str(exc.value) == (f"{d} is still being written by worker processes {worker.pid} of pid 4194000 "
+                                  f"(sweep), which was stopped; wait for them to end (or stop them: kill "
+                                  f"{worker.pid}) and run this sweep again")
+        r = CliRunner().invoke(main, ["sweep", *TINY_SWEEP, "--out", str(d), "--report-dir", str(tmp_path / "rep")])
+        assert r.exit_code == 1 and r.stderr == f"error: {exc.value}\n", r.output
+        # the same pid with another start time is another process (the pid was reused): not a worker
+        (d / LOCK_NAME).write_text(f"pid 4194000 (sweep)\nworkers {worker.pid}:1\n")
+        with lock_dir(d, "sweep"):
+            pass
+        ended = process_id(worker.pid)
+    finally:
+        worker.kill()
+        worker.wait()
+    (d / LOCK_NAME).write_text(f"pid 4194000 (sweep)\nworkers {ended}\n")
+    with lock_dir(d, "sweep"):  # the worker has ended: the directory is free
+        assert (d / LOCK_NAME).read_text() == f"pid {os.getpid()} (sweep)\n"
+
+
+def test_a_pool_names_its_workers_in_the_lock_it_runs_under(tmp_path):
+    from gsc_replay.executors import WorkerPool  # noqa: PLC0415
+    from gsc_replay.fsutil import LOCK_NAME, lock_dir, process_id  # noqa: PLC0415
+
+    with lock_dir(tmp_path, "dataset build"), WorkerPool(2) as pool:
+        assert pool.submit(os.getpid).result() != os.getpid()
+        pids = pool.worker_pids()
+        lines = (tmp_path / LOCK_NAME).read_text().splitlines()
+        assert lines[0] == f"pid {os.getpid()} (dataset build)"
+        assert sorted(lines[1].split()[1:]) == sorted(process_id(p) for p in pids) and pids

@@ -551,6 +551,10 @@ def test_log_times_after_2038_are_refused_before_a_replay_file(tmp_path):
     assert list(tmp_path.iterdir()) == [log]
     r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--variant", "wired"])
     assert r.exit_code == 0, r.output
+    pytest.importorskip("foxglove")
+    r = CliRunner().invoke(main, ["serve", str(log), "--variant", "wired", "--port", "0"])  # refused before serving
+    assert r.exit_code == 1 and r.stderr.startswith("error: late.mcap runs to 2039-09-18T23:06:40 UTC"), r.output
+    assert "serving" not in r.stderr
 
 
 # --- timestamps and values checked before work ------------------------------------------------------------------

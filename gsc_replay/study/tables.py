@@ -4,12 +4,18 @@ and HTML, and the display names of the variants (:data:`LABELS`, :func:`label`).
 A table is built once (:class:`Table`: a header and rows of :class:`Cell`) and rendered by
 :func:`render_terminal`, :func:`render_markdown`, :func:`render_csv` or :func:`render_html`. This module formats;
 it reads and writes no files and computes no statistics.
+
+Names in a table come from a results file (task, variant, constraint names), so the Markdown and CSV renderers
+make a cell that a spreadsheet would run as a formula (one starting with ``=``, ``+``, ``-``, ``@``, a tab or a
+carriage return) show as text: a leading apostrophe (:func:`inert`); numbers as this module writes them keep
+their sign.
 """
 
 from __future__ import annotations
 
 import html
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -37,6 +43,28 @@ LABELS = {"wired": "Wired", "wireless": "Wireless", "fs": "FS", "fs_ppdqn_sc": "
 SUFFIXES = {"sc": "SC", "rc": "RC", "strict_rel": "SC-rel", "relaxed_rel": "RC-rel"}
 BREACH = " ✗"
 """Appended to a cell whose mean breaks its variant's constraint."""
+
+
+FORMULA_LEADS = ("=", "+", "-", "@", "\t", "\r")
+"""First characters that make Excel, LibreOffice Calc or Google Sheets read a cell as a formula."""
+_NUM = r"[+-]?(?:\d|\.\d)[\d.eE+-]*"
+_NUMBER_TEXT = re.compile(rf"{_NUM}(?:, {_NUM})*(?: ± {_NUM})?(?: %)?(?:{BREACH})?(?: \(.*\))?")
+"""A cell as this module writes a number (``-3.21``, ``+0.50 ± 0.10 (FS&Periodic(SC))``, ``12.3, -4.5``)."""
+
+
+def inert(text: str) -> str:
+    """``text`` as a spreadsheet shows it instead of running it: an apostrophe before a formula's first character
+    (OWASP's advice against CSV injection); anything else unchanged."""
+    return "'" + text if text.startswith(FORMULA_LEADS) else text
+
+
+def md_cell(text: str) -> str:
+    """``text`` as one Markdown table cell: :func:`inert` unless it is a number as this module writes it (a sign
+    is no formula there, and no name passes for one), ``|`` escaped and line breaks as spaces (a name cannot add
+    a column or a row)."""
+    if not _NUMBER_TEXT.fullmatch(text):
+        text = inert(text)
+    return text.replace("|", "\\|").replace("\r", " ").replace("\n", " ")
 
 
 def esc(x: object) -> str:
@@ -132,15 +160,23 @@ def render_terminal(t: Table) -> str:
 
 
 def render_markdown(t: Table) -> str:
-    """A GitHub-flavoured Markdown table (no trailing newline)."""
-    out = ["| " + " | ".join(t.header) + " |", "|" + " --- |" * len(t.header)]
-    out.extend("| " + " | ".join([label(r.variant)] + [_shown(c) for c in r.cells]) + " |" for r in t.rows)
+    """A GitHub-flavoured Markdown table (no trailing newline); every cell through :func:`md_cell`."""
+    out = ["| " + " | ".join(map(md_cell, t.header)) + " |", "|" + " --- |" * len(t.header)]
+    out.extend("| " + " | ".join(map(md_cell, [label(r.variant)] + [_shown(c) for c in r.cells])) + " |"
+               for r in t.rows)
     return "\n".join(out)
 
 
+def csv_value(x: Any) -> Any:
+    """A CSV cell: a text through :func:`inert`, anything else (a number) as it is."""
+    return inert(x) if isinstance(x, str) else x
+
+
 def render_csv(t: Table, header: Sequence[str], prefix: Sequence[Any] = ()) -> list[list[Any]]:
-    """CSV rows (header first) of the raw values: ``prefix`` (e.g. the task), the label, then every cell's value."""
-    return [list(header)] + [list(prefix) + [label(r.variant)] + [c.value for c in r.cells] for r in t.rows]
+    """CSV rows (header first) of the raw values: ``prefix`` (e.g. the task), the label, then every cell's value;
+    texts through :func:`inert`."""
+    return [list(header)] + [[csv_value(x) for x in [*prefix, label(r.variant), *(c.value for c in r.cells)]]
+                             for r in t.rows]
 
 
 def render_html(t: Table, table_id: str, caption: str, css_class: str = "results") -> str:
@@ -285,13 +321,13 @@ def headline_table(store: ResultsStore) -> str:
                                                      s.paired.ci95.get("load_reduction_pct"), "{:+.1f}")
             paper = PAPER_TABLE.get(task, {}).get(PAPER_CELL.get(c.name, ""))
             fs_met = _fs_met_share(t.variants.get("fs"), c)
-            lines.append("| " + " | ".join([
+            lines.append("| " + " | ".join(map(md_cell, [
                 task, c.name + (" (relative)" if c.relative else ""), allow,
                 _pm(s.mean.get("load_reduction_pct"), s.ci95.get("load_reduction_pct"), "{:.1f}")
                 + (f" (met {100 * s.constraint_met_fraction:.0f} %)" if s.constraint_met_fraction is not None
                    else ""),
                 per or "—", meeting, "—" if fs_met is None else f"{100 * fs_met:.0f}", base, met, diff,
-                "—" if paper is None else f"{paper[1]:.1f}"]) + " |")
+                "—" if paper is None else f"{paper[1]:.1f}"])) + " |")
             n_seeds = len(s.train_seeds or ())
             if s.seeds_meeting is not None and n_seeds and round(s.seeds_meeting * n_seeds) < n_seeds \
                     and fs_met is not None:

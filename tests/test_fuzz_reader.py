@@ -383,24 +383,25 @@ def hwm_mb():
     fields = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines())
     return int(fields["VmHWM"].split()[0]) / 1024
 
-def run(log):
-    for args in (["inspect", log], ["replay", log, "--seeds", "0", "--variant", "wired", "--max-slots", "200",
-                                    "--threads", "1"]):
+def run(log, out):
+    replay = ["replay", log, "--seeds", "0", "--variant", "wired", "--max-slots", "200", "--threads", "1"]
+    for args in (["inspect", log], replay, [*replay, "--mcap-out", out, "--force"]):
         r = CliRunner().invoke(main, args)
         assert r.exit_code == 0, (args, r.output)
 
-run(sys.argv[1])  # the intact log: the imports and the replay's own peak
+run(sys.argv[1], sys.argv[3] + "/intact-replay.mcap")  # the intact log: the imports and the replay's own peak
 before = hwm_mb()
 Path("/proc/self/clear_refs").write_text("5")  # the peak from here on
-run(sys.argv[2])
+run(sys.argv[2], sys.argv[3] + "/urdfs-replay.mcap")
 print(before, hwm_mb())
 """
 
 
 def test_many_large_robot_descriptions_are_not_all_decoded(tmp_path):
     """The recorded log with 64 more /robot_description messages of 8 MiB each (512 MiB in all, a zstd chunk
-    each, the file still 3 MB): inspect and replay read it, and replay decodes only the first URDF, so the peak
-    stays near the intact log's (replay decoded every one: gigabytes, a MemoryError on a smaller machine)."""
+    each, the file still 3 MB): inspect, replay and replay --mcap-out read it, and decode only the first URDF, so
+    the peak stays near the intact log's (decoding every one takes gigabytes, a MemoryError on a smaller
+    machine)."""
     from gsc_replay import robot  # noqa: PLC0415 - the Panda's URDF, padded below
 
     urdf = robot.urdf_text()
@@ -409,7 +410,8 @@ def test_many_large_robot_descriptions_are_not_all_decoded(tmp_path):
     log = tmp_path / "urdfs.mcap"
     with_robot_descriptions(LOG, log, big, 64)
     assert log.stat().st_size < 4_000_000
-    r = subprocess.run([sys.executable, "-c", _ROBOT_DESCRIPTION_CHILD, str(LOG), str(log)], capture_output=True,
+    r = subprocess.run([sys.executable, "-c", _ROBOT_DESCRIPTION_CHILD, str(LOG), str(log), str(tmp_path)],
+                       capture_output=True,
                        text=True, timeout=600, cwd=REPO, check=False)
     assert r.returncode == 0, r.stderr
     before_mb, peak_mb = map(float, r.stdout.split())

@@ -291,7 +291,18 @@ def read_log_topics(log: str | Path, end_ns: int | None = None
         except Exception:  # noqa: BLE001 - a type the standard store lacks is left out, not fatal
             skipped[ch.topic] = ch.msgtype
             continue
-        raw = R.read_topic(index, ch.topic)
+        if ch.topic == T.TOPIC_ROBOT_DESCRIPTION:
+            # only the first copy is used: a log may carry any number of them (thousands of copies of a large
+            # URDF take a few MB of zstd), so only the chunk that holds the first is decoded
+            parts = R.iter_topic(index, ch.topic, batch=1)
+            try:
+                first = next(parts, None)
+            finally:
+                parts.close()
+            raw = R.read_topic(index, ch.topic) if first is None or not len(first) else R.RawTopic(
+                first.topic, first.msgtype, first.log_time_ns[:1], None, [first.payload(0)])
+        else:
+            raw = R.read_topic(index, ch.topic)
         latched = ch.topic in T.LATCHED_TOPICS or "durability: 1" in ch.metadata.get("offered_qos_profiles", "")
         keep = slice(None) if end_ns is None or latched else slice(0, int(np.searchsorted(raw.log_time_ns, end_ns,
                                                                                           side="right")))

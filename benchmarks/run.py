@@ -758,8 +758,11 @@ def bench_fuzz(cases: int, seed: int = 0, timeout_s: float = 20.0) -> dict:
     """The reader under fuzzing: ``cases`` record-aware mutants of three real logs (tests/fixtures/mcap_mutants),
     each through ``gsc-replay inspect`` (in-process) and replay's reader, counted as read, refused (the
     toolkit's one-line error), traceback (any other exception, or a CLI line that is not one ``error:``
-    line) or hang (over ``timeout_s``); peak RSS is this process's (run ``--only fuzz`` alone for it to be
-    the fuzzing's). The goal: zero tracebacks and hangs, peak RSS under 1.5 GB."""
+    line) or hang (over ``timeout_s``); a mutant that is read is judged against its intact log
+    (``mcap_mutants.judge``): read as the original, read changed where no CRC of the file shows the damage, or
+    *silent* (read changed although a CRC shows it: a wrong answer). Peak RSS is this process's (run ``--only
+    fuzz`` alone for it to be the fuzzing's). The goal: zero tracebacks, hangs and silent mutants, peak RSS under
+    1.5 GB."""
     import resource
     from collections import Counter
 
@@ -774,6 +777,10 @@ def bench_fuzz(cases: int, seed: int = 0, timeout_s: float = 20.0) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         bases = {name: M.parse_layout(data) for name, data in M.base_logs(Path(tmp)).items()}
         path = Path(tmp) / "mutant.mcap"
+        originals = {}
+        for name, lay in bases.items():  # what each intact log reads as, for the mutants' verdicts
+            path.write_bytes(lay.data)
+            originals[name] = M.run_mutant(path, timeout_s)
         for _ in range(cases):
             base = rng.choice(sorted(bases))
             kind, mutant = M.mutate(bases[base], rng)
@@ -781,7 +788,12 @@ def bench_fuzz(cases: int, seed: int = 0, timeout_s: float = 20.0) -> dict:
             t = time.perf_counter()
             try:
                 outcome = M.run_mutant(path, timeout_s)
-                how = "refused" if outcome.refused else "read"
+                verdict, changed = M.judge(bases[base], originals[base], mutant, outcome)
+                # read with changed values although a CRC of the file shows the damage: a silent wrong answer
+                how = {"refused": "refused", "same": "read", "undetectable": "read_changed_undetectable",
+                       "silent": "silent"}[verdict]
+                if verdict == "silent" and len(examples) < 20:
+                    examples.append({"base": base, "mutation": mutant.what, "silent": changed})
             except M.Hang:
                 how = "hangs"
             except Exception as exc:  # noqa: BLE001 - counting them is the point
@@ -797,6 +809,8 @@ def bench_fuzz(cases: int, seed: int = 0, timeout_s: float = 20.0) -> dict:
         "cases": cases,
         "seed": seed,
         "read": figures["read"],
+        "read_changed_undetectable": figures["read_changed_undetectable"],
+        "silent": figures["silent"],
         "refused": figures["refused"],
         "tracebacks": figures["tracebacks"],
         "hangs": figures["hangs"],

@@ -107,6 +107,26 @@ def _record_child(package_dir: str | None = None) -> None:
                               "sha256": hashlib.sha256(out.read_bytes()).hexdigest()}), flush=True)
 
 
+def _start_recorder(package_dir: str | None, env: dict[str, str] | None = None):
+    """A :func:`_record_child` process (``package_dir``: the package of a reference revision), once it is ready."""
+    import subprocess
+
+    child = f"from benchmarks.run import _record_child; _record_child({package_dir!r})"
+    proc = subprocess.Popen([sys.executable, "-c", child], cwd=REPO, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, env=env)
+    assert proc.stdin is not None and proc.stdout is not None
+    json.loads(proc.stdout.readline())  # ready
+    return proc
+
+
+def _record_seed0(proc, task: str) -> dict:
+    """Record seed 0 of ``task`` in a :func:`_start_recorder` process: its JSON line."""
+    assert proc.stdin is not None and proc.stdout is not None
+    proc.stdin.write(f"{task} 0\n")
+    proc.stdin.flush()
+    return json.loads(proc.stdout.readline())
+
+
 def bench_record_ab(repeats: int, reference: str) -> dict:
     """Recording speed of this checkout beside the recorder at git revision ``reference``, in the same run.
 
@@ -116,24 +136,10 @@ def bench_record_ab(repeats: int, reference: str) -> dict:
     shared with other jobs the wall time also counts the waits for a core; the CPU time is the one-core cost.
     ``same_bytes``: every file of both versions had the same sha256.
     """
-    import subprocess
 
     from gsc_replay.config import TASKS
 
-    def start(package_dir: str | None) -> subprocess.Popen:
-        child = f"from benchmarks.run import _record_child; _record_child({package_dir!r})"
-        proc = subprocess.Popen([sys.executable, "-c", child], cwd=REPO, stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, text=True)
-        assert proc.stdin is not None and proc.stdout is not None
-        json.loads(proc.stdout.readline())  # ready
-        return proc
-
-    def record(proc: subprocess.Popen, task: str) -> dict:
-        assert proc.stdin is not None and proc.stdout is not None
-        proc.stdin.write(f"{task} 0\n")
-        proc.stdin.flush()
-        return json.loads(proc.stdout.readline())
-
+    start, record = _start_recorder, _record_seed0
     out: dict = {"reference_code": reference, "repeats": repeats, "goal_x_real_time": 10.0}
     with tempfile.TemporaryDirectory() as tmp:
         unpack(reference, tmp, "gsc_replay", "recorders")
@@ -193,21 +199,8 @@ def bench_numerics(repeats: int, train_repeats: int = 1, task: str = "pick_place
     manifest = {e["file"]: e["sha256"] for e in load_manifest(DATASET)["episodes"]}
     out: dict = {"repeats": repeats, "train_repeats": train_repeats, "goal_slowdown_at_most": 1.10}
 
-    def start(env: dict[str, str]) -> subprocess.Popen:
-        child = "from benchmarks.run import _record_child; _record_child(None)"
-        proc = subprocess.Popen([sys.executable, "-c", child], cwd=REPO, stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, text=True, env=env)
-        assert proc.stdin is not None and proc.stdout is not None
-        json.loads(proc.stdout.readline())  # ready
-        return proc
-
-    def record(proc: subprocess.Popen, task: str) -> dict:
-        assert proc.stdin is not None and proc.stdout is not None
-        proc.stdin.write(f"{task} 0\n")
-        proc.stdin.flush()
-        return json.loads(proc.stdout.readline())
-
-    procs = {name: start(env) for name, env in envs.items()}
+    record = _record_seed0
+    procs = {name: _start_recorder(None, env) for name, env in envs.items()}
     try:
         for t in TASKS:
             runs: dict[str, list[dict]] = {name: [] for name in procs}
@@ -826,6 +819,11 @@ def bench_fuzz(cases: int, seed: int = 0, timeout_s: float = 20.0) -> dict:
 
 
 def main(argv=None) -> int:
+    from gsc_replay import numerics
+
+    # measured as the gsc-replay command runs: under the portable numerics' switches (this process started again
+    # under them when it was not), which every child process inherits; bench_numerics sets its own
+    numerics.reexec_if_needed()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=["record", "read", "replay", "scale", "policy", "baselines", "sweep", "gym",
                                        "build", "fuzz", "train", "numerics"], action="append")

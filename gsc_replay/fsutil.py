@@ -44,7 +44,8 @@ def _umask() -> int:
     return mask
 
 
-def _kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a file that is not a regular file is, for a message ("a FIFO", "a device", ...)."""
     if stat.S_ISLNK(mode):
         return "a symlink"
     if stat.S_ISDIR(mode):
@@ -72,7 +73,7 @@ def check_output_target(path: str | os.PathLike) -> None:
         return  # missing (the usual case), or unreadable: the write itself reports it
     if stat.S_ISREG(mode):
         return
-    what = _kind(mode)
+    what = file_kind(mode)
     if stat.S_ISLNK(mode):
         with contextlib.suppress(OSError):
             what += f" (to {os.readlink(os.fspath(path))})"
@@ -230,7 +231,7 @@ def ensure_subdir(parent: str | os.PathLike, name: str) -> Path:
                                "that nothing is written outside it: remove the link (or move what it points to "
                                "there)")
     if not stat.S_ISDIR(mode):
-        raise OutputWriteError(f"cannot write {d}: it is {_kind(mode)}, not a directory")
+        raise OutputWriteError(f"cannot write {d}: it is {file_kind(mode)}, not a directory")
     return d
 
 

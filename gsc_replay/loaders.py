@@ -27,6 +27,7 @@ from typing import IO, Any
 import numpy as np
 
 from gsc_replay.errors import GscError, InputFileError
+from gsc_replay.fsutil import file_kind
 
 MAX_TEXT_BYTES = 64 << 20
 """The largest JSON or TOML file read (the largest results store, of a 3-task 20-seed sweep, is about 3 MB)."""
@@ -38,18 +39,6 @@ MAX_INT_DIGITS = 4300
 """Python's limit on the digits of an integer read from text (``sys.get_int_max_str_digits``'s default)."""
 
 ErrorType = type[GscError]
-
-
-def _kind(mode: int) -> str:
-    if stat.S_ISDIR(mode):
-        return "a directory"
-    if stat.S_ISFIFO(mode):
-        return "a FIFO"
-    if stat.S_ISSOCK(mode):
-        return "a socket"
-    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
-        return "a device"
-    return "a special file"
 
 
 def _size(n: int) -> str:
@@ -84,7 +73,7 @@ def check_regular_file(path: str | os.PathLike, what: str, error: ErrorType = In
     except OSError as exc:
         raise error(f"cannot read {where}: {exc.strerror or exc}") from None
     if not stat.S_ISREG(st.st_mode):
-        raise error(f"{where} is {_kind(st.st_mode)}, not a regular file")
+        raise error(f"{where} is {file_kind(st.st_mode)}, not a regular file")
     return st
 
 
@@ -108,7 +97,7 @@ def open_regular(path: str | os.PathLike, what: str, error: ErrorType = InputFil
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
-            raise error(f"{where} is {_kind(mode)}, not a regular file")
+            raise error(f"{where} is {file_kind(mode)}, not a regular file")
         f = os.fdopen(fd, "rb")
     except BaseException:
         os.close(fd)

@@ -1,4 +1,4 @@
-"""The import graph of ``gsc_replay`` (ARCHITECTURE.md, "Layers"): no cycles, nothing imports upward.
+"""The import graph of ``gsc_replay`` (docs/layout.md, the layers): no cycles, nothing imports upward.
 
 Every ``import`` statement counts, at module level or inside a function (a function-level import is
 still a dependency; it only runs later). The graph is read from the source with :mod:`ast`, so the
@@ -208,7 +208,7 @@ def test_nothing_imports_upward():
             why = _layer_violation(a, b)
             if why:
                 bad.append(f"  {_where(a, line)}: {a} -> {b} ({why})")
-    assert not bad, "imports against the layers (ARCHITECTURE.md):\n" + "\n".join(bad)
+    assert not bad, "imports against the layers (docs/layout.md):\n" + "\n".join(bad)
 
 
 def _import_alone(name: str) -> tuple[str, int, str]:

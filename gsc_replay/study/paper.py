@@ -1,6 +1,7 @@
 """The paper's published figures (Table "Overall performance comparison", simulations), for reference only.
 
-These are the numbers printed in ../shared/reference/paper.tex; reports show them beside ours,
+These are the numbers printed in the paper (Chen et al., Goal-oriented Semantic Communication for Robot Arm
+Reconstruction in Digital Twin: Feature and Temporal Selections; CITATION.cff); reports show them beside ours,
 labelled as the paper's. Nothing in gsc-replay computes with them.
 """
 

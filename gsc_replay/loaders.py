@@ -178,15 +178,21 @@ def parse_json(text: str, where: str, max_depth: int = MAX_DEPTH, error: ErrorTy
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise error(f"{where} is not valid JSON (line {exc.lineno} column {exc.colno}: {exc.msg})") from None
-    except RecursionError:
-        raise error(f"{where} nests lists or tables deeper than {max_depth} levels") from None
-    except ValueError as exc:
-        # json parses an integer with int(), which refuses more digits than sys.get_int_max_str_digits()
-        if _int_too_long(exc):
-            raise error(f"{where} holds an integer of more than {sys.get_int_max_str_digits() or MAX_INT_DIGITS} "
-                        "digits") from None
-        raise error(f"{where} is not valid JSON ({' '.join(str(exc).split())})") from None
+    except (RecursionError, ValueError) as exc:
+        raise _parse_error(exc, "JSON", where, max_depth, error) from None
     return _check_depth(data, where, max_depth, error)
+
+
+def _parse_error(exc: RecursionError | ValueError, fmt: str, where: str, max_depth: int, error: ErrorType) -> GscError:
+    """The one-line error for a parser's RecursionError or ValueError: too deep, an integer of too many digits
+    (the parsers read integers with int(), which refuses more digits than sys.get_int_max_str_digits()), or
+    otherwise not valid ``fmt``."""
+    if isinstance(exc, RecursionError):
+        return error(f"{where} nests lists or tables deeper than {max_depth} levels")
+    if isinstance(exc, ValueError) and _int_too_long(exc):
+        return error(f"{where} holds an integer of more than {sys.get_int_max_str_digits() or MAX_INT_DIGITS} "
+                     "digits")
+    return error(f"{where} is not valid {fmt} ({' '.join(str(exc).split())})")
 
 
 def load_json(path: str | os.PathLike, what: str, max_bytes: int = MAX_TEXT_BYTES, max_depth: int = MAX_DEPTH,
@@ -224,13 +230,8 @@ def load_toml(path: str | os.PathLike, what: str, max_bytes: int = MAX_TEXT_BYTE
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise error(f"{where} is not valid TOML ({exc})") from None
-    except RecursionError:
-        raise error(f"{where} nests lists or tables deeper than {max_depth} levels") from None
-    except ValueError as exc:
-        if _int_too_long(exc):
-            raise error(f"{where} holds an integer of more than {sys.get_int_max_str_digits() or MAX_INT_DIGITS} "
-                        "digits") from None
-        raise error(f"{where} is not valid TOML ({' '.join(str(exc).split())})") from None
+    except (RecursionError, ValueError) as exc:
+        raise _parse_error(exc, "TOML", where, max_depth, error) from None
     return _check_depth(data, where, max_depth, error)
 
 

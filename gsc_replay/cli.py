@@ -204,6 +204,13 @@ def render_inspect(s: dict[str, Any]) -> str:
         lines.append(f"  {name:26s} {t['type']:34s} {t['count']:7d} {rate:>9s} {step:>8s} {mx:>8s} {gaps:>5s}")
     if s["joint_names"]:
         lines.append(f"  joints ({s['joint_topic']}): {', '.join(s['joint_names'])}")
+    if s.get("truth_topic"):
+        n_truth = s["topics"][s["truth_topic"]]["count"]
+        lines.append(f"  ground truth: {s['truth_topic']} ({n_truth} messages); replay measures every error "
+                     "against it")
+    else:
+        lines.append("  ground truth: none; replay measures errors against the smoothed readings "
+                     "(--error-reference)")
     if s["phases"]:
         lines.append("  phases:")
         for ph in s["phases"]:

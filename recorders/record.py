@@ -115,10 +115,12 @@ def _record(task: str, seed: int, sensor: ForceSensorModel, progress: Callable[[
     q_rep, v_rep, tau_rep, logged = joint_sensor.measure(
         trace["position"][:, :7], trace["velocity"][:, :7], trace["effort"][:, :7],
         np.random.default_rng([seed, 0x5E5]))
+    truth = {key: trace[key].copy() for key in ("position", "velocity", "effort")}
     for key, rep in (("position", q_rep), ("velocity", v_rep), ("effort", tau_rep)):
         trace[key] = trace[key].copy()
         trace[key][:, :7] = rep
     ep = _episode(task, seed, info, plan, trace, contact, sensor, outcome, extra)
+    ep.truth_position, ep.truth_velocity, ep.truth_effort = truth["position"], truth["velocity"], truth["effort"]
     ep.metadata.update(var.as_metadata())
     if drawn.attempt:  # only on a redraw, so that the episodes of the seeds' own draws keep their bytes
         ep.metadata["variation_attempt"] = str(drawn.attempt)

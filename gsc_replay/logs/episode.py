@@ -18,6 +18,7 @@ class EpisodeData:
     ``gripper_closed (T,)`` bool; ``gripper_width (T,)`` m;
     ``object_position (T, 3)`` m and ``object_orientation (T, 4)`` xyzw in world;
     ``phase (T,)`` int index into ``phase_names``;
+    ``truth_position/velocity/effort (T, 9)`` the simulator's true joint state (None: a log without truth);
     ``tf_slots (K,)`` slot indices at which /tf is published and
     ``tf_translation (K, L, 3)``, ``tf_rotation (K, L, 4)`` for the L ``tf_edges``.
     """
@@ -46,6 +47,13 @@ class EpisodeData:
     joint_state_slots: np.ndarray | None = None
     """The slots whose JointState is logged (increasing), None: every slot. A real arm's state stream
     misses samples; the other topics are logged at every slot."""
+    truth_position: np.ndarray | None = None
+    truth_velocity: np.ndarray | None = None
+    truth_effort: np.ndarray | None = None
+
+    @property
+    def has_truth(self) -> bool:
+        return self.truth_position is not None
 
     @property
     def n_slots(self) -> int:

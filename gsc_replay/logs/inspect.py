@@ -177,6 +177,7 @@ def _inspect_bag(path: Path, joint_topic: str | None) -> dict:
         "messages": int(sum(t["count"] for t in topics.values())),
         "joint_topic": joint,
         "joint_names": [],
+        "truth_topic": T.TOPIC_TRUTH_JOINT_STATES if T.TOPIC_TRUTH_JOINT_STATES in topics else None,
         "topics": topics,
         "phases": [],
     }
@@ -189,9 +190,12 @@ def _pick_joint_topic(topics: dict, wanted: str | None, path: Path) -> str:
         if topics[wanted]["type"] not in JOINT_STATE_TYPES:
             raise TopicError(f"topic {wanted} is {topics[wanted]['type']}, not {T.JOINT_STATE}")
         return wanted
-    for name, info in topics.items():
-        if info["type"] in JOINT_STATE_TYPES:
-            return name
+    readings = [name for name, info in topics.items()
+                if info["type"] in JOINT_STATE_TYPES and name != T.TOPIC_TRUTH_JOINT_STATES]
+    if T.TOPIC_JOINT_STATES in readings:
+        return T.TOPIC_JOINT_STATES
+    if readings:
+        return readings[0]
     raise TopicError(
         f"{path.name} has no joint-state topic ({T.JOINT_STATE}); topics: {', '.join(sorted(topics)) or 'none'}"
     )
@@ -214,6 +218,7 @@ def _summary(path, complete, error, profile, meta, topics, joint, joint_names, p
         "messages": int(sum(v["count"] for v in topics.values())),
         "joint_topic": joint,
         "joint_names": joint_names,
+        "truth_topic": T.TOPIC_TRUTH_JOINT_STATES if T.TOPIC_TRUTH_JOINT_STATES in topics else None,
         "topics": topics,
         "phases": phases,
     }

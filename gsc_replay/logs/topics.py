@@ -12,6 +12,7 @@ METADATA_NAME = "gsc_replay.episode"
 """Name of the MCAP metadata record that describes an episode."""
 
 TOPIC_JOINT_STATES = "/joint_states"
+TOPIC_TRUTH_JOINT_STATES = "/ground_truth/joint_states"
 TOPIC_CONTACT_FORCE = "/gripper/contact_force"
 TOPIC_OBJECT_WRENCH = "/object/wrench"
 TOPIC_GRIPPER_CLOSED = "/gripper/closed"
@@ -34,6 +35,7 @@ UINT32 = "std_msgs/msg/UInt32"
 
 TOPIC_TYPES: dict[str, str] = {
     TOPIC_JOINT_STATES: JOINT_STATE,
+    TOPIC_TRUTH_JOINT_STATES: JOINT_STATE,
     TOPIC_CONTACT_FORCE: WRENCH_STAMPED,
     TOPIC_OBJECT_WRENCH: WRENCH_STAMPED,
     TOPIC_GRIPPER_CLOSED: BOOL,
@@ -44,11 +46,17 @@ TOPIC_TYPES: dict[str, str] = {
     TOPIC_TF_STATIC: TF_MESSAGE,
     TOPIC_ROBOT_DESCRIPTION: STRING,
 }
-"""Every topic an episode holds, with its ROS 2 type."""
+"""Every topic an episode holds, with its ROS 2 type (:data:`OPTIONAL_TOPICS` only when the episode has them)."""
+
+OPTIONAL_TOPICS = frozenset({TOPIC_TRUTH_JOINT_STATES})
+"""Topics a valid episode may lack: the ground truth (a log made from a real arm's readings has none)."""
 
 TOPIC_DOCS: dict[str, str] = {
     TOPIC_JOINT_STATES: "7 arm + 2 finger joints: position (rad, m), velocity, effort (applied torque N m / force N); "
     "every slot",
+    TOPIC_TRUTH_JOINT_STATES: "the simulator's true state of the same 9 joints (no sensor model: no noise, no "
+    "quantisation, no missing samples), the reference every twin error is measured against; every slot. Only "
+    "simulated logs have it; a real robot's log lacks it",
     TOPIC_CONTACT_FORCE: "3-axis contact force f_t on the left finger pad, in panda_hand, after the force-sensor model "
     "(N); every slot",
     TOPIC_OBJECT_WRENCH: "net force and torque the object exerts on both fingers, in panda_hand, noise-free ground "

@@ -477,7 +477,7 @@ def _pick_joint_topic(topics: dict[str, str], wanted: str | None, path: Path) ->
         if topics[wanted] not in js_types:
             raise TopicError(f"topic {wanted} is {topics[wanted]}, not {T.JOINT_STATE}")
         return wanted
-    candidates = [t for t, ty in topics.items() if ty in js_types]
+    candidates = [t for t, ty in topics.items() if ty in js_types and t != T.TOPIC_TRUTH_JOINT_STATES]
     if T.TOPIC_JOINT_STATES in candidates:
         return T.TOPIC_JOINT_STATES
     if len(candidates) == 1:

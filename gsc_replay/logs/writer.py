@@ -81,6 +81,10 @@ def encode_topics(ep: EpisodeData) -> dict[str, Payloads]:
     out[T.TOPIC_OBJECT_POSE] = cdr.bulk_encode(
         ps, {**stamps, "position": ep.object_position, "orientation": ep.object_orientation}
     )
+    if ep.has_truth:
+        out[T.TOPIC_TRUTH_JOINT_STATES] = cdr.bulk_encode(
+            js, {**stamps, "position": ep.truth_position, "velocity": ep.truth_velocity, "effort": ep.truth_effort}
+        )
     payloads: dict[str, Payloads] = dict(out)
     phase_bytes = [cdr.encode_string(p) for p in ep.phase_names]
     payloads[T.TOPIC_PHASE] = [phase_bytes[i] for i in ep.phase]
@@ -151,11 +155,13 @@ def write_episode(path: str | os.PathLike, ep: EpisodeData, force: bool = False)
 
 
 def _write_mcap(f, ep: EpisodeData, payloads: dict[str, Payloads]) -> None:
-    w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+    w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
     w.start(profile="ros2", library=f"gsc-replay {__version__}")
     schema_ids: dict[str, int] = {}
     chan: dict[str, int] = {}
     for topic, msgtype in T.TOPIC_TYPES.items():
+        if topic not in payloads and topic in T.OPTIONAL_TOPICS:
+            continue
         if msgtype not in schema_ids:
             schema_ids[msgtype] = w.register_schema(
                 name=msgtype, encoding="ros2msg", data=ros2msg_definition(msgtype)
@@ -175,6 +181,7 @@ def _write_mcap(f, ep: EpisodeData, payloads: dict[str, Payloads]) -> None:
 
     per_slot = [
         T.TOPIC_JOINT_STATES,
+        *([T.TOPIC_TRUTH_JOINT_STATES] if T.TOPIC_TRUTH_JOINT_STATES in payloads else []),
         T.TOPIC_CONTACT_FORCE,
         T.TOPIC_OBJECT_WRENCH,
         T.TOPIC_GRIPPER_CLOSED,
@@ -242,7 +249,7 @@ def write_streams(f, streams: Sequence[Stream], metadata: Mapping[str, Mapping[s
     topics = [s.topic for s in streams]
     if len(set(topics)) != len(topics):
         raise ValueError("write_streams needs one stream per topic")
-    w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+    w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
     w.start(profile="ros2", library=f"gsc-replay {__version__}")
     schema_ids: dict[str, int] = {}
     chan: list[int] = []

@@ -39,6 +39,7 @@ from gsc_replay.replay import ReplayConfig
 from gsc_replay.results import Constraint, parse_constraint
 from gsc_replay.seedset import parse_seed_set
 from gsc_replay.sim.channel import ChannelConfig
+from gsc_replay.sim.reference import REFERENCES
 from gsc_replay.sim.twin import TwinConfig
 from gsc_replay.study.sweep import SweepConfig
 from gsc_replay.study.training import TRAIN_SEED_BASE
@@ -206,7 +207,7 @@ channel_options: Decorator = _compose(
 _TW = TwinConfig()
 TWIN_PATHS = {"mass_error": "twin.mass_error", "viscous_friction": "twin.viscous_friction",
               "coulomb_friction": "twin.coulomb_friction", "fit_window_s": "twin.fit_window_s",
-              "predictor": "twin.predictor", "omega_n": "twin.omega_n"}
+              "predictor": "twin.predictor", "omega_n": "twin.omega_n", "error_reference": "error_reference"}
 
 twin_options: Decorator = _compose(
     click.option("--mass-error", type=float, default=_TW.mass_error, show_default=True,
@@ -221,8 +222,13 @@ twin_options: Decorator = _compose(
                  show_default=True, help="How the twin carries the last delivered angles forward."),
     click.option("--omega-n", type=float, default=_TW.omega_n, show_default=True,
                  help="Twin tracking-loop natural frequency (rad/s)."),
+    click.option("--error-reference", type=click.Choice(list(REFERENCES)), default=ReplayConfig().error_reference,
+                 show_default=True,
+                 help="What the twin's errors are measured against: auto (the log's truth topic, else the smoothed "
+                      "readings), truth, smoothed (a non-causal smoother of the readings) or readings."),
 )
-"""The digital twin: TwinConfig's model mismatch, estimate window, predictor and tracking loop."""
+"""The digital twin: TwinConfig's model mismatch, estimate window, predictor and tracking loop, and the reference
+its errors are measured against."""
 
 _PP = PPDQNConfig()
 PPDQN_PATHS = {"episodes": "episodes", "parallel": "parallel", "lr": "lr", "lagrangian": "lagrangian",
@@ -374,6 +380,8 @@ def replay_config_of_store(config: dict[str, Any], where: str) -> ReplayConfig:
     data = config.get("replay")
     if not isinstance(data, dict):
         raise GscError(f"{where} records no replay settings (config/replay); is it a sweep's results store?")
+    if "error_reference" not in data:  # a store made before the setting measured against the readings
+        data = {**data, "error_reference": "readings"}
     try:
         return from_dict(ReplayConfig, data, **_hooks())
     except GscError as exc:

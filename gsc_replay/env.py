@@ -32,6 +32,8 @@ from gsc_replay.sim import features as F
 from gsc_replay.sim.channel import ChannelConfig, simulate_acks, simulate_channel
 from gsc_replay.sim.features import FSConfig
 from gsc_replay.sim.metrics import error_scales
+from gsc_replay.sim.reference import check_setting as check_reference
+from gsc_replay.sim.reference import resolve as resolve_reference
 from gsc_replay.sim.twin import TwinBatch, TwinConfig, object_from_metadata
 
 STALENESS_SCALE = 32.0
@@ -60,8 +62,12 @@ class ReplayConfig:
     """Threads for Pinocchio's batched dynamics."""
     header_bytes: int = 0
     """Per-packet overhead added to every transmission (0: the paper's accounting, payload only)."""
+    error_reference: str = "auto"
+    """What the twin's errors are measured against (:mod:`gsc_replay.sim.reference`): ``auto`` (the log's truth
+    topic, else the smoothed readings), ``truth``, ``smoothed`` or ``readings``."""
 
     def __post_init__(self) -> None:
+        check_reference(self.error_reference)
         if not (isinstance(self.threads, int) and not isinstance(self.threads, bool)
                 and 1 <= self.threads <= MAX_THREADS):
             raise ConfigError(f"threads must be an integer in 1..{MAX_THREADS}, got {self.threads!r}")
@@ -70,7 +76,7 @@ class ReplayConfig:
 
     def as_dict(self) -> dict:
         return {"channel": self.channel.as_dict(), "fs": asdict(self.fs), "twin": self.twin.as_dict(),
-                "threads": self.threads, "header_bytes": self.header_bytes}
+                "threads": self.threads, "header_bytes": self.header_bytes, "error_reference": self.error_reference}
 
 
 @dataclass
@@ -115,7 +121,7 @@ class StepResult:
     acked: np.ndarray
     """bool: it was decoded and the sender heard so (the ACK arrived); delta^c_t of Sec. IV-B."""
     e_q: np.ndarray
-    """Normalised mean absolute joint-angle error of the twin against the log after the slot."""
+    """Normalised mean absolute joint-angle error of the twin against the error reference after the slot."""
     e_dq: np.ndarray
     """The same for joint velocities."""
     obj_err: np.ndarray | None
@@ -261,6 +267,7 @@ class ReplayEnv:
             self.tables = F.fs_tables(str(traj.task), F.fs_inputs(traj, self.dt), self.thresholds)
         self.obj = object_from_metadata(traj.metadata if not self.joints_only else {})
         self.q_rng, self.v_rng = error_scales()
+        self.reference = resolve_reference(traj, cfg.error_reference)
         lim = robot.arm_limits()
         self.q_min, self.v_max = lim["q_min"], lim["v_max"]
         n = self.n
@@ -381,12 +388,12 @@ class ReplayEnv:
                 sent)
 
     def _finish(self, rx: tuple, twin_q: np.ndarray, twin_v: np.ndarray, twin_obj_pos: np.ndarray) -> StepResult:
-        """Slot t's errors against the log from the twins' state after the slot (``(7, R)``, ``(7, R)``, ``(R, 3)``:
-        this env's twins), then on to slot t + 1."""
+        """Slot t's errors against the error reference from the twins' state after the slot (``(7, R)``,
+        ``(7, R)``, ``(R, 3)``: this env's twins), then on to slot t + 1."""
         t, delivered, known = rx[0], rx[2], rx[3]
-        q_t, feats, nbytes, sent = rx[8], rx[11], rx[12], rx[13]
+        feats, nbytes, sent = rx[11], rx[12], rx[13]
         traj = self.traj
-        dq_t = traj.dq[t]
+        q_t, dq_t = self.reference.q[t], self.reference.dq[t]  # the truth, or the reference the setting names
         # means over the 7 joints and the norm written out as the reductions numpy's mean and norm make (the
         # same numbers, without their per-call overhead: this runs every slot)
         e_q = np.add.reduce(np.abs(q_t[:, None] - twin_q) / self._q_rng_col, axis=0) / 7.0

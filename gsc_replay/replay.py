@@ -200,6 +200,7 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
         "duration_s": n * env.dt,
         "joints_only": env.joints_only,
         "message_bytes": env.full_bytes,
+        "error_reference": env.reference.name,
         "variants": out_variants,
         "channel": {
             "analytic_loss_probability": cfg.channel.loss_probability(),

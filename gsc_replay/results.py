@@ -666,9 +666,15 @@ class TaskResult:
     allowances: dict[str, dict[str, float]] | None = None
     """Constraint name -> the allowed angle and velocity increases as multiples of the Wireless twin's mean
     error on the evaluation runs (``angle_x_wireless``, ``velocity_x_wireless``)."""
+    error_reference: str | None = None
+    """What the evaluation runs' errors were measured against (:mod:`gsc_replay.sim.reference`): ``truth``,
+    ``smoothed`` or ``readings`` (several, comma-separated, if the logs differ); None in stores made before the
+    setting, whose errors are against the readings."""
 
     def to_json(self) -> Json:
         out: Json = {}
+        if self.error_reference is not None:
+            out["error_reference"] = self.error_reference
         for k in ("pareto", "test", "study"):
             part = getattr(self, k)
             if part is not None:
@@ -686,7 +692,7 @@ class TaskResult:
     def from_json(cls, d: object, where: str = "") -> TaskResult:
         d = _obj(d, where)
         _only(d, ("variants", "training", "trace", "logs", "train_episodes", "eval_episodes", "disjoint_episodes",
-                  "pareto", "test", "study", "validation_episodes", "allowances"), where)
+                  "pareto", "test", "study", "validation_episodes", "allowances", "error_reference"), where)
         tr = _req(d, "training", where, dict)
         return cls(
             variants=_variants_from_json(_req(d, "variants", where, dict), f"{where}/variants"),
@@ -699,6 +705,7 @@ class TaskResult:
             test=TestStudy.from_json(d["test"], f"{where}/test") if "test" in d else None,
             study=ConditionStudy.from_json(d["study"], f"{where}/study") if "study" in d else None,
             validation_episodes=_opt(d, "validation_episodes", where, list),
+            error_reference=_opt(d, "error_reference", where, str),
             allowances=None if "allowances" not in d else {
                 str(k): _metric_map(v, f"{where}/allowances/{k}")
                 for k, v in _req(d, "allowances", where, dict).items()},

@@ -35,7 +35,16 @@ def read_all_with_rosbags(path):
 def check_against_episode(path, ep):
     """Every topic, count and value of the file equals what was written."""
     msgs, types = read_all_with_rosbags(path)
-    assert types == T.TOPIC_TYPES
+    expected = {k: v for k, v in T.TOPIC_TYPES.items() if k not in T.OPTIONAL_TOPICS or ep.has_truth}
+    assert types == expected
+    if ep.has_truth:
+        truth = [m for _, m in msgs[T.TOPIC_TRUTH_JOINT_STATES]]
+        assert [t for t, _ in msgs[T.TOPIC_TRUTH_JOINT_STATES]] == ep.t_ns.tolist()  # every slot
+        assert [_stamp(m) for m in truth] == ep.t_ns.tolist()
+        assert all(list(m.name) == list(ep.joint_names) for m in truth)
+        for field, want in (("position", ep.truth_position), ("velocity", ep.truth_velocity),
+                            ("effort", ep.truth_effort)):
+            assert np.array_equal(np.array([getattr(m, field) for m in truth]), want), field
     n = ep.n_slots
     js_slots = np.arange(n) if ep.joint_state_slots is None else np.asarray(ep.joint_state_slots)
     for topic in (T.TOPIC_JOINT_STATES, T.TOPIC_CONTACT_FORCE, T.TOPIC_OBJECT_WRENCH, T.TOPIC_GRIPPER_CLOSED,

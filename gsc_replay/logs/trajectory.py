@@ -89,6 +89,8 @@ class TopicMap:
     gripper_width: str = T.TOPIC_GRIPPER_WIDTH
     object_pose: str = T.TOPIC_OBJECT_POSE
     phase: str = T.TOPIC_PHASE
+    truth: str = T.TOPIC_TRUTH_JOINT_STATES
+    """JointState topic of the true joint state (a simulated log's); absent on a real robot's log."""
 
 
 @dataclass
@@ -98,7 +100,9 @@ class Trajectory:
     Shapes and units: ``t_ns (T,)`` int64; ``q``, ``dq`` ``(T, 7)`` rad, rad/s;
     ``tau (T, 7)`` N m; ``gripper_width (T,)`` m; ``gripper_closed (T,)`` bool;
     ``force (T, 3)`` N (the contact force f_t); ``object_position (T, 3)`` m;
-    ``phase (T,)`` int codes into ``phase_names``.
+    ``phase (T,)`` int codes into ``phase_names``; ``q_true``, ``dq_true`` ``(T, 7)`` the true joint state
+    (a simulated log's truth topic), None without one, or when it does not match the readings (then
+    ``truth_problem`` says how).
     """
 
     t_ns: np.ndarray
@@ -113,6 +117,9 @@ class Trajectory:
     phase_names: tuple[str, ...] = ()
     metadata: dict[str, str] = field(default_factory=dict)
     source: dict = field(default_factory=dict)
+    q_true: np.ndarray | None = None
+    dq_true: np.ndarray | None = None
+    truth_problem: str | None = None
 
     @property
     def n_slots(self) -> int:
@@ -131,10 +138,11 @@ class Trajectory:
         """The first ``n`` slots (the whole trajectory for None): for quick runs and smoke tests."""
         if n is None or n >= self.n_slots:
             return self
-        arrays = ("t_ns", "q", "dq", "tau", "gripper_width", "gripper_closed", "force", "object_position", "phase")
+        arrays = ("t_ns", "q", "dq", "tau", "gripper_width", "gripper_closed", "force", "object_position", "phase",
+                  "q_true", "dq_true")
         cut: dict[str, Any] = {k: (getattr(self, k)[:n] if getattr(self, k) is not None else None) for k in arrays}
         return Trajectory(**cut, phase_names=self.phase_names, metadata=self.metadata,
-                          source={**self.source, "head_slots": n})
+                          source={**self.source, "head_slots": n}, truth_problem=self.truth_problem)
 
     def phase_labels(self) -> np.ndarray | None:
         if self.phase is None:
@@ -268,6 +276,14 @@ def _kind(path: Path) -> str:
     )
 
 
+def log_topics(path: str | os.PathLike) -> dict[str, str]:
+    """A log's topics and their types, from its index (MCAP) or connections (bags); no message is read."""
+    path = Path(path)
+    if _kind(path) == "mcap":
+        return {c.topic: c.msgtype for c in R.read_index(path).channels.values()}
+    return dict(bags.bag_topics(path))
+
+
 def match_joints(names) -> tuple[list[int], list[int]]:
     """Columns of the 7 arm joints (in order) and of the 2 fingers (may be empty), matched by name.
 
@@ -360,6 +376,9 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     med_ms, gaps = find_gaps(stamps)
     traj = Trajectory(t_ns=grid, q=q, dq=dq, tau=tau, gripper_width=width, metadata=src.metadata)
     src.fill_optional(traj, topics, grid)
+    truth_topic = topics.truth if topics.truth in src.topics and topics.truth != joint_topic else None
+    if truth_topic is not None:
+        _fill_truth(traj, src.joint_states(truth_topic), truth_topic, js.names, stamps, grid)
     on_grid = len(stamps) == len(grid) and np.array_equal(stamps, grid)
     traj.source = {
         "path": str(path),
@@ -376,10 +395,42 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
         else "linear (angles, velocities, torques, force, width); zero-order hold (gripper, phase)",
         "velocity": velocity_source,
         "missing_for_fs": traj.missing_for_fs(),
+        "truth_topic": truth_topic,
+        "truth_problem": traj.truth_problem,
         "truncated": src.truncated,
         "warnings": src.warnings,
     }
     return traj
+
+
+def _fill_truth(traj: Trajectory, tjs: JointStates, topic: str, names, stamps: np.ndarray,
+                grid: np.ndarray) -> None:
+    """Put the truth topic on the grid as ``traj.q_true``/``dq_true``, or say in ``traj.truth_problem`` why it
+    cannot be the readings' reference: other joint names, other timestamps (a reading without its true state,
+    which another length implies), values that are not finite."""
+    problem = None
+    t_stamps = tjs.stamp_ns if len(tjs.stamp_ns) and np.all(tjs.stamp_ns > 0) else tjs.log_time_ns
+    if tuple(tjs.names) != tuple(names):
+        problem = (f"truth topic {topic} names the joints {', '.join(tjs.names) or 'none'}; the readings name "
+                   f"{', '.join(names)}")
+    elif len(t_stamps) == 0 or np.any(np.diff(t_stamps) <= 0):
+        problem = f"truth topic {topic} has {len(t_stamps)} messages whose timestamps do not increase"
+    else:
+        missing = ~np.isin(stamps, t_stamps)
+        if missing.any():
+            i = int(np.argmax(missing))
+            problem = (f"truth topic {topic} has {len(t_stamps)} messages and lacks the true state of "
+                       f"{int(missing.sum())} of the {len(stamps)} readings (the first at t = "
+                       f"{(stamps[i] - stamps[0]) / 1e9:.3f} s); its timestamps must include every reading's")
+    if problem is None:
+        arm, _ = match_joints(tjs.names)
+        q_t, v_t = _cols(tjs.position, arm), _cols(tjs.velocity, arm)
+        if not (np.all(np.isfinite(q_t)) and np.all(np.isfinite(v_t))):
+            problem = f"truth topic {topic} has values that are not finite numbers"
+        else:
+            traj.q_true = resample_linear(t_stamps, q_t, grid)
+            traj.dq_true = resample_linear(t_stamps, v_t, grid)
+    traj.truth_problem = problem
 
 
 def _rows(a: np.ndarray, keep: np.ndarray) -> np.ndarray:

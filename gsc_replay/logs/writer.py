@@ -81,7 +81,7 @@ def encode_topics(ep: EpisodeData) -> dict[str, Payloads]:
     out[T.TOPIC_OBJECT_POSE] = cdr.bulk_encode(
         ps, {**stamps, "position": ep.object_position, "orientation": ep.object_orientation}
     )
-    if ep.has_truth:
+    if ep.truth_position is not None and ep.truth_velocity is not None and ep.truth_effort is not None:
         out[T.TOPIC_TRUTH_JOINT_STATES] = cdr.bulk_encode(
             js, {**stamps, "position": ep.truth_position, "velocity": ep.truth_velocity, "effort": ep.truth_effort}
         )

@@ -30,6 +30,7 @@ from gsc_replay.policies.ppdqn import load_checkpoint
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import ReplayConfig
 from gsc_replay.results import ResultsStore, TaskResult, TraceRef, VariantSummary
+from gsc_replay.sim.reference import log_reference, references_text
 from gsc_replay.study.sweep import (
     TRACE_SEED,
     Nets,
@@ -218,7 +219,8 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
             disjoint_episodes=set(src.train_episodes + (src.validation_episodes or [])).isdisjoint(
                 f.name for f in files),
             validation_episodes=src.validation_episodes, allowances=allowances(variants.get("wireless"),
-                                                                               constraints))
+                                                                               constraints),
+            error_reference=references_text(log_reference(f, replay_cfg.error_reference) for f in files))
     config = {"evaluated_run": str(run_dir), "source_revision": store.provenance.get("git_revision"),
               "inputs": [str(p) for p in inputs], "eval_seeds": list(range(seeds)), "max_slots": max_slots,
               "episodes": [{"file": str(e.path), "task": e.task, "split": e.split} for e in episodes],

@@ -74,6 +74,7 @@ from gsc_replay.results import (
     constraint_met,
     constraint_to_json,
 )
+from gsc_replay.sim.reference import log_reference, references_text
 from gsc_replay.study.tables import store_tables
 from gsc_replay.study.training import (
     SEED_TAG,
@@ -545,6 +546,10 @@ def protocol(cfg: SweepConfig) -> dict[str, Any]:
                          "(validation) runs",
         "meets": f"a training seed's policy meets its constraint on >= {MEET_SHARE:.0%} of its test runs",
         "settings": "chosen on the training and validation splits (docs/notebook.md)",
+        "error_reference": {"setting": cfg.replay.error_reference,
+                            "meaning": "every error is the twin's estimate against this reference: truth (the log's "
+                                       "truth topic), smoothed (a non-causal smoother of the readings) or readings; "
+                                       "each task's error_reference names the one its test runs used"},
     }
 
 
@@ -675,6 +680,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         pareto=pareto, test=test, study=study,
         validation_episodes=[f.name for f in splits.validation],
         allowances=allowances(variants.get("wireless"), cfg.constraints),
+        error_reference=references_text(log_reference(f, cfg.replay.error_reference) for f in eval_files),
     )
 
 

@@ -105,8 +105,9 @@ def test_fuzzed_logs_are_read_or_refused_with_a_one_line_error(bases, originals,
     assert not silent, "\n".join(silent)
     assert seen["refused"] + seen["same"] + seen["undetectable"] >= N_PER_KIND - 3  # hypothesis may stop short
     if kind == "flip_head":
-        # without a data section CRC (this toolkit's writer leaves it 0) the episode metadata has no CRC: a flip
-        # there is read with other metadata; with one, every flip in these records is refused
+        # without a data section CRC (a writer may leave it 0) the episode metadata has no CRC: a flip there is
+        # read with other metadata; with one (as this toolkit writes its logs), every flip in these records is
+        # refused
         assert seen["recorded+data_crc:refused"] >= 1 and not seen["recorded+data_crc:undetectable"], seen
     else:
         assert seen["refused"] >= N_PER_KIND // 2, seen  # most damage lands where inspect or replay reads

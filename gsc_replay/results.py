@@ -264,6 +264,12 @@ MEET_SHARE = 0.95
 """A training seed's policy *meets* its constraint when at least this share of its test runs stay within it."""
 
 
+def _optional_numbers(d: object, where: str) -> dict[str, float | None]:
+    """Name -> a number or None (JSON null)."""
+    d = _obj(d, where)
+    return {str(k): _check(v, f"{where}/{k}", *_NUM_OR_NONE) for k, v in d.items()}
+
+
 def _metric_map(d: object, where: str) -> dict[str, float]:
     d = _obj(d, where)
     return {str(k): _check(v, f"{where}/{k}", *_NUM_OR_NONE) for k, v in d.items()}
@@ -325,6 +331,97 @@ class Paired:
                    interval=_req(d, "interval", where, str))
 
 
+FALLBACK_SENDERS = ("fs", "wireless")
+"""The senders an infeasible cell falls back to: FS alone where it meets the constraint on the validation runs,
+else Wireless (every message, 0 % load reduction)."""
+
+
+@dataclass(frozen=True)
+class Fallback:
+    """An infeasible sender (no setting met its constraint on the validation runs) and what stands in for it.
+
+    Infeasibility is a result: the headline shows "infeasible" and the test figures of ``sender`` (a variant of
+    the same task, ``fs`` or ``wireless``), labelled as the fallback, instead of the infeasible sender's own."""
+
+    reason: str
+    """Why it is infeasible (which validation runs no candidate met)."""
+    sender: str
+    """The fallback variant: ``fs`` (FS alone) or ``wireless`` (every message)."""
+    basis: str
+    """Why that sender: FS alone's share of validation runs within the constraint."""
+    fs_validation_met_fraction: float | None = None
+    """Share of FS alone's validation runs within the constraint (None: not measured)."""
+
+    def __post_init__(self) -> None:
+        if self.sender not in FALLBACK_SENDERS:
+            raise RecordError("sender", f"fallback sender {self.sender!r} is not one of {', '.join(FALLBACK_SENDERS)}")
+
+    def to_json(self) -> Json:
+        return {"reason": self.reason, "sender": self.sender, "basis": self.basis,
+                "fs_validation_met_fraction": self.fs_validation_met_fraction}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> Fallback:
+        d = _obj(d, where)
+        _only(d, ("reason", "sender", "basis", "fs_validation_met_fraction"), where)
+        sender = _req(d, "sender", where, str)
+        if sender not in FALLBACK_SENDERS:
+            raise RecordError(f"{where}/sender", f"expected one of {', '.join(FALLBACK_SENDERS)}, found {sender!r}")
+        return cls(reason=_req(d, "reason", where, str), sender=sender, basis=_req(d, "basis", where, str),
+                   fs_validation_met_fraction=_opt(d, "fs_validation_met_fraction", where, *_NUM_OR_NONE))
+
+
+@dataclass(frozen=True)
+class MatchedBaseline:
+    """A baseline family at a learned policy's own validation error (the matched-error comparison).
+
+    ``share`` is the learned cell's error on the validation runs as the larger of its two mean increases, each
+    as a share of what the constraint allows (decision record 0035); ``value`` is the family's parameter where
+    its validation frontier reaches that share (linear interpolation between the two grid values around it),
+    and ``summary`` that parameter's figures on the test runs, intervals as every single policy's."""
+
+    family: str
+    learned: str
+    """The learned variant matched (e.g. ``fs_ppdqn_sc``)."""
+    share: float
+    """The learned cell's validation error share (the larger of the two mean increases over their allowance)."""
+    value: float | None
+    """The family's parameter at ``share`` (integer families: rounded to the nearest integer); None: the
+    frontier does not reach ``share`` (``note`` says why)."""
+    interpolated_value: float | None = None
+    """The parameter the interpolation gave, before an integer family's rounding."""
+    validation_load_reduction_pct: float | None = None
+    """The family's load reduction at ``share`` on the validation frontier (interpolated)."""
+    summary: VariantSummary | None = None
+    """``value`` evaluated on the test runs (no per-run records)."""
+    note: str | None = None
+    """Why there is no matched value (the frontier's range of shares), or a remark on the match."""
+
+    def to_json(self) -> Json:
+        out: Json = {"family": self.family, "learned": self.learned, "share": self.share, "value": self.value}
+        if self.interpolated_value is not None:
+            out["interpolated_value"] = self.interpolated_value
+        if self.validation_load_reduction_pct is not None:
+            out["validation_load_reduction_pct"] = self.validation_load_reduction_pct
+        if self.summary is not None:
+            out["summary"] = self.summary.to_json()
+        if self.note is not None:
+            out["note"] = self.note
+        return out
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "") -> MatchedBaseline:
+        d = _obj(d, where)
+        _only(d, ("family", "learned", "share", "value", "interpolated_value", "validation_load_reduction_pct",
+                  "summary", "note"), where)
+        return cls(family=_req(d, "family", where, str), learned=_req(d, "learned", where, str),
+                   share=_req(d, "share", where, *_NUM), value=_req(d, "value", where, *_NUM_OR_NONE),
+                   interpolated_value=_opt(d, "interpolated_value", where, *_NUM),
+                   validation_load_reduction_pct=_opt(d, "validation_load_reduction_pct", where, *_NUM),
+                   summary=VariantSummary.from_json(d["summary"], f"{where}/summary") if "summary" in d else None,
+                   note=_opt(d, "note", where, str))
+
+
 @dataclass(frozen=True)
 class VariantSummary:
     """One variant's runs summarised: per metric the mean and the 95 % interval half-width over its runs.
@@ -360,6 +457,9 @@ class VariantSummary:
     """Share of the training seeds whose policy meets its constraint on >= :data:`MEET_SHARE` of the runs."""
     paired: Paired | None = None
     """This policy against the best non-learning baseline on the same runs."""
+    infeasible: Fallback | None = None
+    """Set when no setting of this sender met its constraint on the validation runs (no candidate network of
+    any training seed, or no baseline parameter): the sender that stands in for it (None: feasible)."""
 
     def value(self, metric: str) -> float | None:
         """Mean of ``metric`` (None where not measured)."""
@@ -396,6 +496,8 @@ class VariantSummary:
             out["seeds_meeting"] = self.seeds_meeting
         if self.paired is not None:
             out["paired"] = self.paired.to_json()
+        if self.infeasible is not None:
+            out["infeasible"] = self.infeasible.to_json()
         return out
 
     @classmethod
@@ -404,7 +506,7 @@ class VariantSummary:
         d = _obj(d, where)
         known = {*METRICS, *(f"{m}_ci95" for m in METRICS), "constraint", "constraint_met_fraction",
                  "constraint_met_on_mean", "runs", "per_seed", "tuned", "not_met", "per_episode", "interval",
-                 "train_seeds", "seeds_meeting", "paired", *skip}
+                 "train_seeds", "seeds_meeting", "paired", "infeasible", *skip}
         _only(d, known, where)
         mean = {m: _check(d[m], f"{where}/{m}", *_NUM_OR_NONE) for m in METRICS if m in d}
         ci95 = {m: _check(d[f"{m}_ci95"], f"{where}/{m}_ci95", *_NUM_OR_NONE) for m in METRICS if f"{m}_ci95" in d}
@@ -428,6 +530,7 @@ class VariantSummary:
                 for i, x in enumerate(_req(d, "train_seeds", where, list))),
             seeds_meeting=_opt(d, "seeds_meeting", where, *_NUM),
             paired=Paired.from_json(d["paired"], f"{where}/paired") if "paired" in d else None,
+            infeasible=Fallback.from_json(d["infeasible"], f"{where}/infeasible") if "infeasible" in d else None,
         )
 
 
@@ -663,9 +766,19 @@ class TaskResult:
     study: ConditionStudy | None = None
     validation_episodes: list[str] | None = None
     """Episodes of the validation split (snapshot selection, baseline tuning); None in stores made before."""
-    allowances: dict[str, dict[str, float]] | None = None
+    allowances: dict[str, dict[str, float | None]] | None = None
     """Constraint name -> the allowed angle and velocity increases as multiples of the Wireless twin's mean
-    error on the evaluation runs (``angle_x_wireless``, ``velocity_x_wireless``)."""
+    error on the evaluation runs (``angle_x_wireless``, ``velocity_x_wireless``) and of the Wired-to-Wireless
+    gap, Wireless's mean error minus Wired's on the same runs (``angle_x_gap``, ``velocity_x_gap``; None where
+    the gap is zero or negative: no gap), with the gaps themselves (``angle_gap``, ``velocity_gap``)."""
+    validation: dict[str, VariantSummary] | None = None
+    """Wired, Wireless, FS and every learned variant on the validation runs (the validation episodes under the
+    tuning channel seeds: the runs the baselines' frontier was measured on), without per-run records; None in
+    stores made before."""
+    matched: dict[str, list[MatchedBaseline]] | None = None
+    """Learned variant -> every baseline family at its validation error (:class:`MatchedBaseline`)."""
+    matched_note: str | None = None
+    """Why there is no matched-error comparison (e.g. the tuning recorded no frontier)."""
     error_reference: str | None = None
     """What the evaluation runs' errors were measured against (:mod:`gsc_replay.sim.reference`): ``truth``,
     ``smoothed`` or ``readings`` (several, comma-separated, if the logs differ); None in stores made before the
@@ -683,6 +796,12 @@ class TaskResult:
             out["validation_episodes"] = self.validation_episodes
         if self.allowances is not None:
             out["allowances"] = self.allowances
+        if self.validation is not None:
+            out["validation"] = _variants_to_json(self.validation)
+        if self.matched is not None:
+            out["matched"] = {v: [m.to_json() for m in ms] for v, ms in self.matched.items()}
+        if self.matched_note is not None:
+            out["matched_note"] = self.matched_note
         return {**out, "trace": self.trace.to_json(), "logs": self.logs, "variants": _variants_to_json(self.variants),
                 "train_episodes": self.train_episodes, "eval_episodes": self.eval_episodes,
                 "disjoint_episodes": self.disjoint_episodes,
@@ -692,7 +811,8 @@ class TaskResult:
     def from_json(cls, d: object, where: str = "") -> TaskResult:
         d = _obj(d, where)
         _only(d, ("variants", "training", "trace", "logs", "train_episodes", "eval_episodes", "disjoint_episodes",
-                  "pareto", "test", "study", "validation_episodes", "allowances", "error_reference"), where)
+                  "pareto", "test", "study", "validation_episodes", "allowances", "error_reference", "validation",
+                  "matched", "matched_note"), where)
         tr = _req(d, "training", where, dict)
         return cls(
             variants=_variants_from_json(_req(d, "variants", where, dict), f"{where}/variants"),
@@ -707,8 +827,14 @@ class TaskResult:
             validation_episodes=_opt(d, "validation_episodes", where, list),
             error_reference=_opt(d, "error_reference", where, str),
             allowances=None if "allowances" not in d else {
-                str(k): _metric_map(v, f"{where}/allowances/{k}")
+                str(k): _optional_numbers(v, f"{where}/allowances/{k}")
                 for k, v in _req(d, "allowances", where, dict).items()},
+            validation=_variants_from_json(d["validation"], f"{where}/validation") if "validation" in d else None,
+            matched=None if "matched" not in d else {
+                str(v): [MatchedBaseline.from_json(m, f"{where}/matched/{v}[{i}]")
+                         for i, m in enumerate(_check(ms, f"{where}/matched/{v}", list))]
+                for v, ms in _req(d, "matched", where, dict).items()},
+            matched_note=_opt(d, "matched_note", where, str),
         )
 
 

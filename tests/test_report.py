@@ -431,7 +431,7 @@ def test_headline_says_where_fs_alone_already_breaks_the_constraint():
             share = sum(r["angle_error_increase_pct"] <= c.angle_pct and
                         r["velocity_error_increase_pct"] <= c.velocity_pct for r in recs) / len(recs)
             row = next(x for x in text.splitlines() if x.startswith(f"| {task} | {name} |"))
-            assert row.split(" | ")[6] == f"{100 * share:.0f}"
+            assert row.split(" | ")[5] == f"{100 * share:.0f}"  # the "FS alone met (%)" column
             seeds = t["variants"][f"fs_ppdqn_{'sc' if name == 'strict' else 'rc'}"]["train_seeds"]
             short = sum(sd["constraint_met_fraction"] < 0.95 for sd in seeds)
             note = next((x for x in text.splitlines() if x.startswith(f"- {task}, {name}:")), None)

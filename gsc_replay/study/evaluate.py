@@ -29,15 +29,18 @@ from gsc_replay.policies.baselines import make_policy as make_baseline
 from gsc_replay.policies.ppdqn import load_checkpoint
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import ReplayConfig
-from gsc_replay.results import ResultsStore, TaskResult, TraceRef, VariantSummary
+from gsc_replay.results import MatchedBaseline, ResultsStore, TaskResult, TraceRef, VariantSummary
 from gsc_replay.sim.reference import log_reference, references_text
 from gsc_replay.study.sweep import (
+    MATCH_TAG,
     TRACE_SEED,
     Nets,
     SweepConfig,
+    _slim,
     _with_paired,
     _write_trace,
     allowances,
+    baseline_name,
     write_store,
 )
 from gsc_replay.study.training import SEED_TAG, evaluate_policies
@@ -195,9 +198,20 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
                             f"{', '.join(sorted({x for m in trajs_missing.values() for x in m}))}): no FS row "
                             "for them, and every policy gates the joint-state message alone")
             log(f"[{tname}] {notes[tname]}")
-        log(f"[{tname}] evaluating {len(nets)} policies on {len(files)} logs x {seeds} channel seeds")
+        # every matched-error baseline of the run (its parameter as matched on the run's validation runs)
+        matched_nets: Nets = {}
+        for v, ms in (src.matched or {}).items():
+            c = src.variants[v].constraint if v in src.variants else None
+            for m in ms:
+                if c is not None and m.value is not None:
+                    matched_nets[baseline_name(m.family, c) + MATCH_TAG] = (partial(make_baseline, m.family, m.value),
+                                                                            c)
+        log(f"[{tname}] evaluating {len(nets) + len(matched_nets)} policies on {len(files)} logs x {seeds} channel "
+            "seeds")
         t1 = time.perf_counter()
-        variants = evaluate_policies(files, nets, range(seeds), replay_cfg, max_slots, stages=stages)
+        variants = evaluate_policies(files, {**nets, **matched_nets}, range(seeds), replay_cfg, max_slots,
+                                     stages=stages)
+        at_match = {k: variants.pop(k) for k in list(variants) if k.endswith(MATCH_TAG)}
         cfg = SweepConfig(tasks=(tname,), constraints=tuple(constraints), dataset=run_dir, replay=replay_cfg,
                           max_slots=max_slots)
         variants = _with_paired(variants, tuned, cfg)
@@ -206,6 +220,8 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
                 variants[v] = replace(variants[v], tuned=s.tuned)
             elif s.not_met is not None:
                 variants[v] = s
+            if v in variants and s.infeasible is not None:  # infeasibility is the run's validation finding
+                variants[v] = replace(variants[v], infeasible=s.infeasible)
         walls[f"evaluate {tname}"] = time.perf_counter() - t1
         trace_nets: Nets = {v.partition(SEED_TAG)[0]: x for v, x in nets.items()
                             if SEED_TAG not in v or v.endswith(f"{SEED_TAG}0")}
@@ -218,9 +234,12 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
             eval_episodes=[f.name for f in files],
             disjoint_episodes=set(src.train_episodes + (src.validation_episodes or [])).isdisjoint(
                 f.name for f in files),
-            validation_episodes=src.validation_episodes, allowances=allowances(variants.get("wireless"),
-                                                                               constraints),
-            error_reference=references_text(log_reference(f, replay_cfg.error_reference) for f in files))
+            validation_episodes=src.validation_episodes,
+            allowances=allowances(variants.get("wireless"), constraints, variants.get("wired")),
+            error_reference=references_text(log_reference(f, replay_cfg.error_reference) for f in files),
+            validation=src.validation, matched_note=src.matched_note,
+            matched=None if src.matched is None else {v: [_rematched(m, src, at_match) for m in ms]
+                                                      for v, ms in src.matched.items()})
     config = {"evaluated_run": str(run_dir), "source_revision": store.provenance.get("git_revision"),
               "inputs": [str(p) for p in inputs], "eval_seeds": list(range(seeds)), "max_slots": max_slots,
               "episodes": [{"file": str(e.path), "task": e.task, "split": e.split} for e in episodes],
@@ -233,6 +252,14 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
                        tasks=dict(tasks))
     write_store(res, out)
     return res
+
+
+def _rematched(m: MatchedBaseline, src: TaskResult, at_match: dict[str, VariantSummary]) -> MatchedBaseline:
+    """A run's matched-error baseline with its figures on the evaluated logs (share and parameter as the run
+    matched them on its validation runs)."""
+    c = src.variants[m.learned].constraint if m.learned in src.variants else None
+    got = None if c is None else at_match.get(baseline_name(m.family, c) + MATCH_TAG)
+    return replace(m, summary=None if got is None else _slim(got))
 
 
 def _order(variants: dict[str, VariantSummary]) -> dict[str, VariantSummary]:

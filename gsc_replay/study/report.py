@@ -63,6 +63,7 @@ from gsc_replay.study.tables import (
     allowance_text,
     breaches,
     esc,
+    headline_html,
     headline_table,
     label,
     render_html,
@@ -956,6 +957,9 @@ def render(res: ResultsStore, run_dir: Path, out_dir: Path) -> str:
     body = [f"<h1>gsc-replay sweep report: {esc(Path(run_dir).name)}</h1>",
             f"<p>Generated from <code>{esc(run_dir / 'results.json')}</code> alone. Tasks: {nav}</p>",
             _summary(res, run_dir)]
+    head = headline_html(res)
+    if head:
+        body.append(f'<section id="headline"><h2>Headline</h2>{head}</section>')
     for task, t in tasks.items():
         body.append(_task_section(task, t, res, run_dir, out_dir))
     files = [("results.json", run_dir / "results.json"), ("results.md", run_dir / "results.md"),

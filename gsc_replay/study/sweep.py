@@ -61,7 +61,9 @@ from gsc_replay.results import (
     ConditionStudy,
     Constraint,
     FailedTask,
+    Fallback,
     LearnedPoint,
+    MatchedBaseline,
     ParetoPoint,
     ParetoStudy,
     ResultsStore,
@@ -73,6 +75,7 @@ from gsc_replay.results import (
     VariantSummary,
     constraint_met,
     constraint_to_json,
+    worst_share,
 )
 from gsc_replay.sim.reference import log_reference, references_text
 from gsc_replay.study.tables import store_tables
@@ -87,6 +90,7 @@ from gsc_replay.study.training import (
     final_lambdas,
     make_policy,
     paired_difference,
+    selection_met,
     train_and_save,
 )
 
@@ -385,8 +389,32 @@ def _tune_checker(cfg: SweepConfig) -> Callable[[Any, str], dict[str, Any]]:
                 raise GscError(f"field {where}/{family}: expected an object of constraints")
             for c in cfg.constraints:
                 TunedParameter.from_json({**(per_c.get(c.name) or {}), "family": family}, f"{where}/{family}/{c.name}")
+            if "frontier" in per_c:
+                check_frontier(per_c["frontier"], f"{where}/{family}/frontier")
         return d
     return check
+
+
+FRONTIER_FIELDS = ("value", "load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct",
+                   "mean_angle_error", "mean_velocity_error")
+"""The numbers every point of a family's validation frontier holds (means over the validation runs)."""
+
+
+def check_frontier(pts: Any, where: str) -> list[dict[str, Any]]:
+    """A tune stage's frontier of one family: a list of points, each with the :data:`FRONTIER_FIELDS` as numbers
+    and ``met_fraction`` (constraint name -> share); raises a GscError naming the field otherwise."""
+    if not isinstance(pts, list):
+        raise GscError(f"field {where}: expected a list of points")
+    for i, pt in enumerate(pts):
+        if not isinstance(pt, dict):
+            raise GscError(f"field {where}[{i}]: expected an object")
+        for k in FRONTIER_FIELDS:
+            x = pt.get(k)
+            if not isinstance(x, (int, float)) or isinstance(x, bool) or not np.isfinite(x):
+                raise GscError(f"field {where}[{i}]/{k}: expected a finite number")
+        if not isinstance(pt.get("met_fraction", {}), dict):
+            raise GscError(f"field {where}[{i}]/met_fraction: expected an object of constraint -> share")
+    return pts
 
 
 def _train_done(stage: Path, task: str, log: Log | None = None) -> bool:
@@ -585,6 +613,15 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
                 validation_episodes=[f.name for f in splits.validation], **info)
 
     tuned = _tune_stage(task, cfg, out, log, walls, splits, inputs) if cfg.baselines else {}
+    validation = _validation_stage(task, cfg, out, log, walls, splits, inputs, seeded, stage_names)
+    infeasible = {variant_name(c): why for c in cfg.constraints if (why := learned_infeasible(
+        [r for r in training.values() if r.variant == variant_name(c)], c)) is not None}
+    for v, why in infeasible.items():
+        log(f"[{task}] {v}: infeasible ({why})")
+    matched_nets, matches, matched_note = (_matched_nets(tuned, validation, cfg, infeasible) if cfg.baselines
+                                           else ({}, {}, None))
+    if matched_note:
+        log(f"[{task}] {matched_note}")
     baselines: Nets = {}
     unmet: dict[str, VariantSummary] = {}
     for family, per_c in tuned.items():
@@ -603,6 +640,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
 
     ekey = _hash({"task": task, "nets": stage_names,
                   "baselines": {v: [x[0].args, x[1].name] for v, x in baselines.items()},
+                  "matched": {v: [x[0].args, x[1].name] for v, x in matched_nets.items()},
                   "eval": inputs["test"],
                   "seeds": cfg.eval_seeds, "replay": _replay_key(cfg), "max_slots": cfg.max_slots,
                   "v": __version__})
@@ -615,13 +653,15 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         log(f"[{task}] evaluating on the test split ({', '.join(f.name for f in eval_files)}) x "
             f"{cfg.eval_seeds} channel seeds")
         t0 = time.perf_counter()
-        variants = evaluate_policies(eval_files, {**seeded, **baselines}, range(cfg.eval_seeds), cfg.replay,
-                                     cfg.max_slots, stages=stage_names)
-        variants = _with_paired(variants, tuned, cfg)
+        ev = evaluate_policies(eval_files, {**seeded, **baselines, **matched_nets}, range(cfg.eval_seeds),
+                               cfg.replay, cfg.max_slots, stages=stage_names)
+        at_match = {k: ev.pop(k) for k in list(ev) if k.endswith(MATCH_TAG)}
+        variants = {**_with_paired(ev, tuned, cfg), **at_match}
         eval_wall_s = time.perf_counter() - t0
         text = json.dumps({"variants": {v: x.to_json() for v, x in variants.items()}, "wall_s": eval_wall_s},
                           indent=2, default=float) + "\n"
         atomic_write(epath, lambda f: f.write(text), binary=False)
+    at_match = {k: variants.pop(k) for k in list(variants) if k.endswith(MATCH_TAG)}
     walls[f"evaluate {task}"] = eval_wall_s
     for family, per_c in tuned.items():
         if family == "wall_s":
@@ -632,6 +672,17 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
                 variants[vname] = replace(variants[vname], tuned=TunedParameter(
                     family=family, parameter=FAMILIES[family].param, **per_c[c.name]))
     variants.update(unmet)
+    for c in cfg.constraints:
+        # an infeasible cell (no candidate network, or no baseline parameter, met c on the validation runs)
+        # falls back to FS alone or to Wireless, as the validation runs say
+        fs_share = fs_validation_share(validation, c)
+        v = variant_name(c)
+        if v in infeasible and v in variants:
+            variants[v] = replace(variants[v], infeasible=fallback(infeasible[v], fs_share))
+        for family in cfg.baselines:
+            b = baseline_name(family, c)
+            if b in unmet:
+                variants[b] = replace(variants[b], infeasible=fallback(unmet[b].not_met or "", fs_share))
     # the trace and the test study use every learned cell's training seed 0 (the Pareto and condition studies use
     # every seed's)
     nets: Nets = {variant_name(c): seeded[f"{variant_name(c)}{SEED_TAG}0"] for c in cfg.constraints}
@@ -679,22 +730,200 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         disjoint_episodes=set(splits.train + splits.validation).isdisjoint(eval_files),
         pareto=pareto, test=test, study=study,
         validation_episodes=[f.name for f in splits.validation],
-        allowances=allowances(variants.get("wireless"), cfg.constraints),
+        allowances=allowances(variants.get("wireless"), cfg.constraints, variants.get("wired")),
         error_reference=references_text(log_reference(f, cfg.replay.error_reference) for f in eval_files),
+        validation={v: _slim(x) for v, x in validation.items()},
+        matched=_matched_records(matches, cfg, at_match) if matches else None, matched_note=matched_note,
     )
 
 
-def allowances(wireless: VariantSummary | None, constraints: Sequence[Constraint]) -> dict[str, dict[str, float]]:
-    """Per constraint, its allowed increases as multiples of the Wireless twin's mean error on the same runs."""
+def _validation_stage(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str, float], splits: Splits,
+                      inputs: dict[str, Any], seeded: Nets, stage_names: dict[str, str]) -> dict[str, VariantSummary]:
+    """Wired, Wireless, FS and every learned policy (each training seed) on the validation episodes under the
+    tuning channel seeds, the runs the baselines were tuned on (``stages/validate_<task>_<hash>.json``, reused
+    when done): FS alone's share of them within each constraint decides an infeasible cell's fallback, and the
+    learned policies' mean errors on them are what the matched-error comparison matches."""
+    key = _hash({"task": task, "nets": stage_names, "validation": inputs["validation"], "seeds": cfg.tune_seeds,
+                 "replay": _replay_key(cfg), "max_slots": cfg.max_slots, "v": __version__})
+    path = out / "stages" / f"validate_{task}_{key}.json"
+    stored = _stage_json(path, _check_eval, log)
+    if stored is not None:
+        log(f"[{task}] validation runs reused ({path.name})")
+        variants, wall = stored
+    else:
+        log(f"[{task}] replaying FS and the learned policies on the validation split x {cfg.tune_seeds} tuning "
+            "channel seeds")
+        t0 = time.perf_counter()
+        variants = evaluate_policies(splits.validation, seeded, range(TUNE_SEED_BASE, TUNE_SEED_BASE + cfg.tune_seeds),
+                                     cfg.replay, cfg.max_slots, stages=stage_names)
+        wall = time.perf_counter() - t0
+        text = json.dumps({"variants": {v: x.to_json() for v, x in variants.items()}, "wall_s": wall},
+                          indent=2, default=float) + "\n"
+        atomic_write(path, lambda f: f.write(text), binary=False)
+    walls[f"validate {task}"] = wall
+    return variants
+
+
+def allowances(wireless: VariantSummary | None, constraints: Sequence[Constraint],
+               wired: VariantSummary | None = None) -> dict[str, dict[str, float | None]]:
+    """Per constraint, its allowed increases as multiples of the Wireless twin's mean error on the same runs
+    (``angle_x_wireless``, ``velocity_x_wireless``) and, given Wired's summary of the same runs, of the
+    Wired-to-Wireless gap, Wireless's mean error minus Wired's (``angle_x_gap``, ``velocity_x_gap``; None for a
+    gap that is zero or negative: there is no gap to be a multiple of), with the gaps (``angle_gap``,
+    ``velocity_gap``). A relative constraint's allowance is its share of the mean Wireless error (the mean of
+    the per-run allowances)."""
     if wireless is None:
         return {}
     wq, wdq = wireless.mean.get("mean_angle_error"), wireless.mean.get("mean_velocity_error")
     if not wq or not wdq:
         return {}
-    out = {}
+    gaps: tuple[float, float] | None = None
+    if wired is not None:
+        rq, rdq = wired.mean.get("mean_angle_error"), wired.mean.get("mean_velocity_error")
+        if rq is not None and rdq is not None:
+            gaps = (float(wq - rq), float(wdq - rdq))
+    out: dict[str, dict[str, float | None]] = {}
     for c in constraints:
         a, v = (c.angle_pct / 100, c.velocity_pct / 100) if c.relative else (c.delta_q / wq, c.delta_dq / wdq)
-        out[c.name] = {"angle_x_wireless": float(a), "velocity_x_wireless": float(v)}
+        entry: dict[str, float | None] = {"angle_x_wireless": float(a), "velocity_x_wireless": float(v)}
+        if gaps is not None:
+            allowed = (float(a * wq), float(v * wdq))  # the allowed increases in the errors' own unit
+            entry.update({"angle_gap": gaps[0], "velocity_gap": gaps[1],
+                          "angle_x_gap": allowed[0] / gaps[0] if gaps[0] > 0 else None,
+                          "velocity_x_gap": allowed[1] / gaps[1] if gaps[1] > 0 else None})
+        out[c.name] = entry
+    return out
+
+
+def fs_validation_share(validation: dict[str, VariantSummary] | None, c: Constraint) -> float | None:
+    """Share of FS alone's validation runs within ``c`` (None: no FS runs on the validation episodes)."""
+    fs = (validation or {}).get("fs")
+    if fs is None or not fs.per_seed:
+        return None
+    return float(np.mean([constraint_met(r, c) for r in fs.per_seed]))
+
+
+def fallback(reason: str, fs_share: float | None) -> Fallback:
+    """What stands in for an infeasible sender: FS alone where it meets the constraint on at least
+    :data:`~gsc_replay.results.MEET_SHARE` of the validation runs (every FS-based sender only removes FS's
+    messages, so FS is the most such a sender can keep), else Wireless (every message, 0 % load reduction)."""
+    if fs_share is not None and fs_share >= MEET_SHARE:
+        return Fallback(reason, "fs", f"FS alone meets it on {100 * fs_share:.0f} % of the validation runs", fs_share)
+    basis = ("FS alone was not run on the validation episodes" if fs_share is None else
+             f"FS alone meets it on only {100 * fs_share:.0f} % of the validation runs, below "
+             f"{100 * MEET_SHARE:.0f} %")
+    return Fallback(reason, "wireless", basis + ", so every message is sent", fs_share)
+
+
+def learned_infeasible(records: Sequence[TrainingRecord], c: Constraint) -> str | None:
+    """Why a learned cell is infeasible, or None: it is when no candidate network of any of its training seeds
+    met ``c`` on every validation run (:func:`~gsc_replay.study.training.selection_met`); a cell whose
+    selections recorded nothing (``select = 'last'``) is not judged."""
+    mets = [selection_met(r.selection) for r in records]
+    if not records or any(m is not False for m in mets):
+        return None
+    n = sum(len((r.selection or {}).get("candidates") or ()) for r in records)
+    return (f"no candidate network ({n} over {len(records)} training seeds) met {c.name} on every validation run "
+            "of its snapshot selection")
+
+
+@dataclass(frozen=True)
+class Match:
+    """Where a family's validation frontier reaches a given error share (:func:`match_on_frontier`)."""
+
+    value: float | None
+    """The interpolated parameter (None: the frontier does not reach the share)."""
+    evaluated: float | None
+    """The parameter to evaluate: ``value``, rounded to the nearest integer >= 1 for an integer family."""
+    load_reduction_pct: float | None
+    """The frontier's load reduction at the share (interpolated)."""
+    note: str | None = None
+
+
+def frontier_share(pt: dict[str, Any], c: Constraint) -> float:
+    """A frontier point's error as the larger of its two mean increases, each over what ``c`` allows it."""
+    return worst_share(pt, c)
+
+
+def match_on_frontier(frontier: Sequence[dict[str, Any]], c: Constraint, share: float,
+                      integer: bool = False) -> Match:
+    """The parameter at which a family's validation frontier has error share ``share`` (decision record 0035).
+
+    The points are taken in parameter order; between every two neighbours whose shares bracket ``share`` the
+    parameter and the load reduction are interpolated linearly in the share. Of several such crossings (a
+    frontier whose error does not grow with the parameter) the one with the highest interpolated load reduction
+    is kept: the family's best at that error on the validation runs. A share outside the frontier's range gives
+    no value and a note."""
+    pts = sorted(frontier, key=lambda p: float(p["value"]))
+    if not pts:
+        return Match(None, None, None, "empty frontier")
+    shares = [frontier_share(p, c) for p in pts]
+    best: tuple[float, float] | None = None  # (load reduction, value)
+    for i, (p, sh) in enumerate(zip(pts, shares, strict=True)):
+        if sh == share:
+            cand = (float(p["load_reduction_pct"]), float(p["value"]))
+            best = cand if best is None or cand[0] > best[0] else best
+        if i + 1 == len(pts):
+            break
+        q, sq = pts[i + 1], shares[i + 1]
+        if min(sh, sq) < share < max(sh, sq):
+            t = (share - sh) / (sq - sh)
+            lp, lq = float(p["load_reduction_pct"]), float(q["load_reduction_pct"])
+            cand = (lp + t * (lq - lp), float(p["value"]) + t * (float(q["value"]) - float(p["value"])))
+            best = cand if best is None or cand[0] > best[0] else best
+    if best is None:
+        return Match(None, None, None, f"its validation error shares span {min(shares):.3g} to {max(shares):.3g} "
+                                       f"of the allowance; the learned policy's is {share:.3g}")
+    load, value = best
+    evaluated = float(max(1, int(np.floor(value + 0.5)))) if integer else value
+    return Match(value, evaluated, load)
+
+
+MATCH_TAG = "@matched"
+"""A baseline ``<variant>@matched`` in the evaluation is that family at the learned policy's validation error."""
+
+
+def _matched_nets(tuned: dict[str, Any], validation: dict[str, VariantSummary], cfg: SweepConfig,
+                  infeasible: dict[str, str]) -> tuple[Nets, dict[str, list[tuple[str, float, Match]]], str | None]:
+    """The matched-error baselines to evaluate on the test runs (``<baseline>@matched`` -> its policy), per
+    learned variant its (family, share, match) list, and a note when some or all families have no frontier
+    (the tune stage did not record one) or a learned cell is infeasible."""
+    with_frontier = [f for f in cfg.baselines if isinstance(tuned.get(f), dict) and "frontier" in tuned[f]]
+    without = [f for f in cfg.baselines if f not in with_frontier]
+    note = None
+    if without:
+        note = (f"no matched-error comparison for {', '.join(FAMILIES[f].label for f in without)}: the baseline "
+                "tuning recorded no frontier (the family's grid of parameters on the validation runs)")
+    nets: Nets = {}
+    per: dict[str, list[tuple[str, float, Match]]] = {}
+    if not with_frontier:
+        return nets, per, note
+    for c in cfg.constraints:
+        v = variant_name(c)
+        s = validation.get(v)
+        if s is None or v in infeasible:
+            continue
+        share = worst_share(s.mean, c)
+        for fam in with_frontier:
+            m = match_on_frontier(tuned[fam]["frontier"], c, share, FAMILIES[fam].integer)
+            per.setdefault(v, []).append((fam, share, m))
+            if m.evaluated is not None:
+                nets[baseline_name(fam, c) + MATCH_TAG] = (partial(make_baseline, fam, m.evaluated), c)
+    return nets, per, note
+
+
+def _matched_records(per: dict[str, list[tuple[str, float, Match]]], cfg: SweepConfig,
+                     summaries: dict[str, VariantSummary]) -> dict[str, list[MatchedBaseline]]:
+    """The store's matched-error records: each match with its test summary (no per-run records)."""
+    by_name = {variant_name(c): c for c in cfg.constraints}
+    out: dict[str, list[MatchedBaseline]] = {}
+    for v, ms in per.items():
+        c = by_name[v]
+        out[v] = [MatchedBaseline(
+            family=fam, learned=v, share=float(share), value=m.evaluated, interpolated_value=m.value,
+            validation_load_reduction_pct=m.load_reduction_pct,
+            summary=None if (x := summaries.get(baseline_name(fam, c) + MATCH_TAG)) is None else _slim(x),
+            note=m.note) for fam, share, m in ms]
     return out
 
 
@@ -864,8 +1093,8 @@ def _do_tune(task: str, cfg: SweepConfig, path: Path, splits: Splits, log: Log) 
                                max_slots=cfg.max_slots, margin=cfg.tune_margin))
     for family in cfg.baselines:
         log(f"[{task}] tuned {FAMILIES[family].label}: " + ", ".join(
-            f"{c}: {FAMILIES[family].param} = {r['value'] if r['value'] is not None else 'none meets it'}"
-            for c, r in tuned[family].items()))
+            f"{c.name}: {FAMILIES[family].param} = {r['value'] if r['value'] is not None else 'none meets it'}"
+            for c in cfg.constraints for r in (tuned[family][c.name],)))
     tuned["wall_s"] = time.perf_counter() - t0
     atomic_write(path, lambda f: f.write(json.dumps(tuned, indent=2) + "\n"), binary=False)
 

@@ -237,13 +237,32 @@ def table_html(task: str, variants: Mapping[str, VariantSummary]) -> str:
                        "gsc-replay, held-out runs: mean ± 95 % interval")
 
 
+def _times(x: float | None) -> str:
+    return "no gap" if x is None else f"{x:.3g}x"
+
+
+def gap_text(a: Mapping[str, float | None]) -> str:
+    """``angle, velocity`` allowance as multiples of the Wired-to-Wireless gap ("no gap" where it is <= 0);
+    "—" for a store made before the gap was recorded."""
+    if "angle_x_gap" not in a and "velocity_x_gap" not in a:
+        return "—"
+    return f"{_times(a.get('angle_x_gap'))}, {_times(a.get('velocity_x_gap'))}"
+
+
 def allowance_text(t: TaskResult) -> str:
-    """One line: every constraint's allowed increases as multiples of the Wireless twin's mean error."""
+    """One line: every constraint's allowed increases as multiples of the Wireless twin's mean error and of the
+    Wired-to-Wireless gap (Wireless's mean error minus Wired's) on these runs."""
     if not t.allowances:
         return ""
-    parts = [f"{name} {a['angle_x_wireless']:.3g}x angle, {a['velocity_x_wireless']:.3g}x velocity"
-             for name, a in t.allowances.items()]
-    return "Allowed increase as a multiple of Wireless's mean error on these runs: " + "; ".join(parts) + "."
+    parts = []
+    for name, a in t.allowances.items():
+        part = f"{name} {_times(a['angle_x_wireless'])} angle, {_times(a['velocity_x_wireless'])} velocity"
+        if "angle_x_gap" in a:
+            part += f" of Wireless's error, {gap_text(a).replace(', ', ' angle, ')} velocity of the gap"
+        parts.append(part)
+    return ("Allowed increase as a multiple of Wireless's mean error and of the Wired-to-Wireless gap (Wireless's "
+            "mean error minus Wired's) on these runs: " if any("angle_x_gap" in a for a in t.allowances.values())
+            else "Allowed increase as a multiple of Wireless's mean error on these runs: ") + "; ".join(parts) + "."
 
 
 def _pm(mean: float | None, ci: float | None, fmt: str = "{:+.2f}") -> str:
@@ -287,16 +306,92 @@ PAPER_CELL = {"strict": "FS&PPDQN(SC)", "strict-rel": "FS&PPDQN(SC)", "relaxed":
 """The paper's variant each constraint preset is compared with (its SC and RC rows)."""
 
 
-def headline_table(store: ResultsStore) -> str:
-    """Markdown: per task and constraint, FS&PPDQN's load reduction (mean ± across-seed interval, and each
-    training seed's), how many seeds meet the constraint, the share of runs on which FS alone meets it, the best
-    baseline (chosen on validation runs) and the paired difference, beside the paper's figure for its analogous
-    cell; then a line for every cell where some seed does not meet its constraint, saying whether FS alone
-    does (a policy that only removes FS's messages starts from FS's errors)."""
-    head = ("Task", "Constraint", "Allowance / Wireless error (angle, velocity)", "FS&PPDQN load red. (%)",
-            "Per seed", "Seeds meeting", "FS alone met (%)", "Best baseline load red. (%)", "Met (%)",
-            "FS&PPDQN − baseline (pts)", "Paper FS&PPDQN (%)")
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+HEADLINE_HEADER = ("Task", "Constraint", "Allowance / gap (angle, velocity)", "Allowance / Wireless error",
+                   "FS alone load red. (%)", "FS alone met (%)", "FS&PPDQN load red. (%)", "Per seed",
+                   "Seeds meeting", "Final multipliers", "Best baseline load red. (%)", "Met (%)",
+                   "FS&PPDQN − baseline (pts)", "Matched-error baselines load red. (%)", "Paper FS&PPDQN (%)")
+"""The headline table's columns (one row per task and constraint preset)."""
+
+
+def _load(s: VariantSummary | None) -> str:
+    """A sender's test load reduction, ``mean ± 95 % interval`` in percent, one decimal."""
+    if s is None:
+        return "—"
+    return _pm(s.mean.get("load_reduction_pct"), s.ci95.get("load_reduction_pct"), "{:.1f}")
+
+
+def fallback_text(t: TaskResult, s: VariantSummary) -> str:
+    """``infeasible → FS alone 31.7 ± 0.5 (fallback)``: an infeasible sender's cell, its fallback's test figure."""
+    fb = s.infeasible
+    assert fb is not None
+    name = "FS alone" if fb.sender == "fs" else "Wireless"
+    return f"infeasible → {name} {_load(t.variants.get(fb.sender))} (fallback)"
+
+
+def multipliers_text(t: TaskResult, variant: str) -> str:
+    """Whether each constraint bound: per multiplier, in how many training seeds its final value is positive
+    (and the largest), e.g. ``λ1 > 0 in 2 of 3 seeds (max 0.12); λ2 > 0 in 3 of 3 (max 0.5)``."""
+    recs = [r for k, r in t.training.items() if (r.variant or k) == variant]
+    lams = [r.final_lambdas for r in recs if r.final_lambdas]
+    if not lams:
+        return "—"
+    parts = []
+    for i in range(max(len(x) for x in lams)):
+        vals = [float(x[i]) for x in lams if len(x) > i]
+        pos = [v for v in vals if v > 0]
+        parts.append(f"λ{i + 1} > 0 in {len(pos)} of {len(vals)}" + (" seeds" if i == 0 else "")
+                     + (f" (max {max(pos):.3g})" if pos else ""))
+    return "; ".join(parts)
+
+
+def _param(family: str, value: float) -> str:
+    fam = FAMILIES.get(family)
+    name = fam.param.split(" ")[0] if fam is not None else "value"
+    return f"{name} = {value:.4g}"
+
+
+def matched_text(t: TaskResult, variant: str) -> str:
+    """Every baseline family's test load reduction at the learned policy's validation error, with its
+    parameter; "—" and the reason where there is none."""
+    ms = (t.matched or {}).get(variant)
+    if not ms:
+        return "—"
+    parts = []
+    for m in ms:
+        name = FAMILIES[m.family].label.removeprefix("FS&") if m.family in FAMILIES else m.family
+        if m.value is None or m.summary is None:
+            parts.append(f"{name} none (outside its frontier)")
+        else:
+            parts.append(f"{name} {_load(m.summary)} ({_param(m.family, m.value)})")
+    return "; ".join(parts)
+
+
+def _best_baseline(t: TaskResult, s: VariantSummary, c: Constraint) -> tuple[str, str, VariantSummary | None]:
+    """(cell text, met text, summary) of the best baseline under ``c``: the paired comparison's reference, or
+    "infeasible → fallback" where every family tuned under ``c`` has no parameter that met it on validation."""
+    ref = t.variants.get(s.paired.against) if s.paired is not None else None
+    if ref is not None and s.paired is not None:
+        met = "—" if ref.constraint_met_fraction is None else f"{100 * ref.constraint_met_fraction:.0f}"
+        return f"{label(s.paired.against)} {_load(ref)}", met, ref
+    fams = [b for v, b in t.variants.items() if b.tuned is not None and b.constraint is not None
+            and b.constraint.name == c.name]
+    if fams and all(b.not_met is not None for b in fams):
+        fb = next((b for b in fams if b.infeasible is not None), None)
+        if fb is not None:
+            return "all families " + fallback_text(t, fb), "—", None
+        return "no family met it on validation", "—", None
+    return "—", "—", None
+
+
+def headline(store: ResultsStore) -> tuple[Table, list[str]]:
+    """The headline table (one row per task and constraint preset; :data:`HEADLINE_HEADER`) and its notes.
+
+    Per row: the allowance as multiples of the Wired-to-Wireless gap and of the Wireless error, FS alone's test
+    load reduction and its share of test runs within the constraint, FS&PPDQN's load reduction (mean ± across-seed
+    interval, each training seed's, seeds meeting) or, for an infeasible cell, "infeasible → fallback" and the
+    fallback's test figure, the final multipliers, the best baseline (chosen on validation runs) and the paired
+    difference, every baseline family at the learned policy's validation error, the paper's analogous figure."""
+    rows: list[Row] = []
     notes: list[str] = []
     for task, t in store.tasks.items():
         if not isinstance(t, TaskResult):
@@ -306,31 +401,35 @@ def headline_table(store: ResultsStore) -> str:
                 continue
             c = s.constraint
             al = (t.allowances or {}).get(c.name)
-            allow = "—" if al is None else f"{al['angle_x_wireless']:.3g}x, {al['velocity_x_wireless']:.3g}x"
-            per = ", ".join(f"{x.mean.get('load_reduction_pct', math.nan):.1f}" for x in s.train_seeds or ())
-            meeting = "—" if s.seeds_meeting is None else \
-                f"{round(s.seeds_meeting * len(s.train_seeds or ()))}/{len(s.train_seeds or ())}"
-            ref = t.variants.get(s.paired.against) if s.paired is not None else None
-            base = "—"
-            if ref is not None and s.paired is not None:
-                lr = _pm(ref.mean.get("load_reduction_pct"), ref.ci95.get("load_reduction_pct"), "{:.1f}")
-                base = f"{label(s.paired.against)} {lr}"
-            met = "—" if ref is None or ref.constraint_met_fraction is None else \
-                f"{100 * ref.constraint_met_fraction:.0f}"
-            diff = "—" if s.paired is None else _pm(s.paired.mean.get("load_reduction_pct"),
-                                                     s.paired.ci95.get("load_reduction_pct"), "{:+.1f}")
-            paper = PAPER_TABLE.get(task, {}).get(PAPER_CELL.get(c.name, ""))
-            fs_met = _fs_met_share(t.variants.get("fs"), c)
-            lines.append("| " + " | ".join(map(md_cell, [
-                task, c.name + (" (relative)" if c.relative else ""), allow,
-                _pm(s.mean.get("load_reduction_pct"), s.ci95.get("load_reduction_pct"), "{:.1f}")
-                + (f" (met {100 * s.constraint_met_fraction:.0f} %)" if s.constraint_met_fraction is not None
-                   else ""),
-                per or "—", meeting, "—" if fs_met is None else f"{100 * fs_met:.0f}", base, met, diff,
-                "—" if paper is None else f"{paper[1]:.1f}"])) + " |")
+            allow = "—" if al is None else f"{_times(al['angle_x_wireless'])}, {_times(al['velocity_x_wireless'])}"
             n_seeds = len(s.train_seeds or ())
-            if s.seeds_meeting is not None and n_seeds and round(s.seeds_meeting * n_seeds) < n_seeds \
-                    and fs_met is not None:
+            meeting = "—" if s.seeds_meeting is None else f"{round(s.seeds_meeting * n_seeds)}/{n_seeds}"
+            per = ", ".join(f"{x.mean.get('load_reduction_pct', math.nan):.1f}" for x in s.train_seeds or ())
+            base, met, _ = _best_baseline(t, s, c)
+            fs_met = _fs_met_share(t.variants.get("fs"), c)
+            paper = PAPER_TABLE.get(task, {}).get(PAPER_CELL.get(c.name, ""))
+            if s.infeasible is not None:
+                learned = fallback_text(t, s)
+                diff = "— (infeasible)"
+                matched = "— (learned infeasible)"
+                own = _load(s) + (f", met {100 * s.constraint_met_fraction:.0f} %"
+                                  if s.constraint_met_fraction is not None else "")
+                notes.append(f"- {task}, {c.name}: infeasible: {s.infeasible.reason}; {s.infeasible.basis}, so the "
+                             f"row shows {'FS alone' if s.infeasible.sender == 'fs' else 'Wireless'}'s test figures "
+                             f"as the fallback (the learned networks' own: load red. {own}).")
+            else:
+                learned = _load(s) + (f" (met {100 * s.constraint_met_fraction:.0f} %)"
+                                      if s.constraint_met_fraction is not None else "")
+                diff = "—" if s.paired is None else _pm(s.paired.mean.get("load_reduction_pct"),
+                                                         s.paired.ci95.get("load_reduction_pct"), "{:+.1f}")
+                matched = matched_text(t, v)
+            rows.append(Row(task, tuple(Cell(x) for x in (
+                c.name + (" (relative)" if c.relative else ""), "—" if al is None else gap_text(al), allow,
+                _load(t.variants.get("fs")), "—" if fs_met is None else f"{100 * fs_met:.0f}", learned,
+                per or "—", meeting, multipliers_text(t, v), base, met, diff, matched,
+                "—" if paper is None else f"{paper[1]:.1f}"))))
+            if s.infeasible is None and s.seeds_meeting is not None and n_seeds \
+                    and round(s.seeds_meeting * n_seeds) < n_seeds and fs_met is not None:
                 short = n_seeds - round(s.seeds_meeting * n_seeds)
                 why = (f"FS alone meets it on only {100 * fs_met:.0f} % of the runs, below the "
                        f"{100 * MEET_SHARE:.0f} % a seed needs, so a policy that only removes FS's messages starts "
@@ -339,7 +438,33 @@ def headline_table(store: ResultsStore) -> str:
                        "policies' own (they send too little on these episodes)" + _selection_text(t, s))
                 notes.append(f"- {task}, {c.name}: {short} of {n_seeds} seeds below {100 * MEET_SHARE:.0f} % of "
                              f"runs meeting the constraint; {why}.")
-    return "\n".join(lines) + "\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
+            for m in (t.matched or {}).get(v, ()):
+                if m.value is None and m.note:
+                    fam = FAMILIES[m.family].label if m.family in FAMILIES else m.family
+                    notes.append(f"- {task}, {c.name}: no matched-error {fam}: {m.note}.")
+        if t.matched_note:
+            notes.append(f"- {task}: {t.matched_note}.")
+    return Table(HEADLINE_HEADER, tuple(rows)), notes
+
+
+def headline_table(store: ResultsStore) -> str:
+    """The headline table as Markdown, then its notes: every infeasible cell and its fallback, every cell where
+    some seed does not meet its constraint (saying whether FS alone does: a policy that only removes FS's
+    messages starts from FS's errors), and why a matched-error comparison is missing."""
+    table, notes = headline(store)
+    return render_markdown(table) + "\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
+
+
+def headline_html(store: ResultsStore) -> str:
+    """The headline table as HTML (the report's summary), its notes as a list under it."""
+    table, notes = headline(store)
+    if not table.rows:
+        return ""
+    out = render_html(table, "headline-table", "Per task and constraint: test runs, mean ± 95 % interval; percentages "
+                      "of the load or of runs", "results headline")
+    if notes:
+        out += '<ul class="notes">' + "".join(f"<li>{esc(n.removeprefix('- '))}</li>" for n in notes) + "</ul>"
+    return out
 
 
 def _selection_text(t: TaskResult, s: VariantSummary) -> str:

@@ -267,6 +267,20 @@ def paired_difference(policy: VariantSummary, ref: VariantSummary, ref_name: str
     return Paired(against=ref_name, runs=len(pairs), mean=mean, ci95=ci95, interval=how)
 
 
+def selection_met(selection: Mapping[str, Any] | None) -> bool | None:
+    """Whether any candidate network of a snapshot selection met its constraint on every selection (validation)
+    run: some candidate's worst run within the allowance (``worst_increase_over_allowed`` <= 1, without the
+    selection's margin). The record's ``any_met`` if it has one; None for no selection (``select = 'last'``)."""
+    if not selection:
+        return None
+    if "any_met" in selection:
+        return bool(selection["any_met"])
+    cands = selection.get("candidates") or ()
+    if not cands:
+        return None
+    return any(float(c["worst_increase_over_allowed"]) <= 1.0 for c in cands)
+
+
 def final_lambdas(res: TrainResult) -> list[float]:
     """The Lagrange multipliers at the end of training, as JSON numbers."""
     return [float(x) for x in (res.lambdas if res.lambdas is not None else ())]
@@ -291,6 +305,10 @@ def train_and_save(trajs: Sequence[Any], constraint: Constraint, cfg: PPDQNConfi
     first = TRAIN_SEED_BASE + train_seed * TRAIN_SEED_STRIDE
     res = train(trajs, constraint, cfg, replay_cfg, channel_seeds=range(first, 10**9), progress=progress,
                 select_trajs=select_trajs)
+    if res.selection:
+        # whether any candidate met the constraint itself on every selection run (the selection's own
+        # ``any_feasible`` asks for its margin): a cell none of whose candidates did is infeasible
+        res.selection = {**res.selection, "any_met": selection_met(res.selection)}
     wall_s = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     save_checkpoint(out / "policy.pt", res.net, sidecar(res))

@@ -170,30 +170,105 @@ def test_petc_resends_after_a_loss(short_log):
     assert len(sent) <= np.ceil(1500 / 8) + len(lost)
 
 
-def test_tune_finds_the_largest_feasible_period(short_log):
+def test_tune_keeps_the_least_load_value_of_the_grid_that_meets_the_constraint(short_log):
     c = Constraint("t", 0.002, 0.005)
-    out = B.tune("periodic", [short_log], [c, CONSTRAINTS["relaxed"]], [10_000, 10_001], ReplayConfig(), rounds=3,
-                 per_round=6)
+    ks = [1.0, 2.0, 3.0, 4.0, 6.0, 8.0]
+    out = B.tune("periodic", [short_log], [c, CONSTRAINTS["relaxed"]], [10_000, 10_001], ReplayConfig(),
+                 values=ks, frontier=True)
     k = out["t"]["value"]
-    assert k is not None and out["t"]["met_fraction"] == 1.0
-    assert out["relaxed"]["value"] >= k  # a looser constraint never gets a smaller period
-    # k meets the constraint on the tuning runs and k + 1 does not (checked independently)
-    pols = {"k": B.make_policy("periodic", k), "k1": B.make_policy("periodic", k + 1)}
+    assert k is not None and out["t"]["met_fraction"] == 1.0 and out["t"]["evaluated"] == len(ks)
+    assert out["relaxed"]["value"] >= k  # a looser constraint never gets less load reduction
+    front = out["frontier"]
+    assert [p["value"] for p in front] == ks
+    assert set(front[0]) == {"value", "load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct",
+                             "mean_angle_error", "mean_velocity_error", "met_fraction"}
+    assert set(front[0]["met_fraction"]) == {"t", "relaxed"}
+    # k meets the constraint on every tuning run, and no grid value with more load reduction does (checked
+    # independently)
+    pols = {f"k{v:g}": B.make_policy("periodic", v) for v in ks}
     r = replay(short_log, ("wireless", *pols), [10_000, 10_001], policies=pols)
+    runs = {v: r["variants"][f"k{v:g}"]["per_seed"] for v in ks}
+    assert all(constraint_met(x, c) for x in runs[k])
+    lr = {v: np.mean([x["load_reduction_pct"] for x in runs[v]]) for v in ks}
+    assert all(not all(constraint_met(x, c) for x in runs[v]) for v in ks if lr[v] > lr[k])
+    for p in front:  # the frontier's means are the runs' means
+        assert p["load_reduction_pct"] == pytest.approx(lr[p["value"]], rel=1e-12)
+        assert p["met_fraction"]["t"] == np.mean([constraint_met(x, c) for x in runs[p["value"]]])
+    # a margin asks for room below the constraint: never more load reduction
+    tight = B.tune("periodic", [short_log], [c], [10_000, 10_001], ReplayConfig(), values=ks, margin=0.5)
+    assert "frontier" not in tight
+    assert tight["t"]["value"] is not None and lr[tight["t"]["value"]] <= lr[k]
 
-    assert all(constraint_met(x, c) for x in r["variants"]["k"]["per_seed"])
-    assert not all(constraint_met(x, c) for x in r["variants"]["k1"]["per_seed"])
-    # a margin asks for room below the constraint: never a longer period
-    tight = B.tune("periodic", [short_log], [c], [10_000, 10_001], ReplayConfig(), rounds=3, per_round=6, margin=0.5)
-    assert tight["t"]["value"] is not None and tight["t"]["value"] <= k
+
+def _synthetic_replays(curve):
+    """A stand-in for replay_episodes whose every run of value v has load reduction 10 v % and the velocity
+    increase ``curve(v)`` (angle increase 0)."""
+    def fake(trajs, variants, seeds, cfg, policies):
+        out = []
+        for ss in seeds:
+            rec = {}
+            for name in variants:
+                v = float(name.partition("@")[2] or 0.0)  # Wireless: 0
+                inc = curve(v) if v else 0.0
+                rec[name] = [{"seed": s, "load_reduction_pct": 10.0 * v, "angle_error_increase_pct": 0.0,
+                              "velocity_error_increase_pct": inc + 1e-4 * k, "mean_angle_error": 1e-6,
+                              "mean_velocity_error": 1e-3 + inc / 100} for k, s in enumerate(ss)]
+            out.append(rec)
+        return out
+    return fake
+
+
+class _Episode:
+    """An episode stand-in for the synthetic replays (tune_families only cuts it to ``max_slots``)."""
+
+    def head(self, n):
+        return self
+
+
+def test_grid_tuning_finds_a_feasible_value_beyond_an_infeasible_hump(monkeypatch):
+    """A non-monotone curve (as periodic's velocity increase on the default dataset): values 1-3 and 7-8 meet
+    the constraint, 4-6 do not. The grid keeps 8, where a bisection stops below the hump."""
+    hump = {1: 0.001, 2: 0.002, 3: 0.003, 4: 0.007, 5: 0.009, 6: 0.006, 7: 0.004, 8: 0.0035, 9: 0.02, 10: 0.03}
+    monkeypatch.setattr(B, "replay_episodes", _synthetic_replays(lambda v: hump[int(v)]))
+    c = Constraint("t", 0.002, 0.005)
+    out = B.tune_families(("periodic", "petc"), [_Episode()], [c], [0, 1], ReplayConfig(),
+                          values={"periodic": range(1, 11), "petc": range(1, 4)}, frontier=True)
+    assert out["periodic"]["t"]["value"] == 8.0
+    assert out["periodic"]["t"]["training_load_reduction_pct"] == pytest.approx(80.0)
+    assert out["periodic"]["t"]["met_fraction"] == 1.0 and out["periodic"]["t"]["evaluated"] == 10
+    assert out["petc"]["t"]["value"] == 3.0  # each family sees its own values only
+    front = out["periodic"]["frontier"]
+    assert [p["value"] for p in front] == [float(v) for v in range(1, 11)]
+    assert [p["met_fraction"]["t"] for p in front] == [1, 1, 1, 0, 0, 0, 1, 1, 0, 0]
+    assert front[4]["velocity_error_increase_pct"] == pytest.approx(0.009 + 0.5e-4)
+    # with the margin, 8's runs (0.0035, 0.0036) break 0.7 x 0.005 = 0.0035 and 3's (0.003, 0.0031) do not
+    tight = B.tune("periodic", [_Episode()], [c], [0, 1], ReplayConfig(), values=range(1, 11), margin=0.7)
+    assert tight["t"]["value"] == 3.0
+
+
+def test_choose_takes_the_most_load_reduction_not_the_largest_value():
+    runs = {1.0: [{"load_reduction_pct": 50.0, "angle_error_increase_pct": 0.0, "velocity_error_increase_pct": 0.0}],
+            2.0: [{"load_reduction_pct": 40.0, "angle_error_increase_pct": 0.0, "velocity_error_increase_pct": 0.0}]}
+    assert B.choose(runs, [Constraint("t", 1.0, 1.0)])["t"]["value"] == 1.0
+
+
+def test_the_grids_span_each_familys_range():
+    for name, fam in B.FAMILIES.items():
+        g = B.grid(name)
+        assert g[0] == pytest.approx(fam.lo) and g[-1] == pytest.approx(fam.hi) and g == sorted(set(g))
+        if fam.integer:
+            assert g[:16] == [float(v) for v in range(1, 17)] and all(v == int(v) for v in g)
+        else:  # GRID_PER_DECADE steps per decade
+            assert np.allclose(np.diff(np.log10(g)), 1 / B.GRID_PER_DECADE)
 
 
 def test_tuning_families_together_gives_each_familys_own_result(short_log, monkeypatch):
-    """tune_families replays every family's candidates in the same replays: each family's result must be
-    exactly what tuning it alone gives (rows are independent), with fewer replays."""
+    """tune_families replays every family's grid values in the same replays: each family's result must be
+    exactly what tuning it alone gives (rows are independent), with one replay instead of one per family."""
     log = short_log.head(600)
     cons = [Constraint("t", 0.002, 0.005), CONSTRAINTS["relaxed"]]
     fams = ("periodic", "shadow", "petc")
+    vals = {"periodic": [1, 2, 4, 8], "shadow": [0.1, 1.0, 10.0], "petc": [2, 4, 8]}
     calls = []
     real = B.replay_episodes
 
@@ -202,14 +277,15 @@ def test_tuning_families_together_gives_each_familys_own_result(short_log, monke
         return real(*a, **k)
 
     monkeypatch.setattr(B, "replay_episodes", counted)
-    together = B.tune_families(fams, [log], cons, [10_000, 10_001], ReplayConfig(), rounds=2, per_round=4,
-                               margin=0.8)
+    together = B.tune_families(fams, [log], cons, [10_000, 10_001], ReplayConfig(), margin=0.8, values=vals,
+                               frontier=True)
     n_together = len(calls)
-    alone = {f: B.tune(f, [log], cons, [10_000, 10_001], ReplayConfig(), rounds=2, per_round=4, margin=0.8)
+    alone = {f: B.tune(f, [log], cons, [10_000, 10_001], ReplayConfig(), margin=0.8, values=vals[f], frontier=True)
              for f in fams}
     assert together == alone
-    assert n_together == 2 and len(calls) - n_together == 6  # one replay per round instead of one per family
-    assert any(r["value"] is not None for f in fams for r in together[f].values())
+    assert n_together == 1 and len(calls) - n_together == 3  # one replay instead of one per family
+    assert calls[0] == 1 + sum(len(v) for v in vals.values())  # Wireless and every family's values
+    assert any(together[f][c.name]["value"] is not None for f in fams for c in cons)
 
 
 def test_unreachable_constraint_is_reported_not_raised(short_log, monkeypatch):
@@ -217,8 +293,9 @@ def test_unreachable_constraint_is_reported_not_raised(short_log, monkeypatch):
     # unreachable by data alone: make every run break it
     tiny = Constraint("tiny", 1e-9, 1e-9)
     monkeypatch.setattr(B, "constraint_met", lambda rec, c: False)
-    out = B.tune("shadow", [short_log.head(400)], [tiny], [10_000], ReplayConfig(), rounds=1, per_round=3)
+    out = B.tune("shadow", [short_log.head(400)], [tiny], [10_000], ReplayConfig(), values=[0.1, 1.0, 10.0])
     assert out["tiny"]["value"] is None and out["tiny"]["met_fraction"] == 0.0
+    assert out["tiny"]["training_load_reduction_pct"] is None and out["tiny"]["evaluated"] == 3
 
 
 def test_header_bytes_make_temporal_selection_matter_more(short_log):

@@ -29,9 +29,9 @@ earlier packets and so what the twin has been given.
   predicts both errors below :data:`PETC_IDLE` strict units (a resting arm
   costs nothing).
 
-``tune`` finds, for each constraint, the largest parameter (least load) whose
-runs on the training episodes and channel seeds all meet the constraint; see
-its docstring.
+``tune`` evaluates each family over a grid spanning its whole range and keeps, for each constraint, the grid
+value with the highest load reduction whose runs on the tuning episodes and channel seeds all meet the
+constraint; see its docstring.
 """
 
 from __future__ import annotations
@@ -55,6 +55,8 @@ PETC_IDLE = 0.1
 """The PETC policy skips a due send while the predicted errors stay below this many strict units.
 
 Why this value: decision record 0014 (docs/decisions/)."""
+GRID_PER_DECADE = 4
+"""Geometric grid values per decade of a non-integer family's range (:func:`grid`)."""
 
 
 @dataclass(frozen=True)
@@ -65,7 +67,7 @@ class Family:
     lo: float
     hi: float
     integer: bool
-    """Search range of the parameter (larger: less load); integer parameters are searched on integers."""
+    """Range of the parameter (larger: less load) that :func:`grid` spans; integer parameters take integers."""
 
 
 FAMILIES = {
@@ -173,114 +175,124 @@ def make_policy(family: str, value: float) -> TemporalPolicy:
     return CLASSES[family](value)
 
 
-def candidates(fam: Family, lo: float, hi: float, n: int) -> list[float]:
-    """n parameter values spanning [lo, hi]: integers for integer families, geometric otherwise."""
+def grid(family: str) -> list[float]:
+    """The values :func:`tune_families` evaluates for ``family``, ascending, spanning its whole range.
+
+    Integer families: every integer up to 16, then every second up to 32 and every fourth up to the family's
+    largest (1..16, 18..32, 36..64: 32 values); the others: :data:`GRID_PER_DECADE` geometric steps per decade
+    from ``lo`` to ``hi``, both ends included. Why this grid: decision record 0037 (docs/decisions/).
+    """
+    fam = FAMILIES[family]
     if fam.integer:
-        vals = np.unique(np.round(np.geomspace(max(1, lo), max(1, hi), n)).astype(int))
-        return [float(v) for v in vals]
-    return [float(v) for v in np.geomspace(lo, hi, n)]
+        lo, hi = int(fam.lo), int(fam.hi)
+        vals = [*range(lo, 17), *range(18, 33, 2), *range(36, hi + 1, 4)]
+        return [float(v) for v in sorted(set(vals) | {hi}) if lo <= v <= hi]
+    n = round(GRID_PER_DECADE * math.log10(fam.hi / fam.lo)) + 1
+    return [float(v) for v in np.geomspace(fam.lo, fam.hi, n)]
 
 
 def tune(family: str, trajs: Sequence[Trajectory], constraints: Sequence[Constraint], seeds: Sequence[int],
          replay_cfg: ReplayConfig, rounds: int = 3, per_round: int = 8, max_slots: int | None = None,
-         margin: float = 1.0) -> dict:
-    """The largest parameter of ``family`` that meets each constraint on every training run.
+         margin: float = 1.0, values: Sequence[float] | None = None, frontier: bool = False) -> dict:
+    """For each constraint, the grid value of ``family`` with the highest load reduction whose every tuning run
+    meets the constraint.
 
-    ``margin`` < 1 asks the training runs to stay within that share of the allowed increase, leaving
+    ``margin`` < 1 asks the tuning runs to stay within that share of the allowed increase, leaving
     room for channel seeds the tuning did not see (as PPDQN's ``select_margin`` does).
 
-    A batched bisection: each round replays ``per_round`` candidate values at
-    once (geometrically spaced between the current bracket) on every training
-    episode and channel seed, then narrows each constraint's bracket to the
-    two neighbouring candidates around its largest feasible one. Load falls with
-    the parameter for every family here; where the error also grows with it,
-    this converges like bisection, with ``per_round`` - 1 subintervals per round
-    instead of 2. The error need not grow: on the default dataset periodic's and
-    PETC's velocity increase peaks near k = 8 and falls again at k = 12-20 (the
-    README's Pareto table), and a feasible value beyond an infeasible candidate
-    is then found only if it is itself a candidate.
+    Every value of the family's :func:`grid` (or ``values``) is replayed on every tuning episode and channel
+    seed, all in the same replays; nothing assumes that the error grows with the parameter. It need not: on
+    the default dataset periodic's and PETC's velocity increase peaks near k = 8 and falls again at k = 12-20
+    (the twin's Kalman estimate passes the most angle noise at deliveries 6-8 ms apart: decision record 0038
+    (docs/decisions/) and ``python -m benchmarks.baseline_curve``). ``rounds`` and ``per_round`` are not used
+    (the bisection this replaced took them); callers may still pass them.
 
     Returns:
-        constraint name -> ``{"value": best or None, "met_fraction": on training runs,
+        constraint name -> ``{"value": best or None, "met_fraction": on tuning runs,
         "training_load_reduction_pct", "evaluated": number of values tried}``;
-        ``value`` None says no candidate met the constraint (down to the family's smallest value).
+        ``value`` None says no grid value met the constraint. With ``frontier``, also ``"frontier"``: the
+        grid's means, see :func:`tune_families`.
     """
     return tune_families((family,), trajs, constraints, seeds, replay_cfg, rounds, per_round, max_slots,
-                         margin)[family]
+                         margin, values={family: values} if values is not None else None,
+                         frontier=frontier)[family]
 
 
-class _Bisection:
-    """One family's state in :func:`tune_families`: the constraints' brackets, best values and the runs seen."""
+FRONTIER_METRICS = ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct",
+                    "mean_angle_error", "mean_velocity_error")
+"""The run means a frontier point holds, besides its value and its share of runs within each constraint."""
 
-    def __init__(self, family: str, constraints: Sequence[Constraint]):
-        self.family, self.fam = family, FAMILIES[family]
-        self.brackets = {c.name: (self.fam.lo, self.fam.hi) for c in constraints}
-        self.best: dict[str, float | None] = {c.name: None for c in constraints}
-        self.seen: dict[float, list[dict]] = {}
 
-    def values(self, per_round: int) -> list[float]:
-        """This round's candidates: ``per_round`` values in every constraint's bracket, not replayed yet."""
-        return sorted({v for lo, hi in self.brackets.values() for v in candidates(self.fam, lo, hi, per_round)}
-                      - set(self.seen))
+def frontier_points(seen: dict[float, list[dict]], constraints: Sequence[Constraint]) -> list[dict]:
+    """One point per value of ``seen`` (value -> its tuning runs), in ascending order of the value: the means
+    of :data:`FRONTIER_METRICS` over the runs and ``met_fraction``, constraint name -> share of the runs within
+    it (the constraint itself, without the tuning margin)."""
+    out = []
+    for v in sorted(seen):
+        runs = seen[v]
+        point: dict = {"value": v}
+        for m in FRONTIER_METRICS:
+            point[m] = float(np.mean([x[m] for x in runs]))
+        point["met_fraction"] = {c.name: float(np.mean([constraint_met(x, c) for x in runs])) for c in constraints}
+        out.append(point)
+    return out
 
-    def narrow(self, constraints: Sequence[Constraint], margin: float) -> None:
-        for c in constraints:
-            tight = c.scaled(margin)
-            lo, hi = self.brackets[c.name]
-            grid = sorted(v for v in self.seen if lo <= v <= hi) or sorted(self.seen)
-            ok = [v for v in grid if all(constraint_met(x, tight) for x in self.seen[v])]
-            if not ok:
-                self.brackets[c.name] = (self.fam.lo, min(grid))
-                continue
-            b = max(ok)
-            prev = self.best[c.name]
-            self.best[c.name] = b if prev is None else max(prev, b)
-            above = [v for v in grid if v > b]
-            self.brackets[c.name] = (b, above[0] if above else b)
 
-    def result(self, constraints: Sequence[Constraint]) -> dict:
-        out = {}
-        for c in constraints:
-            kept = self.best[c.name]
-            runs = self.seen.get(kept, []) if kept is not None else []
-            out[c.name] = {
-                "value": kept,
-                "met_fraction": float(np.mean([constraint_met(x, c) for x in runs])) if runs else 0.0,
-                "training_load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs])) if runs
-                else None,
-                "evaluated": len(self.seen),
-            }
-        return out
+def choose(seen: dict[float, list[dict]], constraints: Sequence[Constraint], margin: float = 1.0) -> dict:
+    """Per constraint, of the values whose every run in ``seen`` meets it scaled by ``margin``, the one with
+    the highest mean load reduction (the larger value on a tie); the result has :func:`tune`'s keys."""
+    out = {}
+    for c in constraints:
+        tight = c.scaled(margin)
+        ok = [(float(np.mean([x["load_reduction_pct"] for x in runs])), v) for v, runs in seen.items()
+              if runs and all(constraint_met(x, tight) for x in runs)]
+        best = max(ok)[1] if ok else None
+        runs = seen[best] if best is not None else []
+        out[c.name] = {
+            "value": best,
+            "met_fraction": float(np.mean([constraint_met(x, c) for x in runs])) if runs else 0.0,
+            "training_load_reduction_pct": float(np.mean([x["load_reduction_pct"] for x in runs])) if runs
+            else None,
+            "evaluated": len(seen),
+        }
+    return out
 
 
 def tune_families(families: Sequence[str], trajs: Sequence[Trajectory], constraints: Sequence[Constraint],
                   seeds: Sequence[int], replay_cfg: ReplayConfig, rounds: int = 3, per_round: int = 8,
-                  max_slots: int | None = None, margin: float = 1.0) -> dict[str, dict]:
+                  max_slots: int | None = None, margin: float = 1.0,
+                  values: dict[str, Sequence[float]] | None = None, frontier: bool = False) -> dict[str, dict]:
     """:func:`tune` for several families at once: family -> its :func:`tune` result, the same numbers.
 
-    Each round replays every family's candidates together, one replay per episode with one Wireless
-    reference, instead of one replay per family: the replay's cost per slot is mostly a fixed overhead
-    (its rows are vectorised, and each row's twin, channel and errors depend on that row alone), so this
-    costs little more than tuning one family. Each family's bisection sees only its own runs.
+    Every family's grid values are replayed together, one replay per episode with one Wireless reference,
+    instead of one replay per family: the replay's cost per slot is mostly a fixed overhead (its rows are
+    vectorised, and each row's twin, channel and errors depend on that row alone), so this costs little more
+    than tuning one family. Each family's choice sees only its own runs.
+
+    ``values``: family -> the values to evaluate in place of its :func:`grid`. ``frontier``: each family's
+    result also holds ``"frontier"``, a list of ``{"value", "load_reduction_pct", "angle_error_increase_pct",
+    "velocity_error_increase_pct", "mean_angle_error", "mean_velocity_error", "met_fraction": {constraint name:
+    share of runs within it}}``, means over the tuning runs, in ascending order of the value
+    (:func:`frontier_points`).
     """
-    state = {f: _Bisection(f, constraints) for f in dict.fromkeys(families)}
-    for _ in range(rounds):
-        pols: dict[str, TemporalPolicy] = {}
-        names: dict[str, tuple[str, float]] = {}
-        for f, st in state.items():
-            for v in st.values(per_round):  # one policy per distinct (family, value)
-                pols[f"{f}@{v:.6g}"] = make_policy(f, v)
-                names[f"{f}@{v:.6g}"] = (f, v)
-        if pols:
-            # the episodes side by side (one twin batch for all: replay()'s records, see replay_episodes), each
-            # with policies of its own; every (episode, seed) pair its own channel realisation (EPISODE_SEED_STRIDE)
-            per_episode = [pols] + [{name: make_policy(f, v) for name, (f, v) in names.items()} for _ in trajs[1:]]
-            recs = replay_episodes([t.head(max_slots) for t in trajs], ("wireless", *pols),
-                                   [[s + i * EPISODE_SEED_STRIDE for s in seeds] for i in range(len(trajs))],
-                                   replay_cfg, per_episode)
-            for r in recs:
-                for name, (f, v) in names.items():
-                    state[f].seen.setdefault(v, []).extend(r[name])
-        for st in state.values():
-            st.narrow(constraints, margin)
-    return {f: st.result(constraints) for f, st in state.items()}
+    del rounds, per_round  # the bisection's settings; the grid has none
+    fams = list(dict.fromkeys(families))
+    grids = {f: sorted({float(check_param(f, v)) for v in (values or {}).get(f, grid(f))}) for f in fams}
+    seen: dict[str, dict[float, list[dict]]] = {f: {v: [] for v in grids[f]} for f in fams}
+    names = {f"{f}@{v:.6g}": (f, v) for f in fams for v in grids[f]}  # one policy per distinct (family, value)
+    if names:
+        # the episodes side by side (one twin batch for all: replay()'s records, see replay_episodes), each with
+        # policies of its own; every (episode, seed) pair its own channel realisation (EPISODE_SEED_STRIDE)
+        per_episode = [{name: make_policy(f, v) for name, (f, v) in names.items()} for _ in trajs]
+        recs = replay_episodes([t.head(max_slots) for t in trajs], ("wireless", *names),
+                               [[s + i * EPISODE_SEED_STRIDE for s in seeds] for i in range(len(trajs))],
+                               replay_cfg, per_episode)
+        for r in recs:
+            for name, (f, v) in names.items():
+                seen[f][v].extend(r[name])
+    out = {}
+    for f in fams:
+        out[f] = choose(seen[f], constraints, margin)
+        if frontier:
+            out[f]["frontier"] = frontier_points(seen[f], constraints)
+    return out

@@ -5,9 +5,10 @@ Every row of the environment is one (variant, channel seed) twin; all rows advan
 1. the env knows, for every row, the message FS would send in the slot before any temporal gating
    (Wired and Wireless: the full message; FS rows: the semantic message of Algorithms 1-3, with the
    gripper state the sender knows from its ACKs);
-2. :meth:`ReplayEnv.step` takes a send mask, gates the rows that ride a temporal policy (the rest always
-   send what they have), draws the channel (Wired: everything arrives) and the ACKs, advances the twins
-   and returns a :class:`StepResult` (bytes, delivery, errors against the log).
+2. :meth:`ReplayEnv.step` takes a send mask (or per-row action codes, :data:`ACTIONS`), gates the rows that
+   ride a temporal policy (the rest always send what they have), draws the channel (Wired: everything
+   arrives) and the ACKs, advances the twins and returns a :class:`StepResult` (bytes, delivery, errors
+   against the log).
 
 A temporal policy sees the env only through a :class:`SenderView`: the robot's own measurements up to now,
 what it heard back by ACKs, and its shadow copy of the twin's one-step prediction (paper Sec. IV-B: the
@@ -44,6 +45,16 @@ VARIANTS = ("wired", "wireless", "fs")
 
 FS_TASKS = ("pick_place", "pick_toss", "push_pull")
 """The tasks FS has phase rules for (Algorithms 1-3)."""
+
+ACTION_NOTHING, ACTION_FS, ACTION_FULL = 0, 1, 2
+"""A gated row's action codes for :meth:`ReplayEnv.step`: send nothing, FS's message (the semantic message of
+Algorithms 1-3), or the full message (every feature, ``features.FEAT_FULL``: what Wireless sends; on a
+joints-only log the joint-angle message)."""
+ACTIONS = (ACTION_NOTHING, ACTION_FS, ACTION_FULL)
+"""Every action code, in order (a code is its index)."""
+ACTION_SETS = {"paper": (ACTION_NOTHING, ACTION_FS), "full": ACTIONS}
+"""The action sets a learned sender can choose from: ``paper``, the paper's two (Sec. IV-B: drop, or send FS's
+message m*_t), and ``full``, those and the full message."""
 
 
 MAX_THREADS = 256
@@ -214,7 +225,8 @@ class TemporalPolicy(Protocol):
     """Decides, in every slot and for every row it drives, whether to send FS's semantic message.
 
     ``reset`` is called once before the first slot with the rows the policy drives; ``decide`` once per
-    slot with the same rows, and returns ``bool (len(rows),)``: send in this slot. Both see only the view
+    slot with the same rows, and returns ``bool (len(rows),)``: send FS's message in this slot, or an integer
+    array of action codes (:data:`ACTIONS`: nothing, FS's message, the full message). Both see only the view
     (paper Sec. IV-B: the state S_t = (Q_t, Q_dot_t, delta^c_{t-1}) and what the sender knows beyond it).
     """
 
@@ -340,14 +352,17 @@ class ReplayEnv:
         """Slot t: gate FS's messages by ``send_mask``, send, draw the channel and ACKs, advance the twins.
 
         Args:
-            send_mask: ``bool (R,)``; only the gated rows' entries count (a gated row with False sends
-                nothing); None: every row sends its message.
+            send_mask: ``bool (R,)``: a gated row with True sends FS's message, with False nothing; or an
+                integer array ``(R,)`` of action codes (:data:`ACTIONS`: 0 nothing, 1 FS's message, 2 the full
+                message; code 1 is True exactly). Only the gated rows' entries count; None: every row sends
+                its message.
 
         Returns:
             The slot's :class:`StepResult`; afterwards the env (and its view) is at slot t + 1.
 
         Raises:
-            GscError: stepping before :meth:`reset` or past the end of the log.
+            GscError: stepping before :meth:`reset` or past the end of the log, or an action code outside
+                :data:`ACTIONS` on a gated row.
         """
         if not self._started or self.t >= self.n:
             raise GscError("step() needs reset() first, and the log has no slot after the last")
@@ -370,7 +385,11 @@ class ReplayEnv:
         q_t, dq_t, closed_t, t_s = traj.q[t], traj.dq[t], bool(self.closed[t]), t * self.dt
         feats = self._message
         if send_mask is not None and self.gated_rows.size:
-            feats = np.where(self.gated & ~np.asarray(send_mask, dtype=bool), 0, feats).astype(np.int8)
+            mask = np.asarray(send_mask)
+            if mask.dtype == np.bool_:
+                feats = np.where(self.gated & ~mask, 0, feats).astype(np.int8)
+            else:
+                feats = self._gate_actions(mask, feats)
         sent = feats != 0
         delivered = sent & self.chan_rows[:, t]
         known = delivered & self.ack_rows[:, t]  # delivered, and the sender heard so
@@ -386,6 +405,20 @@ class ReplayEnv:
         self.since_delivery = np.where(known, 0.0, self.since_delivery + 1.0)
         return (t, t_s, delivered, known, has_q, has_g, has_f, kq, q_t, closed_t, float(self.fnorm[t]), feats, nbytes,
                 sent)
+
+    def _gate_actions(self, codes: np.ndarray, feats: np.ndarray) -> np.ndarray:
+        """The feature masks the rows send under action codes (:data:`ACTIONS`; only gated rows obey them)."""
+        if codes.dtype.kind not in "iu" or codes.shape != (self.R,):
+            raise GscError(f"step() takes a bool send mask or integer action codes of shape ({self.R},), got "
+                           f"{codes.dtype} {codes.shape}")
+        g = codes[self.gated_rows]
+        if g.min() < ACTION_NOTHING or g.max() > ACTION_FULL:
+            bad = g[(g < ACTION_NOTHING) | (g > ACTION_FULL)][0]
+            raise GscError(f"action code {bad} on a gated row; the codes are 0 (nothing), 1 (FS's message) and "
+                           "2 (the full message)")
+        out = np.where(codes == ACTION_FULL, self._full_message, feats)
+        out = np.where(codes == ACTION_NOTHING, 0, out)
+        return np.where(self.gated, out, feats).astype(np.int8)
 
     def _finish(self, rx: tuple, twin_q: np.ndarray, twin_v: np.ndarray, twin_obj_pos: np.ndarray) -> StepResult:
         """Slot t's errors against the error reference from the twins' state after the slot (``(7, R)``,

@@ -1,9 +1,11 @@
 """The paper's C-POMDP (Sec. IV-B) as a Gymnasium environment, ``gsc_replay/TemporalSelection-v0``.
 
 One agent decides in every 1 ms slot whether the robot sends FS's semantic message m*_t (action 1) or drops
-it (0). The observation is the state S_t = (Q_t, Q_dot_t, delta^c_{t-1}) of :meth:`ReplayEnv.observation`
-(layout 'paper', 15 inputs; 'staleness' adds the slots since the last ACK, 16), the reward r_t = -L_t / L^th
-(L^th: the full message, 44 B, plus any header, as :func:`gsc_replay.policies.ppdqn.train` computes it), and
+it (0), the paper's action set (Sec. IV-B); with ``actions="full"`` it may also send the full message (action 2:
+every feature, what Wireless sends; :data:`gsc_replay.env.ACTION_SETS`). The observation is the state
+S_t = (Q_t, Q_dot_t, delta^c_{t-1}) of :meth:`ReplayEnv.observation` (layout 'paper', 15 inputs; 'staleness'
+adds the slots since the last ACK, 16), the reward r_t = -L_t / L^th (L_t: the bytes the action sent; L^th: the
+full message, 44 B, plus any header, as :func:`gsc_replay.policies.ppdqn.train` computes it), and
 the cost is reported as safe-RL environments report it, in ``info`` (``cost`` and its parts, see
 :data:`INFO_KEYS`). An episode is one pass over the log under one channel seed; a Wireless twin runs beside
 the learning twin under the same channel realisation, since its errors define the constraint of the episode
@@ -41,7 +43,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
     raise ImportError("gsc_replay.gym needs gymnasium: pip install 'gsc-replay[gym]'") from exc
 
 from gsc_replay.configio import from_dict
-from gsc_replay.env import ReplayConfig, ReplayEnv, RowSpec
+from gsc_replay.env import ACTION_FS, ACTION_FULL, ACTION_NOTHING, ACTION_SETS, ReplayConfig, ReplayEnv, RowSpec
 from gsc_replay.errors import ConfigError
 from gsc_replay.logs.trajectory import Trajectory, load_trajectory
 from gsc_replay.results import Constraint, parse_constraint
@@ -50,7 +52,8 @@ from gsc_replay.sim.channel import ChannelConfig
 ENV_ID = "gsc_replay/TemporalSelection-v0"
 STATE_DIMS = {"paper": 15, "staleness": 16}
 """Observation widths of the state layouts (the same as ``gsc_replay.policies.ppdqn.STATE_DIMS``)."""
-DROP, SEND = 0, 1
+DROP, SEND, SEND_FULL = ACTION_NOTHING, ACTION_FS, ACTION_FULL
+"""The actions: drop, send FS's message, send the full message (the last with ``actions="full"`` only)."""
 INFO_KEYS = ("cost", "cost_angle", "cost_velocity", "e_q", "e_dq", "wireless_e_q", "wireless_e_dq",
              "cost_angle_limit", "cost_velocity_limit", "bytes", "sent", "delivered")
 """Per-slot ``info`` entries: ``cost`` = cost_angle + cost_velocity (the paper's C_t with lambda = (1, 1));
@@ -77,11 +80,14 @@ def resolve_config(channel: ChannelConfig | Mapping[str, Any] | None = None,
     return cfg
 
 
-def _resolve(log: LogLike, constraint: str | Constraint, state: str) -> tuple[Trajectory, Constraint]:
-    traj = log if isinstance(log, Trajectory) else load_trajectory(log)
-    con = constraint if isinstance(constraint, Constraint) else parse_constraint(str(constraint))
+def _resolve(log: LogLike, constraint: str | Constraint, state: str,
+             actions: str = "paper") -> tuple[Trajectory, Constraint]:
     if state not in STATE_DIMS:
         raise ConfigError(f"state layout must be one of {', '.join(STATE_DIMS)}, got {state!r}")
+    if actions not in ACTION_SETS:
+        raise ConfigError(f"action set must be one of {', '.join(ACTION_SETS)}, got {actions!r}")
+    traj = log if isinstance(log, Trajectory) else load_trajectory(log)
+    con = constraint if isinstance(constraint, Constraint) else parse_constraint(str(constraint))
     return traj, con
 
 
@@ -101,7 +107,7 @@ class _Rollout:
     """``n`` learning rows (0..n-1) and their Wireless rows (n..2n-1) in one :class:`ReplayEnv`, one episode."""
 
     def __init__(self, traj: Trajectory, cfg: ReplayConfig, constraint: Constraint, state: str,
-                 max_slots: int | None, seeds: Sequence[int]):
+                 max_slots: int | None, seeds: Sequence[int], actions: str = "paper"):
         self.n = n = len(seeds)
         rows = [RowSpec("agent", int(s), k, "fs", gated=True) for k, s in enumerate(seeds)] + [
             RowSpec("wireless", int(s), k, "wireless") for k, s in enumerate(seeds)]
@@ -112,7 +118,9 @@ class _Rollout:
         self.slots = self.env.n if max_slots is None else min(int(max_slots), self.env.n)
         self.full = float(self.env.full_bytes + self.env.header_bytes)  # L^th (Sec. IV-B), as ppdqn.train
         self.delta = np.array([constraint.delta_q, constraint.delta_dq])
-        self.send = np.ones(2 * n, dtype=bool)
+        # the paper's set gates by a send mask, the 'full' set by the env's action codes
+        self.codes = actions != "paper"
+        self.send = np.ones(2 * n, dtype=np.int8 if self.codes else bool)
         self.sum_e = np.zeros((2 * n, 2))
         self.load = np.zeros(n)
         self.delivered = np.zeros(n, dtype=np.int64)
@@ -122,9 +130,11 @@ class _Rollout:
         return np.asarray(self.view.observation(self.learners)[:, :self.dim], dtype=np.float32)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, bool, bool, dict[str, np.ndarray]]:
-        """One slot: ``actions`` ``(n,)`` of 0/1 -> rewards ``(n,)``, terminated, truncated, per-row info."""
+        """One slot: ``actions`` ``(n,)`` of 0/1 (0/1/2 with the 'full' set) -> rewards ``(n,)``, terminated,
+        truncated, per-row info."""
         n = self.n
-        self.send[:n] = np.asarray(actions).reshape(n) == SEND
+        a = np.asarray(actions).reshape(n)
+        self.send[:n] = a if self.codes else a == SEND
         res = self.env.step(self.send)
         e_q, e_dq = res.e_q, res.e_dq
         self.sum_e[:, 0] += e_q
@@ -167,6 +177,8 @@ class TemporalSelectionEnv(gymnasium.Env[np.ndarray, np.int64]):
         replay: a :class:`ReplayConfig` or its dict (FS, twin, header bytes); None: the defaults.
         state: ``paper`` (15 inputs, Sec. IV-B) or ``staleness`` (16).
         max_slots: cut each episode after this many slots (``truncated``); None: the whole log.
+        actions: ``paper`` (``Discrete(2)``: drop, send FS's message; Sec. IV-B) or ``full`` (``Discrete(3)``:
+            and send the full message, 44 B).
 
     Seeds: ``reset(seed=s)`` replays the log under channel seed s (the seed ``replay(seeds=[s])`` uses); each
     later ``reset()`` without a seed takes the next channel seed (s + 1, s + 2, ...). ``terminated`` at the
@@ -178,12 +190,12 @@ class TemporalSelectionEnv(gymnasium.Env[np.ndarray, np.int64]):
     def __init__(self, log: LogLike, constraint: str | Constraint = "strict",
                  channel: ChannelConfig | Mapping[str, Any] | None = None,
                  replay: ReplayConfig | Mapping[str, Any] | None = None, state: str = "paper",
-                 max_slots: int | None = None, render_mode: str | None = None):
-        self.traj, self.constraint = _resolve(log, constraint, state)
+                 max_slots: int | None = None, render_mode: str | None = None, actions: str = "paper"):
+        self.traj, self.constraint = _resolve(log, constraint, state, actions)
         self.cfg = resolve_config(channel, replay)
-        self.state, self.max_slots, self.render_mode = state, max_slots, render_mode
+        self.state, self.max_slots, self.render_mode, self.actions = state, max_slots, render_mode, actions
         self.observation_space = _observation_space(state)
-        self.action_space = spaces.Discrete(2)
+        self.action_space = spaces.Discrete(len(ACTION_SETS[actions]))
         self.channel_seed: int | None = None
         self._run: _Rollout | None = None
 
@@ -195,7 +207,8 @@ class TemporalSelectionEnv(gymnasium.Env[np.ndarray, np.int64]):
             self.channel_seed = int(self.np_random.integers(0, 2**31 - 1))
         else:
             self.channel_seed += 1
-        self._run = _Rollout(self.traj, self.cfg, self.constraint, self.state, self.max_slots, [self.channel_seed])
+        self._run = _Rollout(self.traj, self.cfg, self.constraint, self.state, self.max_slots, [self.channel_seed],
+                             self.actions)
         return self._run.observation()[0], {"channel_seed": self.channel_seed}
 
     def step(self, action: np.int64 | int) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -228,14 +241,15 @@ class TemporalSelectionVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     def __init__(self, log: LogLike, num_envs: int = 1, constraint: str | Constraint = "strict",
                  channel: ChannelConfig | Mapping[str, Any] | None = None,
                  replay: ReplayConfig | Mapping[str, Any] | None = None, state: str = "paper",
-                 max_slots: int | None = None, render_mode: str | None = None):
+                 max_slots: int | None = None, render_mode: str | None = None, actions: str = "paper"):
         if int(num_envs) < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs!r}")
-        self.traj, self.constraint = _resolve(log, constraint, state)
+        self.traj, self.constraint = _resolve(log, constraint, state, actions)
         self.cfg = resolve_config(channel, replay)
         self.num_envs, self.state, self.max_slots, self.render_mode = int(num_envs), state, max_slots, render_mode
+        self.actions = actions
         self.single_observation_space = _observation_space(state)
-        self.single_action_space = spaces.Discrete(2)
+        self.single_action_space = spaces.Discrete(len(ACTION_SETS[actions]))
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.channel_seeds: list[int] = []
@@ -244,7 +258,7 @@ class TemporalSelectionVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
 
     def _start(self, seeds: list[int]) -> tuple[np.ndarray, dict[str, Any]]:
         self.channel_seeds = seeds
-        self._run = _Rollout(self.traj, self.cfg, self.constraint, self.state, self.max_slots, seeds)
+        self._run = _Rollout(self.traj, self.cfg, self.constraint, self.state, self.max_slots, seeds, self.actions)
         self._autoreset = False
         seeds_arr = np.array(seeds, dtype=np.int64)
         return self._run.observation(), {"channel_seed": seeds_arr, "_channel_seed": np.ones(self.num_envs, bool)}

@@ -33,6 +33,16 @@ from gsc_replay.sim.twin import TwinBatch
 __all__ = ["VARIANTS", "ReplayConfig", "replay", "replay_episodes"]
 
 
+def _put(send: np.ndarray, rows: np.ndarray, decision: np.ndarray) -> np.ndarray:
+    """``send`` with a policy's decisions for ``rows`` in it: a bool send mask while every policy decides by one,
+    the env's action codes (``int8``; True is :data:`~gsc_replay.env.ACTION_FS`) from the first one that returns
+    codes on."""
+    if send.dtype == np.bool_ and np.asarray(decision).dtype != np.bool_:
+        send = send.astype(np.int8)
+    send[rows] = decision
+    return send
+
+
 def _per_seed_records(env: ReplayEnv, rows: list[RowSpec], variants: tuple[str, ...], seeds: list[int],
                       bytes_sent: np.ndarray, sent_count: np.ndarray, deliv_count: np.ndarray, sum_eq: np.ndarray,
                       sum_edq: np.ndarray, sum_obj: np.ndarray, anomalies: np.ndarray) -> dict[str, list[dict]]:
@@ -147,7 +157,7 @@ def replay(traj: Trajectory, variants: Iterable[str] = VARIANTS, seeds: Iterable
     for t in range(n):
         if send is not None:
             for decide, prows in deciders:
-                send[prows] = decide(view, prows)
+                send = _put(send, prows, decide(view, prows))
         res = env.step(send)
         if on_slot is not None:
             on_slot(res, env.twin_state())
@@ -332,7 +342,7 @@ def replay_episodes(trajs: Sequence[Trajectory], variants: Iterable[str], seeds:
         for k, e in live:
             if e.send is not None:
                 for decide, prows in e.deciders:
-                    e.send[prows] = decide(e.view)
+                    e.send = _put(e.send, prows, decide(e.view))
             rx = e.env._send(e.send)
             rxs.append(rx)
             a, b = bounds[k], bounds[k + 1]

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from gsc_replay.env import (
+    ACTION_FS,
+    ACTION_FULL,
+    ACTION_NOTHING,
+    ACTION_SETS,
+    ACTIONS,
     ReplayConfig,
     ReplayEnv,
     RowSpec,
@@ -121,3 +128,80 @@ def test_a_policy_cannot_reach_the_engine_through_the_view(short_log):
     # the robot's own measurement of the current slot, and nothing later
     assert np.array_equal(view.q, short_log.q[1]) and np.array_equal(view.dq, short_log.dq[1])
     assert view.observation(np.arange(4)).shape == (4, 16)
+
+
+def test_the_action_codes():
+    assert (ACTION_NOTHING, ACTION_FS, ACTION_FULL) == (0, 1, 2) and ACTIONS == (0, 1, 2)
+    assert ACTION_SETS == {"paper": (0, 1), "full": (0, 1, 2)}
+
+
+def _results_equal(a: StepResult, b: StepResult) -> None:
+    for name in StepResult.__slots__:
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None and y is None) or np.array_equal(x, y), name
+
+
+def test_action_code_1_is_the_send_mask_exactly(short_log):
+    """Codes 0/1 give the bool mask's results on the same seeds, slot by slot, and the same twins."""
+    rows = make_rows(("wireless", "a", "b"), SEEDS, {"a": None, "b": None})
+    mask = np.random.default_rng(2).random((short_log.n_slots, len(rows))) < 0.5
+    envs = [ReplayEnv(short_log, rows, SEEDS, ReplayConfig()) for _ in range(2)]
+    for e in envs:
+        e.reset()
+    for t in range(short_log.n_slots):
+        by_mask = envs[0].step(mask[t])
+        by_code = envs[1].step(np.where(mask[t], ACTION_FS, ACTION_NOTHING).astype(np.int64))
+        _results_equal(by_mask, by_code)
+    a, b = envs[0].twin_state(), envs[1].twin_state()
+    for name in ("q", "dq", "gripper_closed", "obj_pos"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert np.array_equal(envs[0].ack_gripper, envs[1].ack_gripper)
+
+
+def test_action_code_2_sends_the_full_message_and_the_twin_gets_every_feature(short_log):
+    """A gated row that always takes action 2 sends Wireless's 44 B message: its twin is the Wireless twin of
+    the same channel seed, number for number; mixed codes send nothing, FS's message or the full one."""
+    rows = [RowSpec("full", 5, 0, "fs", gated=True), RowSpec("mixed", 5, 0, "fs", gated=True),
+            RowSpec("wireless", 5, 0, "wireless")]
+    env = ReplayEnv(short_log, rows, [5], ReplayConfig())
+    env.reset()
+    codes = np.random.default_rng(4).integers(0, 3, short_log.n_slots)
+    seen = set()
+    for t in range(short_log.n_slots):
+        m = env.message
+        res = env.step(np.array([ACTION_FULL, codes[t], ACTION_NOTHING], dtype=np.int8))
+        assert res.features[0] == F.FEAT_FULL and res.nbytes[0] == F.BYTES_FULL == 44
+        assert res.features[1] == (0, m[1], F.FEAT_FULL)[codes[t]]
+        assert res.nbytes[1] == F.FEATURE_BYTES[res.features[1]] and res.sent[1] == (res.features[1] != 0)
+        seen.add(int(codes[t]))
+        for name in ("features", "nbytes", "sent", "delivered", "acked", "e_q", "e_dq", "obj_err"):
+            assert getattr(res, name)[0] == getattr(res, name)[2], name  # the Wireless row (its code ignored)
+    assert seen == {0, 1, 2}
+    tw = env.twin_state()
+    assert np.array_equal(tw.q[0], tw.q[2]) and np.array_equal(tw.obj_pos[0], tw.obj_pos[2])
+    assert tw.gripper_closed[0] == tw.gripper_closed[2]
+
+
+def test_bad_action_codes_are_refused(short_log):
+    rows = make_rows(("wireless", "a"), [0], {"a": None})
+    env = ReplayEnv(short_log, rows, [0], ReplayConfig())
+    env.reset()
+    with pytest.raises(GscError, match="action code 3 on a gated row"):
+        env.step(np.array([0, 3]))
+    with pytest.raises(GscError, match="action code -1"):
+        env.step(np.array([0, -1]))
+    with pytest.raises(GscError, match="integer action codes of shape \\(2,\\)"):
+        env.step(np.array([0.0, 1.0]))
+    env.step(np.array([7, 2]))  # an ungated row's entry does not count
+    assert env.t == 1
+
+
+def test_the_full_message_of_a_joints_only_log_is_the_joint_angles(short_log):
+    tr = dataclasses.replace(short_log.head(50), force=None, gripper_closed=None, gripper_width=None)
+    rows = make_rows(("wireless", "a"), [0], {"a": None})
+    env = ReplayEnv(tr, rows, [0], ReplayConfig())
+    assert env.joints_only
+    env.reset()
+    for code in (ACTION_FULL, ACTION_FS, ACTION_NOTHING):
+        res = env.step(np.array([0, code]))
+        assert res.features[1] == (0, F.FEAT_Q, F.FEAT_Q)[code] and res.nbytes[1] == (0, 28, 28)[code]

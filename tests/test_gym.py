@@ -15,6 +15,7 @@ gymnasium = pytest.importorskip("gymnasium", reason="the Gymnasium adapter needs
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from gsc_replay.env import SenderView  # noqa: E402
+from gsc_replay.errors import ConfigError  # noqa: E402
 from gsc_replay.gym import ENV_ID, TemporalSelectionEnv, TemporalSelectionVectorEnv  # noqa: E402
 from gsc_replay.logs.trajectory import Trajectory, load_trajectory  # noqa: E402
 from gsc_replay.policies.ppdqn import DQNPolicy, PPDQNConfig, make_network  # noqa: E402
@@ -199,3 +200,28 @@ def test_sb3_example_runs_with_a_tiny_budget(tmp_path):
     assert "load reduction" in run.stdout
     assert "constraint met" in run.stdout
     assert not [p.name for p in tmp.iterdir() if p.name.startswith("SB3-")]  # no logger directory left behind
+
+
+def test_the_full_action_set_adds_the_full_message_and_equals_replay(log_1000):
+    traj, seeds = log_1000.head(300), [20, 21, 22]
+    env = gymnasium.make(ENV_ID, log=traj.head(60), constraint="strict", actions="full").unwrapped
+    assert env.action_space == gymnasium.spaces.Discrete(3)
+    check_env(env)
+    assert TemporalSelectionEnv(traj, actions="paper").action_space == gymnasium.spaces.Discrete(2)
+    with pytest.raises(ConfigError, match="action set must be one of paper, full"):
+        TemporalSelectionEnv(traj, actions="most")
+    codes = np.random.default_rng(9).integers(0, 3, (traj.n_slots, len(seeds)))
+    venv = TemporalSelectionVectorEnv(traj, num_envs=len(seeds), actions="full")
+    assert venv.single_action_space == gymnasium.spaces.Discrete(3)
+    venv.reset(seed=seeds)
+    load = np.zeros(len(seeds))
+    for t in range(traj.n_slots):
+        _, reward, term, _, info = venv.step(codes[t])
+        assert np.all(info["bytes"][codes[t] == 2] == 44) and np.all(info["bytes"][codes[t] == 0] == 0)
+        np.testing.assert_array_equal(reward, -info["bytes"] / 44.0)
+        load += info["bytes"]
+    assert term.all()
+    ref = _replay_records(traj, seeds, FixedMask(codes))["p"]  # the same codes through replay()
+    np.testing.assert_array_equal(load, [r["cumulative_load_bytes"] for r in ref])
+    for m in COMPARED:
+        np.testing.assert_array_equal(info["episode_metrics"][m], [r[m] for r in ref])

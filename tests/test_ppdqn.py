@@ -307,6 +307,8 @@ def test_weight_average_is_the_moving_average_of_the_online_weights(monkeypatch)
 def test_bad_config():
     with pytest.raises(ConfigError, match="lagrangian"):
         P.PPDQNConfig(lagrangian="fuzzy")
+    with pytest.raises(ConfigError, match="action set must be one of paper, full"):
+        P.PPDQNConfig(actions="all")
     with pytest.raises(ConfigError, match="episodes"):
         P.PPDQNConfig(episodes=0)
 
@@ -332,3 +334,115 @@ def test_train_command_writes_a_run(tmp_path):
     assert side["constraint"]["name"] == "strict" and side["train_channel_seeds"].startswith("10000")
     bad = CliRunner().invoke(main, ["train", "--task", "push_pull", "--constraint", "tight"])
     assert bad.exit_code == 2 and "constraint 'tight' is not" in bad.output
+
+
+def _short_pick_place(n: int = 400):
+    tr = load_trajectory(DEFAULT_DATASET / "pick_place_seed0.mcap")
+    return dataclasses.replace(tr, t_ns=tr.t_ns[:n], q=tr.q[:n], dq=tr.dq[:n], tau=None,
+                               gripper_width=tr.gripper_width[:n], gripper_closed=tr.gripper_closed[:n],
+                               force=tr.force[:n], object_position=tr.object_position[:n], phase=tr.phase[:n])
+
+
+def test_the_action_set_sizes_the_network_and_keys_the_config():
+    assert P.PPDQNConfig().actions == "paper" and P.N_ACTIONS == {"paper": 2, "full": 3}
+    assert tuple(P.make_network(P.PPDQNConfig(actions="full"))[-1].weight.shape) == (3, 128)
+    assert P.PPDQNConfig(actions="full").as_dict()["actions"] == "full"
+    assert P.PPDQNConfig().as_dict()["actions"] == "paper"
+
+
+def test_tiny_training_with_the_full_action_set_decides_by_codes():
+    from gsc_replay.replay import replay  # noqa: PLC0415 - only this test replays
+
+    short = _short_pick_place()
+    cfg = P.PPDQNConfig(episodes=2, parallel=2, memory=1000, actions="full", select="last", weight_average=0.0)
+    res = P.train([short], R.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200)))
+    assert len(res.curves) == 2 and res.net[-1].out_features == 3
+    # episode 0 explores (epsilon 0.99): about a third of the slots each send nothing, FS's or the full message,
+    # so the load lies between FS's and the full message's
+    full = short.n_slots * 44
+    assert 0.15 * full < res.curves[0]["cumulative_load_bytes"] < 0.85 * full
+    pol = P.DQNPolicy(res.net, epsilon=0.5, rng=np.random.default_rng(1))
+    out = replay(short, ("wireless", "p"), [0], policies={"p": pol})["variants"]["p"]
+    assert pol.last_action is not None and set(pol.last_action.tolist()) <= {0, 1, 2}
+    view_codes = []
+
+    class Spy(P.DQNPolicy):
+        def decide(self, view, rows):
+            d = super().decide(view, rows)
+            view_codes.append(d)
+            return d
+    spy = Spy(res.net, epsilon=0.9, rng=np.random.default_rng(2))
+    replay(short, ("wireless", "p"), [0, 1], policies={"p": spy})
+    codes = np.concatenate(view_codes)
+    assert codes.dtype == np.int8 and set(codes.tolist()) == {0, 1, 2}
+    assert 0 <= out["load_reduction_pct"] <= 100
+    # the paper's set: decide() gives the send mask, as before
+    paper = P.DQNPolicy(P.make_network(P.PPDQNConfig()))
+    rows = np.arange(2)
+    from gsc_replay.env import ReplayConfig, ReplayEnv, make_rows  # noqa: PLC0415
+
+    env = ReplayEnv(short, make_rows(("p",), [0, 1], {"p": None}), [0, 1], ReplayConfig())
+    assert paper.decide(env.reset(), rows).dtype == np.bool_
+
+
+def test_the_full_action_set_counts_the_bytes_sent_in_the_reward(monkeypatch):
+    """With every action 2 (the full message) the learners' load is Wireless's: the reward is -1 a slot."""
+    short = _short_pick_place(200)
+    monkeypatch.setattr(P.DQNPolicy, "act", lambda self, obs: np.full(len(obs), 2))
+    cfg = P.PPDQNConfig(episodes=1, parallel=2, memory=1000, actions="full", select="last")
+    rec = P.train([short], R.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200))).curves[0]
+    assert rec["cumulative_load_bytes"] == 44 * short.n_slots and rec["load_reduction_pct"] == 0.0
+    assert rec["angle_increase_pct"] == 0.0 and rec["velocity_increase_pct"] == 0.0  # the Wireless twins' errors
+
+
+def test_a_dqn_bank_of_full_action_networks_decides_as_one_policy_per_network():
+    from gsc_replay.replay import replay  # noqa: PLC0415 - only this test replays
+
+    tr = _short_pick_place(500)
+    nets = [P.make_network(P.PPDQNConfig(actions="full")) for _ in range(2)]
+    with torch.no_grad():  # Q = (4 delta^c_{t-1}, 1.1, c x 10 x staleness): drop after a delivery, else FS's
+        for k, n in enumerate(nets):  # message, or the full one once the staleness is high enough
+            for m in (n[0], n[2], n[4]):
+                m.weight.zero_()
+                m.bias.zero_()
+            n[0].weight[0, 14], n[0].weight[1, 15] = 2.0, 10.0
+            n[2].weight[0, 0], n[2].weight[1, 1] = 1.0, 1.0
+            n[4].weight[0, 0], n[4].bias[1], n[4].weight[2, 1] = 2.0, 1.1, (2.4, 4.0)[k]
+    names = ("wireless", "a", "b")
+    bank = P.DQNBank(nets)
+    one = replay(tr, names, range(2), policies=dict(zip(names[1:], bank.members, strict=True)))
+    apart = replay(tr, names, range(2), policies={k: P.DQNPolicy(n) for k, n in zip(names[1:], nets, strict=True)})
+    assert one["variants"] == apart["variants"]
+    a, b = one["variants"]["a"], one["variants"]["b"]
+    # a: drop, FS's message, and after a loss the full one; b: drop, then the full message
+    assert 0 < a["packets_sent"] < 500 and a["cumulative_load_bytes"] < 44 * a["packets_sent"]
+    assert b["cumulative_load_bytes"] == 44 * b["packets_sent"]
+    with pytest.raises(GscError, match="one architecture"):
+        P.DQNBank([nets[0], P.make_network(P.PPDQNConfig())])
+
+
+def test_checkpoint_round_trips_the_action_set(tmp_path):
+    cfg = P.PPDQNConfig(actions="full")
+    net = P.make_network(cfg)
+    P.save_checkpoint(tmp_path / "p.pt", net, {"task": "pick_place", "config": cfg.as_dict()})
+    back, side = P.load_checkpoint(tmp_path / "p.pt", task="pick_place", actions="full")
+    x = torch.randn(4, 16)
+    assert torch.equal(back(x), net(x)) and side["actions"] == "full" and side["config"]["actions"] == "full"
+    assert P.DQNPolicy(back).n_actions == 3
+    with pytest.raises(GscError, match="uses the 'full' action set, not 'paper'"):
+        P.load_checkpoint(tmp_path / "p.pt", actions="paper")
+    # a sidecar without the setting (written before it existed) is the paper's: a 2-output network
+    paper = P.make_network(P.PPDQNConfig())
+    old = {k: v for k, v in P.PPDQNConfig().as_dict().items() if k != "actions"}
+    P.save_checkpoint(tmp_path / "old.pt", paper, {"task": "pick_place", "config": old})
+    assert "actions" not in json.loads((tmp_path / "old.pt.json").read_text())["config"]
+    back, side = P.load_checkpoint(tmp_path / "old.pt")
+    assert side["actions"] == "paper" and back[-1].out_features == 2
+    # a sidecar that names the wrong set does not fit the weights; an unknown set is refused by name
+    meta = json.loads((tmp_path / "old.pt.json").read_text())
+    (tmp_path / "old.pt.json").write_text(json.dumps({**meta, "config": {**meta["config"], "actions": "full"}}))
+    with pytest.raises(GscError, match="does not fit its sidecar"):
+        P.load_checkpoint(tmp_path / "old.pt")
+    (tmp_path / "old.pt.json").write_text(json.dumps({**meta, "config": {**meta["config"], "actions": "most"}}))
+    with pytest.raises(GscError, match=r"field config\.actions is 'most'"):
+        P.load_checkpoint(tmp_path / "old.pt")

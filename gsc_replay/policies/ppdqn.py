@@ -3,7 +3,9 @@
 A DQN at the robot decides in every slot whether to send FS's semantic
 message. State S_t = (Q_t, Q_dot_t, delta^c_{t-1}): the joint angles and
 velocities min-max normalised by the joint ranges, and whether the previous
-slot's packet was sent and decoded (15 inputs). Action: send or drop.
+slot's packet was sent and decoded (15 inputs). Action: send or drop (the
+paper's action set; ``PPDQNConfig.actions = "full"`` adds a third action, the
+full message).
 Reward r_t = -L_t / L^th (L^th = 44 B). Cost C_t = lambda1 e_q + lambda2 e_dq.
 The Q target is r_t - C_t + gamma max_a Q_target(S_{t+1}, a). The multipliers
 are updated once per episode by a PID controller on the constraint violation
@@ -29,6 +31,10 @@ Choices the paper leaves open (each a setting of :class:`PPDQNConfig`):
   eighth of the steps (why: decision record 0015 (docs/decisions/)).
 - epsilon decays linearly from 0.99 to 0.001 over ``eps_decay_fraction`` of the
   episodes, then stays.
+- The action set (``actions``): the paper's two actions, drop or send FS's
+  message (Sec. IV-B), or three: those and the full message (every feature,
+  what Wireless sends), so that the sender can meet constraints FS's message
+  alone breaks. The reward counts the bytes each action sends.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from gsc_replay.env import ReplayConfig, ReplayEnv, RowSpec, SenderView, TemporalPolicy
+from gsc_replay.env import ACTION_FS, ACTION_SETS, ReplayConfig, ReplayEnv, RowSpec, SenderView, TemporalPolicy
 from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.fsutil import atomic_write
 from gsc_replay.loaders import check_regular_file, json_text, load_json
@@ -61,6 +67,9 @@ STATE_LAYOUTS = {
 last decoded packet (min(slots / 32, 1)), which the sender knows from the ACKs."""
 STATE_DIMS = {"paper": 15, "staleness": 16}
 STATE_DIM = STATE_DIMS["paper"]
+N_ACTIONS = {name: len(codes) for name, codes in ACTION_SETS.items()}
+"""The network's outputs (Q values, one per action code, :data:`gsc_replay.env.ACTIONS`) under each action set:
+'paper' 2 (Sec. IV-B: drop, send FS's message), 'full' 3 (and the full message)."""
 STATE_LAYOUT = STATE_LAYOUTS["paper"]
 CHECKPOINT_VERSION = 1
 
@@ -149,6 +158,11 @@ class PPDQNConfig:
     weigh it (the paper does not bound it; inf turns it off).
 
     Why this value: decision record 0032 (docs/decisions/)."""
+    actions: str = "paper"
+    """Action set (:data:`gsc_replay.env.ACTION_SETS`): 'paper', the paper's two actions (Sec. IV-B: drop, or
+    send FS's message m*_t), or 'full', those and the full message (every feature, 44 B: what Wireless sends),
+    so that the sender can meet constraints FS's message alone breaks (a departure from the paper). The
+    network has one output per action; the reward -L_t / L^th counts the bytes the action sent."""
     select: str = "best_feasible"
     """Which network to keep: 'last' (the paper) or 'best_feasible' (of the networks at the end of the last
     ``select_last`` episodes, the one with the least load among those that meet the constraint on every
@@ -196,6 +210,8 @@ class PPDQNConfig:
             raise ConfigError("select_last and select_seeds must be >= 1")
         if self.state not in STATE_LAYOUTS:
             raise ConfigError(f"state layout must be one of {', '.join(STATE_LAYOUTS)}, got {self.state!r}")
+        if self.actions not in ACTION_SETS:
+            raise ConfigError(f"action set must be one of {', '.join(ACTION_SETS)}, got {self.actions!r}")
         for name in ("memory", "batch_size", "target_period", "update_every", "episodes", "parallel"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"PPDQN {name} must be >= 1")
@@ -291,7 +307,7 @@ def make_network(cfg: PPDQNConfig):
     for h in cfg.hidden:
         layers += [torch.nn.Linear(width, h), torch.nn.ReLU()]
         width = h
-    layers.append(torch.nn.Linear(width, 2))
+    layers.append(torch.nn.Linear(width, N_ACTIONS[cfg.actions]))
     return torch.nn.Sequential(*layers)
 
 
@@ -386,6 +402,8 @@ class DQNPolicy(TemporalPolicy):
 
     ``decide`` reads the view's state (Sec. IV-B: ``observation`` columns 0-14, and 15 with the staleness
     layout) and keeps it and the action taken in ``last_obs`` and ``last_action`` for the replay memory.
+    The network's outputs tell its action set (2: the paper's, ``decide`` returns the send mask, True:
+    :data:`~gsc_replay.env.ACTION_FS`; 3: 'full', ``decide`` returns the action codes, ``int8``).
     """
 
     name = "ppdqn"
@@ -397,6 +415,9 @@ class DQNPolicy(TemporalPolicy):
         self.net = net
         # The network's input width tells its state layout (15: paper, 16: staleness).
         self.dim = STATE_DIMS[state] if state is not None else int(net[0].in_features)
+        self.n_actions = int(net[-1].out_features)
+        if self.n_actions not in N_ACTIONS.values():
+            raise GscError(f"a DQN policy's network has one output per action (2 or 3), not {self.n_actions}")
         self.epsilon = epsilon
         self.rng = rng or np.random.default_rng(0)
         self.last_obs: np.ndarray | None = None
@@ -423,17 +444,18 @@ class DQNPolicy(TemporalPolicy):
         obs = view.observation(rows)[:, :self.dim]
         action = self.act(obs)
         self.last_obs, self.last_action = obs, action
-        return action == 1
+        return action == ACTION_FS if self.n_actions == 2 else action.astype(np.int8)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Actions (0: drop, 1: send), ``int (k,)``, for the states ``obs`` ``(k, >= dim)`` (training hands in
-        the state it already built for the replay memory; ``decide`` reads it from the view)."""
+        """Action codes (0: drop, 1: send FS's message, 2 with the 'full' set: send the full message),
+        ``int (k,)``, for the states ``obs`` ``(k, >= dim)`` (training hands in the state it already built for
+        the replay memory; ``decide`` reads it from the view)."""
         if self.epsilon > 0:
             # exploration: one uniform draw per row, then one random action per row (this draw order is
             # part of a training run's seed)
             k = len(obs)
             explore = self.rng.random(k) < self.epsilon
-            random = self.rng.integers(0, 2, k)
+            random = self.rng.integers(0, self.n_actions, k)
             if np.count_nonzero(explore) == k:  # every row explores: no greedy action is taken
                 return random
             return np.where(explore, random, self.q_values(obs).argmax(axis=1))
@@ -462,6 +484,7 @@ class DQNBank:
         if any(sh != shapes[0] for sh in shapes) or any(p.dim != pols[0].dim for p in pols):
             raise GscError("the networks of a DQN bank must have one architecture and state layout")
         self.dim = pols[0].dim
+        self.codes = pols[0].n_actions != 2  # the 'full' action set: decisions are action codes
         n_layers = len(pols[0]._layers)
         # (networks, out, in) stacks, read transposed: each network's slice has the strides of its ``w.T``
         self._wt = [np.stack([p._layers[k][0] for p in pols]).transpose(0, 2, 1) for k in range(n_layers)]
@@ -507,10 +530,12 @@ class DQNBank:
                     x += b
                     if j < last:
                         np.maximum(x, 0.0, out=x)
-                self._actions = list(x.argmax(axis=2) == 1)
+                best = x.argmax(axis=2)
+                self._actions = list(best.astype(np.int8) if self.codes else best == ACTION_FS)
             else:
-                self._actions = [p.q_values(view.observation(r)).argmax(axis=1) == 1
-                                 for p, r in zip(self._single, rows, strict=True)]
+                best_rows = [p.q_values(view.observation(r)).argmax(axis=1) for p, r in zip(self._single, rows,
+                                                                                           strict=True)]
+                self._actions = [b.astype(np.int8) if self.codes else b == ACTION_FS for b in best_rows]
             self._t = view.t
         return self._actions[i]
 
@@ -618,19 +643,21 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
         load = np.zeros(P)
         ret = np.zeros(P)
         full = env.full_bytes + env.header_bytes
-        send = np.ones(2 * P, dtype=bool)
+        # the paper's set gates by a send mask; the 'full' set by the env's action codes (int8)
+        codes = cfg.actions != "paper"
+        send = np.ones(2 * P, dtype=np.int8 if codes else bool)
         scale_q, scale_dq = float(scale[0]), float(scale[1])
         # S_t (Sec. IV-B): the learners are the env's first P rows; the env's own observation (what the view
         # hands out as copies) is read directly, since the loop drives the env
         obs = env.observation()[:P, :dim].astype(np.float32)
         for t in range(env.n):
             action = policy.act(obs)  # decide() on the state already built for the memory
-            send[:P] = action == 1
+            send[:P] = action if codes else action == ACTION_FS
             step = env.step(send)
             nbytes, e_q, e_dq = step.nbytes, step.e_q, step.e_dq
             sum_e[:, 0] += e_q
             sum_e[:, 1] += e_dq
-            reward = -nbytes[:P] / full  # -L_t / L^th (44 B, plus any header)
+            reward = -nbytes[:P] / full  # -L_t / L^th (44 B, plus any header): the bytes the action sent
             costs = np.empty((P, 2))
             costs[:, 0] = e_q[:P] / scale_q  # errors in units of Delta
             costs[:, 1] = e_dq[:P] / scale_dq
@@ -749,7 +776,8 @@ def _select_snapshot(net: Any, snapshots: list[tuple[int, dict]], trajs: Sequenc
 
 
 def save_checkpoint(path: str | Path, net, meta: dict) -> None:
-    """State dict to ``path`` and a JSON sidecar ``path.json`` (task, state layout, config, constraint, ...)."""
+    """State dict to ``path`` and a JSON sidecar ``path.json`` (task, state layout, config with its action set,
+    constraint, ...)."""
     import torch  # noqa: PLC0415 - optional heavy dependency (the learn extra), see the module imports
 
     path = Path(path)
@@ -765,10 +793,12 @@ def save_checkpoint(path: str | Path, net, meta: dict) -> None:
                  binary=False)
 
 
-def load_checkpoint(path: str | Path, task: str | None = None, state: str | None = None):
-    """Load a checkpoint (``torch.load(weights_only=True)``); refuse another task or state layout.
+def load_checkpoint(path: str | Path, task: str | None = None, state: str | None = None,
+                    actions: str | None = None):
+    """Load a checkpoint (``torch.load(weights_only=True)``); refuse another task, state layout or action set.
 
-    The sidecar's ``state`` names the layout the network reads (``sidecar["state"]``).
+    The sidecar's ``state`` names the layout the network reads (``sidecar["state"]``), ``actions`` its action
+    set (``config.actions``; a sidecar without it, written before the setting existed, is the paper's).
 
     Returns:
         ``(net, sidecar)``.
@@ -796,6 +826,12 @@ def load_checkpoint(path: str | Path, task: str | None = None, state: str | None
                        f"not {state!r}")
     if task is not None and side.get("task") != task:
         raise GscError(f"checkpoint {path.name} was trained on task {side.get('task')!r}, not {task!r}")
+    action_set = side.get("config", {}).get("actions", "paper")
+    if action_set not in ACTION_SETS:
+        raise GscError(f"checkpoint sidecar {side_path}: field config.actions is {action_set!r}; expected "
+                       f"{' or '.join(repr(x) for x in ACTION_SETS)}")
+    if actions is not None and action_set != actions:
+        raise GscError(f"checkpoint {path.name} uses the {action_set!r} action set, not {actions!r}")
     try:
         state = torch.load(path, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many types for a damaged file
@@ -807,17 +843,18 @@ def load_checkpoint(path: str | Path, task: str | None = None, state: str | None
                        "sizes, whole numbers from 1 to 4096")
     # the weights' shapes must be the sidecar's before a network is built: no allocation the file does not hold
     width = STATE_DIMS[layouts[side["state_layout"]]]
-    for k, h in enumerate([*hidden, 2]):
+    for k, h in enumerate([*hidden, N_ACTIONS[action_set]]):
         w = state.get(f"{2 * k}.weight") if isinstance(state, dict) else None
         if getattr(w, "shape", None) != (h, width):
             raise GscError(f"checkpoint {path} does not fit its sidecar's config.hidden {hidden} (layer {k + 1}: "
                            f"weights {tuple(getattr(w, 'shape', ())) or 'missing'}, expected {(h, width)})")
         width = h
-    cfg = PPDQNConfig(hidden=tuple(hidden), state=layouts[side["state_layout"]])
+    cfg = PPDQNConfig(hidden=tuple(hidden), state=layouts[side["state_layout"]], actions=action_set)
     net = make_network(cfg)
     try:
         net.load_state_dict(state)
     except Exception as exc:  # noqa: BLE001
         raise GscError(f"checkpoint {path} does not fit the network ({exc})") from None
     side["state"] = layouts[side["state_layout"]]
+    side["actions"] = action_set
     return net, side

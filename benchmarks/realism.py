@@ -3,7 +3,7 @@ the same episodes recorded with the ``ideal`` profile, and the paper's allowance
 
     python -m benchmarks.realism [--episodes N] [--seeds N] [--json FILE]
 
-Takes the first N test-split episodes of each task in ``datasets/default`` (recording unbundled ones first),
+Takes the first N validation-split episodes of each task in ``datasets/default`` (recording unbundled ones first),
 records the same task and seed with ``--sensor-profile ideal`` into a temporary directory, replays both with
 Wired, Wireless and FS under channel seeds 0..N-1 (the default twin) and prints a Markdown table and the
 provenance line. An allowance ratio is the constraint's allowed increase (``pct / 100``, in rad or rad/s) over the
@@ -55,7 +55,7 @@ def main() -> None:
         todo = []
         chosen: dict[str, list[dict]] = {}
         for task in ("pick_place", "pick_toss", "push_pull"):
-            eps = [e for e in man["episodes"] if e["task"] == task and e.get("split") == "test"][: args.episodes]
+            eps = [e for e in man["episodes"] if e["task"] == task and e.get("split") == "validation"][: args.episodes]
             chosen[task] = eps
             todo += [(task, int(e["seed"])) for e in eps]
         _record_parallel(todo, tmp, max(2, default_jobs(len(todo))), lambda *a: None, PROFILES["ideal"])
@@ -83,7 +83,7 @@ def main() -> None:
     cmd = f"python -m benchmarks.realism --episodes {args.episodes} --seeds {args.seeds}"
     lines.append("")
     lines.append(f"*{cmd}; revision {prov['git_revision'][:12]}, {prov['when']}, {platform.machine()} "
-                 f"{platform.processor() or platform.platform()}; test-split episodes "
+                 f"{platform.processor() or platform.platform()}; validation-split episodes "
                  f"{', '.join(e for r in rows.values() for e in r['episodes'])}; channel seeds 0-{args.seeds - 1}.*")
     print("\n".join(lines))
     if args.json:

@@ -143,7 +143,13 @@ def test_relative_constraint_in_a_sweep_is_counted_against_each_runs_wireless(tm
     store = run_sweep_store(cfg, tmp_path / "run", log=lambda m: None)
     t = store.tasks["push_pull"]
     wl = {(r.episode, r.seed): r for r in t.variants["wireless"].per_seed}
-    assert t.allowances == {"strict-rel": {"angle_x_wireless": 0.01, "velocity_x_wireless": 0.01}}
+    al = t.allowances["strict-rel"]
+    assert (al["angle_x_wireless"], al["velocity_x_wireless"]) == (0.01, 0.01)
+    wired = t.variants["wired"].mean
+    wless = t.variants["wireless"].mean
+    gap_q = wless["mean_angle_error"] - wired["mean_angle_error"]
+    assert al["angle_x_gap"] == pytest.approx(0.01 * wless["mean_angle_error"] / gap_q) if gap_q > 0 else (
+        al["angle_x_gap"] is None)
     for v in ("fs_ppdqn_strict_rel", "fs_periodic_strict_rel"):
         s = t.variants[v]
         if s.per_seed is None:  # a baseline none of whose values met it on the tuning runs

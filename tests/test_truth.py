@@ -18,7 +18,14 @@ from gsc_replay.logs.trajectory import Trajectory, load_trajectory
 from gsc_replay.logs.writer import Stream, write_streams
 from gsc_replay.replay import ReplayConfig, replay
 from gsc_replay.sim.metrics import error_scales
-from gsc_replay.sim.reference import log_reference, resolve, savgol_kernels, smooth_readings
+from gsc_replay.sim.reference import (
+    SMOOTH_ORDER,
+    SMOOTH_WINDOW_SLOTS,
+    log_reference,
+    resolve,
+    savgol_kernels,
+    smooth_readings,
+)
 
 T0 = 1_700_000_000_000_000_000
 
@@ -102,15 +109,15 @@ def test_smoother_is_exact_on_polynomials_of_its_order_and_reduces_white_noise()
     cubic = np.stack([0.3 + 0.5 * t - 0.2 * t**2 + 0.05 * t**3, -0.1 * t**3], axis=1)
     d_cubic = np.stack([0.5 - 0.4 * t + 0.15 * t**2, -0.3 * t**2], axis=1)
     q, dq = smooth_readings(cubic)
-    assert np.allclose(q[30:-30], cubic[30:-30], atol=1e-12, rtol=0)
-    assert np.allclose(dq[30:-30], d_cubic[30:-30], atol=1e-9, rtol=0)
+    assert np.allclose(q[40:-40], cubic[40:-40], atol=1e-12, rtol=0)
+    assert np.allclose(dq[40:-40], d_cubic[40:-40], atol=1e-9, rtol=0)
     # a kernel of the value sums to 1 and of the derivative to 0; both are symmetric / antisymmetric (non-causal)
-    k0, k1 = savgol_kernels(41, 3)
+    k0, k1 = savgol_kernels(SMOOTH_WINDOW_SLOTS, SMOOTH_ORDER)
     assert k0.sum() == pytest.approx(1.0) and k1.sum() == pytest.approx(0.0, abs=1e-9)
     assert np.allclose(k0, k0[::-1]) and np.allclose(k1, -k1[::-1])
     noise = 1e-5 * np.random.default_rng(3).standard_normal((4000, 1))
     qs, _ = smooth_readings(noise)
-    assert np.std(qs[30:-30]) == pytest.approx(1e-5 * np.sqrt(np.sum(k0**2)), rel=0.1)
+    assert np.std(qs[40:-40]) == pytest.approx(1e-5 * np.sqrt(np.sum(k0**2)), rel=0.1)
     with pytest.raises(ConfigError, match="odd"):
         savgol_kernels(40, 3)
 

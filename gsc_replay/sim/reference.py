@@ -27,7 +27,7 @@ from gsc_replay.logs.trajectory import log_topics
 
 REFERENCES = ("auto", "truth", "smoothed", "readings")
 """The settings of ``error_reference``."""
-SMOOTH_WINDOW_SLOTS = 41
+SMOOTH_WINDOW_SLOTS = 61
 """Width of the smoother's window in slots (odd): decision record 0034."""
 SMOOTH_ORDER = 3
 """Degree of the smoother's local polynomial: decision record 0034."""

@@ -99,10 +99,10 @@ class TwinConfig:
     samples over the same span (less noise, the same curvature bias): Wired stays the best variant."""
     lsq_halflife_s: float = 0.0
     """'lsq': a delivery's weight halves every this many seconds of age (0: equal weights)."""
-    kalman_jerk: float = 5e3
+    kalman_jerk: float = 100.0
     """'kalman': spectral density of the white jerk driving the model (rad^2/s^5).
 
-    Why this value: decision record 0003 (docs/decisions/)."""
+    Why this value: decision record 0040 (docs/decisions/), which supersedes 0003."""
     kalman_sigma_q: float = 1.3e-5
     """'kalman': standard deviation of the delivered angles' noise (rad; a Franka in motion, as the franka sensor
     profile: ~1.3e-5; at rest ~5.5e-6)."""

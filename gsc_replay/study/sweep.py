@@ -135,7 +135,8 @@ class SweepConfig:
     tune_seeds: int = 2
     """Channel seeds (from 600 000) per validation episode for tuning the baselines."""
     tune_rounds: int = 2
-    """Rounds of the baselines' batched bisection (8 candidates each; see :func:`gsc_replay.baselines.tune`)."""
+    """Unused since the baselines are tuned on a grid over each parameter's whole range (decision record 0037);
+    kept so that stored configurations and ``--config`` files that set it still read."""
     tune_margin: float = 0.8
     """The baselines are tuned to stay within this share of the allowed increase on every tuning run.
 
@@ -1076,7 +1077,7 @@ def _tune_path(task: str, cfg: SweepConfig, out: Path, inputs: dict[str, Any]) -
     cons = [{"name": c.name, "d": [c.angle_pct, c.velocity_pct, c.relative]} for c in cfg.constraints]
     key = _hash({"task": task, "families": list(cfg.baselines), "constraints": cons,
                  "validation": inputs["validation"],
-                 "seeds": cfg.tune_seeds, "rounds": cfg.tune_rounds, "margin": cfg.tune_margin,
+                 "seeds": cfg.tune_seeds, "margin": cfg.tune_margin, "search": "grid", "frontier": True,
                  "replay": _replay_key(cfg),
                  "max_slots": cfg.max_slots, "v": __version__})
     return out / "stages" / f"tune_{task}_{key}.json"
@@ -1088,9 +1089,10 @@ def _do_tune(task: str, cfg: SweepConfig, path: Path, splits: Splits, log: Log) 
     seeds = list(range(TUNE_SEED_BASE, TUNE_SEED_BASE + cfg.tune_seeds))
     tuned: dict[str, Any] = {}
     t0 = time.perf_counter()
-    # every family's bisection in the same replays (the same results as one family at a time, faster)
+    # every family's grid in the same replays (the same results as one family at a time, faster), with each
+    # family's validation frontier for the matched-error comparison
     tuned.update(tune_families(cfg.baselines, trajs, cfg.constraints, seeds, cfg.replay, rounds=cfg.tune_rounds,
-                               max_slots=cfg.max_slots, margin=cfg.tune_margin))
+                               max_slots=cfg.max_slots, margin=cfg.tune_margin, frontier=True))
     for family in cfg.baselines:
         log(f"[{task}] tuned {FAMILIES[family].label}: " + ", ".join(
             f"{c.name}: {FAMILIES[family].param} = {r['value'] if r['value'] is not None else 'none meets it'}"

@@ -21,8 +21,10 @@ LOG = REPO / "datasets" / "default" / "pick_place_seed3.mcap"
 
 
 def _env(log, n_rows: int) -> tuple[ReplayEnv, SenderView]:
-    """A real environment of ``n_rows`` gated FS rows under channel seed 0."""
-    env = ReplayEnv(log, [RowSpec(f"r{k}", 0, 0, "fs", gated=True) for k in range(n_rows)], [0], ReplayConfig())
+    """A real environment of ``n_rows`` gated FS rows under channel seed 0. The sender's own predictions are
+    against the readings it sees, so the checks of those predictions measure the twins against the readings."""
+    env = ReplayEnv(log, [RowSpec(f"r{k}", 0, 0, "fs", gated=True) for k in range(n_rows)], [0],
+                    ReplayConfig(error_reference="readings"))
     return env, env.reset()
 
 

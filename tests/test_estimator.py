@@ -112,14 +112,12 @@ def test_lost_acks_cost_an_ack_timed_sender_nothing():
     its velocity-error increase must be no worse than with ideal ACKs. The data packets' channel is the same in
     both runs (the ACKs have their own random stream), so the comparison is paired.
 
-    Default twin (kalman, jerk 5e3 rad^2/s^5): here 0.04612 % -> 0.04553 % (-1.3 %); on the validation split,
-    channel seeds 0-19, pooled -0.00040 +- 0.00021 points (-1.0 %; lower on 10 of 12 episodes, the other two
-    within their noise). With the earlier default jerk 1e4 the resend cost: here 0.05302 % -> 0.05361 % (+1.1 %),
-    on the validation split +0.00070 +- 0.00018 points (+1.5 %, higher on all 12 episodes). The cause: each
-    delivery moves the twin's reference by the filter's correction, and at a resend one slot after a delivery
-    that correction is mostly the resend's fresh angle noise (1.3e-5 rad), taken in with a gain that grows with
-    the jerk density; the tracking loop turns the extra jump into velocity error (decision record 0003
-    (docs/decisions/)).
+    Default twin (kalman, jerk 100 rad^2/s^5), errors against the truth: here 0.02229 % -> 0.02146 % (-3.7 %).
+    With jerk 1e4 the resend costs: here 0.05585 % -> 0.05617 % (+0.6 %); with 5e3 (the default until the errors
+    were measured against the truth) 0.04940 % -> 0.04858 % (-1.7 %). The cause: each delivery moves the twin's
+    reference by the filter's correction, and at a resend one slot after a delivery that correction is mostly the
+    resend's fresh angle noise (1.3e-5 rad), taken in with a gain that grows with the jerk density; the tracking
+    loop turns the extra jump into velocity error (decision records 0003, 0040 (docs/decisions/)).
     Commands: ``python -m benchmarks.ack_cost datasets/default 20`` and ``... 20 --twin kalman_jerk=1e4``."""
     inc = {"default": _ack_cost(TwinConfig()), "jerk1e4": _ack_cost(TwinConfig(kalman_jerk=1e4))}
     for name, pinned in (("default", PINNED_ACK), ("jerk1e4", PINNED_ACK_JERK_1E4)):
@@ -130,10 +128,11 @@ def test_lost_acks_cost_an_ack_timed_sender_nothing():
     assert inc["jerk1e4"][0.1][0] > inc["jerk1e4"][0.0][0]  # and missed with the earlier jerk 1e4
 
 
-PINNED_ACK = {0.0: (0.046121779653021375, 765.4), 0.1: (0.04552560991966868, 823.8)}
-"""Measured: petc k = 4, push_pull_seed3 head 3000, channel seeds 0-4, default twin (kalman, jerk 5e3)."""
-PINNED_ACK_JERK_1E4 = {0.0: (0.05302381962813255, 765.4), 0.1: (0.053608293425306, 823.8)}
-"""The same with kalman_jerk = 1e4 (the default before 2026-12-14)."""
+PINNED_ACK = {0.0: (0.022292682036233784, 765.4), 0.1: (0.02145762629598428, 823.8)}
+"""Measured: petc k = 4, push_pull_seed3 head 3000, channel seeds 0-4, default twin (kalman, jerk 100), errors
+against the truth."""
+PINNED_ACK_JERK_1E4 = {0.0: (0.055847505088429394, 765.4), 0.1: (0.05616923022191338, 823.8)}
+"""The same with kalman_jerk = 1e4."""
 
 
 def test_default_estimator_keeps_the_stored_config():

@@ -34,9 +34,10 @@ def test_paper_picture(result):
     """Wired below Wireless; FS cuts 25-55 % of the load inside the strict constraint."""
     _task, tr, r = result
     v = r["variants"]
-    # on noisy angles the twin's Kalman estimate is limited by the noise: Wireless's losses add about 8 %
-    # to the angle error and about 2 % to the velocity error
-    assert v["wired"]["mean_angle_error"] * 1.04 < v["wireless"]["mean_angle_error"]
+    # against the truth, on noisy angles, the twin's Kalman estimate is limited by the noise: Wireless's losses add
+    # about 2-3 % to the angle error and about 1 % to the velocity error
+    assert r["error_reference"] == "truth"
+    assert v["wired"]["mean_angle_error"] * 1.01 < v["wireless"]["mean_angle_error"]
     assert v["wired"]["mean_velocity_error"] < v["wireless"]["mean_velocity_error"]
     assert v["wired"]["cumulative_load_bytes"] == v["wireless"]["cumulative_load_bytes"] == 44 * tr.n_slots
     assert 25 <= v["fs"]["load_reduction_pct"] <= 55  # noisy logs, seed 0: 31-32 % for pick_place and push_pull

@@ -117,6 +117,7 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         "n_slots": result["n_slots"],
         "message_bytes": result["message_bytes"],
         "joints_only": result["joints_only"],
+        "error_reference": result["error_reference"],
         "provenance": provenance(),
     }
     if json_out is not None:
@@ -153,6 +154,11 @@ def render_replay(s: Mapping[str, Any], notes: Sequence[str], json_out: str | Pa
                      + (f", largest {max(g['length_ms'] for g in tr['gaps']):.1f} ms" if tr["gaps"] else ""))
     if tr.get("duplicates_dropped"):
         lines.append(f"  dropped {tr['duplicates_dropped']} message(s) with a duplicate timestamp")
+    ref = s.get("error_reference")
+    if ref is not None:
+        lines.append("  errors against " + {"truth": f"the truth ({tr.get('truth_topic')})",
+                                            "smoothed": "the smoothed readings (the log has no truth topic)",
+                                            "readings": "the readings"}.get(ref, ref))
     lines.extend(f"  note: {n}" for n in notes)
     lines.append("")
     lines.append(replay_table(s["variants"]))

@@ -72,24 +72,23 @@ def test_studies_page_tables_are_the_stored_studys_own():
     for t in doc["tasks"].values():
         assert [p["scale"] for p in t["pareto"]["ppdqn"]] == [0.5, 1.0, 3.0, 10.0, 30.0]
         assert len(t["study"]["conditions"]) == 11
-    # made on a copy of the default sweep's run directory: the same revision as the Results page's default store
+    # made on a copy of the default sweep's run directory: the same revision as the Results page's default store,
+    # or the page says first that its store is an earlier one, naming its revision
     default = json.loads((REPO / "reports" / "sweep-default" / "results.json").read_text())
-    assert doc["provenance"]["git_revision"] == default["provenance"]["git_revision"]
+    revision = doc["provenance"]["git_revision"]
+    if revision != default["provenance"]["git_revision"]:
+        first = STUDIES.split("\n\n")[1]
+        assert "Not re-made yet" in first and revision[:7] in first, "the Studies page is of another store"
     assert study_table(doc) in STUDIES
 
 
-def test_readme_results_at_a_glance_are_the_default_stores():
-    """The README's short results table quotes the default store's FS&PPDQN load reductions and seeds meeting."""
-    store = markdown_from_store(load_results(REPO / "reports/sweep-default"), Path("reports/sweep-default"))
-    cells = {}
-    for line in store.splitlines():
-        cols = [c.strip() for c in line.strip("|").split("|")]
-        if len(cols) >= 6 and cols[0] in TASKS and cols[1] in ("strict", "relaxed"):
-            cells[cols[0], cols[1]] = (cols[3].split()[0], cols[5])  # "76.0 ± 4.0 (met 100 %)", "3/3"
-    assert len(cells) == 2 * len(TASKS)
-    for task in TASKS:
-        row = next(line for line in README.splitlines() if line.startswith(f"| {task} | "))
-        cols = [c.strip() for c in row.strip("|").split("|")]
-        for col, constraint in ((1, "strict"), (3, "relaxed")):
-            load, seeds = cells[task, constraint]
-            assert cols[col].startswith(f"{load} % ({seeds}"), f"README, {task} {constraint}: {cols[col]}"
+def test_readme_results_at_a_glance_are_the_stores_headlines():
+    """The README's results table is the headline rows of the default and the relative presets' stores, as
+    `gsc-replay report RUN --markdown` prints them: every task under each of the four presets."""
+    headlines = "".join(markdown_from_store(load_results(REPO / run), Path(run))
+                        for run in ("reports/sweep-default", "reports/sweep-rel"))
+    section = README.split("## Results at a glance")[1].split("\n## ")[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ") and line.split("|")[1].strip() in TASKS]
+    assert len(rows) == 4 * len(TASKS)
+    for row in rows:
+        assert f"\n{row}\n" in headlines, f"README row not in the stores' headline tables: {row[:80]}"

@@ -22,7 +22,7 @@ def test_manifest_covers_every_task_with_five_seeds():
         assert all(e["success"] for e in eps)
     for e in m["episodes"]:
         path = DEFAULT_DATASET / e["file"]
-        assert path.stat().st_size == e["bytes"] <= 6_000_000
+        assert path.stat().st_size == e["bytes"] <= 9_000_000  # readings and truth: 3.5-8.1 MB
         assert e["command"].startswith("gsc-replay record --task ")
         meta = R.episode_metadata(R.read_index(path))
         assert meta["task"] == e["task"] and int(meta["seed"]) == e["seed"]

@@ -31,6 +31,10 @@ from tests.conftest import REPO
 from tests.fixtures import mcap_mutants as M
 
 LOG = REPO / "datasets" / "default" / "push_pull_seed0.mcap"
+_LOG_BYTES = M.with_data_crc(LOG.read_bytes(), crc=False)
+"""The log as a writer without a data section CRC writes it: these tests check the chunk-level checks that such a
+log meets; this toolkit's own logs carry the CRC and are refused by it first
+(``test_the_data_section_crc_is_verified_where_present``)."""
 _META = R.episode_metadata(R.read_index(LOG))
 N_SLOTS = int(_META["n_slots"])
 N_JOINT_STATES = N_SLOTS - int(_META.get("joint_states_missing", 0))
@@ -186,7 +190,7 @@ def _crc_only_flip(lay: M.Layout, rec: M.Record) -> bytes:
 def test_a_chunk_crc_mismatch_names_the_chunk_and_its_time_range(tmp_path):
     index = R.read_index(LOG)
     ci = _chunk_of(index, "/joint_states", 2)
-    lay = M.parse_layout(LOG.read_bytes())
+    lay = M.parse_layout(_LOG_BYTES)
     bad = tmp_path / "flipped.mcap"
     bad.write_bytes(_crc_only_flip(lay, _record_at(lay, ci.chunk_start_offset)))
     k = index.chunk_indexes.index(ci) + 1
@@ -209,7 +213,7 @@ def test_any_damaged_chunk_is_refused_with_its_name_and_time_range(tmp_path):
     """A flip that breaks the zstd frame itself is refused too, naming the same chunk."""
     index = R.read_index(LOG)
     ci = _chunk_of(index, "/joint_states", 1)
-    data = bytearray(LOG.read_bytes())
+    data = bytearray(_LOG_BYTES)
     lay = M.parse_layout(bytes(data))
     at, _ = _record_at(lay, ci.chunk_start_offset).fields["records"]
     data[at + 4] ^= 0xFF  # the zstd frame header
@@ -222,7 +226,7 @@ def test_any_damaged_chunk_is_refused_with_its_name_and_time_range(tmp_path):
 
 
 def test_the_data_section_crc_is_verified_where_present(tmp_path):
-    data = M.with_data_crc(LOG.read_bytes())
+    data = M.with_data_crc(_LOG_BYTES)
     good = tmp_path / "with_crc.mcap"
     good.write_bytes(data)
     assert load_trajectory(good).n_slots == N_SLOTS  # a correct CRC is accepted
@@ -239,7 +243,7 @@ def test_the_data_section_crc_is_verified_where_present(tmp_path):
         R.read_index(bad)
     # without the data CRC, the same damage is caught where the index meets its chunk
     plain = tmp_path / "no_crc.mcap"
-    out = bytearray(LOG.read_bytes())
+    out = bytearray(_LOG_BYTES)
     out[M.parse_layout(bytes(out)).of("message_index")[3].fields["entry0_time"][0]] ^= 0x01
     plain.write_bytes(bytes(out))
     r = CliRunner().invoke(main, ["replay", str(plain), "--seeds", "0"])
@@ -248,7 +252,7 @@ def test_the_data_section_crc_is_verified_where_present(tmp_path):
 
 
 def test_the_summary_crc_and_chunk_index_bounds_are_checked(tmp_path):
-    data = LOG.read_bytes()
+    data = _LOG_BYTES
     lay = M.parse_layout(data)
     cix = lay.of("chunk_index")[5]
     out = bytearray(data)
@@ -270,7 +274,7 @@ def test_the_summary_crc_and_chunk_index_bounds_are_checked(tmp_path):
 def test_declared_sizes_and_bombs_are_refused_before_allocating(tmp_path):
     """A 33 kB zstd frame of 1 GiB (size in its header or not), an lz4 frame of 32 MiB, and sizes or counts
     of 2**40 and more: each refused with its reason, by inspect and by replay's reader."""
-    lay = M.parse_layout(LOG.read_bytes())
+    lay = M.parse_layout(_LOG_BYTES)
     index = R.read_index(LOG)
     rec = _record_at(lay, _chunk_of(index, "/joint_states", 1).chunk_start_offset)
     orig = struct.unpack_from("<Q", lay.data, rec.fields["uncompressed_size"][0])[0]
@@ -400,7 +404,7 @@ print(before, hwm_mb())
 
 def test_many_large_robot_descriptions_are_not_all_decoded(tmp_path):
     """The recorded log with 64 more /robot_description messages of 8 MiB each (512 MiB in all, a zstd chunk
-    each, the file still 3 MB): inspect, replay and replay --mcap-out read it, and decode only the first URDF, so
+    each, the file still under 6 MB): inspect, replay and replay --mcap-out read it, and decode only the first URDF, so
     the peak stays near the intact log's (decoding every one takes gigabytes, a MemoryError on a smaller
     machine)."""
     from gsc_replay import robot  # noqa: PLC0415 - the Panda's URDF, padded below
@@ -410,7 +414,7 @@ def test_many_large_robot_descriptions_are_not_all_decoded(tmp_path):
     big = cdr.encode_string(urdf.replace("<robot", pad + "<robot", 1))
     log = tmp_path / "urdfs.mcap"
     with_robot_descriptions(LOG, log, big, 64)
-    assert log.stat().st_size < 4_000_000
+    assert log.stat().st_size < 6_000_000  # the intact log is 4.5 MB (with its truth topic)
     r = subprocess.run([sys.executable, "-c", _ROBOT_DESCRIPTION_CHILD, str(LOG), str(log), str(tmp_path)],
                        capture_output=True,
                        text=True, timeout=600, cwd=REPO, check=False)
@@ -431,7 +435,7 @@ def test_invalid_utf8_in_a_cdr_string_is_a_one_line_error(tmp_path):
         cdr.decode_joint_state(bytes(payload))
     # a phase label with a byte that is not UTF-8, in a log whose CRCs are all valid
     index = R.read_index(LOG)
-    lay = M.parse_layout(LOG.read_bytes())
+    lay = M.parse_layout(_LOG_BYTES)
     rec = _record_at(lay, _chunk_of(index, "/task/phase").chunk_start_offset)
     label = M.chunk_records(lay, rec).index(b"reach")  # the first message's label
 
@@ -453,7 +457,7 @@ def test_invalid_utf8_in_a_cdr_string_is_a_one_line_error(tmp_path):
 def test_a_message_index_time_past_2262_is_one_line_not_a_numpy_warning(tmp_path):
     """Found by the 10 000-mutant run: a message index time of 2**63 or more (outside every CRC) wrapped to a
     negative int64 and inspect's time statistics printed an overflow warning above its error line."""
-    data = bytearray(LOG.read_bytes())
+    data = bytearray(_LOG_BYTES)
     mi = M.parse_layout(bytes(data)).of("message_index")[0]
     at, _ = mi.fields["entry0_time"]
     data[at + 7] = 0xFF

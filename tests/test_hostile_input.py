@@ -18,6 +18,7 @@ from click.testing import CliRunner
 
 from gsc_replay.cli import main
 from tests.conftest import REPO
+from tests.fixtures import mcap_mutants as M
 
 LOG = REPO / "datasets" / "default" / "push_pull_seed0.mcap"
 
@@ -307,7 +308,8 @@ def test_inspect_checks_the_crc_of_chunks_no_other_part_reads(tmp_path):
     from gsc_replay.logs import mcap_reader as R  # noqa: PLC0415 - only this test reads chunk offsets
 
     log = tmp_path / "flipped.mcap"
-    log.write_bytes((REPO / "datasets/default/pick_place_seed0.mcap").read_bytes())
+    # without the data section CRC (as another writer's log): the chunk-level checks are what this test is about
+    log.write_bytes(M.with_data_crc((REPO / "datasets/default/pick_place_seed0.mcap").read_bytes(), crc=False))
     idx = R.read_index(log)
     ci = next(c for c in idx.chunk_indexes
               if {idx.channels[k].topic for k in c.message_index_offsets} == {"/gripper/contact_force"})
@@ -576,7 +578,9 @@ def _restamp(src, dst, stamp_of):
                 ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
                                                 w.register_schema(sch.name, sch.encoding, sch.data), ch.metadata)
             data = m.data
-            if ch.topic == "/joint_states":  # CDR: 4-byte encapsulation header, then stamp sec (int32), nanosec
+            # CDR: 4-byte encapsulation header, then stamp sec (int32), nanosec; the truth topic is stamped by the
+            # same clock as the readings
+            if ch.topic in ("/joint_states", "/ground_truth/joint_states"):
                 data = data[:4] + struct.pack("<iI", *divmod(int(stamp_of(m.log_time)), 10**9)) + data[12:]
             w.add_message(ids[ch.id], m.log_time, data, m.publish_time, m.sequence)
         f.seek(0)

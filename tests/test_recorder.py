@@ -115,7 +115,7 @@ def test_recorded_file_reads_back_through_rosbags(recorded_push_pull):
     meta = R.episode_metadata(R.read_index(path))
     assert meta["task"] == "push_pull" and meta["seed"] == "1" and meta["success"] == "true"
     assert float(meta["force_rho2_n_per_slot"]) > float(meta["force_rho1_n"])
-    assert path.stat().st_size <= 6_000_000
+    assert path.stat().st_size <= 9_000_000
 
 
 @pytest.mark.parametrize(("task", "seed", "match"),

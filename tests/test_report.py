@@ -448,7 +448,9 @@ def test_headline_says_where_fs_alone_already_breaks_the_constraint():
                             part = note.split(said, 1)[1].split("; seed ", 1)[0]
                             sel = by_stage[sd["stage"]]
                             assert ("no snapshot passed" in part) == (not sel["any_feasible"])
-    assert "- push_pull, strict:" in text and "75 %" in text  # the store's own case: FS alone meets 60 of 80
+    # every cell of the store is in the headline (checked above row by row)
+    rows = [x for x in text.splitlines() for task in raw["tasks"] if x.startswith(f"| {task} | ")]
+    assert len(rows) == 2 * len(raw["tasks"])
     assert "- push_pull, relaxed:" not in text  # every seed within (at 0f28547 seeds 0 and 1 were not)
     # the policies' own shortfall, on a copy of the store in which push_pull relaxed seed 0 met its constraint on
     # 70 % of the test runs and its selection found no snapshot within the margin (the store of 0f28547's case)

@@ -524,9 +524,14 @@ def _study_names(text: str) -> tuple[str, ...]:
                    "'none' for the paper's variants only).")
 @click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
               help="Worker processes for the training and tuning stages (1: everything in this process).")
-@click.option("--train-seeds", type=click.IntRange(min=1, max=100), default=3, show_default=True,
+@click.option("--train-seeds", type=click.IntRange(min=1), default=3, show_default=True,
               help="Train every learned cell this many times (training seeds 0..N-1); figures are the mean across "
-                   "seeds with a t-interval.")
+                   "seeds with a two-way (seeds x episodes) bootstrap interval.")
+@click.option("--final", is_flag=True,
+              help="Evaluate on the test split: the final run of a revision of the settings, recorded in --ledger "
+                   "[default: evaluate on the validation split and say so].")
+@click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path), default=Path("reports/test-ledger.json"),
+              show_default=True, help="With --final: the test ledger the run is recorded in (it must exist).")
 @click.option("--pareto", is_flag=True,
               help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
 @click.option("--pareto-scales", default="0.5,3,30", show_default=True, callback=_list_callback(_scales),
@@ -545,21 +550,42 @@ def _study_names(text: str) -> tuple[str, ...]:
 @click.pass_context
 @handle_errors
 def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: Path | None, executor: str,
-          address: str | None, **_options: Any) -> None:
-    """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on held-out data, tabulate."""
+          address: str | None, final: bool, ledger: Path, **_options: Any) -> None:
+    """Wired, Wireless, FS and FS&PPDQN per constraint on every task: train, evaluate on the validation split
+    (or, with --final, on the test split, recorded in the test ledger), tabulate."""
+    from dataclasses import replace
+
     from gsc_replay.study.report import write_report
-    from gsc_replay.study.sweep import SweepConfig, run_sweep, tables
+    from gsc_replay.study.sweep import SweepConfig, check_train_seeds, final_read_cells, run_sweep, tables
 
     where = O.executor_config(executor, address)
-    cfg = O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config)
+    cfg = replace(O.build_config(SweepConfig, ctx, SWEEP_PATHS, config_file, check=check_sweep_config), final=final)
+    check_train_seeds(cfg.train_seeds)
     from gsc_replay.fsutil import check_outputs
 
     # the report is written after hours of sweeping: its directory must be writable before the first stage
     check_outputs([], [(report_dir or Path("reports") / out.resolve().name) / "index.html"])
+    read = None
+    if final:
+        from gsc_replay.provenance import provenance
+        from gsc_replay.study.ledger import check_ledger, record_read
+
+        check_ledger(ledger)  # a missing or hand-edited ledger stops the run before anything is read
     _complete_if_needed(cfg.dataset)
     if cfg.test_dataset is not None:
         _complete_if_needed(cfg.test_dataset)
+    if final:
+        cells, episodes = final_read_cells(cfg)
+        read = record_read(ledger, revision=provenance().get("git_revision"), command=_command_line(ctx),
+                           dataset=str(cfg.dataset), out=str(out), cells=cells, episodes=episodes)
+        click.echo(f"final run: test read recorded as entry {read['n']} of {ledger}", err=True)
     results = run_sweep(cfg, out, log=lambda m: click.echo(m, err=True), command=_command_line(ctx), executor=where)
+    if read is not None:
+        from gsc_replay.study.ledger import record_result
+
+        done = record_result(ledger, read, out / "results.json")
+        click.echo(f"final run: store recorded as entry {done['n']} of {ledger} (results.json sha256 "
+                   f"{done['results_sha256'][:12]}...)", err=True)
     click.echo(tables(results)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'} "
                f"({results['wall_s']['total (this invocation)']:.0f} s)")
@@ -584,13 +610,22 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
 @click.option("--max-slots", type=click.IntRange(min=10), default=None,
               help="Use only the first N slots of every log (smoke tests) [default: whole logs].")
 @click.option("--force", is_flag=True, help="Replace the results store --out already holds (another evaluation's).")
+@click.option("--final", is_flag=True,
+              help="Allow episodes of a dataset's test split among LOGS: a test read, recorded in --ledger.")
+@click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path), default=Path("reports/test-ledger.json"),
+              show_default=True, help="With --final: the test ledger the read is recorded in (it must exist).")
 @handle_errors
 def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str | None, out: Path | None,
-             report_dir: Path | None, max_slots: int | None, force: bool) -> None:
+             report_dir: Path | None, max_slots: int | None, force: bool, final: bool, ledger: Path) -> None:
     """Every policy a sweep trained or tuned in RUN_DIR, with Wired, Wireless and FS, on LOGS (log files or
     dataset directories; robot bags of joint states alone too): the same tables, JSON and report."""
     from gsc_replay.results import ResultsStore
-    from gsc_replay.study.evaluate import check_store_outputs, run_evaluate
+    from gsc_replay.study.evaluate import (
+        check_store_outputs,
+        collect_episodes,
+        run_evaluate,
+        test_split_episodes,
+    )
     from gsc_replay.study.report import write_report
     from gsc_replay.study.tables import store_tables
 
@@ -609,8 +644,26 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
     ensure_dir(out)
     if report_dir is not None:
         ensure_dir(report_dir)
+    tests = test_split_episodes(collect_episodes(logs, store, task))
+    read = None
+    if tests and not final:
+        raise GscError(f"{len(tests)} of the logs are episodes of a dataset's test split (the first: "
+                       f"{tests[0].path}); evaluating them is a test read: pass --final to record it in the test "
+                       "ledger, or evaluate other episodes")
+    if final:
+        from gsc_replay.provenance import provenance
+        from gsc_replay.study.ledger import record_read
+
+        read = record_read(ledger, revision=provenance().get("git_revision"),
+                           command=_command_line(click.get_current_context()), dataset=", ".join(map(str, logs)),
+                           out=str(out), cells=[f"evaluate {run_dir}"], episodes=[e.path.name for e in tests])
+        click.echo(f"final run: test read recorded as entry {read['n']} of {ledger}", err=True)
     res = run_evaluate(run_dir, logs, out, replay_cfg, n, task, log=lambda m: click.echo(m, err=True),
                        max_slots=max_slots, command=_command_line(click.get_current_context()), force=force)
+    if read is not None:
+        from gsc_replay.study.ledger import record_result
+
+        record_result(ledger, read, out / "results.json")
     click.echo(store_tables(res)[0])
     click.echo(f"wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'}")
     click.echo(f"report: {write_report(out, report_dir)}")
@@ -666,6 +719,44 @@ def numerics_command() -> None:
     click.echo(f"# {numerics.status().describe()}")
     for line in numerics.shell_lines():
         click.echo(line)
+
+
+@main.group()
+def ledger() -> None:
+    """The test ledger: every run that read a dataset's test split (sweep --final), as a hash chain."""
+
+
+@ledger.command("init")
+@click.argument("path", type=click.Path(dir_okay=False, path_type=Path), default=Path("reports/test-ledger.json"))
+@handle_errors
+def ledger_init(path: Path) -> None:
+    """Start an empty ledger at PATH (never over an existing one)."""
+    from gsc_replay.study.ledger import init_ledger
+
+    init_ledger(path)
+    click.echo(f"wrote {path} (no entries)")
+
+
+@ledger.command("check")
+@click.argument("path", type=click.Path(dir_okay=False, path_type=Path), default=Path("reports/test-ledger.json"))
+@click.option("--store", "stores", multiple=True, type=click.Path(file_okay=False, path_type=Path),
+              help="A results store (directory) that must be a final run's, unchanged since (repeatable).")
+@handle_errors
+def ledger_check(path: Path, stores: tuple[Path, ...]) -> None:
+    """Check the ledger's chain, list its test reads, and name the entry of each --store."""
+    from gsc_replay.study.ledger import LedgerError, check_ledger, entry_of_store, reads
+
+    entries = check_ledger(path)
+    for e in reads(entries):
+        click.echo(f"entry {e['n']}: {e['date']} test read at {str(e.get('revision'))[:12]} "
+                   f"({len(e.get('cells', []))} cells, {len(e.get('test_episodes', []))} episodes): {e.get('command')}")
+    for st in stores:
+        got = entry_of_store(entries, st / "results.json") if (st / "results.json").is_file() else None
+        if got is None:
+            raise LedgerError(f"{st}/results.json is not the store of any final run in {path} (not a final run's, "
+                              "or changed since it was recorded)")
+        click.echo(f"{st}: entry {got['n']} (the store of the read in entry {got['of']})")
+    click.echo(f"{path}: {len(entries)} entries, chain intact, {len(reads(entries))} test reads")
 
 
 @main.group()

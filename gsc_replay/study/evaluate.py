@@ -86,11 +86,22 @@ def collect_episodes(inputs: Sequence[Path], store: ResultsStore, task: str | No
         out.append(Episode(p, t))
     if not out:
         raise GscError("no episodes to evaluate" + (f" of task {task!r}" if task else ""))
+    for i, ep in enumerate(out):
+        if ep.split is None and (ep.path.parent / "manifest.json").is_file():
+            # a dataset's file given by itself keeps its split
+            split = next((e.get("split") for e in load_manifest(ep.path.parent)["episodes"]
+                          if e["file"] == ep.path.name), None)
+            out[i] = replace(ep, split=split)
     for ep in out:
         if ep.task not in trained:
             raise GscError(f"{ep.path.name}: the run has no policies for task {ep.task!r} "
                            f"(it has {', '.join(trained) or 'none'})")
     return out
+
+
+def test_split_episodes(episodes: Sequence[Episode]) -> list[Episode]:
+    """The episodes of a dataset's test split among ``episodes``: evaluating them is a test read (``--final``)."""
+    return [e for e in episodes if e.split == "test"]
 
 
 def policies_of(run_dir: Path, t: TaskResult, task: str) -> tuple[Nets, dict[str, str], dict[str, Any]]:
@@ -269,4 +280,4 @@ def _order(variants: dict[str, VariantSummary]) -> dict[str, VariantSummary]:
 
 
 __all__ = ["STORE_FILES", "Episode", "check_store_outputs", "collect_episodes", "policies_of", "run_evaluate",
-           "write_store"]
+           "test_split_episodes", "write_store"]

@@ -856,7 +856,10 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
     variants = t.variants
     parts.append(f"<p>Trained on {esc(', '.join(t.train_episodes))}; evaluated on "
                  f"{esc(', '.join(t.eval_episodes))}"
-                 + (" (disjoint episodes)" if t.disjoint_episodes else " (the same episodes: only one in the dataset)")
+                 + (" (disjoint episodes)" if t.disjoint_episodes else
+                    " (the validation episodes, which also selected the snapshots and tuned the baselines: not a "
+                    "final run on the test split)" if set(t.eval_episodes) <= set(t.validation_episodes or ())
+                    else " (the same episodes: only one in the dataset)")
                  + "."
                  " Cells marked ✗ break their constraint on the mean.</p>")
     parts.append("<h3>Who wins where</h3>")

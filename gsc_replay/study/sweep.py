@@ -150,6 +150,10 @@ class SweepConfig:
     """Also evaluate every trained and tuned policy on all of this dataset's episodes of each task (e.g.
     episodes recorded with other seeds, which no training, tuning or choice of setting has seen), under the
     evaluation channel seeds."""
+    final: bool = field(default=False, compare=False)
+    """Evaluate on the test split (the final run of a revision of the settings, recorded in the test ledger);
+    False: on the validation split, and the store says so. Set by ``sweep --final`` only: no config file
+    or stored config turns it on, so that no test read happens unasked."""
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -289,12 +293,46 @@ def _replay_key(cfg: SweepConfig) -> dict[str, Any]:
     return d
 
 
-def _inputs(splits: Splits) -> dict[str, Any]:
+def _inputs(splits: Splits, final: bool = False) -> dict[str, Any]:
     """The digests each kind of stage is keyed by: training stages by the train and validation episodes,
-    tuning by the validation episodes, evaluation by the test episodes. No test episode enters a training,
-    selection or tuning key, so changing one changes none of those stages."""
-    return {"train": _files_digest(splits.train), "validation": _files_digest(splits.validation),
-            "test": _files_digest(splits.test)}
+    tuning by the validation episodes, evaluation by the episodes it evaluates (``eval``: the test split's
+    with ``final``, else the validation split's). No test episode enters a training, selection or tuning key,
+    so changing one changes none of those stages; without ``final`` no test file is even hashed here."""
+    validation = _files_digest(splits.validation)
+    return {"train": _files_digest(splits.train), "validation": validation,
+            "eval": _files_digest(splits.test) if final else validation}
+
+
+MAX_TRAIN_SEEDS = (SELECT_SEED_BASE - TRAIN_SEED_BASE) // TRAIN_SEED_STRIDE
+"""Training seeds whose blocks of training channel seeds (``TRAIN_SEED_BASE + TRAIN_SEED_STRIDE j`` up) stay
+below the selection seeds: more would train on the channel realisations the snapshots are selected on."""
+
+
+def check_train_seeds(n: int) -> None:
+    """Raises GscError for a number of training seeds the channel-seed budget does not allow."""
+    if not 1 <= n <= MAX_TRAIN_SEEDS:
+        raise GscError(f"--train-seeds {n} is more than the channel-seed budget allows: training seed j trains on "
+                       f"channel seeds from {TRAIN_SEED_BASE} + {TRAIN_SEED_STRIDE} j, which must stay below the "
+                       f"selection seeds ({SELECT_SEED_BASE}); give 1 to {MAX_TRAIN_SEEDS}")
+
+
+def final_read_cells(cfg: SweepConfig) -> tuple[list[str], list[str]]:
+    """The cells (``task/constraint``) and test episodes a final run of ``cfg`` reads, for its ledger entry."""
+    cells, episodes = [], []
+    for task in cfg.tasks:
+        splits = dataset_splits(cfg.dataset, task, need_test=True)
+        cells += [f"{task}/{c.name}" for c in cfg.constraints]
+        episodes += [f.name for f in splits.test]
+    return cells, episodes
+
+
+def evaluated_files(splits: Splits, final: bool) -> list[Path]:
+    """The episodes a sweep evaluates: the test split's in a final run, else the validation split's."""
+    return splits.test if final else splits.validation
+
+
+def evaluated_split(final: bool) -> str:
+    return "test" if final else "validation"
 
 
 def _seed_cfg(cfg: SweepConfig, j: int) -> PPDQNConfig:
@@ -478,10 +516,10 @@ def _run_pending_in_parallel(cfg: SweepConfig, out: Path, log: Log, pool: Pool |
     pending: Pending = []
     for task in cfg.tasks:
         try:
-            splits = dataset_splits(cfg.dataset, task)
+            splits = dataset_splits(cfg.dataset, task, need_test=cfg.final)
         except GscError:
             continue  # reported by the per-task loop
-        inputs = _inputs(splits)
+        inputs = _inputs(splits, cfg.final)
         if cfg.baselines:
             path = _tune_path(task, cfg, out, inputs)
             if _stage_json(path, _tune_checker(cfg), log) is None:
@@ -554,11 +592,15 @@ def protocol(cfg: SweepConfig) -> dict[str, Any]:
     """The evaluation protocol of a sweep, as its results store records it."""
     return {
         "splits": "the dataset manifest's: train episodes train, validation episodes select PPDQN's snapshot and "
-                  "tune the baselines, test episodes are evaluated; no test episode enters a training, selection "
-                  "or tuning stage",
+                  "tune the baselines, test episodes are evaluated by a final run only (sweep --final, recorded in "
+                  "the test ledger); no test episode enters a training, selection or tuning stage",
+        "evaluated_split": evaluated_split(cfg.final),
+        "evaluated": ("the test split: a final run, recorded in the test ledger" if cfg.final else
+                      "the validation split (no --final): the episodes that also selected the snapshots and tuned "
+                      "the baselines, under other channel seeds; optimistic, not a result to report"),
         "training_seeds": list(range(cfg.train_seeds)),
         "channel_seeds": {
-            "evaluation": f"0..{cfg.eval_seeds - 1} (+ k x {EPISODE_SEED_STRIDE} on the k-th test episode)",
+            "evaluation": f"0..{cfg.eval_seeds - 1} (+ k x {EPISODE_SEED_STRIDE} on the k-th evaluated episode)",
             "training": f"{TRAIN_SEED_BASE} + {TRAIN_SEED_STRIDE} j up for training seed j",
             "selection": f"{SELECT_SEED_BASE}..{SELECT_SEED_BASE + cfg.ppdqn.select_seeds - 1} "
                          f"(+ k x {EPISODE_SEED_STRIDE} on the k-th validation episode)",
@@ -584,9 +626,9 @@ def protocol(cfg: SweepConfig) -> dict[str, Any]:
 
 def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str, float]) -> TaskResult:
     """Train (or reuse) the policies of one task, evaluate every variant on the test split, write the trace."""
-    splits = dataset_splits(cfg.dataset, task)
-    inputs = _inputs(splits)
-    eval_files = splits.test
+    splits = dataset_splits(cfg.dataset, task, need_test=cfg.final)
+    inputs = _inputs(splits, cfg.final)
+    eval_files = evaluated_files(splits, cfg.final)
     training: dict[str, TrainingRecord] = {}
     seeded: dict[str, tuple[Any, Constraint]] = {}  # <variant>#s<j> -> (net, constraint)
     stage_names: dict[str, str] = {}
@@ -642,7 +684,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
     ekey = _hash({"task": task, "nets": stage_names,
                   "baselines": {v: [x[0].args, x[1].name] for v, x in baselines.items()},
                   "matched": {v: [x[0].args, x[1].name] for v, x in matched_nets.items()},
-                  "eval": inputs["test"],
+                  "eval": inputs["eval"],
                   "seeds": cfg.eval_seeds, "replay": _replay_key(cfg), "max_slots": cfg.max_slots,
                   "v": __version__})
     epath = out / "stages" / f"eval_{task}_{ekey}.json"
@@ -651,8 +693,8 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         variants, eval_wall_s = stored
         log(f"[{task}] evaluation reused ({epath.name})")
     else:
-        log(f"[{task}] evaluating on the test split ({', '.join(f.name for f in eval_files)}) x "
-            f"{cfg.eval_seeds} channel seeds")
+        log(f"[{task}] evaluating on the {evaluated_split(cfg.final)} split "
+            f"({', '.join(f.name for f in eval_files)}) x {cfg.eval_seeds} channel seeds")
         t0 = time.perf_counter()
         ev = evaluate_policies(eval_files, {**seeded, **baselines, **matched_nets}, range(cfg.eval_seeds),
                                cfg.replay, cfg.max_slots, stages=stage_names)
@@ -707,7 +749,8 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         pareto = _cached(out, f"pareto_{task}", pkey, log, ParetoStudy,
                          lambda: _pareto(eval_files, cfg, log, task, ppdqn))
     if cfg.test_dataset is not None:
-        seen = {g.resolve() for g in splits.train + splits.validation}
+        # the dataset's own test split is left out unless this is a final run
+        seen = {g.resolve() for g in splits.train + splits.validation + ([] if cfg.final else splits.test)}
         test_files = [f for f in _all_episodes(cfg.test_dataset, task) if f.resolve() not in seen]
         if not test_files:
             raise GscError(f"test dataset {cfg.test_dataset} has no episodes of {task} besides the training and "

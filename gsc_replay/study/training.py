@@ -64,20 +64,21 @@ class Splits:
     test: list[Path]
 
 
-def dataset_splits(dataset: Path, task: str) -> Splits:
+def dataset_splits(dataset: Path, task: str, need_test: bool = True) -> Splits:
     """The named splits of ``task`` in a dataset whose manifest gives every episode's ``split``.
 
     Raises:
-        GscError: no episodes of the task, a manifest without splits (with how to make one), or an empty split.
+        GscError: no episodes of the task, a manifest without splits (with how to make one), or an empty train
+            or validation split, or an empty test split when ``need_test``.
     """
     eps = sorted((e for e in load_manifest(dataset)["episodes"] if e["task"] == task), key=lambda e: e["seed"])
     if not eps:
         raise GscError(f"dataset {dataset} has no episodes of task {task!r}")
     if not all("split" in e for e in eps):
         raise GscError(f"dataset {dataset} names no train/validation/test split for task {task!r}; build one with "
-                       "'gsc-replay dataset build --split train=0-7 --split validation=8-11 --split test=12-15'")
+                       "'gsc-replay dataset build --split train=0-7 --split validation=8-15 --split test=16-31'")
     parts = {k: [dataset / e["file"] for e in eps if e["split"] == k] for k in ("train", "validation", "test")}
-    empty = [k for k, v in parts.items() if not v]
+    empty = [k for k, v in parts.items() if not v and (need_test or k != "test")]
     if empty:
         raise GscError(f"dataset {dataset}: task {task!r} has no episode in the {' and '.join(empty)} split; "
                        "a sweep needs train, validation and test episodes")

@@ -89,6 +89,11 @@ def from_dict(cls: type[T], data: Mapping[str, Any], *, where: str = "", parsers
     for key, value in data.items():
         name = f"{where}.{key}" if where else str(key)
         if key in fields:
+            default = fields[key].default
+            if value is None and isinstance(default, float) and math.isinf(default):
+                # standard JSON has no Infinity: a stored unbounded setting (e.g. integral_max) reads back as null
+                kwargs[key] = default
+                continue
             read = readers[(cls, key)](value) if (cls, key) in readers and value is not None else value
             kwargs[key] = _convert(hints[key], read, name, parsers, readers, derived)
         elif key not in extra:

@@ -6,7 +6,6 @@ tuned under a :class:`Constraint`) and the study layer (which stores results) ca
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -14,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from gsc_replay.errors import ConfigError, GscError
-from gsc_replay.loaders import load_json
+from gsc_replay.loaders import json_text, load_json
 
 METRICS = ("cumulative_load_bytes", "load_reduction_pct", "mean_angle_error", "angle_error_increase_pct",
            "mean_velocity_error", "velocity_error_increase_pct", "packets_sent", "packets_delivered")
@@ -316,19 +315,43 @@ class Paired:
     ci95: dict[str, float]
     interval: str
     """How ``ci95`` was obtained."""
+    two_way: dict[str, dict[str, Any]] | None = None
+    """Metric -> the two-way bootstrap of the paired difference over training seeds x episodes
+    (:meth:`gsc_replay.study.stats.Interval.to_json`: mean, lo, hi, p, seeds, episodes, exact); None in a
+    store made before it."""
 
     def to_json(self) -> Json:
-        return {"against": self.against, "runs": self.runs, "mean": self.mean, "ci95": self.ci95,
-                "interval": self.interval}
+        out: Json = {"against": self.against, "runs": self.runs, "mean": self.mean, "ci95": self.ci95,
+                     "interval": self.interval}
+        if self.two_way is not None:
+            out["two_way"] = self.two_way
+        return out
 
     @classmethod
     def from_json(cls, d: object, where: str = "") -> Paired:
         d = _obj(d, where)
-        _only(d, ("against", "runs", "mean", "ci95", "interval"), where)
+        _only(d, ("against", "runs", "mean", "ci95", "interval", "two_way"), where)
         return cls(against=_req(d, "against", where, str), runs=_req(d, "runs", where, int),
                    mean=_metric_map(_req(d, "mean", where, dict), f"{where}/mean"),
                    ci95=_metric_map(_req(d, "ci95", where, dict), f"{where}/ci95"),
-                   interval=_req(d, "interval", where, str))
+                   interval=_req(d, "interval", where, str),
+                   two_way=_two_way_from_json(d.get("two_way"), f"{where}/two_way"))
+
+
+_INTERVAL_KEYS = {"mean": _NUM, "lo": _NUM, "hi": _NUM, "p": _NUM, "seeds": (int,), "episodes": (int,),
+                  "exact": (bool,)}
+
+
+def _two_way_from_json(d: object, where: str) -> dict[str, dict[str, Any]] | None:
+    """Metric -> a two-way interval's record, checked key by key (None stays None)."""
+    if d is None:
+        return None
+    out = {}
+    for m, raw in _obj(d, where).items():
+        rec = _obj(raw, f"{where}/{m}")
+        _only(rec, _INTERVAL_KEYS, f"{where}/{m}")
+        out[str(m)] = {k: _req(rec, k, f"{where}/{m}", *t) for k, t in _INTERVAL_KEYS.items()}
+    return out
 
 
 FALLBACK_SENDERS = ("fs", "wireless")
@@ -396,9 +419,13 @@ class MatchedBaseline:
     """``value`` evaluated on the test runs (no per-run records)."""
     note: str | None = None
     """Why there is no matched value (the frontier's range of shares), or a remark on the match."""
+    paired: Paired | None = None
+    """The learned policy against this matched baseline on the same test runs (learned - baseline)."""
 
     def to_json(self) -> Json:
         out: Json = {"family": self.family, "learned": self.learned, "share": self.share, "value": self.value}
+        if self.paired is not None:
+            out["paired"] = self.paired.to_json()
         if self.interpolated_value is not None:
             out["interpolated_value"] = self.interpolated_value
         if self.validation_load_reduction_pct is not None:
@@ -413,13 +440,14 @@ class MatchedBaseline:
     def from_json(cls, d: object, where: str = "") -> MatchedBaseline:
         d = _obj(d, where)
         _only(d, ("family", "learned", "share", "value", "interpolated_value", "validation_load_reduction_pct",
-                  "summary", "note"), where)
+                  "summary", "note", "paired"), where)
         return cls(family=_req(d, "family", where, str), learned=_req(d, "learned", where, str),
                    share=_req(d, "share", where, *_NUM), value=_req(d, "value", where, *_NUM_OR_NONE),
                    interpolated_value=_opt(d, "interpolated_value", where, *_NUM),
                    validation_load_reduction_pct=_opt(d, "validation_load_reduction_pct", where, *_NUM),
                    summary=VariantSummary.from_json(d["summary"], f"{where}/summary") if "summary" in d else None,
-                   note=_opt(d, "note", where, str))
+                   note=_opt(d, "note", where, str),
+                   paired=Paired.from_json(d["paired"], f"{where}/paired") if "paired" in d else None)
 
 
 @dataclass(frozen=True)
@@ -460,6 +488,9 @@ class VariantSummary:
     infeasible: Fallback | None = None
     """Set when no setting of this sender met its constraint on the validation runs (no candidate network of
     any training seed, or no baseline parameter): the sender that stands in for it (None: feasible)."""
+    two_way: dict[str, dict[str, Any]] | None = None
+    """A learned policy of several training seeds: metric -> the two-way bootstrap over training seeds x
+    episodes (its ``ci95`` is that interval's half-width); None otherwise."""
 
     def value(self, metric: str) -> float | None:
         """Mean of ``metric`` (None where not measured)."""
@@ -498,6 +529,8 @@ class VariantSummary:
             out["paired"] = self.paired.to_json()
         if self.infeasible is not None:
             out["infeasible"] = self.infeasible.to_json()
+        if self.two_way is not None:
+            out["two_way"] = self.two_way
         return out
 
     @classmethod
@@ -506,7 +539,7 @@ class VariantSummary:
         d = _obj(d, where)
         known = {*METRICS, *(f"{m}_ci95" for m in METRICS), "constraint", "constraint_met_fraction",
                  "constraint_met_on_mean", "runs", "per_seed", "tuned", "not_met", "per_episode", "interval",
-                 "train_seeds", "seeds_meeting", "paired", "infeasible", *skip}
+                 "train_seeds", "seeds_meeting", "paired", "infeasible", "two_way", *skip}
         _only(d, known, where)
         mean = {m: _check(d[m], f"{where}/{m}", *_NUM_OR_NONE) for m in METRICS if m in d}
         ci95 = {m: _check(d[f"{m}_ci95"], f"{where}/{m}_ci95", *_NUM_OR_NONE) for m in METRICS if f"{m}_ci95" in d}
@@ -531,6 +564,7 @@ class VariantSummary:
             seeds_meeting=_opt(d, "seeds_meeting", where, *_NUM),
             paired=Paired.from_json(d["paired"], f"{where}/paired") if "paired" in d else None,
             infeasible=Fallback.from_json(d["infeasible"], f"{where}/infeasible") if "infeasible" in d else None,
+            two_way=_two_way_from_json(d.get("two_way"), f"{where}/two_way"),
         )
 
 
@@ -871,13 +905,24 @@ class ResultsStore:
     protocol: dict[str, Any] | None = None
     """The evaluation protocol the sweep ran: which episodes train, validate and test, which channel seeds each
     stage uses, what every interval is (None in stores made before it was recorded)."""
+    comparisons: list[dict[str, Any]] | None = None
+    """Every learned-vs-baseline comparison of the tables with its two-way interval, Holm-adjusted p-value and
+    verdict (:func:`gsc_replay.study.comparisons.store_comparisons`; None in stores made before them)."""
+    aggregates: dict[str, Any] | None = None
+    """Per constraint, every sender's IQM across tasks and runs with its interval and performance profile
+    (:func:`gsc_replay.study.comparisons.store_aggregates`)."""
 
     def to_json(self) -> Json:
         out: Json = {"format_version": self.format_version, "config": self.config, "provenance": self.provenance}
         if self.protocol is not None:
             out["protocol"] = self.protocol
-        return {**out, "wall_s": self.wall_s, "tasks": {k: t.to_json() for k, t in self.tasks.items()},
-                "failed": self.failed}
+        out = {**out, "wall_s": self.wall_s, "tasks": {k: t.to_json() for k, t in self.tasks.items()},
+               "failed": self.failed}
+        if self.comparisons is not None:
+            out["comparisons"] = self.comparisons
+        if self.aggregates is not None:
+            out["aggregates"] = self.aggregates
+        return out
 
     @classmethod
     def from_json(cls, d: object, where: str = "") -> ResultsStore:
@@ -891,7 +936,8 @@ class ResultsStore:
         if version != RESULTS_VERSION:
             raise RecordError(f"{where}/format_version", f"format version {version!r} is not one this gsc-replay "
                                                          f"reads (format version {RESULTS_VERSION})")
-        _only(d, ("format_version", "config", "provenance", "wall_s", "tasks", "failed", "protocol"), where)
+        _only(d, ("format_version", "config", "provenance", "wall_s", "tasks", "failed", "protocol", "comparisons",
+                  "aggregates"), where)
         tasks: dict[str, TaskResult | FailedTask] = {}
         for k, t in _req(d, "tasks", where, dict).items():
             w = f"{where}/tasks/{k}"
@@ -901,7 +947,8 @@ class ResultsStore:
         return cls(config=_opt(d, "config", where, dict) or {}, provenance=_opt(d, "provenance", where, dict) or {},
                    wall_s=_opt(d, "wall_s", where, dict) or {}, tasks=tasks,
                    failed=_opt(d, "failed", where, dict) or {}, format_version=version,
-                   protocol=_opt(d, "protocol", where, dict))
+                   protocol=_opt(d, "protocol", where, dict), comparisons=_opt(d, "comparisons", where, list),
+                   aggregates=_opt(d, "aggregates", where, dict))
 
     @classmethod
     def load(cls, path: str | Path) -> ResultsStore:
@@ -921,5 +968,6 @@ class ResultsStore:
                            f"{exc}") from None
 
     def dumps(self) -> str:
-        """The JSON text of the store as the sweep writes it (NumPy scalars written as numbers)."""
-        return json.dumps(self.to_json(), indent=2, default=float) + "\n"
+        """The JSON text of the store as the sweep writes it: standard JSON (NumPy scalars as numbers, a NaN or
+        infinite value, such as an unbounded setting, as null)."""
+        return json_text(self.to_json(), indent=2) + "\n"

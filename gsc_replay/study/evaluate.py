@@ -43,7 +43,7 @@ from gsc_replay.study.sweep import (
     baseline_name,
     write_store,
 )
-from gsc_replay.study.training import SEED_TAG, evaluate_policies
+from gsc_replay.study.training import SEED_TAG, evaluate_policies, paired_difference
 
 Log = Callable[[str], None]
 
@@ -249,7 +249,7 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
             allowances=allowances(variants.get("wireless"), constraints, variants.get("wired")),
             error_reference=references_text(log_reference(f, replay_cfg.error_reference) for f in files),
             validation=src.validation, matched_note=src.matched_note,
-            matched=None if src.matched is None else {v: [_rematched(m, src, at_match) for m in ms]
+            matched=None if src.matched is None else {v: [_rematched(m, src, at_match, variants) for m in ms]
                                                       for v, ms in src.matched.items()})
     config = {"evaluated_run": str(run_dir), "source_revision": store.provenance.get("git_revision"),
               "inputs": [str(p) for p in inputs], "eval_seeds": list(range(seeds)), "max_slots": max_slots,
@@ -261,16 +261,19 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
     res = ResultsStore(config=config, provenance=started, protocol=protocol,
                        wall_s={**walls, "total (this invocation)": time.perf_counter() - t0},
                        tasks=dict(tasks))
-    write_store(res, out)
-    return res
+    return write_store(res, out)
 
 
-def _rematched(m: MatchedBaseline, src: TaskResult, at_match: dict[str, VariantSummary]) -> MatchedBaseline:
+def _rematched(m: MatchedBaseline, src: TaskResult, at_match: dict[str, VariantSummary],
+               variants: dict[str, VariantSummary]) -> MatchedBaseline:
     """A run's matched-error baseline with its figures on the evaluated logs (share and parameter as the run
-    matched them on its validation runs)."""
+    matched them on its validation runs), and the learned policy against it on the same runs."""
     c = src.variants[m.learned].constraint if m.learned in src.variants else None
-    got = None if c is None else at_match.get(baseline_name(m.family, c) + MATCH_TAG)
-    return replace(m, summary=None if got is None else _slim(got))
+    name = None if c is None else baseline_name(m.family, c) + MATCH_TAG
+    got = None if name is None else at_match.get(name)
+    mine = variants.get(m.learned)
+    return replace(m, summary=None if got is None else _slim(got),
+                   paired=None if got is None or mine is None or name is None else paired_difference(mine, got, name))
 
 
 def _order(variants: dict[str, VariantSummary]) -> dict[str, VariantSummary]:

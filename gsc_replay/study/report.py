@@ -60,8 +60,10 @@ from gsc_replay.sim.features import FS_PHASES
 from gsc_replay.study.paper import PAPER_COLUMNS, PAPER_TABLE
 from gsc_replay.study.tables import (
     SUFFIXES,
+    aggregate_table,
     allowance_text,
     breaches,
+    comparisons_table,
     esc,
     headline_html,
     headline_table,
@@ -954,6 +956,49 @@ def markdown_and_csv(res: ResultsStore) -> tuple[str, str]:
     return md, buf.getvalue()
 
 
+def profile_fig(agg: Mapping[str, Any], cname: str) -> Any:
+    """Performance profiles of one constraint's senders: the share of runs (each task weighted equally) whose
+    load reduction exceeds each threshold (Agarwal et al. 2021)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    names = list(agg["senders"])
+    colours = policy_colours(names)
+    for v in names:
+        ax.step(agg["taus"], agg["senders"][v]["profile"], where="post", label=label(v), color=colours.get(v),
+                lw=1.4)
+    ax.set_xlabel("load reduction τ (%)")
+    ax.set_ylabel("share of runs with load red. > τ")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{cname}: performance profiles over {agg['tasks']} tasks")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    return fig
+
+
+def aggregates_html(res: ResultsStore) -> str:
+    """The across-task section: every sender's IQM with its interval, the comparisons with their two-way
+    intervals, Holm-adjusted p-values and verdicts, and a performance profile per constraint."""
+    if not res.aggregates and not res.comparisons:
+        return ""
+    parts = ['<section id="aggregates"><h2>Across tasks</h2>']
+    if res.comparisons:
+        parts.append(render_html(comparisons_table(res), "comparisons-table",
+                                 "Learned policy − baseline, load reduction (points): 95 % two-way bootstrap over "
+                                 "training seeds x test episodes; p-values Holm-adjusted within each table",
+                                 "results comparisons"))
+    if res.aggregates:
+        parts.append(render_html(aggregate_table(res), "aggregate-table",
+                                 "Interquartile mean of load reduction over every (training seed, episode) run of "
+                                 "every task, 95 % stratified-bootstrap interval (Agarwal et al. 2021)",
+                                 "results aggregates"))
+        for cname, agg in res.aggregates.items():
+            parts.append(_figure(_png(profile_fig(agg, cname)), f"performance profiles under {cname}",
+                                 f"{cname}: share of runs above each load reduction (each task weighted equally)",
+                                 fig_id=f"profile-{cname}"))
+    parts.append("</section>")
+    return "".join(parts)
+
+
 def render(res: ResultsStore, run_dir: Path, out_dir: Path) -> str:
     tasks = res.tasks
     nav = " · ".join(f'<a href="#task-{esc(k)}">{esc(k)}</a>' for k in tasks)
@@ -963,6 +1008,7 @@ def render(res: ResultsStore, run_dir: Path, out_dir: Path) -> str:
     head = headline_html(res)
     if head:
         body.append(f'<section id="headline"><h2>Headline</h2>{head}</section>')
+    body.append(aggregates_html(res))
     for task, t in tasks.items():
         body.append(_task_section(task, t, res, run_dir, out_dir))
     files = [("results.json", run_dir / "results.json"), ("results.md", run_dir / "results.md"),

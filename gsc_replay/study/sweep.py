@@ -78,6 +78,7 @@ from gsc_replay.results import (
     worst_share,
 )
 from gsc_replay.sim.reference import log_reference, references_text
+from gsc_replay.study.comparisons import store_aggregates, store_comparisons
 from gsc_replay.study.tables import store_tables
 from gsc_replay.study.training import (
     SEED_TAG,
@@ -264,14 +265,15 @@ def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None
     results = ResultsStore(config=cfg.as_dict(), provenance=started, protocol=protocol(cfg),
                            wall_s={**walls, "total (this invocation)": time.perf_counter() - t_start},
                            tasks=tasks_out, failed=failed)
-    write_store(results, out)
-    return results
+    return write_store(results, out)
 
 
-def write_store(res: ResultsStore, out: Path) -> None:
+def write_store(res: ResultsStore, out: Path) -> ResultsStore:
     """``results.json``, ``results.md`` and ``results.csv`` of a store into ``out``, as one
-    (:func:`gsc_replay.fsutil.atomic_write_all`: a failure leaves the old three or none); the Markdown ends with
-    the store's ``config["notes"]``, if any (``evaluate`` writes them)."""
+    (:func:`gsc_replay.fsutil.atomic_write_all`: a failure leaves the old three or none), with its comparisons
+    and aggregates computed from its runs; returns the store as written. The Markdown ends with the store's
+    ``config["notes"]``, if any (``evaluate`` writes them)."""
+    res = with_comparisons(res)
     text = res.dumps()
     md, rows = store_tables(res)
     notes = res.config.get("notes") or {}
@@ -282,6 +284,13 @@ def write_store(res: ResultsStore, out: Path) -> None:
     atomic_write_all([(out / "results.md", lambda f: f.write(md), False),
                       (out / "results.csv", lambda f: f.write(buf.getvalue()), False),
                       (out / "results.json", lambda f: f.write(text), False)])
+    return res
+
+
+def with_comparisons(res: ResultsStore) -> ResultsStore:
+    """The store with its comparisons (two-way intervals, Holm-adjusted p-values, verdicts) and aggregates
+    (IQM, performance profiles) computed from its per-run records."""
+    return replace(res, comparisons=[c.to_json() for c in store_comparisons(res)], aggregates=store_aggregates(res))
 
 
 def _replay_key(cfg: SweepConfig) -> dict[str, Any]:
@@ -777,7 +786,7 @@ def _run_task(task: str, cfg: SweepConfig, out: Path, log: Log, walls: dict[str,
         allowances=allowances(variants.get("wireless"), cfg.constraints, variants.get("wired")),
         error_reference=references_text(log_reference(f, cfg.replay.error_reference) for f in eval_files),
         validation={v: _slim(x) for v, x in validation.items()},
-        matched=_matched_records(matches, cfg, at_match) if matches else None, matched_note=matched_note,
+        matched=_matched_records(matches, cfg, at_match, variants) if matches else None, matched_note=matched_note,
     )
 
 
@@ -957,17 +966,23 @@ def _matched_nets(tuned: dict[str, Any], validation: dict[str, VariantSummary], 
 
 
 def _matched_records(per: dict[str, list[tuple[str, float, Match]]], cfg: SweepConfig,
-                     summaries: dict[str, VariantSummary]) -> dict[str, list[MatchedBaseline]]:
-    """The store's matched-error records: each match with its test summary (no per-run records)."""
+                     summaries: dict[str, VariantSummary],
+                     learned: dict[str, VariantSummary] | None = None) -> dict[str, list[MatchedBaseline]]:
+    """The store's matched-error records: each match with its test summary (no per-run records) and, given the
+    learned policies' summaries with their runs, the learned policy against it on the same runs."""
     by_name = {variant_name(c): c for c in cfg.constraints}
     out: dict[str, list[MatchedBaseline]] = {}
     for v, ms in per.items():
         c = by_name[v]
-        out[v] = [MatchedBaseline(
-            family=fam, learned=v, share=float(share), value=m.evaluated, interpolated_value=m.value,
-            validation_load_reduction_pct=m.load_reduction_pct,
-            summary=None if (x := summaries.get(baseline_name(fam, c) + MATCH_TAG)) is None else _slim(x),
-            note=m.note) for fam, share, m in ms]
+        out[v] = []
+        for fam, share, m in ms:
+            x = summaries.get(baseline_name(fam, c) + MATCH_TAG)
+            mine = (learned or {}).get(v)
+            out[v].append(MatchedBaseline(
+                family=fam, learned=v, share=float(share), value=m.evaluated, interpolated_value=m.value,
+                validation_load_reduction_pct=m.load_reduction_pct, summary=None if x is None else _slim(x),
+                note=m.note, paired=None if x is None or mine is None else paired_difference(
+                    mine, x, baseline_name(fam, c) + MATCH_TAG)))
     return out
 
 

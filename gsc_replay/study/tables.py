@@ -48,8 +48,9 @@ BREACH = " ✗"
 FORMULA_LEADS = ("=", "+", "-", "@", "\t", "\r")
 """First characters that make Excel, LibreOffice Calc or Google Sheets read a cell as a formula."""
 _NUM = r"[+-]?(?:\d|\.\d)[\d.eE+-]*"
-_NUMBER_TEXT = re.compile(rf"{_NUM}(?:, {_NUM})*(?: ± {_NUM})?(?: %)?(?:{BREACH})?(?: \(.*\))?")
-"""A cell as this module writes a number (``-3.21``, ``+0.50 ± 0.10 (FS&Periodic(SC))``, ``12.3, -4.5``)."""
+_NUMBER_TEXT = re.compile(rf"{_NUM}(?:, {_NUM})*(?: ± {_NUM}| \[{_NUM}, {_NUM}\])?(?: %)?(?:{BREACH})?(?: \(.*\))?")
+"""A cell as this module writes a number (``-3.21``, ``+0.50 ± 0.10 (FS&Periodic(SC))``, ``12.3, -4.5``,
+``-4.2 [-6.0, -2.5]``)."""
 
 
 def inert(text: str) -> str:
@@ -309,7 +310,8 @@ PAPER_CELL = {"strict": "FS&PPDQN(SC)", "strict-rel": "FS&PPDQN(SC)", "relaxed":
 HEADLINE_HEADER = ("Task", "Constraint", "Allowance / gap (angle, velocity)", "Allowance / Wireless error",
                    "FS alone load red. (%)", "FS alone met (%)", "FS&PPDQN load red. (%)", "Per seed",
                    "Seeds meeting", "Final multipliers", "Best baseline load red. (%)", "Met (%)",
-                   "FS&PPDQN − baseline (pts)", "Matched-error baselines load red. (%)", "Paper FS&PPDQN (%)")
+                   "FS&PPDQN − baseline (pts)", "Verdict (Holm p)", "Matched-error baselines load red. (%)",
+                   "Paper FS&PPDQN (%)")
 """The headline table's columns (one row per task and constraint preset)."""
 
 
@@ -350,9 +352,33 @@ def _param(family: str, value: float) -> str:
     return f"{name} = {value:.4g}"
 
 
-def matched_text(t: TaskResult, variant: str) -> str:
+def comparison_of(store: ResultsStore | None, table: str, task: str, policy: str,
+                  against: str) -> Mapping[str, Any] | None:
+    """The store's comparison row (:func:`gsc_replay.study.comparisons.store_comparisons`) of ``policy`` against
+    ``against`` in ``table`` on ``task``; None where the store has none."""
+    for r in (store.comparisons or ()) if store is not None else ():
+        if (r.get("table"), r.get("task"), r.get("policy"), r.get("against")) == (table, task, policy, against):
+            return r
+    return None
+
+
+def interval_text(r: Mapping[str, Any], fmt: str = "{:+.1f}") -> str:
+    """A comparison's mean difference and its two-way 95 % interval: ``-4.2 [-6.0, -2.5]``."""
+    return f"{fmt.format(r['mean'])} [{fmt.format(r['lo'])}, {fmt.format(r['hi'])}]"
+
+
+def verdict_text(r: Mapping[str, Any] | None) -> str:
+    """``better (p 0.003)`` / ``level (p 0.41)`` / ``worse (p <0.001)``: the verdict and the Holm-adjusted p."""
+    if r is None:
+        return "—"
+    p = float(r["p_holm"])
+    return f"{r['verdict']} (p {'<0.001' if p < 0.001 else f'{p:.3f}'})"
+
+
+def matched_text(t: TaskResult, variant: str, store: ResultsStore | None = None, task: str = "") -> str:
     """Every baseline family's test load reduction at the learned policy's validation error, with its
-    parameter; "—" and the reason where there is none."""
+    parameter, and (given the store) the learned policy's paired difference against it with its two-way
+    interval and verdict; "—" and the reason where there is none."""
     ms = (t.matched or {}).get(variant)
     if not ms:
         return "—"
@@ -362,7 +388,9 @@ def matched_text(t: TaskResult, variant: str) -> str:
         if m.value is None or m.summary is None:
             parts.append(f"{name} none (outside its frontier)")
         else:
-            parts.append(f"{name} {_load(m.summary)} ({_param(m.family, m.value)})")
+            r = None if m.paired is None else comparison_of(store, "matched error", task, variant, m.paired.against)
+            vs = "" if r is None else f"; Δ {interval_text(r)}, {verdict_text(r)}"
+            parts.append(f"{name} {_load(m.summary)} ({_param(m.family, m.value)}{vs})")
     return "; ".join(parts)
 
 
@@ -408,9 +436,11 @@ def headline(store: ResultsStore) -> tuple[Table, list[str]]:
             base, met, _ = _best_baseline(t, s, c)
             fs_met = _fs_met_share(t.variants.get("fs"), c)
             paper = PAPER_TABLE.get(task, {}).get(PAPER_CELL.get(c.name, ""))
+            cmp = None if s.paired is None else comparison_of(store, "best baseline", task, v, s.paired.against)
             if s.infeasible is not None:
                 learned = fallback_text(t, s)
                 diff = "— (infeasible)"
+                cmp = None
                 matched = "— (learned infeasible)"
                 own = _load(s) + (f", met {100 * s.constraint_met_fraction:.0f} %"
                                   if s.constraint_met_fraction is not None else "")
@@ -420,13 +450,14 @@ def headline(store: ResultsStore) -> tuple[Table, list[str]]:
             else:
                 learned = _load(s) + (f" (met {100 * s.constraint_met_fraction:.0f} %)"
                                       if s.constraint_met_fraction is not None else "")
-                diff = "—" if s.paired is None else _pm(s.paired.mean.get("load_reduction_pct"),
-                                                         s.paired.ci95.get("load_reduction_pct"), "{:+.1f}")
-                matched = matched_text(t, v)
+                diff = ("—" if s.paired is None else interval_text(cmp) if cmp is not None else
+                        _pm(s.paired.mean.get("load_reduction_pct"), s.paired.ci95.get("load_reduction_pct"),
+                            "{:+.1f}"))
+                matched = matched_text(t, v, store, task)
             rows.append(Row(task, tuple(Cell(x) for x in (
                 c.name + (" (relative)" if c.relative else ""), "—" if al is None else gap_text(al), allow,
                 _load(t.variants.get("fs")), "—" if fs_met is None else f"{100 * fs_met:.0f}", learned,
-                per or "—", meeting, multipliers_text(t, v), base, met, diff, matched,
+                per or "—", meeting, multipliers_text(t, v), base, met, diff, verdict_text(cmp), matched,
                 "—" if paper is None else f"{paper[1]:.1f}"))))
             if s.infeasible is None and s.seeds_meeting is not None and n_seeds \
                     and round(s.seeds_meeting * n_seeds) < n_seeds and fs_met is not None:
@@ -460,8 +491,10 @@ def headline_html(store: ResultsStore) -> str:
     table, notes = headline(store)
     if not table.rows:
         return ""
-    out = render_html(table, "headline-table", "Per task and constraint: test runs, mean ± 95 % interval; percentages "
-                      "of the load or of runs", "results headline")
+    split = (store.protocol or {}).get("evaluated_split", "test")
+    out = render_html(table, "headline-table", f"Per task and constraint: {split} runs, mean ± 95 % interval (a "
+                      "learned policy's over training seeds x episodes); percentages of the load or of runs",
+                      "results headline")
     if notes:
         out += '<ul class="notes">' + "".join(f"<li>{esc(n.removeprefix('- '))}</li>" for n in notes) + "</ul>"
     return out
@@ -495,6 +528,36 @@ def _fs_met_share(fs: VariantSummary | None, c: Constraint) -> float | None:
     return sum(constraint_met(r, c) for r in fs.per_seed) / len(fs.per_seed)
 
 
+AGGREGATE_HEADER = ("Constraint", "Sender", "IQM load red. (%)", "95 % interval", "Runs", "Runs met (%)")
+"""The aggregate table's columns: per constraint and sender, the IQM across tasks and runs."""
+
+
+def aggregate_table(store: ResultsStore) -> Table:
+    """Per constraint, every sender's interquartile mean of load reduction over every (training seed, episode)
+    run of every task, its stratified-bootstrap interval, and the share of its runs within the constraint."""
+    rows = []
+    for cname, agg in (store.aggregates or {}).items():
+        for v, a in agg["senders"].items():
+            rows.append(Row(cname, (Cell(label(v)), Cell(f"{a['iqm']:.1f}", a["iqm"]),
+                                    Cell(f"[{a['lo']:.1f}, {a['hi']:.1f}]"), Cell(str(a["runs"])),
+                                    Cell(f"{100 * a['met_share']:.0f}", a["met_share"]))))
+    return Table(AGGREGATE_HEADER, tuple(rows))
+
+
+COMPARISON_HEADER = ("Table", "Task", "Constraint", "Policy", "Against", "Δ load red. (pts) [95 %]", "p",
+                     "p (Holm)", "Verdict", "Seeds x episodes")
+"""Every learned-vs-baseline comparison with its two-way interval and Holm-adjusted p-value."""
+
+
+def comparisons_table(store: ResultsStore) -> Table:
+    rows = tuple(Row(r["table"], (Cell(r["task"]), Cell(r["constraint"]), Cell(label(r["policy"])),
+                                  Cell(label(r["against"].removesuffix("@matched"))), Cell(interval_text(r, "{:+.2f}")),
+                                  Cell(f"{r['p']:.4f}"), Cell(f"{r['p_holm']:.4f}"), Cell(r["verdict"]),
+                                  Cell(f"{r['seeds']} x {r['episodes']}")))
+                 for r in store.comparisons or ())
+    return Table(COMPARISON_HEADER, rows)
+
+
 def store_tables(store: ResultsStore | Mapping[str, Any]) -> tuple[str, list[list[Any]]]:
     """Markdown (one table per task) and CSV rows of the comparison table, from a results store."""
     if not isinstance(store, ResultsStore):
@@ -517,6 +580,14 @@ def store_tables(store: ResultsStore | Mapping[str, Any]) -> tuple[str, list[lis
             md.append(render_markdown(seeds))
             md.append("")
         csv_rows.extend(render_csv(table, [], [task])[1:])
+    if store.comparisons:
+        md.append("### Comparisons (two-way intervals, Holm-adjusted within each table)\n")
+        md.append(render_markdown(comparisons_table(store)))
+        md.append("")
+    if store.aggregates:
+        md.append("### Across tasks: interquartile mean (stratified bootstrap)\n")
+        md.append(render_markdown(aggregate_table(store)))
+        md.append("")
     return "\n".join(md) + "\n", csv_rows
 
 

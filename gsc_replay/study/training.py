@@ -45,6 +45,7 @@ from gsc_replay.results import (
     constraint_to_json,
 )
 from gsc_replay.sim.metrics import clustered_mean_ci95, mean_ci95
+from gsc_replay.study.stats import Interval, cell_matrix, two_way
 
 TRAIN_SEED_BASE = 10_000
 """Training channel seeds of training seed j run from TRAIN_SEED_BASE + j x TRAIN_SEED_STRIDE up."""
@@ -200,6 +201,7 @@ def summarise(recs: Sequence[RunRecord], c: Constraint | None, seeded: bool = Fa
         return clustered_mean_ci95([x[m] for x in have], [x.episode for x in have])
 
     mean, ci95 = {}, {}
+    two: dict[str, dict[str, Any]] = {}
     per_train: list[SeedSummary] = []
     interval = _interval_text(recs)
     if seeded:
@@ -218,12 +220,19 @@ def summarise(recs: Sequence[RunRecord], c: Constraint | None, seeded: bool = Fa
             if not vals:
                 continue
             if len(vals) > 1:
-                st = mean_ci95(vals)
-                mean[m], ci95[m] = st["mean"], st["ci95"]
+                iv = _two_way_of(recs, m)
+                if iv is None:  # not a crossed design (a seed without some episode): across the seeds' means
+                    st = mean_ci95(vals)
+                    mean[m], ci95[m] = st["mean"], st["ci95"]
+                else:
+                    two[m] = iv.to_json()
+                    mean[m], ci95[m] = float(np.mean(vals)), iv.half_width
             else:
                 mean[m], ci95[m] = vals[0], per_train[0].ci95[m]
         if len(per_train) > 1:
-            interval = f"across {len(per_train)} training seeds (t with {len(per_train) - 1} dof)"
+            g = len({x.episode for x in recs})
+            interval = (TWO_WAY_TEXT.format(seeds=len(per_train), episodes=g) if two else
+                        f"across {len(per_train)} training seeds (t with {len(per_train) - 1} dof)")
     else:
         for m in METRICS:
             if any(m in x for x in recs):
@@ -235,7 +244,34 @@ def summarise(recs: Sequence[RunRecord], c: Constraint | None, seeded: bool = Fa
         constraint_met_on_mean=None if c is None else bool(constraint_met(mean, c)),
         runs=len(recs), per_seed=tuple(recs), interval=interval,
         train_seeds=tuple(per_train) if seeded else None,
-        seeds_meeting=float(np.mean([s.meets for s in per_train])) if seeded and c is not None else None)
+        seeds_meeting=float(np.mean([s.meets for s in per_train])) if seeded and c is not None else None,
+        two_way=two or None)
+
+
+TWO_WAY_TEXT = ("95 % two-way bootstrap over {seeds} training seeds x {episodes} episodes (pigeonhole: seeds and "
+                "episodes resampled independently; percentile)")
+"""How a learned policy's interval of several training seeds is obtained (:func:`gsc_replay.study.stats.two_way`)."""
+
+
+def _cells(pairs: Iterable[tuple[RunRecord, float]]) -> dict[tuple[int, str], float]:
+    """(training seed, episode) -> the mean of the values of that cell's runs (its channel seeds)."""
+    acc: dict[tuple[int, str], list[float]] = {}
+    for x, v in pairs:
+        acc.setdefault((int(x.train_seed or 0), str(x.episode)), []).append(v)
+    return {k: float(np.mean(v)) for k, v in acc.items()}
+
+
+def _two_way(cells: dict[tuple[int, str], float]) -> Interval | None:
+    """The two-way interval of a crossed design's cells (None: a cell of it is missing)."""
+    try:
+        x, _, _ = cell_matrix(cells)
+    except ValueError:
+        return None
+    return two_way(x)
+
+
+def _two_way_of(recs: Sequence[RunRecord], m: str) -> Interval | None:
+    return _two_way(_cells((x, x[m]) for x in recs if m in x))
 
 
 PAIRED_METRICS = ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct")
@@ -253,19 +289,25 @@ def paired_difference(policy: VariantSummary, ref: VariantSummary, ref_name: str
         return None
     seeds = sorted({x.train_seed for x, _ in pairs if x.train_seed is not None})
     mean, ci95 = {}, {}
+    two: dict[str, dict[str, Any]] = {}
     for m in PAIRED_METRICS:
         d = [(x, x[m] - y[m]) for x, y in pairs if m in x and m in y]
         if not d:
             continue
+        iv = _two_way(_cells(d))
+        if iv is not None:
+            two[m] = iv.to_json()
         if len(seeds) > 1:
             per = [float(np.mean([v for x, v in d if x.train_seed == j])) for j in seeds]
-            st = mean_ci95(per)
+            st = {"mean": float(np.mean(per)), "ci95": iv.half_width} if iv is not None else mean_ci95(per)
         else:
             st = clustered_mean_ci95([v for _, v in d], [x.episode for x, _ in d])
         mean[m], ci95[m] = st["mean"], st["ci95"]
-    how = (f"across {len(seeds)} training seeds of the mean paired difference (t)" if len(seeds) > 1
-           else _interval_text([x for x, _ in pairs]))
-    return Paired(against=ref_name, runs=len(pairs), mean=mean, ci95=ci95, interval=how)
+    g = len({x.episode for x, _ in pairs})
+    how = ("the mean paired difference; " + TWO_WAY_TEXT.format(seeds=len(seeds), episodes=g)
+           if len(seeds) > 1 and two else _interval_text([x for x, _ in pairs])
+           + ("; p-values: bootstrap over episodes" if two else ""))
+    return Paired(against=ref_name, runs=len(pairs), mean=mean, ci95=ci95, interval=how, two_way=two or None)
 
 
 def selection_met(selection: Mapping[str, Any] | None) -> bool | None:

@@ -1,0 +1,242 @@
+"""Protocol v2: the two-way interval, Holm's adjustment and the IQM against hand-computed cases; the test ledger's
+chain; a sweep without --final opens no test episode, and a final run is refused without its ledger."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from gsc_replay.cli import main
+from gsc_replay.study.ledger import (
+    LedgerError,
+    check_ledger,
+    entry_of_store,
+    init_ledger,
+    reads,
+    record_read,
+    record_result,
+)
+from gsc_replay.study.stats import (
+    holm,
+    iqm,
+    iqm_interval,
+    performance_profile,
+    pigeonhole_distribution,
+    two_way,
+    verdict,
+)
+from tests.conftest import BUNDLED_DATASET
+
+# --- the two-way (pigeonhole) bootstrap --------------------------------------------------------------------------
+
+
+def test_two_way_exact_on_a_hand_computed_two_by_two():
+    """x[i, j] = 2 i + j: a resample's mean is 2 (mean of the drawn rows) + (mean of the drawn columns); each
+    draw of two rows gives 0, 0.5, 0.5, 1 (probability 1/4 each), so the means are 2a + b over those 16 pairs."""
+    x = np.array([[0.0, 1.0], [2.0, 3.0]])
+    means, probs, exact = pigeonhole_distribution(x)
+    assert exact and means.size == 16 and np.allclose(probs, 1 / 16)
+    by_hand = sorted(2 * a + b for a, b in itertools.product((0, 0.5, 0.5, 1), repeat=2))
+    assert sorted(means.tolist()) == pytest.approx(by_hand)
+    iv = two_way(x)
+    # P(mean <= 0) = 1/16 (both draws the first row and the first column): p = 2/16; the 2.5 % point is 0
+    # (cumulative 1/16 > 0.025) and the 97.5 % point 3 (everything below 3 has 15/16 < 0.975)
+    assert (iv.mean, iv.lo, iv.hi, iv.p, iv.exact) == (1.5, 0.0, 3.0, 0.125, True)
+
+
+def test_pigeonhole_variance_matches_its_closed_form():
+    """Row weights w = counts / R of a multinomial draw have mean 1/R and covariance (I - J/R) / R^2 (columns
+    alike, independent): the mean w' X u then has variance tr(Sw X Su X') + m_w' X Su X' m_w + m_u' X' Sw X m_u.
+    The exact enumeration of a 3 x 3 design must have exactly that variance, and 700 random resamples (fewer
+    than its 729, so drawn) a mean within 4 standard errors of the design's."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(3, 3)) + np.arange(3)[:, None]
+    means, probs, exact = pigeonhole_distribution(x)
+    assert exact and means.size == 27 * 27
+    var = float(probs @ (means - probs @ means) ** 2)
+    r, c = x.shape
+    sw, su = (np.eye(r) - 1 / r) / r ** 2, (np.eye(c) - 1 / c) / c ** 2
+    mw, mu = np.full(r, 1 / r), np.full(c, 1 / c)
+    closed = np.trace(sw @ x @ su @ x.T) + mw @ x @ su @ x.T @ mw + mu @ x.T @ sw @ x @ mu
+    assert var == pytest.approx(closed, rel=1e-12)
+    drawn, _, exact = pigeonhole_distribution(x, n_boot=700, seed=1)
+    assert not exact
+    assert abs(drawn.mean() - x.mean()) < 4 * np.sqrt(closed / 700)
+    assert np.var(drawn) == pytest.approx(closed, rel=0.25)
+
+
+def test_two_way_interval_carries_the_seed_factor():
+    """A design whose training seeds differ (a row effect) gets a wider interval than the same episodes with
+    every seed alike; with one seed the interval is the bootstrap over episodes alone (as wide as the alike
+    seeds': resampling identical rows changes nothing)."""
+    rng = np.random.default_rng(0)
+    episodes = rng.normal(size=16)
+    alike = np.tile(episodes, (10, 1))
+    apart = alike + rng.normal(scale=2.0, size=(10, 1))
+    a, b = two_way(alike), two_way(apart)
+    assert b.hi - b.lo > 2 * (a.hi - a.lo)
+    one = two_way(episodes[None, :])
+    assert (one.rows, one.cols) == (1, 16)
+    # the same distribution (the rows are alike), other draws of it: the same interval up to resampling noise
+    assert one.lo == pytest.approx(a.lo, abs=0.05) and one.hi == pytest.approx(a.hi, abs=0.05)
+
+
+def test_p_value_of_a_clear_difference_and_of_none():
+    x = np.full((4, 8), 2.0) + np.random.default_rng(1).normal(scale=0.1, size=(4, 8))
+    assert two_way(x).p < 0.01
+    assert two_way(np.zeros((3, 4))).p == 1.0
+
+
+# --- Holm, verdicts, IQM ---------------------------------------------------------------------------------------
+
+
+def test_holm_against_hand_computed_cases():
+    # sorted 0.01, 0.03, 0.04: 3 x 0.01 = 0.03, 2 x 0.03 = 0.06, max(0.06, 1 x 0.04) = 0.06
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    # an untested cell is not part of the family (m = 2); an adjusted value stops at 1
+    assert holm([0.02, None, 0.6]) == [pytest.approx(0.04), None, pytest.approx(0.6)]
+    assert holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])
+    assert holm([]) == []
+
+
+def test_verdicts_follow_the_adjusted_p_value_and_the_sign():
+    assert verdict(+2.0, 0.01) == "better"
+    assert verdict(-2.0, 0.01) == "worse"
+    assert verdict(+2.0, 0.06) == "level"
+    assert verdict(-2.0, None) == "untested"
+    assert verdict(+2.0, 0.01, higher_is_better=False) == "worse"
+
+
+def test_iqm_against_hand_computed_cases():
+    assert iqm(np.arange(8.0)) == pytest.approx(np.mean([2, 3, 4, 5]))  # 2 cut from each end
+    assert iqm(np.arange(10.0)) == pytest.approx(np.mean(np.arange(2, 8)))  # floor(10 / 4) = 2 cut
+    assert iqm(np.array([100.0, 0, 1, 2, 3, -100, 4, 5])) == pytest.approx(2.5)  # outliers gone
+    # 8 threes and 4 sevens: 3 cut from each end leaves five threes and one seven; every resample within a task
+    # of equal values is the same, so the interval is the point
+    point, lo, hi = iqm_interval([np.full(8, 3.0), np.full(4, 7.0)])
+    assert point == pytest.approx(22 / 6) and lo == hi == point
+
+
+def test_performance_profile_weights_each_task_equally():
+    prof = performance_profile([np.array([10.0, 20, 30, 40]), np.array([50.0, 60])], [0, 25, 55, 100])
+    # task 1: 4/4, 2/4, 0/4, 0; task 2: 2/2, 2/2, 1/2, 0
+    assert prof.tolist() == pytest.approx([1.0, 0.75, 0.25, 0.0])
+
+
+# --- the ledger --------------------------------------------------------------------------------------------------
+
+
+def test_ledger_chain_records_reads_and_finds_edits(tmp_path):
+    path = tmp_path / "ledger.json"
+    init_ledger(path)
+    with pytest.raises(LedgerError, match="exists already"):
+        init_ledger(path)
+    read = record_read(path, revision="abc", command="gsc-replay sweep --final", dataset="d", out="runs/x",
+                       cells=["push_pull/strict"], episodes=["push_pull_seed16.mcap"])
+    store = tmp_path / "results.json"
+    store.write_text('{"a": 1}\n')
+    done = record_result(path, read, store)
+    entries = check_ledger(path)
+    assert [e["kind"] for e in entries] == ["read", "result"] and len(reads(entries)) == 1
+    assert entry_of_store(entries, store)["n"] == done["n"] == 1
+    store.write_text('{"a": 2}\n')  # a store changed after it was recorded is no final run's
+    assert entry_of_store(entries, store) is None
+
+    d = json.loads(path.read_text())
+    d["entries"][0]["cells"] = ["push_pull/relaxed"]
+    path.write_text(json.dumps(d))
+    with pytest.raises(LedgerError, match="entry 0 no longer matches its hash"):
+        check_ledger(path)
+    d["entries"] = d["entries"][1:]
+    path.write_text(json.dumps(d))
+    with pytest.raises(LedgerError, match="entry 0 is not entry number 0"):
+        check_ledger(path)
+
+
+def test_ledger_cli_on_missing_and_edited_ledgers(tmp_path):
+    r = CliRunner().invoke(main, ["ledger", "check", str(tmp_path / "none.json")])
+    assert r.exit_code == 1
+    assert "does not exist" in r.output and "gsc-replay ledger init" in r.output
+    assert "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1
+
+
+# --- what a sweep reads -------------------------------------------------------------------------------------------
+
+WATCH: dict[str, list[str]] = {}
+"""While it holds "opened": every path this process opens (an audit hook cannot be removed, so it is switched)."""
+
+
+def _watch(event: str, args: tuple) -> None:
+    if "opened" in WATCH and event == "open" and args and isinstance(args[0], (str, Path)):
+        WATCH["opened"].append(str(args[0]))
+
+
+sys.addaudithook(_watch)
+TINY = ["sweep", "--dataset", str(BUNDLED_DATASET), "--tasks", "push_pull", "--constraints", "strict",
+        "--episodes", "1", "--parallel", "1", "--train-seeds", "1", "--eval-seeds", "1", "--max-slots", "300",
+        "--baselines", "periodic", "--jobs", "1"]
+
+
+def test_sweep_without_final_opens_no_test_episode(tmp_path):
+    """Every file the sweep opens, watched by an audit hook: the validation and training episodes, never the test
+    split's (push_pull seed 16 in the bundled dataset); the store says which split it evaluated."""
+    manifest = json.loads((BUNDLED_DATASET / "manifest.json").read_text())
+    tests = {Path(e["file"]).name for e in manifest["episodes"] if e["split"] == "test" and e["task"] == "push_pull"}
+    vals = {Path(e["file"]).name for e in manifest["episodes"] if e["split"] == "validation"
+            and e["task"] == "push_pull"}
+    assert tests and vals
+    WATCH["opened"] = []
+    try:
+        r = CliRunner().invoke(main, [*TINY, "--out", str(tmp_path / "run"), "--report-dir", str(tmp_path / "rep")])
+        opened = {Path(p).name for p in WATCH["opened"]}
+    finally:
+        WATCH.pop("opened")
+    assert r.exit_code == 0, r.output
+    assert vals <= opened
+    assert not tests & opened
+    store = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert store["protocol"]["evaluated_split"] == "validation"
+    assert set(store["tasks"]["push_pull"]["eval_episodes"]) == vals
+    assert not (tmp_path / "ledger.json").exists()
+
+
+def test_final_sweep_needs_its_ledger_and_records_the_read(tmp_path):
+    ledger = tmp_path / "ledger.json"
+    args = [*TINY, "--out", str(tmp_path / "run"), "--report-dir", str(tmp_path / "rep"), "--final",
+            "--ledger", str(ledger)]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 1 and "does not exist" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "run").exists()  # refused before any stage
+    init_ledger(ledger)
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    entries = check_ledger(ledger)
+    assert [e["kind"] for e in entries] == ["read", "result"]
+    assert entries[0]["cells"] == ["push_pull/strict"] and entries[0]["test_episodes"] == ["push_pull_seed16.mcap"]
+    assert entry_of_store(entries, tmp_path / "run" / "results.json") is not None
+    store = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert store["protocol"]["evaluated_split"] == "test"
+    assert store["tasks"]["push_pull"]["eval_episodes"] == ["push_pull_seed16.mcap"]
+
+
+@pytest.mark.parametrize("n", ["0", "491", "100000"])
+def test_train_seeds_beyond_the_budget_are_refused(tmp_path, n):
+    r = CliRunner().invoke(main, [*TINY, "--train-seeds", n, "--out", str(tmp_path / "run")])
+    assert r.exit_code != 0 and "Traceback" not in r.output
+    assert not (tmp_path / "run").exists()
+
+
+def test_evaluate_refuses_test_episodes_without_final(tmp_path):
+    run = tmp_path / "run"
+    r = CliRunner().invoke(main, [*TINY, "--out", str(run), "--report-dir", str(tmp_path / "rep")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["evaluate", str(run), str(BUNDLED_DATASET), "--task", "push_pull", "--seeds", "1",
+                                  "--max-slots", "300", "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 1 and "test split" in r.output and "--final" in r.output
+    assert not (tmp_path / "ev" / "results.json").exists()

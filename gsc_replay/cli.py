@@ -400,7 +400,8 @@ TRAIN_PATHS = {"constraint": "constraint", "dataset_dir": "dataset", "eval_seeds
 @click.pass_context
 @handle_errors
 def train_cmd(ctx: click.Context, task: str, out: Path | None, config_file: Path | None, **_options: Any) -> None:
-    """Train one PPDQN policy (Alg. PPDQN) on the dataset's training episodes and evaluate it on held-out ones."""
+    """Train one PPDQN policy (Alg. PPDQN) on the dataset's training episodes and evaluate it on its validation
+    episodes (the test split is read only by 'sweep --final')."""
     from gsc_replay.study.training import run_train
 
     cfg = O.build_config(O.TrainConfig, ctx, TRAIN_PATHS, config_file)

@@ -22,7 +22,7 @@ def pytest_configure(config: pytest.Config) -> None:
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_DATASET = REPO / "datasets" / "default"
 BUNDLED_DATASET = REPO / "datasets" / "bundled"
-"""The bundled part of the default dataset (train seeds 0-2, validation 10, test 12 of each task): the sweeps and
+"""The bundled part of the default dataset (train seeds 0-2, validation 10, test 16 of each task): the sweeps and
 training runs of the tests use it."""
 
 

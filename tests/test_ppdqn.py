@@ -320,9 +320,9 @@ def test_train_command_writes_a_run(tmp_path):
                                   "--eval-seeds", "1", "--out", str(out)])
     assert r.exit_code == 0, r.output
     result = json.loads((out / "result.json").read_text())
-    # the manifest's splits: train seeds 0-2, test seed 12 (validation 10 is neither)
+    # the manifest's splits: train seeds 0-2, evaluated on validation seed 10 (test seed 16 is read by no train)
     assert result["disjoint_episodes"] and result["train_episodes"] == [f"push_pull_seed{s}.mcap" for s in range(3)]
-    test = ["push_pull_seed12.mcap"]
+    test = ["push_pull_seed10.mcap"]
     assert result["eval_episodes"] == test
     ev = result["evaluation"]["fs_ppdqn"]
     assert ev["runs"] == 1

@@ -232,11 +232,45 @@ def test_train_seeds_beyond_the_budget_are_refused(tmp_path, n):
     assert not (tmp_path / "run").exists()
 
 
-def test_evaluate_refuses_test_episodes_without_final(tmp_path):
-    run = tmp_path / "run"
-    r = CliRunner().invoke(main, [*TINY, "--out", str(run), "--report-dir", str(tmp_path / "rep")])
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """The tiny sweep without --final, once for the tests below."""
+    d = tmp_path_factory.mktemp("tiny")
+    r = CliRunner().invoke(main, [*TINY, "--out", str(d / "run"), "--report-dir", str(d / "rep")])
     assert r.exit_code == 0, r.output
+    return d / "run"
+
+
+def test_evaluate_refuses_test_episodes_without_final(tmp_path, tiny_run):
+    run = tiny_run
     r = CliRunner().invoke(main, ["evaluate", str(run), str(BUNDLED_DATASET), "--task", "push_pull", "--seeds", "1",
                                   "--max-slots", "300", "--out", str(tmp_path / "ev")])
     assert r.exit_code == 1 and "test split" in r.output and "--final" in r.output
     assert not (tmp_path / "ev" / "results.json").exists()
+
+
+def test_ablation_table_pairs_runs_and_adjusts(tmp_path, tiny_run):
+    """An "ablation" whose every run saves 2.5 points more than the base's, same runs otherwise: a difference of
+    exactly +2.5 on load and 0 on the errors; every resample is above 0, so p = 0 and the verdict is better. A
+    store evaluated on other episodes is refused."""
+    from gsc_replay.results import ResultsStore  # noqa: PLC0415
+    from gsc_replay.study.ablation import ablation_rows  # noqa: PLC0415
+
+    d = json.loads((tiny_run / "results.json").read_text())
+    for v in d["tasks"]["push_pull"]["variants"].values():
+        for x in v.get("per_seed", ()):
+            x["load_reduction_pct"] += 2.5
+    ablated = ResultsStore.from_json(d)
+    base = ResultsStore.load(tiny_run / "results.json")
+    rows = ablation_rows(base, {"plus": ablated})
+    learned = [r for r in rows if r["variant"] == "fs_ppdqn_sc"]
+    assert len(learned) == 1
+    r = learned[0]
+    assert r["load_reduction_pct"]["mean"] == pytest.approx(2.5)
+    assert r["angle_error_increase_pct"]["mean"] == 0.0
+    assert r["load_reduction_pct"]["p"] == 0.0 and r["verdict"] == "better"
+    d["tasks"]["push_pull"]["eval_episodes"] = ["other.mcap"]
+    from gsc_replay.errors import GscError  # noqa: PLC0415
+
+    with pytest.raises(GscError, match="other episodes"):
+        ablation_rows(base, {"moved": ResultsStore.from_json(d)})

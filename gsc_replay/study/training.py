@@ -89,18 +89,20 @@ def dataset_splits(dataset: Path, task: str, need_test: bool = True) -> Splits:
 def split_episodes(dataset: Path, task: str, train_fraction: float = 0.6) -> tuple[list[Path], list[Path]]:
     """Training and evaluation episode files of ``task`` in a dataset (disjoint where there are two or more).
 
-    A manifest whose entries name their split gives its ``train`` and ``test`` episodes (``validation``
-    episodes are neither); otherwise the first ``train_fraction`` of the seeds train and the rest evaluate.
+    A manifest whose entries name their split gives its ``train`` and ``validation`` episodes (the test split is
+    read only by a final sweep, :mod:`gsc_replay.study.ledger`); otherwise the first ``train_fraction`` of the
+    seeds train and the rest evaluate.
     """
     eps = sorted((e for e in load_manifest(dataset)["episodes"] if e["task"] == task), key=lambda e: e["seed"])
     if not eps:
         raise GscError(f"dataset {dataset} has no episodes of task {task!r}")
     if all("split" in e for e in eps):
         train = [dataset / e["file"] for e in eps if e["split"] == "train"]
-        test = [dataset / e["file"] for e in eps if e["split"] == "test"]
-        if not train or not test:
-            raise GscError(f"dataset {dataset}: task {task!r} needs episodes in both the train and the test split")
-        return train, test
+        held = [dataset / e["file"] for e in eps if e["split"] == "validation"]
+        if not train or not held:
+            raise GscError(f"dataset {dataset}: task {task!r} needs episodes in both the train and the validation "
+                           "split (the test split is read only by 'gsc-replay sweep --final')")
+        return train, held
     files = [dataset / e["file"] for e in eps]
     if len(files) == 1:
         return files, files
@@ -253,7 +255,7 @@ TWO_WAY_TEXT = ("95 % two-way bootstrap over {seeds} training seeds x {episodes}
 """How a learned policy's interval of several training seeds is obtained (:func:`gsc_replay.study.stats.two_way`)."""
 
 
-def _cells(pairs: Iterable[tuple[RunRecord, float]]) -> dict[tuple[int, str], float]:
+def cell_means(pairs: Iterable[tuple[RunRecord, float]]) -> dict[tuple[int, str], float]:
     """(training seed, episode) -> the mean of the values of that cell's runs (its channel seeds)."""
     acc: dict[tuple[int, str], list[float]] = {}
     for x, v in pairs:
@@ -271,7 +273,7 @@ def _two_way(cells: dict[tuple[int, str], float]) -> Interval | None:
 
 
 def _two_way_of(recs: Sequence[RunRecord], m: str) -> Interval | None:
-    return _two_way(_cells((x, x[m]) for x in recs if m in x))
+    return _two_way(cell_means((x, x[m]) for x in recs if m in x))
 
 
 PAIRED_METRICS = ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct")
@@ -294,7 +296,7 @@ def paired_difference(policy: VariantSummary, ref: VariantSummary, ref_name: str
         d = [(x, x[m] - y[m]) for x, y in pairs if m in x and m in y]
         if not d:
             continue
-        iv = _two_way(_cells(d))
+        iv = _two_way(cell_means(d))
         if iv is not None:
             two[m] = iv.to_json()
         if len(seeds) > 1:

@@ -1,0 +1,139 @@
+"""The ablation table: a learned sender with one setting changed against the same sender as configured.
+
+Each ablation is a sweep store made with the base store's settings but one (``--lagrangian integral``,
+``--state paper``, ...), on the same dataset and split, with the same training seeds and evaluation channel
+seeds: a run (training seed j, episode, channel seed) of the ablated policy and of the base policy then differ in
+that one setting only, and their paired difference per metric is summarised with the two-way interval over
+training seeds x episodes (:func:`gsc_replay.study.stats.two_way`), its p-value adjusted by Holm across the rows
+of the table, and a verdict on load reduction (``better`` means the ablated sender saves more).
+
+    python -m gsc_replay.study.ablation BASE_RUN NAME=RUN [NAME=RUN ...] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from gsc_replay.errors import GscError
+from gsc_replay.fsutil import atomic_write
+from gsc_replay.loaders import json_text
+from gsc_replay.results import ResultsStore, TaskResult, constraint_met
+from gsc_replay.study.stats import cell_matrix, holm, two_way, verdict
+from gsc_replay.study.training import cell_means
+
+METRICS = ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct")
+
+
+def _settings_diff(a: Mapping[str, Any], b: Mapping[str, Any], path: str = "") -> list[str]:
+    """The config keys (dotted) whose values differ between two stores' configs."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += _settings_diff(x, y, f"{path}{k}.")
+        elif x != y:
+            out.append(f"{path}{k}")
+    return out
+
+
+IGNORED = {"jobs", "notes", "eval_seeds", "study", "study_seeds", "distances", "pareto", "pareto_scales",
+           "test_dataset", "replay.threads"}
+"""Config keys that may differ without making two stores' runs incomparable (they change no evaluated run)."""
+
+
+def ablation_rows(base: ResultsStore, ablations: Mapping[str, ResultsStore]) -> list[dict[str, Any]]:
+    """Per ablation, task and learned variant present in both stores: the ablated - base paired difference per
+    metric (two-way interval and p), Holm-adjusted p and verdict on load reduction, the seeds meeting.
+
+    Raises:
+        GscError: an ablation evaluated on other episodes or channel seeds than the base.
+    """
+    rows: list[dict[str, Any]] = []
+    for name, ab in ablations.items():
+        changed = [k for k in _settings_diff(base.config, ab.config) if k not in IGNORED]
+        for task, bt in base.tasks.items():
+            at = ab.tasks.get(task)
+            if not isinstance(bt, TaskResult) or not isinstance(at, TaskResult):
+                continue
+            if sorted(bt.eval_episodes) != sorted(at.eval_episodes):
+                raise GscError(f"ablation {name!r} evaluated {task} on other episodes than the base store")
+            for v, bs in bt.variants.items():
+                s = at.variants.get(v)
+                if s is None or bs.train_seeds is None or s.train_seeds is None or bs.constraint is None:
+                    continue
+                mine = {(x.train_seed, x.episode, x.seed): x for x in s.per_seed or ()}
+                pairs = [(x, mine[k]) for x in bs.per_seed or () if (k := (x.train_seed, x.episode, x.seed)) in mine]
+                if not pairs:
+                    raise GscError(f"ablation {name!r} shares no run with the base store on {task} {v}")
+                row: dict[str, Any] = {"ablation": name, "changed": changed, "task": task, "variant": v,
+                                       "constraint": bs.constraint.name, "runs": len(pairs)}
+                for m in METRICS:
+                    iv = two_way(_matrix([(y, y[m] - x[m]) for x, y in pairs if m in x and m in y]))
+                    row[m] = iv.to_json()
+                row["base_load_reduction_pct"] = bs.mean.get("load_reduction_pct")
+                row["ablated_load_reduction_pct"] = s.mean.get("load_reduction_pct")
+                row["base_seeds_meeting"] = bs.seeds_meeting
+                row["ablated_seeds_meeting"] = s.seeds_meeting
+                row["ablated_met_share"] = sum(constraint_met(y, bs.constraint) for _, y in pairs) / len(pairs)
+                rows.append(row)
+    adj = holm([r["load_reduction_pct"]["p"] for r in rows])
+    for r, a in zip(rows, adj, strict=True):
+        r["p_holm"] = a
+        r["verdict"] = verdict(r["load_reduction_pct"]["mean"], a)
+    return rows
+
+
+def _matrix(pairs: Sequence[tuple[Any, float]]) -> Any:
+    x, _, _ = cell_matrix(cell_means(pairs))
+    return x
+
+
+def ablation_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The table: one row per ablation, task and learned variant."""
+    head = ("| Ablation | Task | Cell | Base load red. (%) | Ablated (%) | Δ load red. (pts) [95 %] | p (Holm) | "
+            "Verdict | Δ angle incr. | Δ vel. incr. | Seeds meeting (base → ablated) |")
+    out = [head, "|" + " --- |" * 11]
+    for r in rows:
+        lr = r["load_reduction_pct"]
+        meet = " → ".join("—" if x is None else f"{100 * x:.0f} %" for x in (r["base_seeds_meeting"],
+                                                                            r["ablated_seeds_meeting"]))
+        out.append(f"| {r['ablation']} | {r['task']} | {r['constraint']} | {r['base_load_reduction_pct']:.1f} | "
+                   f"{r['ablated_load_reduction_pct']:.1f} | {lr['mean']:+.1f} [{lr['lo']:+.1f}, {lr['hi']:+.1f}] | "
+                   f"{r['p_holm']:.3f} | {r['verdict']} | {r['angle_error_increase_pct']['mean']:+.5f} | "
+                   f"{r['velocity_error_increase_pct']['mean']:+.5f} | {meet} |")
+    return "\n".join(out) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m gsc_replay.study.ablation", description=__doc__.split("\n\n")[0])
+    ap.add_argument("base", type=Path, help="run directory of the base sweep")
+    ap.add_argument("ablations", nargs="+", help="NAME=RUN_DIR of each ablated sweep")
+    ap.add_argument("--json", type=Path, default=None, help="write the rows with each store's provenance")
+    args = ap.parse_args(argv)
+    try:
+        base = ResultsStore.load(args.base / "results.json")
+        abl = {}
+        for a in args.ablations:
+            name, sep, d = a.partition("=")
+            if not sep or not name:
+                raise GscError(f"ablation {a!r} is not NAME=RUN_DIR")
+            abl[name] = ResultsStore.load(Path(d) / "results.json")
+        rows = ablation_rows(base, abl)
+    except GscError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(ablation_markdown(rows), end="")
+    if args.json is not None:
+        doc = {"base": {"run": str(args.base), "provenance": base.provenance,
+                        "evaluated_split": (base.protocol or {}).get("evaluated_split")},
+               "ablations": {k: {"provenance": v.provenance} for k, v in abl.items()}, "rows": rows}
+        atomic_write(args.json, lambda f: f.write(json_text(doc) + "\n"), binary=False)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

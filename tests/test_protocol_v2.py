@@ -274,3 +274,29 @@ def test_ablation_table_pairs_runs_and_adjusts(tmp_path, tiny_run):
 
     with pytest.raises(GscError, match="other episodes"):
         ablation_rows(base, {"moved": ResultsStore.from_json(d)})
+
+
+def test_runs_table_round_trips_through_pandas(tiny_run):
+    """runs.parquet and runs.csv hold one row per run of every variant with its runs in results.json, with the
+    same values; ``met`` is each run's constraint check."""
+    import pandas as pd  # noqa: PLC0415
+
+    from gsc_replay.results import ResultsStore, constraint_met  # noqa: PLC0415
+
+    store = ResultsStore.load(tiny_run / "results.json")
+    pq = pd.read_parquet(tiny_run / "runs.parquet")
+    csv = pd.read_csv(tiny_run / "runs.csv")
+    t = store.tasks["push_pull"]
+    expected = sum(len(s.per_seed or ()) for s in t.variants.values())
+    assert len(pq) == len(csv) == expected > 0
+    assert list(pq.columns) == list(csv.columns)
+    assert list(pq.columns[:7]) == ["task", "constraint", "variant", "family", "train_seed", "episode",
+                                    "channel_seed"] and pq.columns[-1] == "met"
+    assert set(pq.family) == {"wired", "wireless", "fs", "ppdqn", "periodic"}
+    s = t.variants["fs_ppdqn_sc"]
+    mine = pq[pq.variant == "fs_ppdqn_sc"].sort_values(["episode", "channel_seed"])
+    recs = sorted(s.per_seed or (), key=lambda x: (x.episode, x.seed))
+    assert mine.load_reduction_pct.tolist() == [x["load_reduction_pct"] for x in recs]
+    assert mine.met.tolist() == [constraint_met(x, s.constraint) for x in recs]
+    assert pq[pq.variant == "wired"].met.isna().all() and pq[pq.variant == "wired"].train_seed.isna().all()
+    assert csv.load_reduction_pct.tolist() == pytest.approx(pq.load_reduction_pct.tolist(), rel=1e-15)

@@ -159,7 +159,7 @@ def run_evaluate(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: R
         return _run_evaluate_locked(run_dir, inputs, out, replay_cfg, seeds, task, log, max_slots, command)
 
 
-STORE_FILES = ("results.json", "results.md", "results.csv")
+STORE_FILES = ("results.json", "results.md", "results.csv", "runs.parquet", "runs.csv")
 """The files of a results store in its directory."""
 
 

@@ -1012,7 +1012,10 @@ def render(res: ResultsStore, run_dir: Path, out_dir: Path) -> str:
     for task, t in tasks.items():
         body.append(_task_section(task, t, res, run_dir, out_dir))
     files = [("results.json", run_dir / "results.json"), ("results.md", run_dir / "results.md"),
-             ("results.csv", run_dir / "results.csv"), ("tables.md (this report's tables)", out_dir / "tables.md"),
+             ("results.csv", run_dir / "results.csv"),
+             ("runs.parquet (every run behind the tables and figures, one row each)", run_dir / "runs.parquet"),
+             ("runs.csv (the same rows)", run_dir / "runs.csv"),
+             ("tables.md (this report's tables)", out_dir / "tables.md"),
              ("tables.csv", out_dir / "tables.csv")]
     links = "".join(f'<li><a href="{esc(_rel(p, out_dir))}">{esc(n)}</a></li>' for n, p in files)
     body.append(f'<section id="files"><h2>Files</h2><ul>{links}</ul></section>')

@@ -79,6 +79,7 @@ from gsc_replay.results import (
 )
 from gsc_replay.sim.reference import log_reference, references_text
 from gsc_replay.study.comparisons import store_aggregates, store_comparisons
+from gsc_replay.study.runs_table import parquet_bytes, runs_frame
 from gsc_replay.study.tables import store_tables
 from gsc_replay.study.training import (
     SEED_TAG,
@@ -269,7 +270,8 @@ def _run_sweep_locked(cfg: SweepConfig, out: Path, log: Log, command: str | None
 
 
 def write_store(res: ResultsStore, out: Path) -> ResultsStore:
-    """``results.json``, ``results.md`` and ``results.csv`` of a store into ``out``, as one
+    """``results.json``, ``results.md``, ``results.csv`` and the per-run table (``runs.parquet``, ``runs.csv``,
+    :mod:`gsc_replay.study.runs_table`) of a store into ``out``, as one
     (:func:`gsc_replay.fsutil.atomic_write_all`: a failure leaves the old three or none), with its comparisons
     and aggregates computed from its runs; returns the store as written. The Markdown ends with the store's
     ``config["notes"]``, if any (``evaluate`` writes them)."""
@@ -281,7 +283,12 @@ def write_store(res: ResultsStore, out: Path) -> ResultsStore:
         md += "\n" + "\n".join(f"- {k}: {v}" for k, v in notes.items()) + "\n"
     buf = io.StringIO()
     csv.writer(buf).writerows(rows)
-    atomic_write_all([(out / "results.md", lambda f: f.write(md), False),
+    runs = runs_frame(res)
+    runs_csv = runs.to_csv(index=False)
+    runs_pq = parquet_bytes(runs)
+    atomic_write_all([(out / "runs.parquet", lambda f: f.write(runs_pq), True),
+                      (out / "runs.csv", lambda f: f.write(runs_csv), False),
+                      (out / "results.md", lambda f: f.write(md), False),
                       (out / "results.csv", lambda f: f.write(buf.getvalue()), False),
                       (out / "results.json", lambda f: f.write(text), False)])
     return res

@@ -163,10 +163,11 @@ def record(task: str, seed: int, out: Path | None, force: bool, sensor_profile: 
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.option("--sensor-stats", is_flag=True,
               help="Also measure the joint stream: angle and velocity noise at rest, |v - bd| in motion, missing "
-                   "samples, against a real Franka's (also for .bag/.db3 bags).")
+                   "samples, against a real Franka's.")
 @handle_errors
 def inspect(log: Path, joint_topic: str | None, as_json: bool, sensor_stats: bool) -> None:
-    """Summarise LOG: topics, counts, rate, duration, gaps, phases (exit 3: the log is incomplete)."""
+    """Summarise LOG (an MCAP, a ROS 1 .bag, a ROS 2 .db3 or bag directory): topics, counts, rate, duration,
+    gaps, phases (exit 3: the log is incomplete)."""
     from gsc_replay.logs.inspect import inspect_log
     from gsc_replay.logs.sensor_stats import render_sensor_stats
 
@@ -194,14 +195,15 @@ def render_inspect(s: dict[str, Any]) -> str:
     if ep:
         lines.append(f"  episode: task {ep.get('task')}, seed {ep.get('seed')}, success {ep.get('success')}"
                      f" ({ep.get('success_detail', '')}), format v{ep.get('format_version')}")
-    lines.append(f"  {'topic':26s} {'type':34s} {'count':>7s} {'rate Hz':>9s} {'step ms':>8s} {'max ms':>8s} "
+    wide = max([26, *map(len, s["topics"])])  # a robot's topic names run longer than ours
+    lines.append(f"  {'topic':{wide}s} {'type':34s} {'count':>7s} {'rate Hz':>9s} {'step ms':>8s} {'max ms':>8s} "
                  f"{'gaps':>5s}")
     for name, t in s["topics"].items():
         rate = f"{t['rate_hz']:.1f}" if t.get("rate_hz") else "-"
         step = f"{t['median_step_ms']:.3f}" if "median_step_ms" in t else "-"
         mx = f"{t['max_step_ms']:.3f}" if "max_step_ms" in t else "-"
         gaps = str(t.get("gaps", "-"))
-        lines.append(f"  {name:26s} {t['type']:34s} {t['count']:7d} {rate:>9s} {step:>8s} {mx:>8s} {gaps:>5s}")
+        lines.append(f"  {name:{wide}s} {t['type']:34s} {t['count']:7d} {rate:>9s} {step:>8s} {mx:>8s} {gaps:>5s}")
     if s["joint_names"]:
         lines.append(f"  joints ({s['joint_topic']}): {', '.join(s['joint_names'])}")
     if s.get("truth_topic"):
@@ -228,6 +230,13 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
               help="Comma-separated: wired, wireless, fs [default: all the log's topics allow].")
 @O.seeds_option("0-19", "Channel seeds (one channel realisation each)")
 @click.option("--joint-topic", default=None, help="JointState topic [default: /joint_states or the only one].")
+@click.option("--remap", "remaps", multiple=True, metavar="TOPIC=LOG_TOPIC",
+              help="Read gsc-replay's TOPIC from the log's LOG_TOPIC (repeatable): /joint_states, /gripper/width "
+                   "(Float64, or a JointState's two finger joints), /gripper/closed (Bool), /gripper/contact_force "
+                   "(WrenchStamped), /object/pose, /task/phase, /ground_truth/joint_states (docs/own-bags.md).")
+@click.option("--task", default=None, metavar="TASK",
+              help="The task the log records, which FS needs: pick_place, pick_toss or push_pull [default: the "
+                   "log's own metadata; a robot's bag has none].")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the results as JSON here.")
 @click.option("--trace-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -251,8 +260,9 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
 @click.pass_context
 @handle_errors
 def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int, ...], joint_topic: str | None,
-           json_out: Path | None, trace_out: Path | None, policy_specs: tuple[str, ...], config_file: Path | None,
-           mcap_out: Path | None, mcap_seed: int | None, max_slots: int | None, force: bool, **_options: Any) -> None:
+           remaps: tuple[str, ...], task: str | None, json_out: Path | None, trace_out: Path | None,
+           policy_specs: tuple[str, ...], config_file: Path | None, mcap_out: Path | None, mcap_seed: int | None,
+           max_slots: int | None, force: bool, **_options: Any) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
     from gsc_replay.fsutil import check_output_target
     from gsc_replay.replay import VARIANTS, ReplayConfig
@@ -271,7 +281,7 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
                               list(seeds), cfg, joint_topic,
                               json_out, trace_out, progress=_Progress("replay"), policies=policies,
                               mcap_out=mcap_out, mcap_seed=mcap_seed, head=max_slots,
-                              warn=lambda m: click.echo(f"warning: {m}", err=True))
+                              warn=lambda m: click.echo(f"warning: {m}", err=True), remaps=remaps, task=task)
     click.echo(text)
 
 

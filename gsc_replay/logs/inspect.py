@@ -5,9 +5,11 @@ chunks' message indexes, without decompressing the messages); a file whose
 summary cannot be read is streamed up to its first damage and reported as
 truncated, with how many messages and which time range are readable.
 
+A ROS 1 ``.bag``, a ROS 2 ``.db3`` or a bag directory is summarised alike, from one pass over its messages'
+log times (no message is decoded but the joint topic's first, for its joint names, and the phase labels).
+
 With ``sensor_stats`` the summary also holds the JointState stream's noise, velocity and missing-sample
-figures (:mod:`gsc_replay.logs.sensor_stats`); a ROS 1 or ROS 2 bag is then summarised too, from its
-connections (topics, types, counts; no rates or phases).
+figures (:mod:`gsc_replay.logs.sensor_stats`).
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ def inspect_log(path: str | os.PathLike, joint_topic: str | None = None, sensor_
     """Summarise a log.
 
     Args:
-        path: an MCAP file (or, with ``sensor_stats``, a ROS 1 ``.bag``, ROS 2 ``.db3`` or bag directory).
+        path: an MCAP file, a ROS 1 ``.bag``, a ROS 2 ``.db3`` or a bag directory.
         joint_topic: the JointState topic to require; by default the first
             topic of that type.
         sensor_stats: add ``"sensor_stats"``: the stream's figures as
@@ -100,13 +102,15 @@ def inspect_log(path: str | os.PathLike, joint_topic: str | None = None, sensor_
             figure is None with the reason.
 
     Raises:
-        LogFormatError: not an MCAP file, or nothing readable.
+        LogFormatError: neither an MCAP file nor a readable bag, or nothing readable.
         TopicError: the file has no joint-state topic.
     """
     path = require_log_path(path)
-    if sensor_stats and _is_bag(path):
+    if _is_bag(path):
         summary = _inspect_bag(path, joint_topic)
-        return {**summary, "sensor_stats": _measure(path, summary["joint_topic"]).to_dict()}
+        if sensor_stats:
+            summary["sensor_stats"] = _measure(path, summary["joint_topic"]).to_dict()
+        return summary
     try:
         index = R.read_index(path)
     except LogFormatError as exc:
@@ -143,44 +147,63 @@ def _measure(path: Path, joint: str) -> S.SensorStats:
 
 
 def _is_bag(path: Path) -> bool:
+    """A bag directory, a ``.bag`` or ``.db3`` file, or a file that starts as a ROS 1 bag does."""
     if path.is_dir():
         return (path / "metadata.yaml").exists()
-    return path.suffix.lower() in (".bag", ".db3") and path.exists()
+    if not path.is_file():
+        return False
+    if path.suffix.lower() in (".bag", ".db3"):
+        return True
+    with open(path, "rb") as f:
+        return f.read(13) == b"#ROSBAG V2.0\n"
 
 
 def _inspect_bag(path: Path, joint_topic: str | None) -> dict:
-    """A bag's summary from its connections: topics, types and counts (times only overall)."""
+    """A bag's summary as an MCAP's: every topic's type, count, rate, steps and gaps from its messages' log
+    times, the joint names (of the joint topic's first message) and the phases. A bag whose messages break off
+    is summarised up to there and marked incomplete, as a truncated MCAP is."""
+    times: dict[str, list[int]] = {}
+    types: dict[str, str] = {}
+    error = None
     try:
         with bags._open(path) as r:
-            topics: dict[str, dict] = {}
             for c in r.connections:
-                entry = topics.setdefault(c.topic, {"type": c.msgtype, "count": 0})
-                entry["count"] += int(c.msgcount)
-            start, end = int(r.start_time), int(r.end_time)
+                types.setdefault(c.topic, c.msgtype)
+                times.setdefault(c.topic, [])
+            try:
+                for c, t, _ in r.messages():
+                    times[c.topic].append(int(t))
+            except Exception as exc:  # noqa: BLE001 - rosbags raises several types for a damaged bag
+                error = "damaged: " + (" ".join(str(exc).split())[:200] or type(exc).__name__)
     except GscError:
         raise
     except Exception as exc:  # noqa: BLE001 - rosbags raises several types
         raise LogFormatError(f"{path} is not a readable bag: {exc}") from None
-    topics = dict(sorted(topics.items()))
+    topics = {name: {"type": types[name], **_time_stats(np.array(times[name], dtype=np.int64))}
+              for name in sorted(types)}
     joint = _pick_joint_topic(topics, joint_topic, path)
-    has = bool(sum(t["count"] for t in topics.values()))
-    return {
-        "file": str(path),
-        "size_bytes": sum(f.stat().st_size for f in path.iterdir()) if path.is_dir() else path.stat().st_size,
-        "complete": True,
-        "error": None,
-        "profile": "",
-        "episode": {},
-        "start_ns": start if has else None,
-        "end_ns": end if has else None,
-        "duration_s": (end - start) / 1e9 if has else 0.0,
-        "messages": int(sum(t["count"] for t in topics.values())),
-        "joint_topic": joint,
-        "joint_names": [],
-        "truth_topic": T.TOPIC_TRUTH_JOINT_STATES if T.TOPIC_TRUTH_JOINT_STATES in topics else None,
-        "topics": topics,
-        "phases": [],
-    }
+    joint_names: list[str] = []
+    phases: list[dict] = []
+    if error is None and topics[joint]["count"]:
+        joint_names = list(_first_bag_message(path, joint).name)
+    if error is None and topics.get(T.TOPIC_PHASE, {}).get("count") and types[T.TOPIC_PHASE].endswith("/String"):
+        t_ph, msgs = bags.read_bag_topic(path, T.TOPIC_PHASE)
+        phases = phase_segments(t_ph, [str(m.data) for m in msgs])
+    return _summary(path, error is None, error, "", {}, topics, joint, joint_names, phases)
+
+
+def _first_bag_message(path: Path, topic: str):
+    """The first message of a bag's topic, deserialised."""
+    try:
+        with bags._open(path) as r:
+            conns = [c for c in r.connections if c.topic == topic]
+            for c, _, raw in r.messages(connections=conns):
+                return r.deserialize(raw, c.msgtype)
+    except GscError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several types
+        raise LogFormatError(f"{path}: the first message of {topic} cannot be read ({exc})") from None
+    raise TopicError(f"topic {topic} has no messages")
 
 
 def _pick_joint_topic(topics: dict, wanted: str | None, path: Path) -> str:
@@ -207,7 +230,7 @@ def _summary(path, complete, error, profile, meta, topics, joint, joint_names, p
     start, end = (min(firsts), max(lasts)) if firsts else (None, None)
     return {
         "file": str(path),
-        "size_bytes": path.stat().st_size,
+        "size_bytes": sum(f.stat().st_size for f in path.iterdir()) if path.is_dir() else path.stat().st_size,
         "complete": complete,
         "error": error,
         "profile": profile,

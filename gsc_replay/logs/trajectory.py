@@ -20,6 +20,11 @@ every signal on the 1 ms slot grid:
   :data:`MAX_SLOTS` slots is an error naming the gap or the span, raised before
   any slot is allocated; split such a log at the gap (or pass ``max_gap_s``).
 
+The topics are the toolkit's own (:mod:`gsc_replay.logs.topics`) unless a :class:`TopicMap` remaps them
+(``--remap /gripper/width=/franka_gripper/joint_states``: :meth:`TopicMap.from_remaps`); every topic read is
+checked against the message types its input takes (:data:`READ_TYPES`) before any message is read. A log
+whose metadata does not name its task (a robot's bag) is given it with ``task`` (FS needs it).
+
 Timestamps are the messages' ``header.stamp`` when every message has one,
 otherwise the log times. Duplicate timestamps are dropped (and counted);
 timestamps that go backwards are errors that name the message. The other topics
@@ -36,14 +41,15 @@ from __future__ import annotations
 import os
 import re
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gsc_replay.config import GAP_FACTOR, SLOT_NS
-from gsc_replay.errors import LogFormatError, TopicError
+from gsc_replay.config import GAP_FACTOR, SLOT_NS, TASKS
+from gsc_replay.errors import ConfigError, LogFormatError, TopicError
 from gsc_replay.fsutil import require_log_path
 from gsc_replay.logs import bags, cdr
 from gsc_replay.logs import mcap_reader as R
@@ -78,6 +84,30 @@ _ARM_RE = re.compile(r"^(?:.*[_/])?joint([1-7])$")
 _FINGER_RE = re.compile(r"^(?:.*[_/])?finger_joint([12])$")
 
 
+REMAPPABLE: dict[str, str] = {
+    T.TOPIC_JOINT_STATES: "joints",
+    T.TOPIC_GRIPPER_WIDTH: "gripper_width",
+    T.TOPIC_GRIPPER_CLOSED: "gripper_closed",
+    T.TOPIC_CONTACT_FORCE: "contact_force",
+    T.TOPIC_OBJECT_POSE: "object_pose",
+    T.TOPIC_PHASE: "phase",
+    T.TOPIC_TRUTH_JOINT_STATES: "truth",
+}
+"""The toolkit's topic -> the :class:`TopicMap` field a remap of it sets."""
+READ_TYPES: dict[str, tuple[str, ...]] = {
+    "joints": (T.JOINT_STATE,),
+    "gripper_width": (T.FLOAT64, T.JOINT_STATE),
+    "gripper_closed": (T.BOOL,),
+    "contact_force": (T.WRENCH_STAMPED,),
+    "object_pose": (T.POSE_STAMPED,),
+    "phase": (T.STRING,),
+    "truth": (T.JOINT_STATE,),
+}
+"""A :class:`TopicMap` field -> the message types its topic may have. The gripper width is a Float64 (m), or
+a JointState whose two finger joints (``*finger_joint1``, ``*finger_joint2``) it is the sum of (a Franka
+gripper's ``/franka_gripper/joint_states``)."""
+
+
 @dataclass(frozen=True)
 class TopicMap:
     """Which topics hold what; defaults are the topics gsc-replay's recorder writes."""
@@ -91,6 +121,73 @@ class TopicMap:
     phase: str = T.TOPIC_PHASE
     truth: str = T.TOPIC_TRUTH_JOINT_STATES
     """JointState topic of the true joint state (a simulated log's); absent on a real robot's log."""
+
+    @classmethod
+    def from_remaps(cls, remaps: Iterable[str] = (), joint_topic: str | None = None) -> TopicMap:
+        """The map of ``--remap TOPIC=LOG_TOPIC`` options (TOPIC one of :data:`REMAPPABLE`) and ``--joint-topic``.
+
+        Raises:
+            ConfigError: a remap that is not ``TOPIC=LOG_TOPIC``, a TOPIC the toolkit does not read, a TOPIC
+                remapped twice, or a joint topic that ``--joint-topic`` and ``--remap`` name differently.
+        """
+        chosen: dict[str, str] = {}
+        for spec in remaps:
+            ours, eq, theirs = str(spec).partition("=")
+            ours, theirs = ours.strip(), theirs.strip()
+            if not eq or not ours or not theirs:
+                raise ConfigError(f"--remap {spec!r} is not TOPIC=LOG_TOPIC (e.g. "
+                                  f"{T.TOPIC_GRIPPER_WIDTH}=/franka_gripper/joint_states)")
+            if ours not in REMAPPABLE:
+                raise ConfigError(f"--remap {spec}: {ours} is not a topic gsc-replay reads; remap one of "
+                                  f"{', '.join(REMAPPABLE)}")
+            if ours in chosen and chosen[ours] != theirs:
+                raise ConfigError(f"--remap names {ours} twice ({chosen[ours]}, {theirs})")
+            chosen[ours] = theirs
+        given = chosen.get(T.TOPIC_JOINT_STATES)
+        if joint_topic is not None and given is not None and given != joint_topic:
+            raise ConfigError(f"--joint-topic {joint_topic} and --remap {T.TOPIC_JOINT_STATES}={given} name two "
+                              "joint topics; give one")
+        values = {REMAPPABLE[ours]: theirs for ours, theirs in chosen.items()}
+        if joint_topic is not None:
+            values["joints"] = joint_topic
+        return cls(**values)
+
+    def remapped(self) -> dict[str, str]:
+        """The toolkit's topic -> the log's, for every topic read under another name."""
+        return {ours: getattr(self, f) for ours, f in REMAPPABLE.items() if getattr(self, f) not in (None, ours)}
+
+
+def _base_type(msgtype: str) -> str:
+    """``pkg/msg/Name`` and ``pkg/Name`` (a ROS 1 schema's spelling) alike."""
+    return msgtype.replace("/msg/", "/")
+
+
+def is_type(msgtype: str, *wanted: str) -> bool:
+    """Whether a topic's type is one of ``wanted`` (ROS 1 and ROS 2 spellings alike)."""
+    return _base_type(msgtype) in {_base_type(w) for w in wanted}
+
+
+def check_topics(have: dict[str, str], topics: TopicMap, path: Path) -> None:
+    """Refuse, before any message is read, a remapped topic the log lacks and a topic of a type its input does
+    not take (:data:`READ_TYPES`), naming the log's topics or the type expected.
+
+    Raises:
+        TopicError: one line.
+    """
+    remapped = topics.remapped()
+    for ours, f in REMAPPABLE.items():
+        topic = getattr(topics, f)
+        if topic is None:
+            continue
+        named = f" (remapped from {ours})" if ours in remapped else ""
+        if topic not in have:
+            if named:
+                raise TopicError(f"{path.name} has no topic {topic}{named}; its topics: "
+                                 f"{', '.join(sorted(have)) or 'none'}")
+            continue
+        want = READ_TYPES[f]
+        if not is_type(have[topic], *want):
+            raise TopicError(f"topic {topic}{named} is {have[topic]}, not {' or '.join(want)}")
 
 
 @dataclass
@@ -311,22 +408,43 @@ def match_joints(names) -> tuple[list[int], list[int]]:
     return [arm[k][0] for k in range(1, 8)], finger_cols if len(finger_cols) == 2 else []
 
 
+def check_task(task: str | None) -> None:
+    """Refuse a task FS has no algorithm for.
+
+    Raises:
+        ConfigError: naming the tasks.
+    """
+    if task is not None and task not in TASKS:
+        raise ConfigError(f"unknown task {task!r}; tasks: {', '.join(TASKS)}")
+
+
 def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot_ns: int = SLOT_NS,
-                    max_gap_s: float = MAX_GAP_S) -> Trajectory:
+                    max_gap_s: float = MAX_GAP_S, task: str | None = None) -> Trajectory:
     """Read a log and put it on the slot grid (see the module docstring for the method).
 
     Args:
+        topics: where the log keeps each input (see :meth:`TopicMap.from_remaps`).
         max_gap_s: the longest step between joint-state samples bridged by interpolation.
+        task: the task the log records, for a log whose metadata does not say (a robot's bag).
 
     Raises:
+        ConfigError: an unknown task, or one other than the log's metadata names.
         LogFormatError: unreadable file, bad timestamps, NaN/inf values, a gap longer than ``max_gap_s``, a
             log longer than :data:`MAX_SLOTS` slots.
-        TopicError: no or ambiguous joint topic; joints that do not match the Panda.
+        TopicError: no or ambiguous joint topic; joints that do not match the Panda; a remapped topic the log
+            lacks; a topic of another type than its input takes.
     """
+    check_task(task)
     path = Path(path)
     kind = _kind(path)
     src: _McapSource | _BagSource = _McapSource(path) if kind == "mcap" else _BagSource(path)
-    joint_topic = _pick_joint_topic(src.topics, topics.joints, path)
+    own_task = src.metadata.get("task")
+    if task is not None and own_task is not None and task != own_task:
+        raise ConfigError(f"{path.name} records task {own_task}; --task {task} names another")
+    check_topics(src.topics, topics, path)
+    # a gripper's joint states read as its width are not the arm's, unless they are /joint_states itself
+    joint_topic = _pick_joint_topic(src.topics, topics.joints, path,
+                                    exclude={topics.truth, topics.gripper_width} - {T.TOPIC_JOINT_STATES})
     js = src.joint_states(joint_topic)
     if len(js.log_time_ns) == 0:
         raise TopicError(f"topic {joint_topic} has no messages")
@@ -374,8 +492,15 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
             check_values(stamps, fw, joint_topic, "gripper_width", ["finger positions (their sum)"])
             width = resample_linear(stamps, fw, grid)
     med_ms, gaps = find_gaps(stamps)
-    traj = Trajectory(t_ns=grid, q=q, dq=dq, tau=tau, gripper_width=width, metadata=src.metadata)
+    metadata = src.metadata if task is None else {**src.metadata, "task": task}
+    traj = Trajectory(t_ns=grid, q=q, dq=dq, tau=tau, gripper_width=width, metadata=metadata)
     src.fill_optional(traj, topics, grid)
+    width_topic = topics.gripper_width
+    if width_topic in src.topics and is_type(src.topics[width_topic], T.JOINT_STATE):
+        if width_topic == joint_topic:
+            _finger_columns(js.names)  # the joint topic's own fingers gave the width above; without them: refused
+        else:
+            traj.gripper_width = _finger_width(src.finger_states(width_topic), width_topic, grid)
     truth_topic = topics.truth if topics.truth in src.topics and topics.truth != joint_topic else None
     if truth_topic is not None:
         _fill_truth(traj, src.joint_states(truth_topic), truth_topic, js.names, stamps, grid)
@@ -384,6 +509,9 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
         "path": str(path),
         "format": kind,
         "joint_topic": joint_topic,
+        "remapped": topics.remapped(),
+        "task": traj.task,
+        "task_from": None if traj.task is None else "the log's metadata" if own_task is not None else "given",
         "joint_names": list(js.names),
         "messages": len(js.log_time_ns),
         "duplicates_dropped": dropped,
@@ -431,6 +559,33 @@ def _fill_truth(traj: Trajectory, tjs: JointStates, topic: str, names, stamps: n
             traj.q_true = resample_linear(t_stamps, q_t, grid)
             traj.dq_true = resample_linear(t_stamps, v_t, grid)
     traj.truth_problem = problem
+
+
+def _finger_columns(names) -> list[int]:
+    """The two finger joints' columns of a JointState topic read for the gripper width.
+
+    Raises:
+        TopicError: the topic has not exactly one ``*finger_joint1`` and one ``*finger_joint2``.
+    """
+    fingers: dict[int, list[int]] = {}
+    for col, name in enumerate(names):
+        if m := _FINGER_RE.match(name):
+            fingers.setdefault(int(m.group(1)), []).append(col)
+    if sorted(fingers) != [1, 2] or any(len(v) != 1 for v in fingers.values()):
+        raise TopicError(f"a JointState topic read as {T.TOPIC_GRIPPER_WIDTH} needs one finger_joint1 and one "
+                         f"finger_joint2 (the width is their sum); its joints: {', '.join(names) or 'none'}")
+    return [fingers[1][0], fingers[2][0]]
+
+
+def _finger_width(js: JointStates, topic: str, grid: np.ndarray) -> np.ndarray | None:
+    """The gripper width (the sum of the two finger positions) of a JointState topic, placed by log time like
+    every topic but the joint states; None without messages."""
+    if not len(js.log_time_ns):
+        return None
+    cols = _finger_columns(js.names)
+    width = js.position[:, cols].sum(axis=1)
+    check_values(js.log_time_ns, width, topic, "gripper_width", ["finger positions (their sum)"])
+    return resample_linear(js.log_time_ns, width, grid)
 
 
 def _rows(a: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -520,7 +675,10 @@ def _clean_times(stamps: np.ndarray, topic: str):
     return stamps[keep], keep, int((~keep).sum())
 
 
-def _pick_joint_topic(topics: dict[str, str], wanted: str | None, path: Path) -> str:
+def _pick_joint_topic(topics: dict[str, str], wanted: str | None, path: Path,
+                      exclude: Iterable[str] = (T.TOPIC_TRUTH_JOINT_STATES,)) -> str:
+    """The JointState topic of the readings: ``wanted``, else /joint_states, else the only one not in
+    ``exclude`` (the truth topic, a gripper's joint states read as its width)."""
     js_types = {T.JOINT_STATE, "sensor_msgs/JointState"}
     if wanted is not None:
         if wanted not in topics:
@@ -528,7 +686,8 @@ def _pick_joint_topic(topics: dict[str, str], wanted: str | None, path: Path) ->
         if topics[wanted] not in js_types:
             raise TopicError(f"topic {wanted} is {topics[wanted]}, not {T.JOINT_STATE}")
         return wanted
-    candidates = [t for t, ty in topics.items() if ty in js_types and t != T.TOPIC_TRUTH_JOINT_STATES]
+    skip = set(exclude)
+    candidates = [t for t, ty in topics.items() if ty in js_types and t not in skip]
     if T.TOPIC_JOINT_STATES in candidates:
         return T.TOPIC_JOINT_STATES
     if len(candidates) == 1:
@@ -537,6 +696,7 @@ def _pick_joint_topic(topics: dict[str, str], wanted: str | None, path: Path) ->
         raise TopicError(f"{path.name} has no {T.JOINT_STATE} topic; topics: {', '.join(sorted(topics)) or 'none'}")
     raise TopicError(
         f"{path.name} has several JointState topics ({', '.join(sorted(candidates))}); choose one with --joint-topic"
+        f" (or --remap {T.TOPIC_JOINT_STATES}=TOPIC)"
     )
 
 
@@ -566,6 +726,10 @@ class _McapSource:
     def joint_states(self, topic: str) -> JointStates:
         return self.R.read_joint_states(self.index, topic, columns=_joint_columns)
 
+    def finger_states(self, topic: str) -> JointStates:
+        """A JointState topic's two finger joints (a gripper's joint states, read as its width)."""
+        return self.R.read_joint_states(self.index, topic, columns=_finger_columns)
+
     # (TopicMap field, decoded field, Trajectory attribute, resampling)
     _VECTORS = (
         ("contact_force", "force", "force", "linear"),
@@ -579,7 +743,7 @@ class _McapSource:
         have = self.topics
         for topic_field, key, attr, how in self._VECTORS:
             topic = getattr(topics, topic_field)
-            if topic not in have:
+            if topic not in have or is_type(have[topic], T.JOINT_STATE):  # a gripper's joints: see load_trajectory
                 continue
             t, d = R.read_vector_topic(self.index, topic)
             if not len(t):
@@ -595,13 +759,21 @@ class _McapSource:
                 setattr(traj, attr, resample_linear(t, values, grid))
         if topics.phase in have:
             t, labels = R.read_string_topic(self.index, topics.phase)
-            if len(t):
-                names = tuple(self.metadata.get("phases", "").split(",")) if self.metadata.get("phases") else ()
-                names = names or tuple(dict.fromkeys(labels))
-                codes = np.array([names.index(x) if x in names else -1 for x in labels])
-                if np.all(codes >= 0):
-                    traj.phase = resample_hold(t, codes, grid)
-                    traj.phase_names = names
+            _fill_phase(traj, t, labels, self.metadata, grid)
+
+
+def _fill_phase(traj: Trajectory, t: np.ndarray, labels: list[str], metadata: dict[str, str],
+                grid: np.ndarray) -> None:
+    """The phase labels on the grid (zero-order hold), coded in the order the metadata lists them, else in the
+    order they first occur; left out when a label is not among the metadata's."""
+    if not len(t):
+        return
+    names = tuple(metadata.get("phases", "").split(",")) if metadata.get("phases") else ()
+    names = names or tuple(dict.fromkeys(labels))
+    codes = np.array([names.index(x) if x in names else -1 for x in labels])
+    if np.all(codes >= 0):
+        traj.phase = resample_hold(t, codes, grid)
+        traj.phase_names = names
 
 
 def first_string(index: R.LogIndex, topic: str) -> str | None:
@@ -658,21 +830,35 @@ class _BagSource:
     def joint_states(self, topic: str) -> JointStates:
         return self.bags.joint_states_from_bag(self.path, topic)
 
+    def finger_states(self, topic: str) -> JointStates:
+        """A JointState topic with every joint it names (the caller picks the fingers by name)."""
+        return self.bags.joint_states_from_bag(self.path, topic)
+
     def fill_optional(self, traj: Trajectory, topics: TopicMap, grid: np.ndarray) -> None:
         b = self.bags
-        if topics.contact_force in self.topics:
+        have = self.topics
+        if topics.contact_force in have:
             t, msgs = b.read_bag_topic(self.path, topics.contact_force)
             if len(t):
                 f = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in msgs])
                 check_values(t, f, topics.contact_force, "force")
                 traj.force = resample_linear(t, f, grid)
-        if topics.gripper_closed in self.topics:
+        if topics.gripper_closed in have:
             t, msgs = b.read_bag_topic(self.path, topics.gripper_closed)
             if len(t):
                 traj.gripper_closed = resample_hold(t, np.array([bool(m.data) for m in msgs]), grid)
-        if topics.gripper_width in self.topics:
+        if topics.gripper_width in have and not is_type(have[topics.gripper_width], T.JOINT_STATE):
             t, msgs = b.read_bag_topic(self.path, topics.gripper_width)
             if len(t):
                 w = np.array([float(m.data) for m in msgs])
                 check_values(t, w, topics.gripper_width, "gripper_width")
                 traj.gripper_width = resample_linear(t, w, grid)
+        if topics.object_pose in have:
+            t, msgs = b.read_bag_topic(self.path, topics.object_pose)
+            if len(t):
+                pos = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in msgs])
+                check_values(t, pos, topics.object_pose, "position", kind="object_position")
+                traj.object_position = resample_linear(t, pos, grid)
+        if topics.phase in have:
+            t, msgs = b.read_bag_topic(self.path, topics.phase)
+            _fill_phase(traj, t, [str(m.data) for m in msgs], self.metadata, grid)

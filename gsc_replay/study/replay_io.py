@@ -12,11 +12,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from gsc_replay.errors import GscError
+from gsc_replay.config import TASKS
+from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.fsutil import atomic_write, check_outputs
 from gsc_replay.loaders import json_text
 from gsc_replay.logs import topics as T
-from gsc_replay.logs.trajectory import TopicMap, Trajectory, load_trajectory
+from gsc_replay.logs.trajectory import TopicMap, Trajectory, check_task, load_trajectory
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import VARIANTS, ReplayConfig, replay
 from gsc_replay.sim.features import FS_PHASES
@@ -72,21 +73,27 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
                        joint_topic: str | None, json_out: str | Path | None, trace_out: str | Path | None,
                        progress: Callable[..., Any] | None = None, policies: dict[str, Any] | None = None,
                        mcap_out: str | Path | None = None, mcap_seed: int | None = None,
-                       head: int | None = None, warn: Callable[[str], Any] | None = None) -> str:
+                       head: int | None = None, warn: Callable[[str], Any] | None = None,
+                       remaps: Sequence[str] = (), task: str | None = None) -> str:
     """Everything ``gsc-replay replay`` does; returns the text it prints.
 
     With ``mcap_out``, also writes the replay file of :mod:`gsc_replay.study.replay_mcap` for the twins of
     channel seed ``mcap_seed`` (default: the first of ``seeds``, which must hold it); ``head`` keeps the
     first slots of the log only; ``warn`` is told (one line) of the log's topics the replay file leaves out.
+    ``remaps`` (``TOPIC=LOG_TOPIC``) say where the log keeps the inputs (:meth:`TopicMap.from_remaps`), ``task``
+    which task a log whose metadata does not name one records.
     """
-    # before any work: an output must not destroy the log, nor another output, and must be writable
+    # before any work: the remaps and the task well-formed, an output that does not destroy the log nor another
+    # output and is writable
+    topics = TopicMap.from_remaps(remaps, joint_topic)
+    check_task(task)
     check_outputs([log], [json_out, trace_out, mcap_out])
     seeds = [int(x) for x in seeds]
     if mcap_out is not None:
         mcap_seed = seeds[0] if mcap_seed is None else int(mcap_seed)
         if mcap_seed not in seeds:
             raise GscError(f"--seed {mcap_seed} is not one of the replayed --seeds; add it to --seeds")
-    traj = load_trajectory(log, TopicMap(joints=joint_topic)).head(head)
+    traj = load_trajectory(log, topics, task=task).head(head)
     log_topics, log_meta, skipped = (RM.read_log_topics(log, int(traj.t_ns[-1])) if mcap_out is not None
                                      else (None, {}, {}))
     notes = list(traj.source.get("warnings", []))
@@ -95,7 +102,12 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         if traj.missing_for_fs():
             variants.remove("fs")
             notes.append(f"FS needs {', '.join(traj.missing_for_fs())}, which this log lacks: ran Wired and "
-                         f"Wireless on joint angles alone (28-byte messages).")
+                         f"Wireless on joint angles alone (28-byte messages); a log that keeps them under other "
+                         f"names replays with --remap (docs/own-bags.md).")
+    if (traj.task is None and not traj.missing_for_fs()
+            and any(v == "fs" or v in (policies or {}) for v in variants)):
+        raise ConfigError(f"FS needs the task, which {Path(log).name} does not name: give --task "
+                          f"({', '.join(TASKS)}), or run --variant wired,wireless")
     hooks: dict[str, Any] = {}
     collector = None
     if mcap_out is not None:
@@ -152,6 +164,10 @@ def render_replay(s: Mapping[str, Any], notes: Sequence[str], json_out: str | Pa
         lines.append(f"  resampled onto 1 ms slots from a median step of {tr['median_step_ms']:.3f} ms "
                      f"({tr['method']}); {len(tr['gaps'])} gap(s)"
                      + (f", largest {max(g['length_ms'] for g in tr['gaps']):.1f} ms" if tr["gaps"] else ""))
+    if tr.get("remapped"):
+        lines.append("  topics read: " + ", ".join(f"{ours} from {theirs}" for ours, theirs in tr["remapped"].items()))
+    if tr.get("task_from") == "given":
+        lines.append(f"  task {tr['task']} (given; the log does not name it)")
     if tr.get("duplicates_dropped"):
         lines.append(f"  dropped {tr['duplicates_dropped']} message(s) with a duplicate timestamp")
     ref = s.get("error_reference")

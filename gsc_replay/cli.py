@@ -621,13 +621,16 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
 @click.option("--max-slots", type=click.IntRange(min=10), default=None,
               help="Use only the first N slots of every log (smoke tests) [default: whole logs].")
 @click.option("--force", is_flag=True, help="Replace the results store --out already holds (another evaluation's).")
+@click.option("--remap", "remaps", multiple=True, metavar="TOPIC=LOG_TOPIC",
+              help="Read the toolkit's TOPIC (e.g. /gripper/width) from the logs' LOG_TOPIC (repeatable; as replay's).")
 @click.option("--final", is_flag=True,
               help="Allow episodes of a dataset's test split among LOGS: a test read, recorded in --ledger.")
 @click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path), default=Path("reports/test-ledger.json"),
               show_default=True, help="With --final: the test ledger the read is recorded in (it must exist).")
 @handle_errors
 def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str | None, out: Path | None,
-             report_dir: Path | None, max_slots: int | None, force: bool, final: bool, ledger: Path) -> None:
+             report_dir: Path | None, max_slots: int | None, force: bool, remaps: tuple[str, ...], final: bool,
+             ledger: Path) -> None:
     """Every policy a sweep trained or tuned in RUN_DIR, with Wired, Wireless and FS, on LOGS (log files or
     dataset directories; robot bags of joint states alone too): the same tables, JSON and report."""
     from gsc_replay.results import ResultsStore
@@ -655,7 +658,10 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
     ensure_dir(out)
     if report_dir is not None:
         ensure_dir(report_dir)
-    tests = test_split_episodes(collect_episodes(logs, store, task))
+    from gsc_replay.logs.trajectory import TopicMap
+
+    topics = TopicMap.from_remaps(remaps)
+    tests = test_split_episodes(collect_episodes(logs, store, task, topics))
     read = None
     if tests and not final:
         raise GscError(f"{len(tests)} of the logs are episodes of a dataset's test split (the first: "
@@ -670,7 +676,8 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
                            out=str(out), cells=[f"evaluate {run_dir}"], episodes=[e.path.name for e in tests])
         click.echo(f"final run: test read recorded as entry {read['n']} of {ledger}", err=True)
     res = run_evaluate(run_dir, logs, out, replay_cfg, n, task, log=lambda m: click.echo(m, err=True),
-                       max_slots=max_slots, command=_command_line(click.get_current_context()), force=force)
+                       max_slots=max_slots, command=_command_line(click.get_current_context()), force=force,
+                       topics=topics)
     if read is not None:
         from gsc_replay.study.ledger import record_result
 

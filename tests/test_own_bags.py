@@ -300,3 +300,25 @@ def test_two_joint_topics_and_a_width_without_fingers(ros2_bag, tmp_path):
     msg = one_line_error(run("replay", arm, "--remap", "/gripper/width=/joint_states", "--variant", "wired"))
     assert msg == ("error: a JointState topic read as /gripper/width needs one finger_joint1 and one finger_joint2 "
                    "(the width is their sum); its joints: " + ", ".join(f"panda_joint{i}" for i in range(1, 8)))
+
+
+def test_evaluate_runs_a_sweeps_policies_on_a_renamed_bag(ros2_bag, tmp_path):
+    """``evaluate --task --remap`` on the renamed ROS 2 bag gives the FS and FS&PPDQN figures the original log
+    gives (the same runs: channel seeds, slots, policies), object error aside."""
+    from tests.conftest import BUNDLED_DATASET  # noqa: PLC0415
+
+    run_dir = tmp_path / "run"
+    r = run("sweep", "--dataset", BUNDLED_DATASET, "--tasks", "push_pull", "--constraints", "strict", "--episodes", 1,
+            "--parallel", 1, "--train-seeds", 1, "--eval-seeds", 1, "--max-slots", 300, "--baselines", "none",
+            "--jobs", 1, "--out", run_dir, "--report-dir", tmp_path / "rep")
+    assert r.exit_code == 0, r.output
+    got = {}
+    for name, log, extra in (("log", LOG, []), ("bag", ros2_bag, ["--task", "push_pull", *remaps(False)])):
+        r = run("evaluate", run_dir, log, "--seeds", 2, "--max-slots", N, "--out", tmp_path / name, *extra)
+        assert r.exit_code == 0, r.output
+        got[name] = json.loads((tmp_path / name / "results.json").read_text())["tasks"]["push_pull"]["variants"]
+    for v in ("fs", "fs_ppdqn_sc"):
+        a, b = (_without_object(got[k][v]) for k in ("log", "bag"))
+        assert a["load_reduction_pct"] == b["load_reduction_pct"]
+        assert [x["velocity_error_increase_pct"] for x in a["per_seed"]] == \
+            [x["velocity_error_increase_pct"] for x in b["per_seed"]]

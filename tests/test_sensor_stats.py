@@ -208,7 +208,8 @@ def test_cli_bad_inputs(tmp_path):
     r = run("inspect", bag, "--sensor-stats")
     assert r.exit_code == 0, r.output
     assert "velocity noise at rest, motion |v - bd| median: the log has no joint velocities" in r.output
-    assert run("inspect", bag).exit_code == 1  # without --sensor-stats inspect still reads MCAP only
+    plain = run("inspect", bag)  # a bag without --sensor-stats: the same summary as an MCAP's
+    assert plain.exit_code == 0 and robot.ARM_JOINTS[0] in plain.output, plain.output
     assert run("inspect", short, "--sensor-stats", "--bogus").exit_code == 2
 
 

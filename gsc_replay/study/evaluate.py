@@ -24,7 +24,7 @@ from typing import Any
 from gsc_replay.errors import GscError, OutputExistsError
 from gsc_replay.fsutil import check_output_target, ensure_subdir, inside, lock_dir, remove_stale_temporaries
 from gsc_replay.logs.dataset import load_manifest
-from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.logs.trajectory import TopicMap, Trajectory, load_trajectory
 from gsc_replay.policies.baselines import make_policy as make_baseline
 from gsc_replay.policies.ppdqn import load_checkpoint
 from gsc_replay.provenance import provenance
@@ -46,6 +46,8 @@ from gsc_replay.study.sweep import (
 from gsc_replay.study.training import SEED_TAG, evaluate_policies, paired_difference
 
 Log = Callable[[str], None]
+DEFAULT_TOPICS = TopicMap()
+"""The toolkit's own topics (a log it recorded)."""
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,8 @@ class Episode:
     """Its split in the dataset it came from (None: a log given by itself)."""
 
 
-def collect_episodes(inputs: Sequence[Path], store: ResultsStore, task: str | None) -> list[Episode]:
+def collect_episodes(inputs: Sequence[Path], store: ResultsStore, task: str | None,
+                     topics: TopicMap = DEFAULT_TOPICS) -> list[Episode]:
     """The logs of ``inputs`` (log files, ROS 2 bag directories, or dataset directories with a manifest), each
     with its task.
 
@@ -79,7 +82,7 @@ def collect_episodes(inputs: Sequence[Path], store: ResultsStore, task: str | No
         if not (p.is_file() or (p / "metadata.yaml").is_file()):
             raise GscError(f"{p} is neither a log (MCAP, ROS 1 bag, ROS 2 bag directory) nor a dataset directory "
                            "with a manifest.json")
-        t = task or load_trajectory(p).task or (trained[0] if len(trained) == 1 else None)
+        t = task or load_trajectory(p, topics).task or (trained[0] if len(trained) == 1 else None)
         if t is None:
             raise GscError(f"{p.name} does not say which task it records and the run has policies for "
                            f"{', '.join(trained)}; give --task")
@@ -142,7 +145,7 @@ def policies_of(run_dir: Path, t: TaskResult, task: str) -> tuple[Nets, dict[str
 
 def run_evaluate(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: ReplayConfig, seeds: int,
                  task: str | None = None, log: Log = print, max_slots: int | None = None,
-                 command: str | None = None, force: bool = False) -> ResultsStore:
+                 command: str | None = None, force: bool = False, topics: TopicMap = DEFAULT_TOPICS) -> ResultsStore:
     """Evaluate every policy of ``run_dir`` on ``inputs``; write a results store (and its tables) into ``out``,
     holding its lock (:func:`gsc_replay.fsutil.lock_dir`).
 
@@ -156,7 +159,7 @@ def run_evaluate(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: R
     with lock_dir(out, "evaluate"):
         ensure_subdir(out, "stages")
         remove_stale_temporaries(out)
-        return _run_evaluate_locked(run_dir, inputs, out, replay_cfg, seeds, task, log, max_slots, command)
+        return _run_evaluate_locked(run_dir, inputs, out, replay_cfg, seeds, task, log, max_slots, command, topics)
 
 
 STORE_FILES = ("results.json", "results.md", "results.csv", "runs.parquet", "runs.csv")
@@ -180,14 +183,21 @@ def check_store_outputs(out: Path, force: bool) -> None:
 
 
 def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, replay_cfg: ReplayConfig, seeds: int,
-                         task: str | None, log: Log, max_slots: int | None, command: str | None) -> ResultsStore:
+                         task: str | None, log: Log, max_slots: int | None, command: str | None,
+                         topics: TopicMap) -> ResultsStore:
     # torch is optional and heavy: imported by the commands that run networks
     import torch  # noqa: PLC0415
 
     torch.set_num_threads(1)
     run_dir = Path(run_dir)
     store = ResultsStore.load(run_dir / "results.json")
-    episodes = collect_episodes(inputs, store, task)
+    episodes = collect_episodes(inputs, store, task, topics)
+    task_of = {e.path: e.task for e in episodes}
+
+    def load(f: Path) -> Trajectory:
+        # a robot's bag names neither its task nor the toolkit's topics: the episode's task and the remaps
+        return load_trajectory(f, topics, task=task_of[f])
+
     started = provenance(when=True, command=command)
     t0 = time.perf_counter()
     tasks: dict[str, TaskResult] = {}
@@ -202,7 +212,7 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
     for tname, (src, (nets, stages, tuned)) in loaded.items():
         files = [e.path for e in episodes if e.task == tname]
         constraints = list(dict.fromkeys(c for _, c in nets.values()))
-        trajs_missing = {f.name: load_trajectory(f).missing_for_fs() for f in files}
+        trajs_missing = {f.name: load(f).missing_for_fs() for f in files}
         joints_only = [n for n, m in trajs_missing.items() if m]
         if joints_only:
             notes[tname] = (f"{len(joints_only)} of {len(files)} logs carry joint states alone (no "
@@ -221,7 +231,7 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
             "seeds")
         t1 = time.perf_counter()
         variants = evaluate_policies(files, {**nets, **matched_nets}, range(seeds), replay_cfg, max_slots,
-                                     stages=stages)
+                                     stages=stages, load=load)
         at_match = {k: variants.pop(k) for k in list(variants) if k.endswith(MATCH_TAG)}
         cfg = SweepConfig(tasks=(tname,), constraints=tuple(constraints), dataset=run_dir, replay=replay_cfg,
                           max_slots=max_slots)
@@ -237,7 +247,7 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
         trace_nets: Nets = {v.partition(SEED_TAG)[0]: x for v, x in nets.items()
                             if SEED_TAG not in v or v.endswith(f"{SEED_TAG}0")}
         tpath = out / "stages" / f"trace_{tname}.npz"
-        _write_trace(tpath, files[0], trace_nets, cfg)
+        _write_trace(tpath, files[0], trace_nets, cfg, load)
         tasks[tname] = TaskResult(
             variants=_order(variants), training=src.training,
             trace=TraceRef(file=f"stages/{tpath.name}", episode=files[0].name, seed=TRACE_SEED),

@@ -46,7 +46,7 @@ from gsc_replay.executors import ExecutorConfig, Pool, error_text, open_pool, ru
 from gsc_replay.fsutil import atomic_write, atomic_write_all, ensure_subdir, lock_dir, remove_stale_temporaries
 from gsc_replay.loaders import load_json
 from gsc_replay.logs.dataset import load_manifest, sha256_file
-from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.logs.trajectory import Trajectory, load_trajectory
 from gsc_replay.policies.baselines import FAMILIES, tune_families
 from gsc_replay.policies.baselines import make_policy as make_baseline
 from gsc_replay.policies.ppdqn import SELECT_SEED_BASE, PPDQNConfig, TrainResult, load_checkpoint
@@ -1185,9 +1185,11 @@ TRACE_SEED = 0
 """The evaluation channel seed whose per-slot traces the report plots (first held-out episode)."""
 
 
-def _write_trace(path: Path, eval_file: Path, nets: Nets, cfg: SweepConfig) -> None:
-    """Per-slot bytes, errors and phases of every variant on one held-out episode and seed, as ``.npz``."""
-    traj = load_trajectory(eval_file).head(cfg.max_slots)
+def _write_trace(path: Path, eval_file: Path, nets: Nets, cfg: SweepConfig,
+                 load: Callable[[Path], Trajectory] | None = None) -> None:
+    """Per-slot bytes, errors and phases of every variant on one held-out episode and seed, as ``.npz``
+    (``load`` reads the episode, as in :func:`~gsc_replay.study.training.evaluate_policies`)."""
+    traj = (load or load_trajectory)(eval_file).head(cfg.max_slots)
     variants = tuple(v for v in ("wired", "wireless", "fs", *nets) if v != "fs" or not traj.missing_for_fs())
     r = replay(traj, variants, [TRACE_SEED], cfg.replay, trace=True,
                policies={v: make_policy(x) for v, (x, _) in nets.items()})

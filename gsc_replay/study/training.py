@@ -22,7 +22,7 @@ from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write
 from gsc_replay.loaders import json_text
 from gsc_replay.logs.dataset import load_manifest
-from gsc_replay.logs.trajectory import load_trajectory
+from gsc_replay.logs.trajectory import Trajectory, load_trajectory
 from gsc_replay.policies.ppdqn import (
     DQNPolicy,
     PPDQNConfig,
@@ -132,7 +132,8 @@ at once)."""
 def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, Constraint | None]],
                       seeds: Iterable[int], replay_cfg: ReplayConfig,
                       max_slots: int | None = None, stages: Mapping[str, str] | None = None,
-                      episode_offsets: bool = True) -> dict[str, VariantSummary]:
+                      episode_offsets: bool = True,
+                      load: Callable[[Path], Trajectory] | None = None) -> dict[str, VariantSummary]:
     """Replay held-out episodes with Wired, Wireless, FS and each policy (``name -> (net or factory, constraint)``).
 
     A value's first element is a trained network (run greedily) or a callable returning a fresh
@@ -140,7 +141,9 @@ def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, 
     runs are summarised together (see :func:`summarise`); ``stages`` names each one's training stage.
 
     The k-th episode runs channel seed s as s + k x :data:`~gsc_replay.results.EPISODE_SEED_STRIDE`
-    (``episode_offsets``), so that every (episode, seed) pair has its own channel realisation.
+    (``episode_offsets``), so that every (episode, seed) pair has its own channel realisation. ``load`` reads an
+    episode (default :func:`~gsc_replay.logs.trajectory.load_trajectory` with the toolkit's topics; a robot's bag
+    needs its task and topic map).
 
     Returns:
         variant -> summary over all (episode, seed) runs: each metric's mean and 95 % interval (clustered by
@@ -152,7 +155,7 @@ def evaluate_policies(eval_files: Sequence[Path], nets: Mapping[str, tuple[Any, 
     seeds = list(seeds)
     for k0 in range(0, len(eval_files), EVAL_EPISODES_TOGETHER):
         files = eval_files[k0:k0 + EVAL_EPISODES_TOGETHER]
-        trajs = [load_trajectory(f).head(max_slots) for f in files]
+        trajs = [(load or load_trajectory)(f).head(max_slots) for f in files]
         # a log without FS's inputs: no FS row, and the policies gate the joint-angle message alone
         these_of = [tuple(v for v in variants if v != "fs" or not traj.missing_for_fs()) for traj in trajs]
         seeds_of = [[s + (k * EPISODE_SEED_STRIDE if episode_offsets else 0) for s in seeds]

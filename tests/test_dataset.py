@@ -44,7 +44,7 @@ def test_re_recording_reproduces_a_bundled_file(tmp_path):
     assert sha256_file(out) == entry["sha256"]
     res = CliRunner().invoke(main, ["dataset", "verify", str(tmp_path), "--manifest",
                                     str(DEFAULT_DATASET / "manifest.json")])
-    assert res.exit_code == 1 and "47 of 48 files do not match" in res.output  # only one was re-recorded
+    assert res.exit_code == 1 and "95 of 96 files do not match" in res.output  # only one was re-recorded
 
 
 def test_parse_seeds():

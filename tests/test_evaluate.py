@@ -38,9 +38,9 @@ def _robot_bag(path: Path, n: int = 600, names: list[str] = PANDA) -> Path:
                          velocity=np.gradient(q, t, axis=0))
 
 
-def test_evaluate_on_the_sweeps_own_test_episode_reproduces_its_figures(run_dir: Path, tmp_path: Path) -> None:
+def test_evaluate_on_the_sweeps_own_evaluated_episode_reproduces_its_figures(run_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "ev"
-    r = CliRunner().invoke(main, ["evaluate", str(run_dir), str(REPO / "datasets/default/push_pull_seed12.mcap"),
+    r = CliRunner().invoke(main, ["evaluate", str(run_dir), str(REPO / "datasets/default/push_pull_seed10.mcap"),
                                   "--max-slots", "400", "--out", str(out), "--report-dir", str(tmp_path / "rep")])
     assert r.exit_code == 0, r.output
     sweep = ResultsStore.load(run_dir / "results.json").tasks["push_pull"]
@@ -111,7 +111,7 @@ def test_evaluate_refuses_an_unwritable_output_before_any_replay(run_dir: Path, 
     blocker.write_text("x")
     args = ["--out", str(tmp_path / "ev"), "--report-dir", str(tmp_path / "rep")]
     args[args.index(which) + 1] = str(blocker / "below")  # a directory under a regular file
-    r = CliRunner().invoke(main, ["evaluate", str(run_dir), str(REPO / "datasets/default/push_pull_seed12.mcap"),
+    r = CliRunner().invoke(main, ["evaluate", str(run_dir), str(REPO / "datasets/default/push_pull_seed10.mcap"),
                                   "--seeds", "1", *args])
     assert r.exit_code != 0 and len(r.output.strip().splitlines()) == 1, r.output
     assert "below" in r.output and "evaluating" not in r.output  # refused before the replay started

@@ -164,7 +164,8 @@ def test_an_infeasible_learned_cell_shows_infeasible_and_its_fallbacks_figures()
     want = f"{fs['load_reduction_pct']:.1f}" + (f" ± {fs['load_reduction_pct_ci95']:.1f}"
                                                   if fs.get("load_reduction_pct_ci95") else "")
     assert learned == f"infeasible → FS alone {want} (fallback)"
-    assert row.cells[11].text == "— (infeasible)" and row.cells[12].text == "— (learned infeasible)"
+    assert row.cells[11].text == "— (infeasible)" and row.cells[12].text == "—"  # no verdict
+    assert row.cells[13].text == "— (learned infeasible)"
     assert any(n.startswith("- push_pull, strict: infeasible: no candidate network") and "fallback" in n
                for n in notes)
     md = headline_table(store)
@@ -180,14 +181,16 @@ def test_a_feasible_cell_shows_the_matched_error_baselines() -> None:
     _, raw = _infeasible_store()
     del raw["tasks"]["push_pull"]["variants"]["fs_ppdqn_sc"]["infeasible"]
     (row,) = headline(ResultsStore.from_json(raw))[0].rows
-    assert row.cells[12].text == "Periodic 51.0 ± 1.5 (k = 3)"
+    assert row.cells[13].text == "Periodic 51.0 ± 1.5 (k = 3)"
 
 
 def test_new_results_fields_round_trip() -> None:
     store, raw = _infeasible_store()
     assert store.to_json() == raw
     again = ResultsStore.from_json(json.loads(store.dumps()))
-    assert again == store
+    # the same store, but the config's unbounded setting, which standard JSON writes as null
+    assert again.dumps() == store.dumps()
+    assert replace(again, config=store.config) == store
     t = again.tasks["push_pull"]
     assert isinstance(t, TaskResult)
     fb = t.variants["fs_ppdqn_sc"].infeasible

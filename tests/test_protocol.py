@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import shutil
@@ -23,7 +24,7 @@ from gsc_replay.results import (
     parse_constraint,
     worst_share,
 )
-from gsc_replay.sim.metrics import clustered_mean_ci95, t_quantile_975
+from gsc_replay.sim.metrics import clustered_mean_ci95
 from gsc_replay.study.sweep import SweepConfig, _inputs, _train_stage, _tune_path, run_sweep_store
 from gsc_replay.study.training import dataset_splits, paired_difference, summarise
 from tests.conftest import BUNDLED_DATASET
@@ -81,11 +82,21 @@ def test_across_seed_summary_is_the_t_interval_of_the_seeds_means() -> None:
     per = [53.0, 61.0, 43.0]
     assert [x.mean["load_reduction_pct"] for x in s.train_seeds] == pytest.approx(per)
     assert s.mean["load_reduction_pct"] == pytest.approx(np.mean(per))
-    assert s.ci95["load_reduction_pct"] == pytest.approx(t_quantile_975(2) * np.std(per, ddof=1) / math.sqrt(3))
+    # the interval is the two-way bootstrap of the (seed, episode) cell means, enumerated here by hand: every
+    # draw of 3 seeds and of 2 episodes with replacement (27 x 4, equally likely), the 2.5 and 97.5 % points of
+    # their means (inverse CDF)
+    cells = np.array([[52.0, 54.0], [61.0, 61.0], [42.0, 44.0]])
+    means = sorted(float(cells[np.ix_(r, e)].mean()) for r in itertools.product(range(3), repeat=3)
+                   for e in itertools.product(range(2), repeat=2))
+    lo, hi = means[math.ceil(0.025 * 108) - 1], means[math.ceil(0.975 * 108) - 1]
+    tw = (s.two_way or {})["load_reduction_pct"]
+    assert (tw["lo"], tw["hi"], tw["exact"]) == (pytest.approx(lo), pytest.approx(hi), True)
+    assert s.ci95["load_reduction_pct"] == pytest.approx((hi - lo) / 2)
+    assert "two-way bootstrap over 3 training seeds x 2 episodes" in (s.interval or "")
     assert [x.constraint_met_fraction for x in s.train_seeds] == [1.0, 1.0, 0.5]
     assert [x.meets for x in s.train_seeds] == [True, True, False]
     assert s.seeds_meeting == pytest.approx(2 / 3) and s.constraint_met_fraction == pytest.approx(10 / 12)
-    assert s.train_seeds[1].stage == "train_x_s1" and "across 3 training seeds" in (s.interval or "")
+    assert s.train_seeds[1].stage == "train_x_s1"
     # each seed's own interval is over its channel seeds clustered by episode (2 episodes, t with 1 dof)
     ep_means = [np.mean([50.0, 54.0]), np.mean([52.0, 56.0])]
     assert s.train_seeds[0].ci95["load_reduction_pct"] == pytest.approx(
@@ -106,7 +117,11 @@ def test_paired_difference_by_hand() -> None:
             for j in range(2) for k in range(2) for s in range(2)]
     p2 = paired_difference(summarise(recs, c, seeded=True), ref, "ref")
     assert p2 is not None and p2.mean["load_reduction_pct"] == pytest.approx(5.0)
-    assert p2.ci95["load_reduction_pct"] == pytest.approx(12.706 * np.std([3.0, 7.0], ddof=1) / math.sqrt(2))
+    # two-way: the cells are 3, 3 (seed 0) and 7, 7 (seed 1); a draw of the seeds gives 3, 5, 5 or 7 whatever the
+    # episodes, so the interval is [3, 7] (half-width 2) and no draw is at or below 0 (p = 0)
+    assert p2.ci95["load_reduction_pct"] == pytest.approx(2.0)
+    tw = (p2.two_way or {})["load_reduction_pct"]
+    assert (tw["lo"], tw["hi"], tw["p"]) == (3.0, 7.0, 0.0)
 
 
 # --- relative constraints --------------------------------------------------------------------------------------
@@ -185,21 +200,22 @@ def test_a_changed_test_episode_changes_no_training_tuning_or_selection_key(tmp_
     ds = _copy_dataset(tmp_path / "ds")
     cfg = SweepConfig(tasks=("push_pull",), constraints=(CONSTRAINTS["strict"],), dataset=ds)
     splits = dataset_splits(ds, "push_pull")
-    assert [f.name for f in splits.test] == ["push_pull_seed12.mcap"]
+    assert [f.name for f in splits.test] == ["push_pull_seed16.mcap"]
     assert [f.name for f in splits.validation] == ["push_pull_seed10.mcap"]
-    before = _inputs(splits)
+    before = _inputs(splits, final=True)
     keys = [_train_stage("push_pull", c, cfg, tmp_path, before, j) for c in cfg.constraints for j in range(3)]
     tune = _tune_path("push_pull", cfg, tmp_path, before)
     with (splits.test[0]).open("ab") as f:
         f.write(b"\0")  # the test episode changes on disk
-    after = _inputs(dataset_splits(ds, "push_pull"))
-    assert after["test"] != before["test"]
+    after = _inputs(dataset_splits(ds, "push_pull"), final=True)
+    assert after["eval"] != before["eval"]  # a final run's evaluation stage is keyed by the test episodes
+    assert _inputs(dataset_splits(ds, "push_pull")) == _inputs(splits)  # without --final they are not even read
     assert [_train_stage("push_pull", c, cfg, tmp_path, after, j) for c in cfg.constraints for j in range(3)] == keys
     assert _tune_path("push_pull", cfg, tmp_path, after) == tune
     # a changed validation episode does change the training (selection) and tuning keys
     with (splits.validation[0]).open("ab") as f:
         f.write(b"\0")
-    val = _inputs(dataset_splits(ds, "push_pull"))
+    val = _inputs(dataset_splits(ds, "push_pull"), final=True)
     assert _train_stage("push_pull", cfg.constraints[0], cfg, tmp_path, val, 0) != keys[0]
     assert _tune_path("push_pull", cfg, tmp_path, val) != tune
     # the training seeds are separate stages

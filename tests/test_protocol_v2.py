@@ -89,7 +89,9 @@ def test_two_way_interval_carries_the_seed_factor():
 
 def test_p_value_of_a_clear_difference_and_of_none():
     x = np.full((4, 8), 2.0) + np.random.default_rng(1).normal(scale=0.1, size=(4, 8))
-    assert two_way(x).p < 0.01
+    # every one of the 2 000 drawn resamples is above 0: p is (1 + 0) / 2 001 per side, not 0
+    iv = two_way(x)
+    assert not iv.exact and iv.p == pytest.approx(2 / 2001)
     assert two_way(np.zeros((3, 4))).p == 1.0
 
 

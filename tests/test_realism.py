@@ -137,8 +137,9 @@ def _phase_points(traj) -> dict[tuple[int, float], np.ndarray]:
 
 @pytest.mark.parametrize("task", TASKS)
 def test_any_two_episodes_of_a_task_differ_by_03_rad_somewhere(task):
-    """All 16 episodes of a task (the unbundled ones recorded by the session fixture), 120 pairs."""
-    files = [DEFAULT_DATASET / e["file"] for e in MANIFEST["episodes"] if e["task"] == task]
+    """The 16 train and validation episodes of a task (the unbundled ones recorded by the session fixture), 120
+    pairs; the test split is left to final runs."""
+    files = [DEFAULT_DATASET / e["file"] for e in MANIFEST["episodes"] if e["task"] == task and e["split"] != "test"]
     assert len(files) == 16
     points = [_phase_points(load_trajectory(f)) for f in files]
     for a, b in combinations(range(len(files)), 2):

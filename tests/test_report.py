@@ -79,16 +79,21 @@ def test_markdown_table_matches_golden():
 
 @pytest.fixture(scope="module")
 def tiny_sweep(tmp_path_factory):
-    """A real sweep of one task and one constraint on 600-slot episodes (about 20 s)."""
+    """A real final sweep of one task and one constraint on 600-slot episodes (about 20 s): evaluated on the test
+    split, with the test dataset's other episodes (none of the dataset's splits, so the bundled dataset's test
+    episode is what the test study replays)."""
+    from gsc_replay.study.ledger import init_ledger  # noqa: PLC0415
+
     base = tmp_path_factory.mktemp("report")
     run = base / "run"
+    init_ledger(base / "ledger.json")
     r = CliRunner().invoke(main, ["sweep", "--dataset", str(BUNDLED_DATASET), "--tasks", "push_pull",
                                   "--constraints", "strict", "--episodes", "1", "--train-seeds", "2",
                                   "--parallel", "1", "--eval-seeds", "2", "--max-slots", "600",
                                   "--baselines", "periodic",
                                   "--pareto", "--pareto-scales", "3", "--distances", "80,140",
                                   "--test-dataset", str(BUNDLED_DATASET), "--study", "acks", "--study-seeds", "2",
-                                  "--out", str(run),
+                                  "--final", "--ledger", str(base / "ledger.json"), "--out", str(run),
                                   "--report-dir", str(base / "rep")])
     assert r.exit_code == 0, r.output
     assert f"report: {base / 'rep' / 'index.html'}" in r.output

@@ -82,7 +82,7 @@ def test_todays_store_reads_back_byte_for_byte() -> None:
     assert store.dumps() == text
     assert ResultsStore.from_json(json.loads(text)) == store
     fs = store.tasks["push_pull"].variants["fs"]  # type: ignore[union-attr]
-    assert fs.runs == len(fs.per_seed) == 2 and fs.per_seed[0].episode == "push_pull_seed12.mcap"
+    assert fs.runs == len(fs.per_seed) == 2 and fs.per_seed[0].episode == "push_pull_seed10.mcap"
 
 
 @pytest.mark.parametrize(("change", "field"), [

@@ -44,9 +44,11 @@ def test_sweep_store_tables_and_resume(tmp_path, monkeypatch):
     assert res["format_version"] == 1 and res["provenance"]["packages"]["torch"]
     t = res["tasks"]["push_pull"]
     assert set(t["variants"]) == {"wired", "wireless", "fs", "fs_ppdqn_sc", "fs_ppdqn_custom_0.01_0.02"}
-    assert t["disjoint_episodes"] and t["eval_episodes"] == ["push_pull_seed12.mcap"]
+    # without --final: the validation episode, under the evaluation channel seeds, and the store says so
+    assert not t["disjoint_episodes"] and t["eval_episodes"] == ["push_pull_seed10.mcap"]
+    assert res["protocol"]["evaluated_split"] == "validation"
     sc = t["variants"]["fs_ppdqn_sc"]
-    assert sc["runs"] == 2 and len(sc["per_seed"]) == 2  # 1 test episode x 2 channel seeds
+    assert sc["runs"] == 2 and len(sc["per_seed"]) == 2  # 1 validation episode x 2 channel seeds
     met = [x["angle_error_increase_pct"] <= 0.002 and x["velocity_error_increase_pct"] <= 0.005 for x in sc["per_seed"]]
     assert sc["constraint_met_fraction"] == sum(met) / 2
     assert len(t["training"]["fs_ppdqn_sc"]["curves"]) == 1

@@ -110,16 +110,20 @@ def two_way(x: np.ndarray, level: float = LEVEL, n_boot: int = N_BOOT, seed: int
     means, probs, exact = pigeonhole_distribution(x, n_boot, seed)
     a = (1 - level) / 2
     return Interval(mean=float(x.mean()), lo=weighted_quantile(means, probs, a),
-                    hi=weighted_quantile(means, probs, 1 - a), p=p_value(means, probs), rows=x.shape[0],
+                    hi=weighted_quantile(means, probs, 1 - a), p=p_value(means, probs, exact), rows=x.shape[0],
                     cols=x.shape[1], exact=exact)
 
 
-def p_value(means: np.ndarray, probs: np.ndarray) -> float:
+def p_value(means: np.ndarray, probs: np.ndarray, exact: bool = True) -> float:
     """Two-sided percentile-bootstrap p-value of H0 "0": twice the smaller probability of a resampled mean at
-    or below 0 and at or above 0, at most 1 (a distribution all at 0 gives 1)."""
-    below = float(probs[means <= 0].sum())
-    above = float(probs[means >= 0].sum())
-    return min(1.0, 2 * min(below, above))
+    or below 0 and at or above 0, at most 1 (a distribution all at 0 gives 1). Of ``B`` drawn resamples (not
+    ``exact``) each side's share is ``(1 + count) / (B + 1)`` (Davison and Hinkley 1997, eq. 4.11), so that a
+    finite number of draws never claims p = 0: at least ``2 / (B + 1)``."""
+    below, above = means <= 0, means >= 0
+    if exact:
+        return min(1.0, 2 * min(float(probs[below].sum()), float(probs[above].sum())))
+    b = means.size
+    return min(1.0, 2 * min((1 + int(below.sum())) / (b + 1), (1 + int(above.sum())) / (b + 1)))
 
 
 def holm(pvalues: Sequence[float | None]) -> list[float | None]:

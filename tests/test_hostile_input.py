@@ -242,8 +242,10 @@ def test_stale_temporary_files_are_removed_by_the_next_run(tmp_path):
     assert fresh.exists() and keep.exists() and not any(p.exists() for p in old)
 
 
-def test_a_valid_mcap_without_chunks_is_reported_as_such(tmp_path):
-    """Before: inspect printed 0 messages (exit 0) and replay said the topic has no messages."""
+def test_a_valid_mcap_without_chunks_is_read_as_the_chunked_one(tmp_path):
+    """Once: inspect printed 0 messages (exit 0) and replay said the topic has no messages; then both refused
+    the file in one line; now it is read record by record: the same replay and the same inspect as the chunked
+    file of the same messages (tests/test_unchunked.py: the bundled episode, every topic)."""
     import numpy as np  # noqa: PLC0415
     from mcap.reader import make_reader  # noqa: PLC0415
     from mcap.writer import Writer  # noqa: PLC0415
@@ -265,12 +267,14 @@ def test_a_valid_mcap_without_chunks_is_reported_as_such(tmp_path):
                                                 w.register_schema(sch.name, sch.encoding, sch.data))
             w.add_message(ids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
         w.finish()
-    message = ("flat.mcap holds 100 messages outside chunks (an MCAP written without chunking); gsc-replay reads "
-               "chunked MCAP: rewrite it with chunks")
-    r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0"])
-    assert r.exit_code == 1 and r.stderr == f"error: {message}\n"
+    runs = {p.name: CliRunner().invoke(main, ["replay", str(p), "--seeds", "0"]) for p in (chunked, log)}
+    assert all(r.exit_code == 0 for r in runs.values()), [r.output for r in runs.values()]
+    a, b = (runs[n].stdout.splitlines() for n in ("chunked.mcap", "flat.mcap"))
+    assert b[0] == a[0].replace(str(chunked), str(log)) and b[0].startswith(f"{log}: 100 slots") and b[1:] == a[1:]
+    assert any(line.startswith("Wired ") for line in b)
     r = CliRunner().invoke(main, ["inspect", str(log)])
-    assert r.exit_code == 3 and f"WARNING: {message}" in r.output and "100 messages" in r.output
+    assert r.exit_code == 0 and "WARNING" not in r.output and "100 messages" in r.output
+    assert "/joint_states" in r.output and " 100 " in r.output
 
 
 def test_a_foreign_robots_description_is_warned_about(tmp_path):

@@ -1,7 +1,8 @@
 """Summaries of a log for ``gsc-replay inspect``: topics, counts, rates, duration, gaps, phases.
 
 A complete file is summarised from its index (message times come from the
-chunks' message indexes, without decompressing the messages); a file whose
+chunks' message indexes, without decompressing the messages; a file written without chunking, whose
+messages no index lists, from one pass over its records, as the replay reads it); a file whose
 summary cannot be read is streamed up to its first damage and reported as
 truncated, with how many messages and which time range are readable.
 
@@ -80,6 +81,10 @@ def phase_segments(times_ns: np.ndarray, labels: list[str]) -> list[dict]:
 
 
 def _channel_times(index: R.LogIndex) -> dict[int, np.ndarray]:
+    """Every channel's log times: from the message indexes, or for a file they do not cover (an MCAP written
+    without chunking) from its messages, read record by record."""
+    if not index.chunked:
+        return {cid: raw.log_time_ns for cid, raw in R.unchunked_messages(index).items()}
     parts: dict[int, list[np.ndarray]] = {cid: [] for cid in index.channels}
     with open(index.path, "rb") as f:
         for ci in index.chunk_indexes:

@@ -7,6 +7,11 @@ per chunk all payloads are gathered with numpy fancy indexing, and a
 fixed-layout topic (JointState with the same names in every message) is
 decoded in bulk by :mod:`gsc_replay.logs.cdr`.
 
+A complete file whose messages the summary does not index (an MCAP written without chunking, or with chunks
+but without message indexes) is read message by message instead: one pass over its records through the mcap
+library's stream reader (:func:`unchunked_messages`), giving the same :class:`RawTopic` arrays, so every
+reader below (and every caller) treats it as a chunked file, only more slowly.
+
 A file without a valid summary (a truncated recording) is read by the
 streaming path instead, which yields what is readable and says where it stopped.
 
@@ -98,6 +103,13 @@ class LogIndex:
     profile: str = ""
     size_bytes: int = 0
     """The file's size when the index was read (every offset in the index lies within it)."""
+    chunked: bool = True
+    """Whether the chunk and message indexes list every message (the fast path reads by them); if not (an MCAP
+    written without chunking), the messages are read record by record: :func:`unchunked_messages`."""
+    message_count: int | None = None
+    """The statistics' count of the file's messages (None: the summary has no statistics)."""
+    _unchunked: dict[int, RawTopic] | None = field(default=None, repr=False, compare=False)
+    """The messages of an unchunked file, per channel id, once read (:func:`unchunked_messages`)."""
 
     def channel_for(self, topic: str) -> ChannelInfo:
         for ch in self.channels.values():
@@ -109,10 +121,6 @@ class LogIndex:
     @property
     def topics(self) -> dict[str, ChannelInfo]:
         return {c.topic: c for c in self.channels.values()}
-
-
-class UnchunkedLogError(LogFormatError):
-    """A complete, valid MCAP whose messages are not in chunks (so it has no message indexes to read by)."""
 
 
 def check_magic(path: Path) -> None:
@@ -156,10 +164,7 @@ def read_index(path: str | os.PathLike) -> LogIndex:
         chunk_indexes = [r for r in records if isinstance(r, ChunkIndex)]
         metadata = dict(_read_metadata(f, size, [r for r in records if isinstance(r, MetadataIndex)]))
     _check_chunk_indexes(path, chunk_indexes, size)
-    if not chunk_indexes and stats and stats[-1].message_count > 0:
-        # a valid MCAP written without chunks: its messages have no index to read them by
-        raise UnchunkedLogError(f"{path.name} holds {stats[-1].message_count} messages outside chunks (an MCAP written "
-                             "without chunking); gsc-replay reads chunked MCAP: rewrite it with chunks")
+    total = int(stats[-1].message_count) if stats else None
     counts = stats[-1].channel_message_counts if stats else {}
     channels = {
         ch.id: ChannelInfo(
@@ -173,7 +178,21 @@ def read_index(path: str | os.PathLike) -> LogIndex:
         for ch in records if isinstance(ch, Channel)
     }
     chunks = sorted(chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset))
-    return LogIndex(path, channels, chunks, metadata, profile, size)
+    return LogIndex(path, channels, chunks, metadata, profile, size, chunked=_indexes_every_message(chunks, total),
+                    message_count=total)
+
+
+def _indexes_every_message(chunk_indexes: list, total: int | None) -> bool:
+    """Whether the message indexes list as many messages as the statistics count (without statistics: whether
+    there are chunks at all). A message index record is 15 bytes and 16 per message, so a chunk index's
+    ``message_index_length`` gives its chunk's indexed messages exactly; a file written without chunking has
+    none, one written without message indexes lists none."""
+    if not chunk_indexes:
+        return total == 0
+    if total is None:
+        return True
+    indexed = sum((int(ci.message_index_length) - 15 * len(ci.message_index_offsets)) // 16 for ci in chunk_indexes)
+    return indexed >= total
 
 
 def _read_summary_bytes(path: Path, f: io.BufferedReader, size: int) -> tuple[int, bytes]:
@@ -471,6 +490,9 @@ def verify_chunks(index: LogIndex) -> int:
     Raises:
         LogFormatError: a chunk that is damaged or whose CRC does not match (naming it and its time range).
     """
+    if not index.chunked:  # read record by record: every chunk the file has is decompressed and checked
+        unchunked_messages(index)
+        return len(index.chunk_indexes)
     with open(index.path, "rb") as f:
         for ci in index.chunk_indexes:
             try:
@@ -556,12 +578,19 @@ def iter_topic(index: LogIndex, topic: str, batch: int = 8):
 
     Only ``batch`` chunks (and at most :data:`MAX_BATCH_BYTES` decompressed) are held at once, so a long log
     is read in bounded memory; zstd and crc32 release the GIL, so a batch is decompressed on all cores.
+    A file whose indexes do not list every message (``index.chunked`` false) gives the topic in one part,
+    from :func:`unchunked_messages`.
 
     Raises:
         LogFormatError: a chunk or message index is damaged or does not match its chunk (the error names
             the chunk and its time range).
     """
     ch = index.channel_for(topic)
+    if not index.chunked:  # no index lists every message: read record by record (once per index)
+        whole = unchunked_messages(index)[ch.id]
+        if len(whole):
+            yield whole
+        return
     todo = [ci for ci in index.chunk_indexes if ch.id in ci.message_index_offsets]
     with open(index.path, "rb") as f:
         pool = _pool() if len(todo) > 1 else None
@@ -863,12 +892,7 @@ def scan_log(path: str | os.PathLike, keep_phase_topic: str = T.TOPIC_PHASE) -> 
     with open(path, "rb") as raw_file:
         size = os.fstat(raw_file.fileno()).st_size
         try:
-            # record lengths are capped by the file's size and chunks decompressed here, bounded and verified
-            # (the mcap library would decompress an lz4 chunk without bound); validate_crcs checks the data
-            # section's CRC at the data-end record where the file has one
-            stream = StreamReader(cast("IO[bytes]", _ClampedFile(raw_file, size)), skip_magic=False, emit_chunks=True,
-                                  validate_crcs=True, record_size_limit=size)
-            for rec in _unchunked(stream.records):
+            for rec in _stream_records(raw_file, size):
                 if isinstance(rec, Schema):
                     schemas[rec.id] = rec.name
                 elif isinstance(rec, Channel):
@@ -899,6 +923,78 @@ def scan_log(path: str | os.PathLike, keep_phase_topic: str = T.TOPIC_PHASE) -> 
     for cid, ch in channels.items():
         ch.count = len(times.get(cid, []))
     return ScanResult(channels, times, phases, metadata, complete, error)
+
+
+def _stream_records(raw_file: io.BufferedReader, size: int):
+    """Every record of a file from its magic on, each chunk replaced by its records.
+
+    Through the mcap library's stream reader, with record lengths capped by the file's size and chunks
+    decompressed here, bounded and verified (the mcap library would decompress an lz4 chunk without bound);
+    ``validate_crcs`` checks the data section's CRC at the data-end record where the file has one.
+    """
+    raw_file.seek(0)
+    stream = StreamReader(cast("IO[bytes]", _ClampedFile(raw_file, size)), skip_magic=False, emit_chunks=True,
+                          validate_crcs=True, record_size_limit=size)
+    return _unchunked(stream.records)
+
+
+def unchunked_messages(index: LogIndex) -> dict[int, RawTopic]:
+    """Every message of a file whose indexes do not list them all (``index.chunked`` false: an MCAP written
+    without chunking), per channel id, each channel's in log-time order (stably: file order among equal times,
+    as the fast path keeps them).
+
+    One pass over the file's records (:func:`_stream_records`), made once per index: an unchunked file is not
+    compressed, so its messages take about its size in memory. Every record is read, so this also verifies
+    the file as far as it can be (the data section's CRC where it has one, every chunk's).
+
+    Raises:
+        LogFormatError: a record that cannot be read (naming the message it follows), a log time past 2**63 ns,
+            or another number of messages than the statistics count (damage the stream reader skipped over).
+    """
+    if index._unchunked is not None:
+        return index._unchunked
+    name = index.path.name
+    times: dict[int, list[int]] = {cid: [] for cid in index.channels}
+    payloads: dict[int, list[bytes]] = {cid: [] for cid in index.channels}
+    n, last = 0, None
+    with open(index.path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        try:
+            for rec in _stream_records(f, size):
+                if isinstance(rec, Message):
+                    n += 1
+                    if n > size:  # each message takes at least a byte of the file
+                        raise LogFormatError(f"the file holds more messages than its {size} bytes can (a bomb)")
+                    if not 0 <= rec.log_time < 2**63:  # an int64 nanosecond time (ROS) ends in 2262
+                        raise LogFormatError(f"its log time {rec.log_time} ns is past 2**63 ns (year 2262)")
+                    if rec.channel_id in times:  # a channel the summary lists (only those can be read by topic)
+                        times[rec.channel_id].append(rec.log_time)
+                        payloads[rec.channel_id].append(bytes(rec.data))
+                    last = rec.log_time
+                elif isinstance(rec, (DataEnd, Footer)):
+                    break
+        except Exception as exc:  # noqa: BLE001 - the mcap library raises many types for damaged records
+            why = str(exc) if isinstance(exc, LogFormatError) else _one_line(exc)
+            where = f"after message {n} (log time {last} ns" if last is not None else "before its first message ("
+            raise LogFormatError(f"{name} is damaged {where}; read record by record, as its indexes do not list "
+                                 f"every message): {why}") from None
+    if index.message_count is not None and n != index.message_count:
+        raise LogFormatError(f"{name} is damaged: it holds {n} messages but its statistics count "
+                             f"{index.message_count} (read record by record, as its indexes do not list every "
+                             "message)")
+    out = {}
+    for cid, ch in index.channels.items():
+        t = np.array(times[cid], dtype=np.int64)
+        order = np.argsort(t, kind="stable")
+        ps = payloads[cid]
+        if ps and all(len(p) == len(ps[0]) for p in ps):
+            rows = np.frombuffer(b"".join(ps), dtype=np.uint8).reshape(len(ps), len(ps[0]))
+            out[cid] = RawTopic(ch.topic, ch.msgtype, t[order], rows[order], None)
+        else:
+            out[cid] = RawTopic(ch.topic, ch.msgtype, t[order], None, [ps[i] for i in order.tolist()])
+        times[cid], payloads[cid] = [], []  # let the lists go as the arrays are made
+    index._unchunked = out
+    return out
 
 
 def _unchunked(records):

@@ -1,8 +1,8 @@
 """One log as slot-aligned numpy arrays: the input of every replay.
 
-:func:`load_trajectory` reads our MCAP episodes, any ROS 2 MCAP, ROS 2 ``.db3``
-bags and ROS 1 ``.bag`` files, matches the Panda's joints by name, and puts
-every signal on the 1 ms slot grid:
+:func:`load_trajectory` reads our MCAP episodes, any ROS 2 MCAP (chunked, or written without chunking: then
+read message by message, to the same arrays), ROS 2 ``.db3`` bags and ROS 1 ``.bag`` files, matches the Panda's
+joints by name, and puts every signal on the 1 ms slot grid:
 
 - the grid starts at the first joint-state sample and ends at the last one;
 - joint angles, velocities, torques, gripper width, contact force and object
@@ -705,9 +705,7 @@ class _McapSource:
         self.R = R
         self.truncated = False
         try:
-            self.index = R.read_index(path)
-        except R.UnchunkedLogError:
-            raise  # complete and valid, not damaged: its own message says what to do
+            self.index = R.read_index(path)  # an MCAP written without chunking too: read record by record
         except LogFormatError as exc:
             R.check_magic(path)
             raise LogFormatError(

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import copy
+import csv
 import html
 import json
 import re
 import shutil
 import subprocess
+import urllib.parse
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -23,14 +25,21 @@ from gsc_replay.results import (
     TaskResult,
     TraceRef,
     VariantSummary,
+    constraint_met,
 )
+from gsc_replay.study import report
 from gsc_replay.study.report import (
     FAMILY_LABELS,
+    ROLL_S,
     _inc_txt,
     _load_txt,
+    around,
     error_panels_fig,
     headline_fig,
     load_panels_fig,
+    load_results,
+    overlapping_labels,
+    tidy_labels,
     write_report,
 )
 from gsc_replay.study.tables import breaches, headline_table, store_tables, table_html
@@ -105,7 +114,7 @@ class Cells(HTMLParser):
 
     def __init__(self):
         super().__init__()
-        self.cells, self.imgs, self.scripts = {}, [], 0
+        self.cells, self.imgs, self.alts, self.scripts = {}, [], [], 0
         self.table = self.variant = self.metric = None
         self.buf = []
 
@@ -119,6 +128,7 @@ class Cells(HTMLParser):
             self.metric, self.buf = a["data-metric"], []
         elif tag == "img":
             self.imgs.append(a.get("src", ""))
+            self.alts.append(a.get("alt", ""))
         elif tag == "script":
             self.scripts += 1
 
@@ -153,9 +163,16 @@ def test_report_content_from_store(tiny_sweep):
     assert p.cells[("seeds-push_pull", "fs_ppdqn_sc", "load_reduction_pct")].startswith(
         f"{v['fs_ppdqn_sc']['paired']['mean']['load_reduction_pct']:+.2f}")
     assert v["fs_ppdqn_sc"]["paired"]["against"] == "fs_periodic_sc"
-    # headline (load against error), load/time, two error plots, phases, training (two seeds), Pareto, distance:
-    # nine inline PNGs
-    assert len(p.imgs) == 9 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
+    # the performance profile of the across-task section (the store has aggregates), then per task the headline
+    # (load against error), load/time, two error plots, phases, training (two seeds), Pareto, distance: ten
+    # inline PNGs
+    assert p.alts == ["performance profiles under strict", "load against error, push_pull",
+                      "instantaneous load, push_pull", "angle error, push_pull", "velocity error, push_pull",
+                      "phase timeline, push_pull", "training curves, push_pull, fs_ppdqn_sc",
+                      "training curves, push_pull, fs_ppdqn_sc#s1", "Pareto curves, push_pull",
+                      "distance sweep, push_pull"]
+    assert len(p.imgs) == 10 and all(s.startswith("data:image/png;base64,") for s in p.imgs)
+    assert page.index('<figure id="profile-strict">') < page.index('<section id="task-push_pull">')
     # the headline figure is the task section's first figure, above its comparison table
     sec = page[page.index('<section id="task-push_pull">'):]
     assert sec.index('<figure id="headline-push_pull">') == sec.index("<figure")
@@ -190,7 +207,7 @@ def test_report_content_from_store(tiny_sweep):
     # the "test" study of the default dataset covers every episode but the training ones (validation and
     # test splits); on the test split's episodes its runs are the evaluation's of training seed 0 (the test study's
     # policy of each learned cell)
-    assert t["test"]["episodes"] == ["push_pull_seed12.mcap"]  # the test split (validation is neither)
+    assert t["test"]["episodes"] == ["push_pull_seed16.mcap"]  # the test split (validation is neither)
     pe = t["test"]["variants"]["fs_ppdqn_sc"]["per_episode"]
     assert set(pe) == set(t["test"]["episodes"])
     recs = v["fs_ppdqn_sc"]["per_seed"]
@@ -206,7 +223,7 @@ def test_report_content_from_store(tiny_sweep):
     for c in t["study"]["conditions"]:  # both training seeds' policies, each on 1 test episode x 2 study seeds
         s = c["variants"]["fs_ppdqn_sc"]
         assert s["runs"] == 4 and [x["train_seed"] for x in s["train_seeds"]] == [0, 1]
-        assert s["interval"] == "across 2 training seeds (t with 1 dof)"
+        assert s["interval"].startswith("95 % two-way bootstrap over 2 training seeds x 1 episodes")
         means = [x["mean"]["load_reduction_pct"] for x in s["train_seeds"]]
         assert s["load_reduction_pct"] == pytest.approx(sum(means) / 2)
     # each seed's study figures are that seed's policy's: one that sent nothing in the evaluation sends nothing under
@@ -251,15 +268,36 @@ def test_headline_figure_draws_every_run_seeds_and_constraints(tiny_sweep):
     assert {r.train_seed for r in ppdqn.per_seed} == {0, 1}
     shapes = {tuple(map(tuple, c.get_paths()[0].vertices.round(3))) for c in runs}
     assert len(shapes) == 3  # circles (non-learning), and one marker per training seed
-    # the load reduction of FS&PPDQN's runs, and their increases in percent of the Wireless twin's on the same run
+    # every run's load reduction, and its increases in percentage points over the Wireless twin's on the same run
+    # (the store's own numbers: no conversion)
     ys = sorted(y for c in runs for _, y in c.get_offsets())
     assert ys == pytest.approx(sorted(r["load_reduction_pct"] for s in variants.values() for r in s.per_seed))
-    # the strict constraint (absolute), converted with the Wireless twin's mean error, dashed in both panels
-    wl = variants["wireless"].mean
-    for ax, pct, err in ((a_ax, 0.002, wl["mean_angle_error"]), (v_ax, 0.005, wl["mean_velocity_error"])):
+    for ax, key in ((a_ax, "angle_error_increase_pct"), (v_ax, "velocity_error_increase_pct")):
+        xs = sorted(x for c in ax.collections if c.get_offsets().shape[0] and c.get_sizes()[0] < 100
+                    for x, _ in c.get_offsets())
+        assert xs == pytest.approx(sorted(r[key] for s in variants.values() for r in s.per_seed))
+    # filled markers for the runs that meet their policy's constraint, open ones for those that break it
+    strict = CONSTRAINTS["strict"]
+    for ax in (a_ax, v_ax):
+        met = [c for c in ax.collections if c.get_gid() == "met"]
+        broken = [c for c in ax.collections if c.get_gid() == "broken"]
+        n_met = sum(len(c.get_offsets()) for c in met)
+        n_broken = sum(len(c.get_offsets()) for c in broken)
+        want_met = sum(constraint_met(r, strict) for v in ("fs_ppdqn_sc", "fs_periodic_sc")
+                       for r in variants[v].per_seed)
+        assert (n_met, n_broken) == (want_met, len(ppdqn.per_seed) + len(variants["fs_periodic_sc"].per_seed)
+                                     - want_met)
+        assert all(np.allclose(c.get_facecolors()[:, :3], 1.0) for c in broken)  # white inside: open
+        assert not any(np.allclose(c.get_facecolors()[:, :3], 1.0) for c in met)
+    # the strict constraint (absolute: its own percentage points) dashed in both panels, what it allows shaded from
+    # the axis's left end up to it
+    for ax, pp in ((a_ax, 0.002), (v_ax, 0.005)):
         dashed = [ln.get_xdata()[0] for ln in ax.get_lines() if ln.get_linestyle() == "--"]
-        assert dashed == pytest.approx([pct / err])
-        assert ax.get_xlim()[0] < pct / err < ax.get_xlim()[1]
+        assert dashed == pytest.approx([pp])
+        lo, hi = ax.get_xlim()
+        assert lo < pp < hi
+        spans = [p.get_path().transformed(p.get_patch_transform()).get_extents() for p in ax.patches]
+        assert len(spans) == 1 and (spans[0].x0, spans[0].x1) == pytest.approx((lo, pp))
 
 
 def test_small_multiples_one_panel_per_family_with_references(tiny_sweep):
@@ -277,7 +315,8 @@ def test_small_multiples_one_panel_per_family_with_references(tiny_sweep):
         refs = [ln for ln in ax.get_lines() if ln.get_color() in ("k", "#8c8c8c")]
         assert len(refs) == 2 and all(np.allclose(ln.get_ydata(), 44.0) for ln in refs)
     fs = fig.axes[2]
-    assert "580 packets" in fs.get_title(loc="left")
+    fs_bytes = trace["bytes"][names.index("fs")]
+    assert f"FS: {int((fs_bytes > 0).sum())} packets, {int(fs_bytes.sum())} B" in fs.get_title(loc="left")
     for key in ("e_q", "e_dq"):
         fig = error_panels_fig(trace, key, t.variants)
         assert len(fig.axes) == 2 * len(want)  # per family: the log-scale error and the linear increase below
@@ -291,14 +330,183 @@ def test_small_multiples_one_panel_per_family_with_references(tiny_sweep):
         # the increase rows keep their own scale: FS's small increase is not flattened by FS&PPDQN's large one
         e = trace[key]
         wl = e[names.index("wireless")]
-        fs_inc = lows[2].get_lines()[-1].get_ydata()  # FS's rolling mean, in percent of Wireless's mean error
-        # (its average differs from the run's by the shorter windows at both ends: within 15 %)
-        assert fs_inc.mean() == pytest.approx(100 * (e[names.index("fs")] - wl).mean() / wl.mean(), rel=0.15)
+        fs_inc = lows[2].get_lines()[-1].get_ydata()  # FS's rolling mean, in percentage points of the error
+        # the centred rolling mean over ROLL_S of 100 x (FS's error - Wireless's) slot by slot, shorter at the ends
+        diff = 100 * (e[names.index("fs")] - wl)
+        t_s = trace["t_s"]
+        w = max(1, min(len(t_s) // 5, round(ROLL_S / float(t_s[1] - t_s[0]))))
+        want_inc = [diff[max(0, i - w // 2):i - w // 2 + w].mean() for i in range(len(diff))]
+        assert fs_inc == pytest.approx(want_inc, rel=1e-9, abs=1e-12)
         # not one scale for every family: FS's panel is not joined to FS&PPDQN's, and its top is its own data's
         assert not lows[2].get_shared_y_axes().joined(lows[2], lows[0])
         own = max(float(np.max(ln.get_ydata())) for ln in lows[2].get_lines())
         low_end = min(float(np.min(ln.get_ydata())) for ln in lows[2].get_lines())
         assert own <= lows[2].get_ylim()[1] <= own + 0.06 * (own - low_end)  # matplotlib's 5 % margin
+
+
+# --- readable labels, the rows behind each figure, the per-episode page -------------------------------------------
+
+def test_no_two_labels_of_any_report_figure_overlap(tiny_sweep, tmp_path, monkeypatch):
+    """Every figure the fixture's report draws, checked as it is saved (after :func:`tidy_labels`): no two drawn
+    text labels share pixels; and the headline labels every policy's mean."""
+    run, _ = tiny_sweep
+    checked = []
+    save = report._png_uri
+
+    def check(fig):
+        checked.append(overlapping_labels(fig))
+        return save(fig)
+
+    monkeypatch.setattr(report, "_png_uri", check)
+    page = report.render(load_results(run), run, tmp_path, report.Downloads())
+    assert len(checked) == page.count("<img ") == 10
+    assert checked == [[]] * 10
+    # the headline figure built alone: its labels placed by headline_fig itself, none left off for want of room
+    variants = load_results(run).tasks["push_pull"].variants
+    fig = headline_fig(variants)
+    assert overlapping_labels(fig) == [] and report.hidden_labels(fig) == []
+    for ax in fig.axes:  # every policy's mean named once per panel, the strict bound named on its line
+        mine = [t.get_text() for t in report.drawn_texts(fig) if t.get_gid() == "label" and t.axes is ax]
+        names = sorted(n for t in mine if t != "strict" for n in t.replace(",\n", ", ").split(", "))
+        assert names == sorted(report.label(v) for v in variants) and mine.count("strict") == 1
+
+
+def test_tidy_labels_moves_or_hides_labels_on_one_point():
+    plt = report._plt()
+    fig, ax = plt.subplots(figsize=(4, 3))
+    ax.plot([0.0, 1.0], [0.0, 1.0], "o")
+    xy = (0.5, 0.5)
+    places = around(xy)
+    anns = [ax.annotate(text, xy, xytext=places[0][1], textcoords="offset points", ha=places[0][2],
+                        va=places[0][3]) for text in ("first label", "second label")]
+    assert overlapping_labels(fig) == [("first label", "second label")]  # drawn where they were made: on each other
+    assert tidy_labels(fig, [(a, places) for a in anns]) == []
+    assert overlapping_labels(fig) == []
+    assert anns[0].xyann == places[0][1]  # the first keeps the best place, the second is moved and still shown
+    assert anns[1].xyann != places[0][1] and anns[1].get_visible()
+    plt.close(fig)
+    # more labels than the places around the point: those left without one are hidden, and named
+    fig, ax = plt.subplots(figsize=(2.5, 1.6))
+    ax.plot([0.0, 1.0], [0.0, 1.0], "o")
+    anns = [ax.annotate(f"a long label number {k}", xy, xytext=places[0][1], textcoords="offset points")
+            for k in range(12)]
+    hidden = tidy_labels(fig, [(a, places) for a in anns])
+    assert overlapping_labels(fig) == []
+    assert hidden and hidden == [a.get_text() for a in anns if not a.get_visible()]
+    assert anns[0].get_visible() and len(hidden) < len(anns)
+    plt.close(fig)
+
+
+def test_every_figure_links_the_rows_it_draws(tiny_sweep):
+    run, rep = tiny_sweep
+    page = (rep / "index.html").read_text()
+    figures = re.findall(r"<figure[^>]*>.*?</figure>", page, re.S)
+    assert len(figures) == 10
+    linked = []
+    for f in figures:
+        hrefs = re.findall(r'<p class="download"><a href="([^"]+)" download>', f)
+        assert len(hrefs) == 1, f[-300:]
+        path = rep / urllib.parse.unquote(hrefs[0])
+        assert path.parent == rep / "figure-data" and path.is_file(), hrefs[0]
+        linked.append(path.name)
+    assert sorted(set(linked)) == sorted(p.name for p in (rep / "figure-data").iterdir())  # none unlinked
+    head = next(f for f in figures if f.startswith('<figure id="headline-push_pull"'))
+    assert 'href="figure-data/headline-push_pull.csv"' in head
+    # the headline's rows: every held-out run of every variant, with the store's own numbers (percentage points)
+    # and the run's verdict under its policy's constraint, judged here from the raw store
+    raw = json.loads((run / "results.json").read_text())["tasks"]["push_pull"]["variants"]
+    with (rep / "figure-data" / "headline-push_pull.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    want = [(v, r) for v, s in raw.items() for r in s["per_seed"]]
+    assert len(rows) == len(want) == 12
+    for row, (v, r) in zip(rows, want, strict=True):
+        assert (row["task"], row["variant"], row["episode"]) == ("push_pull", v, r["episode"])
+        assert int(row["channel_seed"]) == r["seed"] and row["train_seed"] == str(r.get("train_seed", ""))
+        for k in ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct"):
+            assert float(row[k]) == r[k]
+        c = raw[v].get("constraint")
+        met = "" if c is None else str(r["angle_error_increase_pct"] <= c["angle_pct"]
+                                      and r["velocity_error_increase_pct"] <= c["velocity_pct"])
+        assert row["met"] == met
+    assert {row["met"] for row in rows} == {"", "True", "False"}  # the fixture has all three kinds
+    # the time plots' rows: one per slot, each variant's bytes as the trace has them
+    store = ResultsStore.load(run / "results.json")
+    with np.load(run / store.tasks["push_pull"].trace.file) as z:
+        t_s, names, sent = z["t_s"], [str(v) for v in z["variants"]], z["bytes"]
+    with (rep / "figure-data" / "trace-push_pull.csv").open(newline="") as f:
+        trows = list(csv.DictReader(f))
+    assert [float(x["t_s"]) for x in trows] == t_s.tolist()
+    assert [float(x["fs:bytes"]) for x in trows] == sent[names.index("fs")].tolist()
+
+
+def _episode_cells(text):
+    """(task, episode, variant) -> metric -> the cell's text, from episodes.html."""
+    out = {}
+    for attrs, row in re.findall(r"<tr (data-task=[^>]*)>(.*?)</tr>", text, re.S):
+        a = dict(re.findall(r'data-(\w+)="([^"]*)"', attrs))
+        out[(html.unescape(a["task"]), html.unescape(a["episode"]), html.unescape(a["variant"]))] = {
+            m: html.unescape(v) for m, v in re.findall(r'<td data-metric="(\w+)">([^<]*)</td>', row)}
+    return out
+
+
+def _signed_pp(x):
+    return f"{x + 0.0:+.5f} pp".replace("-", "−")
+
+
+def _check_episodes(rep, runs):
+    """episodes.html and episodes.csv against the per-run table ``runs`` grouped here by pandas."""
+    import pandas as pd  # noqa: PLC0415 - heavy; only these checks need it
+
+    incs = ["angle_error_increase_pct", "velocity_error_increase_pct"]
+    runs = runs.assign(met01=runs["met"].map({True: 1.0, False: 0.0, "True": 1.0, "False": 0.0}).astype(float))
+    g = runs.groupby(["task", "episode", "variant"], sort=False)
+    want = g[["load_reduction_pct", *incs, "met01"]].mean().join(g.size().rename("runs")).join(
+        g["channel_seed"].nunique().rename("channel_seeds")).join(g["train_seed"].nunique().rename("train_seeds"))
+    cells = _episode_cells((rep / "episodes.html").read_text())
+    assert set(cells) == set(want.index) and len(cells) == 5
+    got = pd.read_csv(rep / "episodes.csv", dtype={"task": str, "episode": str, "variant": str})
+    assert len(got) == len(want)
+    for _, row in got.iterrows():
+        w = want.loc[(row["task"], row["episode"], row["variant"])]
+        for k in ("load_reduction_pct", *incs):
+            assert row[k] == pytest.approx(w[k], rel=1e-12, abs=1e-15)
+        assert (row["runs"], row["channel_seeds"], row["train_seeds"]) == (w["runs"], w["channel_seeds"],
+                                                                           w["train_seeds"])
+        assert (pd.isna(row["met_share"]) and pd.isna(w["met01"])) or row["met_share"] == pytest.approx(w["met01"])
+        c = cells[(row["task"], row["episode"], row["variant"])]
+        assert c["load_reduction_pct"] == f"{w['load_reduction_pct']:.2f} %"
+        assert [c[k] for k in incs] == [_signed_pp(w[k]) for k in incs]
+        assert c["runs"] == str(int(w["runs"])) and c["met_share"] == ("" if pd.isna(w["met01"]) else
+                                                                  f"{100 * w['met01']:.0f} %")
+    return want
+
+
+def test_episodes_page_means_are_the_runs_tables(tiny_sweep, tmp_path):
+    import pandas as pd  # noqa: PLC0415 - heavy; only this test needs it
+
+    run, rep = tiny_sweep
+    want = _check_episodes(rep, pd.read_parquet(run / "runs.parquet"))
+    ppdqn = want.loc[("push_pull", "push_pull_seed16.mcap", "fs_ppdqn_sc")]
+    assert (ppdqn["runs"], ppdqn["train_seeds"], ppdqn["channel_seeds"]) == (4, 2, 2)
+    assert 'href="episodes.html"' in (rep / "index.html").read_text()
+    assert "from runs.parquet" in (rep / "index.html").read_text()
+    # without runs.parquet the page is runs.csv's, with the same means
+    copy_dir = tmp_path / "run"
+    shutil.copytree(run, copy_dir)
+    (copy_dir / "runs.parquet").unlink()
+    write_report(copy_dir, tmp_path / "rep-csv")
+    assert "from runs.csv" in (tmp_path / "rep-csv" / "index.html").read_text()
+    _check_episodes(tmp_path / "rep-csv", pd.read_csv(run / "runs.csv", dtype={"episode": str}))
+    # with neither, the page says so and the report is whole
+    (copy_dir / "runs.csv").unlink()
+    index = write_report(copy_dir, tmp_path / "rep-none")
+    page = index.read_text()
+    episodes = (tmp_path / "rep-none" / "episodes.html").read_text()
+    assert '<p class="missing" id="no-runs">' in episodes and "neither runs.parquet nor runs.csv" in episodes
+    assert "<tr data-task" not in episodes and not (tmp_path / "rep-none" / "episodes.csv").exists()
+    assert 'href="episodes.html"' in page and "no per-run table in this run" in page
+    assert page.count("<img ") == 10 and 'id="table-push_pull"' in page
+    assert "runs.parquet" not in re.findall(r'<section id="files">.*?</section>', page, re.S)[0]
 
 
 def test_report_escapes_and_says_what_is_missing(tiny_sweep, tmp_path):
@@ -377,7 +585,7 @@ def test_report_in_headless_chromium(tiny_sweep, tmp_path):
     m = re.search(r'<pre id="probe">(.*?)</pre>', r.stdout, re.S)
     assert m, r.stdout[-2000:]
     probe = json.loads(html.unescape(m.group(1)))
-    assert probe == {"images": 9, "bad": [], "errors": []}
+    assert probe == {"images": 10, "bad": [], "errors": []}
     assert not [ln for ln in r.stderr.splitlines() if "CONSOLE" in ln and ("ERROR" in ln or "Uncaught" in ln)]
     cells = Cells()
     cells.feed(r.stdout)  # the DOM as the browser built it
@@ -401,7 +609,7 @@ def test_report_in_headless_chromium(tiny_sweep, tmp_path):
 
 def test_signed_cells():
     assert _load_txt(92.0234) == "−92.02 %" and _load_txt(0.0) == "+0.00 %" and _load_txt(-1.5) == "+1.50 %"
-    assert _inc_txt(0.0043) == "+0.00430 %" and _inc_txt(-0.0003) == "−0.00030 %"
+    assert _inc_txt(0.0043) == "+0.00430 pp" and _inc_txt(-0.0003) == "−0.00030 pp" and _inc_txt(-0.0) == "+0.00000 pp"
 
 
 def test_report_markdown_names_command_revision_and_machine(tiny_sweep):

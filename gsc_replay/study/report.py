@@ -1,40 +1,46 @@
 """``gsc-replay report RUN_DIR``: one self-contained HTML page from a sweep's results store.
 
 The report reads ``results.json``, the per-slot traces (``stages/trace_*.npz``)
-and nothing else; it never replays or trains. Figures are matplotlib PNGs
-embedded as data URIs, so ``index.html`` opens from disk with no network and no
+and, for the per-episode page, the per-run table; nothing else, and it never replays or trains. Figures are
+matplotlib PNGs embedded as data URIs, so ``index.html`` opens from disk with no network and no
 server. Every string that comes from a log, a config or a file name is escaped,
 and every link is a percent-encoded relative file path (a ``javascript:`` or
 other URL in a results file becomes a file name, never a scheme). The trace path
 in a results file must lie inside the run directory and be a regular ``.npz``
 with the arrays the figures need; anything else is a one-line error naming the
 file and the field, before anything is written.
-Next to ``index.html`` the tables are written as ``tables.md`` and ``tables.csv``.
+Next to ``index.html`` the tables are written as ``tables.md`` and ``tables.csv``, the rows behind each figure as
+one CSV each in ``figure-data/`` (linked under the figure), and a per-episode page ``episodes.html`` (and
+``episodes.csv``) from the run's per-run table ``runs.parquet``/``runs.csv``, or saying plainly that it is absent.
 
 What it holds (the paper's Table "Overall performance comparison" and its
 Figs. "Comparison of instant communication load", "... angle error",
 "... velocity error", "Training performance ... with PID controller"):
 a summary; per task first the headline figure (load reduction against error
 increase, one point per held-out run of every policy, a marker per training
-seed, the constraints drawn; increases in percent of the Wireless twin's own
-error), the comparison table with 95 % intervals and constraint marks beside
+seed, filled where the run meets its constraint and open where it breaks it, each
+constraint's allowed region shaded; error increases in percentage points of the normalised error over the Wireless
+twin's, as everywhere in the report), the comparison table with 95 % intervals and constraint marks beside
 the paper's published figures, load and errors against time as small multiples
 (one panel per policy family, Wired and Wireless in each, a rolling mean and a
 linear increase row where the log scale hides the difference), the FS and
 ground-truth phase timelines, the training curves per constraint, and links to
-the files.
+the files. No two text labels of a figure overlap (:func:`tidy_labels`, checked by :func:`overlapping_labels`).
 """
 
 from __future__ import annotations
 
 import base64
 import csv
+import functools
 import io
+import itertools
 import math
 import os
+import re
 import stat
 import urllib.parse
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +61,7 @@ from gsc_replay.results import (
     TestStudy,
     TrainingRecord,
     VariantSummary,
+    constraint_met,
 )
 from gsc_replay.sim.features import FS_PHASES
 from gsc_replay.study.paper import PAPER_COLUMNS, PAPER_TABLE
@@ -67,6 +74,7 @@ from gsc_replay.study.tables import (
     esc,
     headline_html,
     headline_table,
+    inert,
     label,
     render_html,
     seeds_table,
@@ -74,7 +82,8 @@ from gsc_replay.study.tables import (
     table_html,
 )
 
-__all__ = ["breaches", "label", "load_results", "render", "table_html", "write_report"]
+__all__ = ["breaches", "episodes_page", "label", "load_results", "overlapping_labels", "render", "table_html",
+           "tidy_labels", "write_report"]
 
 COLOURS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c")
 
@@ -90,7 +99,7 @@ table.paper{color:#555}table.paper caption,table.results caption{caption-side:to
 padding:.2rem 0}
 .missing{background:#fff4d6;border-left:4px solid #e0a800;padding:.4rem .7rem}
 figure{margin:1rem 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
-figcaption{font-size:.85rem;color:#555}
+figcaption{font-size:.85rem;color:#555}p.download{font-size:.85rem;margin:.2rem 0}
 dl.summary{display:grid;grid-template-columns:max-content auto;gap:.15rem 1rem;font-size:.9rem}
 dl.summary dt{font-weight:600}dl.summary dd{margin:0}
 code{font-size:.85em}
@@ -129,17 +138,30 @@ def paper_table_html(task: str) -> str:
 
 
 def _png(fig: Any) -> str:
+    """``fig`` as an inline PNG (a data URI), its labels made readable first (:func:`tidy_labels`)."""
+    tidy_labels(fig)
+    return _png_uri(fig)
+
+
+def _png_uri(fig: Any) -> str:
     plt = _plt()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=FIG_DPI, bbox_inches="tight")
     plt.close(fig)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
 
 
-def _figure(uri: str, alt: str, caption: str, fig_id: str | None = None, panels: str | None = None) -> str:
-    """``<figure>`` of an inline PNG; ``fig_id`` its id, ``panels`` (a data-panels attribute) its panels' titles."""
+FIG_DPI = 90
+"""Resolution of the report's PNGs."""
+
+
+def _figure(uri: str, alt: str, caption: str, fig_id: str | None = None, panels: str | None = None,
+            data: str | None = None, data_what: str = "the runs behind this figure") -> str:
+    """``<figure>`` of an inline PNG; ``fig_id`` its id, ``panels`` (a data-panels attribute) its panels' titles,
+    ``data`` the link to the CSV of the rows it draws (under the caption)."""
     attrs = (f' id="{esc(fig_id)}"' if fig_id else "") + (f' data-panels="{esc(panels)}"' if panels else "")
-    return f'<figure{attrs}><img src="{uri}" alt="{esc(alt)}"><figcaption>{esc(caption)}</figcaption></figure>'
+    return (f'<figure{attrs}><img src="{uri}" alt="{esc(alt)}"><figcaption>{esc(caption)}</figcaption>'
+            f"{_download(data, data_what)}</figure>")
 
 
 def _plt() -> Any:
@@ -150,6 +172,225 @@ def _plt() -> Any:
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
     return plt
+
+
+# --- labels that do not overlap ----------------------------------------------------------------------------------
+
+Placement = tuple[tuple[float, float], tuple[float, float], str, str]
+"""Where a movable label may go: its anchor ``xy`` (in the label's own ``xycoords``), its offset from it in points,
+and its horizontal and vertical alignment."""
+
+
+def drawn_texts(fig: Any) -> list[Any]:
+    """Every text artist that a draw of ``fig`` renders (visible, not blank), in drawing order: tick labels of ticks
+    in view, axis labels, titles, legend entries, annotations whose point is inside their axes.
+
+    The draw is watched rather than the artists listed, because matplotlib keeps tick labels of ticks out of view
+    and annotations it skips: only what reaches the renderer counts.
+    """
+    from matplotlib.text import Text  # noqa: PLC0415 - heavy (matplotlib); only the figures need it
+
+    seen: list[Any] = []
+    original = Text.draw
+
+    @functools.wraps(original)
+    def watched(self: Any, renderer: Any) -> Any:
+        seen.append(self)
+        return original(self, renderer)
+
+    Text.draw = watched  # type: ignore[method-assign]
+    try:
+        fig.canvas.draw()
+    finally:
+        Text.draw = original  # type: ignore[method-assign]
+    return [t for t in dict.fromkeys(seen) if t.get_visible() and t.get_text().strip()]
+
+
+def _overlap(a: Any, b: Any, tol: float = 0.5) -> bool:
+    """Whether two pixel boxes share more than ``tol`` pixels in both directions (touching is not overlapping)."""
+    return (min(a.x1, b.x1) - max(a.x0, b.x0) > tol) and (min(a.y1, b.y1) - max(a.y0, b.y0) > tol)
+
+
+def text_box(t: Any, renderer: Any) -> Any:
+    """The pixel box of a text artist's text alone (an annotation's leader line left out)."""
+    from matplotlib.text import Annotation, Text  # noqa: PLC0415 - heavy (matplotlib); only the figures need it
+
+    if isinstance(t, Annotation):
+        t.update_positions(renderer)
+        return Text.get_window_extent(t, renderer)
+    return t.get_window_extent(renderer)
+
+
+def overlapping_labels(fig: Any) -> list[tuple[str, str]]:
+    """Every pair of drawn text labels of ``fig`` whose extents overlap (pixels, after a draw), as their texts;
+    [] for a figure in which every label can be read."""
+    texts = drawn_texts(fig)
+    renderer = fig.canvas.get_renderer()
+    boxes = [text_box(t, renderer) for t in texts]
+    return [(texts[i].get_text(), texts[j].get_text()) for i, j in itertools.combinations(range(len(texts)), 2)
+            if _overlap(boxes[i], boxes[j])]
+
+
+def _thin_ticks(fig: Any, texts: list[Any]) -> list[Any]:
+    """Drop every other major tick (keeping 0) of any axis whose drawn tick labels overlap, until none do;
+    ``texts`` are the drawn texts of the last draw, and the drawn texts after thinning are returned."""
+    for _ in range(5):
+        drawn = set(map(id, texts))
+        renderer = fig.canvas.get_renderer()
+        changed = False
+        for ax in fig.axes:
+            for axis in (ax.xaxis, ax.yaxis):
+                boxes = [text_box(t, renderer) for t in axis.get_majorticklabels() if id(t) in drawn]
+                if not any(_overlap(a, b) for a, b in itertools.combinations(boxes, 2)):
+                    continue
+                lo, hi = sorted(axis.get_view_interval())
+                locs = [float(x) for x in axis.get_majorticklocs() if lo <= x <= hi]
+                zero = locs.index(0.0) if 0.0 in locs else 0
+                axis.set_ticks([x for i, x in enumerate(locs) if (i - zero) % 2 == 0])
+                changed = True
+        if not changed:
+            break
+        texts = drawn_texts(fig)
+    return texts
+
+
+def _marks(ax: Any) -> np.ndarray:
+    """Pixel positions of the data marks of ``ax``: scatter points and line markers."""
+    pts = [c.get_offset_transform().transform(c.get_offsets()) for c in ax.collections
+           if len(c.get_offsets()) and c.get_offset_transform() is not None]
+    pts += [ln.get_transform().transform(ln.get_xydata()) for ln in ax.get_lines()
+            if ln.get_marker() not in (None, "", "None", " ") and len(ln.get_xydata())]
+    pts = [p for p in pts if p.ndim == 2 and p.shape[1] == 2]
+    return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+
+def tidy_labels(fig: Any, movable: Sequence[tuple[Any, Sequence[Placement]]] = ()) -> list[str]:
+    """Make every label of ``fig`` readable: draw it and freeze its layout, thin tick labels that collide, then put
+    each movable annotation (in the order given: the first ones get the best places) at the first of its
+    placements that stays inside its axes and overlaps no other label, preferring one that covers the fewest data
+    marks; an annotation with no such place is hidden. Returns the hidden annotations' texts."""
+    texts = drawn_texts(fig)  # a draw: the layout is done
+    if fig.get_layout_engine() is not None:
+        fig.set_layout_engine("none")  # the layout of this draw is the one saved: no label moves after the check
+    texts = _thin_ticks(fig, texts)
+    renderer = fig.canvas.get_renderer()
+    mine = {id(a) for a, _ in movable}
+    shown = set(map(id, texts))
+    taken = [text_box(t, renderer) for t in texts if id(t) not in mine]
+    marks = {id(ax): _marks(ax) for ax in fig.axes}
+    hidden = []
+    for ann, places in movable:
+        if id(ann) not in shown:  # its point lies outside its axes: matplotlib does not draw it
+            continue
+        frame = ann.axes.bbox
+        best: tuple[int, int, Any] | None = None
+        for k, place in enumerate(places):
+            _place(ann, place)
+            box = text_box(ann, renderer)
+            inside = (box.x0 >= frame.x0 - 1 and box.x1 <= frame.x1 + 1 and box.y0 >= frame.y0 - 1
+                      and box.y1 <= frame.y1 + 1)
+            if not inside or any(_overlap(box, b, tol=-3.0) for b in taken):
+                continue
+            pts = marks[id(ann.axes)]
+            covered = int(((pts[:, 0] > box.x0 - 2) & (pts[:, 0] < box.x1 + 2) & (pts[:, 1] > box.y0 - 2)
+                           & (pts[:, 1] < box.y1 + 2)).sum())
+            if best is None or covered < best[0]:
+                best = (covered, k, box)
+            if covered == 0:
+                break
+        if best is None:
+            ann.set_visible(False)
+            hidden.append(ann.get_text().replace("\n", " "))
+            continue
+        _place(ann, places[best[1]])
+        taken.append(best[2])
+    return hidden
+
+
+LEADER_PT = 20.0
+"""A label placed further than this from its point (points) is joined to it by a thin leader line."""
+
+
+LEADER = {"arrowstyle": "-", "lw": 0.6, "color": "#777", "shrinkA": 0, "shrinkB": 7}
+"""The leader line of a label made with ``arrowprops=LEADER`` (shown only when the label is placed far)."""
+
+
+def _place(ann: Any, place: Placement) -> None:
+    """Put an annotation at ``place``; its leader line (if it has one) shown only when it is far from its point."""
+    xy, offset, ha, va = place
+    ann.xy, ann.xyann = xy, offset
+    ann.set_horizontalalignment(ha)
+    ann.set_verticalalignment(va)
+    if ann.arrow_patch is not None:
+        ann.arrow_patch.set_visible(math.hypot(*offset) > LEADER_PT)
+
+
+def around(xy: tuple[float, float], gap: float = 8.0) -> list[Placement]:
+    """Placements of a point's label: beside it (right, left), above and below; then further out in eight
+    directions, with a leader line (:data:`LEADER_PT`)."""
+    out: list[Placement] = []
+    for d in (gap, 2 * gap):
+        out += [(xy, (d, d / 2), "left", "bottom"), (xy, (d, -d / 2), "left", "top"),
+                (xy, (-d, d / 2), "right", "bottom"), (xy, (-d, -d / 2), "right", "top"),
+                (xy, (0, d), "center", "bottom"), (xy, (0, -d), "center", "top"),
+                (xy, (1.5 * d, 0), "left", "center_baseline"), (xy, (-1.5 * d, 0), "right", "center_baseline")]
+    for d in (30.0, 50.0, 75.0):
+        for k in range(8):
+            c, s = math.cos(k * math.pi / 4), math.sin(k * math.pi / 4)
+            ha = "left" if c > 0.3 else "right" if c < -0.3 else "center"
+            va = "bottom" if s > 0.3 else "top" if s < -0.3 else "center_baseline"
+            out.append((xy, (d * c, d * s), ha, va))
+    return out
+
+
+def wrap_names(names: Sequence[str], width: int = 32) -> str:
+    """Names joined by commas, broken into lines of about ``width`` characters."""
+    lines: list[str] = []
+    for n in names:
+        if lines and len(lines[-1]) + 2 + len(n) <= width:
+            lines[-1] += ", " + n
+        else:
+            lines.append(n)
+    return ",\n".join(lines)
+
+
+def along_line(x: float) -> list[Placement]:
+    """Placements of a vertical line's name (its x in data coordinates; the text rotated): at the top, left or
+    right of the line, then at the bottom."""
+    return [((x, 1.0), (-2, -3), "right", "top"), ((x, 1.0), (2, -3), "left", "top"),
+            ((x, 0.0), (-2, 3), "right", "bottom"), ((x, 0.0), (2, 3), "left", "bottom"),
+            ((x, 0.5), (-2, 0), "right", "center"), ((x, 0.5), (2, 0), "left", "center")]
+
+
+# --- downloads of the rows behind each figure --------------------------------------------------------------------
+
+DATA_DIR = "figure-data"
+"""The folder beside ``index.html`` that holds one CSV per figure: the rows the figure draws."""
+
+
+class Downloads:
+    """The CSV files behind the report's figures (file name -> text), written into :data:`DATA_DIR`."""
+
+    def __init__(self) -> None:
+        self.files: dict[str, str] = {}
+
+    def add(self, stem: str, header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+        """Keep a CSV of ``rows`` under a file name made of ``stem`` (only letters, digits, ``_.-``; unique);
+        returns its relative, percent-encoded link. Text cells pass :func:`inert` (no formula in a spreadsheet)."""
+        base = re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("._") or "figure"
+        name, k = f"{base}.csv", 2
+        while name in self.files:
+            name, k = f"{base}-{k}.csv", k + 1
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow([inert(str(h)) for h in header])
+        w.writerows([inert(x) if isinstance(x, str) else "" if x is None else x for x in r] for r in rows)
+        self.files[name] = buf.getvalue()
+        return urllib.parse.quote(f"{DATA_DIR}/{name}")
+
+
+def _download(href: str | None, what: str = "the runs behind this figure") -> str:
+    return "" if href is None else f'<p class="download"><a href="{href}" download>{esc(what)} (CSV)</a></p>'
 
 
 REFERENCES: dict[str, dict[str, Any]] = {"wired": {"color": "k", "ls": ":", "lw": 1.0},
@@ -231,13 +472,22 @@ def _window(t: np.ndarray) -> int:
     return int(max(1, min(max(1, len(t) // 5), round(ROLL_S / dt))))
 
 
-def _constraint_rel(c: Constraint, which: str, wl_error: float | None) -> float | None:
-    """A constraint's allowed angle (``which="angle"``) or velocity increase in percent of the Wireless twin's
-    error: its own for a relative one; an absolute one (percentage points) divided by ``wl_error``."""
+def allowance_pp(c: Constraint, which: str, wl_error: float | None) -> float | None:
+    """A constraint's allowed angle (``which="angle"``) or velocity increase in percentage points of the normalised
+    error, the unit of the stores, tables and figures: its own for an absolute one; for a relative one its percent
+    of ``wl_error`` (the Wireless twin's mean error; None without it)."""
     a = c.angle_pct if which == "angle" else c.velocity_pct
-    if c.relative:
+    if not c.relative:
         return a
-    return a / wl_error if wl_error else None
+    return a * wl_error if wl_error else None
+
+
+INCREASES = ("angle_error_increase_pct", "velocity_error_increase_pct")
+"""The stores' error increases (percentage points, despite the ``_pct`` of their names)."""
+UNIT = "pp"
+"""The unit of every error increase in the report: percentage points of the normalised error (the stores' own)."""
+INC_AXIS = "error increase over Wireless (percentage points)"
+"""The axis label of an error increase, after ``angle`` or ``velocity``."""
 
 
 def _grid(fig: Any, n: int, ratios: Sequence[float], share_y: Sequence[bool]) -> tuple[list[list[Any]], int]:
@@ -310,8 +560,9 @@ def error_panels_fig(trace: Mapping[str, np.ndarray], key: str,
                      variants: Mapping[str, VariantSummary] | None = None) -> Any:
     """A normalised error (``key``: ``e_q`` or ``e_dq``) against time, one panel per policy family, Wired and
     Wireless as references in each: above, the error per slot (log scale); below, on a linear scale, the rolling
-    mean of the increase over Wireless's error in the same slot, in percent of Wireless's mean error over the run
-    (the unit of the relative constraints), with each variant's constraint dashed in its colour."""
+    mean of the increase over Wireless's error in the same slot in percentage points of the normalised error (the
+    unit of the stores and tables), with each variant's constraint dashed in its colour (a relative one converted
+    with Wireless's mean error over the run)."""
     plt = _plt()
     t = trace["t_s"]
     names = [str(v) for v in trace["variants"]]
@@ -341,17 +592,17 @@ def error_panels_fig(trace: Mapping[str, np.ndarray], key: str,
             low = axs[1]
             low.axhline(0.0, **REFERENCES["wireless"])
             for v in ([r for r in ("wired",) if r in names] + vs):
-                inc = 100.0 * _rolling(trace[key][names.index(v)] - e_wl, w) / wl_mean
+                inc = 100.0 * _rolling(trace[key][names.index(v)] - e_wl, w)
                 st = REFERENCES[v] if v in REFERENCES else {"color": colours[v], "lw": 1.2}
                 low.plot(t, inc, **st)
                 s = (variants or {}).get(v)
                 c = s.constraint if s is not None else None
-                x = _constraint_rel(c, which, wl_mean) if c is not None else None
+                x = allowance_pp(c, which, wl_mean) if c is not None else None
                 if x is not None:
                     low.axhline(x, color=st["color"], ls="--", lw=0.9)
             low.tick_params(labelsize=7)
             if i % cols == 0:
-                low.set_ylabel("increase\n(% of Wireless)", fontsize=8)
+                low.set_ylabel(f"increase\n({UNIT})", fontsize=8)
         if i >= len(fams) - cols:
             axs[-1].set_xlabel("time (s)", fontsize=8)
     extra = [plt.Line2D([], [], color="k", ls="--", lw=0.9, label="its constraint (bounds the run's average)")]
@@ -359,26 +610,47 @@ def error_panels_fig(trace: Mapping[str, np.ndarray], key: str,
     return fig
 
 
+def trace_rows(trace: Mapping[str, np.ndarray]) -> tuple[list[str], list[list[Any]]]:
+    """The per-slot run behind the time plots, one row per slot: the time, each variant's bytes and both
+    normalised errors, and the phases (FS's and the log's) where the trace has them."""
+    names = [str(v) for v in trace["variants"]]
+    header = ["t_s"] + [f"{v}:{k}" for v in names for k in ("bytes", "e_q", "e_dq")]
+    cols: list[Sequence[Any]] = [trace["t_s"].tolist()]
+    for i in range(len(names)):
+        cols += [trace["bytes"][i].tolist(), trace["e_q"][i].tolist(), trace["e_dq"][i].tolist()]
+    if "fs" in names and "fs_phase" in trace:
+        header.append("fs_phase")
+        cols.append([FS_PHASES[int(k)] for k in trace["fs_phase"][names.index("fs")]])
+    if "log_phase" in trace:
+        header.append("log_phase")
+        cols.append([str(x) for x in trace["log_phase"]])
+    return header, [list(r) for r in zip(*cols, strict=True)]
+
+
 def trace_figures(task: str, trace: Mapping[str, np.ndarray],
-                  variants: Mapping[str, VariantSummary] | None = None) -> list[str]:
+                  variants: Mapping[str, VariantSummary] | None = None,
+                  downloads: Downloads | None = None) -> list[str]:
     """Load against time and both errors against time (small multiples: one panel per policy family), and the
-    phase timelines."""
+    phase timelines; each with a download of the per-slot run they draw (one file for all four)."""
     plt = _plt()
     t = trace["t_s"]
     names = [str(v) for v in trace["variants"]]
     panels = " | ".join(FAMILY_LABELS.get(f, label(f)) for f in family_panels(names))
+    href = downloads.add(f"trace-{task}", *trace_rows(trace)) if downloads is not None else None
+    per_slot = "the per-slot run behind this figure"
     out = [_figure(_png(load_panels_fig(trace)), f"instantaneous load, {task}",
                    f"Instantaneous communication load per slot, one panel per policy family (Wired and Wireless, "
                    f"every slot's full message, in each): a dot per packet sent, the line its rolling mean over "
-                   f"{ROLL_S:g} s (slots sending nothing count as 0 B).", f"load-{task}", panels)]
+                   f"{ROLL_S:g} s (slots sending nothing count as 0 B).", f"load-{task}", panels, href,
+                   per_slot)]
     for key, what in (("e_q", "angle"), ("e_dq", "velocity")):
         out.append(_figure(
             _png(error_panels_fig(trace, key, variants)), f"{what} error, {task}",
             f"Normalised joint {what} error against time, one panel per policy family with Wired and Wireless as "
             f"references: above, per slot on a log scale; below, on a linear scale, the increase over the "
-            f"Wireless twin's error in the same slot (rolling mean over {ROLL_S:g} s) in percent of the Wireless "
-            "twin's mean error over this run, with each policy's constraint dashed (absolute constraints converted "
-            "with that mean error).", f"{what}-error-{task}", panels))
+            f"Wireless twin's error in the same slot (rolling mean over {ROLL_S:g} s) in percentage points, with "
+            "each policy's constraint dashed (relative constraints converted with the Wireless twin's mean error over "
+            "this run).", f"{what}-error-{task}", panels, href, per_slot))
     if "fs" in names and "fs_phase" in trace:
         rows = [("FS", [FS_PHASES[i] for i in trace["fs_phase"][names.index("fs")]])]
         if "log_phase" in trace:
@@ -398,11 +670,20 @@ def trace_figures(task: str, trace: Mapping[str, np.ndarray],
         ax.legend(handles, cats, fontsize=7, ncol=min(6, len(cats)), loc="upper center", bbox_to_anchor=(0.5, -0.45))
         fig.tight_layout()
         out.append(_figure(_png(fig), f"phase timeline, {task}",
-                           "Task phase in every slot: FS's segmentation (Alg. 1-3) and the log's own labels."))
+                           "Task phase in every slot: FS's segmentation (Alg. 1-3) and the log's own labels.",
+                           data=href, data_what=per_slot))
     return out
 
 
-def training_figure(task: str, variant: str, tr: TrainingRecord, constraint_pct: tuple[float, float] | None) -> str:
+TRAINING_COLUMNS = ("episode", "lambda1", "lambda2", "cumulative_load_bytes", "angle_increase_pct",
+                    "velocity_increase_pct")
+"""The columns of a training figure's download (the increases in percentage points)."""
+
+
+def training_figure(task: str, variant: str, tr: TrainingRecord, constraint_pct: tuple[float, float] | None,
+                    downloads: Downloads | None = None) -> str:
+    """Multipliers, load and both error increases (percentage points) per training episode, with a download of
+    the curves."""
     plt = _plt()
     curves = tr.curves
     ep = [c["episode"] + 1 for c in curves]
@@ -413,8 +694,8 @@ def training_figure(task: str, variant: str, tr: TrainingRecord, constraint_pct:
     axes[0].legend(fontsize=7)
     axes[1].plot(ep, [c["cumulative_load_bytes"] for c in curves], color=COLOURS[2])
     axes[1].set_title("cumulative load (B)", fontsize=9)
-    for ax, key, name, ci in ((axes[2], "angle_increase_pct", "angle error increase (%)", 0),
-                              (axes[3], "velocity_increase_pct", "velocity error increase (%)", 1)):
+    for ax, key, name, ci in ((axes[2], "angle_increase_pct", f"angle error increase ({UNIT})", 0),
+                              (axes[3], "velocity_increase_pct", f"velocity error increase ({UNIT})", 1)):
         ax.plot(ep, [c[key] for c in curves], color=COLOURS[3])
         if constraint_pct:
             ax.axhline(constraint_pct[ci], color="k", ls="--", lw=1, label="constraint")
@@ -426,47 +707,46 @@ def training_figure(task: str, variant: str, tr: TrainingRecord, constraint_pct:
         ax.tick_params(labelsize=7)
     fig.tight_layout()
     name = label(variant.partition("#s")[0]) + (f" (training seed {tr.train_seed})" if tr.variant else "")
+    href = None if downloads is None else downloads.add(
+        f"training-{task}-{variant}", ("task", "variant", "train_seed", *TRAINING_COLUMNS),
+        [[task, variant, tr.train_seed, *(c.get(k) for k in TRAINING_COLUMNS)] for c in curves])
     return _figure(_png(fig), f"training curves, {task}, {variant}",
-                   f"Training of {name} on {task}: multipliers, load and average error increase per "
-                   "episode (dashed: the constraint).")
+                   f"Training of {name} on {task}: multipliers, load and average error increase over the Wireless "
+                   f"twin ({UNIT}) per episode (dashed: the constraint).", data=href)
 
 
-def _relative(s: VariantSummary, key: str) -> tuple[float, float]:
-    """An increase (mean, interval) as percent of the Wireless twin's error on the same runs."""
-    err = "mean_angle_error" if key.startswith("angle") else "mean_velocity_error"
-    wl = s.mean[err] - s.mean[key] / 100.0
-    return s.mean[key] / wl, (s.ci95.get(key) or 0.0) / wl
+def _linthresh(allowances: Iterable[float], xs: Iterable[float]) -> float:
+    """The linear range of the symmetric log x axis: a tenth of the smallest allowance drawn, or without one a
+    tenth of the median nonzero |increase| (1e-4 pp without either)."""
+    a = [x for x in allowances if x > 0]
+    if a:
+        return 0.1 * min(a)
+    nz = [abs(x) for x in xs if x and math.isfinite(x)]
+    return 0.1 * float(np.median(nz)) if nz else 1e-4
 
 
-def _rel_run(r: RunRecord, key: str) -> float:
-    """One run's increase in percent of the Wireless twin's error on the same run (NaN without that error)."""
-    err = "mean_angle_error" if key.startswith("angle") else "mean_velocity_error"
-    wl = r[err] - r[key] / 100.0
-    return r[key] / wl if wl > 0 else float("nan")
+ALLOWED = "#55a868"
+"""Colour of a constraint's allowed region (shaded) in the headline figure."""
 
 
-def _label_means(ax: Any, means: Sequence[tuple[float, float, str]]) -> None:
-    """Name each mean beside its ring; means that fall on the same spot (symlog x) share one label."""
-    groups: list[tuple[float, float, list[str]]] = []
-    for x, y, name in means:
-        for gx, gy, names in groups:
-            if abs(math.asinh(x / 0.1) - math.asinh(gx / 0.1)) < 0.25 and abs(y - gy) < 2.5:
-                names.append(name)
-                break
-        else:
-            groups.append((x, y, [name]))
-    for x, y, names in groups:
-        ax.annotate(", ".join(names), (x, y), xytext=(9, 5), textcoords="offset points", fontsize=7, color="#333",
-                    zorder=5)
+def _met(r: RunRecord, c: Constraint | None) -> bool | None:
+    """Whether a run meets ``c`` (None without a constraint, or without the errors a relative one needs)."""
+    if c is None:
+        return None
+    try:
+        return bool(constraint_met(r, c))
+    except KeyError:
+        return None
 
 
 def headline_fig(variants: Mapping[str, VariantSummary]) -> Any | None:
-    """Load reduction against angle (left) and velocity (right) error increase, one point per held-out run of every
-    variant (colour: the policy; marker: its training seed), a ring at each policy's mean, the constraints dashed
-    with the region beyond them shaded; increases in percent of the Wireless twin's own error on the same run.
-    None when no variant has per-run records."""
+    """Load reduction against angle (left) and velocity (right) error increase in percentage points, one point per
+    held-out run of every variant (colour: the policy; marker: its training seed; filled: the run meets its
+    policy's constraint, open: it breaks it, a small dot: no constraint of its own), a ring at each policy's mean,
+    each constraint's allowed region shaded and its bound dashed. Labels are placed by :func:`tidy_labels`, so no
+    two overlap. None when no variant has per-run records."""
     plt = _plt()
-    keyed = {v: [r for r in s.per_seed or () if "angle_error_increase_pct" in r and "load_reduction_pct" in r]
+    keyed = {v: [r for r in s.per_seed or () if all(k in r for k in (*INCREASES, "load_reduction_pct"))]
              for v, s in variants.items()}
     keyed = {v: recs for v, recs in keyed.items() if recs}
     if not keyed:
@@ -479,38 +759,50 @@ def headline_fig(variants: Mapping[str, VariantSummary]) -> Any | None:
     wls = {"angle": wl.mean.get("mean_angle_error") if wl else None,
            "velocity": wl.mean.get("mean_velocity_error") if wl else None}
     cons = {s.constraint.name: s.constraint for v, s in variants.items() if v in keyed and s.constraint is not None}
-    for ax, key, which in ((axes[0], "angle_error_increase_pct", "angle"),
-                           (axes[1], "velocity_error_increase_pct", "velocity")):
-        means: list[tuple[float, float, str]] = []
+    movable: list[tuple[Any, Sequence[Placement]]] = []
+    mean_labels: list[tuple[Any, float, float, str]] = []
+    for ax, key, which in ((axes[0], INCREASES[0], "angle"), (axes[1], INCREASES[1], "velocity")):
+        bounds = [(x, name) for name, c in cons.items() if (x := allowance_pp(c, which, wls[which])) is not None]
         for v, recs in keyed.items():
+            c = variants[v].constraint
             for sd in dict.fromkeys(r.train_seed for r in recs):
                 mine = [r for r in recs if r.train_seed == sd]
-                ax.scatter([_rel_run(r, key) for r in mine], [r["load_reduction_pct"] for r in mine], s=22,
-                           marker="o" if sd is None else marker[sd], color=colour[v], alpha=0.75, linewidths=0,
-                           zorder=3)
+                style = {"marker": "o" if sd is None else marker[sd], "zorder": 3}
+                dots = [r for r in mine if _met(r, c) is None]
+                if dots:
+                    ax.scatter([r[key] for r in dots], [r["load_reduction_pct"] for r in dots], s=9,
+                               color=colour[v], alpha=0.8, linewidths=0, **style)
+                for met in (True, False):
+                    part = [r for r in mine if _met(r, c) is met]
+                    if not part:
+                        continue
+                    face = colour[v] if met else "white"
+                    ax.scatter([r[key] for r in part], [r["load_reduction_pct"] for r in part], s=24 if met else 26,
+                               facecolors=face, edgecolors=colour[v], linewidths=0 if met else 1.1,
+                               alpha=0.85 if met else 1.0, gid="met" if met else "broken", **style)
             s = variants[v]
-            if key in s.mean and "mean_angle_error" in s.mean and "mean_velocity_error" in s.mean:
-                means.append((_relative(s, key)[0], s.mean["load_reduction_pct"], label(v)))
-                ax.scatter([means[-1][0]], [means[-1][1]], s=170, facecolors="none", edgecolors=colour[v],
-                           linewidths=1.8, zorder=4)
-        _label_means(ax, means)
-        xs = []
-        for c in cons.values():
-            x = _constraint_rel(c, which, wls[which])
-            if x is not None:
-                xs.append((x, c.name))
-                ax.plot([x], [0.0], alpha=0)  # inside the autoscaled limits
-        ax.set_xscale("symlog", linthresh=0.1)
-        ax.set_xlabel(f"{which} error increase (% of the Wireless twin's on the same run)", fontsize=9)
-        ax.set_ylabel("load reduction (%)", fontsize=9)
+            if key in s.mean and "load_reduction_pct" in s.mean:
+                x, y = s.mean[key], s.mean["load_reduction_pct"]
+                ax.scatter([x], [y], s=170, facecolors="none", edgecolors=colour[v], linewidths=1.8, zorder=4)
+                mean_labels.append((ax, x, y, label(v)))
+        for x, _ in bounds:
+            ax.plot([x], [0.0], alpha=0)  # inside the autoscaled limits
+        xs = [r[key] for recs in keyed.values() for r in recs]
+        ax.set_xscale("symlog", linthresh=_linthresh([x for x, _ in bounds], xs))
+        ax.set_xlabel(f"{which} {INC_AXIS}", fontsize=9)
+        ax.set_ylabel("load reduction (% of Wired's load)", fontsize=9)
         ax.set_title(f"{which}: up and to the left is better", fontsize=9, loc="left")
         ax.autoscale_view()
         lo, hi = ax.get_xlim()
-        for x, name in xs:
-            ax.axvline(x, color="k", ls="--", lw=1.0, zorder=2)
-            ax.axvspan(x, hi, color="#c44e52", alpha=0.1, lw=0, zorder=1)
-            ax.text(x, 0.98, f" {name} ", transform=ax.get_xaxis_transform(), rotation=90, va="top", ha="right",
-                    fontsize=7)
+        for x, name in sorted(bounds, reverse=True):
+            ax.axvspan(lo, x, color=ALLOWED, alpha=0.12, lw=0, zorder=1)
+            ax.axvline(x, color="#2d6a3e", ls="--", lw=1.0, zorder=2)
+            places = along_line(x)
+            ann = ax.annotate(name, places[0][0], xycoords=ax.get_xaxis_transform(), xytext=places[0][1],
+                              textcoords="offset points", rotation=90, ha=places[0][2], va=places[0][3], fontsize=7,
+                              color="#2d6a3e", gid="label")
+            ann.set_in_layout(False)
+            movable.append((ann, places))
         ax.set_xlim(lo, hi)
         ax.grid(alpha=0.3, lw=0.5)
         ax.tick_params(labelsize=8)
@@ -519,82 +811,160 @@ def headline_fig(variants: Mapping[str, VariantSummary]) -> Any | None:
                 for sd in seeds]
     if seeds:
         handles.append(plt.Line2D([], [], ls="", marker="o", color="#555", label="a run of a non-learning policy"))
-    handles += [plt.Line2D([], [], ls="", marker="o", ms=11, mfc="none", mec="#555", mew=1.8,
+    handles += [plt.Line2D([], [], ls="", marker="o", color="#555",
+                           label="filled (any shape): the run meets its constraint"),
+                plt.Line2D([], [], ls="", marker="o", mfc="white", mec="#555", mew=1.1,
+                           label="open (any shape): the run breaks it"),
+                plt.Line2D([], [], ls="", marker="o", ms=3.5, color="#555",
+                           label="dot: no constraint of its own"),
+                plt.Line2D([], [], ls="", marker="o", ms=11, mfc="none", mec="#555", mew=1.8,
                            label="mean of its runs"),
-                plt.Line2D([], [], color="k", ls="--", lw=1.0, label="constraint"),
-                plt.Rectangle((0, 0), 1, 1, color="#c44e52", alpha=0.15, label="beyond it")]
+                plt.Rectangle((0, 0), 1, 1, color=ALLOWED, alpha=0.25, label="allowed by a constraint"),
+                plt.Line2D([], [], color="#2d6a3e", ls="--", lw=1.0, label="its bound")]
     fig.set_figheight(max(4.2, 0.19 * len(handles) + 0.4))  # room for a one-column legend beside the panels
     fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
+    fig.canvas.draw()  # the layout, so that means on the same spot (in pixels) can share one label
+    for ax in axes:
+        groups: list[tuple[np.ndarray, float, float, list[str]]] = []
+        for a, x, y, name in mean_labels:
+            if a is not ax:
+                continue
+            px = ax.transData.transform((x, y))
+            for gpx, _, _, names in groups:
+                if abs(px[0] - gpx[0]) < 12 and abs(px[1] - gpx[1]) < 12:
+                    names.append(name)
+                    break
+            else:
+                groups.append((px, x, y, [name]))
+        for _, x, y, names in groups:
+            places = around((x, y), 9.0)
+            ann = ax.annotate(wrap_names(names), places[0][0], xytext=places[0][1], textcoords="offset points",
+                              ha=places[0][2], va=places[0][3], fontsize=7, color="#333", zorder=5, gid="label",
+                              arrowprops=dict(LEADER))
+            _place(ann, places[0])
+            ann.set_in_layout(False)
+            movable.append((ann, places))
+    tidy_labels(fig, movable)
     return fig
 
 
-def headline_figure(task: str, variants: Mapping[str, VariantSummary]) -> str:
-    """The headline of a task section: :func:`headline_fig` as a figure (or a note that there are no runs)."""
+def hidden_labels(fig: Any) -> list[str]:
+    """The labels :func:`tidy_labels` hid in ``fig`` for want of a free place."""
+    from matplotlib.text import Text  # noqa: PLC0415 - heavy (matplotlib); only the figures need it
+
+    return [t.get_text().replace("\n", " ") for t in fig.findobj(Text)
+            if t.get_gid() == "label" and not t.get_visible()]
+
+
+def headline_rows(task: str, variants: Mapping[str, VariantSummary]) -> tuple[list[str], list[list[Any]]]:
+    """The runs the headline figure draws: one row per held-out run of every variant, with its verdict."""
+    header = ["task", "variant", "label", "constraint", "train_seed", "episode", "channel_seed",
+              "load_reduction_pct", *INCREASES, "met"]
+    rows = []
+    for v, s in variants.items():
+        c = s.constraint
+        for r in s.per_seed or ():
+            if not all(k in r for k in (*INCREASES, "load_reduction_pct")):
+                continue
+            rows.append([task, v, label(v), c.name if c else None, r.train_seed, r.episode, r.seed,
+                         r["load_reduction_pct"], r[INCREASES[0]], r[INCREASES[1]],
+                         _met(r, c)])
+    return header, rows
+
+
+def headline_figure(task: str, variants: Mapping[str, VariantSummary], downloads: Downloads | None = None) -> str:
+    """The headline of a task section: :func:`headline_fig` as a figure (or a note that there are no runs), with
+    a download of its runs."""
     fig = headline_fig(variants)
     if fig is None:
         return '<p class="missing">No per-run records in this results store: the load-error figure is missing.</p>'
+    hidden = hidden_labels(fig)
+    href = downloads.add(f"headline-{task}", *headline_rows(task, variants)) if downloads is not None else None
     return _figure(_png(fig), f"load against error, {task}",
-                   "Who wins where: load reduction against error increase, one point per held-out run of every "
-                   "policy (colour: the policy; marker: its training seed; ring: the mean of its runs), the "
-                   "increases in percent of the Wireless twin's own error on the same run (symmetric log scale, "
-                   "linear within ±0.1 %); dashed: the constraints (absolute ones converted with the Wireless twin's "
-                   "mean error), shaded beyond them.", f"headline-{task}")
+                   "Who wins where: load reduction against error increase over the Wireless twin on the same run "
+                   "(percentage points of the normalised error, symmetric log scale), one point per held-out run "
+                   "of every policy (colour: the policy; marker: its training seed; filled: the run meets its "
+                   "policy's constraint, open: it breaks it, on either error; a small dot: Wired, Wireless and FS, "
+                   "which have none; ring: the mean of its runs); shaded: what each constraint allows, its bound "
+                   "dashed (a relative constraint converted with the Wireless twin's mean error, while each run is "
+                   "judged with its own)."
+                   + (f" Labels left off for want of room (the legend names the colours): {'; '.join(hidden)}."
+                      if hidden else ""), f"headline-{task}", data=href)
 
 
-def pareto_figure(task: str, pareto: ParetoStudy, variants: Mapping[str, VariantSummary]) -> str:
-    """Load reduction against error increase along each baseline's parameter grid, PPDQN's points beside, the
-    increases in relative units: percent of the Wireless twin's own error on the same runs."""
+def pareto_figure(task: str, pareto: ParetoStudy, variants: Mapping[str, VariantSummary],
+                  downloads: Downloads | None = None) -> str:
+    """Load reduction against error increase (percentage points) along each baseline's parameter grid, PPDQN's
+    points beside, with a download of the points drawn."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    movable: list[tuple[Any, Sequence[Placement]]] = []
+    rows: list[list[Any]] = []
 
     def curve(ax: Any, key: str, pts: Sequence[VariantSummary], **style: Any) -> None:
-        xs = [_relative(p, key) for p in pts]
-        ax.errorbar([x for x, _ in xs], [p.mean["load_reduction_pct"] for p in pts], xerr=[e for _, e in xs],
+        ax.errorbar([p.mean[key] for p in pts], [p.mean["load_reduction_pct"] for p in pts],
+                    xerr=[p.ci95.get(key) or 0 for p in pts],
                     yerr=[p.ci95.get("load_reduction_pct") or 0 for p in pts], capsize=2, **style)
+
+    def point(ax: Any, text: str, s: VariantSummary, key: str) -> None:
+        places = around((s.mean[key], s.mean["load_reduction_pct"]), 5.0)
+        ann = ax.annotate(text, places[0][0], xytext=places[0][1], textcoords="offset points", fontsize=7,
+                          ha=places[0][2], va=places[0][3], gid="label", arrowprops=dict(LEADER))
+        _place(ann, places[0])
+        movable.append((ann, places))
+
+    def row(what: str, value: Any, s: VariantSummary) -> list[Any]:
+        return [task, what, value, *(s.mean.get(k) for k in PARETO_METRICS), *(s.ci95.get(k) for k in PARETO_METRICS)]
 
     for k, (fam, fam_pts) in enumerate(pareto.families.items()):
         pts = sorted(fam_pts, key=lambda p: p.value)
-        for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
+        rows += [row(fam, p.value, p.summary) for p in pts]
+        for ax, key in zip(axes, INCREASES, strict=True):
             curve(ax, key, [p.summary for p in pts], marker="o", ms=3, lw=1, color=COLOURS[(k + 3) % len(COLOURS)],
                   label=FAMILIES[fam].label if fam in FAMILIES else fam)
     cons = {}
     learned = pareto.ppdqn
     if learned:
+        rows += [row("ppdqn", p.scale, p.summary) for p in learned]
         # FS&PPDQN trained under each constraint of the study, evaluated like the baselines' grids
-        for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
+        for ax, key in zip(axes, INCREASES, strict=True):
             curve(ax, key, [p.summary for p in learned], marker="*", ms=9, lw=1.2, color="k",
                   label="FS&PPDQN (one policy per constraint)")
             for p in learned:
-                ax.annotate(f"{p.scale:g}x", (_relative(p.summary, key)[0], p.summary.mean["load_reduction_pct"]),
-                            fontsize=7, xytext=(4, -8), textcoords="offset points")
+                point(ax, f"{p.scale:g}x", p.summary, key)
     for v, s in variants.items():
         if v.startswith("fs_ppdqn") and "load_reduction_pct" in s.mean and not learned:
-            for ax, key in ((axes[0], "angle_error_increase_pct"), (axes[1], "velocity_error_increase_pct")):
-                x = _relative(s, key)[0]
-                ax.plot([x], [s.mean["load_reduction_pct"]], "*", ms=10, color="k")
-                ax.annotate(label(v), (x, s.mean["load_reduction_pct"]), fontsize=7, xytext=(4, -8),
-                            textcoords="offset points")
+            rows.append(row(v, None, s))
+            for ax, key in zip(axes, INCREASES, strict=True):
+                ax.plot([s.mean[key]], [s.mean["load_reduction_pct"]], "*", ms=10, color="k")
+                point(ax, label(v), s, key)
         if s.constraint is not None:
             cons[s.constraint.name] = s.constraint
     wl = variants.get("wireless")
     wls = (wl.mean.get("mean_angle_error"), wl.mean.get("mean_velocity_error")) if wl is not None else (None, None)
-    for ax, key, name, w in ((axes[0], "angle_pct", "angle error increase (% of Wireless's)", wls[0]),
-                             (axes[1], "velocity_pct", "velocity error increase (% of Wireless's)", wls[1])):
-        for c in cons.values():
-            if c.relative or w:
-                ax.axvline(getattr(c, key) if c.relative else getattr(c, key) / w, color="k", ls="--", lw=0.8)
-        ax.set_xscale("symlog", linthresh=0.1)
-        ax.set_xlabel(name)
+    for ax, which, w in ((axes[0], "angle", wls[0]), (axes[1], "velocity", wls[1])):
+        bounds = [x for c in cons.values() if (x := allowance_pp(c, which, w)) is not None]
+        for x in bounds:
+            ax.axvline(x, color="k", ls="--", lw=0.8)
+        ax.set_xscale("symlog", linthresh=_linthresh(bounds, [x for ln in ax.get_lines() for x in ln.get_xdata()]))
+        ax.set_xlabel(f"{which} {INC_AXIS}", fontsize=9)
         ax.set_ylabel("load reduction (%)")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
+    tidy_labels(fig, movable)
+    header = ["task", "family", "value", *PARETO_METRICS, *(f"{k}_ci95" for k in PARETO_METRICS)]
+    href = downloads.add(f"pareto-{task}", header, rows) if downloads is not None else None
     return _figure(_png(fig), f"Pareto curves, {task}",
-                   f"Load reduction against error increase, in percent of the Wireless twin's own error on the same "
-                   f"runs, along each baseline's parameter ({pareto.seeds} seeds per test episode, 95 % intervals) "
+                   f"Load reduction against error increase over the Wireless twin on the same runs (percentage "
+                   f"points), along each baseline's parameter ({pareto.seeds} seeds per test episode, 95 % intervals) "
                    "and of FS&PPDQN trained under each constraint (stars, labelled with the constraint as a multiple "
                    "of the strict one, the mean across its training seeds with the interval across them; without a "
-                   "Pareto run of it, its test points); dashed: the constraints, the "
-                   "absolute ones converted with the Wireless twin's mean error.")
+                   "Pareto run of it, its test points); dashed: the constraints, the relative ones converted with "
+                   "the Wireless twin's mean error.", data=href)
+
+
+PARETO_METRICS = ("load_reduction_pct", *INCREASES, "cumulative_load_bytes")
+"""The columns of a Pareto figure's download (each with its interval): the increases in percentage points."""
 
 
 def _load_txt(x: float) -> str:
@@ -602,7 +972,18 @@ def _load_txt(x: float) -> str:
 
 
 def _inc_txt(x: float) -> str:
-    return f"{x + 0.0:+.5f} %".replace("-", "−")
+    """An error increase in percentage points, signed: ``+0.00430 pp``."""
+    return f"{x + 0.0:+.5f} {UNIT}".replace("-", "−")
+
+
+def allowance_txt(c: Mapping[str, Any] | Constraint) -> str:
+    """What a constraint allows: ``angle +0.002 pp, velocity +0.005 pp`` (absolute: percentage points) or ``angle
+    +1 %, velocity +1 % of the Wireless twin's error`` (relative)."""
+    a, v, rel = ((c.angle_pct, c.velocity_pct, c.relative) if isinstance(c, Constraint)
+                 else (c.get("angle_pct"), c.get("velocity_pct"), bool(c.get("relative"))))
+    if rel:
+        return f"angle +{a:g} %, velocity +{v:g} % of the Wireless twin's error"
+    return f"angle +{a:g} {UNIT}, velocity +{v:g} {UNIT}"
 
 
 def test_html(task: str, test: TestStudy) -> str:
@@ -647,8 +1028,8 @@ def pareto_ppdqn_html(task: str, pareto: ParetoStudy) -> str:
         seeds = p.summary.train_seeds or ()
         per_seed = ", ".join(f"{s.mean['load_reduction_pct']:.1f}" for s in seeds)
         meeting = "" if not seeds else f"{sum(s.meets for s in seeds)}/{len(seeds)}"
-        rows.append(f"<tr><td>{p.scale:g} x strict ({c.angle_pct if c else nan:g} % / "
-                    f"{c.velocity_pct if c else nan:g} %)</td><td>{_load_txt(m['load_reduction_pct'])}</td>"
+        rows.append(f"<tr><td>{p.scale:g} x strict ({esc(allowance_txt(c)) if c else 'N/A'})</td>"
+                    f"<td>{_load_txt(m['load_reduction_pct'])}</td>"
                     f"<td>{_inc_txt(m['angle_error_increase_pct'])}</td><td>{_inc_txt(m['velocity_error_increase_pct'])}</td>"
                     f"<td>{100 * (nan if frac is None else frac):.0f} %</td><td>{esc(per_seed)}</td>"
                     f"<td>{meeting}</td></tr>")
@@ -657,7 +1038,8 @@ def pareto_ppdqn_html(task: str, pareto: ParetoStudy) -> str:
             "seeds: load reduction against Wireless, error increases (the mean across the training seeds), "
             "share of all runs within the constraint it was trained for, each training seed's load reduction (%) "
             "and the seeds whose policy meets it on at least 95 % of its runs</caption>\n<tr><th>Constraint "
-            "(angle / velocity)</th><th>Load</th><th>Angle</th><th>Velocity</th><th>Met</th><th>Per seed</th>"
+            f"(allowed increases)</th><th>Load</th><th>Angle ({UNIT})</th><th>Velocity ({UNIT})</th><th>Met</th>"
+            "<th>Per seed</th>"
             "<th>Seeds meeting</th></tr>\n" + "\n".join(rows) + "\n</table>")
 
 
@@ -677,7 +1059,7 @@ def study_html(task: str, study: ConditionStudy) -> str:
                 cells.append("<td>N/A</td>")
                 continue
             txt = (f"−{s.mean['load_reduction_pct']:.1f} % / "
-                   f"+{s.mean.get('velocity_error_increase_pct', float('nan')):.4f} %")
+                   f"{_inc_txt(s.mean.get('velocity_error_increase_pct', float('nan')))}")
             bad = bool(breaches(s))
             if s.constraint_met_fraction is not None:
                 txt += f" ({100 * s.constraint_met_fraction:.0f} % met)"
@@ -690,7 +1072,8 @@ def study_html(task: str, study: ConditionStudy) -> str:
             f"<tr><th>Condition</th>{head}</tr>\n" + "\n".join(rows) + "\n</table>")
 
 
-def distance_figure(task: str, study: ConditionStudy) -> str | None:
+def distance_figure(task: str, study: ConditionStudy, downloads: Downloads | None = None) -> str | None:
+    """Load reduction and velocity error increase (percentage points) against distance, with a download."""
     conds = [c for c in study.conditions if c.kind == "distance"]
     if len(conds) < 2:
         return None
@@ -704,15 +1087,19 @@ def distance_figure(task: str, study: ConditionStudy) -> str | None:
         if v != "wired":
             axes[1].plot(d, es, "o-", ms=3, color=COLOURS[k % len(COLOURS)], label=label(v))
     axes[0].set_ylabel("load reduction (%)")
-    axes[1].set_ylabel("velocity error increase (%)")
+    axes[1].set_ylabel(f"velocity error increase ({UNIT})")
     axes[1].set_yscale("symlog", linthresh=1e-4)
     for ax in axes:
         ax.set_xlabel("distance d (m)")
     axes[0].legend(fontsize=7, ncol=2)
     fig.tight_layout()
+    href = None if downloads is None else downloads.add(
+        f"distance-{task}", ("task", "distance_m", "variant", "label", *PARETO_METRICS),
+        [[task, dm, v, label(v), *(s.mean.get(k) for k in PARETO_METRICS)]
+         for c, dm in zip(conds, d, strict=True) for v, s in c.variants.items()])
     return _figure(_png(fig), f"distance sweep, {task}",
-                   "Load reduction and velocity error increase against the robot-server distance, every policy "
-                   "as trained or tuned at the sweep's own distance.")
+                   f"Load reduction and velocity error increase over the Wireless twin ({UNIT}) against the "
+                   "robot-server distance, every policy as trained or tuned at the sweep's own distance.", data=href)
 
 
 def _rel(path: str | Path, base: Path) -> str:
@@ -785,8 +1172,11 @@ def _summary(res: ResultsStore, run_dir: Path) -> str:
     items = [
         ("run", str(run_dir)),
         ("tasks", ", ".join(cfg.get("tasks", res.tasks.keys()))),
-        ("constraints", "; ".join(f"{c['name']} (angle +{c['angle_pct']} %, velocity +{c['velocity_pct']} %)"
-                                  for c in cfg.get("constraints", []))),
+        ("constraints", "; ".join(f"{c['name']} ({allowance_txt(c)})" for c in cfg.get("constraints", []))),
+        ("units", "load reduction: percent of Wired's load; error increases: percentage points (pp) of the "
+                  "normalised error over the Wireless twin's on the same run, in every table, figure and download "
+                  "(the comparison tables' \"(%)\" columns of error increase, and the *_increase_pct columns of "
+                  "the CSV files, hold these points)"),
         ("evaluation channel seeds", _seed_text(cfg.get("eval_seeds", []))),
         ("training channel seeds", f"from {cfg.get('train_channel_seeds_from', '?')} up (disjoint from evaluation)"),
         ("dataset", cfg.get("dataset", "?")),
@@ -850,7 +1240,8 @@ def _seed_text(seeds: Sequence[int]) -> str:
     return ", ".join(map(str, seeds))
 
 
-def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_dir: Path, out_dir: Path) -> str:
+def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_dir: Path, out_dir: Path,
+                  downloads: Downloads) -> str:
     parts = [f'<section id="task-{esc(task)}"><h2>{esc(task)}</h2>']
     if isinstance(t, FailedTask):
         parts.append(f'<p class="missing">This task did not run: {esc(t.error)}</p></section>')
@@ -865,7 +1256,7 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
                  + "."
                  " Cells marked ✗ break their constraint on the mean.</p>")
     parts.append("<h3>Who wins where</h3>")
-    parts.append(headline_figure(task, variants))
+    parts.append(headline_figure(task, variants, downloads))
     parts.append(table_html(task, variants))
     if t.allowances:
         parts.append(f'<p class="allowances">{esc(allowance_text(t))}</p>')
@@ -885,7 +1276,7 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
     if trace is not None:
         parts.append(f"<h3>Per-slot traces</h3><p>Held-out episode {esc(t.trace.episode)}, channel seed "
                      f"{esc(t.trace.seed)}.</p>")
-        parts.extend(trace_figures(task, trace, variants))
+        parts.extend(trace_figures(task, trace, variants, downloads))
     else:
         parts.append('<p class="missing">No per-slot trace in this results store: the time plots are missing.</p>')
     parts.append("<h3>Training</h3>")
@@ -910,18 +1301,18 @@ def _task_section(task: str, t: TaskResult | FailedTask, res: ResultsStore, run_
                      f"final λ = {esc(', '.join(f'{x:.3g}' for x in info.final_lambdas))}.{esc(kept)}</p>")
         if info.curves:
             parts.append(training_figure(task, key, info, (c.angle_pct, c.velocity_pct) if c and not c.relative
-                                         else None))
+                                         else None, downloads))
     if t.test is not None:
         parts.append("<h3>Test episodes</h3>")
         parts.append(test_html(task, t.test))
     if t.pareto is not None:
         parts.append("<h3>Pareto curves</h3>")
-        parts.append(pareto_figure(task, t.pareto, variants))
+        parts.append(pareto_figure(task, t.pareto, variants, downloads))
         parts.append(pareto_ppdqn_html(task, t.pareto))
     if t.study is not None:
         parts.append("<h3>Other conditions</h3>")
         parts.append(study_html(task, t.study))
-        fig = distance_figure(task, t.study)
+        fig = distance_figure(task, t.study, downloads)
         if fig:
             parts.append(fig)
     if t.logs:
@@ -975,7 +1366,25 @@ def profile_fig(agg: Mapping[str, Any], cname: str) -> Any:
     return fig
 
 
-def aggregates_html(res: ResultsStore) -> str:
+def profile_rows(res: ResultsStore, agg: Mapping[str, Any], cname: str) -> tuple[list[str], list[list[Any]]]:
+    """The runs behind a performance profile: every run of each of its senders on every task, with its verdict
+    under the profile's constraint (a sender without one of its own, FS, judged by it)."""
+    header = ["constraint", "task", "sender", "label", "train_seed", "episode", "channel_seed",
+              "load_reduction_pct", *INCREASES, "met"]
+    rows = []
+    for task, t in res.tasks.items():
+        if not isinstance(t, TaskResult):
+            continue
+        c = next((s.constraint for s in t.variants.values() if s.constraint and s.constraint.name == cname), None)
+        for v in agg["senders"]:
+            for r in (t.variants[v].per_seed or ()) if v in t.variants else ():
+                rows.append([cname, task, v, label(v), r.train_seed, r.episode, r.seed, r.metrics.get(
+                    "load_reduction_pct"), *(r.metrics.get(k) for k in INCREASES),
+                    _met(r, c)])
+    return header, rows
+
+
+def aggregates_html(res: ResultsStore, downloads: Downloads | None = None) -> str:
     """The across-task section: every sender's IQM with its interval, the comparisons with their two-way
     intervals, Holm-adjusted p-values and verdicts, and a performance profile per constraint."""
     if not res.aggregates and not res.comparisons:
@@ -992,48 +1401,220 @@ def aggregates_html(res: ResultsStore) -> str:
                                  "every task, 95 % stratified-bootstrap interval (Agarwal et al. 2021)",
                                  "results aggregates"))
         for cname, agg in res.aggregates.items():
+            href = None if downloads is None else downloads.add(f"profile-{cname}", *profile_rows(res, agg, cname))
             parts.append(_figure(_png(profile_fig(agg, cname)), f"performance profiles under {cname}",
                                  f"{cname}: share of runs above each load reduction (each task weighted equally)",
-                                 fig_id=f"profile-{cname}"))
+                                 fig_id=f"profile-{cname}", data=href))
     parts.append("</section>")
     return "".join(parts)
 
 
-def render(res: ResultsStore, run_dir: Path, out_dir: Path) -> str:
+# --- the per-episode page ----------------------------------------------------------------------------------------
+
+RUNS_FILES = ("runs.parquet", "runs.csv")
+"""The run's per-run table (:mod:`gsc_replay.study.runs_table`), in the order the per-episode page reads them."""
+RUNS_NEEDED = ("task", "variant", "episode", "channel_seed", "load_reduction_pct", *INCREASES)
+"""The columns of the per-run table the per-episode page needs (``train_seed``, ``constraint`` and ``met`` are
+used where present)."""
+EPISODE_COLUMNS = ("task", "episode", "variant", "label", "constraint", "runs", "train_seeds", "channel_seeds",
+                   "load_reduction_pct", *INCREASES, "met_share")
+"""The columns of ``episodes.csv``: one row per task x episode x variant (increases in percentage points)."""
+
+
+def read_runs(run_dir: Path) -> tuple[Any | None, str]:
+    """The run's per-run table (``runs.parquet``, else ``runs.csv``) as a DataFrame and the file's name; or None and
+    why not (``absent``, unreadable, or a column missing)."""
+    import pandas as pd  # noqa: PLC0415 - heavy (pandas); only the per-episode page needs it
+
+    for name in RUNS_FILES:
+        path = Path(run_dir) / name
+        if not path.is_file():
+            continue
+        try:
+            df = pd.read_parquet(path) if name.endswith(".parquet") else pd.read_csv(
+                path, dtype={"task": str, "variant": str, "episode": str, "constraint": str})
+        except Exception as e:  # noqa: BLE001 - a damaged table leaves the page saying so and the report whole
+            return None, f"{name} could not be read ({type(e).__name__}: {str(e)[:200]})"
+        missing = [c for c in RUNS_NEEDED if c not in df.columns]
+        if missing:
+            return None, f"{name} has no column {missing[0]!r}"
+        return df, name
+    return None, "absent"
+
+
+def _num(x: Any) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _text(x: Any) -> str:
+    return "" if x is None or (isinstance(x, float) and math.isnan(x)) or str(x) in ("<NA>", "nan") else str(x)
+
+
+def _truth(x: Any) -> float:
+    """A ``met`` cell as 1.0 / 0.0, NaN when empty (parquet booleans, CSV ``True``/``False``)."""
+    if isinstance(x, bool | np.bool_):
+        return float(x)
+    t = _text(x).lower()
+    return 1.0 if t == "true" else 0.0 if t == "false" else math.nan
+
+
+def _mean(xs: Sequence[float]) -> float:
+    ok = [x for x in xs if not math.isnan(x)]
+    return sum(ok) / len(ok) if ok else math.nan
+
+
+def episode_rows(df: Any, res: ResultsStore) -> list[dict[str, Any]]:
+    """One row per task x episode x variant of a per-run table: its runs, training and channel seeds, the mean
+    load reduction and error increases over those runs and the share of them within its constraint (NaN without
+    one). Tasks and variants in the store's order, episodes in the table's."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for rec in df.to_dict("records"):
+        groups.setdefault((_text(rec["task"]), _text(rec["episode"]), _text(rec["variant"])), []).append(rec)
+    tasks = list(res.tasks)
+    first_ep: dict[tuple[str, str], int] = {}
+    for k, (task, ep, _) in enumerate(groups):
+        first_ep.setdefault((task, ep), k)
+
+    def order(key: tuple[str, str, str]) -> tuple[int, int, int]:
+        task, ep, v = key
+        t = res.tasks.get(task)
+        names = list(t.variants) if isinstance(t, TaskResult) else []
+        return (tasks.index(task) if task in tasks else len(tasks), first_ep[(task, ep)],
+                names.index(v) if v in names else len(names))
+
+    rows = []
+    for key in sorted(groups, key=order):
+        recs = groups[key]
+        seeds = {_text(r.get("train_seed")) for r in recs} - {""}
+        rows.append({"task": key[0], "episode": key[1], "variant": key[2], "label": label(key[2]),
+                     "constraint": next((c for r in recs if (c := _text(r.get("constraint")))), ""),
+                     "runs": len(recs), "train_seeds": len(seeds),
+                     "channel_seeds": len({_text(r["channel_seed"]) for r in recs}),
+                     **{k: _mean([_num(r[k]) for r in recs]) for k in ("load_reduction_pct", *INCREASES)},
+                     "met_share": _mean([_truth(r.get("met")) for r in recs])})
+    return rows
+
+
+def _page(title: str, body: str) -> str:
+    return ("<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{esc(title)}</title><style>{CSS}</style></head>\n<body>\n{body}\n</body></html>\n")
+
+
+def episodes_page(res: ResultsStore, run_dir: Path) -> tuple[str, str | None, str]:
+    """``episodes.html``: one row per task x evaluated episode x variant from the run's per-run table, or a page
+    that says plainly that the table is absent (or unreadable). Returns the page, the rows as CSV text (None
+    without a table) and where the rows came from (the table's file name, or why there are none)."""
+    run_dir = Path(run_dir)
+    df, source = read_runs(run_dir)
+    head = (f"<h1>Per episode: {esc(run_dir.name)}</h1><p><a href=\"index.html\">Back to the report</a>. "
+            "Load reduction in percent of Wired's load; error increases in percentage points (pp) of the normalised "
+            "error over the Wireless twin's on the same run.</p>")
+    if df is None:
+        why = ("This run directory has no per-run table (neither runs.parquet nor runs.csv beside results.json), "
+               "so there is no per-episode breakdown: a results store written before every sweep wrote that table. "
+               "Running the sweep again writes it." if source == "absent" else
+               f"The per-run table could not be used: {source}. There is no per-episode breakdown.")
+        note = f'<p class="missing" id="no-runs">{esc(why)}</p>'
+        return _page(f"gsc-replay per episode: {run_dir.name}", head + note), None, source
+    rows = episode_rows(df, res)
+    out = io.StringIO()
+    w = csv.writer(out)
+    w.writerow(EPISODE_COLUMNS)
+    w.writerows([inert(r[k]) if isinstance(r[k], str) else "" if isinstance(r[k], float) and math.isnan(r[k])
+                 else r[k] for k in EPISODE_COLUMNS] for r in rows)  # an empty cell where there is no value
+    cells = []
+    for r in rows:
+        met = "" if math.isnan(r["met_share"]) else f"{100 * r['met_share']:.0f} %"
+        cells.append(
+            f'<tr data-task="{esc(r["task"])}" data-episode="{esc(r["episode"])}" data-variant="{esc(r["variant"])}">'
+            f"<td>{esc(r['task'])}</td><td>{esc(r['episode'])}</td><td>{esc(r['label'])}</td>"
+            f"<td>{esc(r['constraint'])}</td><td data-metric=\"runs\">{r['runs']}</td>"
+            f"<td data-metric=\"train_seeds\">{r['train_seeds'] or ''}</td>"
+            f"<td data-metric=\"channel_seeds\">{r['channel_seeds']}</td>"
+            f"<td data-metric=\"load_reduction_pct\">{_fmt(r['load_reduction_pct'], '{:.2f} %')}</td>"
+            + "".join(f"<td data-metric=\"{k}\">{'N/A' if math.isnan(r[k]) else _inc_txt(r[k])}</td>"
+                      for k in INCREASES)
+            + f"<td data-metric=\"met_share\">{met}</td></tr>")
+    table = (f'<table class="results" id="episodes"><caption>One row per task x evaluated episode x variant, from '
+             f"{esc(source)} ({len(df)} runs): the mean over its runs (its channel seeds, and a learned policy's "
+             "training seeds) of the load reduction and both error increases, and the share of those runs within "
+             "its constraint</caption>\n<tr><th>Task</th><th>Episode</th><th>Method</th><th>Constraint</th>"
+             "<th>Runs</th><th>Training seeds</th><th>Channel seeds</th><th>Load reduction</th>"
+             f"<th>Angle incr. ({UNIT})</th><th>Velocity incr. ({UNIT})</th><th>Constraint met</th></tr>\n"
+             + "\n".join(cells) + "\n</table>")
+    body = head + table + '<p class="download"><a href="episodes.csv" download>these rows (CSV)</a></p>'
+    return _page(f"gsc-replay per episode: {run_dir.name}", body), out.getvalue(), source
+
+
+def render(res: ResultsStore, run_dir: Path, out_dir: Path, downloads: Downloads | None = None,
+           runs_source: str | None = None) -> str:
+    """The report page; ``downloads`` collects the CSV of every figure's rows, ``runs_source`` says where the
+    per-episode page's rows came from (a file name, or why there are none; None: no per-episode page)."""
     tasks = res.tasks
+    downloads = downloads if downloads is not None else Downloads()
     nav = " · ".join(f'<a href="#task-{esc(k)}">{esc(k)}</a>' for k in tasks)
     body = [f"<h1>gsc-replay sweep report: {esc(Path(run_dir).name)}</h1>",
-            f"<p>Generated from <code>{esc(run_dir / 'results.json')}</code> alone. Tasks: {nav}</p>",
-            _summary(res, run_dir)]
+            f"<p>Generated from <code>{esc(run_dir / 'results.json')}</code> alone. Tasks: {nav}</p>"]
+    if runs_source is not None:
+        body.append('<p id="episodes-link">Per episode (every task x evaluated episode x variant): '
+                    '<a href="episodes.html">episodes.html</a>'
+                    + (f" (from {esc(runs_source)})" if runs_source in RUNS_FILES else
+                       " (no per-run table in this run: the page says so)" if runs_source == "absent" else
+                       f" ({esc(runs_source)})") + ".</p>")
+    body.append(_summary(res, run_dir))
     head = headline_html(res)
     if head:
         body.append(f'<section id="headline"><h2>Headline</h2>{head}</section>')
-    body.append(aggregates_html(res))
+    body.append(aggregates_html(res, downloads))
     for task, t in tasks.items():
-        body.append(_task_section(task, t, res, run_dir, out_dir))
+        body.append(_task_section(task, t, res, run_dir, out_dir, downloads))
+    runs = [(n, p) for n, p in (("runs.parquet (every run behind the tables and figures, one row each)",
+                                 run_dir / "runs.parquet"), ("runs.csv (the same rows)", run_dir / "runs.csv"))
+            if p.is_file()]  # a store written before the sweeps wrote the per-run table has none: no dead link
     files = [("results.json", run_dir / "results.json"), ("results.md", run_dir / "results.md"),
-             ("results.csv", run_dir / "results.csv"),
-             ("runs.parquet (every run behind the tables and figures, one row each)", run_dir / "runs.parquet"),
-             ("runs.csv (the same rows)", run_dir / "runs.csv"),
+             ("results.csv", run_dir / "results.csv"), *runs,
              ("tables.md (this report's tables)", out_dir / "tables.md"),
              ("tables.csv", out_dir / "tables.csv")]
+    if runs_source is not None:
+        files.append(("episodes.html (per task x episode x variant)", out_dir / "episodes.html"))
     links = "".join(f'<li><a href="{esc(_rel(p, out_dir))}">{esc(n)}</a></li>' for n, p in files)
+    if downloads.files:
+        links += (f"<li>{esc(DATA_DIR)}/: the rows behind each figure, one CSV each (linked under the figure; "
+                  "error increases in percentage points)</li>")
     body.append(f'<section id="files"><h2>Files</h2><ul>{links}</ul></section>')
-    return ("<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-            f"<title>gsc-replay report: {esc(Path(run_dir).name)}</title><style>{CSS}</style></head>\n<body>\n"
-            + "\n".join(body) + "\n</body></html>\n")
+    return _page(f"gsc-replay report: {Path(run_dir).name}", "\n".join(body))
 
 
 def write_report(run_dir: Path, out_dir: Path | None = None) -> Path:
-    """Render ``run_dir``'s results store into ``out_dir`` (default ``reports/<run-name>/``); returns index.html."""
+    """Render ``run_dir``'s results store into ``out_dir`` (default ``reports/<run-name>/``): ``index.html``, the
+    per-episode page ``episodes.html`` (and ``episodes.csv``), the tables as ``tables.md``/``tables.csv`` and the
+    rows behind each figure in ``figure-data/``; returns index.html."""
     run_dir = Path(run_dir)
     res = load_results(run_dir)
     out_dir = Path(out_dir) if out_dir is not None else Path("reports") / run_dir.resolve().name
     ensure_dir(out_dir)
     md, csv_text = markdown_and_csv(res)
-    page = render(res, run_dir, out_dir)  # first: a store that fails here leaves no tables without their page
+    downloads = Downloads()
+    episodes, episodes_csv, source = episodes_page(res, run_dir)
+    # first: a store that fails here leaves no tables without their page
+    page = render(res, run_dir, out_dir, downloads, source)
+    files: list[tuple[str | os.PathLike[str], Any, bool]] = []
+    if downloads.files:
+        ensure_dir(out_dir / DATA_DIR)
+        files += [(out_dir / DATA_DIR / name, functools.partial(_write, text=text), False)
+                  for name, text in downloads.files.items()]
+    if episodes_csv is not None:
+        files.append((out_dir / "episodes.csv", functools.partial(_write, text=episodes_csv), False))
     # written as one: on a full disk the old report stays whole (or there is none), never tables without a page
-    atomic_write_all([(out_dir / "tables.md", lambda f: f.write(md), False),
-                      (out_dir / "tables.csv", lambda f: f.write(csv_text), False),
-                      (out_dir / "index.html", lambda f: f.write(page), False)])
+    atomic_write_all([*files, (out_dir / "episodes.html", functools.partial(_write, text=episodes), False),
+                      (out_dir / "tables.md", functools.partial(_write, text=md), False),
+                      (out_dir / "tables.csv", functools.partial(_write, text=csv_text), False),
+                      (out_dir / "index.html", functools.partial(_write, text=page), False)])
     return out_dir / "index.html"
+
+
+def _write(f: Any, text: str) -> None:
+    f.write(text)

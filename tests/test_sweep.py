@@ -215,8 +215,13 @@ def test_sigterm_stops_a_parallel_sweep_and_its_workers_at_once(tmp_path):
     assert proc.returncode != 0 and time.monotonic() - t < 30
     assert "Traceback" not in rest and "interrupted" in rest
     # no worker of this sweep is left running, and no stage was finished by a worker after the signal
-    time.sleep(1)
-    alive = [k for k in kids if subprocess.run(["ps", "-p", str(k), "-o", "stat="], check=False,
-                                                  capture_output=True, text=True).stdout.strip() not in ("", "Z")]
-    assert alive == []
+    def alive() -> list[str]:
+        out = [subprocess.run(["ps", "-p", str(k), "-o", "stat=,args="], check=False, capture_output=True,
+                              text=True).stdout.strip() for k in kids]
+        return [o for o in out if o and not o.startswith("Z")]
+
+    deadline = time.monotonic() + 20  # a busy machine may take a moment to reap them; a worker that trains on
+    while alive() and time.monotonic() < deadline:  # would outlive this by minutes
+        time.sleep(0.2)
+    assert alive() == []
     assert not list((out / "stages").glob("train_*/train.json"))

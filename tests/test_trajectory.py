@@ -105,7 +105,8 @@ def test_bad_inputs(tmp_path):
     dup[20] = dup[19]
     tr = load_trajectory(write_mcap_joint_states(tmp_path / "dup.mcap", dup, FR3, q))
     assert tr.source["duplicates_dropped"] == 1
-    with pytest.raises(TopicError, match="no topic /arm/joints; topics: /joint_states"):
+    with pytest.raises(TopicError, match=r"dup\.mcap has no topic /arm/joints \(remapped from /joint_states\); "
+                                         r"its topics: /joint_states"):
         load_trajectory(tmp_path / "dup.mcap", TopicMap(joints="/arm/joints"))
     ur5 = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
            "wrist_3_joint"]

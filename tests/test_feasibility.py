@@ -3,6 +3,9 @@ and a seed whose own draw is feasible keeps it (and so the bytes of its episode)
 
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
 import numpy as np
 import pytest
 
@@ -17,9 +20,8 @@ from gsc_replay.recorders import tasks
 from gsc_replay.recorders.planner import PlanError
 from gsc_replay.recorders.tasks import MAX_ATTEMPTS, draw_episode, plan_episode
 
-SPREAD_SEEDS = range(0, 1000, 17)
-"""59 seeds spread over 0-999 (a step prime to 16, so that every combination of the discrete levels that
-``seed % 16`` sets comes up)."""
+ALL_SEEDS = range(1000)
+"""The seeds every task must record: 0-999."""
 
 PUSH_PULL_REDRAWN = (20, 22, 26, 28, 40, 44, 901)
 """push_pull seeds whose own draw is infeasible: an unreachable via point (20-44, 901) ..."""
@@ -27,25 +29,45 @@ PUSH_PULL_PULL_OUT_OF_REACH = 61
 """... and one whose pull comes too close to the arm's base for the Cartesian IK, after the grasp."""
 
 
-@pytest.mark.parametrize("task", list(TASKS))
-def test_every_seed_plans_a_feasible_episode(task):
-    """Plan only (no simulation) 59 seeds spread over 0-999 of the task: each has a feasible draw within
-    MAX_ATTEMPTS, every redraw keeps the seed's discrete levels, and the object starts within its documented range.
-
-    Planning all of 0-999 of every task takes 4.5 to 6 minutes on one core (the Cartesian segments run the IK at
-    every 1 ms slot: 0.04 s a pick_toss plan, 0.09 s pick_place, 0.13 s push_pull), so this test plans a fixed
-    spread of 59 seeds per task instead (about 15 s for the three tasks on an idle core). All 3000 were planned
-    once, the same way, when the redraw was written: 116 needed a redraw (push_pull 114, pick_toss 2, pick_place
-    0), and none needed more than 5 draws.
-    """
+def plan_seeds(task: str, seeds: list[int]) -> list[tuple[int, int, bool, bool, bool, int]]:
+    """Plan (no simulation) each seed of ``task``: its seed, the draw used, whether the draw keeps the seed's hand
+    flip and its elbow level (within 0.1 rad), whether the object starts within its documented range, and the
+    plan's length in slots. A worker of :func:`test_every_seed_plans_a_feasible_episode`."""
     nominal = S.CUBE_A_M if task != "push_pull" else np.array([S.DRAWER_FRONT_X_M - S.HANDLE_STANDOFF_M, 0.0])
-    for seed in SPREAD_SEEDS:
+    out = []
+    for seed in seeds:
         drawn = plan_episode(task, seed)
         own = draw_episode(task, seed)[2]
-        assert drawn.variation.hand_flip == own.hand_flip
-        assert abs(drawn.variation.elbow_rad - own.elbow_rad) <= 0.1 + 1e-12
-        assert np.all(np.abs(drawn.start_m[:2] - nominal[:2]) <= S.OBJECT_RANGE_M + 1e-12)
-        assert drawn.plan.n_slots > 0
+        out.append((seed, drawn.attempt, drawn.variation.hand_flip == own.hand_flip,
+                    bool(abs(drawn.variation.elbow_rad - own.elbow_rad) <= 0.1 + 1e-12),
+                    bool(np.all(np.abs(drawn.start_m[:2] - nominal[:2]) <= S.OBJECT_RANGE_M + 1e-12)),
+                    drawn.plan.n_slots))
+    return out
+
+
+@pytest.mark.slow
+def test_every_seed_plans_a_feasible_episode():
+    """Plan only (no simulation) every seed 0-999 of every task, in two processes: each has a feasible draw within
+    MAX_ATTEMPTS (an infeasible seed raises InfeasibleSeedError here), every redraw keeps the seed's discrete
+    levels, and the object starts within its documented range. The redraws are the documented ones: 114 of
+    push_pull's seeds, 2 of pick_toss's, none of pick_place's, none needing more than 5 draws, and push_pull's
+    known infeasible seeds among them. (About 5 minutes of CPU: the Cartesian segments run the IK at every 1 ms
+    slot.)"""
+    chunks = [(task, list(ALL_SEEDS[k::8])) for task in TASKS for k in range(8)]
+    with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn")) as pool:
+        done = list(pool.map(plan_seeds, *zip(*chunks, strict=True)))
+    by_task: dict[str, dict[int, tuple[int, bool, bool, bool, int]]] = {t: {} for t in TASKS}
+    for (task, _), rows in zip(chunks, done, strict=True):
+        for seed, *rest in rows:
+            by_task[task][seed] = tuple(rest)  # type: ignore[assignment]
+    for task, rows in by_task.items():
+        assert sorted(rows) == list(ALL_SEEDS), task
+        bad = [(seed, r) for seed, r in rows.items() if not (r[1] and r[2] and r[3] and r[4] > 0)]
+        assert bad == [], (task, bad[:5])
+    redrawn = {t: sorted(s for s, r in rows.items() if r[0] > 0) for t, rows in by_task.items()}
+    assert {t: len(v) for t, v in redrawn.items()} == {"pick_place": 0, "pick_toss": 2, "push_pull": 114}
+    assert max(r[0] for rows in by_task.values() for r in rows.values()) <= 4  # at most 5 draws
+    assert set(PUSH_PULL_REDRAWN) | {PUSH_PULL_PULL_OUT_OF_REACH} <= set(redrawn["push_pull"])
 
 
 @pytest.mark.parametrize("task", list(TASKS))

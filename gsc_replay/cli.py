@@ -9,6 +9,7 @@ ran and what it checked failed (``record``: the task; ``inspect``: the log is in
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import shlex
@@ -220,7 +221,7 @@ def render_inspect(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
+REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads", "urdf": "urdf"}
 """Flags of ``replay`` -> fields of ReplayConfig."""
 
 
@@ -237,6 +238,7 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads"}
 @click.option("--task", default=None, metavar="TASK",
               help="The task the log records, which FS needs: pick_place, pick_toss or push_pull [default: the "
                    "log's own metadata; a robot's bag has none].")
+@O.urdf_option
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the results as JSON here.")
 @click.option("--trace-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -270,6 +272,7 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
 
     chosen, policies = _variants_and_policies(variants, policy_specs)
     cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
+    cfg.robot_description()  # a --urdf that is not a 7-joint arm with two fingers: refused before any work
     for out in (json_out, trace_out, mcap_out):
         if out is not None:
             check_output_target(out)  # a link or a device: --force would not help
@@ -623,14 +626,15 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
 @click.option("--force", is_flag=True, help="Replace the results store --out already holds (another evaluation's).")
 @click.option("--remap", "remaps", multiple=True, metavar="TOPIC=LOG_TOPIC",
               help="Read the toolkit's TOPIC (e.g. /gripper/width) from the logs' LOG_TOPIC (repeatable; as replay's).")
+@O.urdf_option
 @click.option("--final", is_flag=True,
               help="Allow episodes of a dataset's test split among LOGS: a test read, recorded in --ledger.")
 @click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path), default=Path("reports/test-ledger.json"),
               show_default=True, help="With --final: the test ledger the read is recorded in (it must exist).")
 @handle_errors
 def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str | None, out: Path | None,
-             report_dir: Path | None, max_slots: int | None, force: bool, remaps: tuple[str, ...], final: bool,
-             ledger: Path) -> None:
+             report_dir: Path | None, max_slots: int | None, force: bool, remaps: tuple[str, ...], urdf: str | None,
+             final: bool, ledger: Path) -> None:
     """Every policy a sweep trained or tuned in RUN_DIR, with Wired, Wireless and FS, on LOGS (log files or
     dataset directories; robot bags of joint states alone too): the same tables, JSON and report."""
     from gsc_replay.results import ResultsStore
@@ -647,6 +651,9 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
         raise GscError(f"{run_dir} is not a sweep's run directory (no results.json); give a sweep's --out")
     store = ResultsStore.load(run_dir / "results.json")
     replay_cfg = O.replay_config_of_store(store.config, str(run_dir / "results.json"))
+    if urdf is not None:  # the logs' robot, not the Panda: checked before any work
+        replay_cfg = dataclasses.replace(replay_cfg, urdf=urdf)
+    desc = replay_cfg.robot_description()
     n = seeds or len(store.config.get("eval_seeds", [])) or 20
     out = out if out is not None else Path("runs") / f"evaluate-{run_dir.resolve().name}"
     if out.resolve() == run_dir.resolve():
@@ -661,6 +668,8 @@ def evaluate(run_dir: Path, logs: tuple[Path, ...], seeds: int | None, task: str
     from gsc_replay.logs.trajectory import TopicMap
 
     topics = TopicMap.from_remaps(remaps)
+    if desc is not None:
+        topics = dataclasses.replace(topics, joint_names=desc.joint_names)
     tests = test_split_episodes(collect_episodes(logs, store, task, topics))
     read = None
     if tests and not final:

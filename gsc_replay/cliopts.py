@@ -230,6 +230,14 @@ twin_options: Decorator = _compose(
 """The digital twin: TwinConfig's model mismatch, estimate window, predictor and tracking loop, and the reference
 its errors are measured against."""
 
+urdf_option: Decorator = click.option(
+    "--urdf", default=None, metavar="FILE",
+    help="The robot description of your arm, if not the Panda: a 7-joint arm (revolute joints in one chain) with a "
+         "two-finger gripper (two prismatic joints), its joints named as you like. The twin's model is built from it "
+         "and the log's joints are matched to its joints by their exact names (docs/own-bags.md) "
+         "[default: the Panda of example-robot-data].")
+"""``--urdf``: ReplayConfig.urdf (replay, evaluate)."""
+
 _PP = PPDQNConfig()
 PPDQN_PATHS = {"episodes": "episodes", "parallel": "parallel", "lr": "lr", "lagrangian": "lagrangian",
                "state_layout": "state", "train_seed": "seed"}
@@ -368,6 +376,7 @@ def _hooks() -> dict[str, Any]:
     return {"parsers": {Constraint: parse_constraint},
             "readers": {(SweepConfig, "eval_seeds"): _seed_count, (TrainConfig, "eval_seeds"): _seed_count},
             "derived": {TwinConfig: {"kp": lambda t: t.kp, "kd": lambda t: t.kd},
+                        ReplayConfig: {"urdf_sha256": lambda r: r.as_dict().get("urdf_sha256")},
                         SweepConfig: {"train_channel_seeds_from": lambda s: TRAIN_SEED_BASE}}}
 
 

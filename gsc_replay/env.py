@@ -76,6 +76,10 @@ class ReplayConfig:
     error_reference: str = "auto"
     """What the twin's errors are measured against (:mod:`gsc_replay.sim.reference`): ``auto`` (the log's truth
     topic, else the smoothed readings), ``truth``, ``smoothed`` or ``readings``."""
+    urdf: str | None = None
+    """The robot description of another 7-joint arm with a two-finger gripper (``--urdf``): the twin's model,
+    and the names its log's joints are matched by (:func:`gsc_replay.robot.robot_description`); None: the
+    Panda of example-robot-data."""
 
     def __post_init__(self) -> None:
         check_reference(self.error_reference)
@@ -86,8 +90,18 @@ class ReplayConfig:
             raise ConfigError(f"header bytes must be an integer in 0..65535, got {self.header_bytes!r}")
 
     def as_dict(self) -> dict:
-        return {"channel": self.channel.as_dict(), "fs": asdict(self.fs), "twin": self.twin.as_dict(),
-                "threads": self.threads, "header_bytes": self.header_bytes, "error_reference": self.error_reference}
+        """The settings; the robot description's path and content hash only when one is given, so that the
+        stores and content keys of the Panda's runs are unchanged."""
+        d = {"channel": self.channel.as_dict(), "fs": asdict(self.fs), "twin": self.twin.as_dict(),
+             "threads": self.threads, "header_bytes": self.header_bytes, "error_reference": self.error_reference}
+        if self.urdf is not None:
+            d["urdf"] = self.urdf
+            d["urdf_sha256"] = robot.robot_description(self.urdf).sha256
+        return d
+
+    def robot_description(self) -> robot.RobotDescription | None:
+        """The ``--urdf`` robot's description (read and checked once), or None for the Panda."""
+        return None if self.urdf is None else robot.robot_description(self.urdf)
 
 
 @dataclass
@@ -266,6 +280,7 @@ class ReplayEnv:
         if any(r.kind == "fs" for r in rows) and not missing and traj.task not in FS_TASKS:
             raise ConfigError("FS needs the task (pick_place, pick_toss or push_pull); this log does not say which")
         self.seeds = [int(s) for s in seeds]
+        self.desc = cfg.robot_description()
         self.full_bits = F.FEAT_Q if self.joints_only else F.FEAT_FULL
         self.full_bytes = int(F.FEATURE_BYTES[self.full_bits])
         self.header_bytes = int(cfg.header_bytes)
@@ -276,11 +291,11 @@ class ReplayEnv:
         self.thresholds = cfg.fs.resolved(traj.metadata)
         self.tables = None
         if any(r.kind == "fs" for r in rows) and not self.joints_only:
-            self.tables = F.fs_tables(str(traj.task), F.fs_inputs(traj, self.dt), self.thresholds)
+            self.tables = F.fs_tables(str(traj.task), F.fs_inputs(traj, self.dt, self.desc), self.thresholds)
         self.obj = object_from_metadata(traj.metadata if not self.joints_only else {})
-        self.q_rng, self.v_rng = error_scales()
+        self.q_rng, self.v_rng = error_scales(self.desc)
         self.reference = resolve_reference(traj, cfg.error_reference)
-        lim = robot.arm_limits()
+        lim = robot.arm_limits(self.desc)
         self.q_min, self.v_max = lim["q_min"], lim["v_max"]
         n = self.n
         self.closed = traj.gripper_closed if traj.gripper_closed is not None else np.zeros(n, dtype=bool)
@@ -309,12 +324,12 @@ class ReplayEnv:
         """Fresh twins and sender state at slot 0; returns the view policies see."""
         traj, cfg, R = self.traj, self.cfg, self.R
         self.twin = TwinBatch(R, traj.q[0], traj.dq[0], cfg.twin, self.obj, self.thresholds["rho1_n"], cfg.threads,
-                              self.dt)
+                              self.dt, self.desc)
         self.sender_twin: TwinBatch | None = None
         if cfg.channel.ack_loss > 0:
             # the sender's copy of the twin, fed with the deliveries it knows of (the shadow trigger uses it)
             self.sender_twin = TwinBatch(R, traj.q[0], traj.dq[0], cfg.twin, self.obj, self.thresholds["rho1_n"],
-                                         cfg.threads, self.dt)
+                                         cfg.threads, self.dt, self.desc)
         self.ack_gripper = np.zeros(R, dtype=bool)  # the sender's copy of the twin's gripper state, kept by ACKs
         self.last_delivered = np.ones(R, dtype=bool)  # delta^c_{t-1}: a packet went out and was decoded
         self.since_delivery = np.zeros(R)  # slots since the last decoded packet (known to the sender by ACKs)

@@ -42,3 +42,8 @@ class LockedError(GscError):
 class InfeasibleSeedError(GscError):
     """No draw of a recording seed gives an episode the arm can perform (every waypoint reachable, every segment
     within the joint limits)."""
+
+
+class RobotDescriptionError(GscError):
+    """A robot description given with ``--urdf`` cannot be the twin's: unreadable, not a URDF, or not a 7-joint
+    arm (revolute joints in one chain) with a two-finger (prismatic) gripper."""

@@ -12,16 +12,19 @@ with a temporary directory.
 from __future__ import annotations
 
 import functools
+import hashlib
+import itertools
 import os
 import re
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import example_robot_data
 import numpy as np
 import pinocchio as pin
 
-from gsc_replay.errors import GscError
+from gsc_replay.errors import GscError, RobotDescriptionError
 
 URDF_SUBPATH = "panda_description/urdf/panda.urdf"
 PACKAGE_PREFIX = "package://example-robot-data/"
@@ -95,17 +98,33 @@ def _full_model():
     return pin.buildModelFromXML(urdf_text())
 
 
-def load_model(with_fingers: bool = True):
-    """Build the Pinocchio model of the Panda.
+@functools.lru_cache(maxsize=4)
+def _model_of_text(text: str):
+    return pin.buildModelFromXML(text)
+
+
+def load_model(with_fingers: bool = True, desc: RobotDescription | None = None):
+    """Build the Pinocchio model of the Panda (or of ``desc``, a ``--urdf`` robot).
 
     Args:
         with_fingers: keep the two prismatic finger joints (nq = 9). With False
             they are locked at their open position (nq = 7), which is the arm the
             digital twin simulates.
+        desc: another robot's description (:func:`robot_description`); its fingers are locked at their upper
+            limit (the open gripper).
 
     Returns:
         A fresh ``pinocchio.Model`` (callers make their own ``createData()``).
     """
+    if desc is not None:
+        other = _model_of_text(desc.text)
+        if with_fingers:
+            return pin.Model(other)
+        q_open = pin.neutral(other)
+        for name in desc.finger_joints:
+            j = other.joints[other.getJointId(name)]
+            q_open[j.idx_q] = other.upperPositionLimit[j.idx_q]
+        return pin.buildReducedModel(other, [other.getJointId(n) for n in desc.finger_joints], q_open)
     full = _full_model()
     if with_fingers:
         return pin.Model(full)
@@ -115,16 +134,17 @@ def load_model(with_fingers: bool = True):
     return pin.buildReducedModel(full, lock, q_ref)
 
 
-def arm_limits() -> dict[str, np.ndarray]:
-    """Position, velocity and effort limits of the seven arm joints, from the URDF.
+def arm_limits(desc: RobotDescription | None = None) -> dict[str, np.ndarray]:
+    """Position, velocity and effort limits of the seven arm joints, from the URDF (the Panda's, or ``desc``'s).
 
     Returns:
         ``q_min``, ``q_max`` (rad), ``v_max`` (rad/s, symmetric so the
         velocity range is ``2 * v_max``), ``tau_max`` (N m), each shape ``(7,)``.
     """
-    m = _full_model()
-    idx = [m.joints[m.getJointId(n)].idx_q for n in ARM_JOINTS]
-    vidx = [m.joints[m.getJointId(n)].idx_v for n in ARM_JOINTS]
+    m = _full_model() if desc is None else _model_of_text(desc.text)
+    names = ARM_JOINTS if desc is None else desc.arm_joints
+    idx = [m.joints[m.getJointId(n)].idx_q for n in names]
+    vidx = [m.joints[m.getJointId(n)].idx_v for n in names]
     return {
         "q_min": np.array(m.lowerPositionLimit[idx]),
         "q_max": np.array(m.upperPositionLimit[idx]),
@@ -133,8 +153,9 @@ def arm_limits() -> dict[str, np.ndarray]:
     }
 
 
-def urdf_joints() -> list[dict]:
-    """The URDF's joints in file order: name, type, parent, child, origin ``xyz``/``rpy``, ``axis``."""
+def urdf_joints(text: str | None = None) -> list[dict]:
+    """The URDF's joints in file order: name, type, parent, child, origin ``xyz``/``rpy``, ``axis`` (of the
+    Panda's URDF, or of ``text``)."""
     def numbers(text: str) -> np.ndarray:
         return np.array([float(v) for v in text.split()])
 
@@ -145,7 +166,7 @@ def urdf_joints() -> list[dict]:
         return elem.get("link")
 
     out = []
-    for j in ET.fromstring(urdf_text()).iter("joint"):
+    for j in ET.fromstring(urdf_text() if text is None else text).iter("joint"):
         origin = j.find("origin")
         axis = j.find("axis")
         out.append({
@@ -247,17 +268,18 @@ class BatchKinematics:
     ``tests/test_robot.py`` checks it against ``pin.computeFrameJacobian``.
     """
 
-    def __init__(self, frame: str = EE_FRAME):
-        joints = {j["child"]: j for j in urdf_joints()}
+    def __init__(self, frame: str = EE_FRAME, desc: RobotDescription | None = None):
+        joints = {j["child"]: j for j in urdf_joints(None if desc is None else desc.text)}
+        base = BASE_FRAME if desc is None else desc.base_frame
         chain = []
         link = frame
         while link in joints:
             chain.append(joints[link])
             link = joints[link]["parent"]
-        if link != BASE_FRAME:
-            raise GscError(f"frame {frame} is not below {BASE_FRAME}")
+        if link != base:
+            raise GscError(f"frame {frame} is not below {base}")
         self.chain = chain[::-1]
-        col = {n: i for i, n in enumerate(ARM_JOINTS)}
+        col = {n: i for i, n in enumerate(ARM_JOINTS if desc is None else desc.arm_joints)}
         self.cols = [col.get(j["name"]) for j in self.chain]
         if sorted(c for c in self.cols if c is not None) != list(range(N_JOINTS)):
             raise GscError(f"the chain to {frame} does not hold the seven arm joints")
@@ -298,3 +320,133 @@ class BatchKinematics:
         J[:, 1] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
         J[:, 2] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
         return p, J
+
+
+# ------------------------------------------------------------------------------------ another robot (--urdf)
+
+URDF_MAX_BYTES = 50_000_000
+"""The largest robot description read (``--urdf``); a URDF of a 7-joint arm is tens of kB."""
+
+
+@dataclass(frozen=True)
+class RobotDescription:
+    """Another robot's URDF (``--urdf``): a 7-joint arm with a two-finger gripper, its joints named as it likes.
+
+    The arm's joints are its revolute joints in chain order (base to tool: the Panda's ``joint1 .. joint7``),
+    the fingers its two prismatic joints in file order. The base frame is the chain's root link; the tool frame
+    (the Panda's ``panda_hand_tcp``) is the end of the fixed joints below the fingers' parent link, while each
+    link has one fixed child (the fingers' parent itself without one).
+    """
+
+    path: str
+    text: str = field(repr=False)
+    sha256: str
+    name: str
+    arm_joints: tuple[str, ...]
+    finger_joints: tuple[str, ...]
+    base_frame: str
+    ee_frame: str
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The arm's joints then the fingers': the names a log's joint topic is matched by."""
+        return self.arm_joints + self.finger_joints
+
+
+def robot_description(path: str | os.PathLike) -> RobotDescription:
+    """Read and check a ``--urdf`` file (once per path and content in a process).
+
+    Raises:
+        RobotDescriptionError: one line: a file that is missing, unreadable, not UTF-8 or not a URDF; one
+            without exactly 7 revolute joints (saying how many it has) in one chain, or 2 prismatic finger
+            joints; one Pinocchio cannot build, or whose arm joints do not all turn about their own z axis.
+    """
+    p = Path(path)
+    try:
+        if not p.exists():
+            raise RobotDescriptionError(f"--urdf {path}: no such file")
+        if not p.is_file():
+            raise RobotDescriptionError(f"--urdf {path}: not a regular file")
+        with open(p, "rb") as f:
+            data = f.read(URDF_MAX_BYTES + 1)
+    except OSError as exc:
+        raise RobotDescriptionError(f"--urdf {path}: cannot read it ({exc.strerror or exc})") from None
+    if len(data) > URDF_MAX_BYTES:
+        raise RobotDescriptionError(f"--urdf {path}: larger than {URDF_MAX_BYTES // 1_000_000} MB; not a URDF")
+    return _description(str(path), data)
+
+
+@functools.lru_cache(maxsize=4)
+def _description(path: str, data: bytes) -> RobotDescription:
+    where = f"--urdf {path}"
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise RobotDescriptionError(f"{where} is not a URDF (not UTF-8 text)") from None
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise RobotDescriptionError(f"{where} is not a URDF (not XML: {exc})") from None
+    if root.tag != "robot":
+        raise RobotDescriptionError(f"{where} is not a URDF (its root element is <{root.tag}>, not <robot>)")
+    try:
+        joints = urdf_joints(text)
+    except GscError as exc:
+        raise RobotDescriptionError(f"{where} is not a usable URDF ({exc})") from None
+    revolute = [j for j in joints if j["type"] == "revolute"]
+    prismatic = [j for j in joints if j["type"] == "prismatic"]
+    if len(revolute) != N_JOINTS:
+        names = f" ({', '.join(str(j['name']) for j in revolute)})" if revolute else ""
+        raise RobotDescriptionError(f"{where} has {len(revolute)} revolute joints{names}; the twin's arm needs "
+                                    f"exactly {N_JOINTS}")
+    if len(prismatic) != 2:
+        raise RobotDescriptionError(f"{where} has {len(prismatic)} prismatic joints; the twin needs exactly 2 "
+                                    "(the gripper's fingers)")
+    by_child = {j["child"]: j for j in joints}
+
+    def ancestors(link: str) -> list[str]:
+        out, seen = [], {link}
+        while link in by_child:
+            j = by_child[link]
+            out.append(j["name"])
+            link = j["parent"]
+            if link in seen:
+                raise RobotDescriptionError(f"{where} is not a URDF tree (link {link} is its own ancestor)")
+            seen.add(link)
+        return out
+
+    above = {j["name"]: ancestors(j["child"]) for j in revolute}
+    arm = sorted(revolute, key=lambda j: len(above[j["name"]]))
+    for prev, nxt in itertools.pairwise(arm):
+        if prev["name"] not in above[nxt["name"]]:
+            raise RobotDescriptionError(f"{where}: its revolute joints {prev['name']} and {nxt['name']} are not "
+                                        "on one chain; the twin's arm is a serial chain of 7")
+    base = arm[0]["parent"]
+    while base in by_child:
+        base = by_child[base]["parent"]
+    hand = prismatic[0]["parent"]
+    if prismatic[1]["parent"] != hand or arm[-1]["name"] not in ancestors(hand):
+        raise RobotDescriptionError(f"{where}: its prismatic joints {prismatic[0]['name']} and "
+                                    f"{prismatic[1]['name']} are not two fingers on one link below the arm")
+    tool = hand
+    while len(fixed := [j for j in joints if j["parent"] == tool and j["type"] == "fixed"]) == 1:
+        tool = fixed[0]["child"]
+    desc = RobotDescription(path=path, text=text, sha256=hashlib.sha256(data).hexdigest(),
+                            name=root.get("name", ""), arm_joints=tuple(str(j["name"]) for j in arm),
+                            finger_joints=tuple(str(j["name"]) for j in prismatic), base_frame=str(base),
+                            ee_frame=str(tool))
+    try:
+        model = load_model(with_fingers=False, desc=desc)
+    except (RuntimeError, ValueError, IndexError) as exc:  # Pinocchio's parser, in its own words
+        raise RobotDescriptionError(f"{where}: Pinocchio cannot build a model of it "
+                                    f"({' '.join(str(exc).split())})") from None
+    if model.nq != N_JOINTS or not model.existFrame(desc.ee_frame):
+        raise RobotDescriptionError(f"{where}: its arm model has {model.nq} coordinates, not {N_JOINTS}")
+    if tuple(model.names[1:]) != desc.arm_joints:  # the twin's q is the log's columns, in chain order
+        raise RobotDescriptionError(f"{where}: Pinocchio orders its joints {', '.join(model.names[1:])}, not in "
+                                    f"chain order {', '.join(desc.arm_joints)}")
+    try:
+        BatchKinematics(desc.ee_frame, desc)
+    except GscError as exc:
+        raise RobotDescriptionError(f"{where}: {exc}") from None
+    return desc

@@ -302,9 +302,9 @@ def test_two_joint_topics_and_a_width_without_fingers(ros2_bag, tmp_path):
                    "(the width is their sum); its joints: " + ", ".join(f"panda_joint{i}" for i in range(1, 8)))
 
 
-def test_evaluate_runs_a_sweeps_policies_on_a_renamed_bag(ros2_bag, tmp_path):
-    """``evaluate --task --remap`` on the renamed ROS 2 bag gives the FS and FS&PPDQN figures the original log
-    gives (the same runs: channel seeds, slots, policies), object error aside."""
+def tiny_sweep(tmp_path: Path) -> Path:
+    """A sweep of push-and-pull's strict constraint, as small as one runs (one episode, 300 slots): its run
+    directory, for ``evaluate``."""
     from tests.conftest import BUNDLED_DATASET  # noqa: PLC0415
 
     run_dir = tmp_path / "run"
@@ -312,6 +312,13 @@ def test_evaluate_runs_a_sweeps_policies_on_a_renamed_bag(ros2_bag, tmp_path):
             "--parallel", 1, "--train-seeds", 1, "--eval-seeds", 1, "--max-slots", 300, "--baselines", "none",
             "--jobs", 1, "--out", run_dir, "--report-dir", tmp_path / "rep")
     assert r.exit_code == 0, r.output
+    return run_dir
+
+
+def test_evaluate_runs_a_sweeps_policies_on_a_renamed_bag(ros2_bag, tmp_path):
+    """``evaluate --task --remap`` on the renamed ROS 2 bag gives the FS and FS&PPDQN figures the original log
+    gives (the same runs: channel seeds, slots, policies), object error aside."""
+    run_dir = tiny_sweep(tmp_path)
     got = {}
     for name, log, extra in (("log", LOG, []), ("bag", ros2_bag, ["--task", "push_pull", *remaps(False)])):
         r = run("evaluate", run_dir, log, "--seeds", 2, "--max-slots", N, "--out", tmp_path / name, *extra)

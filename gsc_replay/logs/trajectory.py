@@ -121,6 +121,9 @@ class TopicMap:
     phase: str = T.TOPIC_PHASE
     truth: str = T.TOPIC_TRUTH_JOINT_STATES
     """JointState topic of the true joint state (a simulated log's); absent on a real robot's log."""
+    joint_names: tuple[str, ...] | None = None
+    """The 7 arm joints in chain order, then the 2 fingers, matched by these exact names (a ``--urdf`` robot's:
+    :attr:`gsc_replay.robot.RobotDescription.joint_names`); None: by :func:`match_joints`'s patterns."""
 
     @classmethod
     def from_remaps(cls, remaps: Iterable[str] = (), joint_topic: str | None = None) -> TopicMap:
@@ -147,7 +150,7 @@ class TopicMap:
         if joint_topic is not None and given is not None and given != joint_topic:
             raise ConfigError(f"--joint-topic {joint_topic} and --remap {T.TOPIC_JOINT_STATES}={given} name two "
                               "joint topics; give one")
-        values = {REMAPPABLE[ours]: theirs for ours, theirs in chosen.items()}
+        values: dict[str, Any] = {REMAPPABLE[ours]: theirs for ours, theirs in chosen.items()}
         if joint_topic is not None:
             values["joints"] = joint_topic
         return cls(**values)
@@ -381,14 +384,17 @@ def log_topics(path: str | os.PathLike) -> dict[str, str]:
     return dict(bags.bag_topics(path))
 
 
-def match_joints(names) -> tuple[list[int], list[int]]:
+def match_joints(names, expected: tuple[str, ...] | None = None) -> tuple[list[int], list[int]]:
     """Columns of the 7 arm joints (in order) and of the 2 fingers (may be empty), matched by name.
 
-    Any prefix is accepted (``panda_joint1``, ``fr3_joint1``, ``arm/joint1``).
+    Any prefix is accepted (``panda_joint1``, ``fr3_joint1``, ``arm/joint1``); with ``expected`` (a ``--urdf``
+    robot's 7 arm joints then its 2 fingers) those exact names instead.
 
     Raises:
         TopicError: the arm joints cannot all be found, or one is found twice.
     """
+    if expected is not None:
+        return _match_exact(list(names), expected)
     arm: dict[int, list[int]] = {}
     fingers: dict[int, list[int]] = {}
     for col, name in enumerate(names):
@@ -406,6 +412,19 @@ def match_joints(names) -> tuple[list[int], list[int]]:
         )
     finger_cols = [fingers[k][0] for k in (1, 2) if k in fingers and len(fingers[k]) == 1]
     return [arm[k][0] for k in range(1, 8)], finger_cols if len(finger_cols) == 2 else []
+
+
+def _match_exact(names: list[str], expected: tuple[str, ...]) -> tuple[list[int], list[int]]:
+    """:func:`match_joints` by the exact names of a ``--urdf`` robot: every arm joint once, the fingers both
+    once or left out."""
+    arm, fingers = expected[:7], expected[7:]
+    for name in arm:
+        if names.count(name) != 1:
+            problem = "is not among" if name not in names else f"appears {names.count(name)} times in"
+            raise TopicError(f"joint {name} of the --urdf robot {problem} the log's joints: "
+                             f"{', '.join(names) or 'none'}")
+    finger_cols = [names.index(n) for n in fingers if names.count(n) == 1]
+    return [names.index(n) for n in arm], finger_cols if len(finger_cols) == 2 else []
 
 
 def check_task(task: str | None) -> None:
@@ -442,13 +461,15 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     if task is not None and own_task is not None and task != own_task:
         raise ConfigError(f"{path.name} records task {own_task}; --task {task} names another")
     check_topics(src.topics, topics, path)
+    if topics.joint_names is not None and src.robot_note:  # replayed through the --urdf robot, not the Panda
+        src.warnings.remove(src.robot_note)
     # a gripper's joint states read as its width are not the arm's, unless they are /joint_states itself
     joint_topic = _pick_joint_topic(src.topics, topics.joints, path,
                                     exclude={topics.truth, topics.gripper_width} - {T.TOPIC_JOINT_STATES})
-    js = src.joint_states(joint_topic)
+    js = src.joint_states(joint_topic, topics.joint_names)
     if len(js.log_time_ns) == 0:
         raise TopicError(f"topic {joint_topic} has no messages")
-    arm, fingers = match_joints(js.names)
+    arm, fingers = match_joints(js.names, topics.joint_names)
 
     use_stamps = bool(np.all(js.stamp_ns > 0))
     if use_stamps:
@@ -498,12 +519,15 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     width_topic = topics.gripper_width
     if width_topic in src.topics and is_type(src.topics[width_topic], T.JOINT_STATE):
         if width_topic == joint_topic:
-            _finger_columns(js.names)  # the joint topic's own fingers gave the width above; without them: refused
+            # the joint topic's own fingers gave the width above; without them: refused
+            _finger_columns(js.names, topics.joint_names)
         else:
-            traj.gripper_width = _finger_width(src.finger_states(width_topic), width_topic, grid)
+            traj.gripper_width = _finger_width(src.finger_states(width_topic, topics.joint_names), width_topic,
+                                               grid, topics.joint_names)
     truth_topic = topics.truth if topics.truth in src.topics and topics.truth != joint_topic else None
     if truth_topic is not None:
-        _fill_truth(traj, src.joint_states(truth_topic), truth_topic, js.names, stamps, grid)
+        _fill_truth(traj, src.joint_states(truth_topic, topics.joint_names), truth_topic, js.names, stamps, grid,
+                    topics.joint_names)
     on_grid = len(stamps) == len(grid) and np.array_equal(stamps, grid)
     traj.source = {
         "path": str(path),
@@ -532,7 +556,7 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
 
 
 def _fill_truth(traj: Trajectory, tjs: JointStates, topic: str, names, stamps: np.ndarray,
-                grid: np.ndarray) -> None:
+                grid: np.ndarray, expected: tuple[str, ...] | None = None) -> None:
     """Put the truth topic on the grid as ``traj.q_true``/``dq_true``, or say in ``traj.truth_problem`` why it
     cannot be the readings' reference: other joint names, other timestamps (a reading without its true state,
     which another length implies), values that are not finite."""
@@ -551,7 +575,7 @@ def _fill_truth(traj: Trajectory, tjs: JointStates, topic: str, names, stamps: n
                        f"{int(missing.sum())} of the {len(stamps)} readings (the first at t = "
                        f"{(stamps[i] - stamps[0]) / 1e9:.3f} s); its timestamps must include every reading's")
     if problem is None:
-        arm, _ = match_joints(tjs.names)
+        arm, _ = match_joints(tjs.names, expected)
         q_t, v_t = _cols(tjs.position, arm), _cols(tjs.velocity, arm)
         if not (np.all(np.isfinite(q_t)) and np.all(np.isfinite(v_t))):
             problem = f"truth topic {topic} has values that are not finite numbers"
@@ -561,12 +585,21 @@ def _fill_truth(traj: Trajectory, tjs: JointStates, topic: str, names, stamps: n
     traj.truth_problem = problem
 
 
-def _finger_columns(names) -> list[int]:
-    """The two finger joints' columns of a JointState topic read for the gripper width.
+def _finger_columns(names, expected: tuple[str, ...] | None = None) -> list[int]:
+    """The two finger joints' columns of a JointState topic read for the gripper width (``expected``: a
+    ``--urdf`` robot's joints, whose last two are its fingers, named exactly).
 
     Raises:
-        TopicError: the topic has not exactly one ``*finger_joint1`` and one ``*finger_joint2``.
+        TopicError: the topic has not exactly one ``*finger_joint1`` and one ``*finger_joint2`` (one of each of
+            the ``--urdf`` robot's fingers).
     """
+    if expected is not None:
+        names = list(names)
+        if any(names.count(n) != 1 for n in expected[7:]):
+            raise TopicError(f"a JointState topic read as {T.TOPIC_GRIPPER_WIDTH} needs the --urdf robot's fingers "
+                             f"{' and '.join(expected[7:])} once each (the width is their sum); its joints: "
+                             f"{', '.join(names) or 'none'}")
+        return [names.index(n) for n in expected[7:]]
     fingers: dict[int, list[int]] = {}
     for col, name in enumerate(names):
         if m := _FINGER_RE.match(name):
@@ -577,12 +610,13 @@ def _finger_columns(names) -> list[int]:
     return [fingers[1][0], fingers[2][0]]
 
 
-def _finger_width(js: JointStates, topic: str, grid: np.ndarray) -> np.ndarray | None:
+def _finger_width(js: JointStates, topic: str, grid: np.ndarray,
+                  expected: tuple[str, ...] | None = None) -> np.ndarray | None:
     """The gripper width (the sum of the two finger positions) of a JointState topic, placed by log time like
     every topic but the joint states; None without messages."""
     if not len(js.log_time_ns):
         return None
-    cols = _finger_columns(js.names)
+    cols = _finger_columns(js.names, expected)
     width = js.position[:, cols].sum(axis=1)
     check_values(js.log_time_ns, width, topic, "gripper_width", ["finger positions (their sum)"])
     return resample_linear(js.log_time_ns, width, grid)
@@ -599,9 +633,9 @@ def _cols(a: np.ndarray, cols: list[int]) -> np.ndarray:
     return a[:, cols]
 
 
-def _joint_columns(names) -> list[int]:
+def _joint_columns(names, expected: tuple[str, ...] | None = None) -> list[int]:
     """Arm joints in order, then the fingers: what a trajectory keeps of a JointState topic."""
-    arm, fingers = match_joints(names)
+    arm, fingers = match_joints(names, expected)
     return arm + fingers
 
 
@@ -715,18 +749,23 @@ class _McapSource:
         self.metadata = R.episode_metadata(self.index)
         self.topics = {c.topic: c.msgtype for c in self.index.channels.values()}
         self.warnings: list[str] = []
+        self.robot_note: str | None = None  # a /robot_description that is not a Panda's
         if T.TOPIC_ROBOT_DESCRIPTION in self.topics:
             urdf = first_string(self.index, T.TOPIC_ROBOT_DESCRIPTION)
-            note = foreign_robot(urdf) if urdf is not None else None
-            if note:
-                self.warnings.append(note)
+            self.robot_note = foreign_robot(urdf) if urdf is not None else None
+            if self.robot_note:
+                self.warnings.append(self.robot_note)
 
-    def joint_states(self, topic: str) -> JointStates:
-        return self.R.read_joint_states(self.index, topic, columns=_joint_columns)
+    def joint_states(self, topic: str, expected: tuple[str, ...] | None = None) -> JointStates:
+        if expected is None:
+            return self.R.read_joint_states(self.index, topic, columns=_joint_columns)
+        return self.R.read_joint_states(self.index, topic, columns=lambda names: _joint_columns(names, expected))
 
-    def finger_states(self, topic: str) -> JointStates:
+    def finger_states(self, topic: str, expected: tuple[str, ...] | None = None) -> JointStates:
         """A JointState topic's two finger joints (a gripper's joint states, read as its width)."""
-        return self.R.read_joint_states(self.index, topic, columns=_finger_columns)
+        if expected is None:
+            return self.R.read_joint_states(self.index, topic, columns=_finger_columns)
+        return self.R.read_joint_states(self.index, topic, columns=lambda names: _finger_columns(names, expected))
 
     # (TopicMap field, decoded field, Trajectory attribute, resampling)
     _VECTORS = (
@@ -824,11 +863,12 @@ class _BagSource:
         self.warnings: list[str] = []
         self.metadata: dict[str, str] = {}
         self.truncated = False
+        self.robot_note: str | None = None
 
-    def joint_states(self, topic: str) -> JointStates:
+    def joint_states(self, topic: str, expected: tuple[str, ...] | None = None) -> JointStates:
         return self.bags.joint_states_from_bag(self.path, topic)
 
-    def finger_states(self, topic: str) -> JointStates:
+    def finger_states(self, topic: str, expected: tuple[str, ...] | None = None) -> JointStates:
         """A JointState topic with every joint it names (the caller picks the fingers by name)."""
         return self.bags.joint_states_from_bag(self.path, topic)
 

@@ -121,11 +121,12 @@ class FSInputs:
     gripper_closed: np.ndarray
 
 
-def end_effector_velocity(q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-    """v_ee = J(q) q_dot of the tool frame in world axes (Eq. ee) with Pinocchio, shape ``(T, 3)`` m/s."""
-    model = robot.load_model(with_fingers=False)
+def end_effector_velocity(q: np.ndarray, dq: np.ndarray, desc: robot.RobotDescription | None = None) -> np.ndarray:
+    """v_ee = J(q) q_dot of the tool frame in world axes (Eq. ee) with Pinocchio, shape ``(T, 3)`` m/s (the
+    Panda's, or the ``--urdf`` robot's ``desc``)."""
+    model = robot.load_model(with_fingers=False, desc=desc)
     data = model.createData()
-    ee = model.getFrameId(robot.EE_FRAME)
+    ee = model.getFrameId(robot.EE_FRAME if desc is None else desc.ee_frame)
     out = np.empty((len(q), 3))
     for t in range(len(q)):
         pin.forwardKinematics(model, data, q[t], dq[t])
@@ -133,9 +134,9 @@ def end_effector_velocity(q: np.ndarray, dq: np.ndarray) -> np.ndarray:
     return out
 
 
-def fs_inputs(traj, dt_s: float = 1e-3) -> FSInputs:
-    """FS's per-slot inputs from a trajectory that has force and gripper signals."""
-    v = end_effector_velocity(traj.q, traj.dq)
+def fs_inputs(traj, dt_s: float = 1e-3, desc: robot.RobotDescription | None = None) -> FSInputs:
+    """FS's per-slot inputs from a trajectory that has force and gripper signals (``desc``: a ``--urdf`` robot)."""
+    v = end_effector_velocity(traj.q, traj.dq, desc)
     fn = np.linalg.norm(traj.force, axis=1)
     return FSInputs(
         vee_norm=np.linalg.norm(v, axis=1),

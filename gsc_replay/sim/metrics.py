@@ -20,9 +20,10 @@ import numpy as np
 from gsc_replay import robot
 
 
-def error_scales() -> tuple[np.ndarray, np.ndarray]:
-    """Joint position ranges (rad) and velocity ranges (rad/s) of the 7 arm joints, from the URDF."""
-    lim = robot.arm_limits()
+def error_scales(desc: robot.RobotDescription | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Joint position ranges (rad) and velocity ranges (rad/s) of the 7 arm joints, from the URDF (the Panda's,
+    or the ``--urdf`` robot's ``desc``)."""
+    lim = robot.arm_limits(desc)
     return lim["q_max"] - lim["q_min"], 2 * lim["v_max"]
 
 

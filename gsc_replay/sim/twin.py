@@ -202,9 +202,10 @@ class TwinBatch:
     """
 
     def __init__(self, n: int, q0, v0, cfg: TwinConfig, obj: ObjectSpec, rho1_n: float = 0.05,
-                 threads: int = 2, dt_s: float = 1e-3):
+                 threads: int = 2, dt_s: float = 1e-3, desc: robot.RobotDescription | None = None):
         self.pin = pin
-        self.model = robot.load_model(with_fingers=False)
+        self.desc = desc
+        self.model = robot.load_model(with_fingers=False, desc=desc)
         if not (self.model.nq == self.model.nv == 7 and all(
                 j.shortname().startswith("JointModelR") and "Unbounded" not in j.shortname()
                 for j in self.model.joints[1:])):
@@ -214,7 +215,7 @@ class TwinBatch:
         # The plant the twin integrates: the controller's model unless a mismatch is asked for.
         self.plant, self.plant_data, self.plant_pool = self.model, self.data, self.pool
         if cfg.mismatch and cfg.mass_error:
-            self.plant = robot.load_model(with_fingers=False)
+            self.plant = robot.load_model(with_fingers=False, desc=desc)
             f = 1.0 + cfg.mass_error
             for i in range(1, self.plant.njoints):
                 Y = self.plant.inertias[i]
@@ -222,8 +223,9 @@ class TwinBatch:
             self.plant_data = self.plant.createData()
             self.plant_pool = pin.ModelPool(self.plant, max(1, threads))
         self.threads = max(1, threads)
-        self.ee = self.model.getFrameId(robot.EE_FRAME)
-        self.kin = robot.BatchKinematics(robot.EE_FRAME)
+        ee_frame = robot.EE_FRAME if desc is None else desc.ee_frame
+        self.ee = self.model.getFrameId(ee_frame)
+        self.kin = robot.BatchKinematics(ee_frame, desc)
         self._kin_age = np.full(n, KIN_EVERY)
         self._kin_pos = np.zeros((n, 3))
         self._kin_jac = np.zeros((n, 3, 7))
@@ -276,7 +278,8 @@ class TwinBatch:
         obj0 = {k: v for k, v in first.obj.__dict__.items() if k != "start_m"}
         for tw in twins:
             same_obj = {k: v for k, v in tw.obj.__dict__.items() if k != "start_m"}
-            if (tw.cfg != first.cfg or tw.dt != first.dt or tw.threads != first.threads or tw._obj_start is not None
+            if (tw.cfg != first.cfg or tw.desc != first.desc
+                    or tw.dt != first.dt or tw.threads != first.threads or tw._obj_start is not None
                     or any(not np.array_equal(same_obj[k], obj0[k]) for k in obj0)):
                 raise ConfigError("stacked twins need one twin configuration and one object (its start aside)")
         new = cls.__new__(cls)

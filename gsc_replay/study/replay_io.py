@@ -6,6 +6,7 @@ Files are written atomically (temporary name, then rename).
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +87,12 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
     # before any work: the remaps and the task well-formed, an output that does not destroy the log nor another
     # output and is writable
     topics = TopicMap.from_remaps(remaps, joint_topic)
+    desc = cfg.robot_description()
+    if desc is not None:  # the log's joints named as the --urdf robot's
+        topics = replace(topics, joint_names=desc.joint_names)
+        if mcap_out is not None:
+            raise ConfigError("--mcap-out draws the Panda's twins (its meshes and joint frames); it does not draw "
+                              "a --urdf robot: leave one of them out")
     check_task(task)
     check_outputs([log], [json_out, trace_out, mcap_out])
     seeds = [int(x) for x in seeds]

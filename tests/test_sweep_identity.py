@@ -1,10 +1,11 @@
 """The sweep's numbers are pinned: a small sweep must write the golden results.json exactly.
 
 ``golden/sweep_ci_results.json`` is the ``results.json`` of :data:`SWEEP_ARGS` on the bundled part of the
-default dataset (franka sensor profile, evaluated on its validation split as a sweep without --final is, the Kalman twin estimate), computed with portable
-numerics (gsc_replay.numerics), so it holds on any x86-64 CPU. Only wall times, provenance and the git revision
-may differ; every other key and every number must be the same (and in the same order). A change of a default
-that moves a number re-pins it: run the command with ``--out`` and copy its ``results.json`` here.
+default dataset (franka sensor profile, evaluated on its validation split as a sweep without --final is, the
+Kalman twin estimate), computed with portable numerics (gsc_replay.numerics), so it holds on any x86-64 CPU.
+Only wall times, provenance and the git revision may differ; every other key and every number must be the same
+(and in the same order). A change of a default that moves a number re-pins it: run the command with ``--out``
+and copy its ``results.json`` here.
 """
 
 from __future__ import annotations

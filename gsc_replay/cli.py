@@ -341,6 +341,8 @@ def serve(ctx: click.Context, log: Path, variants: str | None, seed: int, speed:
     if policies and chosen is None:
         chosen = list(VARIANTS)
     cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
+    with O.usage_errors():
+        no_urdf(cfg, "serve")
 
     def ready(bound: int) -> None:
         click.echo(f"serving ws://{host}:{bound} (Foxglove: Open connection, Foxglove WebSocket; layout: "
@@ -418,6 +420,8 @@ def train_cmd(ctx: click.Context, task: str, out: Path | None, config_file: Path
     from gsc_replay.study.training import run_train
 
     cfg = O.build_config(O.TrainConfig, ctx, TRAIN_PATHS, config_file)
+    with O.usage_errors():
+        no_urdf(cfg.replay, "train")
     _complete_if_needed(cfg.dataset)
     c = cfg.constraint
     out = out or Path("runs/train") / f"{task}_{c.name.replace(',', '_').replace('(', '').replace(')', '')}"
@@ -478,6 +482,19 @@ def check_sweep_config(cfg: Any) -> None:
     _study_names(",".join(cfg.study))
     _scales(",".join(repr(x) for x in cfg.pareto_scales))
     _distances(",".join(repr(x) for x in cfg.distances))
+    no_urdf(cfg.replay, "sweep")
+
+
+def no_urdf(cfg: Any, verb: str) -> None:
+    """Refuse a robot description set by ``--config`` for a verb that reads logs as the Panda's (only ``replay``
+    and ``evaluate`` match a log's joints to a URDF's).
+
+    Raises:
+        GscError: naming the verb and the verbs that take ``--urdf``.
+    """
+    if getattr(cfg, "urdf", None) is not None:
+        raise GscError(f"{verb} replays the Panda's logs only: urdf ({cfg.urdf}) is taken by replay --urdf and "
+                       "evaluate --urdf; remove it from the config")
 
 
 def _baseline_names(text: str) -> tuple[str, ...]:

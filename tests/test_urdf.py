@@ -283,3 +283,21 @@ def test_evaluate_with_the_urdf_gives_the_logs_figures(robot_files, tmp_path):
     assert msg == f"error: --urdf {tmp_path / 'missing.urdf'}: no such file" and not out.exists()
     msg = one_line_error(run("evaluate", run_dir, LOG, "--urdf", urdf, "--out", out))
     assert msg.startswith("error: joint arm_shoulder_yaw of the --urdf robot is not among the log's joints: ")
+
+
+@pytest.mark.parametrize(("verb", "toml"), [(["sweep", "--out", "RUN"], '[replay]\nurdf = "arm.urdf"\n'),
+                                            (["train", "--task", "push_pull", "--out", "RUN"],
+                                             '[replay]\nurdf = "arm.urdf"\n'),
+                                            (["serve", str(LOG)], 'urdf = "arm.urdf"\n')])
+def test_a_urdf_in_the_config_of_a_verb_without_urdf_is_a_usage_error(tmp_path, verb, toml):
+    """sweep, train and serve read logs as the Panda's: a robot description given to them through --config is
+    refused in one line (exit 2) naming the verbs that take it, before anything is written."""
+    from tests.test_cli import one_line_error as usage_line  # noqa: PLC0415
+
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(toml)
+    args = [str(tmp_path / "run") if a == "RUN" else a for a in verb]
+    line = usage_line(run(*args, "--config", cfg), code=2)
+    assert line.endswith(f"{verb[0]} replays the Panda's logs only: urdf (arm.urdf) is taken by replay --urdf and "
+                         "evaluate --urdf; remove it from the config")
+    assert not (tmp_path / "run").exists()

@@ -184,7 +184,7 @@ def test_a_report_on_a_full_disk_leaves_the_old_report_or_none(tmp_path, monkeyp
     another run's) page."""
     run = _run_dir(tmp_path / "run")
     rep = tmp_path / "rep"
-    _fail_fsync_after(monkeypatch, 2)  # tables.md and tables.csv are written, index.html is not
+    _fail_fsync_after(monkeypatch, 2)  # episodes.html and tables.md are written, tables.csv and index.html are not
     r = CliRunner().invoke(main, ["report", str(run), "--out", str(rep)])
     assert r.exit_code == 1 and "No space left on device; nothing was written under that name" in r.stderr
     assert list(rep.iterdir()) == []
@@ -192,7 +192,7 @@ def test_a_report_on_a_full_disk_leaves_the_old_report_or_none(tmp_path, monkeyp
     r = CliRunner().invoke(main, ["report", str(run), "--out", str(rep)])
     assert r.exit_code == 0, r.output
     before = {p.name: p.read_bytes() for p in rep.iterdir()}
-    assert sorted(before) == ["index.html", "tables.csv", "tables.md"]
+    assert sorted(before) == ["episodes.html", "index.html", "tables.csv", "tables.md"]
     store = json.loads((run / "results.json").read_text())
     store["provenance"] = {"git_revision": "another"}
     (run / "results.json").write_text(json.dumps(store))

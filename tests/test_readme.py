@@ -82,13 +82,21 @@ def test_studies_page_tables_are_the_stored_studys_own():
     assert study_table(doc) in STUDIES
 
 
-def test_readme_results_at_a_glance_are_the_stores_headlines():
-    """The README's results table is the headline rows of the default and the relative presets' stores, as
-    `gsc-replay report RUN --markdown` prints them: every task under each of the four presets."""
-    headlines = "".join(markdown_from_store(load_results(REPO / run), Path(run))
-                        for run in ("reports/sweep-default", "reports/sweep-rel"))
+def test_readme_results_at_a_glance_are_the_final_stores_headlines():
+    """The README's results table is the headline rows of the default presets' final store, as `gsc-replay report
+    RUN --markdown` prints them (every task under both presets), and the section names the test-ledger entry of
+    that store: a result entry of an intact ledger whose sha256 is the committed store's."""
+    from gsc_replay.study.ledger import check_ledger, entry_of_store  # noqa: PLC0415
+
+    run = "reports/sweep-default"
+    headlines = markdown_from_store(load_results(REPO / run), Path(run))
     section = README.split("## Results at a glance")[1].split("\n## ")[0]
     rows = [line for line in section.splitlines() if line.startswith("| ") and line.split("|")[1].strip() in TASKS]
-    assert len(rows) == 4 * len(TASKS)
+    assert len(rows) == 2 * len(TASKS)
     for row in rows:
-        assert f"\n{row}\n" in headlines, f"README row not in the stores' headline tables: {row[:80]}"
+        assert f"\n{row}\n" in headlines, f"README row not in the store's headline table: {row[:80]}"
+    entries = check_ledger(REPO / "reports" / "test-ledger.json")
+    entry = entry_of_store(entries, REPO / run / "results.json")
+    assert entry is not None, "the README's store is no final run's in the test ledger"
+    assert re.search(rf"ledger entry {entry['n']}\b", section), "the README does not name the store's ledger entry"
+    assert json.loads((REPO / run / "results.json").read_text())["protocol"]["evaluated_split"] == "test"

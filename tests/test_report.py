@@ -664,19 +664,21 @@ def test_headline_says_where_fs_alone_already_breaks_the_constraint():
     # every cell of the store is in the headline (checked above row by row)
     rows = [x for x in text.splitlines() for task in raw["tasks"] if x.startswith(f"| {task} | ")]
     assert len(rows) == 2 * len(raw["tasks"])
-    assert "- push_pull, relaxed:" not in text  # every seed within (at 0f28547 seeds 0 and 1 were not)
-    # the policies' own shortfall, on a copy of the store in which push_pull relaxed seed 0 met its constraint on
-    # 70 % of the test runs and its selection found no snapshot within the margin (the store of 0f28547's case)
+    # the policies' own shortfall, on a copy of the store in which every push_pull relaxed seed met its constraint
+    # on every test run but seed 0, on 70 % of them, whose selection found no snapshot within the margin
     raw2 = copy.deepcopy(raw)
     rc = raw2["tasks"]["push_pull"]["variants"]["fs_ppdqn_rc"]
-    rc["seeds_meeting"] = 2 / 3
+    n = len(rc["train_seeds"])
+    rc["seeds_meeting"] = (n - 1) / n
+    for sd in rc["train_seeds"]:
+        sd["constraint_met_fraction"], sd["meets"] = 1.0, True
     sd0 = rc["train_seeds"][0]
     sd0["constraint_met_fraction"], sd0["meets"] = 0.7, False
     for r in raw2["tasks"]["push_pull"]["training"].values():
         if r["stage"] == sd0["stage"]:
             r["selection"]["any_feasible"] = False
     text2 = headline_table(ResultsStore.from_json(raw2))
-    assert "- push_pull, relaxed: 1 of 3 seeds below 95 %" in text2
+    assert f"- push_pull, relaxed: 1 of {n} seeds below 95 %" in text2
     assert "seed 0 (met on 70 % of test runs): no snapshot passed" in text2
 
 

@@ -60,7 +60,7 @@ def test_accounting(result):
     assert abs(lost - r["channel"]["analytic_loss_probability"]) < 0.01
     red = v["fs"]["per_seed"][0]
     assert red["load_reduction_pct"] == pytest.approx(100 * (1 - red["cumulative_load_bytes"] / (44 * tr.n_slots)))
-    assert r["fs"]["phase_accuracy"]["accuracy"] > 0.45  # pick_toss on noisy logs: 0.48 (was above 0.5)
+    assert r["fs"]["phase_accuracy"]["accuracy"] > 0.45  # pick_toss on noisy logs: 0.48
 
 
 def test_trace_matches_summary():

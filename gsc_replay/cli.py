@@ -186,6 +186,9 @@ def inspect(log: Path, joint_topic: str | None, as_json: bool, sensor_stats: boo
         sys.exit(EXIT_FAILED)
 
 
+main.add_command(inspect, name="info")  # as ROS users type it (``ros2 bag info``)
+
+
 def render_inspect(s: dict[str, Any]) -> str:
     """The text form of an inspect summary."""
     lines = [f"{s['file']}  ({s['size_bytes'] / 1e6:.2f} MB, {s['messages']} messages, {s['duration_s']:.3f} s)"]

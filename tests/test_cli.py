@@ -303,3 +303,13 @@ def test_dataset_verify_reads_the_manifest_file_it_is_given(tmp_path: Path) -> N
     assert r.exit_code == 1 and "BAD a.mcap sha256 differs" in r.output
     assert r.output.splitlines()[-1] == "error: 1 of 1 files do not match the manifest"
     assert "does not exist" in one_line_error(run("dataset", "verify", data, "--manifest", tmp_path / "none.json"))
+
+
+def test_info_is_inspect_under_the_ros_name(synthetic_log):
+    """``info`` (as ``ros2 bag info``) prints what ``inspect`` prints, text and JSON, and exits as it does."""
+    path, _ep = synthetic_log
+    for extra in ((), ("--json",)):
+        a, b = run("inspect", path, *extra), run("info", path, *extra)
+        assert a.exit_code == b.exit_code == 0 and a.output == b.output and "/joint_states" in a.output
+    assert one_line_error(run("info", path.parent / "missing.mcap")) == one_line_error(
+        run("inspect", path.parent / "missing.mcap"))

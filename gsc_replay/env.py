@@ -52,9 +52,11 @@ Algorithms 1-3), or the full message (every feature, ``features.FEAT_FULL``: wha
 joints-only log the joint-angle message)."""
 ACTIONS = (ACTION_NOTHING, ACTION_FS, ACTION_FULL)
 """Every action code, in order (a code is its index)."""
-ACTION_SETS = {"paper": (ACTION_NOTHING, ACTION_FS), "full": ACTIONS}
+ACTION_SETS = {"paper": (ACTION_NOTHING, ACTION_FS), "full": ACTIONS, "no_fs": (ACTION_NOTHING, ACTION_FULL)}
 """The action sets a learned sender can choose from: ``paper``, the paper's two (Sec. IV-B: drop, or send FS's
-message m*_t), and ``full``, those and the full message."""
+message m*_t); ``full``, those and the full message; and ``no_fs``, drop or the full message (the learned
+sender without FS, an ablation). An action's index in its set is the network's output; the set maps it to
+its code."""
 
 
 MAX_THREADS = 256

@@ -44,7 +44,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 
 from gsc_replay.configio import from_dict
 from gsc_replay.env import ACTION_FS, ACTION_FULL, ACTION_NOTHING, ACTION_SETS, ReplayConfig, ReplayEnv, RowSpec
-from gsc_replay.errors import ConfigError
+from gsc_replay.errors import ConfigError, GscError
 from gsc_replay.logs.trajectory import Trajectory, load_trajectory
 from gsc_replay.results import Constraint, parse_constraint
 from gsc_replay.sim.channel import ChannelConfig
@@ -118,8 +118,9 @@ class _Rollout:
         self.slots = self.env.n if max_slots is None else min(int(max_slots), self.env.n)
         self.full = float(self.env.full_bytes + self.env.header_bytes)  # L^th (Sec. IV-B), as ppdqn.train
         self.delta = np.array([constraint.delta_q, constraint.delta_dq])
-        # the paper's set gates by a send mask, the 'full' set by the env's action codes
+        # the paper's set gates by a send mask, the others by the env's action codes
         self.codes = actions != "paper"
+        self.code_of = np.asarray(ACTION_SETS[actions], dtype=np.int8)  # action index -> action code
         self.send = np.ones(2 * n, dtype=np.int8 if self.codes else bool)
         self.sum_e = np.zeros((2 * n, 2))
         self.load = np.zeros(n)
@@ -130,11 +131,17 @@ class _Rollout:
         return np.asarray(self.view.observation(self.learners)[:, :self.dim], dtype=np.float32)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, bool, bool, dict[str, np.ndarray]]:
-        """One slot: ``actions`` ``(n,)`` of 0/1 (0/1/2 with the 'full' set) -> rewards ``(n,)``, terminated,
-        truncated, per-row info."""
+        """One slot: ``actions`` ``(n,)`` of indices into the action set (0/1, 0/1/2 with 'full') -> rewards
+        ``(n,)``, terminated, truncated, per-row info."""
         n = self.n
         a = np.asarray(actions).reshape(n)
-        self.send[:n] = a if self.codes else a == SEND
+        if self.codes:
+            if a.dtype.kind not in "iu" or a.min() < 0 or a.max() >= len(self.code_of):
+                raise GscError(f"actions must be integers in 0..{len(self.code_of) - 1} (the action set's "
+                               f"indices), got {a.dtype} in {a.min()}..{a.max()}")
+            self.send[:n] = self.code_of[a]
+        else:
+            self.send[:n] = a == SEND
         res = self.env.step(self.send)
         e_q, e_dq = res.e_q, res.e_dq
         self.sum_e[:, 0] += e_q
@@ -177,8 +184,8 @@ class TemporalSelectionEnv(gymnasium.Env[np.ndarray, np.int64]):
         replay: a :class:`ReplayConfig` or its dict (FS, twin, header bytes); None: the defaults.
         state: ``paper`` (15 inputs, Sec. IV-B) or ``staleness`` (16).
         max_slots: cut each episode after this many slots (``truncated``); None: the whole log.
-        actions: ``paper`` (``Discrete(2)``: drop, send FS's message; Sec. IV-B) or ``full`` (``Discrete(3)``:
-            and send the full message, 44 B).
+        actions: ``paper`` (``Discrete(2)``: drop, send FS's message; Sec. IV-B), ``full`` (``Discrete(3)``:
+            and send the full message, 44 B) or ``no_fs`` (``Discrete(2)``: drop, send the full message).
 
     Seeds: ``reset(seed=s)`` replays the log under channel seed s (the seed ``replay(seeds=[s])`` uses); each
     later ``reset()`` without a seed takes the next channel seed (s + 1, s + 2, ...). ``terminated`` at the

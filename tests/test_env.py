@@ -132,7 +132,7 @@ def test_a_policy_cannot_reach_the_engine_through_the_view(short_log):
 
 def test_the_action_codes():
     assert (ACTION_NOTHING, ACTION_FS, ACTION_FULL) == (0, 1, 2) and ACTIONS == (0, 1, 2)
-    assert ACTION_SETS == {"paper": (0, 1), "full": (0, 1, 2)}
+    assert ACTION_SETS == {"paper": (0, 1), "full": (0, 1, 2), "no_fs": (0, 2)}
 
 
 def _results_equal(a: StepResult, b: StepResult) -> None:

@@ -15,7 +15,7 @@ gymnasium = pytest.importorskip("gymnasium", reason="the Gymnasium adapter needs
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from gsc_replay.env import SenderView  # noqa: E402
-from gsc_replay.errors import ConfigError  # noqa: E402
+from gsc_replay.errors import ConfigError, GscError  # noqa: E402
 from gsc_replay.gym import ENV_ID, TemporalSelectionEnv, TemporalSelectionVectorEnv  # noqa: E402
 from gsc_replay.logs.trajectory import Trajectory, load_trajectory  # noqa: E402
 from gsc_replay.policies.ppdqn import DQNPolicy, PPDQNConfig, make_network  # noqa: E402
@@ -214,6 +214,8 @@ def test_the_full_action_set_adds_the_full_message_and_equals_replay(log_1000):
     venv = TemporalSelectionVectorEnv(traj, num_envs=len(seeds), actions="full")
     assert venv.single_action_space == gymnasium.spaces.Discrete(3)
     venv.reset(seed=seeds)
+    with pytest.raises(GscError, match=r"integers in 0\.\.2"):
+        venv.step(np.array([0, 3, 1]))
     load = np.zeros(len(seeds))
     for t in range(traj.n_slots):
         _, reward, term, _, info = venv.step(codes[t])

@@ -344,7 +344,7 @@ def _short_pick_place(n: int = 400):
 
 
 def test_the_action_set_sizes_the_network_and_keys_the_config():
-    assert P.PPDQNConfig().actions == "paper" and P.N_ACTIONS == {"paper": 2, "full": 3}
+    assert P.PPDQNConfig().actions == "paper" and P.N_ACTIONS == {"paper": 2, "full": 3, "no_fs": 2}
     assert tuple(P.make_network(P.PPDQNConfig(actions="full"))[-1].weight.shape) == (3, 128)
     assert P.PPDQNConfig(actions="full").as_dict()["actions"] == "full"
     assert P.PPDQNConfig().as_dict()["actions"] == "paper"
@@ -393,6 +393,34 @@ def test_the_full_action_set_counts_the_bytes_sent_in_the_reward(monkeypatch):
     rec = P.train([short], R.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200))).curves[0]
     assert rec["cumulative_load_bytes"] == 44 * short.n_slots and rec["load_reduction_pct"] == 0.0
     assert rec["angle_increase_pct"] == 0.0 and rec["velocity_increase_pct"] == 0.0  # the Wireless twins' errors
+
+
+def test_the_no_fs_action_set_sends_the_full_message_for_its_second_action(monkeypatch, tmp_path):
+    """Without FS (the ablation) output 1 is the full message: every slot sending makes the load Wireless's,
+    in training, in a policy's decisions, in a bank's and after a checkpoint round trip."""
+    from gsc_replay.replay import replay  # noqa: PLC0415 - only this test replays
+
+    short = _short_pick_place(200)
+    cfg = P.PPDQNConfig(episodes=1, parallel=2, memory=1000, actions="no_fs", select="last")
+    with monkeypatch.context() as m:
+        m.setattr(P.DQNPolicy, "act", lambda self, obs: np.ones(len(obs), dtype=np.int64))
+        rec = P.train([short], R.CONSTRAINTS["strict"], cfg, channel_seeds=iter(range(100, 200))).curves[0]
+    assert rec["cumulative_load_bytes"] == 44 * short.n_slots and rec["load_reduction_pct"] == 0.0
+    net = P.make_network(cfg)
+    with torch.no_grad():  # Q = (0, 1) everywhere: always the second action
+        net[4].weight.zero_()
+        net[4].bias.copy_(torch.tensor([0.0, 1.0]))
+    P.save_checkpoint(tmp_path / "n.pt", net, {"task": "pick_place", "config": cfg.as_dict()})
+    back, side = P.load_checkpoint(tmp_path / "n.pt", actions="no_fs")
+    assert side["actions"] == "no_fs" and P.DQNPolicy(back).codes.tolist() == [0, 2]
+    names = ("wireless", "a", "b")
+    for pols in ({"a": P.DQNPolicy(net), "b": P.DQNPolicy(back)},
+                 dict(zip(names[1:], P.DQNBank([net, back]).members, strict=True))):
+        out = replay(short, names, [0, 1], policies=pols)["variants"]
+        for k in ("a", "b"):
+            assert out[k]["cumulative_load_bytes"] == out["wireless"]["cumulative_load_bytes"] == 44 * short.n_slots
+    with pytest.raises(GscError, match="one action set"):
+        P.DQNBank([net, P.make_network(P.PPDQNConfig())])
 
 
 def test_a_dqn_bank_of_full_action_networks_decides_as_one_policy_per_network():

@@ -308,7 +308,19 @@ def make_network(cfg: PPDQNConfig):
         layers += [torch.nn.Linear(width, h), torch.nn.ReLU()]
         width = h
     layers.append(torch.nn.Linear(width, N_ACTIONS[cfg.actions]))
-    return torch.nn.Sequential(*layers)
+    net = torch.nn.Sequential(*layers)
+    net.action_codes = ACTION_SETS[cfg.actions]  # output index -> action code (read by DQNPolicy)
+    return net
+
+
+def action_codes(net: Any) -> np.ndarray:
+    """The action code of each of a network's outputs (``int8``): its action set's, as :func:`make_network`
+    recorded it; a network built elsewhere with 2 or 3 outputs has the 'paper' or 'full' set."""
+    codes = getattr(net, "action_codes", None)
+    if codes is None:
+        n = int(net[-1].out_features)
+        codes = ACTION_SETS["paper" if n == 2 else "full"]
+    return np.asarray(codes, dtype=np.int8)
 
 
 def forward(x, layers):
@@ -418,6 +430,9 @@ class DQNPolicy(TemporalPolicy):
         self.n_actions = int(net[-1].out_features)
         if self.n_actions not in N_ACTIONS.values():
             raise GscError(f"a DQN policy's network has one output per action (2 or 3), not {self.n_actions}")
+        self.codes = action_codes(net)
+        # the paper's set gates by a send mask (True: FS's message); the others by the env's action codes
+        self.mask = tuple(self.codes) == ACTION_SETS["paper"]
         self.epsilon = epsilon
         self.rng = rng or np.random.default_rng(0)
         self.last_obs: np.ndarray | None = None
@@ -444,12 +459,13 @@ class DQNPolicy(TemporalPolicy):
         obs = view.observation(rows)[:, :self.dim]
         action = self.act(obs)
         self.last_obs, self.last_action = obs, action
-        return action == ACTION_FS if self.n_actions == 2 else action.astype(np.int8)
+        return action == ACTION_FS if self.mask else self.codes[action]
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Action codes (0: drop, 1: send FS's message, 2 with the 'full' set: send the full message),
-        ``int (k,)``, for the states ``obs`` ``(k, >= dim)`` (training hands in the state it already built for
-        the replay memory; ``decide`` reads it from the view)."""
+        """Actions as indices into the network's action set (with 'paper' and 'full' the index is the code: 0
+        drop, 1 FS's message, 2 the full message; with 'no_fs' 1 is the full message), ``int (k,)``, for the
+        states ``obs`` ``(k, >= dim)`` (training hands in the state it already built for the replay memory;
+        ``decide`` reads it from the view)."""
         if self.epsilon > 0:
             # exploration: one uniform draw per row, then one random action per row (this draw order is
             # part of a training run's seed)
@@ -484,7 +500,9 @@ class DQNBank:
         if any(sh != shapes[0] for sh in shapes) or any(p.dim != pols[0].dim for p in pols):
             raise GscError("the networks of a DQN bank must have one architecture and state layout")
         self.dim = pols[0].dim
-        self.codes = pols[0].n_actions != 2  # the 'full' action set: decisions are action codes
+        if any(tuple(p.codes) != tuple(pols[0].codes) for p in pols):
+            raise GscError("the networks of a DQN bank must have one action set")
+        self.mask, self.action_codes = pols[0].mask, pols[0].codes  # see DQNPolicy
         n_layers = len(pols[0]._layers)
         # (networks, out, in) stacks, read transposed: each network's slice has the strides of its ``w.T``
         self._wt = [np.stack([p._layers[k][0] for p in pols]).transpose(0, 2, 1) for k in range(n_layers)]
@@ -531,11 +549,11 @@ class DQNBank:
                     if j < last:
                         np.maximum(x, 0.0, out=x)
                 best = x.argmax(axis=2)
-                self._actions = list(best.astype(np.int8) if self.codes else best == ACTION_FS)
+                self._actions = list(best == ACTION_FS if self.mask else self.action_codes[best])
             else:
                 best_rows = [p.q_values(view.observation(r)).argmax(axis=1) for p, r in zip(self._single, rows,
                                                                                            strict=True)]
-                self._actions = [b.astype(np.int8) if self.codes else b == ACTION_FS for b in best_rows]
+                self._actions = [b == ACTION_FS if self.mask else self.action_codes[b] for b in best_rows]
             self._t = view.t
         return self._actions[i]
 
@@ -645,6 +663,7 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
         full = env.full_bytes + env.header_bytes
         # the paper's set gates by a send mask; the 'full' set by the env's action codes (int8)
         codes = cfg.actions != "paper"
+        code_of = np.asarray(ACTION_SETS[cfg.actions], dtype=np.int8)  # output index -> action code
         send = np.ones(2 * P, dtype=np.int8 if codes else bool)
         scale_q, scale_dq = float(scale[0]), float(scale[1])
         # S_t (Sec. IV-B): the learners are the env's first P rows; the env's own observation (what the view
@@ -652,7 +671,7 @@ def train(trajs: Sequence[Trajectory], constraint: Constraint, cfg: PPDQNConfig 
         obs = env.observation()[:P, :dim].astype(np.float32)
         for t in range(env.n):
             action = policy.act(obs)  # decide() on the state already built for the memory
-            send[:P] = action if codes else action == ACTION_FS
+            send[:P] = code_of[action] if codes else action == ACTION_FS
             step = env.step(send)
             nbytes, e_q, e_dq = step.nbytes, step.e_q, step.e_dq
             sum_e[:, 0] += e_q

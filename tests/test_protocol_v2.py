@@ -31,7 +31,7 @@ from gsc_replay.study.stats import (
     two_way,
     verdict,
 )
-from tests.conftest import BUNDLED_DATASET
+from tests.conftest import BUNDLED_DATASET, REPO
 
 # --- the two-way (pigeonhole) bootstrap --------------------------------------------------------------------------
 
@@ -302,3 +302,48 @@ def test_runs_table_round_trips_through_pandas(tiny_run):
     assert mine.met.tolist() == [constraint_met(x, s.constraint) for x in recs]
     assert pq[pq.variant == "wired"].met.isna().all() and pq[pq.variant == "wired"].train_seed.isna().all()
     assert csv.load_reduction_pct.tolist() == pytest.approx(pq.load_reduction_pct.tolist(), rel=1e-15)
+
+
+def test_each_ablation_command_changes_one_setting_of_the_base_sweep(monkeypatch):
+    """Every registered ablation's sweep command parses, and its config differs from the same command without
+    the ablation's flags in exactly the setting it names; a store of the other split is refused."""
+    from dataclasses import asdict  # noqa: PLC0415
+
+    from gsc_replay import cli, cliopts  # noqa: PLC0415
+    from gsc_replay.study.ablation import ABLATIONS, COMMON_FLAGS, sweep_command  # noqa: PLC0415
+    from gsc_replay.study.sweep import SweepConfig  # noqa: PLC0415
+
+    monkeypatch.chdir(REPO)
+
+    def config(args):
+        ctx = cli.main.commands["sweep"].make_context("sweep", list(args))
+        return asdict(cliopts.build_config(SweepConfig, ctx, cli.SWEEP_PATHS, ctx.params["config_file"],
+                                           check=cli.check_sweep_config))
+
+    base = config(COMMON_FLAGS)
+    assert base["train_seeds"] == 10 and [c["name"] for c in base["constraints"]] == ["relaxed"]
+    expected = {"no-fs": ("actions", "no_fs"), "integral": ("lagrangian", "integral"),
+                "paper-state": ("state", "paper"), "weight-average-off": ("weight_average", 0.0),
+                "select-last": ("select", "last")}
+    assert set(ABLATIONS) == set(expected)
+    for name, (key, value) in expected.items():
+        cmd = sweep_command(name)
+        assert cmd[:2] == ["gsc-replay", "sweep"] and cmd[-2:] == ["--out", f"runs/ablation-{name}"]
+        cfg = config(cmd[2:-2])
+        diff = {k for k in base["ppdqn"] if base["ppdqn"][k] != cfg["ppdqn"][k]}
+        assert diff == {key} and cfg["ppdqn"][key] == value, name
+        assert {k: v for k, v in cfg.items() if k != "ppdqn"} == {k: v for k, v in base.items() if k != "ppdqn"}
+        assert "--final" in sweep_command(name, final=True)
+
+
+def test_an_ablation_of_the_other_split_is_refused(tiny_run):
+    from gsc_replay.errors import GscError  # noqa: PLC0415
+    from gsc_replay.results import ResultsStore  # noqa: PLC0415
+    from gsc_replay.study.ablation import ablation_rows  # noqa: PLC0415
+
+    d = json.loads((tiny_run / "results.json").read_text())
+    split = d["protocol"]["evaluated_split"]
+    d["protocol"]["evaluated_split"] = "test" if split == "validation" else "validation"
+    with pytest.raises(GscError, match=f"evaluated on the {d['protocol']['evaluated_split']} split, the base store "
+                                       f"on the {split} split"):
+        ablation_rows(ResultsStore.load(tiny_run / "results.json"), {"other": ResultsStore.from_json(d)})

@@ -7,7 +7,10 @@ that one setting only, and their paired difference per metric is summarised with
 training seeds x episodes (:func:`gsc_replay.study.stats.two_way`), its p-value adjusted by Holm across the rows
 of the table, and a verdict on load reduction (``better`` means the ablated sender saves more).
 
-    python -m gsc_replay.study.ablation BASE_RUN NAME=RUN [NAME=RUN ...] [--json FILE]
+    python -m gsc_replay.study.ablation BASE_RUN NAME=RUN [NAME=RUN ...] [--json FILE] [--markdown FILE]
+
+The project's own ablations are data (:data:`ABLATIONS`): each one's sweep command is :func:`sweep_command`,
+run once without ``--final`` (validation) and once with it (the test read, in the ledger).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +28,41 @@ from gsc_replay.loaders import json_text
 from gsc_replay.results import ResultsStore, TaskResult, constraint_met
 from gsc_replay.study.stats import cell_matrix, holm, two_way, verdict
 from gsc_replay.study.training import cell_means
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """One setting changed against the sweep's defaults."""
+
+    label: str
+    """What the ablated sender does differently, as the table says it."""
+    flags: tuple[str, ...]
+    """The ``gsc-replay sweep`` options that change it."""
+
+
+ABLATIONS = {
+    "no-fs": Ablation("without FS: drop or send the full message",
+                      ("--config", "examples/ablations/no-fs.toml")),
+    "integral": Ablation("integral multiplier update instead of PID", ("--lagrangian", "integral")),
+    "paper-state": Ablation("the paper's 15-input state (no staleness input)", ("--state", "paper")),
+    "weight-average-off": Ablation("no running average of the weights",
+                                   ("--config", "examples/ablations/weight-average-off.toml")),
+    "select-last": Ablation("the last episode's network, not the best feasible snapshot",
+                            ("--config", "examples/ablations/select-last.toml")),
+}
+"""The ablations of the learned sender (the issue's list: FS, the multiplier update, the state, weight
+averaging, the snapshot selection), each one setting of the base sweep changed."""
+
+COMMON_FLAGS = ("--constraints", "relaxed", "--tasks", "pick_place,push_pull", "--baselines", "none",
+                "--train-seeds", "10", "--eval-seeds", "4")
+"""The cells and seeds every ablation sweep shares with its base store (the base's own runs of those cells)."""
+
+
+def sweep_command(name: str, final: bool = False) -> list[str]:
+    """The ``gsc-replay sweep`` command line of ablation ``name`` (``--final``: its test read)."""
+    return ["gsc-replay", "sweep", *COMMON_FLAGS, *ABLATIONS[name].flags, *(["--final"] if final else []),
+            "--out", f"runs/ablation-{name}"]
+
 
 METRICS = ("load_reduction_pct", "angle_error_increase_pct", "velocity_error_increase_pct")
 
@@ -41,8 +80,10 @@ def _settings_diff(a: Mapping[str, Any], b: Mapping[str, Any], path: str = "") -
 
 
 IGNORED = {"jobs", "notes", "eval_seeds", "study", "study_seeds", "distances", "pareto", "pareto_scales",
-           "test_dataset", "replay.threads"}
-"""Config keys that may differ without making two stores' runs incomparable (they change no evaluated run)."""
+           "test_dataset", "replay.threads", "tasks", "constraints", "baselines", "tune_seeds", "tune_rounds",
+           "tune_margin"}
+"""Config keys that may differ without making two stores' runs incomparable: they change no evaluated run,
+or they choose which cells a store has (its tasks, presets and baselines) and the rows pair runs cell by cell."""
 
 
 def ablation_rows(base: ResultsStore, ablations: Mapping[str, ResultsStore]) -> list[dict[str, Any]]:
@@ -53,7 +94,11 @@ def ablation_rows(base: ResultsStore, ablations: Mapping[str, ResultsStore]) -> 
         GscError: an ablation evaluated on other episodes or channel seeds than the base.
     """
     rows: list[dict[str, Any]] = []
+    split = (base.protocol or {}).get("evaluated_split")
     for name, ab in ablations.items():
+        if (ab.protocol or {}).get("evaluated_split") != split:
+            raise GscError(f"ablation {name!r} was evaluated on the {(ab.protocol or {}).get('evaluated_split')} "
+                           f"split, the base store on the {split} split")
         changed = [k for k in _settings_diff(base.config, ab.config) if k not in IGNORED]
         for task, bt in base.tasks.items():
             at = ab.tasks.get(task)
@@ -113,6 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("base", type=Path, help="run directory of the base sweep")
     ap.add_argument("ablations", nargs="+", help="NAME=RUN_DIR of each ablated sweep")
     ap.add_argument("--json", type=Path, default=None, help="write the rows with each store's provenance")
+    ap.add_argument("--markdown", type=Path, default=None, help="write the table to this file too")
     args = ap.parse_args(argv)
     try:
         base = ResultsStore.load(args.base / "results.json")
@@ -126,7 +172,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except GscError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print(ablation_markdown(rows), end="")
+    text = ablation_markdown(rows)
+    print(text, end="")
+    if args.markdown is not None:
+        atomic_write(args.markdown, lambda f: f.write(text), binary=False)
     if args.json is not None:
         doc = {"base": {"run": str(args.base), "provenance": base.provenance,
                         "evaluated_split": (base.protocol or {}).get("evaluated_split")},

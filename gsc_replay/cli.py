@@ -739,7 +739,7 @@ def _command_line(ctx: click.Context) -> str:
 
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--out", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+@click.option("--report-dir", "--out", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Report directory [default: reports/RUN-NAME].")
 @click.option("--markdown", is_flag=True,
               help="Print the store's tables as Markdown, headed by the command, revision and machine that made "

@@ -347,3 +347,34 @@ def test_an_ablation_of_the_other_split_is_refused(tiny_run):
     with pytest.raises(GscError, match=f"evaluated on the {d['protocol']['evaluated_split']} split, the base store "
                                        f"on the {split} split"):
         ablation_rows(ResultsStore.load(tiny_run / "results.json"), {"other": ResultsStore.from_json(d)})
+
+
+def test_the_ablation_table_reaches_the_report_and_a_stale_one_is_refused(tmp_path, tiny_run):
+    """The ablation tool writes the table beside the base store; the report shows its rows (+2.5 points), and
+    refuses the table once the store's results.json is another."""
+    import shutil  # noqa: PLC0415
+
+    from gsc_replay.study.ablation import main as ablation_main  # noqa: PLC0415
+    from gsc_replay.study.report import write_report  # noqa: PLC0415
+
+    base = tmp_path / "base"
+    shutil.copytree(tiny_run, base)
+    d = json.loads((base / "results.json").read_text())
+    for v in d["tasks"]["push_pull"]["variants"].values():
+        for x in v.get("per_seed", ()):
+            x["load_reduction_pct"] += 2.5
+    (tmp_path / "plus").mkdir()
+    (tmp_path / "plus" / "results.json").write_text(json.dumps(d))
+    assert ablation_main([str(base), f"integral={tmp_path / 'plus'}", "--json", str(base / "ablations.json"),
+                          "--markdown", str(base / "ablations.md")]) == 0
+    md = (base / "ablations.md").read_text()
+    assert "| FS&PPDQN(SC) | integral multiplier update instead of PID | push_pull |" in md
+    assert "+2.5 [+2.5, +2.5]" in md
+    page = write_report(base, tmp_path / "rep").read_text()
+    assert 'id="ablation-table"' in page and "+2.5 [+2.5, +2.5]" in page and 'href="../base/ablations.json"' in page
+    r = CliRunner().invoke(main, ["report", str(tiny_run), "--report-dir", str(tmp_path / "plain")])
+    assert r.exit_code == 0 and 'id="ablation-table"' not in (tmp_path / "plain" / "index.html").read_text()
+    (base / "results.json").write_text((base / "results.json").read_text() + " ")
+    r = CliRunner().invoke(main, ["report", str(base), "--report-dir", str(tmp_path / "rep2")])
+    assert r.exit_code == 1 and "was made from another results.json" in r.output
+    assert not (tmp_path / "rep2" / "index.html").exists()

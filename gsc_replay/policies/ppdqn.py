@@ -309,7 +309,7 @@ def make_network(cfg: PPDQNConfig):
         width = h
     layers.append(torch.nn.Linear(width, N_ACTIONS[cfg.actions]))
     net = torch.nn.Sequential(*layers)
-    net.action_codes = ACTION_SETS[cfg.actions]  # output index -> action code (read by DQNPolicy)
+    net.action_codes = ACTION_SETS[cfg.actions]  # type: ignore[assignment]  # output index -> code (DQNPolicy)
     return net
 
 

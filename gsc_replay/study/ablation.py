@@ -24,9 +24,11 @@ from typing import Any
 
 from gsc_replay.errors import GscError
 from gsc_replay.fsutil import atomic_write
-from gsc_replay.loaders import json_text
+from gsc_replay.loaders import json_text, load_json
+from gsc_replay.logs.dataset import sha256_file
 from gsc_replay.results import ResultsStore, TaskResult, constraint_met
 from gsc_replay.study.stats import cell_matrix, holm, two_way, verdict
+from gsc_replay.study.tables import Cell, Row, Table, render_markdown
 from gsc_replay.study.training import cell_means
 
 
@@ -137,20 +139,57 @@ def _matrix(pairs: Sequence[tuple[Any, float]]) -> Any:
     return x
 
 
-def ablation_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
-    """The table: one row per ablation, task and learned variant."""
-    head = ("| Ablation | Task | Cell | Base load red. (%) | Ablated (%) | Δ load red. (pts) [95 %] | p (Holm) | "
-            "Verdict | Δ angle incr. | Δ vel. incr. | Seeds meeting (base → ablated) |")
-    out = [head, "|" + " --- |" * 11]
+ABLATION_HEADER = ("Sender", "Ablation", "Task", "Base load red. (%)", "Ablated (%)", "Δ load red. (pts) [95 %]",
+                   "p (Holm)", "Verdict", "Δ angle incr. (pp)", "Δ vel. incr. (pp)",
+                   "Seeds meeting (base → ablated)")
+
+
+def ablation_table(rows: Sequence[Mapping[str, Any]]) -> Table:
+    """The table: one row per ablation, task and learned variant (the ablation's label where it is one of
+    :data:`ABLATIONS`)."""
+    out = []
     for r in rows:
         lr = r["load_reduction_pct"]
         meet = " → ".join("—" if x is None else f"{100 * x:.0f} %" for x in (r["base_seeds_meeting"],
                                                                             r["ablated_seeds_meeting"]))
-        out.append(f"| {r['ablation']} | {r['task']} | {r['constraint']} | {r['base_load_reduction_pct']:.1f} | "
-                   f"{r['ablated_load_reduction_pct']:.1f} | {lr['mean']:+.1f} [{lr['lo']:+.1f}, {lr['hi']:+.1f}] | "
-                   f"{r['p_holm']:.3f} | {r['verdict']} | {r['angle_error_increase_pct']['mean']:+.5f} | "
-                   f"{r['velocity_error_increase_pct']['mean']:+.5f} | {meet} |")
-    return "\n".join(out) + "\n"
+        name = ABLATIONS[r["ablation"]].label if r["ablation"] in ABLATIONS else r["ablation"]
+        out.append(Row(r["variant"], (
+            Cell(name), Cell(r["task"]), Cell(f"{r['base_load_reduction_pct']:.1f}"),
+            Cell(f"{r['ablated_load_reduction_pct']:.1f}"),
+            Cell(f"{lr['mean']:+.1f} [{lr['lo']:+.1f}, {lr['hi']:+.1f}]", lr["mean"], "load_reduction_pct"),
+            Cell(f"{r['p_holm']:.3f}", r["p_holm"]), Cell(r["verdict"]),
+            Cell(f"{r['angle_error_increase_pct']['mean']:+.5f}", r["angle_error_increase_pct"]["mean"]),
+            Cell(f"{r['velocity_error_increase_pct']['mean']:+.5f}", r["velocity_error_increase_pct"]["mean"]),
+            Cell(meet))))
+    return Table(ABLATION_HEADER, tuple(out))
+
+
+def ablation_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The table as Markdown."""
+    return render_markdown(ablation_table(rows)) + "\n"
+
+
+ABLATIONS_FILE = "ablations.json"
+"""The ablation table of a store, in its run directory (``--json``): the report shows it."""
+
+
+def load_ablations(run_dir: Path) -> dict[str, Any] | None:
+    """``run_dir``'s ablation table (:data:`ABLATIONS_FILE`), or None when it has none.
+
+    Raises:
+        GscError: the file is not an ablation table, or it was made from another ``results.json`` than the
+            run directory's.
+    """
+    path = Path(run_dir) / ABLATIONS_FILE
+    if not path.is_file():
+        return None
+    doc = load_json(path, "ablation table", error=GscError)
+    if not isinstance(doc, dict) or not isinstance(doc.get("rows"), list) or not isinstance(doc.get("base"), dict):
+        raise GscError(f"{path} is not an ablation table (an object with 'base' and 'rows')")
+    if doc["base"].get("results_sha256") != sha256_file(Path(run_dir) / "results.json"):
+        raise GscError(f"{path} was made from another results.json than {run_dir}'s; make it again with "
+                       "python -m gsc_replay.study.ablation")
+    return doc
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -162,12 +201,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         base = ResultsStore.load(args.base / "results.json")
-        abl = {}
+        abl, runs = {}, []
         for a in args.ablations:
             name, sep, d = a.partition("=")
             if not sep or not name:
                 raise GscError(f"ablation {a!r} is not NAME=RUN_DIR")
             abl[name] = ResultsStore.load(Path(d) / "results.json")
+            runs.append(d)
         rows = ablation_rows(base, abl)
     except GscError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -178,8 +218,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         atomic_write(args.markdown, lambda f: f.write(text), binary=False)
     if args.json is not None:
         doc = {"base": {"run": str(args.base), "provenance": base.provenance,
-                        "evaluated_split": (base.protocol or {}).get("evaluated_split")},
-               "ablations": {k: {"provenance": v.provenance} for k, v in abl.items()}, "rows": rows}
+                        "evaluated_split": (base.protocol or {}).get("evaluated_split"),
+                        "results_sha256": sha256_file(args.base / "results.json")},
+               "ablations": {k: {"run": d, "provenance": v.provenance,
+                                 "results_sha256": sha256_file(Path(d) / "results.json")}
+                             for (k, v), d in zip(abl.items(), runs, strict=True)},
+               "rows": rows}
         atomic_write(args.json, lambda f: f.write(json_text(doc) + "\n"), binary=False)
     return 0
 

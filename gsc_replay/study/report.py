@@ -1569,6 +1569,7 @@ def render(res: ResultsStore, run_dir: Path, out_dir: Path, downloads: Downloads
     if head:
         body.append(f'<section id="headline"><h2>Headline</h2>{head}</section>')
     body.append(aggregates_html(res, downloads))
+    body.append(ablations_html(Path(run_dir)))
     for task, t in tasks.items():
         body.append(_task_section(task, t, res, run_dir, out_dir, downloads))
     runs = [(n, p) for n, p in (("runs.parquet (every run behind the tables and figures, one row each)",
@@ -1576,6 +1577,8 @@ def render(res: ResultsStore, run_dir: Path, out_dir: Path, downloads: Downloads
             if p.is_file()]  # a store written before the sweeps wrote the per-run table has none: no dead link
     files = [("results.json", run_dir / "results.json"), ("results.md", run_dir / "results.md"),
              ("results.csv", run_dir / "results.csv"), *runs,
+             *[(f"{n} (the ablation table)", run_dir / n) for n in ("ablations.json", "ablations.md")
+               if (run_dir / n).is_file()],
              ("tables.md (this report's tables)", out_dir / "tables.md"),
              ("tables.csv", out_dir / "tables.csv")]
     if runs_source is not None:
@@ -1586,6 +1589,22 @@ def render(res: ResultsStore, run_dir: Path, out_dir: Path, downloads: Downloads
                   "error increases in percentage points)</li>")
     body.append(f'<section id="files"><h2>Files</h2><ul>{links}</ul></section>')
     return _page(f"gsc-replay report: {Path(run_dir).name}", "\n".join(body))
+
+
+def ablations_html(run_dir: Path) -> str:
+    """The ablation section, from the run directory's ablation table (:func:`~gsc_replay.study.ablation.
+    load_ablations`; none: nothing)."""
+    from gsc_replay.study.ablation import ABLATIONS_FILE, ablation_table, load_ablations  # noqa: PLC0415
+
+    doc = load_ablations(run_dir)
+    if doc is None:
+        return ""
+    split = doc["base"].get("evaluated_split") or "?"
+    caption = (f"The learned sender with one setting changed, paired run by run with this store's ({split} "
+               "split): ablated − base, 95 % two-way bootstrap over training seeds x episodes, p-values "
+               f"Holm-adjusted across the rows; from {ABLATIONS_FILE}")
+    return (f'<section id="ablations"><h2>Ablations</h2>'
+            f"{render_html(ablation_table(doc['rows']), 'ablation-table', caption)}</section>")
 
 
 def write_report(run_dir: Path, out_dir: Path | None = None) -> Path:

@@ -230,7 +230,7 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads", "urdf":
 
 @main.command()
 @click.argument("log", type=click.Path(path_type=Path))
-@click.option("--variant", "variants", default=None,
+@click.option("--variant", "variants", default=None, metavar="V,V",
               help="Comma-separated: wired, wireless, fs [default: all the log's topics allow].")
 @O.seeds_option("0-19", "Channel seeds (one channel realisation each)")
 @click.option("--joint-topic", default=None, help="JointState topic [default: /joint_states or the only one].")
@@ -242,8 +242,9 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads", "urdf":
               help="The task the log records, which FS needs: pick_place, pick_toss or push_pull [default: the "
                    "log's own metadata; a robot's bag has none].")
 @O.urdf_option
-@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Write the results as JSON here.")
+@click.option("--out", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the results (JSON) here.")
+@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON instead of the table.")
 @click.option("--trace-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the per-slot trace (Parquet) here.")
 @O.channel_options
@@ -256,16 +257,16 @@ REPLAY_PATHS = {**O.CHANNEL_PATHS, **O.TWIN_PATHS, "threads": "threads", "urdf":
 @O.config_option("ReplayConfig (channel, fs, twin, threads, header_bytes)")
 @click.option("--mcap-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the replay as a ROS 2 MCAP here (for Foxglove): the log's topics and, per variant, its "
-                   "twin under channel seed --seed (`gsc-replay foxglove-layout` prints a layout for it).")
-@click.option("--seed", "mcap_seed", type=int, default=None,
-              help="Channel seed of the twins in --mcap-out; one of --seeds [default: the first].")
+                   "twin under channel seed --mcap-seed (`gsc-replay foxglove-layout` prints a layout for it).")
+@click.option("--mcap-seed", "mcap_seed", type=int, default=None,
+              help="With --mcap-out: the channel seed of its twins, one of --seeds [default: the first].")
 @O.max_slots_option()
-@click.option("--force", is_flag=True, help="Overwrite existing --json / --trace-out / --mcap-out files (regular "
+@click.option("--force", is_flag=True, help="Overwrite existing --out / --trace-out / --mcap-out files (regular "
                                            "files: a symlink, FIFO or device is never replaced).")
 @click.pass_context
 @handle_errors
 def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int, ...], joint_topic: str | None,
-           remaps: tuple[str, ...], task: str | None, json_out: Path | None, trace_out: Path | None,
+           remaps: tuple[str, ...], task: str | None, json_out: Path | None, as_json: bool, trace_out: Path | None,
            policy_specs: tuple[str, ...], config_file: Path | None, mcap_out: Path | None, mcap_seed: int | None,
            max_slots: int | None, force: bool, **_options: Any) -> None:
     """Replay LOG through the Wired, Wireless and FS baselines into the Pinocchio digital twin."""
@@ -274,6 +275,10 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
     from gsc_replay.study.replay_io import run_replay_command
 
     chosen, policies = _variants_and_policies(variants, policy_specs)
+    if mcap_seed is not None and mcap_out is None:
+        raise click.UsageError("--mcap-seed picks the twins of --mcap-out; give --mcap-out too, or leave it out")
+    if force and not (json_out or trace_out or mcap_out):
+        raise click.UsageError("--force overwrites --out, --trace-out or --mcap-out; give one, or leave it out")
     cfg = O.build_config(ReplayConfig, ctx, REPLAY_PATHS, config_file)
     cfg.robot_description()  # a --urdf that is not a 7-joint arm with two fingers: refused before any work
     for out in (json_out, trace_out, mcap_out):
@@ -287,7 +292,8 @@ def replay(ctx: click.Context, log: Path, variants: str | None, seeds: tuple[int
                               list(seeds), cfg, joint_topic,
                               json_out, trace_out, progress=_Progress("replay"), policies=policies,
                               mcap_out=mcap_out, mcap_seed=mcap_seed, head=max_slots,
-                              warn=lambda m: click.echo(f"warning: {m}", err=True), remaps=remaps, task=task)
+                              warn=lambda m: click.echo(f"warning: {m}", err=True), remaps=remaps, task=task,
+                              as_json=as_json)
     click.echo(text)
 
 
@@ -313,7 +319,7 @@ def _variants_and_policies(variants: str | None, policy_specs: tuple[str, ...]) 
 
 @main.command()
 @click.argument("log", type=click.Path(path_type=Path))
-@click.option("--variant", "variants", default=None,
+@click.option("--variant", "variants", default=None, metavar="V,V",
               help="Comma-separated: wired, wireless, fs [default: all the log's topics allow].")
 @click.option("--seed", type=int, default=0, show_default=True, help="Channel seed of every twin.")
 @click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
@@ -376,7 +382,7 @@ def serve(ctx: click.Context, log: Path, variants: str | None, seed: int, speed:
 
 
 @main.command("foxglove-layout")
-@click.option("--variant", "variants", default=None,
+@click.option("--variant", "variants", default=None, metavar="V,V",
               help="Comma-separated variants of the replay (e.g. wired,wireless,fs_periodic@4) [default: the "
                    "shipped layout, for wired, wireless, fs]; building another needs the viz extra.")
 @handle_errors
@@ -553,9 +559,9 @@ def _study_names(text: str) -> tuple[str, ...]:
 @click.option("--report-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Where the HTML report goes [default: reports/RUN-NAME].")
 @click.option("--baselines", "baseline_list", default="periodic,delta,shadow,petc", show_default=True,
-              callback=_list_callback(_baseline_names),
-              help="Non-learning policies to tune per constraint and evaluate (periodic, delta, weber, shadow, petc; "
-                   "'none' for the paper's variants only).")
+              callback=_list_callback(_baseline_names), metavar="B,B",
+              help="Comma-separated: non-learning policies to tune per constraint and evaluate (periodic, delta, "
+                   "weber, shadow, petc; 'none' for the paper's variants only).")
 @click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
               help="Worker processes for the training and tuning stages (1: everything in this process).")
 @click.option("--train-seeds", type=click.IntRange(min=1), default=3, show_default=True,
@@ -569,11 +575,12 @@ def _study_names(text: str) -> tuple[str, ...]:
 @click.option("--pareto", is_flag=True,
               help="Also trace load against error over each baseline's parameter and FS&PPDQN over --pareto-scales.")
 @click.option("--pareto-scales", default="0.5,3,30", show_default=True, callback=_list_callback(_scales),
-              help="With --pareto: also train FS&PPDQN under these multiples of the strict constraint.")
-@click.option("--distances", default="", callback=_list_callback(_distances),
-              help="Also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
-@click.option("--study", default="", callback=_list_callback(_study_names),
-              help="Also evaluate every policy under: channels, acks, mismatch (comma-separated).")
+              metavar="X,X", help="Comma-separated: with --pareto, also train FS&PPDQN under these multiples of the "
+                                  "strict constraint.")
+@click.option("--distances", default="", callback=_list_callback(_distances), metavar="M,M",
+              help="Comma-separated: also evaluate every policy at these distances (m), e.g. 50,80,110,140.")
+@click.option("--study", default="", callback=_list_callback(_study_names), metavar="S,S",
+              help="Comma-separated: also evaluate every policy under channels, acks, mismatch.")
 @click.option("--test-dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Also evaluate every policy on all of this dataset's episodes (e.g. other recording seeds).")
 @O.count_option("--study-seeds", 10, "held-out channel seeds per episode for --pareto, --distances and --study")
@@ -633,8 +640,8 @@ def sweep(ctx: click.Context, out: Path, report_dir: Path | None, config_file: P
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--seeds", type=click.IntRange(min=1, max=100_000), default=None,
-              help="Channel seeds per log [default: the sweep's evaluation seeds].")
+@click.option("--eval-seeds", "seeds", type=click.IntRange(min=1, max=100_000), default=None,
+              help="Count: channel seeds per log (seeds 0 .. N-1) [default: the sweep's evaluation seeds].")
 @click.option("--task", type=click.Choice(TASKS), default=None,
               help="Whose policies replay the logs [default: each log's own task, or the run's only task].")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,

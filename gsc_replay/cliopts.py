@@ -36,7 +36,7 @@ from gsc_replay.errors import GscError
 from gsc_replay.executors import EXECUTORS, ExecutorConfig
 from gsc_replay.policies.ppdqn import PPDQNConfig
 from gsc_replay.replay import ReplayConfig
-from gsc_replay.results import Constraint, parse_constraint
+from gsc_replay.results import CONSTRAINTS, Constraint, parse_constraint, split_constraints
 from gsc_replay.seedset import parse_seed_set
 from gsc_replay.sim.channel import ChannelConfig
 from gsc_replay.sim.reference import REFERENCES
@@ -103,6 +103,11 @@ class SeedSet(click.ParamType):
             self.fail(str(exc), param, ctx)
 
 
+CONSTRAINT_FORMS = (f"{', '.join(CONSTRAINTS)} (presets), ANGLE_PCT:VELOCITY_PCT (allowed increases over Wireless, "
+                    "in percentage points) or rel:A:V (A % of Wireless's angle error, V % of its velocity error)")
+"""Every form a constraint option takes, for its help and its errors."""
+
+
 class ConstraintType(click.ParamType):
     """``strict``, ``relaxed`` or ``ANGLE_PCT:VELOCITY_PCT``."""
 
@@ -127,11 +132,11 @@ class ConstraintList(click.ParamType):
         if isinstance(value, tuple):
             return value
         try:
-            out = tuple(parse_constraint(c) for c in value.split(",") if c.strip())
+            out = tuple(parse_constraint(c) for c in split_constraints(value))
         except GscError as exc:
             self.fail(str(exc), param, ctx)
         if not out:
-            self.fail("no constraint given; use strict, relaxed or ANGLE_PCT:VELOCITY_PCT", param, ctx)
+            self.fail(f"no constraint given; use {CONSTRAINT_FORMS}", param, ctx)
         return out
 
 
@@ -335,12 +340,12 @@ def tasks_option() -> Decorator:
 
 def constraint_option() -> Decorator:
     return click.option("--constraint", type=ConstraintType(), default="strict", show_default=True,
-                        help="strict, relaxed, or ANGLE_PCT:VELOCITY_PCT (allowed increases over Wireless, in %).")
+                        help=f"One of: {CONSTRAINT_FORMS}.")
 
 
 def constraints_option() -> Decorator:
     return click.option("--constraints", type=ConstraintList(), default="strict,relaxed", show_default=True,
-                        help="Comma-separated: strict, relaxed, or ANGLE_PCT:VELOCITY_PCT (in %).")
+                        help=f"Comma-separated, each one of: {CONSTRAINT_FORMS}.")
 
 
 def config_option(what: str) -> Decorator:

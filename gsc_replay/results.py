@@ -76,7 +76,8 @@ allowance to Wireless error (1 % strict, 10 % relaxed)."""
 
 def parse_constraint(text: str) -> Constraint:
     """A preset (:data:`CONSTRAINTS`), ``ANGLE_PCT:VELOCITY_PCT`` (absolute allowed increases in percentage points,
-    ``0.01:0.02``) or ``rel:A,V`` (A % of Wireless's angle error, V % of its velocity error).
+    ``0.01:0.02``) or ``rel:A:V`` (A % of Wireless's angle error, V % of its velocity error; ``rel:A,V`` too, outside
+    a comma-separated list).
 
     The one syntax of every command (``train --constraint``, ``sweep --constraints``, config files); a
     custom constraint keeps the name ``custom(A,B)`` (or ``rel(A,V)``) that results stores and stage keys carry.
@@ -89,19 +90,31 @@ def parse_constraint(text: str) -> Constraint:
         return CONSTRAINTS[text]
     if text.startswith("rel:"):
         try:
-            a, b = (float(x) for x in text[4:].split(","))
+            a, b = (float(x) for x in text[4:].replace(",", ":").split(":"))
         except ValueError:
-            raise ConfigError(f"constraint {text!r} is not 'rel:A,V' with two numbers in percent of the Wireless "
-                              "error (e.g. rel:1,1)") from None
+            raise ConfigError(f"constraint {text!r} is not 'rel:A:V' with two numbers in percent of the Wireless "
+                              "error (e.g. rel:1:10)") from None
         return Constraint(f"rel({a:g},{b:g})", a, b, relative=True)
     try:
         a, b = (float(x) for x in text.split(":"))
     except ValueError:
         raise ConfigError(
             f"constraint {text!r} is not one of {', '.join(CONSTRAINTS)}, two numbers 'ANGLE_PCT:VELOCITY_PCT' "
-            "in percent (e.g. 0.01:0.02) or 'rel:A,V' (e.g. rel:1,1)"
+            "in percent (e.g. 0.01:0.02) or 'rel:A:V' (e.g. rel:1:10)"
         ) from None
     return Constraint(f"custom({a:g},{b:g})", a, b)
+
+
+def split_constraints(text: str) -> list[str]:
+    """A comma-separated list of constraints as its items: ``strict,rel:1,10,0.01:0.02`` gives ``strict``,
+    ``rel:1,10`` and ``0.01:0.02`` (a ``rel:A`` item takes the number after its comma as its V)."""
+    out: list[str] = []
+    for part in (p.strip() for p in text.split(",")):
+        if out and out[-1].startswith("rel:") and ":" not in out[-1][4:] and "," not in out[-1]:
+            out[-1] += "," + part
+        elif part:
+            out.append(part)
+    return out
 
 
 def constraint_met(rec: Mapping[str, float] | RunRecord, c: Constraint) -> bool:

@@ -20,9 +20,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import example_robot_data
 import numpy as np
-import pinocchio as pin
 
 from gsc_replay.errors import GscError, RobotDescriptionError
 
@@ -52,6 +50,8 @@ def panda_urdf_path() -> Path:
     """Path of the Panda URDF shipped by example-robot-data.
 
     """
+    import example_robot_data  # noqa: PLC0415 - heavy (about 0.1 s): `gsc-replay --help` does not load it
+
     robots = Path(os.path.realpath(example_robot_data.getModelPath(URDF_SUBPATH)))
     return robots / URDF_SUBPATH
 
@@ -95,11 +95,15 @@ def write_resolved_urdf(directory: str | os.PathLike, visuals: bool = True) -> P
 
 @functools.lru_cache(maxsize=2)
 def _full_model():
+    import pinocchio as pin  # noqa: PLC0415 - heavy (about 0.1 s): `gsc-replay --help` does not load it
+
     return pin.buildModelFromXML(urdf_text())
 
 
 @functools.lru_cache(maxsize=4)
 def _model_of_text(text: str):
+    import pinocchio as pin  # noqa: PLC0415 - heavy (about 0.1 s): `gsc-replay --help` does not load it
+
     return pin.buildModelFromXML(text)
 
 
@@ -116,6 +120,8 @@ def load_model(with_fingers: bool = True, desc: RobotDescription | None = None):
     Returns:
         A fresh ``pinocchio.Model`` (callers make their own ``createData()``).
     """
+    import pinocchio as pin  # noqa: PLC0415 - heavy (about 0.1 s): `gsc-replay --help` does not load it
+
     if desc is not None:
         other = _model_of_text(desc.text)
         if with_fingers:

@@ -7,7 +7,7 @@ tests see the checkout's files, not whatever an environment happens to have inst
 Deferred imports (an ``import`` inside a function): no lazy import may hide a cycle. One is allowed only
 
 (a) for a heavy or optional third-party dependency (:data:`HEAVY_OPTIONAL`: torch, pybullet, gymnasium,
-    ray, stable_baselines3, matplotlib, pandas, pyarrow, foxglove, websockets), marked
+    ray, stable_baselines3, matplotlib, pandas, pyarrow, foxglove, websockets, pinocchio, example_robot_data), marked
     ``# noqa: PLC0415 - <reason>``; or
 (c) of numpy in a module that runs before numpy is loaded (:data:`BEFORE_NUMPY`: ``gsc_replay.numerics``, which
     fixes numpy's CPU dispatch at ``import gsc_replay``); or
@@ -56,7 +56,7 @@ RECORDERS_MAY_IMPORT: tuple[str, ...] = (*BASE, "gsc_replay.robot", "gsc_replay.
 """The base modules (``gsc_replay`` itself for ``__version__``), robot, logs and the recorders' own modules."""
 RECORDERS_IMPORTED_BY: tuple[str, ...] = ("gsc_replay.cli", "gsc_replay.study")
 HEAVY_OPTIONAL: tuple[str, ...] = ("torch", "pybullet", "gymnasium", "ray", "stable_baselines3", "matplotlib", "pandas",
-                                   "pyarrow", "foxglove", "websockets")
+                                   "pyarrow", "foxglove", "websockets", "pinocchio", "example_robot_data")
 """Heavy or optional third-party dependencies: the imports any module may defer into a function (rule (a))."""
 BEFORE_NUMPY: tuple[str, ...] = ("gsc_replay.numerics",)
 """Modules that run at ``import gsc_replay`` before numpy is loaded (they fix its CPU dispatch): they import numpy

@@ -313,3 +313,86 @@ def test_info_is_inspect_under_the_ros_name(synthetic_log):
         assert a.exit_code == b.exit_code == 0 and a.output == b.output and "/joint_states" in a.output
     assert one_line_error(run("info", path.parent / "missing.mcap")) == one_line_error(
         run("inspect", path.parent / "missing.mcap"))
+
+
+def _verbs() -> list[tuple[str, Any]]:
+    """Every verb and sub-verb with its click command."""
+    import click  # noqa: PLC0415
+
+    out = []
+
+    def walk(cmd: Any, path: str) -> None:
+        if isinstance(cmd, click.Group):
+            for name, sub in cmd.commands.items():
+                walk(sub, f"{path} {name}".strip())
+        else:
+            out.append((path, cmd))
+    walk(main, "")
+    return out
+
+
+def test_one_vocabulary_across_every_verb():
+    """The CLI's naming rules, checked on every verb's parameters: a seed set is ``--seeds`` (a SeedSet) and a
+    count of seeds names what it counts; ``--json`` is a flag; the report directory is ``--report-dir``; a list
+    is comma-separated (its metavar says so, ``X,X``) and only ``NAME=VALUE`` pairs and paths repeat; the constraint
+    options list every preset and the relative form."""
+    import click  # noqa: PLC0415
+
+    from gsc_replay.cliopts import SeedSet  # noqa: PLC0415
+
+    verbs = _verbs()
+    assert {"replay", "evaluate", "report", "sweep", "inspect", "info", "dataset build"} <= {v for v, _ in verbs}
+    for verb, cmd in verbs:
+        for p in cmd.params:
+            if not isinstance(p, click.Option):
+                continue
+            where = f"{verb} {'/'.join(p.opts)}"
+            names = set(p.opts)
+            if "--seeds" in names:
+                assert isinstance(p.type, SeedSet), where
+            if any(n.endswith("seeds") for n in p.opts) and not isinstance(p.type, SeedSet):
+                assert isinstance(p.type, (click.types.IntParamType, click.IntRange)), where
+                assert all(n.endswith("-seeds") and n != "--seeds" for n in p.opts), where
+            if "--json" in names:
+                assert p.is_flag, where
+            if any("report" in n for n in p.opts):
+                assert "--report-dir" in names, where
+            assert not names & {"--output", "--output-dir", "--out-dir", "--json-out"}, where
+            metavar = p.metavar or getattr(p.type, "name", "")
+            if p.multiple:  # repeated: pairs, and paths (a path may hold a comma)
+                assert "=" in metavar or isinstance(p.type, click.Path), where
+            if "comma-separated" in (p.help or "").lower():
+                assert "," in metavar and not p.multiple, where
+            if "--constraint" in names or "--constraints" in names:
+                assert all(k in p.help for k in CONSTRAINTS) and "rel:A:V" in p.help, where
+
+
+def test_options_that_would_be_ignored_are_refused_and_rel_constraints_can_be_typed(tmp_path):
+    assert "--mcap-seed picks the twins of --mcap-out" in one_line_error(
+        run("replay", DEFAULT_DATASET / "pick_place_seed0.mcap", "--mcap-seed", 3), code=2)
+    assert "--force overwrites --out, --trace-out or --mcap-out" in one_line_error(
+        run("replay", DEFAULT_DATASET / "pick_place_seed0.mcap", "--force"), code=2)
+    ctx = main.commands["sweep"].make_context("sweep", ["--constraints", "strict,rel:1,10,relaxed-rel"])
+    assert [c.name for c in ctx.params["constraints"]] == ["strict", "rel(1,10)", "relaxed-rel"]
+    ctx = main.commands["sweep"].make_context("sweep", ["--constraints", "rel:1:10"])
+    assert ctx.params["constraints"] == (parse_constraint("rel:1,10"),)
+    assert "No such option" in one_line_error(run("evaluate", tmp_path, tmp_path, "--seeds", 2), code=2)
+
+
+def test_help_loads_neither_pinocchio_nor_torch():
+    """``gsc-replay --help`` and every verb's ``--help`` print without importing Pinocchio, example-robot-data or
+    torch (each command loads its library when it runs); the time it takes is a benchmark
+    (``benchmarks/cli_help.py``), not a test."""
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    code = ("import sys\nfrom click.testing import CliRunner\nfrom gsc_replay.cli import main\n"
+            "groups = [[v, s] for v in ('dataset', 'ledger') for s in main.commands[v].commands]\n"
+            "verbs = [[]] + [[v] for v in main.commands] + groups\n"
+            "for v in verbs:\n"
+            "    r = CliRunner().invoke(main, [*v, '--help'])\n"
+            "    assert r.exit_code == 0 and 'Usage:' in r.output, (v, r.output)\n"
+            "print(sorted(m for m in ('pinocchio', 'example_robot_data', 'torch') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"

@@ -56,7 +56,7 @@ def test_evaluate_on_the_sweeps_own_evaluated_episode_reproduces_its_figures(run
 def test_evaluate_on_a_joints_only_robot_bag(run_dir: Path, tmp_path: Path) -> None:
     bag = _robot_bag(tmp_path / "robot_bag")
     out = tmp_path / "ev"
-    r = CliRunner().invoke(main, ["evaluate", str(run_dir), str(bag), "--seeds", "3", "--out", str(out),
+    r = CliRunner().invoke(main, ["evaluate", str(run_dir), str(bag), "--eval-seeds", "3", "--out", str(out),
                                   "--report-dir", str(tmp_path / "rep")])
     assert r.exit_code == 0, r.output
     res = json.loads((out / "results.json").read_text())
@@ -93,7 +93,7 @@ def test_evaluate_bad_input_is_one_line_and_writes_nothing(run_dir: Path, tmp_pa
     else:
         out = run_dir
     before = sorted(p.name for p in run_dir.iterdir())
-    r = CliRunner().invoke(main, ["evaluate", str(run), str(log), "--seeds", "1", "--out", str(out)])
+    r = CliRunner().invoke(main, ["evaluate", str(run), str(log), "--eval-seeds", "1", "--out", str(out)])
     assert r.exit_code != 0
     msg = r.output.strip()
     assert "Traceback" not in msg and len(msg.splitlines()) == 1, msg
@@ -112,7 +112,7 @@ def test_evaluate_refuses_an_unwritable_output_before_any_replay(run_dir: Path, 
     args = ["--out", str(tmp_path / "ev"), "--report-dir", str(tmp_path / "rep")]
     args[args.index(which) + 1] = str(blocker / "below")  # a directory under a regular file
     r = CliRunner().invoke(main, ["evaluate", str(run_dir), str(REPO / "datasets/default/push_pull_seed10.mcap"),
-                                  "--seeds", "1", *args])
+                                  "--eval-seeds", "1", *args])
     assert r.exit_code != 0 and len(r.output.strip().splitlines()) == 1, r.output
     assert "below" in r.output and "evaluating" not in r.output  # refused before the replay started
     assert not (tmp_path / "ev" / "results.json").exists()

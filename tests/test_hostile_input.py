@@ -46,7 +46,7 @@ def test_an_output_that_is_the_log_is_refused_and_the_log_kept(tmp_path):
     log = tmp_path / "log.mcap"
     log.write_bytes(LOG.read_bytes())
     before = _sha(log)
-    for flag in ("--json", "--trace-out"):
+    for flag in ("--out", "--trace-out"):
         r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", flag, str(log), "--force"])
         assert r.exit_code == 1
         assert r.output.strip() == (f"error: output {log} would overwrite the input {log.resolve()}; "
@@ -56,7 +56,7 @@ def test_an_output_that_is_the_log_is_refused_and_the_log_kept(tmp_path):
 
 def test_two_outputs_to_one_path_are_refused(tmp_path):
     out = tmp_path / "out"
-    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--json", str(out), "--trace-out", str(out)])
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--out", str(out), "--trace-out", str(out)])
     assert r.exit_code == 1
     assert r.output.strip() == f"error: two outputs go to {out}; give each output its own path"
     assert not out.exists()
@@ -67,7 +67,7 @@ def test_an_unwritable_output_is_refused_before_the_replay(tmp_path, monkeypatch
     blocker.write_text("x")
     ran = []
     monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", lambda *a, **k: ran.append(1))
-    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--json", str(blocker / "out.json")])
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--out", str(blocker / "out.json")])
     assert r.exit_code == 1
     assert r.output.strip() == f"error: cannot write {blocker / 'out.json'}: {blocker} is a file, not a directory"
     assert ran == []  # refused before the log was even read
@@ -118,7 +118,7 @@ def test_an_output_under_proc_is_refused_before_the_replay(tmp_path, monkeypatch
     Before, the replay ran to its end and then failed with a FileNotFoundError traceback."""
     ran = []
     monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", lambda *a, **k: ran.append(1))
-    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--json", "/proc/out.json"])
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--out", "/proc/out.json"])
     assert r.exit_code == 1
     assert re.fullmatch(r"error: cannot write /proc/out\.json: [A-Za-z ]+ in /proc\n", r.stderr), r.stderr
     assert ran == []
@@ -136,7 +136,7 @@ def _disk_full(monkeypatch):
 def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
     _disk_full(monkeypatch)
     out = tmp_path / "r.json"
-    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--variant", "wired", "--json", str(out)])
+    r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--variant", "wired", "--out", str(out)])
     assert r.exit_code == 1
     assert r.stderr == (f"error: cannot write {out}: No space left on device; nothing was written under that "
                         "name\n")
@@ -672,7 +672,7 @@ def test_values_beyond_physics_are_refused_naming_topic_field_and_message(tmp_pa
     for (field, index, value), message in cases.items():
         log = damaged(field, index, value)
         out = tmp_path / f"{field}.json"
-        r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--json", str(out)])
+        r = CliRunner().invoke(main, ["replay", str(log), "--seeds", "0", "--out", str(out)])
         assert (r.exit_code, r.stderr) == (1, f"error: {message}\n"), (field, r.output)
         assert not out.exists()
 
@@ -693,7 +693,7 @@ def test_json_outputs_are_standard_json(tmp_path, monkeypatch):
     monkeypatch.setattr(replay_io, "replay", with_a_nan)
     out = tmp_path / "r.json"
     r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", "--variant", "wired", "--max-slots", "100",
-                                  "--json", str(out)])
+                                  "--out", str(out)])
     assert r.exit_code == 0, r.output
 
     def refuse(token):

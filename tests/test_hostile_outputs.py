@@ -37,7 +37,7 @@ def _device(path):
 
 
 def test_a_device_a_fifo_or_a_symlink_as_an_output_is_refused_even_with_force(tmp_path, monkeypatch):
-    """``--json /dev/null --force`` as root replaced /dev/null with a regular file (the output was renamed over
+    """``--out /dev/null --force`` as root replaced /dev/null with a regular file (the output was renamed over
     it); a symlinked output was replaced by a file instead of written through."""
     ran = []
     monkeypatch.setattr("gsc_replay.study.replay_io.load_trajectory", lambda *a, **k: ran.append(1))
@@ -50,7 +50,7 @@ def test_a_device_a_fifo_or_a_symlink_as_an_output_is_refused_even_with_force(tm
     dev = _device(tmp_path / "null")
     cases = {link: f"a symlink (to {target})", fifo: "a FIFO", dev: "a device"}
     for out, kind in cases.items():
-        for flag in ("--json", "--trace-out", "--mcap-out"):
+        for flag in ("--out", "--trace-out", "--mcap-out"):
             r = CliRunner().invoke(main, ["replay", str(LOG), "--seeds", "0", flag, str(out), "--force"])
             assert r.exit_code == 1, (flag, out, r.output)
             assert r.stderr == (f"error: cannot write {out}: it is {kind}, and an output replaces what it names; "

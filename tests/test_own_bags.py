@@ -99,7 +99,7 @@ def run(*args: object) -> Result:
 
 
 def replay_json(log: Path, out: Path, *extra: object) -> dict:
-    r = run("replay", log, "--seeds", SEEDS, "--max-slots", N, "--threads", "1", "--json", out, *extra)
+    r = run("replay", log, "--seeds", SEEDS, "--max-slots", N, "--threads", "1", "--out", out, *extra)
     assert r.exit_code == 0, r.output
     return json.loads(out.read_text())
 
@@ -240,7 +240,7 @@ def ros2_bag(tmp_path_factory) -> Path:
 def test_a_remap_to_a_topic_the_bag_lacks_names_its_topics(ros2_bag, tmp_path):
     out = tmp_path / "r.json"
     msg = one_line_error(run("replay", ros2_bag, "--task", "push_pull", "--remap", f"/joint_states={JOINTS}",
-                             "--remap", "/gripper/contact_force=/franka_state_controller/F_ext", "--json", out))
+                             "--remap", "/gripper/contact_force=/franka_state_controller/F_ext", "--out", out))
     have = ", ".join(sorted({*RENAMED.values(), T.TOPIC_ROBOT_DESCRIPTION}))
     assert msg == ("error: robot_bag has no topic /franka_state_controller/F_ext (remapped from "
                    f"/gripper/contact_force); its topics: {have}")
@@ -262,7 +262,7 @@ def test_a_remapped_topic_of_another_type_names_the_type_expected(ros2_bag):
 
 def test_an_unknown_or_contradicting_task_is_refused(ros2_bag, tmp_path):
     out = tmp_path / "r.json"
-    msg = one_line_error(run("replay", ros2_bag, "--task", "pick_and_place", *remaps(False), "--json", out))
+    msg = one_line_error(run("replay", ros2_bag, "--task", "pick_and_place", *remaps(False), "--out", out))
     assert msg == "error: unknown task 'pick_and_place'; tasks: pick_place, pick_toss, push_pull"
     assert not out.exists()
     msg = one_line_error(run("replay", LOG, "--task", "pick_place", "--seeds", "0"))
@@ -321,7 +321,7 @@ def test_evaluate_runs_a_sweeps_policies_on_a_renamed_bag(ros2_bag, tmp_path):
     run_dir = tiny_sweep(tmp_path)
     got = {}
     for name, log, extra in (("log", LOG, []), ("bag", ros2_bag, ["--task", "push_pull", *remaps(False)])):
-        r = run("evaluate", run_dir, log, "--seeds", 2, "--max-slots", N, "--out", tmp_path / name, *extra)
+        r = run("evaluate", run_dir, log, "--eval-seeds", 2, "--max-slots", N, "--out", tmp_path / name, *extra)
         assert r.exit_code == 0, r.output
         got[name] = json.loads((tmp_path / name / "results.json").read_text())["tasks"]["push_pull"]["variants"]
     for v in ("fs", "fs_ppdqn_sc"):

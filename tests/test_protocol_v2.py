@@ -245,8 +245,8 @@ def tiny_run(tmp_path_factory):
 
 def test_evaluate_refuses_test_episodes_without_final(tmp_path, tiny_run):
     run = tiny_run
-    r = CliRunner().invoke(main, ["evaluate", str(run), str(BUNDLED_DATASET), "--task", "push_pull", "--seeds", "1",
-                                  "--max-slots", "300", "--out", str(tmp_path / "ev")])
+    r = CliRunner().invoke(main, ["evaluate", str(run), str(BUNDLED_DATASET), "--task", "push_pull",
+                                  "--eval-seeds", "1", "--max-slots", "300", "--out", str(tmp_path / "ev")])
     assert r.exit_code == 1 and "test split" in r.output and "--final" in r.output
     assert not (tmp_path / "ev" / "results.json").exists()
 

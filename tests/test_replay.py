@@ -125,7 +125,7 @@ def test_bad_variant_and_seeds():
 def test_replay_command_json_and_trace(tmp_path):
     out, trace = tmp_path / "out.json", tmp_path / "trace.parquet"
     r = CliRunner().invoke(main, ["replay", str(DEFAULT_DATASET / "pick_toss_seed2.mcap"), "--variant", "wireless,fs",
-                                  "--seeds", "0-2", "--json", str(out), "--trace-out", str(trace)])
+                                  "--seeds", "0-2", "--out", str(out), "--trace-out", str(trace)])
     assert r.exit_code == 0, r.output
     assert "Cumulative load (B)" in r.output and "analytic 3.4734%" in r.output
     s = json.loads(out.read_text())
@@ -143,7 +143,7 @@ def test_replay_command_json_and_trace(tmp_path):
     fs0 = df[(df.variant == "fs") & (df.seed == 0)]
     rec = s["variants"]["fs"]["per_seed"][0]
     assert fs0["bytes"].sum() == rec["cumulative_load_bytes"]
-    r = CliRunner().invoke(main, ["replay", str(DEFAULT_DATASET / "pick_toss_seed2.mcap"), "--json", str(out)])
+    r = CliRunner().invoke(main, ["replay", str(DEFAULT_DATASET / "pick_toss_seed2.mcap"), "--out", str(out)])
     assert r.exit_code == 1 and "exists; pass --force" in r.output
 
 

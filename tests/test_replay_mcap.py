@@ -49,7 +49,7 @@ def _read_all(path: Path, stop_ns: int | None = None) -> dict[str, list]:
 def written(tmp_path_factory):
     out = tmp_path_factory.mktemp("mcap") / "replay.mcap"
     res = CliRunner().invoke(main, ["replay", str(LOG), "--variant", ",".join(VARIANTS), "--seeds", "0-3",
-                                    "--seed", str(SEED), "--threads", "1", "--max-slots", str(N),
+                                    "--mcap-seed", str(SEED), "--threads", "1", "--max-slots", str(N),
                                     "--mcap-out", str(out)])
     assert res.exit_code == 0, res.output
     assert f"wrote {out}" in res.output
@@ -222,8 +222,8 @@ def test_bad_input_is_one_line(tmp_path):
     assert len(res.output.strip().splitlines()) == 1
     res = _run("--variant", "wired,nope", "--mcap-out", str(tmp_path / "x.mcap"))
     assert res.exit_code == 2 and "unknown variant 'nope'" in res.output
-    res = _run("--variant", "wired", "--seed", "7", "--mcap-out", str(tmp_path / "x.mcap"))
-    assert res.exit_code == 1 and "--seed 7 is not one of the replayed --seeds" in res.output
+    res = _run("--variant", "wired", "--mcap-seed", "7", "--mcap-out", str(tmp_path / "x.mcap"))
+    assert res.exit_code == 1 and "--mcap-seed 7 is not one of the replayed --seeds" in res.output
     assert not (tmp_path / "x.mcap").exists()
 
 
@@ -308,7 +308,7 @@ def bag_written(request, tmp_path_factory):
     bag = _bag_of_log(d / ("robot.bag" if request.param == "ros1" else "robot_bag"), request.param == "ros1")
     out = d / "replay.mcap"
     res = CliRunner().invoke(main, ["replay", str(bag), "--variant", ",".join(BAG_VARIANTS), "--seeds", "0-3",
-                                    "--seed", str(SEED), "--threads", "1", "--max-slots", str(N),
+                                    "--mcap-seed", str(SEED), "--threads", "1", "--max-slots", str(N),
                                     "--mcap-out", str(out)])
     assert res.exit_code == 0, res.output
     assert f"wrote {out}" in res.stdout
@@ -385,7 +385,7 @@ def test_joints_only_robot_bag(tmp_path, ros1):
     bag = (write_rosbag1(tmp_path / "arm.bag", stamps, names, q, velocity=np.zeros_like(q)) if ros1
            else write_rosbag2(tmp_path / "arm", stamps, names, q, velocity=np.zeros_like(q)))
     out = tmp_path / "replay.mcap"
-    res = CliRunner().invoke(main, ["replay", str(bag), "--seeds", "0-1", "--seed", "1", "--threads", "1",
+    res = CliRunner().invoke(main, ["replay", str(bag), "--seeds", "0-1", "--mcap-seed", "1", "--threads", "1",
                                     "--mcap-out", str(out)])
     assert res.exit_code == 0, res.output
     assert "FS needs" in res.stdout and res.stderr == ""  # FS cannot run; every topic of the bag is carried

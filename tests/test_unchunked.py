@@ -106,7 +106,7 @@ def test_replay_of_an_unchunked_mcap_gives_the_same_figures(flat, tmp_path):
     for name, log in (("chunked", LOG), ("flat", flat)):
         js = tmp_path / f"{name}.json"
         r = runner.invoke(main, ["replay", str(log), "--seeds", "0", "--max-slots", SLOTS, "--variant", "wired,fs",
-                                 "--json", str(js)])
+                                 "--out", str(js)])
         assert r.exit_code == 0, r.output
         out[name] = (r.stdout, json.loads(js.read_text()))
     (text_a, a), (text_b, b) = out["chunked"], out["flat"]

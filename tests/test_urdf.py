@@ -184,7 +184,7 @@ def test_the_twin_and_fs_use_the_urdfs_model(robot_files, tmp_path):
 def test_without_the_urdf_the_renamed_log_is_refused(robot_files, tmp_path):
     _, log = robot_files
     out = tmp_path / "x.json"
-    msg = one_line_error(run("replay", log, "--task", "push_pull", "--json", out))
+    msg = one_line_error(run("replay", log, "--task", "push_pull", "--out", out))
     assert msg.startswith("error: the log's joints do not match the 7-joint Panda model (no joint1)")
     assert not out.exists()
 
@@ -227,7 +227,7 @@ def test_a_bad_urdf_is_refused_in_one_line_before_any_work(robot_files, tmp_path
     _, log = robot_files
     out = tmp_path / "out.json"
     for urdf, expect in _bad_urdfs(tmp_path):
-        assert one_line_error(run("replay", log, "--task", "push_pull", "--urdf", urdf, "--json", out)) == expect
+        assert one_line_error(run("replay", log, "--task", "push_pull", "--urdf", urdf, "--out", out)) == expect
         assert not out.exists()
         with pytest.raises(RobotDescriptionError):
             robot.robot_description(urdf)
@@ -236,14 +236,14 @@ def test_a_bad_urdf_is_refused_in_one_line_before_any_work(robot_files, tmp_path
 def test_a_urdf_whose_joints_the_log_lacks_names_the_first_and_the_logs_joints(robot_files, tmp_path):
     urdf, log = robot_files
     out = tmp_path / "out.json"
-    msg = one_line_error(run("replay", LOG, "--urdf", urdf, "--json", out))
+    msg = one_line_error(run("replay", LOG, "--urdf", urdf, "--out", out))
     assert msg == f"error: joint arm_shoulder_yaw of the --urdf robot is not among the log's joints: " \
                   f"{', '.join(PANDA_JOINTS)}"
     assert not out.exists()
     # a log with all but one of them (the elbow still the Panda's): that one is named
     half = tmp_path / "half.urdf"
     half.write_text(renamed_urdf_text().replace('"arm_elbow"', '"elbow"'))
-    msg = one_line_error(run("replay", log, "--task", "push_pull", "--urdf", half, "--json", out))
+    msg = one_line_error(run("replay", log, "--task", "push_pull", "--urdf", half, "--out", out))
     assert msg == f"error: joint elbow of the --urdf robot is not among the log's joints: " \
                   f"{', '.join([*ARM, 'left_finger', 'right_finger'])}"
     assert not out.exists()
@@ -261,7 +261,7 @@ def test_evaluate_with_the_urdf_gives_the_logs_figures(robot_files, tmp_path):
     run_dir = tiny_sweep(tmp_path)
     stores = {}
     for name, path, extra in (("log", LOG, []), ("other", log, ["--urdf", urdf])):
-        r = run("evaluate", run_dir, path, "--seeds", 2, "--max-slots", 600, "--out", tmp_path / name,
+        r = run("evaluate", run_dir, path, "--eval-seeds", 2, "--max-slots", 600, "--out", tmp_path / name,
                 "--report-dir", tmp_path / f"rep_{name}", *extra)
         assert r.exit_code == 0, r.output
         stores[name] = json.loads((tmp_path / name / "results.json").read_text())

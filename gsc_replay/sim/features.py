@@ -45,7 +45,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-import pinocchio as pin
 
 from gsc_replay import robot
 from gsc_replay.errors import ConfigError
@@ -124,6 +123,8 @@ class FSInputs:
 def end_effector_velocity(q: np.ndarray, dq: np.ndarray, desc: robot.RobotDescription | None = None) -> np.ndarray:
     """v_ee = J(q) q_dot of the tool frame in world axes (Eq. ee) with Pinocchio, shape ``(T, 3)`` m/s (the
     Panda's, or the ``--urdf`` robot's ``desc``)."""
+    import pinocchio as pin  # noqa: PLC0415 - heavy (about 0.1 s): `gsc-replay --help` does not load it
+
     model = robot.load_model(with_fingers=False, desc=desc)
     data = model.createData()
     ee = model.getFrameId(robot.EE_FRAME if desc is None else desc.ee_frame)

@@ -41,7 +41,6 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-import pinocchio as pin
 
 from gsc_replay import robot
 from gsc_replay.errors import ConfigError
@@ -203,6 +202,8 @@ class TwinBatch:
 
     def __init__(self, n: int, q0, v0, cfg: TwinConfig, obj: ObjectSpec, rho1_n: float = 0.05,
                  threads: int = 2, dt_s: float = 1e-3, desc: robot.RobotDescription | None = None):
+        import pinocchio as pin  # noqa: PLC0415 - heavy (about 0.1 s): `gsc-replay --help` does not load it
+
         self.pin = pin
         self.desc = desc
         self.model = robot.load_model(with_fingers=False, desc=desc)

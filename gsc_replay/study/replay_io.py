@@ -75,8 +75,9 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
                        progress: Callable[..., Any] | None = None, policies: dict[str, Any] | None = None,
                        mcap_out: str | Path | None = None, mcap_seed: int | None = None,
                        head: int | None = None, warn: Callable[[str], Any] | None = None,
-                       remaps: Sequence[str] = (), task: str | None = None) -> str:
-    """Everything ``gsc-replay replay`` does; returns the text it prints.
+                       remaps: Sequence[str] = (), task: str | None = None, as_json: bool = False) -> str:
+    """Everything ``gsc-replay replay`` does; returns the text it prints (``as_json``: the results as JSON, the
+    notes told to ``warn``).
 
     With ``mcap_out``, also writes the replay file of :mod:`gsc_replay.study.replay_mcap` for the twins of
     channel seed ``mcap_seed`` (default: the first of ``seeds``, which must hold it); ``head`` keeps the
@@ -99,7 +100,7 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
     if mcap_out is not None:
         mcap_seed = seeds[0] if mcap_seed is None else int(mcap_seed)
         if mcap_seed not in seeds:
-            raise GscError(f"--seed {mcap_seed} is not one of the replayed --seeds; add it to --seeds")
+            raise GscError(f"--mcap-seed {mcap_seed} is not one of the replayed --seeds; add it to --seeds")
     traj = load_trajectory(log, topics, task=task).head(head)
     log_topics, log_meta, skipped = (RM.read_log_topics(log, int(traj.t_ns[-1])) if mcap_out is not None
                                      else (None, {}, {}))
@@ -139,9 +140,9 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         "error_reference": result["error_reference"],
         "provenance": provenance(),
     }
+    text = json_text(_jsonable(summary))  # standard JSON: a NaN (no value) is null
     if json_out is not None:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        text = json_text(_jsonable(summary))  # standard JSON: a NaN (no value) is null
         atomic_write(json_out, lambda f: f.write(text + "\n"), binary=False)
     if trace_out is not None:
         Path(trace_out).parent.mkdir(parents=True, exist_ok=True)
@@ -154,10 +155,23 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         collector.write(mcap_out, log_topics, meta)
         if skipped and warn is not None:
             warn(RM.skipped_note(skipped))
-        return (render_replay(summary, notes, json_out, trace_out)
-                + f"\nwrote {mcap_out} (the log's topics and the twins of channel seed {mcap_seed}: "
-                  f"{', '.join(collector.variants)})")
+        wrote = (f"wrote {mcap_out} (the log's topics and the twins of channel seed {mcap_seed}: "
+                 f"{', '.join(collector.variants)})")
+        if as_json:
+            _warn_all(warn, [*notes, wrote])
+            return text
+        return render_replay(summary, notes, json_out, trace_out) + "\n" + wrote
+    if as_json:
+        _warn_all(warn, notes)
+        return text
     return render_replay(summary, notes, json_out, trace_out)
+
+
+def _warn_all(warn: Callable[[str], Any] | None, notes: Sequence[str]) -> None:
+    """The notes the table would show, told to ``warn`` (stderr) when stdout carries JSON."""
+    for n in notes:
+        if warn is not None:
+            warn(n)
 
 
 def render_replay(s: Mapping[str, Any], notes: Sequence[str], json_out: str | Path | None,

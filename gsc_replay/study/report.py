@@ -64,6 +64,7 @@ from gsc_replay.results import (
     constraint_met,
 )
 from gsc_replay.sim.features import FS_PHASES
+from gsc_replay.study.ablation import ABLATIONS_FILE, ablation_table, load_ablations
 from gsc_replay.study.paper import PAPER_COLUMNS, PAPER_TABLE
 from gsc_replay.study.tables import (
     SUFFIXES,
@@ -1594,8 +1595,6 @@ def render(res: ResultsStore, run_dir: Path, out_dir: Path, downloads: Downloads
 def ablations_html(run_dir: Path) -> str:
     """The ablation section, from the run directory's ablation table (:func:`~gsc_replay.study.ablation.
     load_ablations`; none: nothing)."""
-    from gsc_replay.study.ablation import ABLATIONS_FILE, ablation_table, load_ablations  # noqa: PLC0415
-
     doc = load_ablations(run_dir)
     if doc is None:
         return ""

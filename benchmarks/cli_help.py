@@ -11,14 +11,13 @@ pinocchio, torch"`` (what ``--help`` does not load). Prints JSON: each one's med
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from gsc_replay.provenance import provenance
+from benchmarks import emit
 
 COMMANDS = {
     "python": [sys.executable, "-c", "pass"],
@@ -40,13 +39,9 @@ def main(argv: list[str] | None = None) -> None:
             subprocess.run(cmd, check=True, capture_output=True)
             times[name].append(time.perf_counter() - t)
     med = {k: statistics.median(v) for k, v in times.items()}
-    doc = {"command": " ".join(["python -m benchmarks.cli_help", *(argv if argv is not None else sys.argv[1:])]),
-           "provenance": provenance(when=True), "repeats": a.repeats, "median_wall_s": med,
-           "ratio_to_python": {k: med[k] / med["python"] for k in med}, "runs_s": times}
-    text = json.dumps(doc, indent=1)
-    if a.json is not None:
-        a.json.write_text(text + "\n")
-    print(text)
+    emit("benchmarks.cli_help", argv, {"repeats": a.repeats, "median_wall_s": med,
+                                       "ratio_to_python": {k: med[k] / med["python"] for k in med}, "runs_s": times},
+         a.json)
 
 
 if __name__ == "__main__":

@@ -13,15 +13,13 @@ seconds of each, their ratio and the share of a training the written-out path sa
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from gsc_replay.provenance import provenance
+from benchmarks import emit
 
 EPISODE = Path(__file__).resolve().parent.parent / "datasets" / "default" / "pick_place_seed0.mcap"
 
@@ -99,14 +97,10 @@ def main(argv: list[str] | None = None) -> None:
         times["stock"].append(t_stock)
         same = same and all(torch.equal(x, y) for x, y in zip(w_ours, w_stock, strict=True))
     med = {k: statistics.median(v) for k, v in times.items()}
-    doc = {"command": " ".join(["python -m benchmarks.ppdqn_backend", *(argv if argv is not None else sys.argv[1:])]),
-           "provenance": provenance(when=True), "slots": a.slots, "episodes": a.episodes, "repeats": a.repeats,
-           "median_wall_s": med, "stock_over_written_out": med["stock"] / med["written_out"],
-           "share_saved": 1 - med["written_out"] / med["stock"], "same_weights": same, "runs_s": times}
-    text = json.dumps(doc, indent=1)
-    if a.json is not None:
-        a.json.write_text(text + "\n")
-    print(text)
+    emit("benchmarks.ppdqn_backend", argv,
+         {"slots": a.slots, "episodes": a.episodes, "repeats": a.repeats, "median_wall_s": med,
+          "stock_over_written_out": med["stock"] / med["written_out"],
+          "share_saved": 1 - med["written_out"] / med["stock"], "same_weights": same, "runs_s": times}, a.json)
 
 
 if __name__ == "__main__":

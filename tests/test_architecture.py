@@ -293,3 +293,44 @@ def test_noqa_plc0415_marks_a_heavy_optional_import():
                 bad.append(f"  {_where(name, line)}: {ast.unparse(stmt)}")
     assert not bad, ("# noqa: PLC0415 on imports that are not heavy or optional dependencies "
                      f"({', '.join(HEAVY_OPTIONAL)}):\n" + "\n".join(bad))
+
+
+LONG_FUNCTIONS: dict[str, tuple[str, int]] = {
+    "gsc_replay.policies.ppdqn.train": ("the training slot loop", 148),
+    "gsc_replay.replay.replay": ("the replay slot loop", 133),
+    "gsc_replay.replay.replay_episodes": ("the batched replay slot loop", 85),
+    "gsc_replay.study.sweep._run_task": ("the sweep's stages of one task", 155),
+}
+"""The functions still over the limit, with their length today: the slot loops and the sweep's task stages, which
+the one rollout engine and the stage cache replace (none may grow; a new function over the limit fails)."""
+
+
+def _max_function_lines() -> int:
+    import tomllib  # noqa: PLC0415 - only this test reads pyproject.toml
+
+    return int(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["gsc-replay"]["architecture"]
+               ["max-function-lines"])
+
+
+def test_no_function_is_longer_than_the_limit():
+    """Every function of gsc_replay (its def to its last line, docstring included) is at most the limit set in
+    pyproject.toml ([tool.gsc-replay.architecture]), except the ones :data:`LONG_FUNCTIONS` names, which may not
+    grow past their length today either."""
+    limit = _max_function_lines()
+    bad, seen = [], set()
+    for name, path in MODULES.items():
+        if not name.startswith("gsc_replay.") or name.startswith(RECORDERS):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            n = (node.end_lineno or node.lineno) - node.lineno + 1
+            key = f"{name}.{node.name}"
+            if key in LONG_FUNCTIONS:
+                seen.add(key)
+                if n > LONG_FUNCTIONS[key][1]:
+                    bad.append(f"  {_where(name, node.lineno)}: {node.name} has grown to {n} lines")
+            elif n > limit:
+                bad.append(f"  {_where(name, node.lineno)}: {node.name} is {n} lines (limit {limit})")
+    assert not bad, "functions over the length limit:\n" + "\n".join(bad)
+    assert seen == set(LONG_FUNCTIONS), f"no longer present, remove from LONG_FUNCTIONS: {set(LONG_FUNCTIONS) - seen}"

@@ -242,31 +242,62 @@ def compute_sensor_stats(t_ns: np.ndarray, q: np.ndarray, v: np.ndarray | None,
     figs: dict[str, Figure] = {}
 
     # (4) missing samples
-    med_ms: float | None = None
-    if steps >= 1:
-        med = float(np.median(steps_ns))
-        med_ms = med / 1e6
-        missing = int(np.count_nonzero(steps_ns > MISSING_FACTOR * med))
-        figs["missing_share"] = Figure("missing_share", missing / steps, steps, "steps", missing=missing)
-    else:
-        figs["missing_share"] = Figure("missing_share", None, 0, "steps", f"{n} sample(s), no time step")
+    figs["missing_share"], med_ms = _missing_figure(steps_ns, n, steps)
 
     no_v = no_velocity
     classified = max(0, n - CLASSIFY_WINDOW)  # slots k = 51 .. N-51
     if classified == 0:
-        why = (f"too short for the {CLASSIFY_WINDOW}-slot window ({n} samples; needs at least "
-               f"{CLASSIFY_WINDOW + 1})")
-        figs["angle_noise_rest_rad"] = Figure("angle_noise_rest_rad", None, 0, "rest slots", why)
-        figs["velocity_noise_rest_rad_s"] = Figure("velocity_noise_rest_rad_s", None, 0, "rest slots",
-                                                   no_v if v is None else why)
-        figs["motion_v_bd_median_rad_s"] = Figure("motion_v_bd_median_rad_s", None, 0, "motion slots",
-                                                  no_v if v is None else why)
+        figs.update(_short_log_figures(n, v is None, no_v))
         return SensorStats(_ordered(figs), n, steps, med_ms, 0, 0, 0, dict(source or {}))
 
+    scan = _scan_slots(t_ns, q, v)
+    figs.update(_slot_figures(scan, classified, v is None, no_v))
+    return SensorStats(_ordered(figs), n, steps, med_ms, classified, scan.n_rest, scan.n_motion,
+                       dict(source or {}))
+
+
+def _missing_figure(steps_ns: np.ndarray, n: int, steps: int) -> tuple[Figure, float | None]:
+    """The missing-samples figure and the median step in ms (None without a time step)."""
+    if steps >= 1:
+        med = float(np.median(steps_ns))
+        med_ms = med / 1e6
+        missing = int(np.count_nonzero(steps_ns > MISSING_FACTOR * med))
+        return Figure("missing_share", missing / steps, steps, "steps", missing=missing), med_ms
+    return Figure("missing_share", None, 0, "steps", f"{n} sample(s), no time step"), None
+
+
+def _short_log_figures(n: int, no_velocities: bool, no_v: str) -> dict[str, Figure]:
+    """The rest and motion figures of a log too short for the classifying window, each None with its reason."""
+    why = (f"too short for the {CLASSIFY_WINDOW}-slot window ({n} samples; needs at least "
+           f"{CLASSIFY_WINDOW + 1})")
+    return {
+        "angle_noise_rest_rad": Figure("angle_noise_rest_rad", None, 0, "rest slots", why),
+        "velocity_noise_rest_rad_s": Figure("velocity_noise_rest_rad_s", None, 0, "rest slots",
+                                            no_v if no_velocities else why),
+        "motion_v_bd_median_rad_s": Figure("motion_v_bd_median_rad_s", None, 0, "motion slots",
+                                           no_v if no_velocities else why),
+    }
+
+
+@dataclass
+class _SlotScan:
+    """What the pass over the classified slots gathers: residual moments at rest, |v - bd| in motion, counts."""
+
+    mq: _Moments
+    """Moments of the angle residuals at the rest slots."""
+    mv: _Moments
+    """Moments of the velocity residuals at the rest slots (empty without velocities)."""
+    motion_err: list[np.ndarray]
+    """``|v - bd|`` at the motion slots, one array per chunk that has any."""
+    n_rest: int = 0
+    n_motion: int = 0
+
+
+def _scan_slots(t_ns: np.ndarray, q: np.ndarray, v: np.ndarray | None) -> _SlotScan:
+    """The rest moments, motion errors and slot counts of the classified slots, gathered chunk by chunk."""
+    n = int(t_ns.shape[0])
     half_c, half_n = CLASSIFY_WINDOW // 2, NOISE_WINDOW // 2
-    mq, mv = _Moments(q.shape[1]), _Moments(q.shape[1])
-    motion_err: list[np.ndarray] = []
-    n_rest = n_motion = 0
+    scan = _SlotScan(_Moments(q.shape[1]), _Moments(q.shape[1]), [])
     first, stop = half_c + 1, n - half_c  # classified slots k in [first, stop)
     for a in range(first, stop, CHUNK_SLOTS):
         b = min(a + CHUNK_SLOTS, stop)
@@ -277,33 +308,39 @@ def compute_sensor_stats(t_ns: np.ndarray, q: np.ndarray, v: np.ndarray | None,
         m = _centred_mean(np.abs(bd).max(axis=1), CLASSIFY_WINDOW)  # slots a .. b-1
         rest = m < REST_BELOW_RAD_S
         moving = m > MOTION_ABOVE_RAD_S
-        n_rest += int(rest.sum())
-        n_motion += int(moving.sum())
+        scan.n_rest += int(rest.sum())
+        scan.n_motion += int(moving.sum())
         if rest.any():
-            mq.add(_residual(qs, a - lo, b - lo, half_n)[rest])
+            scan.mq.add(_residual(qs, a - lo, b - lo, half_n)[rest])
             if v is not None:
-                mv.add(_residual(np.asarray(v[lo:hi], dtype=float), a - lo, b - lo, half_n)[rest])
+                scan.mv.add(_residual(np.asarray(v[lo:hi], dtype=float), a - lo, b - lo, half_n)[rest])
         if v is not None and moving.any():
             k = np.flatnonzero(moving)  # chunk slot index; sample a + k, bd row k + half_c
-            motion_err.append(np.abs(np.asarray(v[a + k], dtype=float) - bd[k + half_c]))
+            scan.motion_err.append(np.abs(np.asarray(v[a + k], dtype=float) - bd[k + half_c]))
+    return scan
 
+
+def _slot_figures(scan: _SlotScan, classified: int, no_velocities: bool, no_v: str) -> dict[str, Figure]:
+    """The two noise figures and the motion figure from a scan of the classified slots."""
+    n_rest, n_motion = scan.n_rest, scan.n_motion
     no_rest = (f"no rest slots ({CLASSIFY_WINDOW}-slot mean of max |bd| never below {REST_BELOW_RAD_S} rad/s "
                f"in {classified} classified slots)")
     no_motion = (f"no motion slots ({CLASSIFY_WINDOW}-slot mean of max |bd| never above {MOTION_ABOVE_RAD_S} "
                  f"rad/s in {classified} classified slots)")
-    figs["angle_noise_rest_rad"] = _noise("angle_noise_rest_rad", mq, n_rest, no_rest)
+    figs: dict[str, Figure] = {}
+    figs["angle_noise_rest_rad"] = _noise("angle_noise_rest_rad", scan.mq, n_rest, no_rest)
     figs["velocity_noise_rest_rad_s"] = (
-        Figure("velocity_noise_rest_rad_s", None, n_rest, "rest slots", no_v) if v is None
-        else _noise("velocity_noise_rest_rad_s", mv, n_rest, no_rest))
-    if v is None:
+        Figure("velocity_noise_rest_rad_s", None, n_rest, "rest slots", no_v) if no_velocities
+        else _noise("velocity_noise_rest_rad_s", scan.mv, n_rest, no_rest))
+    if no_velocities:
         figs["motion_v_bd_median_rad_s"] = Figure("motion_v_bd_median_rad_s", None, n_motion, "motion slots", no_v)
     elif n_motion == 0:
         figs["motion_v_bd_median_rad_s"] = Figure("motion_v_bd_median_rad_s", None, 0, "motion slots", no_motion)
     else:
         figs["motion_v_bd_median_rad_s"] = Figure("motion_v_bd_median_rad_s",
-                                                  float(np.median(np.concatenate(motion_err))), n_motion,
+                                                  float(np.median(np.concatenate(scan.motion_err))), n_motion,
                                                   "motion slots")
-    return SensorStats(_ordered(figs), n, steps, med_ms, classified, n_rest, n_motion, dict(source or {}))
+    return figs
 
 
 def _residual(x: np.ndarray, a: int, b: int, half: int) -> np.ndarray:

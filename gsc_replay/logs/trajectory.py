@@ -456,13 +456,7 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     check_task(task)
     path = Path(path)
     kind = _kind(path)
-    src: _McapSource | _BagSource = _McapSource(path) if kind == "mcap" else _BagSource(path)
-    own_task = src.metadata.get("task")
-    if task is not None and own_task is not None and task != own_task:
-        raise ConfigError(f"{path.name} records task {own_task}; --task {task} names another")
-    check_topics(src.topics, topics, path)
-    if topics.joint_names is not None and src.robot_note:  # replayed through the --urdf robot, not the Panda
-        src.warnings.remove(src.robot_note)
+    src, own_task = _open_source(path, kind, topics, task)
     # a gripper's joint states read as its width are not the arm's, unless they are /joint_states itself
     joint_topic = _pick_joint_topic(src.topics, topics.joints, path,
                                     exclude={topics.truth, topics.gripper_width} - {T.TOPIC_JOINT_STATES})
@@ -471,12 +465,53 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
         raise TopicError(f"topic {joint_topic} has no messages")
     arm, fingers = match_joints(js.names, topics.joint_names)
 
+    stamps, keep, dropped = _joint_stamps(js, joint_topic)
+    pos = _rows(js.position, keep)
+    q_src = _arm_angles(js, pos, arm, stamps, joint_topic)
+    check_gaps(stamps, joint_topic, max_gap_s)
+    grid = slot_grid(stamps, slot_ns)
+    dt = slot_ns / 1e9
+    q = resample_linear(stamps, q_src, grid)
+    dq, velocity_source = _arm_velocities(js, keep, arm, stamps, q, grid, dt, joint_topic)
+    tau = _arm_torques(js, keep, arm, stamps, grid, joint_topic)
+    width = _own_finger_width(pos, fingers, stamps, grid, joint_topic)
+    med_ms, gaps = find_gaps(stamps)
+    metadata = src.metadata if task is None else {**src.metadata, "task": task}
+    traj = Trajectory(t_ns=grid, q=q, dq=dq, tau=tau, gripper_width=width, metadata=metadata)
+    src.fill_optional(traj, topics, grid)
+    truth_topic = _fill_joint_topics(traj, src, topics, joint_topic, js, stamps, grid)
+    traj.source = _source_info(path=path, kind=kind, src=src, topics=topics, traj=traj, own_task=own_task,
+                               joint_topic=joint_topic, js=js, dropped=dropped, med_ms=med_ms, gaps=gaps,
+                               on_grid=len(stamps) == len(grid) and np.array_equal(stamps, grid),
+                               velocity_source=velocity_source, truth_topic=truth_topic)
+    return traj
+
+
+def _open_source(path: Path, kind: str, topics: TopicMap,
+                 task: str | None) -> tuple[_McapSource | _BagSource, str | None]:
+    """The opened log (topics checked, ``task`` checked against its own) and the task its metadata names."""
+    src: _McapSource | _BagSource = _McapSource(path) if kind == "mcap" else _BagSource(path)
+    own_task = src.metadata.get("task")
+    if task is not None and own_task is not None and task != own_task:
+        raise ConfigError(f"{path.name} records task {own_task}; --task {task} names another")
+    check_topics(src.topics, topics, path)
+    if topics.joint_names is not None and src.robot_note:  # replayed through the --urdf robot, not the Panda
+        src.warnings.remove(src.robot_note)
+    return src, own_task
+
+
+def _joint_stamps(js: JointStates, joint_topic: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """The joint states' times (header.stamp, else log time) without duplicates, the kept mask, the dropped count."""
     use_stamps = bool(np.all(js.stamp_ns > 0))
     if use_stamps:
         check_clocks(js.stamp_ns, js.log_time_ns, joint_topic)
     stamps = js.stamp_ns if use_stamps else js.log_time_ns
-    stamps, keep, dropped = _clean_times(stamps, joint_topic)
-    pos = _rows(js.position, keep)
+    return _clean_times(stamps, joint_topic)
+
+
+def _arm_angles(js: JointStates, pos: np.ndarray, arm: list[int], stamps: np.ndarray,
+                joint_topic: str) -> np.ndarray:
+    """The arm's joint angles of the kept messages, checked finite and within :data:`LIMITS`."""
     q_src = _cols(pos, arm)
     limit, unit = LIMITS["position"]
     bad = ~(np.abs(q_src) <= limit)  # NaN compares False: bad too
@@ -487,10 +522,12 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
             f"of {joint_topic} (t = {(stamps[i] - stamps[0]) / 1e9:.4f} s); values must be finite and within "
             f"±{limit:g} {unit}"
         )
-    check_gaps(stamps, joint_topic, max_gap_s)
-    grid = slot_grid(stamps, slot_ns)
-    dt = slot_ns / 1e9
-    q = resample_linear(stamps, q_src, grid)
+    return q_src
+
+
+def _arm_velocities(js: JointStates, keep: np.ndarray, arm: list[int], stamps: np.ndarray, q: np.ndarray,
+                    grid: np.ndarray, dt: float, joint_topic: str) -> tuple[np.ndarray, str]:
+    """The arm's joint velocities on the grid (checked against :data:`LIMITS`) and where they come from."""
     vel = _cols(_rows(js.velocity, keep), arm)
     velocity_source = "log"
     # NaN marks a value the log lacks (the velocities are then estimated, the torques left out); an infinity or
@@ -502,20 +539,32 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     else:
         dq = np.gradient(q, dt, axis=0) if len(grid) > 1 else np.zeros_like(q)
         velocity_source = "central differences of the resampled angles"
+    return dq, velocity_source
+
+
+def _arm_torques(js: JointStates, keep: np.ndarray, arm: list[int], stamps: np.ndarray, grid: np.ndarray,
+                 joint_topic: str) -> np.ndarray | None:
+    """The arm's joint torques on the grid (checked against :data:`LIMITS`), or None when the log lacks some."""
     eff = _cols(_rows(js.effort, keep), arm)
     check_values(stamps, np.nan_to_num(eff, nan=0.0, posinf=np.inf, neginf=-np.inf), joint_topic, "effort",
                  [js.names[c] for c in arm])
-    tau = resample_linear(stamps, eff, grid) if np.all(np.isfinite(eff)) else None
-    width = None
+    return resample_linear(stamps, eff, grid) if np.all(np.isfinite(eff)) else None
+
+
+def _own_finger_width(pos: np.ndarray, fingers: list[int], stamps: np.ndarray, grid: np.ndarray,
+                      joint_topic: str) -> np.ndarray | None:
+    """The gripper width on the grid from the joint topic's own finger positions, or None without them."""
     if fingers:
         fw = pos[:, fingers].sum(axis=1)
         if np.all(np.isfinite(fw)):
             check_values(stamps, fw, joint_topic, "gripper_width", ["finger positions (their sum)"])
-            width = resample_linear(stamps, fw, grid)
-    med_ms, gaps = find_gaps(stamps)
-    metadata = src.metadata if task is None else {**src.metadata, "task": task}
-    traj = Trajectory(t_ns=grid, q=q, dq=dq, tau=tau, gripper_width=width, metadata=metadata)
-    src.fill_optional(traj, topics, grid)
+            return resample_linear(stamps, fw, grid)
+    return None
+
+
+def _fill_joint_topics(traj: Trajectory, src: _McapSource | _BagSource, topics: TopicMap, joint_topic: str,
+                       js: JointStates, stamps: np.ndarray, grid: np.ndarray) -> str | None:
+    """The truth topic read into ``traj`` (None without one), after the width from a JointState width topic."""
     width_topic = topics.gripper_width
     if width_topic in src.topics and is_type(src.topics[width_topic], T.JOINT_STATE):
         if width_topic == joint_topic:
@@ -528,8 +577,14 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
     if truth_topic is not None:
         _fill_truth(traj, src.joint_states(truth_topic, topics.joint_names), truth_topic, js.names, stamps, grid,
                     topics.joint_names)
-    on_grid = len(stamps) == len(grid) and np.array_equal(stamps, grid)
-    traj.source = {
+    return truth_topic
+
+
+def _source_info(*, path: Path, kind: str, src: _McapSource | _BagSource, topics: TopicMap, traj: Trajectory,
+                 own_task: str | None, joint_topic: str, js: JointStates, dropped: int, med_ms: float,
+                 gaps: list[dict], on_grid: bool, velocity_source: str, truth_topic: str | None) -> dict[str, Any]:
+    """The ``Trajectory.source`` record: where the log came from and how it was put on the grid."""
+    return {
         "path": str(path),
         "format": kind,
         "joint_topic": joint_topic,
@@ -552,7 +607,6 @@ def load_trajectory(path: str | os.PathLike, topics: TopicMap = TopicMap(), slot
         "truncated": src.truncated,
         "warnings": src.warnings,
     }
-    return traj
 
 
 def _fill_truth(traj: Trajectory, tjs: JointStates, topic: str, names, stamps: np.ndarray,

@@ -29,7 +29,7 @@ from gsc_replay.policies.baselines import make_policy as make_baseline
 from gsc_replay.policies.ppdqn import load_checkpoint
 from gsc_replay.provenance import provenance
 from gsc_replay.replay import ReplayConfig
-from gsc_replay.results import MatchedBaseline, ResultsStore, TaskResult, TraceRef, VariantSummary
+from gsc_replay.results import Constraint, MatchedBaseline, ResultsStore, TaskResult, TraceRef, VariantSummary
 from gsc_replay.sim.reference import log_reference, references_text
 from gsc_replay.study.sweep import (
     MATCH_TAG,
@@ -204,29 +204,15 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
     walls: dict[str, float] = {}
     notes: dict[str, str] = {}
     # every policy is loaded (and every bad checkpoint found) before anything is written
-    loaded = {}
-    for tname in dict.fromkeys(e.task for e in episodes):
-        src = store.tasks[tname]
-        assert isinstance(src, TaskResult)
-        loaded[tname] = (src, policies_of(run_dir, src, tname))
+    loaded = _load_policies(run_dir, store, episodes)
     for tname, (src, (nets, stages, tuned)) in loaded.items():
         files = [e.path for e in episodes if e.task == tname]
         constraints = list(dict.fromkeys(c for _, c in nets.values()))
-        trajs_missing = {f.name: load(f).missing_for_fs() for f in files}
-        joints_only = [n for n, m in trajs_missing.items() if m]
-        if joints_only:
-            notes[tname] = (f"{len(joints_only)} of {len(files)} logs carry joint states alone (no "
-                            f"{', '.join(sorted({x for m in trajs_missing.values() for x in m}))}): no FS row "
-                            "for them, and every policy gates the joint-state message alone")
+        note = _joints_only_note(files, load)
+        if note is not None:
+            notes[tname] = note
             log(f"[{tname}] {notes[tname]}")
-        # every matched-error baseline of the run (its parameter as matched on the run's validation runs)
-        matched_nets: Nets = {}
-        for v, ms in (src.matched or {}).items():
-            c = src.variants[v].constraint if v in src.variants else None
-            for m in ms:
-                if c is not None and m.value is not None:
-                    matched_nets[baseline_name(m.family, c) + MATCH_TAG] = (partial(make_baseline, m.family, m.value),
-                                                                            c)
+        matched_nets = _matched_nets(src)
         log(f"[{tname}] evaluating {len(nets) + len(matched_nets)} policies on {len(files)} logs x {seeds} channel "
             "seeds")
         t1 = time.perf_counter()
@@ -235,43 +221,97 @@ def _run_evaluate_locked(run_dir: Path, inputs: Sequence[Path], out: Path, repla
         at_match = {k: variants.pop(k) for k in list(variants) if k.endswith(MATCH_TAG)}
         cfg = SweepConfig(tasks=(tname,), constraints=tuple(constraints), dataset=run_dir, replay=replay_cfg,
                           max_slots=max_slots)
-        variants = _with_paired(variants, tuned, cfg)
-        for v, s in src.variants.items():
-            if v in variants and s.tuned is not None:
-                variants[v] = replace(variants[v], tuned=s.tuned)
-            elif s.not_met is not None:
-                variants[v] = s
-            if v in variants and s.infeasible is not None:  # infeasibility is the run's validation finding
-                variants[v] = replace(variants[v], infeasible=s.infeasible)
+        variants = _with_run_findings(_with_paired(variants, tuned, cfg), src)
         walls[f"evaluate {tname}"] = time.perf_counter() - t1
-        trace_nets: Nets = {v.partition(SEED_TAG)[0]: x for v, x in nets.items()
-                            if SEED_TAG not in v or v.endswith(f"{SEED_TAG}0")}
-        tpath = out / "stages" / f"trace_{tname}.npz"
-        _write_trace(tpath, files[0], trace_nets, cfg, load)
-        tasks[tname] = TaskResult(
-            variants=_order(variants), training=src.training,
-            trace=TraceRef(file=f"stages/{tpath.name}", episode=files[0].name, seed=TRACE_SEED),
-            logs=[str(f) for f in files], train_episodes=src.train_episodes,
-            eval_episodes=[f.name for f in files],
-            disjoint_episodes=set(src.train_episodes + (src.validation_episodes or [])).isdisjoint(
-                f.name for f in files),
-            validation_episodes=src.validation_episodes,
-            allowances=allowances(variants.get("wireless"), constraints, variants.get("wired")),
-            error_reference=references_text(log_reference(f, replay_cfg.error_reference) for f in files),
-            validation=src.validation, matched_note=src.matched_note,
-            matched=None if src.matched is None else {v: [_rematched(m, src, at_match, variants) for m in ms]
-                                                      for v, ms in src.matched.items()})
-    config = {"evaluated_run": str(run_dir), "source_revision": store.provenance.get("git_revision"),
-              "inputs": [str(p) for p in inputs], "eval_seeds": list(range(seeds)), "max_slots": max_slots,
-              "episodes": [{"file": str(e.path), "task": e.task, "split": e.split} for e in episodes],
-              "replay": replay_cfg.as_dict(), "constraints": store.config.get("constraints", []),
-              "baselines": store.config.get("baselines", []), "notes": notes}
+        tasks[tname] = _task_result(tname, src, nets, files, variants, at_match, cfg, constraints, out, replay_cfg,
+                                    load)
+    config = _evaluate_config(run_dir, inputs, episodes, store, replay_cfg, seeds, max_slots, notes)
     protocol = {**(store.protocol or {}), "evaluation": "gsc-replay evaluate: the run's policies, unchanged, on "
                 f"{len(episodes)} logs x {seeds} channel seeds"}
     res = ResultsStore(config=config, provenance=started, protocol=protocol,
                        wall_s={**walls, "total (this invocation)": time.perf_counter() - t0},
                        tasks=dict(tasks))
     return write_store(res, out)
+
+
+def _load_policies(run_dir: Path, store: ResultsStore, episodes: Sequence[Episode]
+                   ) -> dict[str, tuple[TaskResult, tuple[Nets, dict[str, str], dict[str, Any]]]]:
+    """Each episode task's run result and :func:`policies_of` (every bad checkpoint found before any writing)."""
+    loaded = {}
+    for tname in dict.fromkeys(e.task for e in episodes):
+        src = store.tasks[tname]
+        assert isinstance(src, TaskResult)
+        loaded[tname] = (src, policies_of(run_dir, src, tname))
+    return loaded
+
+
+def _joints_only_note(files: Sequence[Path], load: Callable[[Path], Trajectory]) -> str | None:
+    """The note on the logs of ``files`` that carry joint states alone (None: every log has FS's inputs)."""
+    trajs_missing = {f.name: load(f).missing_for_fs() for f in files}
+    joints_only = [n for n, m in trajs_missing.items() if m]
+    if not joints_only:
+        return None
+    return (f"{len(joints_only)} of {len(files)} logs carry joint states alone (no "
+            f"{', '.join(sorted({x for m in trajs_missing.values() for x in m}))}): no FS row "
+            "for them, and every policy gates the joint-state message alone")
+
+
+def _matched_nets(src: TaskResult) -> Nets:
+    """Every matched-error baseline of the run (its parameter as matched on the run's validation runs)."""
+    matched_nets: Nets = {}
+    for v, ms in (src.matched or {}).items():
+        c = src.variants[v].constraint if v in src.variants else None
+        for m in ms:
+            if c is not None and m.value is not None:
+                matched_nets[baseline_name(m.family, c) + MATCH_TAG] = (partial(make_baseline, m.family, m.value),
+                                                                        c)
+    return matched_nets
+
+
+def _with_run_findings(variants: dict[str, VariantSummary], src: TaskResult) -> dict[str, VariantSummary]:
+    """``variants`` with the run's own findings: tuned parameters, unmet constraints' rows, infeasibility."""
+    for v, s in src.variants.items():
+        if v in variants and s.tuned is not None:
+            variants[v] = replace(variants[v], tuned=s.tuned)
+        elif s.not_met is not None:
+            variants[v] = s
+        if v in variants and s.infeasible is not None:  # infeasibility is the run's validation finding
+            variants[v] = replace(variants[v], infeasible=s.infeasible)
+    return variants
+
+
+def _task_result(tname: str, src: TaskResult, nets: Nets, files: Sequence[Path], variants: dict[str, VariantSummary],
+                 at_match: dict[str, VariantSummary], cfg: SweepConfig, constraints: Sequence[Constraint], out: Path,
+                 replay_cfg: ReplayConfig, load: Callable[[Path], Trajectory]) -> TaskResult:
+    """Write the task's per-slot trace into ``out/stages``; returns the task's results on the evaluated logs."""
+    trace_nets: Nets = {v.partition(SEED_TAG)[0]: x for v, x in nets.items()
+                        if SEED_TAG not in v or v.endswith(f"{SEED_TAG}0")}
+    tpath = out / "stages" / f"trace_{tname}.npz"
+    _write_trace(tpath, files[0], trace_nets, cfg, load)
+    return TaskResult(
+        variants=_order(variants), training=src.training,
+        trace=TraceRef(file=f"stages/{tpath.name}", episode=files[0].name, seed=TRACE_SEED),
+        logs=[str(f) for f in files], train_episodes=src.train_episodes,
+        eval_episodes=[f.name for f in files],
+        disjoint_episodes=set(src.train_episodes + (src.validation_episodes or [])).isdisjoint(
+            f.name for f in files),
+        validation_episodes=src.validation_episodes,
+        allowances=allowances(variants.get("wireless"), constraints, variants.get("wired")),
+        error_reference=references_text(log_reference(f, replay_cfg.error_reference) for f in files),
+        validation=src.validation, matched_note=src.matched_note,
+        matched=None if src.matched is None else {v: [_rematched(m, src, at_match, variants) for m in ms]
+                                                  for v, ms in src.matched.items()})
+
+
+def _evaluate_config(run_dir: Path, inputs: Sequence[Path], episodes: Sequence[Episode], store: ResultsStore,
+                     replay_cfg: ReplayConfig, seeds: int, max_slots: int | None,
+                     notes: dict[str, str]) -> dict[str, Any]:
+    """The evaluation's ``config`` record: the run, the logs, the seeds, the replay settings and the notes."""
+    return {"evaluated_run": str(run_dir), "source_revision": store.provenance.get("git_revision"),
+            "inputs": [str(p) for p in inputs], "eval_seeds": list(range(seeds)), "max_slots": max_slots,
+            "episodes": [{"file": str(e.path), "task": e.task, "split": e.split} for e in episodes],
+            "replay": replay_cfg.as_dict(), "constraints": store.config.get("constraints", []),
+            "baselines": store.config.get("baselines", []), "notes": notes}
 
 
 def _rematched(m: MatchedBaseline, src: TaskResult, at_match: dict[str, VariantSummary],

@@ -38,7 +38,7 @@ from gsc_replay.env import VARIANTS, ReplayConfig, RowSpec, TemporalPolicy
 from gsc_replay.errors import GscError
 from gsc_replay.logs import cdr
 from gsc_replay.logs import topics as T
-from gsc_replay.logs.trajectory import TopicMap, load_trajectory
+from gsc_replay.logs.trajectory import TopicMap, Trajectory, load_trajectory
 from gsc_replay.logs.writer import ros2msg_definition
 from gsc_replay.replay import replay
 from gsc_replay.sim.twin import object_from_metadata
@@ -135,6 +135,110 @@ def package_asset(uri: str) -> bytes | None:
     return path.read_bytes()
 
 
+class _Stream:
+    """One replay's publication through the SDK's server: the latched topics when clients ask for them, and every
+    block of slots the recorder hands over, paced to the log's clock ``1 / speed``.
+
+    Args:
+        channels: topic -> the SDK's channel.
+        latched: latched topic -> its payloads.
+        physical: the log's per-slot topics as ``(topic, log_time_ns, payloads)``, thinned to the publication rate.
+        port: the relay's port (reported in :attr:`stats`).
+    """
+
+    def __init__(self, channels: dict[str, Any], latched: dict[str, list[bytes]],
+                 physical: list[tuple[str, np.ndarray, list[bytes]]], scene: RM.TwinScene, listener: _Listener,
+                 server: Any, *, t0: int, decim: int, speed: float, n_variants: int, port: int, n_slots: int,
+                 seed: int, stop: threading.Event | None, warn: Callable[[str], object]) -> None:
+        self.channels = channels
+        self.latched = latched
+        self.physical = physical
+        self.cursor = [0] * len(physical)
+        self.scene = scene
+        self.listener = listener
+        self.server = server
+        self.t0 = t0
+        self.decim = decim
+        self.speed = speed
+        self.n_variants = n_variants
+        self.stop = stop
+        self.warn = warn
+        self.stats: dict[str, Any] = {"port": port, "messages": 0, "slots": 0}
+        self.warned = False
+        self.clock: dict[str, float] = {}
+        self.rec = RM.TwinRecorder(n_slots, seed, BLOCK_SLOTS, self.on_block)
+
+    def publish_latched(self, topics: set[str] | None = None) -> None:
+        """Publish the latched topics (those of ``topics`` only, if given) at the log's first time."""
+        for topic, payloads in self.latched.items():
+            if topics is None or topic in topics:
+                for p in payloads:
+                    self.channels[topic].log(p, log_time=self.t0)
+                    self.stats["messages"] += 1
+
+    def on_start(self, rows: list[RowSpec]) -> None:
+        """The replay's ``on_start``: tells the recorder the replay's rows and starts the stream's wall clock."""
+        self.rec.on_start(rows)
+        self.clock["wall0"] = time.perf_counter()
+
+    def on_block(self, blocks: dict[str, RM.TwinBlock]) -> None:
+        """The recorder's ``on_block``: publishes the block's messages once the paced clock reaches its last slot."""
+        if self.stop is not None and self.stop.is_set():
+            raise _Stopped
+        first = next(iter(blocks.values()))
+        s_hi = int(first.slots[-1])
+        t_hi = int(self.scene.t_ns[s_hi])
+        out = self._messages(blocks, t_hi)
+        self._pace((t_hi - self.t0) / 1e9)
+        new = self.listener.take_new()
+        if new:
+            self.publish_latched(new)
+        for tt, topic, p in out:
+            self.channels[topic].log(p, log_time=tt)
+        self.stats["messages"] += len(out)
+        self.stats["slots"] = s_hi + 1
+        self.server.broadcast_time(t_hi)
+
+    def _messages(self, blocks: dict[str, RM.TwinBlock], t_hi: int) -> list[tuple[int, str, bytes]]:
+        """The log's unsent messages up to ``t_hi`` and the twins' of ``blocks``, as ``(t, topic, payload)`` by time."""
+        out: list[tuple[int, str, bytes]] = []
+        for k, (topic, t, payloads) in enumerate(self.physical):
+            c = self.cursor[k]
+            j = int(np.searchsorted(t, t_hi, side="right"))
+            out.extend(zip(t[c:j].tolist(), [topic] * (j - c), payloads[c:j], strict=True))
+            self.cursor[k] = j
+        for block in blocks.values():
+            for topic, (t, payloads, _) in RM.encode_twin(block, self.scene).items():
+                slots = (t - self.t0) // SLOT_NS
+                for tt, p, s in zip(t.tolist(), payloads, slots.tolist(), strict=True):
+                    if topic == T.TOPIC_TF or s % self.decim == 0:
+                        out.append((tt, topic, p))
+        out.sort(key=lambda m: m[0])
+        return out
+
+    def _pace(self, log_s: float) -> None:
+        """Wait until ``log_s`` of log time is due at ``speed``; warn once when the stream runs late."""
+        target = self.clock["wall0"] + log_s / self.speed
+        now = time.perf_counter()
+        if now < target:
+            if self.stop is None:
+                time.sleep(target - now)
+            elif self.stop.wait(target - now):  # a slow --speed paces long waits: Ctrl-C ends them
+                raise _Stopped
+        elif not self.warned and log_s >= 1.0 and now - target > LAG_WARN_S:
+            achieved = log_s / (now - self.clock["wall0"])
+            self.warn(f"this machine replays {self.n_variants} twins of this log at about {achieved:.2f}x real "
+                      f"time, below --speed {self.speed:g}; the stream runs late (ask for --speed "
+                      f"{achieved * 0.9:.2f} or less, or fewer variants)")
+            self.warned = True
+
+    def result(self) -> dict[str, Any]:
+        """The stream's figures once the replay has ended (see :func:`serve_replay`)."""
+        wall = time.perf_counter() - self.clock.get("wall0", time.perf_counter())
+        log_s = self.stats["slots"] * SLOT_NS / 1e9
+        return {**self.stats, "log_s": log_s, "wall_s": wall, "speed": log_s / wall if wall > 0 else float("inf")}
+
+
 def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg: ReplayConfig, *,
                  speed: float = 1.0, host: str = "127.0.0.1", port: int = 8765, max_slots: int | None = None,
                  rate_hz: float = 100.0, joint_topic: str | None = None,
@@ -166,13 +270,7 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
     if not speed > 0:
         raise GscError(f"--speed must be > 0, got {speed}")
     policies = dict(policies or {})
-    traj = load_trajectory(log, TopicMap(joints=joint_topic)).head(max_slots)
-    if variants is None:
-        variants = [v for v in VARIANTS if v != "fs" or not traj.missing_for_fs()]
-    variants = list(variants)
-    log_topics, _, skipped = RM.read_log_topics(log, int(traj.t_ns[-1]))
-    if skipped:
-        warn(RM.skipped_note(skipped))
+    traj, variants, log_topics = _load_log(log, variants, joint_topic, max_slots, warn)
     obj = object_from_metadata(traj.metadata if not traj.missing_for_fs() else {})
     have_obj = obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
     scene = RM.TwinScene.of(traj, have_obj)
@@ -181,44 +279,11 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
 
     ctx = foxglove.Context()
     channels: dict[str, Any] = {}
-
-    def channel(topic: str, msgtype: str) -> None:
+    for topic, msgtype in _channel_types(log_topics, variants, policies, have_obj):
         channels[topic] = foxglove.Channel(topic, message_encoding="cdr", context=ctx, schema=foxglove.Schema(
             name=msgtype, encoding="ros2msg", data=ros2msg_definition(msgtype)))
-
-    for lt in log_topics.values():
-        channel(lt.topic, lt.msgtype)
-    for topic, msgtype in ((T.TOPIC_TF, T.TF_MESSAGE), (T.TOPIC_TF_STATIC, T.TF_MESSAGE),
-                           (T.TOPIC_ROBOT_DESCRIPTION, T.STRING)):
-        if topic not in channels:
-            channel(topic, msgtype)
-    for v in variants:
-        runs_fs = v == "fs" or v in policies
-        for suffix, msgtype in T.TWIN_TOPIC_TYPES.items():
-            if suffix in (T.TWIN_OBJECT_POSE, T.TWIN_ERROR_OBJECT) and not have_obj:
-                continue
-            if suffix == T.TWIN_FS_PHASE and not runs_fs:
-                continue
-            channel(T.twin_topic(RM.variant_slug(v), suffix), msgtype)
-
-    # the log's first /robot_description only (replay reads that one; a log may repeat a large URDF thousands of
-    # times, every copy sent to every new subscriber), every /tf_static (each can hold other frames)
-    latched: dict[str, list[bytes]] = {
-        lt.topic: list(lt.payloads[:1] if lt.topic == T.TOPIC_ROBOT_DESCRIPTION else lt.payloads)
-        for lt in log_topics.values() if lt.latched}
-    latched.setdefault(T.TOPIC_ROBOT_DESCRIPTION, [cdr.encode_string(robot.urdf_text())])
-    latched.setdefault(T.TOPIC_TF_STATIC, []).append(RM.twin_static_tf(variants, t0))
-    # the log's per-slot topics, thinned to the publication rate (/tf is 100 Hz already)
-    physical = []
-    for lt in log_topics.values():
-        if lt.latched:
-            continue
-        t = lt.log_time_ns
-        keep = np.ones(len(t), bool) if lt.topic == T.TOPIC_TF else ((t - t0) // SLOT_NS) % decim == 0
-        idx = np.flatnonzero(keep)
-        physical.append((lt.topic, t[idx], [lt.payloads[i] for i in idx.tolist()]))
-    cursor = [0] * len(physical)
-
+    latched = _latched_payloads(log_topics, variants, t0)
+    physical = _physical_streams(log_topics, t0, decim)
     listener = _Listener(latched)
     # The SDK listens on loopback only; clients reach it through the relay on the user's address, which also
     # admits those that offer only the protocol's old name (see gsc_replay.study.ws_relay).
@@ -229,87 +294,94 @@ def serve_replay(log: str | Path, variants: Sequence[str] | None, seed: int, cfg
                                        message_backlog_size=BACKLOG)
     except RuntimeError as exc:
         raise GscError(f"the Foxglove server cannot start on 127.0.0.1 ({exc})") from None
-    try:
-        relay = Relay(host, port, server.port)
-    except OSError as exc:
-        server.stop()
-        why = "is in use" if exc.errno == errno.EADDRINUSE else f"cannot be bound ({exc.strerror or exc})"
-        raise GscError(f"port {port} on {host} {why}; give another with --port") from None
-    stats: dict[str, Any] = {"port": relay.port, "messages": 0, "slots": 0}
-    warned = False
-    clock: dict[str, float] = {}
-
-    def publish_latched(topics: set[str] | None = None) -> None:
-        for topic, payloads in latched.items():
-            if topics is None or topic in topics:
-                for p in payloads:
-                    channels[topic].log(p, log_time=t0)
-                    stats["messages"] += 1
-
-    def on_start(rows: list[RowSpec]) -> None:
-        rec.on_start(rows)
-        clock["wall0"] = time.perf_counter()
-
-    def on_block(blocks: dict[str, RM.TwinBlock]) -> None:
-        nonlocal warned
-        if stop is not None and stop.is_set():
-            raise _Stopped
-        first = next(iter(blocks.values()))
-        s_hi = int(first.slots[-1])
-        t_hi = int(scene.t_ns[s_hi])
-        out: list[tuple[int, str, bytes]] = []
-        for k, (topic, t, payloads) in enumerate(physical):
-            j = int(np.searchsorted(t, t_hi, side="right"))
-            out.extend(zip(t[cursor[k]:j].tolist(), [topic] * (j - cursor[k]), payloads[cursor[k]:j], strict=True))
-            cursor[k] = j
-        for block in blocks.values():
-            for topic, (t, payloads, _) in RM.encode_twin(block, scene).items():
-                slots = (t - t0) // SLOT_NS
-                for tt, p, s in zip(t.tolist(), payloads, slots.tolist(), strict=True):
-                    if topic == T.TOPIC_TF or s % decim == 0:
-                        out.append((tt, topic, p))
-        out.sort(key=lambda m: m[0])
-        log_s = (t_hi - t0) / 1e9
-        target = clock["wall0"] + log_s / speed
-        now = time.perf_counter()
-        if now < target:
-            if stop is None:
-                time.sleep(target - now)
-            elif stop.wait(target - now):  # a slow --speed paces long waits: Ctrl-C ends them
-                raise _Stopped
-        elif not warned and log_s >= 1.0 and now - target > LAG_WARN_S:
-            achieved = log_s / (now - clock["wall0"])
-            warn(f"this machine replays {len(variants)} twins of this log at about {achieved:.2f}x real time, "
-                 f"below --speed {speed:g}; the stream runs late (ask for --speed {achieved * 0.9:.2f} or less, "
-                 "or fewer variants)")
-            warned = True
-        new = listener.take_new()
-        if new:
-            publish_latched(new)
-        for tt, topic, p in out:
-            channels[topic].log(p, log_time=tt)
-        stats["messages"] += len(out)
-        stats["slots"] = s_hi + 1
-        server.broadcast_time(t_hi)
-
-    rec = RM.TwinRecorder(traj.n_slots, seed, BLOCK_SLOTS, on_block)
+    relay = _start_relay(server, host, port)
+    stream = _Stream(channels, latched, physical, scene, listener, server, t0=t0, decim=decim, speed=speed,
+                     n_variants=len(variants), port=relay.port, n_slots=traj.n_slots, seed=seed, stop=stop,
+                     warn=warn)
     try:
         if on_ready is not None:
             on_ready(relay.port)
         while wait_for_client and not listener.subscribed.wait(0.1):
             if stop is not None and stop.is_set():
-                return {**stats, "log_s": 0.0, "wall_s": 0.0, "speed": 0.0}
+                return {**stream.stats, "log_s": 0.0, "wall_s": 0.0, "speed": 0.0}
         if wait_for_client:
             listener.settle()  # a client subscribes to its topics one after another: let the rest arrive
         listener.take_new()
-        publish_latched()
+        stream.publish_latched()
         with contextlib.suppress(_Stopped):
-            replay(traj, variants, [seed], cfg, policies=policies, on_start=on_start, on_slot=rec.on_slot)
-        wall = time.perf_counter() - clock.get("wall0", time.perf_counter())
-        log_s = stats["slots"] * SLOT_NS / 1e9
-        return {**stats, "log_s": log_s, "wall_s": wall, "speed": log_s / wall if wall > 0 else float("inf")}
+            replay(traj, variants, [seed], cfg, policies=policies, on_start=stream.on_start,
+                   on_slot=stream.rec.on_slot)
+        return stream.result()
     finally:
         _shut_down(server, relay)
+
+
+def _load_log(log: str | Path, variants: Sequence[str] | None, joint_topic: str | None, max_slots: int | None,
+              warn: Callable[[str], object]) -> tuple[Trajectory, list[str], dict[str, RM.LogTopic]]:
+    """The log's trajectory, the variants to stream and the log's topics (``warn`` told of those left out)."""
+    traj = load_trajectory(log, TopicMap(joints=joint_topic)).head(max_slots)
+    if variants is None:
+        variants = [v for v in VARIANTS if v != "fs" or not traj.missing_for_fs()]
+    variants = list(variants)
+    log_topics, _, skipped = RM.read_log_topics(log, int(traj.t_ns[-1]))
+    if skipped:
+        warn(RM.skipped_note(skipped))
+    return traj, variants, log_topics
+
+
+def _channel_types(log_topics: dict[str, RM.LogTopic], variants: Sequence[str], policies: Collection[str],
+                   have_obj: bool) -> list[tuple[str, str]]:
+    """The channels to open, in order, as ``(topic, msgtype)``: the log's, the standard ones it lacks, the twins'."""
+    out = [(lt.topic, lt.msgtype) for lt in log_topics.values()]
+    for topic, msgtype in ((T.TOPIC_TF, T.TF_MESSAGE), (T.TOPIC_TF_STATIC, T.TF_MESSAGE),
+                           (T.TOPIC_ROBOT_DESCRIPTION, T.STRING)):
+        if topic not in {t for t, _ in out}:
+            out.append((topic, msgtype))
+    for v in variants:
+        runs_fs = v == "fs" or v in policies
+        for suffix, msgtype in T.TWIN_TOPIC_TYPES.items():
+            if suffix in (T.TWIN_OBJECT_POSE, T.TWIN_ERROR_OBJECT) and not have_obj:
+                continue
+            if suffix == T.TWIN_FS_PHASE and not runs_fs:
+                continue
+            out.append((T.twin_topic(RM.variant_slug(v), suffix), msgtype))
+    return out
+
+
+def _latched_payloads(log_topics: dict[str, RM.LogTopic], variants: Sequence[str], t0: int) -> dict[str, list[bytes]]:
+    """Latched topic -> the payloads published to each client that subscribes to it."""
+    # the log's first /robot_description only (replay reads that one; a log may repeat a large URDF thousands of
+    # times, every copy sent to every new subscriber), every /tf_static (each can hold other frames)
+    latched: dict[str, list[bytes]] = {
+        lt.topic: list(lt.payloads[:1] if lt.topic == T.TOPIC_ROBOT_DESCRIPTION else lt.payloads)
+        for lt in log_topics.values() if lt.latched}
+    latched.setdefault(T.TOPIC_ROBOT_DESCRIPTION, [cdr.encode_string(robot.urdf_text())])
+    latched.setdefault(T.TOPIC_TF_STATIC, []).append(RM.twin_static_tf(variants, t0))
+    return latched
+
+
+def _physical_streams(log_topics: dict[str, RM.LogTopic], t0: int,
+                      decim: int) -> list[tuple[str, np.ndarray, list[bytes]]]:
+    """The log's per-slot topics as ``(topic, log_time_ns, payloads)``, thinned to the publication rate."""
+    physical = []
+    for lt in log_topics.values():
+        if lt.latched:
+            continue
+        t = lt.log_time_ns  # /tf is 100 Hz already: kept whole
+        keep = np.ones(len(t), bool) if lt.topic == T.TOPIC_TF else ((t - t0) // SLOT_NS) % decim == 0
+        idx = np.flatnonzero(keep)
+        physical.append((lt.topic, t[idx], [lt.payloads[i] for i in idx.tolist()]))
+    return physical
+
+
+def _start_relay(server: Any, host: str, port: int) -> Relay:
+    """The relay listening on ``host:port`` to the SDK's ``server`` (stopped if the port cannot be bound)."""
+    try:
+        return Relay(host, port, server.port)
+    except OSError as exc:
+        server.stop()
+        why = "is in use" if exc.errno == errno.EADDRINUSE else f"cannot be bound ({exc.strerror or exc})"
+        raise GscError(f"port {port} on {host} {why}; give another with --port") from None
 
 
 def _shut_down(server: Any, relay: Relay) -> None:

@@ -87,6 +87,43 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
     """
     # before any work: the remaps and the task well-formed, an output that does not destroy the log nor another
     # output and is writable
+    topics = _replay_topics(remaps, joint_topic, cfg, mcap_out)
+    check_task(task)
+    check_outputs([log], [json_out, trace_out, mcap_out])
+    seeds = [int(x) for x in seeds]
+    mcap_seed = _checked_mcap_seed(seeds, mcap_out, mcap_seed)
+    traj = load_trajectory(log, topics, task=task).head(head)
+    log_topics, log_meta, skipped = (RM.read_log_topics(log, int(traj.t_ns[-1])) if mcap_out is not None
+                                     else (None, {}, {}))
+    notes = list(traj.source.get("warnings", []))
+    variants = _variants_to_run(variants, traj, notes)
+    _check_fs_task(traj, variants, policies, log)
+    hooks: dict[str, Any] = {}
+    collector = None
+    if mcap_out is not None:
+        assert mcap_seed is not None  # set above
+        collector, hooks = _mcap_collector(traj, cfg, mcap_seed)
+    result = replay(traj, variants, seeds, cfg, trace=trace_out is not None, progress=progress, policies=policies,
+                    **hooks)
+    summary = _replay_summary(log, cfg, variants, seeds, result)
+    text = json_text(_jsonable(summary))  # standard JSON: a NaN (no value) is null
+    _write_replay_outputs(text, result, traj, json_out, trace_out)
+    if collector is not None and mcap_out is not None and log_topics is not None:
+        wrote = _write_replay_mcap(collector, mcap_out, log, variants, mcap_seed, summary, traj, log_topics,
+                                   log_meta, skipped, warn)
+        if as_json:
+            _warn_all(warn, [*notes, wrote])
+            return text
+        return render_replay(summary, notes, json_out, trace_out) + "\n" + wrote
+    if as_json:
+        _warn_all(warn, notes)
+        return text
+    return render_replay(summary, notes, json_out, trace_out)
+
+
+def _replay_topics(remaps: Sequence[str], joint_topic: str | None, cfg: ReplayConfig,
+                   mcap_out: str | Path | None) -> TopicMap:
+    """The topics to read the log by (the remaps; the --urdf robot's joint names); refuses --mcap-out with --urdf."""
     topics = TopicMap.from_remaps(remaps, joint_topic)
     desc = cfg.robot_description()
     if desc is not None:  # the log's joints named as the --urdf robot's
@@ -94,17 +131,20 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         if mcap_out is not None:
             raise ConfigError("--mcap-out draws the Panda's twins (its meshes and joint frames); it does not draw "
                               "a --urdf robot: leave one of them out")
-    check_task(task)
-    check_outputs([log], [json_out, trace_out, mcap_out])
-    seeds = [int(x) for x in seeds]
+    return topics
+
+
+def _checked_mcap_seed(seeds: Sequence[int], mcap_out: str | Path | None, mcap_seed: int | None) -> int | None:
+    """The replay file's channel seed (``mcap_seed`` as given without ``mcap_out``), refused if not in ``seeds``."""
     if mcap_out is not None:
         mcap_seed = seeds[0] if mcap_seed is None else int(mcap_seed)
         if mcap_seed not in seeds:
             raise GscError(f"--mcap-seed {mcap_seed} is not one of the replayed --seeds; add it to --seeds")
-    traj = load_trajectory(log, topics, task=task).head(head)
-    log_topics, log_meta, skipped = (RM.read_log_topics(log, int(traj.t_ns[-1])) if mcap_out is not None
-                                     else (None, {}, {}))
-    notes = list(traj.source.get("warnings", []))
+    return mcap_seed
+
+
+def _variants_to_run(variants: Sequence[str] | None, traj: Trajectory, notes: list[str]) -> Sequence[str]:
+    """The variants to replay: as given, else all the log allows (a note added to ``notes`` if FS is left out)."""
     if variants is None:
         variants = list(VARIANTS)
         if traj.missing_for_fs():
@@ -112,22 +152,31 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
             notes.append(f"FS needs {', '.join(traj.missing_for_fs())}, which this log lacks: ran Wired and "
                          f"Wireless on joint angles alone (28-byte messages); a log that keeps them under other "
                          f"names replays with --remap (docs/own-bags.md).")
+    return variants
+
+
+def _check_fs_task(traj: Trajectory, variants: Sequence[str], policies: dict[str, Any] | None,
+                   log: str | Path) -> None:
+    """Refuse to run FS (the fs variant or a policy's gate) on a log whose task is unknown."""
     if (traj.task is None and not traj.missing_for_fs()
             and any(v == "fs" or v in (policies or {}) for v in variants)):
         raise ConfigError(f"FS needs the task, which {Path(log).name} does not name: give --task "
                           f"({', '.join(TASKS)}), or run --variant wired,wireless")
-    hooks: dict[str, Any] = {}
-    collector = None
-    if mcap_out is not None:
-        assert mcap_seed is not None  # set above
-        obj = object_from_metadata(traj.metadata if not traj.missing_for_fs() else {})  # as ReplayEnv decides
-        have_obj = obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
-        collector = RM.McapCollector(traj, have_obj)
-        rec = RM.TwinRecorder(traj.n_slots, mcap_seed, traj.n_slots, collector.on_block)
-        hooks = {"on_start": rec.on_start, "on_slot": rec.on_slot}
-    result = replay(traj, variants, seeds, cfg, trace=trace_out is not None, progress=progress, policies=policies,
-                    **hooks)
-    summary = {
+
+
+def _mcap_collector(traj: Trajectory, cfg: ReplayConfig, mcap_seed: int) -> tuple[RM.McapCollector, dict[str, Any]]:
+    """The replay file's collector of the twins of channel seed ``mcap_seed``, and the replay hooks that feed it."""
+    obj = object_from_metadata(traj.metadata if not traj.missing_for_fs() else {})  # as ReplayEnv decides
+    have_obj = obj.kind != "none" and traj.object_position is not None and cfg.twin.object_model
+    collector = RM.McapCollector(traj, have_obj)
+    rec = RM.TwinRecorder(traj.n_slots, mcap_seed, traj.n_slots, collector.on_block)
+    return collector, {"on_start": rec.on_start, "on_slot": rec.on_slot}
+
+
+def _replay_summary(log: str | Path, cfg: ReplayConfig, variants: Sequence[str], seeds: list[int],
+                    result: Mapping[str, Any]) -> dict[str, Any]:
+    """The JSON summary of a replay: the log, the settings, the results and the provenance."""
+    return {
         "log": str(log),
         "config": {**cfg.as_dict(), "variants": list(variants), "seeds": seeds},
         "variants": result["variants"],
@@ -140,7 +189,11 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         "error_reference": result["error_reference"],
         "provenance": provenance(),
     }
-    text = json_text(_jsonable(summary))  # standard JSON: a NaN (no value) is null
+
+
+def _write_replay_outputs(text: str, result: Mapping[str, Any], traj: Trajectory, json_out: str | Path | None,
+                          trace_out: str | Path | None) -> None:
+    """Write the JSON summary ``text`` to ``json_out`` and the per-slot trace to ``trace_out`` (each if given)."""
     if json_out is not None:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
         atomic_write(json_out, lambda f: f.write(text + "\n"), binary=False)
@@ -148,23 +201,21 @@ def run_replay_command(log: str | Path, variants: Sequence[str] | None, seeds: S
         Path(trace_out).parent.mkdir(parents=True, exist_ok=True)
         df = trace_frame(result, traj)
         atomic_write(trace_out, lambda f: df.to_parquet(f, index=False))
-    if collector is not None and mcap_out is not None and log_topics is not None:
-        Path(mcap_out).parent.mkdir(parents=True, exist_ok=True)
-        meta = {**log_meta, T.REPLAY_METADATA_NAME: RM.replay_metadata(log, list(variants), int(mcap_seed or 0),
-                                                           summary["config"], traj.n_slots)}
-        collector.write(mcap_out, log_topics, meta)
-        if skipped and warn is not None:
-            warn(RM.skipped_note(skipped))
-        wrote = (f"wrote {mcap_out} (the log's topics and the twins of channel seed {mcap_seed}: "
-                 f"{', '.join(collector.variants)})")
-        if as_json:
-            _warn_all(warn, [*notes, wrote])
-            return text
-        return render_replay(summary, notes, json_out, trace_out) + "\n" + wrote
-    if as_json:
-        _warn_all(warn, notes)
-        return text
-    return render_replay(summary, notes, json_out, trace_out)
+
+
+def _write_replay_mcap(collector: RM.McapCollector, mcap_out: str | Path, log: str | Path, variants: Sequence[str],
+                       mcap_seed: int | None, summary: Mapping[str, Any], traj: Trajectory,
+                       log_topics: Mapping[str, RM.LogTopic], log_meta: Mapping[str, Mapping[str, str]],
+                       skipped: Mapping[str, str], warn: Callable[[str], Any] | None) -> str:
+    """Write the replay file (the log's topics and the collected twins); returns the line that says so."""
+    Path(mcap_out).parent.mkdir(parents=True, exist_ok=True)
+    meta = {**log_meta, T.REPLAY_METADATA_NAME: RM.replay_metadata(log, list(variants), int(mcap_seed or 0),
+                                                   summary["config"], traj.n_slots)}
+    collector.write(mcap_out, log_topics, meta)
+    if skipped and warn is not None:
+        warn(RM.skipped_note(skipped))
+    return (f"wrote {mcap_out} (the log's topics and the twins of channel seed {mcap_seed}: "
+            f"{', '.join(collector.variants)})")
 
 
 def _warn_all(warn: Callable[[str], Any] | None, notes: Sequence[str]) -> None:

@@ -765,48 +765,77 @@ def headline_fig(variants: Mapping[str, VariantSummary]) -> Any | None:
     for ax, key, which in ((axes[0], INCREASES[0], "angle"), (axes[1], INCREASES[1], "velocity")):
         bounds = [(x, name) for name, c in cons.items() if (x := allowance_pp(c, which, wls[which])) is not None]
         for v, recs in keyed.items():
-            c = variants[v].constraint
-            for sd in dict.fromkeys(r.train_seed for r in recs):
-                mine = [r for r in recs if r.train_seed == sd]
-                style = {"marker": "o" if sd is None else marker[sd], "zorder": 3}
-                dots = [r for r in mine if _met(r, c) is None]
-                if dots:
-                    ax.scatter([r[key] for r in dots], [r["load_reduction_pct"] for r in dots], s=9,
-                               color=colour[v], alpha=0.8, linewidths=0, **style)
-                for met in (True, False):
-                    part = [r for r in mine if _met(r, c) is met]
-                    if not part:
-                        continue
-                    face = colour[v] if met else "white"
-                    ax.scatter([r[key] for r in part], [r["load_reduction_pct"] for r in part], s=24 if met else 26,
-                               facecolors=face, edgecolors=colour[v], linewidths=0 if met else 1.1,
-                               alpha=0.85 if met else 1.0, gid="met" if met else "broken", **style)
+            _headline_run_points(ax, key, recs, variants[v].constraint, colour[v], marker)
             s = variants[v]
             if key in s.mean and "load_reduction_pct" in s.mean:
                 x, y = s.mean[key], s.mean["load_reduction_pct"]
                 ax.scatter([x], [y], s=170, facecolors="none", edgecolors=colour[v], linewidths=1.8, zorder=4)
                 mean_labels.append((ax, x, y, label(v)))
-        for x, _ in bounds:
-            ax.plot([x], [0.0], alpha=0)  # inside the autoscaled limits
-        xs = [r[key] for recs in keyed.values() for r in recs]
-        ax.set_xscale("symlog", linthresh=_linthresh([x for x, _ in bounds], xs))
-        ax.set_xlabel(f"{which} {INC_AXIS}", fontsize=9)
-        ax.set_ylabel("load reduction (% of Wired's load)", fontsize=9)
-        ax.set_title(f"{which}: up and to the left is better", fontsize=9, loc="left")
-        ax.autoscale_view()
-        lo, hi = ax.get_xlim()
-        for x, name in sorted(bounds, reverse=True):
-            ax.axvspan(lo, x, color=ALLOWED, alpha=0.12, lw=0, zorder=1)
-            ax.axvline(x, color="#2d6a3e", ls="--", lw=1.0, zorder=2)
-            places = along_line(x)
-            ann = ax.annotate(name, places[0][0], xycoords=ax.get_xaxis_transform(), xytext=places[0][1],
-                              textcoords="offset points", rotation=90, ha=places[0][2], va=places[0][3], fontsize=7,
-                              color="#2d6a3e", gid="label")
-            ann.set_in_layout(False)
-            movable.append((ann, places))
-        ax.set_xlim(lo, hi)
-        ax.grid(alpha=0.3, lw=0.5)
-        ax.tick_params(labelsize=8)
+        movable += _finish_headline_panel(ax, key, which, bounds, keyed)
+    handles = _headline_handles(plt, keyed, colour, seeds, marker)
+    fig.set_figheight(max(4.2, 0.19 * len(handles) + 0.4))  # room for a one-column legend beside the panels
+    fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
+    fig.canvas.draw()  # the layout, so that means on the same spot (in pixels) can share one label
+    for ax in axes:
+        movable += _headline_mean_labels(ax, mean_labels)
+    tidy_labels(fig, movable)
+    return fig
+
+
+def _headline_run_points(ax: Any, key: str, recs: Sequence[RunRecord], c: Constraint | None, colour: str,
+                         marker: Mapping[Any, str]) -> list[Any]:
+    """The scatters of one variant's runs on ``ax``, seed by seed: dots without a verdict, filled met, open broken."""
+    drawn: list[Any] = []
+    for sd in dict.fromkeys(r.train_seed for r in recs):
+        mine = [r for r in recs if r.train_seed == sd]
+        style = {"marker": "o" if sd is None else marker[sd], "zorder": 3}
+        dots = [r for r in mine if _met(r, c) is None]
+        if dots:
+            drawn.append(ax.scatter([r[key] for r in dots], [r["load_reduction_pct"] for r in dots], s=9,
+                                    color=colour, alpha=0.8, linewidths=0, **style))
+        for met in (True, False):
+            part = [r for r in mine if _met(r, c) is met]
+            if not part:
+                continue
+            face = colour if met else "white"
+            drawn.append(ax.scatter([r[key] for r in part], [r["load_reduction_pct"] for r in part],
+                                    s=24 if met else 26, facecolors=face, edgecolors=colour,
+                                    linewidths=0 if met else 1.1, alpha=0.85 if met else 1.0,
+                                    gid="met" if met else "broken", **style))
+    return drawn
+
+
+def _finish_headline_panel(ax: Any, key: str, which: str, bounds: Sequence[tuple[float, str]],
+                           keyed: Mapping[str, Sequence[RunRecord]]) -> list[tuple[Any, Sequence[Placement]]]:
+    """The movable labels of the constraint bounds drawn on a panel, after its axes, scale and titles are set."""
+    movable: list[tuple[Any, Sequence[Placement]]] = []
+    for x, _ in bounds:
+        ax.plot([x], [0.0], alpha=0)  # inside the autoscaled limits
+    xs = [r[key] for recs in keyed.values() for r in recs]
+    ax.set_xscale("symlog", linthresh=_linthresh([x for x, _ in bounds], xs))
+    ax.set_xlabel(f"{which} {INC_AXIS}", fontsize=9)
+    ax.set_ylabel("load reduction (% of Wired's load)", fontsize=9)
+    ax.set_title(f"{which}: up and to the left is better", fontsize=9, loc="left")
+    ax.autoscale_view()
+    lo, hi = ax.get_xlim()
+    for x, name in sorted(bounds, reverse=True):
+        ax.axvspan(lo, x, color=ALLOWED, alpha=0.12, lw=0, zorder=1)
+        ax.axvline(x, color="#2d6a3e", ls="--", lw=1.0, zorder=2)
+        places = along_line(x)
+        ann = ax.annotate(name, places[0][0], xycoords=ax.get_xaxis_transform(), xytext=places[0][1],
+                          textcoords="offset points", rotation=90, ha=places[0][2], va=places[0][3], fontsize=7,
+                          color="#2d6a3e", gid="label")
+        ann.set_in_layout(False)
+        movable.append((ann, places))
+    ax.set_xlim(lo, hi)
+    ax.grid(alpha=0.3, lw=0.5)
+    ax.tick_params(labelsize=8)
+    return movable
+
+
+def _headline_handles(plt: Any, keyed: Mapping[str, Sequence[RunRecord]], colour: Mapping[str, str],
+                      seeds: Sequence[Any], marker: Mapping[Any, str]) -> list[Any]:
+    """The headline figure's legend entries: the policies, the training seeds, then what the marks mean."""
     handles = [plt.Line2D([], [], ls="", marker="o", color=colour[v], label=label(v)) for v in keyed]
     handles += [plt.Line2D([], [], ls="", marker=marker[sd], color="#555", label=f"training seed {sd}")
                 for sd in seeds]
@@ -822,31 +851,33 @@ def headline_fig(variants: Mapping[str, VariantSummary]) -> Any | None:
                            label="mean of its runs"),
                 plt.Rectangle((0, 0), 1, 1, color=ALLOWED, alpha=0.25, label="allowed by a constraint"),
                 plt.Line2D([], [], color="#2d6a3e", ls="--", lw=1.0, label="its bound")]
-    fig.set_figheight(max(4.2, 0.19 * len(handles) + 0.4))  # room for a one-column legend beside the panels
-    fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
-    fig.canvas.draw()  # the layout, so that means on the same spot (in pixels) can share one label
-    for ax in axes:
-        groups: list[tuple[np.ndarray, float, float, list[str]]] = []
-        for a, x, y, name in mean_labels:
-            if a is not ax:
-                continue
-            px = ax.transData.transform((x, y))
-            for gpx, _, _, names in groups:
-                if abs(px[0] - gpx[0]) < 12 and abs(px[1] - gpx[1]) < 12:
-                    names.append(name)
-                    break
-            else:
-                groups.append((px, x, y, [name]))
-        for _, x, y, names in groups:
-            places = around((x, y), 9.0)
-            ann = ax.annotate(wrap_names(names), places[0][0], xytext=places[0][1], textcoords="offset points",
-                              ha=places[0][2], va=places[0][3], fontsize=7, color="#333", zorder=5, gid="label",
-                              arrowprops=dict(LEADER))
-            _place(ann, places[0])
-            ann.set_in_layout(False)
-            movable.append((ann, places))
-    tidy_labels(fig, movable)
-    return fig
+    return handles
+
+
+def _headline_mean_labels(ax: Any, mean_labels: Sequence[tuple[Any, float, float, str]]
+                          ) -> list[tuple[Any, Sequence[Placement]]]:
+    """The movable labels of a panel's means (on a drawn figure), one per group of means within 12 pixels."""
+    groups: list[tuple[np.ndarray, float, float, list[str]]] = []
+    for a, x, y, name in mean_labels:
+        if a is not ax:
+            continue
+        px = ax.transData.transform((x, y))
+        for gpx, _, _, names in groups:
+            if abs(px[0] - gpx[0]) < 12 and abs(px[1] - gpx[1]) < 12:
+                names.append(name)
+                break
+        else:
+            groups.append((px, x, y, [name]))
+    movable: list[tuple[Any, Sequence[Placement]]] = []
+    for _, x, y, names in groups:
+        places = around((x, y), 9.0)
+        ann = ax.annotate(wrap_names(names), places[0][0], xytext=places[0][1], textcoords="offset points",
+                          ha=places[0][2], va=places[0][3], fontsize=7, color="#333", zorder=5, gid="label",
+                          arrowprops=dict(LEADER))
+        _place(ann, places[0])
+        ann.set_in_layout(False)
+        movable.append((ann, places))
+    return movable
 
 
 def hidden_labels(fig: Any) -> list[str]:

@@ -630,6 +630,7 @@ def test_report_markdown_names_command_revision_and_machine(tiny_sweep):
     assert "| FS&PPDQN(SC) |" in r.output  # and the per-task comparison table
 
 
+@pytest.mark.results
 def test_headline_says_where_fs_alone_already_breaks_the_constraint():
     """The headline's FS-alone column and its notes, against the committed default store: the share of FS's
     own test runs whose increases are within the allowance, counted here from the per-run records directly."""

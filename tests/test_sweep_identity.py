@@ -40,6 +40,7 @@ def _strip(x: Any) -> Any:
     return x
 
 
+@pytest.mark.results
 def test_golden_sweep_results_are_identical(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(REPO)  # the golden store records the dataset as the relative path datasets/default
     out = tmp_path / "run"

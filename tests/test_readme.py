@@ -10,9 +10,12 @@ import json
 import re
 from pathlib import Path
 
+import pytest
+
 from benchmarks.replay_table import table
 from gsc_replay.config import TASKS
 from gsc_replay.logs import topics as T
+from gsc_replay.logs.dataset import sha256_file
 from gsc_replay.study.report import load_results, markdown_from_store
 from tests.conftest import REPO
 
@@ -39,6 +42,7 @@ def test_every_task_and_phase_is_documented():
         assert f"| `{spec.name}` | {', '.join(spec.phases)} |" in PHYSICAL_TWIN
 
 
+@pytest.mark.results
 def test_results_page_holds_the_stores_own_tables():
     """Every block of results on the Results page is `gsc-replay report RUN --markdown` of a committed store,
     verbatim."""
@@ -49,6 +53,7 @@ def test_results_page_holds_the_stores_own_tables():
         assert text in RESULTS, f"docs/results.md's block for {run} differs from `gsc-replay report {run} --markdown`"
 
 
+@pytest.mark.results
 def test_results_page_replay_table_is_the_stored_runs_own():
     """The replay table on the Results page is `python -m benchmarks.replay_table --from
     reports/replay-table.json`, verbatim, and that file holds a replay of today's dataset: each variant's figures
@@ -61,6 +66,7 @@ def test_results_page_replay_table_is_the_stored_runs_own():
     assert table(doc) in RESULTS
 
 
+@pytest.mark.results
 def test_studies_page_tables_are_the_stored_studys_own():
     """The Studies page's Pareto and condition tables are `python -m benchmarks.study_table --from
     reports/sweep-study.json`, verbatim, and that file holds every task's two studies with the store's provenance,
@@ -82,6 +88,7 @@ def test_studies_page_tables_are_the_stored_studys_own():
     assert study_table(doc) in STUDIES
 
 
+@pytest.mark.results
 def test_readme_results_at_a_glance_are_the_final_stores_headlines():
     """The README's results table is the headline rows of the default presets' final store, as `gsc-replay report
     RUN --markdown` prints them (every task under both presets), and the section names the test-ledger entry of
@@ -100,3 +107,49 @@ def test_readme_results_at_a_glance_are_the_final_stores_headlines():
     assert entry is not None, "the README's store is no final run's in the test ledger"
     assert re.search(rf"ledger entry {entry['n']}\b", section), "the README does not name the store's ledger entry"
     assert json.loads((REPO / run / "results.json").read_text())["protocol"]["evaluated_split"] == "test"
+
+
+@pytest.mark.results
+def test_readme_ablations_are_the_stored_table_of_final_runs():
+    """The README's ablation table is ``reports/sweep-default/ablations.md`` verbatim, made by the ablation tool
+    from the committed final store and the committed ablation stores (their sha256s), each of them a final run's
+    in the test ledger, evaluated on the test split like the base; the section names their ledger entries."""
+    from gsc_replay.study.ablation import ABLATIONS, ablation_markdown, load_ablations  # noqa: PLC0415
+    from gsc_replay.study.ledger import check_ledger, entry_of_store  # noqa: PLC0415
+
+    base = REPO / "reports" / "sweep-default"
+    doc = load_ablations(base)  # refuses a table made from another results.json
+    assert doc is not None and doc["base"]["evaluated_split"] == "test"
+    table = (base / "ablations.md").read_text()
+    assert table == ablation_markdown(doc["rows"])
+    section = README.split("## Ablations")[1].split("\n## ")[0]
+    assert f"\n{table}" in section and f"\n{table}" in RESULTS
+    val = load_ablations(REPO / "reports" / "sweep-validation")
+    assert val is not None and val["base"]["evaluated_split"] == "validation" and set(val["ablations"]) == set(
+        doc["ablations"])
+    assert f"\n{(REPO / 'reports' / 'sweep-validation' / 'ablations.md').read_text()}" in RESULTS
+    entries = check_ledger(REPO / "reports" / "test-ledger.json")
+    assert set(doc["ablations"]) <= set(ABLATIONS)
+    for name, ab in doc["ablations"].items():
+        results = REPO / "reports" / "ablations" / name / "results.json"
+        assert ab["results_sha256"] == sha256_file(results), name
+        entry = entry_of_store(entries, results)
+        assert entry is not None, f"ablation {name}'s store is no final run's in the test ledger"
+        assert re.search(rf"\b{entry['n']}\b", section), f"the README does not name ablation {name}'s entry"
+        assert json.loads(results.read_text())["protocol"]["evaluated_split"] == "test"
+
+
+def test_quickstart_runs_the_ci_command_too():
+    ci = (REPO / ".ci" / "run").read_text().strip().splitlines()[-1]
+    assert f"\n{ci}\n" in (DOCS / "quickstart.md").read_text()
+
+
+@pytest.mark.results
+def test_every_validation_store_the_notebook_names_is_committed():
+    """The notebook's table of validation stores names committed stores of the validation split."""
+    text = (DOCS / "notebook.md").read_text().split("## The validation stores behind today's settings")[1]
+    stores = set(re.findall(r"`(reports/[\w/-]+)`", text))
+    assert len(stores) >= 6
+    for s in stores:
+        doc = json.loads((REPO / s / "results.json").read_text())
+        assert doc["protocol"]["evaluated_split"] == "validation", s

@@ -939,10 +939,16 @@ def dataset_verify(directory: Path, manifest: Path | None, against: Path | None)
     click.echo(f"all {len(results)} files match {manifest or directory / 'manifest.json'}")
 
 
+HELP_ONLY = ("-h", "--help", "--version")
+"""Arguments that make the command print its help or version and compute nothing."""
+
+
 def entry() -> None:
     """The console script: starts itself again under the portable numerics' switches when it was not started
-    under them (:func:`gsc_replay.numerics.reexec_if_needed`), then runs :func:`main`."""
+    under them (:func:`gsc_replay.numerics.reexec_if_needed`), then runs :func:`main`. A command that only
+    prints its help or version computes nothing and is not started again."""
     from gsc_replay import numerics
 
-    numerics.reexec_if_needed()
+    if sys.argv[1:] and not any(a in HELP_ONLY for a in sys.argv[1:]):
+        numerics.reexec_if_needed()
     main()

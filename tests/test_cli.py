@@ -396,3 +396,22 @@ def test_help_loads_neither_pinocchio_nor_torch():
     r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize(("argv", "starts_again"), [(["--help"], False), (["sweep", "-h"], False), ([], False),
+                                                     (["--version"], False), (["numerics"], True)])
+def test_help_and_version_are_not_started_again_under_the_numerics(monkeypatch, capsys, argv, starts_again):
+    """The console script starts itself again under the portable numerics' switches only for a command that
+    computes: help, the version and the bare usage print and exit at once."""
+    import sys  # noqa: PLC0415
+
+    from gsc_replay import cli, numerics  # noqa: PLC0415
+
+    calls = []
+    monkeypatch.setattr(numerics, "reexec_if_needed", lambda: calls.append(1))
+    monkeypatch.setattr(sys, "argv", ["gsc-replay", *argv])
+    with pytest.raises(SystemExit) as done:
+        cli.entry()
+    assert done.value.code in (0, None, 2) and bool(calls) == starts_again
+    out = capsys.readouterr()
+    assert "usage" in (out.out + out.err).lower() or argv in (["--version"], ["numerics"])
